@@ -1,0 +1,242 @@
+"""The paper's actor-critic: clipped importance sampling (eqs. 5-7), returns and values (8)-(9),
+advantage ``A_t = G_t - V(s_t)`` (11); GAE as an option. Actor and critic are three hidden layers
+of 128 (ReLU, ReLU, Hardswish, Fig. 5); the actor has a Gaussian head with a state-independent,
+learned log-std.
+
+Rollouts are collected from several environments stepped in lock-step in this process (torch on
+one thread: on two cores, several torch threads per process slow everything down).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Annotated, Any, Callable, Literal
+
+import numpy as np
+import torch
+from pydantic import ConfigDict, Field
+from torch import nn
+from torch.distributions import Normal
+
+
+@dataclass
+class PPOConfig:
+    """Hyper-parameters. Where ours differ from Table 1 the paper's value is in the comment;
+    :meth:`table1` gives the paper's set exactly. Ours were chosen by measurement (BENCHMARKS.md)."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    n_envs: Annotated[int, Field(ge=1, le=256)] = 16  # environments stepped together
+    rollout_steps: Annotated[int, Field(ge=16, le=1 << 20)] = 4096  # Table 1 "target steps" 2^12, all envs
+    minibatch_size: Annotated[int, Field(ge=1, le=1 << 16)] = 256  # Table 1: 2^6
+    epochs: Annotated[int, Field(ge=1, le=100)] = 8  # Table 1 "repeated times" 2^3
+    learning_rate: Annotated[float, Field(gt=0, le=1)] = 1e-3  # Table 1: 2^-14, actor and critic
+    gamma: Annotated[float, Field(ge=0, le=1)] = 0.95  # Table 1: 0.99
+    clip_ratio: Annotated[float, Field(gt=0, le=1)] = 0.2  # Table 1
+    hidden: Annotated[int, Field(ge=1, le=1024)] = 128  # Fig. 5
+    log_std_init: Annotated[float, Field(ge=-10, le=2)] = -1.5
+    advantage: Literal["mc", "gae"] = "mc"  # "mc" is eq. (11), G - V
+    gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
+    value_coef: Annotated[float, Field(ge=0, le=100)] = 0.5
+    entropy_coef: Annotated[float, Field(ge=0, le=1)] = 0.0
+    max_grad_norm: Annotated[float, Field(gt=0, le=1000)] = 0.5
+
+    @classmethod
+    def table1(cls) -> "PPOConfig":
+        return cls(minibatch_size=64, learning_rate=2**-14, gamma=0.99)
+
+
+def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(n_in, hidden), nn.ReLU(),
+        nn.Linear(hidden, hidden), nn.ReLU(),
+        nn.Linear(hidden, hidden), nn.Hardswish(),
+        nn.Linear(hidden, n_out),
+    )  # fmt: skip
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, n_obs: int, n_act: int, hidden: int = 128, log_std_init: float = -1.5):
+        super().__init__()
+        self.actor = mlp(n_obs, n_act, hidden)
+        self.critic = mlp(n_obs, 1, hidden)
+        self.log_std = nn.Parameter(torch.full((n_act,), float(log_std_init)))
+        self.n_obs, self.n_act, self.hidden = n_obs, n_act, hidden
+
+    def distribution(self, obs: torch.Tensor) -> Normal:
+        return Normal(self.actor(obs), self.log_std.exp())
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+
+class Policy:
+    """A trained actor with the spec it was trained for. Inference is deterministic (the mean)."""
+
+    def __init__(self, net: ActorCritic, spec: dict[str, Any], algorithm: str = "ppo"):
+        self.net, self.spec, self.algorithm = net.eval(), spec, algorithm
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Action(s) in [-1, 1] for one observation or a batch of them."""
+        mean = self.net.actor(torch.as_tensor(obs, dtype=torch.float32))
+        return mean.clamp(-1.0, 1.0).numpy()
+
+    def save(self, path) -> None:
+        torch.save(
+            {
+                "format": "handeye-policy/1",
+                "algorithm": self.algorithm,
+                "spec": self.spec,
+                "shape": {"n_obs": self.net.n_obs, "n_act": self.net.n_act, "hidden": self.net.hidden},
+                "state_dict": self.net.state_dict(),
+            },
+            path,
+        )
+
+    @classmethod
+    def load(cls, path) -> "Policy":
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        net = ActorCritic(**blob["shape"])
+        net.load_state_dict(blob["state_dict"])
+        return cls(net, blob["spec"], blob["algorithm"])
+
+
+@dataclass
+class Rollout:
+    """What one rollout produced, for the caller's bookkeeping."""
+
+    episodes: list[dict[str, float]]  # finished episodes: return, length, success, final_error_m
+    env_steps: int
+    seconds: float
+    losses: dict[str, float]
+
+
+def learn(
+    envs: list,
+    cfg: PPOConfig,
+    seed: int,
+    on_rollout: Callable[[Rollout, ActorCritic], bool],
+) -> ActorCritic:
+    """Train until ``on_rollout`` returns False; returns the actor-critic."""
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    n_env = len(envs)
+    horizon = max(1, cfg.rollout_steps // n_env)
+    n_obs = envs[0].observation_space.shape[0]
+    n_act = envs[0].action_space.shape[0]
+    net = ActorCritic(n_obs, n_act, cfg.hidden, cfg.log_std_init)
+    optimiser = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, eps=1e-5)
+
+    obs = np.stack([env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)])
+    ep_return = np.zeros(n_env)
+    ep_length = np.zeros(n_env, dtype=int)
+    b_obs = np.zeros((horizon, n_env, n_obs), np.float32)
+    b_act = np.zeros((horizon, n_env, n_act), np.float32)
+    b_logp = np.zeros((horizon, n_env), np.float32)
+    b_rew = np.zeros((horizon, n_env), np.float32)
+    b_done = np.zeros((horizon, n_env), np.float32)
+    b_val = np.zeros((horizon, n_env), np.float32)
+
+    while True:
+        t0 = time.perf_counter()
+        episodes: list[dict[str, float]] = []
+        for t in range(horizon):
+            obs_t = torch.as_tensor(obs)
+            with torch.no_grad():
+                dist = net.distribution(obs_t)
+                action = dist.sample()
+                b_logp[t] = dist.log_prob(action).sum(-1).numpy()
+                b_val[t] = net.value(obs_t).numpy()
+            b_obs[t], b_act[t] = obs, action.numpy()
+            truncated_obs = []
+            for i, env in enumerate(envs):
+                o, r, terminated, truncated, info = env.step(b_act[t, i])
+                ep_return[i] += r
+                ep_length[i] += 1
+                b_rew[t, i] = r
+                b_done[t, i] = terminated or truncated
+                if terminated or truncated:
+                    if truncated:  # a time limit, not a true end: bootstrap from the last state
+                        truncated_obs.append((i, o))
+                    episodes.append(
+                        {
+                            "return": float(ep_return[i]),
+                            "length": int(ep_length[i]),
+                            "success": bool(info["success"]),
+                            "final_error_m": float(info["ttd_m"]),
+                        }
+                    )
+                    ep_return[i], ep_length[i] = 0.0, 0
+                    o, _ = env.reset()
+                obs[i] = o
+            if truncated_obs:
+                idx, last = zip(*truncated_obs)
+                with torch.no_grad():
+                    v_last = net.value(torch.as_tensor(np.stack(last))).numpy()
+                b_rew[t, list(idx)] += cfg.gamma * v_last
+
+        with torch.no_grad():
+            v_next = net.value(torch.as_tensor(obs)).numpy()
+        b_ret, b_adv = _returns_and_advantages(b_rew, b_done, b_val, v_next, cfg)
+        losses = _update(net, optimiser, cfg, b_obs, b_act, b_logp, b_ret, b_adv)
+        rollout = Rollout(episodes, horizon * n_env, time.perf_counter() - t0, losses)
+        if not on_rollout(rollout, net):
+            return net
+
+
+def _returns_and_advantages(rew, done, val, v_next, cfg: PPOConfig):
+    horizon = rew.shape[0]
+    ret = np.zeros_like(rew)
+    adv = np.zeros_like(rew)
+    if cfg.advantage == "mc":  # eq. (8) and (11): discounted return, minus the critic's value
+        g = v_next
+        for t in reversed(range(horizon)):
+            g = rew[t] + cfg.gamma * g * (1.0 - done[t])
+            ret[t] = g
+        adv = ret - val
+    else:  # generalised advantage estimation
+        last = np.zeros_like(v_next)
+        for t in reversed(range(horizon)):
+            nv = v_next if t == horizon - 1 else val[t + 1]
+            delta = rew[t] + cfg.gamma * nv * (1.0 - done[t]) - val[t]
+            last = delta + cfg.gamma * cfg.gae_lambda * (1.0 - done[t]) * last
+            adv[t] = last
+        ret = adv + val
+    return ret, adv
+
+
+def _update(net, optimiser, cfg: PPOConfig, b_obs, b_act, b_logp, b_ret, b_adv) -> dict[str, float]:
+    obs = torch.as_tensor(b_obs.reshape(-1, b_obs.shape[-1]))
+    act = torch.as_tensor(b_act.reshape(-1, b_act.shape[-1]))
+    logp_old = torch.as_tensor(b_logp.reshape(-1))
+    ret = torch.as_tensor(b_ret.reshape(-1))
+    adv = torch.as_tensor(b_adv.reshape(-1))
+    n = obs.shape[0]
+    mb = min(cfg.minibatch_size, n)
+    stats = {"policy_loss": 0.0, "value_loss": 0.0, "approx_kl": 0.0}
+    count = 0
+    for _ in range(cfg.epochs):
+        for idx in torch.randperm(n).split(mb):
+            dist = net.distribution(obs[idx])
+            logp = dist.log_prob(act[idx]).sum(-1)
+            ratio = (logp - logp_old[idx]).exp()
+            a = adv[idx]
+            a = (a - a.mean()) / (a.std() + 1e-8) if len(idx) > 1 else a
+            # eqs. (6)-(7): min of the importance-sampled and the clipped surrogate
+            surrogate = torch.min(ratio * a, ratio.clamp(1 - cfg.clip_ratio, 1 + cfg.clip_ratio) * a)
+            policy_loss = -surrogate.mean()
+            value_loss = 0.5 * (net.value(obs[idx]) - ret[idx]).pow(2).mean()
+            entropy = dist.entropy().sum(-1).mean()
+            loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy
+            optimiser.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
+            optimiser.step()
+            with torch.no_grad():
+                stats["approx_kl"] += float(((ratio - 1) - (logp - logp_old[idx])).mean())
+            stats["policy_loss"] += policy_loss.item()
+            stats["value_loss"] += value_loss.item()
+            count += 1
+    return {k: v / count for k, v in stats.items()} | {"log_std": float(net.log_std.detach().mean())}

@@ -1,0 +1,69 @@
+"""The eye-to-hand camera: its pose in the robot base frame and what it measures.
+
+The camera frame uses OpenCV's optical axes (x right, y down, z forward). A pose is the camera's
+position in the base frame and the quaternion (w, x, y, z) of ``R_base_cam``, whose columns are the
+camera axes expressed in the base frame. MuJoCo's cameras look along -z with y up; the one
+conversion between the two conventions is :func:`R_mujoco_from_opencv`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+# MuJoCo camera axes expressed in OpenCV camera axes: x stays, y and z flip.
+_R_CV_MJ = np.diag([1.0, -1.0, -1.0])
+
+
+def R_from_quaternion(quaternion_wxyz) -> np.ndarray:
+    return Rotation.from_quat(np.asarray(quaternion_wxyz, dtype=float), scalar_first=True).as_matrix()
+
+
+def quaternion_from_R(R: np.ndarray) -> np.ndarray:
+    q = Rotation.from_matrix(R).as_quat(scalar_first=True)
+    return q if q[0] >= 0 else -q
+
+
+def look_at(eye_base_m, target_base_m, up_base=(0.0, 0.0, 1.0), roll_deg: float = 0.0) -> np.ndarray:
+    """``R_base_cam`` of an OpenCV camera at ``eye`` whose optical axis points at ``target``.
+
+    ``roll_deg`` turns the camera about its optical axis, as a bracket mounted off-level would.
+    """
+    z = np.asarray(target_base_m, float) - np.asarray(eye_base_m, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, -np.asarray(up_base, float))  # image x to the right when y points down
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.column_stack([x, y, z])
+    return R @ Rotation.from_euler("z", roll_deg, degrees=True).as_matrix()
+
+
+def R_mujoco_from_opencv(R_base_cam: np.ndarray) -> np.ndarray:
+    """Orientation of the equivalent MuJoCo camera (looks along -z, y up)."""
+    return R_base_cam @ _R_CV_MJ
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    position_m: np.ndarray
+    R_base_cam: np.ndarray
+
+    @classmethod
+    def from_quaternion(cls, position_m, quaternion_wxyz) -> "CameraPose":
+        return cls(np.asarray(position_m, dtype=float), R_from_quaternion(quaternion_wxyz))
+
+    @property
+    def T_base_cam(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.R_base_cam
+        T[:3, 3] = self.position_m
+        return T
+
+    def to_camera(self, p_base_m: np.ndarray) -> np.ndarray:
+        """A base-frame point as the camera sees it (camera frame, metres)."""
+        return self.R_base_cam.T @ (np.asarray(p_base_m, float) - self.position_m)
+
+    def to_base(self, p_cam_m: np.ndarray) -> np.ndarray:
+        return self.R_base_cam @ np.asarray(p_cam_m, float) + self.position_m

@@ -1,0 +1,132 @@
+"""``HandEye-v0``: the eye-to-hand reaching task of the paper on a simulated UR10.
+
+One step: the actor's action becomes a tip goal through the spec's action function, the goal
+becomes joint goals through the inverse kinematics (needle kept vertical), the UR10's position
+servos drive the arm there in MuJoCo until it settles, and the camera measures the tip again.
+
+The observation is what a robot with an uncalibrated camera has: the target-minus-tip error as the
+camera sees it (camera frame, optional Gaussian noise on each seen point), divided by the metres
+one unit of action moves at that distance (so its size means the same in every DASS tier), and the
+previous action. The policy never sees the camera pose. Reward and success use the simulator's
+ground-truth tip-target distance (TTD).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from services.camera import CameraPose
+from services.robot import kinematics, workspace
+from services.robot.sim import UR10Sim
+from services.shaping import ActionFunction, RewardFunction
+from services.spec import JobSpec
+
+ENV_ID = "HandEye-v0"
+
+
+def target_box(spec: JobSpec) -> tuple[np.ndarray, np.ndarray]:
+    """The spec's target box in the base frame: its own, or the paper's for its dimension."""
+    if spec.target_box_m is not None:
+        return np.array(spec.target_box_m.lo), np.array(spec.target_box_m.hi)
+    lo, hi = workspace.target_box_base_m(spec.dimension)
+    return np.array(lo, dtype=float), np.array(hi, dtype=float)
+
+
+class HandEyeEnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, spec: JobSpec | dict[str, Any] | None = None):
+        self.job = spec if isinstance(spec, JobSpec) else JobSpec.model_validate(spec or {})
+        self.box_lo_m, self.box_hi_m = target_box(self.job)
+        self.free_axes = tuple(int(i) for i in np.flatnonzero(self.box_hi_m > self.box_lo_m))
+        n_act = len(self.free_axes)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3 + n_act,), dtype=np.float32)
+
+        self.reward_fn = RewardFunction(self.job.shaping, self.job.tolerance_m)
+        self.action_fn = ActionFunction(
+            self.job.shaping, self.box_lo_m, self.box_hi_m, self.free_axes
+        )
+        self.camera = CameraPose.from_quaternion(
+            self.job.camera.position_m, self.job.camera.quaternion_wxyz
+        )
+        self.noise_m = self.job.camera.noise_mm / 1000.0
+        self.sim = UR10Sim()
+        home_tip_m = (self.box_lo_m + self.box_hi_m) / 2.0
+        self.q_home_rad = kinematics.ik(home_tip_m, workspace.home_joints_rad(self.job.dimension))
+        self._physics = self.job.sim == "physics"
+
+    # -- gymnasium API -------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode at the home pose. ``options`` may fix ``target_base_m`` and ``camera``
+        (a :class:`CameraPose`) for this and later episodes' camera."""
+        super().reset(seed=seed)
+        options = options or {}
+        if "camera" in options:
+            self.camera = options["camera"]
+        if "target_base_m" in options:
+            self.target_m = np.asarray(options["target_base_m"], dtype=float)
+        else:
+            self.target_m = self.np_random.uniform(self.box_lo_m, self.box_hi_m)
+        self.sim.reset(self.q_home_rad)
+        self.sim.set_target_marker(self.target_m)
+        self.tip_m = self.sim.tip_base_m()
+        self.ttd_m = float(np.linalg.norm(self.target_m - self.tip_m))
+        self.prev_action = np.zeros(self.action_space.shape, dtype=np.float32)
+        self.steps = 0
+        return self._observe(), self._info(success=self.ttd_m <= self.job.tolerance_m)
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        p_goal_m = self.action_fn.goal(action, self.tip_m, self.ttd_seen_m, self.np_random)
+        info_extra: dict[str, Any] = {}
+        try:
+            q_goal = kinematics.ik(p_goal_m, self.sim.joints_rad())
+        except kinematics.Unreachable as exc:  # the arm holds still, as a real controller would
+            q_goal = self.sim.joints_rad()
+            info_extra["ik_error"] = str(exc)
+        if self._physics:
+            self.sim.move_to(q_goal)
+        else:
+            self.sim.set_joints(q_goal)
+        self.tip_m = self.sim.tip_base_m()
+        ttd_prev_m, self.ttd_m = self.ttd_m, float(np.linalg.norm(self.target_m - self.tip_m))
+        reward = self.reward_fn(ttd_prev_m, self.ttd_m)
+        self.prev_action = action
+        self.steps += 1
+        success = self.ttd_m <= self.job.tolerance_m
+        truncated = not success and self.steps >= self.job.max_steps
+        info = self._info(success) | info_extra
+        return self._observe(), float(reward), success, truncated, info
+
+    # -- what the camera sees --------------------------------------------------------------------
+
+    def seen_camera_m(self, p_base_m: np.ndarray) -> np.ndarray:
+        """A point as the (noisy) camera measures it, camera frame."""
+        p_cam = self.camera.to_camera(p_base_m)
+        if self.noise_m > 0:
+            p_cam = p_cam + self.np_random.normal(0.0, self.noise_m, 3)
+        return p_cam
+
+    def _observe(self) -> np.ndarray:
+        e_cam_m = self.seen_camera_m(self.target_m) - self.seen_camera_m(self.tip_m)
+        self.ttd_seen_m = float(np.linalg.norm(e_cam_m))  # the distance the robot can know
+        scale_m = self.action_fn.scale_m(self.ttd_seen_m)
+        return np.concatenate([e_cam_m / scale_m, self.prev_action]).astype(np.float32)
+
+    def _info(self, success: bool) -> dict[str, Any]:
+        return {
+            "ttd_m": self.ttd_m,
+            "success": bool(success),
+            "joints_rad": self.sim.joints_rad(),
+            "tip_base_m": self.tip_m.copy(),
+            "target_base_m": self.target_m.copy(),
+            "steps": self.steps,
+        }
+
+
+gym.register(ENV_ID, entry_point="services.env:HandEyeEnv")

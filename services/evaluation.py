@@ -1,0 +1,104 @@
+"""Held-out evaluation: the deterministic policy on targets drawn from a fixed evaluation seed."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from services.camera import CameraPose
+from services.env import HandEyeEnv
+from services.spec import JobSpec
+
+
+def run_episodes(
+    policy,
+    spec: JobSpec,
+    targets_base_m: np.ndarray,
+    seed: int,
+    camera: CameraPose | None = None,
+    n_envs: int = 16,
+    keep_steps: int = 0,
+) -> list[dict[str, Any]]:
+    """Run one deterministic episode per target, ``n_envs`` at a time (one policy call per step).
+
+    Returns per episode: ``success``, ``final_error_m``, ``steps``, ``return``, final ``joints_rad``
+    and ``tip_base_m``, and for the first ``keep_steps`` episodes the per-step ``trace``.
+    """
+    n = len(targets_base_m)
+    envs = [HandEyeEnv(spec) for _ in range(min(n_envs, n))]
+    results: list[dict[str, Any] | None] = [None] * n
+    running: dict[int, tuple[int, np.ndarray, dict]] = {}  # env slot -> (episode, obs, record)
+    queue = iter(range(n))
+
+    def start(slot: int, first: bool) -> None:
+        ep = next(queue, None)
+        if ep is None:
+            running.pop(slot, None)
+            return
+        options: dict[str, Any] = {"target_base_m": targets_base_m[ep]}
+        if camera is not None:
+            options["camera"] = camera
+        obs, info = envs[slot].reset(seed=seed + slot if first else None, options=options)
+        record = {"return": 0.0, "trace": [] if ep < keep_steps else None, "start": info}
+        running[slot] = (ep, obs, record)
+
+    for slot in range(len(envs)):
+        start(slot, first=True)
+    while running:
+        slots = sorted(running)
+        actions = policy.act(np.stack([running[s][1] for s in slots]))
+        for slot, action in zip(slots, actions):
+            ep, _, record = running[slot]
+            obs, reward, terminated, truncated, info = envs[slot].step(action)
+            record["return"] += reward
+            if record["trace"] is not None:
+                record["trace"].append(
+                    {"action": action.tolist(), "reward": reward, **_jsonable(info)}
+                )
+            if terminated or truncated:
+                results[ep] = {
+                    "success": bool(info["success"]),
+                    "final_error_m": float(info["ttd_m"]),
+                    "steps": int(info["steps"]),
+                    "return": float(record["return"]),
+                    "joints_rad": info["joints_rad"].tolist(),
+                    "tip_base_m": info["tip_base_m"].tolist(),
+                    "target_base_m": info["target_base_m"].tolist(),
+                    "start": _jsonable(record["start"]),
+                    "trace": record["trace"],
+                }
+                start(slot, first=False)
+            else:
+                running[slot] = (ep, obs, record)
+    return results  # type: ignore[return-value]
+
+
+def held_out_targets(spec: JobSpec, episodes: int, seed: int) -> np.ndarray:
+    env = HandEyeEnv(spec)
+    return np.random.default_rng(seed).uniform(env.box_lo_m, env.box_hi_m, (episodes, 3))
+
+
+def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
+    errors_mm = np.array([r["final_error_m"] for r in results]) * 1000.0
+    success = np.array([r["success"] for r in results])
+    steps = np.array([r["steps"] for r in results])
+    return {
+        "episodes": len(results),
+        "success_rate": float(success.mean()),
+        "median_error_mm": float(np.median(errors_mm)),
+        "p95_error_mm": float(np.percentile(errors_mm, 95)),
+        "max_error_mm": float(errors_mm.max()),
+        "mean_steps_to_success": float(steps[success].mean()) if success.any() else None,
+    }
+
+
+def evaluate(policy, spec: JobSpec, episodes: int | None = None, seed: int | None = None) -> dict:
+    """Success rate, median / p95 final error (mm) and mean steps to success on held-out targets."""
+    episodes = spec.eval_episodes if episodes is None else episodes
+    seed = spec.eval_seed if seed is None else seed
+    return summarise(run_episodes(policy, spec, held_out_targets(spec, episodes, seed), seed))
+
+
+def _jsonable(info: dict[str, Any]) -> dict[str, Any]:
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in info.items()}

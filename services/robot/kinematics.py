@@ -1,0 +1,178 @@
+"""UR10 forward and inverse kinematics of the needle tip, in the UR DH base frame.
+
+Pure numpy/math, no MuJoCo: the environment calls `ik` thousands of times a second, and the
+API can answer joint goals without a simulator. Angles follow the UR controller (the published
+DH convention), so a returned `q_rad` can be sent to a real UR10 with `movej`.
+
+DH (standard, Craig's "distal" form): T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i).
+"""
+
+import math
+
+import numpy as np
+
+# Published UR10 (CB3, not UR10e) DH parameters, metres and radians.
+D1_M = 0.1273
+A2_M = -0.612
+A3_M = -0.5723
+D4_M = 0.163941
+D5_M = 0.1157
+D6_M = 0.0922
+DH_D_M = np.array([D1_M, 0.0, 0.0, D4_M, D5_M, D6_M])
+DH_A_M = np.array([0.0, A2_M, A3_M, 0.0, 0.0, 0.0])
+DH_ALPHA_RAD = np.array([math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0])
+
+JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+# The UR10 controller's limits; the elbow is mechanically limited to half a turn each way.
+Q_LIMIT_RAD = np.array([2 * math.pi, 2 * math.pi, math.pi, 2 * math.pi, 2 * math.pi, 2 * math.pi])
+
+# Needle tip in the flange (DH frame 6) frame: a 15 cm needle along the flange z axis.
+TOOL_LENGTH_M = 0.15
+TOOL_OFFSET_M = np.array([0.0, 0.0, TOOL_LENGTH_M])
+
+# Needle pointing straight down (tool z = -base z), tool x along base y, tool y along base x.
+# This is the flange orientation of the UR's usual tool-down poses at wrist_3 = shoulder_pan
+# (e.g. q = 0, -pi/2, pi/2, -pi/2, -pi/2, 0), so wrist_3 stays near shoulder_pan.
+R_BASE_TOOL_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+# Distance of the flange (DH frame 6 origin) to the wrist centre (frame 5 origin) plus the needle:
+# with the tool orientation fixed, the wrist centre sits at a fixed offset from the tip.
+_WRIST_TO_TIP_M = D6_M + TOOL_LENGTH_M
+
+# Plain floats for the scalar IK loop: numpy scalars are several times slower there.
+_Q_LIMIT_RAD = Q_LIMIT_RAD.tolist()
+_TWO_PI = 2 * math.pi
+
+# Below this |sin| a wrist or elbow angle is treated as singular: joint speeds would blow up.
+_SINGULAR_SIN = 1e-6
+
+
+class Unreachable(ValueError):
+    """The tip goal has no joint solution (out of reach, singular, or outside the joint limits)."""
+
+
+def _dh(theta_rad, d_m, a_m, alpha_rad):
+    ct, st = math.cos(theta_rad), math.sin(theta_rad)
+    ca, sa = math.cos(alpha_rad), math.sin(alpha_rad)
+    return np.array([
+        [ct, -st * ca, st * sa, a_m * ct],
+        [st, ct * ca, -ct * sa, a_m * st],
+        [0.0, sa, ca, d_m],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+
+
+def flange_pose(q_rad):
+    """T_base_flange (4x4): the product of the six DH transforms."""
+    T_base_flange = np.eye(4)
+    for theta, d, a, alpha in zip(q_rad, DH_D_M, DH_A_M, DH_ALPHA_RAD):
+        T_base_flange = T_base_flange @ _dh(theta, d, a, alpha)
+    return T_base_flange
+
+
+def fk(q_rad):
+    """Needle tip of joint vector `q_rad` (6,): (p_base_m (3,), R_base_tool (3, 3))."""
+    T_base_flange = flange_pose(q_rad)
+    R_base_tool = T_base_flange[:3, :3]
+    return T_base_flange[:3, 3] + R_base_tool @ TOOL_OFFSET_M, R_base_tool
+
+
+def ik_solutions(p_tip_base_m, R_base_tool=R_BASE_TOOL_DOWN):
+    """All closed-form solutions (up to 8 6-tuples, angles not wrapped) for a tip pose.
+
+    Branches: shoulder left/right (theta1), wrist up/down (theta5), elbow up/down (theta3).
+    Raises Unreachable if no branch exists.
+
+    Derivation. The wrist centre p5 = p_flange - d6 z6 lies at distance d4 from the arm plane
+    (joints 2-4 are parallel), which fixes theta1. In frame 1 the remaining rotation is
+    R16 = Rz(theta2+theta3+theta4) Ry(-theta5) Rz(theta6), a ZYZ Euler set, which gives theta5,
+    theta6 and the sum theta234. Subtracting d5 along z4 from p5 leaves a planar two-link problem
+    (a2, a3) for theta2 and theta3.
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_base_tool, float).tolist()
+    px, py, pz = np.asarray(p_tip_base_m, float).tolist()
+    # Flange = tip minus the needle along tool z; wrist centre = flange minus d6 along tool z.
+    wx = px - _WRIST_TO_TIP_M * r02
+    wy = py - _WRIST_TO_TIP_M * r12
+    wz = pz - _WRIST_TO_TIP_M * r22
+
+    r_wrist_m = math.hypot(wx, wy)
+    if r_wrist_m <= D4_M * (1.0 + 1e-9):
+        raise Unreachable(
+            f"singular: wrist centre {r_wrist_m:.4f} m from the base axis, needs > d4={D4_M} m "
+            f"(shoulder singularity); tip goal {px:.4f}, {py:.4f}, {pz:.4f} m in the base frame")
+    psi = math.atan2(wy, wx)
+    phi = math.acos(D4_M / r_wrist_m)
+
+    solutions = []
+    why_not = ""
+    for theta1 in (psi + math.pi / 2 + phi, psi + math.pi / 2 - phi):
+        c1, s1 = math.cos(theta1), math.sin(theta1)
+        # R1 = Rz(theta1) Rx(pi/2): x1 = (c1, s1, 0), y1 = (0, 0, 1), z1 = (s1, -c1, 0).
+        # The entries of R16 = R1^T R that the ZYZ decomposition needs:
+        r16_02 = c1 * r02 + s1 * r12
+        r16_12 = r22
+        r16_20 = s1 * r00 - c1 * r10
+        r16_21 = s1 * r01 - c1 * r11
+        c5 = max(-1.0, min(1.0, s1 * r02 - c1 * r12))
+        s5_abs = math.sqrt(1.0 - c5 * c5)
+        if s5_abs < _SINGULAR_SIN:
+            why_not = "singular: wrist_2 at 0 or pi aligns wrist_1 and wrist_3 (wrist singularity)"
+            continue
+        for s5 in (s5_abs, -s5_abs):
+            theta5 = math.atan2(s5, c5)
+            theta6 = math.atan2(-r16_21 / s5, r16_20 / s5)
+            theta234 = math.atan2(-r16_12 / s5, -r16_02 / s5)
+            # Wrist centre in frame 1 (origin at the shoulder, height d1); the x1-y1 plane is the
+            # arm plane. Joint 4 sits d5 behind it along z4 = (sin theta234, -cos theta234, 0).
+            x = c1 * wx + s1 * wy - D5_M * math.sin(theta234)
+            y = wz - D1_M + D5_M * math.cos(theta234)
+            c3 = (x * x + y * y - A2_M * A2_M - A3_M * A3_M) / (2.0 * A2_M * A3_M)
+            s3_abs = math.sqrt(max(0.0, 1.0 - c3 * c3))
+            if abs(c3) > 1.0 or s3_abs < _SINGULAR_SIN:
+                why_not = (
+                    f"out of reach: joint 4 would be {math.hypot(x, y):.4f} m from the shoulder, "
+                    f"the arm spans {abs(A2_M) - abs(A3_M):.4f}..{abs(A2_M) + abs(A3_M):.4f} m "
+                    "(elbow straight or folded)")
+                continue
+            for s3 in (s3_abs, -s3_abs):
+                theta3 = math.atan2(s3, c3)
+                theta2 = math.atan2(y, x) - math.atan2(A3_M * s3, A2_M + A3_M * c3)
+                theta4 = theta234 - theta2 - theta3
+                solutions.append((theta1, theta2, theta3, theta4, theta5, theta6))
+    if not solutions:
+        raise Unreachable(f"{why_not}; tip goal {px:.4f}, {py:.4f}, {pz:.4f} m in the base frame")
+    return solutions
+
+
+def ik(p_tip_base_m, q_near_rad, R_base_tool=R_BASE_TOOL_DOWN):
+    """Joint vector (6,) placing the tip at `p_tip_base_m` with orientation `R_base_tool`.
+
+    Of all branches, returns the one nearest to `q_near_rad` (sum of squared joint moves),
+    each joint wrapped by 2*pi to the representative nearest `q_near_rad` inside the limits.
+    Staying near the current joints keeps the arm on its branch. Raises Unreachable.
+    """
+    q_near = np.asarray(q_near_rad, float).tolist()
+    best, best_cost = None, math.inf
+    for solution in ik_solutions(p_tip_base_m, R_base_tool):
+        q, cost = [], 0.0
+        for theta, near, limit in zip(solution, q_near, _Q_LIMIT_RAD):
+            theta = near + math.remainder(theta - near, _TWO_PI)
+            # The nearest representative may overshoot a limit; the next one in is then nearest.
+            if theta > limit:
+                theta -= _TWO_PI
+            elif theta < -limit:
+                theta += _TWO_PI
+            cost += (theta - near) ** 2
+            # A branch already costlier than the best cannot win: skip its remaining joints.
+            if abs(theta) > limit or cost >= best_cost:
+                break
+            q.append(theta)
+        else:
+            if cost < best_cost:
+                best, best_cost = q, cost
+    if best is None:
+        raise Unreachable(
+            "limits: every IK branch for tip goal "
+            f"{np.round(np.asarray(p_tip_base_m, float), 4).tolist()} m puts a joint outside its limit")
+    return np.array(best)

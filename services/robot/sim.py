@@ -1,0 +1,93 @@
+"""MuJoCo simulation of the UR10 with its needle, in the UR DH base frame (the model's world)."""
+
+import functools
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+MODEL_PATH = Path(__file__).with_name("ur10.xml")
+
+# Settled: every joint within this angle of its goal and slower than SETTLE_SPEED_RAD_S.
+# The tip moves at most sum_i |J_i| * angle; the joints' lever arms to the tip add up to < 3.85 m
+# over the task boxes, so 1.2e-5 rad keeps the tip within 0.046 mm of fk(q_goal).
+SETTLE_ANGLE_RAD = 1.2e-5
+# A servo this slow still coasts speed/omega ~ 1e-5 rad: the tip is at rest, not passing through.
+SETTLE_SPEED_RAD_S = 4e-4
+# Steps per mj_step call between settle checks: the loop stays in C, the overshoot past the
+# settle instant stays below 4 steps.
+STEPS_PER_CHECK = 4
+# Even a 0.3 mm move needs ~14 steps to settle: checking earlier only costs Python time.
+MIN_STEPS = 12
+# Gives up after 4 s of simulated time; a corner-to-corner move across a box takes ~140 steps.
+MAX_STEPS = 500
+
+
+@functools.cache
+def load_model():
+    """The compiled UR10 model, parsed once per process and shared by every UR10Sim."""
+    return mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+
+
+class UR10Sim:
+    """One UR10 state (MjData) on the shared model. All positions are in the base frame."""
+
+    def __init__(self):
+        self.model = load_model()
+        self.data = mujoco.MjData(self.model)
+        self._tip_site = self.model.site("tip").id
+        self._target_mocap = self.model.body("target").mocapid[0]
+        self._camera_mocap = self.model.body("camera").mocapid[0]
+
+    def reset(self, q_rad):
+        """Place the arm at rest at `q_rad`, servos holding it there."""
+        self.data.qpos[:] = q_rad
+        self.data.qvel[:] = 0.0
+        self.data.ctrl[:] = q_rad
+        mujoco.mj_forward(self.model, self.data)
+
+    def move_to(self, q_goal_rad):
+        """Command joint goals and integrate the dynamics until the arm settles; returns substeps.
+
+        Stops after MAX_STEPS even if not settled; the caller compares joints_rad() with the goal.
+        """
+        m, d = self.model, self.data
+        d.ctrl[:] = q_goal_rad
+        goal = d.ctrl
+        mujoco.mj_step(m, d, nstep=MIN_STEPS)
+        steps = MIN_STEPS
+        while steps < MAX_STEPS:
+            if (np.abs(d.qpos - goal).max() < SETTLE_ANGLE_RAD
+                    and np.abs(d.qvel).max() < SETTLE_SPEED_RAD_S):
+                break
+            mujoco.mj_step(m, d, nstep=STEPS_PER_CHECK)
+            steps += STEPS_PER_CHECK
+        # mj_step leaves site positions one step behind qpos: bring them up to date.
+        mujoco.mj_kinematics(m, d)
+        return steps
+
+    def set_joints(self, q_rad):
+        """Kinematic mode: teleport the arm to `q_rad` at rest, no dynamics."""
+        self.data.qpos[:] = q_rad
+        self.data.qvel[:] = 0.0
+        self.data.ctrl[:] = q_rad
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def tip_base_m(self):
+        """Needle tip position (3,), metres, base frame."""
+        return self.data.site_xpos[self._tip_site].copy()
+
+    def joints_rad(self):
+        return self.data.qpos.copy()
+
+    def set_target_marker(self, p_base_m):
+        self.data.mocap_pos[self._target_mocap] = p_base_m
+        # Mocap poses reach the body and site frames (and a renderer) only through kinematics.
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def set_camera_pose(self, position_m, quaternion_wxyz):
+        """Pose of the MuJoCo camera frame (looks along -z, y up) in the base frame."""
+        self.data.mocap_pos[self._camera_mocap] = position_m
+        self.data.mocap_quat[self._camera_mocap] = quaternion_wxyz
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)

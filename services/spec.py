@@ -1,0 +1,163 @@
+"""The job spec: one pydantic model read by the CLI (``--spec FILE``), the API and the worker.
+
+Every field is optional and defaults to the paper's setting, so ``{}`` reproduces the paper's 3-D
+DASS experiment on the default camera. All poses and points are in the robot base frame (the UR
+controller's DH base frame); lengths are metres unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from services.agents.ppo import PPOConfig
+
+ALGORITHMS = ("ppo",)
+ShapingKind = Literal["static", "adaptive", "dass"]
+
+# A camera on a wall bracket 1.6 m from the 3-D box, looking down at it, rolled slightly: rotated
+# with respect to the base on all three axes, as a real eye-to-hand camera is.
+DEFAULT_CAMERA_POSITION_M = (0.0, 0.0, 0.0)
+DEFAULT_CAMERA_QUATERNION_WXYZ = (1.0, 0.0, 0.0, 0.0)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class StaticReward(_Strict):
+    """Eq. (3): reward ``m`` while TTD > d, ``n`` within it (d is the spec's ``tolerance_m``)."""
+
+    m: float = 0.0
+    n: float = 2.0
+
+
+class Shaping(_Strict):
+    """Reward and action shaping, each ``static`` (3)/(4), ``adaptive`` (12)/(13) or ``dass`` (14)/(15)."""
+
+    reward: ShapingKind = "dass"
+    action: ShapingKind = "dass"
+    thresholds_m: tuple[float, float, float] = Field(
+        (0.173, 0.0866, 0.0433), description="DASS TTD tiers a > b > c (eq. 16)"
+    )
+    reward_gains: tuple[float, float, float, float] = Field(
+        (10.0, 20.0, 40.0, 80.0), description="DASS reward gains delta_1..4, far to near (eq. 16)"
+    )
+    action_gains_m: tuple[float, float, float, float] = Field(
+        (0.1, 0.05, 0.025, 0.0125), description="DASS action gains phi_1..4 in metres (eq. 17)"
+    )
+    k: float = Field(1.0, gt=0, le=1e4, description="progress reward amplification (eq. 12)")
+    lambda_m: float = Field(0.05, gt=0, le=1.0, description="adaptive action gain (eq. 13)")
+    static_reward: StaticReward = StaticReward()
+    static_noise: float = Field(
+        0.1, ge=0, le=1, description="omega of eq. (4): exploration noise, clipped to +-0.1"
+    )
+
+    @field_validator("thresholds_m")
+    @classmethod
+    def _thresholds_decrease(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        for i, t in enumerate(v):
+            if t <= 0:
+                raise ValueError(f"thresholds_m[{i}]={t} must be positive")
+        for i in range(1, len(v)):
+            if not v[i] < v[i - 1]:
+                raise ValueError(
+                    f"thresholds_m[{i}]={v[i]} must be smaller than thresholds_m[{i - 1}]={v[i - 1]}"
+                    " (DASS tiers are strictly decreasing)"
+                )
+        return v
+
+    @field_validator("reward_gains")
+    @classmethod
+    def _reward_gains_grow(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        for i in range(1, len(v)):
+            if v[i] < v[i - 1]:
+                raise ValueError(
+                    f"reward_gains[{i}]={v[i]} is smaller than reward_gains[{i - 1}]={v[i - 1]}:"
+                    " the DASS rule says the reward gain must not fall as TTD shrinks"
+                )
+        return v
+
+    @field_validator("action_gains_m")
+    @classmethod
+    def _action_gains_shrink(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        for i, g in enumerate(v):
+            if not 0 < g <= 1.0:
+                raise ValueError(f"action_gains_m[{i}]={g} must be in (0, 1] metres")
+        for i in range(1, len(v)):
+            if v[i] > v[i - 1]:
+                raise ValueError(
+                    f"action_gains_m[{i}]={v[i]} is larger than action_gains_m[{i - 1}]={v[i - 1]}:"
+                    " the DASS rule says the action gain must not grow as TTD shrinks"
+                )
+        return v
+
+
+class Camera(_Strict):
+    """Pose of the camera (OpenCV optical axes) in the base frame, and its measurement noise."""
+
+    position_m: tuple[float, float, float] = DEFAULT_CAMERA_POSITION_M
+    quaternion_wxyz: tuple[float, float, float, float] = DEFAULT_CAMERA_QUATERNION_WXYZ
+    noise_mm: float = Field(0.0, ge=0, le=50, description="std of Gaussian noise on each seen point")
+
+    @field_validator("position_m")
+    @classmethod
+    def _position_sane(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if max(abs(c) for c in v) > 20:
+            raise ValueError("camera position must be within 20 m of the robot base")
+        return v
+
+    @field_validator("quaternion_wxyz")
+    @classmethod
+    def _unit_quaternion(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        norm = math.sqrt(sum(c * c for c in v))
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(
+                f"quaternion_wxyz must be a unit quaternion (w, x, y, z); its norm is {norm:.6g}"
+            )
+        return tuple(c / norm for c in v)
+
+
+class Box(_Strict):
+    """An axis-aligned box in the base frame; ``lo == hi`` on an axis fixes that coordinate."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "Box":
+        for i, (lo, hi) in enumerate(zip(self.lo, self.hi)):
+            if lo > hi:
+                raise ValueError(f"lo[{i}]={lo} is above hi[{i}]={hi}")
+        return self
+
+
+class Budget(_Strict):
+    max_episodes: int = Field(1 << 20, ge=1, le=1 << 24, description="Table 1: 2^20")
+    max_seconds: float = Field(600.0, gt=0, le=7 * 24 * 3600)
+    stop_at_success: float | None = Field(
+        0.99, gt=0, le=1, description="stop once held-out success reaches this (None: never)"
+    )
+
+
+class JobSpec(_Strict):
+    dimension: int = Field(3, ge=1, le=3, description="target-space dimension (paper's boxes)")
+    algorithm: Literal[ALGORITHMS] = "ppo"  # type: ignore[valid-type]
+    shaping: Shaping = Shaping()
+    camera: Camera = Camera()
+    tolerance_m: float = Field(0.005, gt=0, le=0.1, description="success when TTD <= this")
+    seed: int = Field(0, ge=0, lt=2**31)
+    budget: Budget = Budget()
+    sim: Literal["physics", "kinematic"] = Field(
+        "physics", description="physics: MuJoCo dynamics with the UR10's position servos"
+    )
+    target_box_m: Box | None = Field(None, description="override of the paper's box (base frame)")
+    max_steps: int = Field(16, ge=1, le=256, description="steps an episode (Table 1: 2^4)")
+    eval_episodes: int = Field(1000, ge=1, le=100_000)
+    eval_seed: int = Field(1_000_003, ge=0, lt=2**31)
+    ppo: PPOConfig = Field(default_factory=PPOConfig)
+    retries: int = Field(
+        0, ge=0, le=1, description="service only: run again once if the worker dies mid-job"
+    )

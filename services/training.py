@@ -1,0 +1,149 @@
+"""``train(spec)``: one calibration run, from a spec to a policy, its learning curves and metrics.
+
+The learning curves are the paper's: success rate per window of 20 episodes (1-D, 2-D) or 50
+(3-D, Figs. 6-9) with a moving-average smoothing, and mean return per window (Fig. 10). Training
+stops at the first of: the episode budget, the wall-time budget, a caller's stop request, or
+held-out success reaching ``budget.stop_at_success`` (checked on a separate validation seed
+whenever the rolling training success gets there).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from services.agents import ppo
+from services.env import HandEyeEnv
+from services.evaluation import evaluate
+from services.spec import JobSpec
+
+SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve
+VALIDATION_EPISODES = 200
+ROLLING_EPISODES = 500  # rolling training success is over this many latest episodes
+
+ProgressFn = Callable[[dict[str, Any]], None]
+
+
+def success_window(dimension: int) -> int:
+    return 50 if dimension == 3 else 20
+
+
+@dataclass
+class TrainResult:
+    policy: ppo.Policy
+    metrics: dict[str, Any]
+    curve: dict[str, list[float]]
+
+
+def learning_curve(episodes: list[dict[str, Any]], window: int) -> dict[str, Any]:
+    n = len(episodes) // window
+    success = np.array([e["success"] for e in episodes[: n * window]], float).reshape(n, window)
+    returns = np.array([e["return"] for e in episodes[: n * window]]).reshape(n, window)
+    per_window = success.mean(axis=1)
+    return {
+        "window": window,
+        "episode": [(i + 1) * window for i in range(n)],
+        "success_rate": per_window.tolist(),
+        "success_rate_smoothed": _moving_average(per_window, SMOOTHING_WINDOWS).tolist(),
+        "mean_return": returns.mean(axis=1).tolist(),
+        "mean_return_smoothed": _moving_average(returns.mean(axis=1), SMOOTHING_WINDOWS).tolist(),
+    }
+
+
+def _moving_average(x: np.ndarray, k: int) -> np.ndarray:
+    if len(x) == 0:
+        return x
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    lo = np.maximum(np.arange(1, len(x) + 1) - k, 0)
+    return (c[1:] - c[lo]) / (np.arange(1, len(x) + 1) - lo)
+
+
+def train(
+    spec: JobSpec | dict[str, Any],
+    progress: ProgressFn | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> TrainResult:
+    spec = spec if isinstance(spec, JobSpec) else JobSpec.model_validate(spec)
+    cfg = spec.ppo
+    budget = spec.budget
+    envs = [HandEyeEnv(spec) for _ in range(cfg.n_envs)]
+    episodes: list[dict[str, Any]] = []
+    rolling: deque[dict[str, Any]] = deque(maxlen=ROLLING_EPISODES)
+    state = {"env_steps": 0, "stopped_by": "max_episodes", "validation": None}
+    t_start = time.perf_counter()
+
+    def on_rollout(rollout: ppo.Rollout, net: ppo.ActorCritic) -> bool:
+        episodes.extend(rollout.episodes)
+        rolling.extend(rollout.episodes)
+        state["env_steps"] += rollout.env_steps
+        elapsed = time.perf_counter() - t_start
+        rolling_success = float(np.mean([e["success"] for e in rolling])) if rolling else 0.0
+        if progress is not None:
+            progress(_progress(episodes, rolling, state["env_steps"], elapsed, budget, rollout))
+        if len(episodes) >= budget.max_episodes:
+            state["stopped_by"] = "max_episodes"
+            return False
+        if elapsed >= budget.max_seconds:
+            state["stopped_by"] = "max_seconds"
+            return False
+        if should_stop is not None and should_stop():
+            state["stopped_by"] = "cancelled"
+            return False
+        target = budget.stop_at_success
+        if target is not None and len(rolling) == rolling.maxlen and rolling_success >= target:
+            check = evaluate(ppo.Policy(net, {}), spec, VALIDATION_EPISODES, spec.eval_seed + 1)
+            state["validation"] = check["success_rate"]
+            if check["success_rate"] >= target:
+                state["stopped_by"] = "stop_at_success"
+                return False
+        return True
+
+    net = ppo.learn(envs, cfg, spec.seed, on_rollout)
+    train_seconds = time.perf_counter() - t_start
+    policy = ppo.Policy(net, spec.model_dump(mode="json"), spec.algorithm)
+
+    t_eval = time.perf_counter()
+    held_out = evaluate(policy, spec)
+    window = success_window(spec.dimension)
+    returns = np.array([e["return"] for e in episodes])
+    metrics = {
+        **held_out,
+        "episodes_evaluated": held_out["episodes"],
+        "train_seconds": train_seconds,
+        "eval_seconds": time.perf_counter() - t_eval,
+        "episodes": len(episodes),
+        "env_steps": state["env_steps"],
+        "env_steps_per_second": state["env_steps"] / train_seconds,
+        "stopped_by": state["stopped_by"],
+        "validation_success_rate": state["validation"],
+        "mean_return": float(returns.mean()) if len(returns) else 0.0,
+        "return_variance": float(returns.var()) if len(returns) else 0.0,
+        "train_accuracy": float(np.mean([e["success"] for e in episodes])) if episodes else 0.0,
+        "final_rolling_success": float(np.mean([e["success"] for e in rolling])) if rolling else 0.0,
+        "success_window": window,
+        "algorithm": spec.algorithm,
+        "dimension": spec.dimension,
+        "ppo": asdict(cfg),
+    }
+    return TrainResult(policy, metrics, learning_curve(episodes, window))
+
+
+def _progress(episodes, rolling, env_steps, elapsed, budget, rollout) -> dict[str, Any]:
+    n = len(episodes)
+    rate = n / elapsed if elapsed > 0 else 0.0
+    eta = budget.max_seconds - elapsed
+    if rate > 0:
+        eta = min(eta, (budget.max_episodes - n) / rate)
+    return {
+        "episodes": n,
+        "env_steps": env_steps,
+        "rolling_success": float(np.mean([e["success"] for e in rolling])) if rolling else 0.0,
+        "mean_return": float(np.mean([e["return"] for e in rolling])) if rolling else 0.0,
+        "elapsed_s": elapsed,
+        "eta_s": max(0.0, eta),
+        "log_std": rollout.losses["log_std"],
+    }

@@ -1,0 +1,184 @@
+import itertools
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from services.robot import kinematics as K
+from services.robot.kinematics import (
+    A2_M, A3_M, D1_M, D4_M, D5_M, D6_M, Q_LIMIT_RAD, R_BASE_TOOL_DOWN, TOOL_LENGTH_M,
+    Unreachable, fk, ik, ik_solutions)
+from services.robot.sim import UR10Sim
+from services.robot.workspace import (
+    BASE_POSE_WORLD, T_WORLD_BASE, TARGET_BOX_WORLD_M, home_joints_rad, home_tip_base_m,
+    target_box_base_m, world_to_base)
+
+DIMENSIONS = (1, 2, 3)
+
+
+def box_grid(dimension, n):
+    lo, hi = target_box_base_m(dimension)
+    axes = [np.linspace(a, b, n) if b > a else [a] for a, b in zip(lo, hi)]
+    return [np.array(p) for p in itertools.product(*axes)]
+
+
+def box_corners(dimension):
+    return box_grid(dimension, 2)
+
+
+def same_angles(q_a, q_b, tol=1e-9):
+    return np.all(np.abs(np.remainder(np.asarray(q_a) - q_b + np.pi, 2 * np.pi) - np.pi) < tol)
+
+
+def test_zero_pose_matches_dh_by_hand():
+    # At q = 0 the arm lies stretched along base -x (a2, a3 < 0), the shoulder and wrist offsets
+    # d4 and d6 point along -y, d5 points down and the needle continues along -y.
+    p, R = fk(np.zeros(6))
+    np.testing.assert_allclose(p, [A2_M + A3_M, -(D4_M + D6_M + TOOL_LENGTH_M), D1_M - D5_M],
+                               atol=1e-12)
+    np.testing.assert_allclose(R[:, 2], [0, -1, 0], atol=1e-12)
+
+
+def test_joint_directions_follow_right_hand_rule():
+    # A small positive shoulder_pan turns the stretched arm (along -x) towards -y; a positive
+    # shoulder_lift (axis -y at zero) lowers it, which is why UR's upright arm is at -pi/2.
+    dq = 1e-3
+    p0, _ = fk(np.zeros(6))
+    p_pan, _ = fk([dq, 0, 0, 0, 0, 0])
+    p_lift, _ = fk([0, dq, 0, 0, 0, 0])
+    assert p_pan[1] - p0[1] < 0
+    assert p_lift[2] - p0[2] < 0
+    p_up, _ = fk([0, -math.pi / 2, 0, 0, 0, 0])
+    assert p_up[2] > D1_M - A2_M - A3_M - D5_M - 1e-9
+
+
+def test_mjcf_tip_site_matches_fk():
+    sim = UR10Sim()
+    site = sim.model.site("tip").id
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        q = rng.uniform(-Q_LIMIT_RAD, Q_LIMIT_RAD)
+        sim.set_joints(q)
+        p, R = fk(q)
+        np.testing.assert_allclose(sim.tip_base_m(), p, atol=1e-6)
+        np.testing.assert_allclose(sim.data.site_xmat[site].reshape(3, 3), R, atol=1e-6)
+
+
+def test_mjcf_joint_names_and_limits():
+    model = UR10Sim().model
+    names = tuple(model.joint(i).name for i in range(model.njnt))
+    assert names == K.JOINT_NAMES
+    np.testing.assert_allclose(model.jnt_range[:, 1], Q_LIMIT_RAD, atol=1e-5)
+    np.testing.assert_allclose(model.actuator_forcerange[:, 1], [330, 330, 150, 56, 56, 56])
+
+
+def test_ik_solutions_match_fk_for_any_orientation():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        p, R = fk(q)
+        solutions = ik_solutions(p, R)
+        assert any(same_angles(s, q, 1e-6) for s in solutions)
+        for s in solutions:
+            p_s, R_s = fk(s)
+            np.testing.assert_allclose(p_s, p, atol=1e-9)
+            np.testing.assert_allclose(R_s, R, atol=1e-9)
+
+
+@pytest.mark.parametrize("dimension", DIMENSIONS)
+def test_ik_round_trip_in_box(dimension):
+    lo, hi = target_box_base_m(dimension)
+    rng = np.random.default_rng(dimension)
+    q = home_joints_rad(dimension)
+    for _ in range(300):
+        p_goal = rng.uniform(lo, hi)
+        q = ik(p_goal, q)
+        p, R = fk(q)
+        assert np.linalg.norm(p - p_goal) <= 1e-4
+        np.testing.assert_allclose(R, R_BASE_TOOL_DOWN, atol=1e-9)
+        assert np.all(np.abs(q) <= Q_LIMIT_RAD)
+
+
+@pytest.mark.parametrize("dimension", DIMENSIONS)
+def test_box_reachable_on_home_branch_with_margins(dimension):
+    home = home_joints_rad(dimension)
+    np.testing.assert_allclose(fk(home)[0], home_tip_base_m(dimension), atol=1e-9)
+    for p in box_corners(dimension) + box_grid(dimension, 9):
+        q = ik(p, home)
+        assert np.all(np.abs(q) <= Q_LIMIT_RAD)
+        # Same branch as home: the elbow stays up and wrist_2 at -pi/2 ...
+        assert math.radians(40) < q[2] < math.radians(140)
+        assert abs(q[4] + math.pi / 2) < 1e-9
+        # ... and the joints never need to cross a half turn from home.
+        assert np.all(np.abs(q - home) < np.pi)
+        # Shoulder singularity: the wrist centre stays well off the base axis.
+        wrist_m = p + [0.0, 0.0, D6_M + TOOL_LENGTH_M]
+        assert math.hypot(wrist_m[0], wrist_m[1]) > D4_M + 0.4
+        # The other branches are far, so seeding with the current joints keeps this one.
+        others = [s for s in ik_solutions(p) if not same_angles(s, q)]
+        assert min(np.linalg.norm(np.remainder(np.subtract(s, q) + np.pi, 2 * np.pi) - np.pi)
+                   for s in others) > 1.5
+
+
+def test_unreachable_goal_raises_with_reason():
+    home = home_joints_rad(3)
+    with pytest.raises(Unreachable, match="out of reach"):
+        ik([3.0, 0.0, 0.0], home)
+    with pytest.raises(Unreachable, match="singular"):
+        ik([0.0, 0.0, 0.5], home)
+    assert issubclass(Unreachable, ValueError)
+
+
+def test_ik_respects_limits():
+    # The elbow is limited to +-pi: a seed far outside cannot pull it past the limit.
+    q = ik(home_tip_base_m(3), [0, 0, 10.0, 0, 0, 0])
+    assert abs(q[2]) <= math.pi
+
+
+def test_boxes_and_base_pose():
+    for dimension in DIMENSIONS:
+        lo, hi = target_box_base_m(dimension)
+        assert np.all(lo <= hi)
+        assert np.sum(hi > lo) == dimension
+        extent_world = [hi_w - lo_w for lo_w, hi_w in TARGET_BOX_WORLD_M[dimension]]
+        # The yaw is a quarter turn: world x runs along base y, world y along base -x.
+        np.testing.assert_allclose(hi - lo, [extent_world[1], extent_world[0], extent_world[2]])
+    # T_WORLD_BASE and BASE_POSE_WORLD describe the same pose.
+    position, quat_wxyz = BASE_POSE_WORLD
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, quat_wxyz)
+    np.testing.assert_allclose(R.reshape(3, 3), T_WORLD_BASE[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(position, T_WORLD_BASE[:3, 3])
+    # The paper's 3-D box corner (x lo, y lo, z lo) in the world maps into the base-frame box.
+    corner_world = [-0.752399, 0.09452, 0.98948]
+    p = world_to_base(corner_world)
+    lo, hi = target_box_base_m(3)
+    assert np.all(p >= lo - 1e-12) and np.all(p <= hi + 1e-12)
+
+
+@pytest.mark.parametrize("move_m", [0.17, 0.003])
+def test_move_to_settles_at_goal(move_m):
+    sim = UR10Sim()
+    home = home_joints_rad(3)
+    sim.reset(home)
+    p_goal = home_tip_base_m(3) + move_m * np.array([0.6, -0.48, 0.64])
+    q_goal = ik(p_goal, home)
+    steps = sim.move_to(q_goal)
+    assert steps < 200
+    assert np.linalg.norm(sim.tip_base_m() - fk(q_goal)[0]) <= 5e-5
+    assert np.linalg.norm(sim.tip_base_m() - p_goal) <= 5e-5
+
+
+def test_kinematic_mode_and_markers():
+    sim = UR10Sim()
+    q = home_joints_rad(2)
+    sim.set_joints(q)
+    np.testing.assert_allclose(sim.joints_rad(), q)
+    np.testing.assert_allclose(sim.tip_base_m(), home_tip_base_m(2), atol=1e-6)
+    sim.set_target_marker([0.1, 0.2, 0.3])
+    np.testing.assert_allclose(sim.data.site_xpos[sim.model.site("target").id], [0.1, 0.2, 0.3])
+    sim.set_camera_pose([1.0, 0.0, 0.5], [0.0, 1.0, 0.0, 0.0])
+    np.testing.assert_allclose(sim.data.cam_xpos[sim.model.camera("camera").id], [1.0, 0.0, 0.5])
+    # Instances share one compiled model.
+    assert UR10Sim().model is sim.model

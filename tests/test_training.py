@@ -1,0 +1,87 @@
+"""The learner and the training loop: repeatability, persistence, metrics, the CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from services import cli
+from services.agents.ppo import Policy
+from services.training import learning_curve, train
+
+TINY = {
+    "dimension": 1,
+    "sim": "kinematic",
+    "budget": {"max_episodes": 200, "stop_at_success": None},
+    "eval_episodes": 40,
+    "ppo": {"n_envs": 4, "rollout_steps": 512},
+}
+TIMING = {"train_seconds", "eval_seconds", "env_steps_per_second"}
+
+
+def _without_timing(metrics):
+    return {k: v for k, v in metrics.items() if k not in TIMING}
+
+
+def test_same_spec_and_seed_give_identical_results():
+    a = train(TINY)
+    b = train(TINY)
+    assert _without_timing(a.metrics) == _without_timing(b.metrics)
+    assert a.curve == b.curve
+    c = train({**TINY, "seed": 1})
+    assert _without_timing(c.metrics) != _without_timing(a.metrics)
+
+
+def test_save_then_load_gives_identical_actions(tmp_path):
+    result = train(TINY)
+    result.policy.save(tmp_path / "policy.pt")
+    loaded = Policy.load(tmp_path / "policy.pt")
+    obs = np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32)
+    np.testing.assert_array_equal(result.policy.act(obs), loaded.act(obs))
+    assert loaded.spec == result.policy.spec and loaded.spec["dimension"] == 1
+
+
+def test_metrics_and_curves_are_consistent():
+    result = train(TINY)
+    m = result.metrics
+    assert m["episodes"] >= 200 and m["stopped_by"] == "max_episodes"
+    assert m["env_steps"] >= m["episodes"]
+    assert 0.0 <= m["success_rate"] <= 1.0 and m["episodes_evaluated"] == 40
+    assert m["median_error_mm"] <= m["p95_error_mm"]
+    curve = result.curve
+    assert curve["window"] == 20
+    assert len(curve["success_rate"]) == m["episodes"] // 20
+    assert curve["episode"][-1] == 20 * len(curve["success_rate"])
+
+
+def test_learning_curve_windows_and_smoothing():
+    episodes = [{"success": i % 2 == 0, "return": float(i)} for i in range(100)]
+    curve = learning_curve(episodes, 20)
+    assert curve["success_rate"] == [0.5] * 5
+    assert curve["mean_return"] == [9.5, 29.5, 49.5, 69.5, 89.5]
+    assert curve["mean_return_smoothed"][1] == pytest.approx(19.5)
+
+
+def test_cli_train_and_evaluate(tmp_path, capsys):
+    spec = tmp_path / "job.json"
+    spec.write_text(json.dumps(TINY))
+    out = tmp_path / "run"
+    assert cli.main(["train", "--spec", str(spec), "--out", str(out), "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ("success_rate", "median_error_mm", "p95_error_mm", "train_seconds", "episodes",
+                "env_steps", "mean_return", "return_variance"):  # fmt: skip
+        assert key in metrics
+    assert (out / "policy.pt").exists() and (out / "curve.png").stat().st_size > 10_000
+    capsys.readouterr()
+    assert cli.main(["evaluate", "--model", str(out), "--episodes", "30", "--seed", "5"]) == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["episodes"] == 30
+    assert {"success_rate", "median_error_mm", "p95_error_mm"} <= set(last)
+
+
+def test_cli_reports_a_bad_spec_without_a_traceback(tmp_path, capsys):
+    spec = tmp_path / "bad.json"
+    spec.write_text(json.dumps({"dimension": 5}))
+    assert cli.main(["train", "--spec", str(spec), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "dimension" in err and "less than or equal to 3" in err
