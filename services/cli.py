@@ -45,15 +45,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     spec = _spec_from_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    bar = tqdm(total=spec.budget.max_episodes, unit="ep", dynamic_ncols=True, disable=args.quiet)
+    # The bar fills with the wall-time budget; training usually stops earlier, at the success goal.
+    bar = tqdm(total=round(spec.budget.max_seconds), unit="s", dynamic_ncols=True,
+               disable=args.quiet, bar_format="{l_bar}{bar}| {n:.0f}/{total}s budget {postfix}")  # fmt: skip
 
     def progress(p: dict[str, Any]) -> None:
-        bar.n = min(p["episodes"], bar.total)
+        bar.n = min(p["elapsed_s"], bar.total)
         bar.set_postfix(
-            success=f"{p['rolling_success']:.3f}", ret=f"{p['mean_return']:.2f}",
-            steps=p["env_steps"], eta=f"{p['eta_s']:.0f}s",
+            episodes=p["episodes"], steps=p["env_steps"], success=f"{p['rolling_success']:.3f}",
+            ret=f"{p['mean_return']:.2f}",
         )  # fmt: skip
-        bar.refresh()
 
     result = train(spec, progress=progress)
     bar.close()
@@ -67,12 +68,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from services.agents.ppo import Policy
+    from services.agents import load_policy
     from services.evaluation import evaluate
     from services.spec import JobSpec
 
     path = Path(args.model)
-    policy = Policy.load(path / "policy.pt" if path.is_dir() else path)
+    policy = load_policy(path / "policy.pt" if path.is_dir() else path)
     spec = JobSpec.model_validate(policy.spec)
     print(json.dumps(evaluate(policy, spec, args.episodes, args.seed)))
     return 0

@@ -90,7 +90,7 @@ class HandEyeEnv(gym.Env):
             q_goal = self.sim.joints_rad()
             info_extra["ik_error"] = str(exc)
         if self._physics:
-            self.sim.move_to(q_goal)
+            info_extra["substeps"] = self.sim.move_to(q_goal)
         else:
             self.sim.set_joints(q_goal)
         self.tip_m = self.sim.tip_base_m()

@@ -12,15 +12,18 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from services.agents.baselines import BaselineConfigs
 from services.agents.ppo import PPOConfig
 
-ALGORITHMS = ("ppo",)
+# ppo: ours, the paper's. The rest are Stable-Baselines3's, on the same env (services/agents/baselines.py).
+ALGORITHMS = ("ppo", "sac", "ddpg", "sb3-ppo")
 ShapingKind = Literal["static", "adaptive", "dass"]
 
-# A camera on a wall bracket 1.6 m from the 3-D box, looking down at it, rolled slightly: rotated
-# with respect to the base on all three axes, as a real eye-to-hand camera is.
-DEFAULT_CAMERA_POSITION_M = (0.0, 0.0, 0.0)
-DEFAULT_CAMERA_QUATERNION_WXYZ = (1.0, 0.0, 0.0, 0.0)
+# A camera on a stand across the cell, 1.7 m from the centre of the 3-D box, looking down at it
+# and rolled 7 degrees on its bracket: rotated with respect to the base on all three axes, as a
+# real eye-to-hand camera is. Made with camera.look_at((-2.1, -0.9, 0.8), box centre, roll 7).
+DEFAULT_CAMERA_POSITION_M = (-2.1, -0.9, 0.8)
+DEFAULT_CAMERA_QUATERNION_WXYZ = (0.213582, 0.477468, 0.732373, 0.435932)
 
 
 class _Strict(BaseModel):
@@ -140,6 +143,9 @@ class Budget(_Strict):
     stop_at_success: float | None = Field(
         0.99, gt=0, le=1, description="stop once held-out success reaches this (None: never)"
     )
+    stop_at_median_error_mm: float | None = Field(
+        2.0, gt=0, le=100, description="...and the held-out median final error is within this"
+    )
 
 
 class JobSpec(_Strict):
@@ -158,6 +164,9 @@ class JobSpec(_Strict):
     eval_episodes: int = Field(1000, ge=1, le=100_000)
     eval_seed: int = Field(1_000_003, ge=0, lt=2**31)
     ppo: PPOConfig = Field(default_factory=PPOConfig)
+    sb3: BaselineConfigs = Field(
+        default_factory=BaselineConfigs, description="SB3 peers' hyper-parameters, by algorithm"
+    )
     retries: int = Field(
         0, ge=0, le=1, description="service only: run again once if the worker dies mid-job"
     )

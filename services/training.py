@@ -3,8 +3,9 @@
 The learning curves are the paper's: success rate per window of 20 episodes (1-D, 2-D) or 50
 (3-D, Figs. 6-9) with a moving-average smoothing, and mean return per window (Fig. 10). Training
 stops at the first of: the episode budget, the wall-time budget, a caller's stop request, or
-held-out success reaching ``budget.stop_at_success`` (checked on a separate validation seed
-whenever the rolling training success gets there).
+held-out success reaching ``budget.stop_at_success`` with the held-out median final error within
+``budget.stop_at_median_error_mm`` (checked on a separate validation seed whenever the rolling
+training success gets there).
 """
 
 from __future__ import annotations
@@ -16,13 +17,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from services.agents import ppo
+from services.agents import baselines, ppo
 from services.env import HandEyeEnv
-from services.evaluation import evaluate
+from services.evaluation import evaluate, summarise
 from services.spec import JobSpec
 
 SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve
-VALIDATION_EPISODES = 200
+VALIDATION_EPISODES = 500
 ROLLING_EPISODES = 500  # rolling training success is over this many latest episodes
 
 ProgressFn = Callable[[dict[str, Any]], None]
@@ -34,7 +35,7 @@ def success_window(dimension: int) -> int:
 
 @dataclass
 class TrainResult:
-    policy: ppo.Policy
+    policy: ppo.Policy | baselines.SB3Policy
     metrics: dict[str, Any]
     curve: dict[str, list[float]]
 
@@ -68,20 +69,17 @@ def train(
     should_stop: Callable[[], bool] | None = None,
 ) -> TrainResult:
     spec = spec if isinstance(spec, JobSpec) else JobSpec.model_validate(spec)
-    cfg = spec.ppo
     budget = spec.budget
-    envs = [HandEyeEnv(spec) for _ in range(cfg.n_envs)]
     episodes: list[dict[str, Any]] = []
     rolling: deque[dict[str, Any]] = deque(maxlen=ROLLING_EPISODES)
     state = {"env_steps": 0, "stopped_by": "max_episodes", "validation": None}
     t_start = time.perf_counter()
 
-    def on_rollout(rollout: ppo.Rollout, net: ppo.ActorCritic) -> bool:
+    def on_rollout(rollout: ppo.Rollout, live) -> bool:
         episodes.extend(rollout.episodes)
         rolling.extend(rollout.episodes)
         state["env_steps"] += rollout.env_steps
         elapsed = time.perf_counter() - t_start
-        rolling_success = float(np.mean([e["success"] for e in rolling])) if rolling else 0.0
         if progress is not None:
             progress(_progress(episodes, rolling, state["env_steps"], elapsed, budget, rollout))
         if len(episodes) >= budget.max_episodes:
@@ -93,18 +91,20 @@ def train(
         if should_stop is not None and should_stop():
             state["stopped_by"] = "cancelled"
             return False
-        target = budget.stop_at_success
-        if target is not None and len(rolling) == rolling.maxlen and rolling_success >= target:
-            check = evaluate(ppo.Policy(net, {}), spec, VALIDATION_EPISODES, spec.eval_seed + 1)
-            state["validation"] = check["success_rate"]
-            if check["success_rate"] >= target:
+        if (
+            budget.stop_at_success is not None
+            and len(rolling) == rolling.maxlen
+            and _good_enough(summarise(list(rolling)), budget)
+        ):
+            check = evaluate(live, spec, VALIDATION_EPISODES, spec.eval_seed + 1)
+            state["validation"] = check
+            if _good_enough(check, budget):
                 state["stopped_by"] = "stop_at_success"
                 return False
         return True
 
-    net = ppo.learn(envs, cfg, spec.seed, on_rollout)
+    policy = learn(spec, on_rollout)
     train_seconds = time.perf_counter() - t_start
-    policy = ppo.Policy(net, spec.model_dump(mode="json"), spec.algorithm)
 
     t_eval = time.perf_counter()
     held_out = evaluate(policy, spec)
@@ -119,7 +119,7 @@ def train(
         "env_steps": state["env_steps"],
         "env_steps_per_second": state["env_steps"] / train_seconds,
         "stopped_by": state["stopped_by"],
-        "validation_success_rate": state["validation"],
+        "validation": state["validation"],
         "mean_return": float(returns.mean()) if len(returns) else 0.0,
         "return_variance": float(returns.var()) if len(returns) else 0.0,
         "train_accuracy": float(np.mean([e["success"] for e in episodes])) if episodes else 0.0,
@@ -127,9 +127,32 @@ def train(
         "success_window": window,
         "algorithm": spec.algorithm,
         "dimension": spec.dimension,
-        "ppo": asdict(cfg),
+        "config": asdict(algorithm_config(spec)),
     }
     return TrainResult(policy, metrics, learning_curve(episodes, window))
+
+
+def algorithm_config(spec: JobSpec):
+    """The hyper-parameters of the spec's algorithm: ``spec.ppo`` for ours, ``spec.sb3.<peer>``."""
+    return spec.ppo if spec.algorithm == "ppo" else spec.sb3.for_algorithm(spec.algorithm)
+
+
+def learn(spec: JobSpec, on_rollout: Callable[[ppo.Rollout, Any], bool]):
+    """Train the spec's algorithm on fresh environments until ``on_rollout`` returns False."""
+    cfg = algorithm_config(spec)
+    envs = [HandEyeEnv(spec) for _ in range(cfg.n_envs)]
+    spec_json = spec.model_dump(mode="json")
+    if spec.algorithm == "ppo":
+        return ppo.learn(envs, cfg, spec.seed, on_rollout, spec_json)
+    return baselines.learn(spec.algorithm, envs, cfg, spec.seed, on_rollout, spec_json)
+
+
+def _good_enough(summary: dict[str, Any], budget) -> bool:
+    """Do these episodes meet the budget's stop rule (success rate, and median error if set)?"""
+    if summary["success_rate"] < budget.stop_at_success:
+        return False
+    limit_mm = budget.stop_at_median_error_mm
+    return limit_mm is None or summary["median_error_mm"] <= limit_mm
 
 
 def _progress(episodes, rolling, env_steps, elapsed, budget, rollout) -> dict[str, Any]:
@@ -145,5 +168,5 @@ def _progress(episodes, rolling, env_steps, elapsed, budget, rollout) -> dict[st
         "mean_return": float(np.mean([e["return"] for e in rolling])) if rolling else 0.0,
         "elapsed_s": elapsed,
         "eta_s": max(0.0, eta),
-        "log_std": rollout.losses["log_std"],
+        "log_std": rollout.losses.get("log_std"),  # ours only: the peers have no such number
     }

@@ -32,10 +32,18 @@ class PPOConfig:
     minibatch_size: Annotated[int, Field(ge=1, le=1 << 16)] = 256  # Table 1: 2^6
     epochs: Annotated[int, Field(ge=1, le=100)] = 8  # Table 1 "repeated times" 2^3
     learning_rate: Annotated[float, Field(gt=0, le=1)] = 1e-3  # Table 1: 2^-14, actor and critic
-    gamma: Annotated[float, Field(ge=0, le=1)] = 0.95  # Table 1: 0.99
+    # Linear decay to learning_rate_final over this many env steps (0: no decay), then constant:
+    # a step count, not wall time, so the same spec and seed still give the same model.
+    learning_rate_final: Annotated[float, Field(gt=0, le=1)] = 1e-4
+    learning_rate_decay_steps: Annotated[int, Field(ge=0, le=1 << 30)] = 400_000
+    gamma: Annotated[float, Field(ge=0, le=1)] = 0.9  # Table 1: 0.99
     clip_ratio: Annotated[float, Field(gt=0, le=1)] = 0.2  # Table 1
     hidden: Annotated[int, Field(ge=1, le=1024)] = 128  # Fig. 5
     log_std_init: Annotated[float, Field(ge=-10, le=2)] = -1.5
+    # None: the log-std is learned. A number: it is not learned but moves linearly from
+    # log_std_init to this over log_std_decay_steps env steps (precision comes from low noise).
+    log_std_final: Annotated[float, Field(ge=-10, le=2)] | None = -3.5
+    log_std_decay_steps: Annotated[int, Field(ge=1, le=1 << 30)] = 400_000
     advantage: Literal["mc", "gae"] = "mc"  # "mc" is eq. (11), G - V
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
     value_coef: Annotated[float, Field(ge=0, le=100)] = 0.5
@@ -44,7 +52,10 @@ class PPOConfig:
 
     @classmethod
     def table1(cls) -> "PPOConfig":
-        return cls(minibatch_size=64, learning_rate=2**-14, gamma=0.99)
+        return cls(
+            minibatch_size=64, learning_rate=2**-14, learning_rate_decay_steps=0, gamma=0.99,
+            log_std_final=None,
+        )
 
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
@@ -107,7 +118,7 @@ class Policy:
 class Rollout:
     """What one rollout produced, for the caller's bookkeeping."""
 
-    episodes: list[dict[str, float]]  # finished episodes: return, length, success, final_error_m
+    episodes: list[dict[str, float]]  # finished episodes: return, steps, success, final_error_m
     env_steps: int
     seconds: float
     losses: dict[str, float]
@@ -117,9 +128,11 @@ def learn(
     envs: list,
     cfg: PPOConfig,
     seed: int,
-    on_rollout: Callable[[Rollout, ActorCritic], bool],
-) -> ActorCritic:
-    """Train until ``on_rollout`` returns False; returns the actor-critic."""
+    on_rollout: Callable[[Rollout, Policy], bool],
+    spec: dict[str, Any] | None = None,
+) -> Policy:
+    """Train until ``on_rollout(rollout, live_policy)`` returns False; returns the policy,
+    carrying ``spec`` (the JSON of the job spec it was trained for)."""
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     n_env = len(envs)
@@ -127,7 +140,9 @@ def learn(
     n_obs = envs[0].observation_space.shape[0]
     n_act = envs[0].action_space.shape[0]
     net = ActorCritic(n_obs, n_act, cfg.hidden, cfg.log_std_init)
+    net.log_std.requires_grad_(cfg.log_std_final is None)
     optimiser = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    policy = Policy(net, spec or {})
 
     obs = np.stack([env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)])
     ep_return = np.zeros(n_env)
@@ -139,8 +154,14 @@ def learn(
     b_done = np.zeros((horizon, n_env), np.float32)
     b_val = np.zeros((horizon, n_env), np.float32)
 
+    env_steps = 0
     while True:
         t0 = time.perf_counter()
+        for group in optimiser.param_groups:
+            group["lr"] = _learning_rate(cfg, env_steps)
+        if cfg.log_std_final is not None:
+            frac = min(1.0, env_steps / cfg.log_std_decay_steps)
+            net.log_std.data.fill_(cfg.log_std_init + (cfg.log_std_final - cfg.log_std_init) * frac)
         episodes: list[dict[str, float]] = []
         for t in range(horizon):
             obs_t = torch.as_tensor(obs)
@@ -163,7 +184,7 @@ def learn(
                     episodes.append(
                         {
                             "return": float(ep_return[i]),
-                            "length": int(ep_length[i]),
+                            "steps": int(ep_length[i]),
                             "success": bool(info["success"]),
                             "final_error_m": float(info["ttd_m"]),
                         }
@@ -181,9 +202,17 @@ def learn(
             v_next = net.value(torch.as_tensor(obs)).numpy()
         b_ret, b_adv = _returns_and_advantages(b_rew, b_done, b_val, v_next, cfg)
         losses = _update(net, optimiser, cfg, b_obs, b_act, b_logp, b_ret, b_adv)
+        env_steps += horizon * n_env
         rollout = Rollout(episodes, horizon * n_env, time.perf_counter() - t0, losses)
-        if not on_rollout(rollout, net):
-            return net
+        if not on_rollout(rollout, policy):
+            return policy
+
+
+def _learning_rate(cfg: PPOConfig, env_steps: int) -> float:
+    if cfg.learning_rate_decay_steps == 0:
+        return cfg.learning_rate
+    decay = min(1.0, env_steps / cfg.learning_rate_decay_steps)
+    return cfg.learning_rate + (cfg.learning_rate_final - cfg.learning_rate) * decay
 
 
 def _returns_and_advantages(rew, done, val, v_next, cfg: PPOConfig):

@@ -17,10 +17,10 @@ SETTLE_SPEED_RAD_S = 4e-4
 # Steps per mj_step call between settle checks: the loop stays in C, the overshoot past the
 # settle instant stays below 4 steps.
 STEPS_PER_CHECK = 4
-# Even a 0.3 mm move needs ~14 steps to settle: checking earlier only costs Python time.
-MIN_STEPS = 12
-# Gives up after 4 s of simulated time; a corner-to-corner move across a box takes ~140 steps.
-MAX_STEPS = 500
+# Even a 0.3 mm move needs ~10 steps to settle: checking earlier only costs Python time.
+MIN_STEPS = 8
+# Gives up after 4 s of simulated time; a corner-to-corner move across a box takes ~70 steps.
+MAX_STEPS = 250
 
 
 @functools.cache

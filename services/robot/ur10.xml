@@ -30,11 +30,13 @@ cost of a step.
 
   <!--
   implicitfast integrates the servo and motor damping implicitly, so the stiff, heavily damped
-  position servos stay stable and accurate at a coarse 8 ms step (the CB3 controller's own
-  125 Hz cycle): the servos run at omega*dt = 0.4 (wrists 0.64), well inside the stable range,
-  and a move settles in ~25-60 steps.
+  position servos stay stable and accurate at a coarse 16 ms step: the servos run at
+  omega*dt = 0.96 (wrists 1.6), where the implicit damping makes each step contract the error
+  fastest (a scalar model settles in ~16 steps here against ~30 at omega*dt = 0.4), and a move
+  settles in ~14 (3 mm) to ~40 (17 cm) steps. Stiffer servos at this step go unstable through the
+  joints' coupling; that was measured, not guessed.
   -->
-  <option integrator="implicitfast" timestep="0.008"/>
+  <option integrator="implicitfast" timestep="0.016"/>
 
   <default>
     <default class="ur10">
@@ -141,16 +143,16 @@ cost of a step.
   <!--
   Servo gains from the joint-space inertia I (mass matrix diagonal, armature included) in the
   3-D task's home pose: kp = omega^2 I and kv = 2 omega I - damping, i.e. critically damped
-  together with the motor damping, at omega = 50 rad/s for the big joints and 80 rad/s for the
-  wrists. Where the motor damping alone exceeds 2 omega I (wrist_2, wrist_3) kv is 0 and those
-  servos are slightly overdamped. I = 6.23, 6.62, 2.81, 0.137, 0.104, 0.100 kg m^2.
+  together with the motor damping, at omega = 60 rad/s for the big joints and 100 rad/s for the
+  wrists. Where the motor damping alone exceeds 2 omega I (wrist_3) kv is 0 and that servo is
+  slightly overdamped. I = 6.23, 6.62, 2.81, 0.137, 0.104, 0.100 kg m^2.
   -->
   <actuator>
-    <position name="shoulder_pan" joint="shoulder_pan" class="size4" kp="15600" kv="433"/>
-    <position name="shoulder_lift" joint="shoulder_lift" class="size4" kp="16600" kv="472"/>
-    <position name="elbow" joint="elbow" class="size3" kp="7000" kv="195"/>
-    <position name="wrist_1" joint="wrist_1" class="size2" kp="880" kv="1.4"/>
-    <position name="wrist_2" joint="wrist_2" class="size2" kp="670" kv="0"/>
-    <position name="wrist_3" joint="wrist_3" class="size2" kp="640" kv="0"/>
+    <position name="shoulder_pan" joint="shoulder_pan" class="size4" kp="22428" kv="557.6"/>
+    <position name="shoulder_lift" joint="shoulder_lift" class="size4" kp="23832" kv="604.4"/>
+    <position name="elbow" joint="elbow" class="size3" kp="10116" kv="251.2"/>
+    <position name="wrist_1" joint="wrist_1" class="size2" kp="1370" kv="6.9"/>
+    <position name="wrist_2" joint="wrist_2" class="size2" kp="1040" kv="0.3"/>
+    <position name="wrist_3" joint="wrist_3" class="size2" kp="1000" kv="0"/>
   </actuator>
 </mujoco>

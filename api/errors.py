@@ -1,0 +1,103 @@
+"""Error bodies. A 422 lists every bad field as its dotted path, the message and, when the field
+has bounds or choices, the allowed range; raw inputs are never echoed (NaN is not even JSON)."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from typing import Any, Iterable
+
+import annotated_types
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+from pydantic.fields import FieldInfo
+
+from api.schemas import FieldError, ValidationErrorOut
+from services.spec import JobSpec
+
+_BOUNDS = (
+    (annotated_types.Gt, "gt", "<"),
+    (annotated_types.Ge, "ge", "<="),
+)
+_UPPER = (
+    (annotated_types.Lt, "lt", "<"),
+    (annotated_types.Le, "le", "<="),
+)
+
+
+def _fields(tp: Any) -> dict[str, FieldInfo] | None:
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return tp.model_fields
+    if dataclasses.is_dataclass(tp):
+        hints = typing.get_type_hints(tp, include_extras=True)
+        return {f.name: FieldInfo.from_annotation(hints[f.name]) for f in dataclasses.fields(tp)}
+    return None
+
+
+def _unwrap_optional(tp: Any) -> Any:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return tp
+
+
+def allowed(model: type, path: Iterable[str | int]) -> str | None:
+    """The bounds or choices of the field at ``path`` in ``model`` (e.g. ``1 <= dimension <= 3``)."""
+    tp, info, name = model, None, None
+    for part in path:
+        if isinstance(part, int):
+            continue  # an element of a tuple or list: its bounds are the field's own
+        fields = _fields(_unwrap_optional(tp))
+        if fields is None or part not in fields:
+            return None
+        info, name = fields[part], part
+        tp = info.annotation
+    if info is None:
+        return None
+    if typing.get_origin(_unwrap_optional(info.annotation)) is typing.Literal:
+        return f"{name} one of " + ", ".join(repr(c) for c in typing.get_args(info.annotation))
+    lower = upper = ""
+    for item in info.metadata:
+        for kind, attr, op in _BOUNDS:
+            if isinstance(item, kind):
+                lower = f"{getattr(item, attr)} {op} "
+        for kind, attr, op in _UPPER:
+            if isinstance(item, kind):
+                upper = f" {op} {getattr(item, attr)}"
+    return f"{lower}{name}{upper}" if lower or upper else None
+
+
+def field_errors(errors: Iterable[dict[str, Any]], model: type | None = JobSpec) -> list[FieldError]:
+    out = []
+    for err in errors:
+        loc = list(err.get("loc", ()))
+        path = loc[1:] if loc and loc[0] in ("body", "query", "header", "path") else loc
+        out.append(
+            FieldError(
+                field=".".join(str(p) for p in path) or "body",
+                msg=err.get("msg", "invalid"),
+                type=err.get("type", "value_error"),
+                loc=loc,
+                allowed=allowed(model, path) if model is not None and loc[:1] == ["body"] else None,
+            )
+        )
+    return out
+
+
+def validation_response(errors: list[FieldError]) -> JSONResponse:
+    message = "; ".join(
+        f"{e.field}: {e.msg}" + (f" (allowed: {e.allowed})" if e.allowed else "") for e in errors
+    )
+    body = ValidationErrorOut(message=message, detail=errors)
+    return JSONResponse(status_code=422, content=body.model_dump(mode="json"))
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        model = JobSpec if request.url.path == "/jobs" else None
+        return validation_response(field_errors(exc.errors(), model))

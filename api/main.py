@@ -1,0 +1,67 @@
+"""The FastAPI application: ``create_app()`` wires settings, database, queue and routes.
+
+``handeye serve`` runs it under uvicorn; the schema is migrated at start-up, and a reaper thread
+fails the jobs of dead workers even when no worker is left alive to do it.
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+import torch
+from fastapi import FastAPI
+
+from api import errors
+from api.routes import health, jobs, models, predict
+from services.predict import PolicyCache
+from services.registry.db import make_engine, make_sessionmaker, redacted
+from services.registry.migrate import upgrade
+from services.settings import Settings, get_settings
+from worker.queue import job_queue, redis_connection
+from worker.reaper import Reaper
+
+log = logging.getLogger("handeye.api")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        # /predict runs a small MLP per step: more torch threads only contend with request threads.
+        torch.set_num_threads(1)
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        engine = make_engine(settings.database_url, settings.sqlite_busy_timeout_s)
+        upgrade(engine)
+        app.state.settings = settings
+        app.state.engine = engine
+        app.state.sessions = make_sessionmaker(engine)
+        app.state.read_sessions = make_sessionmaker(engine, read_only=True)
+        app.state.queue = job_queue(settings, redis_connection(settings))
+        app.state.policies = PolicyCache(settings.predict_cache_models)
+        if settings.api_key is None:
+            log.warning("HANDEYE_API_KEY is not set: anyone who reaches the API can submit and cancel jobs")
+        reaper = Reaper(app.state.sessions, app.state.queue, settings)
+        reaper.start()
+        log.info(
+            "api ready",
+            extra={"database": redacted(settings.database_url), "queue": settings.queue_name},
+        )
+        try:
+            yield
+        finally:
+            reaper.stop()
+            engine.dispose()
+
+    app = FastAPI(
+        title="handeye-rl calibration service",
+        description="Train eye-to-hand calibration policies (PPO with DASS shaping) for a UR10, "
+        "and ask them for joint goals that reach camera-seen targets.",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+    errors.install(app)
+    for router in (jobs.router, models.router, predict.router, health.router):
+        app.include_router(router)
+    return app

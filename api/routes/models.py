@@ -1,0 +1,89 @@
+"""``/models``: trained models, their metrics and geometry, weights and learning curves."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query, Response, status
+from sqlalchemy.orm import Session
+
+from api.deps import ReadSessionDep
+from api.schemas import ErrorOut, ModelList, ModelOut
+from services.registry.models import WeightsCorrupt, get_artifact, get_model, list_models, load_weights
+from services.registry.tables import Job, JobStatus, Model
+
+router = APIRouter(prefix="/models", tags=["models"])
+_404 = {404: {"model": ErrorOut}}
+
+
+def find_model(session: Session, model_id: str) -> Model:
+    """The model, or 404; given the id of a job still training, 409 (its model is not made yet)."""
+    model = get_model(session, model_id)
+    if model is not None:
+        return model
+    job = session.get(Job, model_id)
+    if job is not None and job.status in (JobStatus.queued, JobStatus.running):
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"{model_id} is a job that is still {job.status}; its model is registered when it "
+            "succeeds (poll GET /jobs/{id} for model_id)",
+        )
+    if job is not None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {model_id} {job.status}; it has no model")
+    raise HTTPException(status.HTTP_404_NOT_FOUND, f"no model with id {model_id!r}")
+
+
+def checked_weights(session: Session, model: Model) -> bytes:
+    try:
+        return load_weights(session, model)
+    except WeightsCorrupt as exc:
+        raise HTTPException(status.HTTP_500_INTERNAL_SERVER_ERROR, str(exc)) from exc
+
+
+@router.get("", response_model=ModelList)
+def list_all(
+    session: ReadSessionDep,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> ModelList:
+    rows, total = list_models(session, limit, offset)
+    return ModelList(items=[ModelOut.from_row(m) for m in rows], total=total, limit=limit, offset=offset)
+
+
+@router.get("/{model_id}", response_model=ModelOut, responses={**_404, 409: {"model": ErrorOut}})
+def get_one(model_id: str, session: ReadSessionDep) -> ModelOut:
+    return ModelOut.from_row(find_model(session, model_id))
+
+
+@router.get(
+    "/{model_id}/weights",
+    response_class=Response,
+    responses={**_404, 200: {"content": {"application/octet-stream": {}}}},
+)
+def get_weights(model_id: str, session: ReadSessionDep) -> Response:
+    """The policy as a torch file (``services.agents.ppo.Policy.load`` reads it), checked against
+    its sha256 before it is sent."""
+    model = find_model(session, model_id)
+    return Response(
+        checked_weights(session, model),
+        media_type="application/octet-stream",
+        headers={
+            "Content-Disposition": f'attachment; filename="{model_id}.pt"',
+            "ETag": f'"{model.weights_sha256}"',
+            "X-Weights-SHA256": model.weights_sha256,
+        },
+    )
+
+
+@router.get(
+    "/{model_id}/curve.png",
+    response_class=Response,
+    responses={**_404, 200: {"content": {"image/png": {}}}},
+)
+def get_curve(model_id: str, session: ReadSessionDep) -> Response:
+    """Success-rate and return learning curves of the training run."""
+    model = find_model(session, model_id)
+    artifact = get_artifact(session, model.job_id, "curve.png")
+    if artifact is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"model {model_id} has no learning curve")
+    return Response(artifact.data, media_type="image/png", headers={"ETag": f'"{artifact.sha256}"'})

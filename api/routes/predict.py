@@ -1,0 +1,124 @@
+"""``/predict``: joint goals for camera-seen targets, from a registered policy run closed-loop."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Query, status
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+
+from api.deps import CacheDep, ReadSessionDep, SettingsDep
+from api.routes.models import checked_weights, find_model
+from api.schemas import (
+    CameraPlacement,
+    ErrorOut,
+    PredictBatchIn,
+    PredictBatchOut,
+    PredictOut,
+    ValidationErrorOut,
+)
+from services import predict as predictor
+from services.camera import CameraPose
+
+router = APIRouter(prefix="/predict", tags=["predict"])
+_ERRORS = {
+    404: {"model": ErrorOut, "description": "unknown model"},
+    409: {"model": ErrorOut, "description": "the model's job is still training, or the model is "
+          "from a version whose spec this one cannot read"},
+    422: {"model": ValidationErrorOut, "description": "bad target or camera, or target out of reach"},
+}
+
+
+def _csv(name: str, raw: str, n: int) -> tuple[float, ...]:
+    parts = raw.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise RequestValidationError([{
+            "loc": ("query", name),
+            "type": "value_error",
+            "msg": f"expected {n} finite numbers separated by commas, got {raw!r}",
+        }])  # fmt: skip
+    return values
+
+
+def _placement(position: str | None, quaternion: str | None) -> CameraPose | None:
+    if position is None and quaternion is None:
+        return None
+    if position is None or quaternion is None:
+        missing = "camera_position_m" if position is None else "camera_quaternion_wxyz"
+        raise RequestValidationError([{
+            "loc": ("query", missing), "type": "missing",
+            "msg": "a camera placement needs both camera_position_m and camera_quaternion_wxyz",
+        }])  # fmt: skip
+    try:
+        camera = CameraPlacement(
+            position_m=_csv("camera_position_m", position, 3),
+            quaternion_wxyz=_csv("camera_quaternion_wxyz", quaternion, 4),
+        )
+    except ValidationError as exc:
+        names = {"position_m": "camera_position_m", "quaternion_wxyz": "camera_quaternion_wxyz"}
+        raise RequestValidationError([
+            {**e, "loc": ("query", names.get(str(e["loc"][0]), str(e["loc"][0])))} for e in exc.errors()
+        ]) from exc  # fmt: skip
+    return _pose(camera)
+
+
+def _pose(camera: CameraPlacement | None) -> CameraPose | None:
+    if camera is None:
+        return None
+    return CameraPose.from_quaternion(camera.position_m, camera.quaternion_wxyz)
+
+
+def _run(session, cache, model_id: str, targets_cam_m, camera: CameraPose | None, loc) -> list[dict]:
+    model = find_model(session, model_id)
+    try:
+        loaded = cache.get(model.id, model.weights_sha256, lambda: checked_weights(session, model))
+    except predictor.ModelIncompatible as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    try:
+        return predictor.predict(loaded, np.asarray(targets_cam_m, float), camera)
+    except predictor.TargetOutOfReach as exc:
+        raise RequestValidationError([{"loc": loc, "type": "out_of_reach", "msg": str(exc)}]) from exc
+
+
+@router.get("", response_model=PredictOut, responses=_ERRORS)
+def predict_one(
+    session: ReadSessionDep,
+    cache: CacheDep,
+    model_id: Annotated[str, Query(description="a model id from GET /models")],
+    target: Annotated[str, Query(description="x,y,z: the target as the camera sees it (camera frame, m)")],
+    camera_position_m: Annotated[
+        str | None, Query(description="x,y,z: a moved camera's position in the base frame, m")
+    ] = None,
+    camera_quaternion_wxyz: Annotated[
+        str | None, Query(description="w,x,y,z: a moved camera's orientation R_base_cam")
+    ] = None,
+) -> PredictOut:
+    """Six joint goals that bring the needle tip to one camera-seen target."""
+    target_cam_m = _csv("target", target, 3)
+    camera = _placement(camera_position_m, camera_quaternion_wxyz)
+    (result,) = _run(session, cache, model_id, [target_cam_m], camera, ("query", "target"))
+    return PredictOut(**result)
+
+
+@router.post("", response_model=PredictBatchOut, responses=_ERRORS)
+def predict_batch(
+    body: PredictBatchIn, session: ReadSessionDep, cache: CacheDep, settings: SettingsDep
+) -> PredictBatchOut:
+    """Joint goals for several camera-seen targets (one closed-loop episode each)."""
+    if len(body.targets_cam_m) > settings.predict_max_targets:
+        raise RequestValidationError([{
+            "loc": ("body", "targets_cam_m"), "type": "too_long",
+            "msg": f"at most {settings.predict_max_targets} targets a request "
+                   f"(HANDEYE_PREDICT_MAX_TARGETS); got {len(body.targets_cam_m)}",
+        }])  # fmt: skip
+    results = _run(
+        session, cache, body.model_id, body.targets_cam_m, _pose(body.camera), ("body", "targets_cam_m")
+    )
+    return PredictBatchOut(model_id=body.model_id, results=[PredictOut(**r) for r in results])

@@ -1,0 +1,64 @@
+"""Training to the floors: wall time and held-out accuracy of `train(spec)` on this machine.
+
+    python benchmarks/bench_train.py                  # 1-D, 2-D, 3-D DASS and 3-D static, seed 0
+    python benchmarks/bench_train.py --runs 3d-dass --seeds 0 1 2
+
+Each run is the default job spec (the paper's DASS shaping, the default camera, physics, 5 mm
+tolerance, 1,000 held-out targets) with only what the run's name says changed. Runs go one after
+another in this process, so they are measured side by side on the same machine state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+
+from services.training import train
+
+RUNS = {
+    "1d-dass": {"dimension": 1},
+    "2d-dass": {"dimension": 2},
+    "3d-dass": {"dimension": 3},
+    "3d-static": {"dimension": 3, "shaping": {"reward": "static", "action": "static"},
+                  "budget": {"max_seconds": 300, "stop_at_success": None}},  # fmt: skip
+}
+COLUMNS = ("success_rate", "median_error_mm", "p95_error_mm", "train_seconds", "episodes",
+           "env_steps", "env_steps_per_second", "stopped_by")  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--runs", nargs="+", default=list(RUNS), choices=list(RUNS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--json", help="also write all metrics to this file")
+    args = parser.parse_args()
+
+    print(f"machine: {platform.machine()}, {platform.python_version()}; seeds {args.seeds}")
+    print("| run | seed | " + " | ".join(COLUMNS) + " |")
+    print("|---" * (len(COLUMNS) + 2) + "|")
+    results = []
+    for name in args.runs:
+        per_seed = []
+        for seed in args.seeds:
+            m = train({**RUNS[name], "seed": seed}).metrics
+            per_seed.append(m)
+            results.append({"run": name, "seed": seed, **m})
+            print(f"| {name} | {seed} | " + " | ".join(_fmt(m[c]) for c in COLUMNS) + " |", flush=True)
+        if len(per_seed) > 1:
+            med = {c: statistics.median(m[c] for m in per_seed) for c in COLUMNS if c != "stopped_by"}
+            print(f"| {name} | median | " + " | ".join(_fmt(med.get(c, "")) for c in COLUMNS) + " |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:,.3f}" if abs(v) < 10 else f"{v:,.0f}"
+    return f"{v:,}" if isinstance(v, int) else str(v)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,169 @@
+"""Joint goals for camera-seen targets: the registered policy run closed-loop in the simulator.
+
+A target arrives as the camera sees it (camera frame, metres). The true camera pose (the model's,
+or a placement given with the request for a camera that has moved) puts it in the base frame, for
+the simulator only; the policy itself sees nothing but camera-frame errors, as on the real robot.
+Each target is one deterministic episode from the home pose; the joints it ends at are the goals.
+
+Loaded policies are cached by (model id, weights sha256), each with a pool of environments (a
+MuJoCo state costs more to build than a kinematic episode takes to run), so a warm predict runs no
+torch.load, no hashing and no model set-up.
+"""
+
+from __future__ import annotations
+
+import io
+import queue
+import threading
+from collections import OrderedDict
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator
+
+import numpy as np
+from pydantic import ValidationError
+
+from services.agents import load_policy
+from services.agents.ppo import Policy
+from services.camera import CameraPose
+from services.env import HandEyeEnv, target_box
+from services.spec import JobSpec
+
+
+class TargetOutOfReach(ValueError):
+    """The target (base frame) lies outside the box the model was trained to reach."""
+
+
+class ModelIncompatible(RuntimeError):
+    """The model's stored spec does not validate against this version's JobSpec."""
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    model_id: str
+    weights_sha256: str
+    policy: Policy
+    spec: JobSpec
+    box_lo_m: np.ndarray
+    box_hi_m: np.ndarray
+    camera: CameraPose
+    # Idle environments; a request takes one (or builds one when all are busy) and gives it back.
+    _envs: queue.SimpleQueue = field(default_factory=queue.SimpleQueue, repr=False)
+
+    @contextmanager
+    def env(self) -> Iterator[HandEyeEnv]:
+        try:
+            env = self._envs.get_nowait()
+        except queue.Empty:
+            env = HandEyeEnv(self.spec)
+        try:
+            yield env
+        finally:
+            self._envs.put(env)
+
+
+def load_model(model_id: str, weights_sha256: str, weights: bytes) -> LoadedModel:
+    policy = load_policy(io.BytesIO(weights))
+    try:
+        spec = JobSpec.model_validate(policy.spec)
+    except ValidationError as exc:
+        fields = ", ".join(".".join(map(str, e["loc"])) for e in exc.errors())
+        raise ModelIncompatible(
+            f"model {model_id} was trained with a spec this version of the service cannot read "
+            f"({fields}); re-train it with this version"
+        ) from exc
+    lo, hi = target_box(spec)
+    camera = CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
+    return LoadedModel(model_id, weights_sha256, policy, spec, lo, hi, camera)
+
+
+class PolicyCache:
+    """Least-recently-used cache of loaded models, safe to share between request threads."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self._models: OrderedDict[tuple[str, str], LoadedModel] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, model_id: str, weights_sha256: str, weights: Callable[[], bytes]) -> LoadedModel:
+        """The loaded model; on a miss ``weights()`` fetches (and checks) the bytes to load."""
+        key = (model_id, weights_sha256)
+        with self._lock:
+            if key in self._models:
+                self._models.move_to_end(key)
+                return self._models[key]
+        loaded = load_model(model_id, weights_sha256, weights())
+        with self._lock:
+            self._models[key] = loaded
+            while len(self._models) > self.capacity:
+                self._models.popitem(last=False)
+        return loaded
+
+
+def check_reachable(loaded: LoadedModel, target_base_m: np.ndarray) -> None:
+    """Refuse targets outside the trained box (by more than the tolerance): the policy's actions
+    only reach inside it, so it would fail there for certain."""
+    slack_m = loaded.spec.tolerance_m
+    below = loaded.box_lo_m - slack_m - target_base_m
+    above = target_base_m - loaded.box_hi_m - slack_m
+    for axis, name in enumerate("xyz"):
+        if below[axis] > 0 or above[axis] > 0:
+            raise TargetOutOfReach(
+                f"target {np.round(target_base_m, 5).tolist()} m (base frame) is "
+                f"{max(below[axis], above[axis]) * 1000:.1f} mm outside the model's target box on "
+                f"base {name}: the model was trained for {name} in "
+                f"[{loaded.box_lo_m[axis]:.5f}, {loaded.box_hi_m[axis]:.5f}] m (tolerance "
+                f"{slack_m * 1000:g} mm); train a model whose box contains the target"
+            )
+
+
+def run_episode(loaded: LoadedModel, target_base_m: np.ndarray, camera: CameraPose) -> dict[str, Any]:
+    """The policy closed-loop from the home pose until the tip is within tolerance or time is up."""
+    with loaded.env() as env:
+        # Seeded and given the camera on every reset: a pooled env keeps nothing from its last use.
+        options = {"target_base_m": target_base_m, "camera": camera}
+        obs, info = env.reset(seed=loaded.spec.eval_seed, options=options)
+        done = False
+        while not done:
+            action = loaded.policy.act(obs[None])[0]
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+    return info
+
+
+def predict(
+    loaded: LoadedModel, targets_cam_m: np.ndarray, camera: CameraPose | None = None
+) -> list[dict[str, Any]]:
+    """One closed-loop episode per camera-frame target; raises TargetOutOfReach naming the first
+    target that is outside the model's box."""
+    true_camera = camera or loaded.camera
+    targets_cam_m = np.asarray(targets_cam_m, float)
+    targets_base_m = np.array([true_camera.to_base(p) for p in targets_cam_m])
+    for i, p_base in enumerate(targets_base_m):
+        try:
+            check_reachable(loaded, p_base)
+        except TargetOutOfReach as exc:
+            raise TargetOutOfReach(f"targets[{i}]: {exc}") if len(targets_base_m) > 1 else exc
+    tolerance_m = loaded.spec.tolerance_m
+    results = []
+    for p_cam, p_base in zip(targets_cam_m, targets_base_m):
+        info = run_episode(loaded, p_base, true_camera)
+        result = {
+            "model_id": loaded.model_id,
+            "target_cam_m": p_cam.tolist(),
+            "target_base_m": info["target_base_m"].tolist(),
+            "joint_goals_rad": info["joints_rad"].tolist(),
+            "tip_base_m": info["tip_base_m"].tolist(),
+            "steps": int(info["steps"]),
+            "reached": bool(info["success"]),
+            "final_error_m": float(info["ttd_m"]),
+            "detail": None,
+        }
+        if not result["reached"]:
+            result["detail"] = (
+                f"the policy ended {result['final_error_m'] * 1000:.2f} mm from the target after "
+                f"{result['steps']} steps, outside the model's tolerance of "
+                f"{tolerance_m * 1000:g} mm (the model's held-out success is in its metrics)"
+            )
+        results.append(result)
+    return results

@@ -1,0 +1,1 @@
+"""The model registry: jobs, trained models and their artifacts, in SQLite or PostgreSQL."""

@@ -1,0 +1,117 @@
+"""The service's settings, in one place: environment variables ``HANDEYE_*`` (or a ``.env`` file).
+
+The API, the worker and the CLI's ``serve`` / ``worker`` / ``db upgrade`` all read them through
+:func:`get_settings`. Logging is configured here too, so every process writes the same structured
+lines (JSON, one object a line) carrying the job id when there is one.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HANDEYE_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Field(
+        Path("./data"), description="holds the SQLite database (artifacts are rows in the database)"
+    )
+    database_url: str = Field(
+        "", description="SQLAlchemy URL; empty means a SQLite file in the data directory"
+    )
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    queue_name: str = Field("handeye", description="RQ queue the API fills and workers drain")
+    # repr=False: printing or logging the settings object never shows the key.
+    api_key: str | None = Field(
+        None,
+        repr=False,
+        description="if set, mutating endpoints and downloads require it in the X-API-Key header",
+    )
+    redis_timeout_s: float = Field(
+        5.0, gt=0, description="the API gives up on a Redis command after this (then 503)"
+    )
+    retry_after_s: int = Field(
+        10, ge=1, description="Retry-After of a 503 (Redis down) or 429 (queue full) answer"
+    )
+
+    # Budget ceilings a job spec may ask for; a spec above them is refused with 422.
+    max_episodes: int = Field(1 << 20, ge=1)
+    max_seconds: float = Field(24 * 3600.0, gt=0)
+    max_eval_episodes: int = Field(100_000, ge=1)
+    # Admission limits: a request past them is refused with the limit's name and value.
+    max_body_bytes: int = Field(1 << 20, ge=1024, description="largest request body accepted (413)")
+    max_queued_jobs: int = Field(1000, ge=1, description="queued jobs beyond which POST /jobs is 429")
+
+    # RQ's hard timeout is the training budget plus room for start-up, evaluation and recording.
+    job_timeout_margin_s: float = Field(600.0, ge=0)
+    job_timeout_per_eval_episode_s: float = Field(0.05, ge=0)
+
+    # A running job's worker writes a heartbeat every heartbeat_s; the reaper (in every worker and
+    # API process, every reaper_interval_s) fails or retries jobs silent for heartbeat_timeout_s.
+    heartbeat_s: float = Field(5.0, gt=0)
+    heartbeat_timeout_s: float = Field(60.0, gt=0)
+    reaper_interval_s: float = Field(15.0, gt=0)
+
+    recorded_episodes: int = Field(
+        20, ge=1, le=1000, description="evaluation episodes written to each job's MCAP"
+    )
+    predict_cache_models: int = Field(8, ge=1, description="policies kept loaded for /predict")
+    predict_max_targets: int = Field(256, ge=1, description="targets one POST /predict may carry")
+
+    log_level: str = "INFO"
+    sqlite_busy_timeout_s: float = Field(30.0, gt=0)
+
+    @model_validator(mode="after")
+    def _defaults(self) -> "Settings":
+        if not self.database_url:
+            self.database_url = f"sqlite:///{(self.data_dir / 'handeye.sqlite3').resolve()}"
+        if not self.api_key:  # compose passes an unset variable through as ""
+            self.api_key = None
+        return self
+
+    def job_timeout_s(self, max_seconds: float, eval_episodes: int) -> int:
+        return int(
+            max_seconds
+            + self.job_timeout_margin_s
+            + self.job_timeout_per_eval_episode_s * (eval_episodes + self.recorded_episodes)
+        )
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()
+
+
+# Attributes every LogRecord has; anything else was passed with ``extra=`` and is logged as a field.
+_STANDARD_ATTRS = set(logging.makeLogRecord({}).__dict__) | {"message", "asctime"}
+
+
+class JsonLines(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        line = {
+            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
+            + f".{int(record.msecs):03d}Z",
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
+        line |= {k: v for k, v in record.__dict__.items() if k not in _STANDARD_ATTRS}
+        if record.exc_info:
+            line["exc"] = self.formatException(record.exc_info)
+        return json.dumps(line, default=str)
+
+
+def configure_logging(settings: Settings) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonLines())
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(settings.log_level.upper())

@@ -1,0 +1,176 @@
+"""Shared fixtures for the service tests: real Redis, real SQLite and PostgreSQL, no mocks.
+
+Each test gets its own data directory, its own RQ queue name on Redis database
+``HANDEYE_TEST_REDIS_DB`` (default 13) and, for PostgreSQL, its own database
+``handeye_test_<random>`` created and dropped around it, so nothing collides with a running
+service or another test run.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import Iterator
+
+import httpx
+import pytest
+from redis import Redis
+from rq import Queue
+from sqlalchemy import create_engine, text
+
+from services.settings import Settings
+
+REPO = Path(__file__).resolve().parents[1]
+REDIS_URL = f"redis://127.0.0.1:6379/{os.environ.get('HANDEYE_TEST_REDIS_DB', '13')}"
+PG_ADMIN_URL = os.environ.get("HANDEYE_TEST_PG_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/postgres")
+
+# A 1-D job the core trains to ~100 % held-out success in 20-60 s on one core (kinematic sim,
+# smaller rollouts than the paper's so the budget holds more policy updates).
+SMALL_JOB = {
+    "dimension": 1,
+    "sim": "kinematic",
+    "budget": {"max_episodes": 100_000, "max_seconds": 90, "stop_at_success": 0.95},
+    "eval_episodes": 100,
+    "ppo": {"rollout_steps": 1024},
+}
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line("markers", "slow: end-to-end runs with real training (run by default)")
+
+
+@pytest.fixture
+def queue_name() -> Iterator[str]:
+    name = f"handeye-test-{uuid.uuid4().hex[:12]}"
+    yield name
+    Queue(name, connection=Redis.from_url(REDIS_URL)).delete(delete_jobs=True)
+
+
+def service_env(data_dir: Path, database_url: str, queue_name: str, **extra: str) -> dict[str, str]:
+    """HANDEYE_* variables for a test's own service; short heartbeats so dead workers show fast."""
+    return {
+        "HANDEYE_DATA_DIR": str(data_dir),
+        "HANDEYE_DATABASE_URL": database_url,
+        "HANDEYE_REDIS_URL": REDIS_URL,
+        "HANDEYE_QUEUE_NAME": queue_name,
+        "HANDEYE_HEARTBEAT_S": "1",
+        "HANDEYE_HEARTBEAT_TIMEOUT_S": "6",
+        "HANDEYE_REAPER_INTERVAL_S": "1",
+        "HANDEYE_MAX_EPISODES": "200000",
+        "HANDEYE_MAX_SECONDS": "3600",
+        **extra,
+    }
+
+
+@pytest.fixture
+def settings(tmp_path: Path, queue_name: str) -> Settings:
+    env = service_env(tmp_path, "", queue_name)
+    return Settings(**{k.removeprefix("HANDEYE_").lower(): v for k, v in env.items()})
+
+
+@pytest.fixture
+def client(settings: Settings):
+    from fastapi.testclient import TestClient
+
+    from api.main import create_app
+
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+@pytest.fixture
+def pg_url() -> Iterator[str]:
+    """A fresh, empty PostgreSQL database for one test."""
+    name = f"handeye_test_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    yield PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
+    with admin.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    """The API (uvicorn) and workers as real subprocesses of this test."""
+
+    def __init__(self, env: dict[str, str], log_dir: Path):
+        self.env = {**os.environ, **env}
+        self.log_dir = log_dir
+        self.port = free_port()
+        self.base_url = f"http://127.0.0.1:{self.port}"
+        self.api: subprocess.Popen | None = None
+        self.workers: list[subprocess.Popen] = []
+
+    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+        log = open(self.log_dir / f"{name}.log", "ab")
+        return subprocess.Popen(argv, cwd=REPO, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+
+    def start_api(self) -> None:
+        self.api = self._spawn("api", [sys.executable, "-m", "services.cli", "serve", "--port", str(self.port)])
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            assert self.api.poll() is None, self.logs("api")
+            try:
+                if httpx.get(f"{self.base_url}/healthz", timeout=2).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.3)
+        raise AssertionError("API did not become healthy:\n" + self.logs("api"))
+
+    def start_worker(self) -> subprocess.Popen:
+        worker = self._spawn(f"worker{len(self.workers)}", [sys.executable, "-m", "worker"])
+        self.workers.append(worker)
+        return worker
+
+    def logs(self, name: str) -> str:
+        path = self.log_dir / f"{name}.log"
+        return path.read_text(errors="replace")[-6000:] if path.exists() else ""
+
+    def stop(self) -> None:
+        for proc in [*self.workers, self.api]:
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+        for proc in [*self.workers, self.api]:
+            if proc is not None:
+                try:
+                    proc.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+
+@pytest.fixture
+def make_service(tmp_path: Path, queue_name: str):
+    started: list[Service] = []
+
+    def make(database_url: str = "", **extra: str) -> Service:
+        service = Service(service_env(tmp_path / "data", database_url, queue_name, **extra), tmp_path)
+        started.append(service)
+        return service
+
+    yield make
+    for service in started:
+        service.stop()
+
+
+def wait_for_status(base_url: str, job_id: str, statuses: set[str], timeout_s: float) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        job = httpx.get(f"{base_url}/jobs/{job_id}", timeout=10).json()
+        if job["status"] in statuses:
+            return job
+        if time.monotonic() > deadline:
+            raise AssertionError(f"job {job_id} still {job['status']} after {timeout_s} s: {job}")
+        time.sleep(0.5)

@@ -1,0 +1,363 @@
+"""API behaviour and every bad-input case, through FastAPI's TestClient on a real SQLite file and
+the real Redis (a queue of the test's own). No worker runs here: jobs stay queued unless a test
+registers a model directly in the registry."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from sqlalchemy import update
+
+from services.agents.ppo import ActorCritic, Policy
+from services.registry import jobs
+from services.registry.tables import Model
+from services.spec import JobSpec
+from worker.tasks import geometry
+
+GOOD = {"dimension": 1, "sim": "kinematic", "budget": {"max_episodes": 1000, "max_seconds": 60}}
+
+
+def post_raw(client, body: str, **headers):
+    """POST /jobs with a literal JSON text (NaN and Infinity are not JSON, but clients send them)."""
+    return client.post("/jobs", content=body, headers={"content-type": "application/json", **headers})
+
+
+def assert_422(response, field: str, *words: str) -> dict:
+    assert response.status_code == 422, response.text
+    body = response.json()
+    errors = {e["field"]: e for e in body["detail"]}
+    assert field in errors, body
+    text = f"{errors[field]['msg']} {errors[field]['allowed'] or ''}"
+    for word in words:
+        assert word in text, (word, errors[field])
+    assert field in body["message"]
+    return errors[field]
+
+
+# -- bad job specs -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dimension", [0, 4, -1])
+def test_dimension_outside_1_to_3(client, dimension):
+    err = assert_422(client.post("/jobs", json={**GOOD, "dimension": dimension}), "dimension")
+    assert err["allowed"] == "1 <= dimension <= 3"
+
+
+@pytest.mark.parametrize("q", [[0, 0, 0, 0], [1, 1, 0, 0], [0.5, 0.5, 0.5, 0.4]])
+def test_zero_or_non_unit_quaternion(client, q):
+    r = client.post("/jobs", json={**GOOD, "camera": {"quaternion_wxyz": q}})
+    assert_422(r, "camera.quaternion_wxyz", "unit quaternion", "norm")
+
+
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ('{"dimension": NaN}', "dimension"),
+        ('{"tolerance_m": NaN}', "tolerance_m"),
+        ('{"camera": {"position_m": [0, Infinity, 0]}}', "camera.position_m.1"),
+        ('{"budget": {"max_seconds": -Infinity}}', "budget.max_seconds"),
+        ('{"shaping": {"reward_gains": [10, 20, NaN, 80]}}', "shaping.reward_gains.2"),
+        ('{"camera": {"quaternion_wxyz": [NaN, 0, 0, 0]}}', "camera.quaternion_wxyz.0"),
+    ],
+)
+def test_nan_and_inf_anywhere(client, body, field):
+    assert_422(post_raw(client, body), field, "finite")
+
+
+@pytest.mark.parametrize(
+    "shaping, field, words",
+    [
+        ({"reward_gains": [10, 20, 15, 80]}, "shaping.reward_gains", ("DASS rule", "must not fall")),
+        ({"action_gains_m": [0.1, 0.05, 0.06, 0.01]}, "shaping.action_gains_m", ("DASS rule", "must not grow")),
+        ({"thresholds_m": [0.1, 0.2, 0.05]}, "shaping.thresholds_m", ("strictly decreasing",)),
+        ({"thresholds_m": [0.1, 0.05, -0.01]}, "shaping.thresholds_m", ("positive",)),
+    ],
+)
+def test_dass_rule_broken(client, shaping, field, words):
+    assert_422(client.post("/jobs", json={**GOOD, "shaping": shaping}), field, *words)
+
+
+@pytest.mark.parametrize(
+    "budget, field, words",
+    [
+        ({"max_episodes": -5}, "budget.max_episodes", ("greater than or equal to 1", "1 <= max_episodes")),
+        ({"max_episodes": 0}, "budget.max_episodes", ("1 <= max_episodes",)),
+        ({"max_seconds": -1}, "budget.max_seconds", ("greater than 0", "0 < max_seconds")),
+        ({"max_episodes": 300_000}, "budget.max_episodes", ("200000", "HANDEYE_MAX_EPISODES")),
+        ({"max_seconds": 7200}, "budget.max_seconds", ("3600", "HANDEYE_MAX_SECONDS")),
+    ],
+)
+def test_negative_or_over_limit_budget(client, budget, field, words):
+    assert_422(client.post("/jobs", json={**GOOD, "budget": budget}), field, *words)
+
+
+def test_unknown_algorithm_and_shaping(client):
+    r = client.post("/jobs", json={**GOOD, "algorithm": "sac", "shaping": {"reward": "exponential"}})
+    assert_422(r, "algorithm", "'ppo'")
+    assert_422(r, "shaping.reward", "'static'", "'adaptive'", "'dass'")
+
+
+def test_unknown_field_and_bad_json_are_422_not_500(client):
+    assert_422(client.post("/jobs", json={**GOOD, "gamma": 0.9}), "gamma", "Extra inputs")
+    r = post_raw(client, '{"dimension": 1,')
+    assert r.status_code == 422 and r.json()["detail"][0]["type"] == "json_invalid"
+    assert post_raw(client, "[1, 2]").status_code == 422
+
+
+@pytest.mark.parametrize(
+    "body",
+    ["null", '"x"', '{"ppo": {"n_envs": 1e9}}', '{"seed": 1.5}', '{"target_box_m": {"lo": [1,1,1], "hi": [0,0,0]}}',
+     '{"max_steps": "lots"}', '{"camera": {"position_m": [100, 0, 0]}}', '{"retries": 2}'],
+)  # fmt: skip
+def test_more_bad_bodies_never_500(client, body):
+    r = post_raw(client, body)
+    assert r.status_code == 422, r.text
+    assert all(e["field"] and e["msg"] for e in r.json()["detail"])
+
+
+# -- jobs --------------------------------------------------------------------------------------
+
+
+def test_submit_returns_202_location_and_queues(client, settings):
+    r = client.post("/jobs", json=GOOD)
+    assert r.status_code == 202
+    job_id = r.json()["id"]
+    assert r.json() == {"id": job_id, "status": "queued"}
+    assert r.headers["location"] == f"/jobs/{job_id}"
+    assert len(job_id) == 32 and int(job_id, 16) >= 0
+    job = client.get(f"/jobs/{job_id}").json()
+    assert job["status"] == "queued" and job["model_id"] is None and job["error"] is None
+    assert job["spec"] == JobSpec.model_validate(GOOD).model_dump(mode="json")
+    assert client.app.state.queue.count == 1
+
+
+def test_idempotency_key(client):
+    first = client.post("/jobs", json=GOOD, headers={"Idempotency-Key": "k-1"})
+    again = client.post("/jobs", json=GOOD, headers={"Idempotency-Key": "k-1"})
+    assert first.status_code == again.status_code == 202
+    assert first.json()["id"] == again.json()["id"]
+    assert again.headers["location"] == first.headers["location"]
+    other = client.post("/jobs", json={**GOOD, "seed": 7}, headers={"Idempotency-Key": "k-1"})
+    assert_422(other, "idempotency-key", "different body")
+    assert client.post("/jobs", json=GOOD, headers={"Idempotency-Key": "k-2"}).json()["id"] != first.json()["id"]
+    assert client.get("/jobs").json()["total"] == 2
+
+
+def test_list_filter_and_paginate(client):
+    ids = [client.post("/jobs", json={**GOOD, "seed": i}).json()["id"] for i in range(5)]
+    client.post(f"/jobs/{ids[0]}/cancel")
+    page = client.get("/jobs", params={"limit": 2, "offset": 0}).json()
+    assert page["total"] == 5 and len(page["items"]) == 2
+    rest = client.get("/jobs", params={"limit": 10, "offset": 2}).json()["items"]
+    assert len(rest) == 3
+    assert {j["id"] for j in page["items"] + rest} == set(ids)
+    cancelled = client.get("/jobs", params={"status": "cancelled"}).json()
+    assert [j["id"] for j in cancelled["items"]] == [ids[0]]
+    assert client.get("/jobs", params={"status": "bogus"}).status_code == 422
+    assert client.get("/jobs", params={"limit": 0}).status_code == 422
+
+
+def test_cancel_queued_then_cancel_again_is_409(client):
+    job_id = client.post("/jobs", json=GOOD).json()["id"]
+    r = client.post(f"/jobs/{job_id}/cancel")
+    assert r.status_code == 200 and r.json()["status"] == "cancelled"
+    assert client.post(f"/jobs/{job_id}/cancel").status_code == 409
+
+
+@pytest.mark.parametrize(
+    "method, path",
+    [("get", "/jobs/nope"), ("post", "/jobs/nope/cancel"), ("get", "/jobs/nope/recording.mcap"),
+     ("get", "/models/nope"), ("get", "/models/nope/weights"), ("get", "/models/nope/curve.png"),
+     ("get", "/predict?model_id=nope&target=0,0,0")],
+)  # fmt: skip
+def test_unknown_ids_are_404(client, method, path):
+    r = getattr(client, method)(path)
+    assert r.status_code == 404 and "nope" in r.json()["detail"]
+
+
+def test_predict_on_a_model_still_training_is_409(client):
+    job_id = client.post("/jobs", json=GOOD).json()["id"]
+    r = client.get("/predict", params={"model_id": job_id, "target": "0,0,0"})
+    assert r.status_code == 409 and "still queued" in r.json()["detail"]
+    assert client.get(f"/models/{job_id}").status_code == 409
+    assert client.get(f"/jobs/{job_id}/recording.mcap").status_code == 409
+
+
+def test_api_key_guards_mutations(settings):
+    from fastapi.testclient import TestClient
+
+    from api.main import create_app
+
+    with TestClient(create_app(settings.model_copy(update={"api_key": "s3cret"}))) as c:
+        assert c.post("/jobs", json=GOOD).status_code == 401
+        assert c.post("/jobs", json=GOOD, headers={"X-API-Key": "wrong"}).status_code == 401
+        r = c.post("/jobs", json=GOOD, headers={"X-API-Key": "s3cret"})
+        assert r.status_code == 202
+        assert c.get(f"/jobs/{r.json()['id']}").status_code == 200  # reads stay open
+        assert c.post(f"/jobs/{r.json()['id']}/cancel").status_code == 401
+
+
+def test_healthz_reports_database_and_redis(client, settings):
+    h = client.get("/healthz")
+    assert h.status_code == 200
+    assert h.json()["database"]["ok"] and h.json()["redis"]["ok"]
+    assert "0001" in h.json()["database"]["detail"]
+
+
+def test_healthz_503_when_redis_is_down(settings):
+    from fastapi.testclient import TestClient
+
+    from api.main import create_app
+
+    with TestClient(create_app(settings.model_copy(update={"redis_url": "redis://127.0.0.1:1/0"}))) as c:
+        h = c.get("/healthz")
+        assert h.status_code == 503
+        assert h.json()["database"]["ok"] and not h.json()["redis"]["ok"]
+        r = c.post("/jobs", json=GOOD)
+        assert r.status_code == 503 and "Redis" in r.json()["detail"]
+        job = c.get("/jobs").json()["items"][0]
+        assert job["status"] == "failed" and "could not queue" in job["error"]
+
+
+def test_openapi_docs(client):
+    assert client.get("/docs").status_code == 200
+    paths = client.get("/openapi.json").json()["paths"]
+    for path in ("/jobs", "/jobs/{job_id}", "/jobs/{job_id}/cancel", "/jobs/{job_id}/recording.mcap",
+                 "/models", "/models/{model_id}", "/models/{model_id}/weights",
+                 "/models/{model_id}/curve.png", "/predict", "/healthz"):  # fmt: skip
+        assert path in paths, path
+
+
+# -- a registered model (an untrained policy, registered straight into the registry) ------------
+
+
+@pytest.fixture
+def model_id(client) -> str:
+    spec = JobSpec.model_validate(GOOD)
+    torch.manual_seed(0)
+    policy = Policy(ActorCritic(4, 1), spec.model_dump(mode="json"))
+    weights = io.BytesIO()
+    policy.save(weights)
+    curve = {"window": 20, "episode": [20, 40], "success_rate": [0.1, 0.2],
+             "success_rate_smoothed": [0.1, 0.15], "mean_return": [1.0, 2.0],
+             "mean_return_smoothed": [1.0, 1.5]}  # fmt: skip
+    metrics = {"success_rate": 0.0, "median_error_mm": 50.0, "p95_error_mm": 90.0, "mean_return": 1.5,
+               "return_variance": 0.25, "train_seconds": 1.0, "episodes": 40}  # fmt: skip
+    with client.app.state.sessions() as session:
+        job = jobs.create_job(session, spec.model_dump(mode="json"), None, 1)
+        session.commit()
+        attempt = jobs.claim(session, job.id, "test")
+        mid = jobs.succeed(session, job.id, attempt, jobs.Registration(
+            algorithm="ppo", dimension=1, spec=spec.model_dump(mode="json"), metrics=metrics,
+            curve=curve, geometry=geometry(spec), weights=weights.getvalue(),
+            artifacts={"curve.png": ("image/png", b"\x89PNG fake")}, progress={"episodes": 40},
+        ))  # fmt: skip
+        session.commit()
+    return mid
+
+
+def _target(client, model_id: str, fraction: float) -> str:
+    m = client.get(f"/models/{model_id}").json()
+    lo, hi = np.array(m["target_box_base_m"]["lo"]), np.array(m["target_box_base_m"]["hi"])
+    from services.camera import CameraPose
+
+    cam = CameraPose.from_quaternion(**m["camera_pose_base"])
+    return ",".join(map(str, cam.to_camera(lo + fraction * (hi - lo))))
+
+
+def test_model_has_the_contract_fields(client, model_id):
+    m = client.get(f"/models/{model_id}").json()
+    for key in ("id", "job_id", "algorithm", "dimension", "spec", "metrics", "camera_pose_base",
+                "target_box_base_m", "tool_offset_m", "weights_sha256", "created_at", "base_pose_world"):  # fmt: skip
+        assert key in m, key
+    assert set(m["camera_pose_base"]) == {"position_m", "quaternion_wxyz"}
+    assert set(m["target_box_base_m"]) == {"lo", "hi"}
+    assert m["tool_offset_m"] == [0.0, 0.0, 0.15]
+    assert client.get(f"/jobs/{m['job_id']}").json()["model_id"] == model_id
+    assert client.get("/models").json()["items"][0]["id"] == model_id
+
+
+def test_predict_answers_the_contract(client, model_id):
+    r = client.get("/predict", params={"model_id": model_id, "target": _target(client, model_id, 0.3)})
+    assert r.status_code == 200, r.text
+    a = r.json()
+    for key in ("model_id", "joint_goals_rad", "tip_base_m", "target_base_m", "steps", "reached", "final_error_m"):
+        assert key in a
+    assert len(a["joint_goals_rad"]) == 6 and all(math.isfinite(q) for q in a["joint_goals_rad"])
+    assert a["reached"] or "mm from the target" in a["detail"]  # an untrained policy usually misses
+
+
+def test_predict_target_out_of_reach_is_422_with_reason(client, model_id):
+    r = client.get("/predict", params={"model_id": model_id, "target": _target(client, model_id, 3.0)})
+    assert_422(r, "target", "outside the model's target box", "trained for")
+    body = {"model_id": model_id, "targets_cam_m": [[0, 0, 0], [5, 5, 5]]}
+    assert_422(client.post("/predict", json=body), "targets_cam_m", "targets[0]")
+
+
+@pytest.mark.parametrize(
+    "params, field",
+    [({"target": "1,2"}, "target"), ({"target": "1,2,nan"}, "target"), ({"target": "a,b,c"}, "target"),
+     ({"target": "0,0,inf"}, "target"), ({"camera_position_m": "0,0,1"}, "camera_quaternion_wxyz"),
+     ({"camera_position_m": "0,0,1", "camera_quaternion_wxyz": "0,0,0,0"}, "camera_quaternion_wxyz"),
+     ({"camera_position_m": "0,nan,1", "camera_quaternion_wxyz": "1,0,0,0"}, "camera_position_m")],
+)  # fmt: skip
+def test_predict_bad_query_is_422(client, model_id, params, field):
+    params = {"model_id": model_id, "target": "0,0,0", **params}
+    assert_422(client.get("/predict", params=params), field)
+
+
+def test_predict_batch_bad_body_is_422(client, model_id):
+    assert_422(client.post("/predict", json={"model_id": model_id, "targets_cam_m": []}), "targets_cam_m")
+    body = '{"model_id": "%s", "targets_cam_m": [[0, NaN, 0]]}' % model_id
+    r = client.post("/predict", content=body, headers={"content-type": "application/json"})
+    assert_422(r, "targets_cam_m.0.1", "finite")
+    moved = {"model_id": model_id, "targets_cam_m": [[0, 0, 0]],
+             "camera": {"position_m": [0, 0, 0], "quaternion_wxyz": [2, 0, 0, 0]}}  # fmt: skip
+    assert_422(client.post("/predict", json=moved), "camera.quaternion_wxyz", "unit quaternion")
+
+
+def test_predict_with_a_moved_camera(client, model_id):
+    """The same base-frame target seen from a moved camera gives the same base target."""
+    m = client.get(f"/models/{model_id}").json()
+    from services.camera import CameraPose, look_at, quaternion_from_R
+
+    lo, hi = np.array(m["target_box_base_m"]["lo"]), np.array(m["target_box_base_m"]["hi"])
+    p_base = lo + 0.6 * (hi - lo)
+    eye = np.array([1.0, -1.5, 1.2])
+    q = quaternion_from_R(look_at(eye, p_base))
+    cam = CameraPose.from_quaternion(eye, q)
+    r = client.get("/predict", params={
+        "model_id": model_id, "target": ",".join(map(str, cam.to_camera(p_base))),
+        "camera_position_m": ",".join(map(str, eye)), "camera_quaternion_wxyz": ",".join(map(str, q)),
+    })  # fmt: skip
+    assert r.status_code == 200, r.text
+    np.testing.assert_allclose(r.json()["target_base_m"], p_base, atol=1e-9)
+
+
+def test_weights_and_curve_downloads(client, model_id):
+    m = client.get(f"/models/{model_id}").json()
+    w = client.get(f"/models/{model_id}/weights")
+    assert w.status_code == 200 and w.headers["x-weights-sha256"] == m["weights_sha256"]
+    assert Policy.load(io.BytesIO(w.content)).spec["dimension"] == 1
+    assert client.get(f"/models/{model_id}/curve.png").headers["content-type"] == "image/png"
+
+
+def test_tampered_weights_are_refused_with_a_reason(client, model_id):
+    with client.app.state.sessions() as session:
+        session.execute(update(Model).where(Model.id == model_id).values(weights=b"not the weights"))
+        session.commit()
+    r = client.get(f"/models/{model_id}/weights")
+    assert r.status_code == 500 and "sha256" in r.json()["detail"] and "refusing" in r.json()["detail"]
+    r = client.get("/predict", params={"model_id": model_id, "target": "0,0,0"})
+    assert r.status_code == 500 and "sha256" in r.json()["detail"]
+
+
+def test_422_body_is_plain_json(client):
+    body = post_raw(client, '{"tolerance_m": NaN, "dimension": 9}').json()
+    assert json.loads(json.dumps(body, allow_nan=False)) == body
+    assert {e["field"] for e in body["detail"]} == {"tolerance_m", "dimension"}

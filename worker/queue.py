@@ -1,0 +1,52 @@
+"""The Redis queue of training jobs. The registry row is the job's truth; the RQ job only carries
+its id to a worker."""
+
+from __future__ import annotations
+
+from redis import Redis
+from rq import Queue
+from rq.exceptions import NoSuchJobError
+from rq.job import Job as RQJob
+from rq.job import JobStatus as RQJobStatus
+
+from services.registry.tables import Job
+from services.settings import Settings
+
+TASK = "worker.tasks.run_job"  # by name, so the API never imports the training code
+_RQ_FINAL = (RQJobStatus.FINISHED, RQJobStatus.FAILED, RQJobStatus.STOPPED, RQJobStatus.CANCELED)
+
+
+def redis_connection(settings: Settings) -> Redis:
+    return Redis.from_url(settings.redis_url, socket_connect_timeout=5, health_check_interval=30)
+
+
+def job_queue(settings: Settings, connection: Redis) -> Queue:
+    return Queue(settings.queue_name, connection=connection)
+
+
+def rq_job_id(job: Job) -> str:
+    """One RQ job per attempt: a retry after a dead worker gets a fresh one."""
+    return f"{job.id}-{job.attempt}"
+
+
+def enqueue(queue: Queue, settings: Settings, job: Job) -> None:
+    budget = job.spec["budget"]
+    queue.enqueue(
+        TASK,
+        job.id,
+        job_id=rq_job_id(job),
+        job_timeout=settings.job_timeout_s(budget["max_seconds"], job.spec["eval_episodes"]),
+        result_ttl=24 * 3600,
+        failure_ttl=7 * 24 * 3600,
+        description=f"handeye job {job.id} attempt {job.attempt + 1}",
+    )
+
+
+def is_enqueued(queue: Queue, job: Job) -> bool:
+    """Whether Redis still holds a live RQ job for this queued job (it is lost if Redis was
+    flushed or restarted without persistence, or if the enqueue itself failed)."""
+    try:
+        rq_job = RQJob.fetch(rq_job_id(job), connection=queue.connection)
+    except NoSuchJobError:
+        return False
+    return rq_job.get_status() not in _RQ_FINAL

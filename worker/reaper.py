@@ -1,0 +1,61 @@
+"""The reaper: fails (or queues again) running jobs whose worker went silent, and re-enqueues
+queued jobs whose RQ job was lost. Every worker and every API process runs one; the registry's
+conditional updates make concurrent reapers harmless."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from datetime import timedelta
+
+from redis.exceptions import RedisError
+from rq import Queue
+from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
+
+from services.registry.jobs import reap_stale
+from services.registry.tables import Job, JobStatus, utcnow
+from services.settings import Settings
+from worker.queue import enqueue, is_enqueued
+
+log = logging.getLogger("handeye.reaper")
+
+
+def reap_once(sessions: sessionmaker[Session], queue: Queue, settings: Settings) -> None:
+    with sessions() as session:
+        reaped = reap_stale(session, settings.heartbeat_timeout_s)
+        session.commit()
+    for r in reaped:
+        if r.requeued:
+            log.warning("worker died; job queued again", extra={"job_id": r.job_id, "attempt": r.attempt})
+        else:
+            log.error("worker died; job failed", extra={"job_id": r.job_id, "attempt": r.attempt})
+    # Queued jobs without a live RQ job get one: this enqueues the jobs just queued again above,
+    # and any whose RQ job Redis lost. Young jobs are left alone: the API is enqueueing them.
+    cutoff = utcnow() - timedelta(seconds=settings.heartbeat_timeout_s)
+    with sessions() as session:
+        waiting = session.scalars(
+            select(Job).where(Job.status == JobStatus.queued, Job.created_at < cutoff)
+        ).all()
+    for job in waiting:
+        if not is_enqueued(queue, job):
+            enqueue(queue, settings, job)
+            log.warning("queued job had no RQ job; enqueued again", extra={"job_id": job.id})
+
+
+class Reaper(threading.Thread):
+    def __init__(self, sessions: sessionmaker[Session], queue: Queue, settings: Settings):
+        super().__init__(name="handeye-reaper", daemon=True)
+        self.sessions, self.queue, self.settings = sessions, queue, settings
+        self._stop = threading.Event()
+
+    def run(self) -> None:
+        while not self._stop.wait(self.settings.reaper_interval_s):
+            try:
+                reap_once(self.sessions, self.queue, self.settings)
+            except (SQLAlchemyError, RedisError) as exc:  # a blip must not end the reaper
+                log.warning("reaper pass failed: %s", exc)
+
+    def stop(self) -> None:
+        self._stop.set()

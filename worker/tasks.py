@@ -1,0 +1,226 @@
+"""``run_job``: the RQ task. A queued job id in, a trained and registered model out.
+
+The job runs in the worker process itself (RQ's SimpleWorker, see ``worker/__main__.py``), so
+torch is never used across a fork. A heartbeat thread writes the latest progress and a fresh
+heartbeat every ``heartbeat_s``; when the registry says the job is no longer this attempt's
+(cancelled, or failed by the reaper) the thread flags it and training stops at the next rollout.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import socket
+import tempfile
+import threading
+import time
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rq.timeouts import JobTimeoutException
+from sqlalchemy.orm import Session, sessionmaker
+
+from services.camera import CameraPose
+from services.env import target_box
+from services.evaluation import held_out_targets, run_episodes
+from services.plots import plot_learning_curve
+from services.recording import write_recording
+from services.registry import jobs
+from services.registry.db import make_engine, make_sessionmaker
+from services.registry.tables import Job
+from services.robot import kinematics, workspace
+from services.settings import Settings, get_settings
+from services.spec import JobSpec
+from services.training import TrainResult, train
+
+log = logging.getLogger("handeye.worker")
+
+
+@cache
+def _sessions(database_url: str, busy_timeout_s: float) -> sessionmaker[Session]:
+    return make_sessionmaker(make_engine(database_url, busy_timeout_s))
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+class Heartbeat(threading.Thread):
+    def __init__(self, sessions: sessionmaker[Session], job_id: str, attempt: int, interval_s: float):
+        super().__init__(name=f"heartbeat-{job_id}", daemon=True)
+        self.sessions, self.job_id, self.attempt, self.interval_s = sessions, job_id, attempt, interval_s
+        self.lost = threading.Event()  # the job is no longer ours: stop training
+        self._done = threading.Event()
+        self._wake = threading.Event()
+        self._progress: dict[str, Any] | None = None
+
+    def report(self, progress: dict[str, Any]) -> None:
+        self._progress = progress
+        self._wake.set()
+
+    def should_stop(self) -> bool:
+        return self.lost.is_set()
+
+    def run(self) -> None:
+        while not self._done.is_set():
+            progress, self._progress = self._progress, None
+            try:
+                with self.sessions() as session:
+                    ours = jobs.heartbeat(session, self.job_id, self.attempt, progress)
+                    session.commit()
+                if not ours:
+                    self.lost.set()
+                    return
+            except Exception as exc:  # a database blip: keep training, try again next beat
+                log.warning("heartbeat failed: %s", exc, extra={"job_id": self.job_id})
+            self._wake.wait(self.interval_s)
+            self._wake.clear()
+
+    def stop(self) -> None:
+        self._done.set()
+        self._wake.set()
+        self.join(timeout=10)
+
+
+def run_job(job_id: str) -> str | None:
+    """Train, evaluate, record and register one job; returns the model id (None if skipped)."""
+    settings = get_settings()
+    sessions = _sessions(settings.database_url, settings.sqlite_busy_timeout_s)
+    with sessions() as session:
+        attempt = jobs.claim(session, job_id, worker_name())
+        session.commit()
+        job = session.get(Job, job_id)
+    if attempt is None or job is None:
+        log.info("job is not queued any more; skipped", extra={"job_id": job_id})
+        return None
+    log.info("job started", extra={"job_id": job_id, "attempt": attempt, "worker": worker_name()})
+    beat = Heartbeat(sessions, job_id, attempt, settings.heartbeat_s)
+    beat.start()
+    try:
+        torch.set_num_threads(1)
+        spec = JobSpec.model_validate(job.spec)
+        result = train(spec, progress=beat.report, should_stop=beat.should_stop)
+        if beat.should_stop():
+            log.info("job stopped: cancelled or reaped", extra={"job_id": job_id})
+            return None
+        registration = _registration(job_id, spec, result, settings)
+        with sessions() as session:
+            model_id = jobs.succeed(session, job_id, attempt, registration)
+            session.commit()
+    except BaseException as exc:
+        with sessions() as session:
+            jobs.fail(session, job_id, attempt, _reason(exc, settings, job.spec))
+            session.commit()
+        log.exception("job failed", extra={"job_id": job_id})
+        raise
+    finally:
+        beat.stop()
+    if model_id is None:
+        log.info("trained, but the job was cancelled or reaped meanwhile; nothing registered",
+                 extra={"job_id": job_id})  # fmt: skip
+        return None
+    log.info(
+        "job succeeded",
+        extra={"job_id": job_id, "model_id": model_id, "success_rate": result.metrics["success_rate"]},
+    )
+    return model_id
+
+
+def _reason(exc: BaseException, settings: Settings, spec: dict[str, Any]) -> str:
+    if isinstance(exc, JobTimeoutException):
+        limit_s = settings.job_timeout_s(spec["budget"]["max_seconds"], spec["eval_episodes"])
+        return (
+            f"the job ran past its hard limit of {limit_s} s (budget.max_seconds plus "
+            "HANDEYE_JOB_TIMEOUT_MARGIN_S for evaluation and recording); lower eval_episodes or "
+            "raise HANDEYE_JOB_TIMEOUT_MARGIN_S"
+        )
+    if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+        return "the worker was shut down mid-job (SIGINT or SIGTERM); resubmit the job"
+    if isinstance(exc, MemoryError):
+        return "the worker ran out of memory; lower ppo.n_envs or ppo.rollout_steps"
+    return f"{type(exc).__name__}: {exc} (the worker log has the traceback under this job id)"
+
+
+def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Settings) -> jobs.Registration:
+    t0 = time.perf_counter()
+    camera = CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
+    n = min(settings.recorded_episodes, spec.eval_episodes)
+    episodes = run_episodes(
+        result.policy, spec, held_out_targets(spec, n, spec.eval_seed), spec.eval_seed, keep_steps=n
+    )
+    recording = write_recording(episodes, camera, {"job_id": job_id, "spec": spec.model_dump_json()})
+    weights = io.BytesIO()
+    result.policy.save(weights)
+    with tempfile.TemporaryDirectory() as tmp:
+        png = plot_learning_curve(result.curve, Path(tmp) / "curve.png", _title(job_id, spec)).read_bytes()
+    log.info("recorded", extra={"job_id": job_id, "episodes": n, "seconds": time.perf_counter() - t0})
+    metrics = _finite(result.metrics)
+    final_progress = {
+        "episodes": metrics["episodes"],
+        "env_steps": metrics["env_steps"],
+        "rolling_success": metrics["final_rolling_success"],
+        "mean_return": metrics["mean_return"],
+        "elapsed_s": metrics["train_seconds"],
+        "eta_s": 0.0,
+    }
+    return jobs.Registration(
+        algorithm=spec.algorithm,
+        dimension=spec.dimension,
+        spec=spec.model_dump(mode="json"),
+        metrics=metrics,
+        curve=_finite(result.curve),
+        geometry=geometry(spec),
+        weights=weights.getvalue(),
+        artifacts={
+            "recording.mcap": ("application/octet-stream", recording),
+            "curve.png": ("image/png", png),
+        },
+        progress=final_progress,
+    )
+
+
+def geometry(spec: JobSpec) -> dict[str, Any]:
+    """Everything a client needs for its own forward kinematics of this model's robot and camera."""
+    lo, hi = target_box(spec)
+    base_position_world_m, base_quaternion_world = workspace.BASE_POSE_WORLD
+    return {
+        "camera_pose_base": {
+            "position_m": list(spec.camera.position_m),
+            "quaternion_wxyz": list(spec.camera.quaternion_wxyz),
+        },
+        "target_box_base_m": {"lo": lo.tolist(), "hi": hi.tolist()},
+        "tool_offset_m": kinematics.TOOL_OFFSET_M.tolist(),
+        "base_pose_world": {
+            "position_m": base_position_world_m.tolist(),
+            "quaternion_wxyz": base_quaternion_world.tolist(),
+        },
+        "dh": {
+            "d_m": kinematics.DH_D_M.tolist(),
+            "a_m": kinematics.DH_A_M.tolist(),
+            "alpha_rad": kinematics.DH_ALPHA_RAD.tolist(),
+        },
+        "joint_limits_rad": kinematics.Q_LIMIT_RAD.tolist(),
+    }
+
+
+def _title(job_id: str, spec: JobSpec) -> str:
+    s = spec.shaping
+    return f"job {job_id}: {spec.dimension}-D {spec.algorithm}, reward {s.reward}, action {s.action}"
+
+
+def _finite(value: Any) -> Any:
+    """A JSON-ready copy: PostgreSQL's json type refuses NaN and infinities, so they become null."""
+    return json.loads(json.dumps(value, default=_plain), parse_constant=lambda _: None)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
