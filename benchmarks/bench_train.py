@@ -1,6 +1,6 @@
 """Training to the floors: wall time and held-out accuracy of `train(spec)` on this machine.
 
-    python benchmarks/bench_train.py                  # 1-D, 2-D, 3-D DASS and 3-D static, seed 0
+    python benchmarks/bench_train.py                  # every run below, seed 0
     python benchmarks/bench_train.py --runs 3d-dass --seeds 0 1 2
 
 Each run is the default job spec (the paper's DASS shaping, the default camera, physics, 5 mm
@@ -14,7 +14,9 @@ import argparse
 import json
 import platform
 import statistics
+from dataclasses import asdict
 
+from services.agents.ppo import PPOConfig
 from services.training import train
 
 RUNS = {
@@ -23,6 +25,9 @@ RUNS = {
     "3d-dass": {"dimension": 3},
     "3d-static": {"dimension": 3, "shaping": {"reward": "static", "action": "static"},
                   "budget": {"max_seconds": 300, "stop_at_success": None}},  # fmt: skip
+    # Our learner with Table 1's hyper-parameters exactly, for the same five minutes.
+    "3d-dass-table1": {"dimension": 3, "ppo": asdict(PPOConfig.table1()),
+                       "budget": {"max_seconds": 300, "stop_at_success": None}},  # fmt: skip
 }
 COLUMNS = ("success_rate", "median_error_mm", "p95_error_mm", "train_seconds", "episodes",
            "env_steps", "env_steps_per_second", "stopped_by")  # fmt: skip

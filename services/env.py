@@ -13,6 +13,7 @@ ground-truth tip-target distance (TTD).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -75,13 +76,13 @@ class HandEyeEnv(gym.Env):
         self.sim.reset(self.q_home_rad)
         self.sim.set_target_marker(self.target_m)
         self.tip_m = self.sim.tip_base_m()
-        self.ttd_m = float(np.linalg.norm(self.target_m - self.tip_m))
+        self.ttd_m = _distance(self.target_m, self.tip_m)
         self.prev_action = np.zeros(self.action_space.shape, dtype=np.float32)
         self.steps = 0
         return self._observe(), self._info(success=self.ttd_m <= self.job.tolerance_m)
 
     def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        action = np.minimum(np.maximum(np.asarray(action, dtype=np.float32), -1.0), 1.0)
         p_goal_m = self.action_fn.goal(action, self.tip_m, self.ttd_seen_m, self.np_random)
         info_extra: dict[str, Any] = {}
         try:
@@ -94,7 +95,7 @@ class HandEyeEnv(gym.Env):
         else:
             self.sim.set_joints(q_goal)
         self.tip_m = self.sim.tip_base_m()
-        ttd_prev_m, self.ttd_m = self.ttd_m, float(np.linalg.norm(self.target_m - self.tip_m))
+        ttd_prev_m, self.ttd_m = self.ttd_m, _distance(self.target_m, self.tip_m)
         reward = self.reward_fn(ttd_prev_m, self.ttd_m)
         self.prev_action = action
         self.steps += 1
@@ -113,8 +114,12 @@ class HandEyeEnv(gym.Env):
         return p_cam
 
     def _observe(self) -> np.ndarray:
-        e_cam_m = self.seen_camera_m(self.target_m) - self.seen_camera_m(self.tip_m)
-        self.ttd_seen_m = float(np.linalg.norm(e_cam_m))  # the distance the robot can know
+        # The camera's translation cancels in a difference of two seen points; the noise does not.
+        e_cam_m = self.camera.R_base_cam.T @ (self.target_m - self.tip_m)
+        if self.noise_m > 0:
+            n_target, n_tip = self.np_random.normal(0.0, self.noise_m, (2, 3))
+            e_cam_m += n_target - n_tip
+        self.ttd_seen_m = math.sqrt(e_cam_m @ e_cam_m)  # the distance the robot can know
         scale_m = self.action_fn.scale_m(self.ttd_seen_m)
         return np.concatenate([e_cam_m / scale_m, self.prev_action]).astype(np.float32)
 
@@ -127,6 +132,11 @@ class HandEyeEnv(gym.Env):
             "target_base_m": self.target_m.copy(),
             "steps": self.steps,
         }
+
+
+def _distance(a_m: np.ndarray, b_m: np.ndarray) -> float:
+    d = a_m - b_m
+    return math.sqrt(d @ d)
 
 
 gym.register(ENV_ID, entry_point="services.env:HandEyeEnv")

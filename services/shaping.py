@@ -67,23 +67,26 @@ class RewardFunction:
         return dass_reward(ttd_prev_m, ttd_now_m, s.k, s.thresholds_m, s.reward_gains)
 
 
-@dataclass(frozen=True)
 class ActionFunction:
     """Maps the actor's output ``a`` in [-1, 1]^D to a tip goal in the base frame.
 
     ``free_axes`` are the base-frame axes the target box spans (1, 2 or 3 of them); the others stay
     at the box's fixed coordinate. Goals are clipped to the box: the box is the workspace the robot
-    was placed for, so every goal stays reachable with the needle vertical.
+    was placed for, so every goal stays reachable with the needle vertical (and on the fixed axes,
+    where lo == hi, the clip is what pins the coordinate).
     """
 
-    shaping: Shaping
-    box_lo_m: np.ndarray
-    box_hi_m: np.ndarray
-    free_axes: tuple[int, ...]
-
-    @property
-    def _half_extent_m(self) -> np.ndarray:
-        return (self.box_hi_m - self.box_lo_m)[list(self.free_axes)] / 2.0
+    def __init__(
+        self, shaping: Shaping, box_lo_m: np.ndarray, box_hi_m: np.ndarray, free_axes: tuple[int, ...]
+    ):
+        self.shaping = shaping
+        self.box_lo_m, self.box_hi_m = np.asarray(box_lo_m, float), np.asarray(box_hi_m, float)
+        self.free_axes = tuple(free_axes)
+        self._centre_m = (self.box_lo_m + self.box_hi_m) / 2.0
+        self._half_extent_m = (self.box_hi_m - self.box_lo_m) / 2.0
+        # Scatters the D action components onto their base-frame axes (one matrix product a step).
+        self._to_base = np.zeros((3, len(self.free_axes)))
+        self._to_base[list(self.free_axes), range(len(self.free_axes))] = 1.0
 
     def scale_m(self, ttd_m: float) -> float:
         """Metres that one unit of action moves the tip at this TTD (used to scale observations)."""
@@ -99,14 +102,15 @@ class ActionFunction:
     ) -> np.ndarray:
         """Tip goal for action ``a``: eq. (4) (absolute, with exploration noise), (13) or (15)."""
         s = self.shaping
-        a = np.clip(np.asarray(a, dtype=float), -1.0, 1.0)
-        axes = list(self.free_axes)
-        centre_m = (self.box_lo_m + self.box_hi_m) / 2.0
-        p_goal = centre_m.copy()
+        a = _unit_clip(np.asarray(a, dtype=float))
         if s.action == "static":
             # |N(0,1) * omega| is clipped to 0.1 as the paper states, in action units.
-            noise = np.clip(rng.standard_normal(len(axes)) * s.static_noise, -0.1, 0.1)
-            p_goal[axes] = centre_m[axes] + np.clip(a + noise, -1.0, 1.0) * self._half_extent_m
+            noise = np.clip(rng.standard_normal(a.shape) * s.static_noise, -0.1, 0.1)
+            p_goal = self._centre_m + (self._to_base @ _unit_clip(a + noise)) * self._half_extent_m
         else:
-            p_goal[axes] = p_tip_base_m[axes] + a * self.scale_m(ttd_m)
-        return np.clip(p_goal, self.box_lo_m, self.box_hi_m)
+            p_goal = p_tip_base_m + (self._to_base @ a) * self.scale_m(ttd_m)
+        return np.minimum(np.maximum(p_goal, self.box_lo_m), self.box_hi_m)
+
+
+def _unit_clip(a: np.ndarray) -> np.ndarray:
+    return np.minimum(np.maximum(a, -1.0), 1.0)
