@@ -1,9 +1,12 @@
 """Error bodies. A 422 lists every bad field as its dotted path, the message and, when the field
-has bounds or choices, the allowed range; raw inputs are never echoed (NaN is not even JSON)."""
+has bounds or choices, the allowed range; raw inputs are never echoed (NaN is not even JSON).
+A database that does not answer is a 503 with Retry-After; anything unforeseen a JSON 500 whose
+traceback is in the log, never in the answer."""
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import types
 import typing
 from typing import Any, Iterable
@@ -14,9 +17,12 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
+from sqlalchemy.exc import OperationalError
 
-from api.schemas import FieldError, ValidationErrorOut
+from api.schemas import ErrorOut, FieldError, ValidationErrorOut
 from services.spec import JobSpec
+
+log = logging.getLogger("handeye.api")
 
 _BOUNDS = (
     (annotated_types.Gt, "gt", "<"),
@@ -101,3 +107,19 @@ def install(app: FastAPI) -> None:
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         model = JobSpec if request.url.path == "/jobs" else None
         return validation_response(field_errors(exc.errors(), model))
+
+    @app.exception_handler(OperationalError)
+    async def _database_down(request: Request, exc: OperationalError) -> JSONResponse:
+        log.error("database error: %s", exc.orig, extra={"path": request.url.path})
+        retry_after_s = request.app.state.settings.retry_after_s
+        body = ErrorOut(
+            detail=f"the registry database did not answer ({type(exc.orig).__name__}); "
+            f"retry in {retry_after_s} s"
+        )
+        return JSONResponse(body.model_dump(), status_code=503, headers={"Retry-After": str(retry_after_s)})
+
+    @app.exception_handler(Exception)
+    async def _unforeseen(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error", extra={"path": request.url.path})
+        body = ErrorOut(detail=f"internal error ({type(exc).__name__}); the API log has the traceback")
+        return JSONResponse(body.model_dump(), status_code=500)

@@ -13,6 +13,7 @@ import torch
 from fastapi import FastAPI
 
 from api import errors
+from api.limits import BodySizeLimit
 from api.routes import health, jobs, models, predict
 from services.predict import PolicyCache
 from services.registry.db import make_engine, make_sessionmaker, redacted
@@ -38,10 +39,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.engine = engine
         app.state.sessions = make_sessionmaker(engine)
         app.state.read_sessions = make_sessionmaker(engine, read_only=True)
-        app.state.queue = job_queue(settings, redis_connection(settings))
+        app.state.queue = job_queue(settings, redis_connection(settings, settings.redis_timeout_s))
         app.state.policies = PolicyCache(settings.predict_cache_models)
         if settings.api_key is None:
-            log.warning("HANDEYE_API_KEY is not set: anyone who reaches the API can submit and cancel jobs")
+            log.warning(
+                "HANDEYE_API_KEY is not set: anyone who reaches the API can submit and cancel jobs "
+                "and download weights and recordings"
+            )
         reaper = Reaper(app.state.sessions, app.state.queue, settings)
         reaper.start()
         log.info(
@@ -62,6 +66,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     errors.install(app)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     for router in (jobs.router, models.router, predict.router, health.router):
         app.include_router(router)
     return app

@@ -26,6 +26,8 @@ INVALID: Responses = {
 }
 UNAUTHORIZED: Responses = {401: _error("HANDEYE_API_KEY is set and X-API-Key is missing or wrong")}
 TOO_LARGE: Responses = {413: _error("the body is larger than HANDEYE_MAX_BODY_BYTES")}
+# Bytes that are not text at all (invalid UTF-8) fail before JSON parsing; bad JSON text is a 422.
+UNREADABLE: Responses = {400: _error("the body could not be decoded as text")}
 NOT_FOUND: Responses = {404: _error("no such id")}
 CORRUPT: Responses = {500: _error("the stored weights fail their sha256 check; they are not served")}
 QUEUE_FULL: Responses = {429: _error("HANDEYE_MAX_QUEUED_JOBS jobs are already queued", RETRY_AFTER)}

@@ -13,6 +13,9 @@ from services.spec import Camera
 
 Vec3 = tuple[float, float, float]
 
+# Page offsets stop at the largest INTEGER every database binds (SQLite: signed 64-bit).
+MAX_OFFSET = 2**63 - 1
+
 
 class _Out(BaseModel):
     model_config = ConfigDict(from_attributes=True)

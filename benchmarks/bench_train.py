@@ -25,6 +25,9 @@ RUNS = {
     "3d-dass": {"dimension": 3},
     "3d-static": {"dimension": 3, "shaping": {"reward": "static", "action": "static"},
                   "budget": {"max_seconds": 300, "stop_at_success": None}},  # fmt: skip
+    # Ablations of our PPO choices, one change each from the default.
+    "3d-dass-gamma0.99": {"dimension": 3, "ppo": {"gamma": 0.99}},
+    "3d-dass-learned-logstd": {"dimension": 3, "ppo": {"log_std_final": None}},
     # Our learner with Table 1's hyper-parameters exactly, for the same five minutes.
     "3d-dass-table1": {"dimension": 3, "ppo": asdict(PPOConfig.table1()),
                        "budget": {"max_seconds": 300, "stop_at_success": None}},  # fmt: skip

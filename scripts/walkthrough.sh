@@ -72,9 +72,9 @@ curl -sS -X POST "$BASE/predict" -H 'Content-Type: application/json' \
     -d "{\"model_id\": \"$MODEL_ID\", \"targets_cam_m\": [[$TARGET]]}" | python3 -m json.tool
 
 say curl -s -o recording.mcap "$BASE/jobs/$JOB_ID/recording.mcap"
-curl -sS -o "$OUT/recording.mcap" -w '  %{http_code} %{content_type} %{size_download} bytes\n' "$BASE/jobs/$JOB_ID/recording.mcap"
+curl -sS "${AUTH[@]}" -o "$OUT/recording.mcap" -w '  %{http_code} %{content_type} %{size_download} bytes\n' "$BASE/jobs/$JOB_ID/recording.mcap"
 say curl -s -o curve.png "$BASE/models/$MODEL_ID/curve.png"
-curl -sS -o "$OUT/curve.png" -w '  %{http_code} %{content_type} %{size_download} bytes\n' "$BASE/models/$MODEL_ID/curve.png"
+curl -sS "${AUTH[@]}" -o "$OUT/curve.png" -w '  %{http_code} %{content_type} %{size_download} bytes\n' "$BASE/models/$MODEL_ID/curve.png"
 
 say "a bad spec is refused with every bad field named:"
 curl -sS -X POST "$BASE/jobs" "${AUTH[@]}" -H 'Content-Type: application/json' \

@@ -3,6 +3,7 @@
     handeye train --spec job.json --out runs/3d      # same JSON as POST /jobs
     handeye train --dimension 1 --max-episodes 3000 --out runs/1d
     handeye evaluate --model runs/3d --episodes 1000 --seed 7
+    handeye experiment --quick --out runs/grid               # the paper's comparison, small budget
     handeye serve --host 0.0.0.0 --port 8000                 # the HTTP API
     handeye worker                                           # one training worker
     handeye db upgrade                                       # apply the database migrations
@@ -47,14 +48,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     # The bar fills with the wall-time budget; training usually stops earlier, at the success goal.
     bar = tqdm(total=round(spec.budget.max_seconds), unit="s", dynamic_ncols=True,
-               disable=args.quiet, bar_format="{l_bar}{bar}| {n:.0f}/{total}s budget {postfix}")  # fmt: skip
+               disable=args.quiet, bar_format="{l_bar}{bar}| {n:.0f}/{total}s budget{postfix}")  # fmt: skip
 
     def progress(p: dict[str, Any]) -> None:
         bar.n = min(p["elapsed_s"], bar.total)
-        bar.set_postfix(
-            episodes=p["episodes"], steps=p["env_steps"], success=f"{p['rolling_success']:.3f}",
-            ret=f"{p['mean_return']:.2f}",
-        )  # fmt: skip
+        bar.set_postfix({
+            "episodes": p["episodes"], "steps": p["env_steps"],
+            "success": f"{p['rolling_success']:.3f}", "return": f"{p['mean_return']:.2f}",
+        })  # fmt: skip
 
     result = train(spec, progress=progress)
     bar.close()
@@ -76,6 +77,67 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     policy = load_policy(path / "policy.pt" if path.is_dir() else path)
     spec = JobSpec.model_validate(policy.spec)
     print(json.dumps(evaluate(policy, spec, args.episodes, args.seed)))
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from services.experiment import QUICK, Grid, run_grid
+
+    grid = QUICK if args.quick else Grid()
+    overrides = {name: getattr(args, name) for name in ("max_episodes", "max_seconds", "sim",
+                 "eval_episodes") if getattr(args, name) is not None}  # fmt: skip
+    for name in ("algorithms", "shapings", "dimensions", "seeds"):
+        if getattr(args, name) is not None:
+            overrides[name] = tuple(getattr(args, name))
+    if args.spec:
+        overrides["base_spec"] = json.loads(Path(args.spec).read_text())
+    rows = run_grid(replace(grid, **overrides), Path(args.out), args.workers, not args.quiet)
+    print(f"{len(rows)} runs in {Path(args.out) / 'results.jsonl'}; tables.md and figures/ beside it")
+    return 0
+
+
+def _load_model(model: str):
+    from services.agents import load_policy
+    from services.spec import JobSpec
+
+    path = Path(model)
+    policy = load_policy(path / "policy.pt" if path.is_dir() else path)
+    return policy, JobSpec.model_validate(policy.spec)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from services.calibration import DegeneratePoints, calibrate
+
+    policy, spec = _load_model(args.model)
+    try:
+        report = calibrate(policy, spec, args.targets, args.seed, args.noise_mm, args.touches)
+    except DegeneratePoints as exc:
+        print(f"handeye: cannot calibrate from this model: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(report))
+    return 0
+
+
+def cmd_compare_calibration(args: argparse.Namespace) -> int:
+    from services.classical import compare, markdown_table, plot
+
+    policy, spec = _load_model(args.model)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = compare(policy, spec, tuple(args.noise_mm), args.seeds, args.targets, args.touches,
+                   args.plate_radius_m)  # fmt: skip
+    (out / "calibration_rows.json").write_text(json.dumps(rows, indent=1))
+    command = (f"handeye compare-calibration --model {args.model} --out {args.out} --noise-mm "
+               f"{' '.join(f'{n:g}' for n in args.noise_mm)} --seeds {args.seeds} "
+               f"--targets {args.targets} --touches {args.touches} "
+               f"--plate-radius-m {args.plate_radius_m:g}")  # fmt: skip
+    table = markdown_table(rows)
+    (out / "calibration.md").write_text(f"Made by `{command}`.\n\n{table}")
+    plot(rows, out / "calibration.png", f"Eye-to-hand calibration, simulated UR10: {args.targets} pairs or "
+         f"poses a run, plate rotation noise = noise / {args.plate_radius_m:g} m, medians of {args.seeds} seeds")
+    print(table + f"\n{out / 'calibration.md'}, calibration.png and calibration_rows.json written")
     return 0
 
 
@@ -141,6 +203,42 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=int, default=1000)
     e.add_argument("--seed", type=int, default=1_000_003)
     e.set_defaults(func=cmd_evaluate)
+
+    x = sub.add_parser("experiment", help="the paper's comparison: a grid of runs, tables, figures")
+    x.add_argument("--out", required=True, help="directory for results.jsonl, tables.md, figures/")
+    x.add_argument("--quick", action="store_true", help="small preset: 1 seed, 30 s a run, kinematic")
+    x.add_argument("--algorithms", nargs="+", choices=["ppo", "sac", "ddpg", "sb3-ppo"])
+    x.add_argument("--shapings", nargs="+", choices=["static", "adaptive", "dass"])
+    x.add_argument("--dimensions", nargs="+", type=int, choices=[1, 2, 3])
+    x.add_argument("--seeds", nargs="+", type=int)
+    x.add_argument("--max-episodes", type=int, help="episode budget of each run")
+    x.add_argument("--max-seconds", type=float, help="wall-time budget of each run")
+    x.add_argument("--sim", choices=["physics", "kinematic"])
+    x.add_argument("--eval-episodes", type=int, help="held-out episodes after each run")
+    x.add_argument("--spec", help="job spec JSON with any other settings, shared by every run")
+    x.add_argument("--workers", type=int, default=2, help="parallel runs (at most 2, the cores)")
+    x.add_argument("--quiet", action="store_true", help="no progress bar")
+    x.set_defaults(func=cmd_experiment)
+
+    c = sub.add_parser("calibrate", help="fit T_base_cam from a trained policy's episodes (JSON)")
+    c.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
+    c.add_argument("--targets", type=int, default=200, help="episodes, one point pair each")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--noise-mm", dest="noise_mm", type=float,
+                   help="camera noise per axis (default: the model's spec)")  # fmt: skip
+    c.add_argument("--touches", type=int, default=100, help="new targets of the touch test")
+    c.set_defaults(func=cmd_calibrate)
+
+    cc = sub.add_parser("compare-calibration", help="ours against OpenCV's hand-eye solvers, by noise")
+    cc.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
+    cc.add_argument("--out", required=True, help="directory for calibration.md, .png, _rows.json")
+    cc.add_argument("--noise-mm", dest="noise_mm", type=float, nargs="+", default=[0.0, 0.5, 1.0, 2.0])
+    cc.add_argument("--seeds", type=int, default=5, help="runs per noise level (medians reported)")
+    cc.add_argument("--targets", type=int, default=200, help="pairs (ours) or poses (classical) a run")
+    cc.add_argument("--touches", type=int, default=50, help="touch-test targets per run")
+    cc.add_argument("--plate-radius-m", dest="plate_radius_m", type=float, default=0.1,
+                    help="marker plate radius: its rotation noise is noise / radius (rad)")  # fmt: skip
+    cc.set_defaults(func=cmd_compare_calibration)
 
     s = sub.add_parser("serve", help="run the HTTP API (settings from HANDEYE_* variables)")
     s.add_argument("--host", default="127.0.0.1")

@@ -40,8 +40,15 @@ SMALL_JOB = {
 }
 
 
-def pytest_configure(config) -> None:
-    config.addinivalue_line("markers", "slow: end-to-end runs with real training (run by default)")
+# A job that trains in a few seconds (a worker's first job pays a few more for warm-up): for tests
+# of the service's plumbing, where what is learned does not matter.
+TINY_JOB = {
+    "dimension": 1,
+    "sim": "kinematic",
+    "budget": {"max_episodes": 64, "max_seconds": 30, "stop_at_success": None},
+    "eval_episodes": 5,
+    "ppo": {"n_envs": 2, "rollout_steps": 64, "epochs": 1},
+}
 
 
 @pytest.fixture
@@ -100,6 +107,69 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def register_untrained_model(sessions, spec_json: dict) -> str:
+    """A model straight into the registry (an untrained policy): a model to serve without a
+    training run. Returns the model id."""
+    import io
+
+    import torch
+
+    from services.agents.ppo import ActorCritic, Policy
+    from services.registry import jobs
+    from services.spec import JobSpec
+    from worker.tasks import geometry
+
+    spec = JobSpec.model_validate(spec_json)
+    torch.manual_seed(0)
+    weights = io.BytesIO()
+    Policy(ActorCritic(4, spec.dimension), spec.model_dump(mode="json")).save(weights)
+    metrics = {"success_rate": 0.0, "median_error_mm": 50.0, "p95_error_mm": 90.0, "mean_return": 0.0,
+               "return_variance": 0.0, "train_seconds": 0.0, "episodes": 0}  # fmt: skip
+    with sessions() as session:
+        job = jobs.create_job(session, spec.model_dump(mode="json"), None, 1)
+        session.commit()
+        attempt = jobs.claim(session, job.id, "test")
+        model_id = jobs.succeed(session, job.id, attempt, jobs.Registration(
+            algorithm="ppo", dimension=spec.dimension, spec=spec.model_dump(mode="json"),
+            metrics=metrics, curve={}, geometry=geometry(spec), weights=weights.getvalue(),
+            artifacts={"curve.png": ("image/png", b"\x89PNG fake"),
+                       "recording.mcap": ("application/octet-stream", b"mcap")},
+            progress={},
+        ))  # fmt: skip
+        session.commit()
+    return model_id
+
+
+class RedisServer:
+    """A throwaway redis-server of one test, on a free port, that the test may stop and start
+    again (the machine's shared Redis is never touched)."""
+
+    def __init__(self, log_dir: Path):
+        self.port = free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.log_dir = log_dir
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        argv = ["redis-server", "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
+                "--appendonly", "no"]  # fmt: skip
+        log = open(self.log_dir / f"redis-{self.port}.log", "ab")
+        self.proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                if Redis.from_url(self.url, socket_connect_timeout=1).ping():
+                    return
+            except Exception:
+                time.sleep(0.1)
+        raise AssertionError(f"redis-server on port {self.port} did not start")
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(timeout=10)
 
 
 class Service:

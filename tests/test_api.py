@@ -97,7 +97,7 @@ def test_negative_or_over_limit_budget(client, budget, field, words):
 
 
 def test_unknown_algorithm_and_shaping(client):
-    r = client.post("/jobs", json={**GOOD, "algorithm": "sac", "shaping": {"reward": "exponential"}})
+    r = client.post("/jobs", json={**GOOD, "algorithm": "td3", "shaping": {"reward": "exponential"}})
     assert_422(r, "algorithm", "'ppo'")
     assert_422(r, "shaping.reward", "'static'", "'adaptive'", "'dass'")
 
@@ -220,8 +220,8 @@ def test_healthz_503_when_redis_is_down(settings):
         assert h.json()["database"]["ok"] and not h.json()["redis"]["ok"]
         r = c.post("/jobs", json=GOOD)
         assert r.status_code == 503 and "Redis" in r.json()["detail"]
-        job = c.get("/jobs").json()["items"][0]
-        assert job["status"] == "failed" and "could not queue" in job["error"]
+        assert int(r.headers["Retry-After"]) > 0
+        assert c.get("/jobs").json()["total"] == 0  # refused whole: no failed job left behind
 
 
 def test_openapi_docs(client):

@@ -16,8 +16,16 @@ TASK = "worker.tasks.run_job"  # by name, so the API never imports the training 
 _RQ_FINAL = (RQJobStatus.FINISHED, RQJobStatus.FAILED, RQJobStatus.STOPPED, RQJobStatus.CANCELED)
 
 
-def redis_connection(settings: Settings) -> Redis:
-    return Redis.from_url(settings.redis_url, socket_connect_timeout=5, health_check_interval=30)
+def redis_connection(settings: Settings, socket_timeout_s: float | None = None) -> Redis:
+    """A connection that reconnects by itself once Redis is back. The API passes a socket timeout
+    so a hung Redis costs a request seconds, not forever; workers leave it to RQ, whose blocking
+    dequeue sets its own."""
+    return Redis.from_url(
+        settings.redis_url,
+        socket_connect_timeout=5,
+        socket_timeout=socket_timeout_s,
+        health_check_interval=30,
+    )
 
 
 def job_queue(settings: Settings, connection: Redis) -> Queue:

@@ -20,9 +20,10 @@ from api.responses import (
     REDIS_DOWN,
     TOO_LARGE,
     UNAUTHORIZED,
+    UNREADABLE,
     conflict,
 )
-from api.schemas import JobCreated, JobList, JobOut
+from api.schemas import MAX_OFFSET, JobCreated, JobList, JobOut
 from services.registry import jobs
 from services.registry.models import get_artifact
 from services.registry.tables import Job, JobStatus
@@ -110,7 +111,7 @@ def _create_and_enqueue(
     status_code=status.HTTP_202_ACCEPTED,
     response_model=JobCreated,
     dependencies=[ApiKeyDep],
-    responses={**UNAUTHORIZED, **TOO_LARGE, **QUEUE_FULL, **REDIS_DOWN},
+    responses={**UNAUTHORIZED, **UNREADABLE, **TOO_LARGE, **QUEUE_FULL, **REDIS_DOWN},
 )
 def submit_job(
     spec: JobSpec,
@@ -142,7 +143,7 @@ def list_jobs(
     session: ReadSessionDep,
     status_: Annotated[JobStatus | None, Query(alias="status")] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> JobList:
     """Jobs, newest first, optionally only those with one status."""
     rows, total = jobs.list_jobs(session, status_, limit, offset)

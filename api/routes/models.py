@@ -7,13 +7,14 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Query, Response, status
 from sqlalchemy.orm import Session
 
-from api.deps import ReadSessionDep
-from api.schemas import ErrorOut, ModelList, ModelOut
+from api.deps import ApiKeyDep, ReadSessionDep
+from api.responses import CORRUPT, INVALID, NOT_FOUND, UNAUTHORIZED, conflict
+from api.schemas import MAX_OFFSET, ModelList, ModelOut
 from services.registry.models import WeightsCorrupt, get_artifact, get_model, list_models, load_weights
 from services.registry.tables import Job, JobStatus, Model
 
-router = APIRouter(prefix="/models", tags=["models"])
-_404 = {404: {"model": ErrorOut}}
+router = APIRouter(prefix="/models", tags=["models"], responses=INVALID)
+_STILL_TRAINING = conflict("the id is a job's that is still training")
 
 
 def find_model(session: Session, model_id: str) -> Model:
@@ -44,13 +45,13 @@ def checked_weights(session: Session, model: Model) -> bytes:
 def list_all(
     session: ReadSessionDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> ModelList:
     rows, total = list_models(session, limit, offset)
     return ModelList(items=[ModelOut.from_row(m) for m in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{model_id}", response_model=ModelOut, responses={**_404, 409: {"model": ErrorOut}})
+@router.get("/{model_id}", response_model=ModelOut, responses={**NOT_FOUND, **_STILL_TRAINING})
 def get_one(model_id: str, session: ReadSessionDep) -> ModelOut:
     return ModelOut.from_row(find_model(session, model_id))
 
@@ -58,8 +59,12 @@ def get_one(model_id: str, session: ReadSessionDep) -> ModelOut:
 @router.get(
     "/{model_id}/weights",
     response_class=Response,
-    responses={**_404, 200: {"content": {"application/octet-stream": {}}}},
-)
+    dependencies=[ApiKeyDep],
+    responses={
+        **UNAUTHORIZED, **NOT_FOUND, **_STILL_TRAINING, **CORRUPT,
+        200: {"content": {"application/octet-stream": {}}},
+    },
+)  # fmt: skip
 def get_weights(model_id: str, session: ReadSessionDep) -> Response:
     """The policy as a torch file (``services.agents.ppo.Policy.load`` reads it), checked against
     its sha256 before it is sent."""
@@ -78,8 +83,11 @@ def get_weights(model_id: str, session: ReadSessionDep) -> Response:
 @router.get(
     "/{model_id}/curve.png",
     response_class=Response,
-    responses={**_404, 200: {"content": {"image/png": {}}}},
-)
+    dependencies=[ApiKeyDep],
+    responses={
+        **UNAUTHORIZED, **NOT_FOUND, **_STILL_TRAINING, 200: {"content": {"image/png": {}}},
+    },
+)  # fmt: skip
 def get_curve(model_id: str, session: ReadSessionDep) -> Response:
     """Success-rate and return learning curves of the training run."""
     model = find_model(session, model_id)

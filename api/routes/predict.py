@@ -12,24 +12,19 @@ from pydantic import ValidationError
 
 from api.deps import CacheDep, ReadSessionDep, SettingsDep
 from api.routes.models import checked_weights, find_model
-from api.schemas import (
-    CameraPlacement,
-    ErrorOut,
-    PredictBatchIn,
-    PredictBatchOut,
-    PredictOut,
-    ValidationErrorOut,
-)
+from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
+from api.schemas import CameraPlacement, PredictBatchIn, PredictBatchOut, PredictOut
 from services import predict as predictor
 from services.camera import CameraPose
 
 router = APIRouter(prefix="/predict", tags=["predict"])
 _ERRORS = {
-    404: {"model": ErrorOut, "description": "unknown model"},
-    409: {"model": ErrorOut, "description": "the model's job is still training, or the model is "
-          "from a version whose spec this one cannot read"},
-    422: {"model": ValidationErrorOut, "description": "bad target or camera, or target out of reach"},
-}
+    **NOT_FOUND,
+    **conflict("the model's job is still training, or the model is from a version whose spec "
+               "this one cannot read"),
+    **INVALID,
+    **CORRUPT,
+}  # fmt: skip
 
 
 def _csv(name: str, raw: str, n: int) -> tuple[float, ...]:
@@ -107,7 +102,7 @@ def predict_one(
     return PredictOut(**result)
 
 
-@router.post("", response_model=PredictBatchOut, responses=_ERRORS)
+@router.post("", response_model=PredictBatchOut, responses={**_ERRORS, **UNREADABLE, **TOO_LARGE})
 def predict_batch(
     body: PredictBatchIn, session: ReadSessionDep, cache: CacheDep, settings: SettingsDep
 ) -> PredictBatchOut:

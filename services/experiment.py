@@ -1,0 +1,285 @@
+"""``handeye experiment``: the paper's comparison as a grid of training runs, and its report.
+
+The grid is algorithms x shaping {static, adaptive, dass} x dimension {1, 2, 3} x seeds. Every run
+is ``train(spec)`` with the same budget (episodes and/or wall time) and no early stop, so mean
+return, variance and accuracy are comparable across cells. Runs go in parallel over at most two
+processes (spawned, one torch thread each). Each finished run is appended to ``results.jsonl`` at
+once, with its full spec, metrics and learning curve; a run whose spec is already there is not run
+again, so an interrupted experiment resumes where it stopped.
+
+Outputs under ``--out``::
+
+    results.jsonl        one row per run: cell, spec, metrics, curve
+    runs/<cell>/policy.pt
+    tables.md            Tables 2-4 in the paper's shape, from every row of results.jsonl
+    figures/*.png        success per 20/50-episode window (Figs. 6-9, 11, 13), return (Figs. 10, 12)
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from services.spec import ALGORITHMS, JobSpec
+
+SHAPINGS = ("static", "adaptive", "dass")
+DIMENSIONS = (1, 2, 3)
+RESULTS_FILE = "results.jsonl"
+
+
+@dataclass(frozen=True)
+class Grid:
+    """What to run. A budget of ``None`` keeps the spec's default for it."""
+
+    algorithms: tuple[str, ...] = ALGORITHMS
+    shapings: tuple[str, ...] = SHAPINGS
+    dimensions: tuple[int, ...] = DIMENSIONS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    max_episodes: int | None = None
+    max_seconds: float | None = 600.0
+    sim: str = "physics"
+    eval_episodes: int = 1000
+    base_spec: dict[str, Any] = field(default_factory=dict)  # any other JobSpec fields
+
+    def cells(self) -> list[dict[str, Any]]:
+        return [
+            {"algorithm": a, "shaping": s, "dimension": d, "seed": seed}
+            for d in self.dimensions
+            for s in self.shapings
+            for a in self.algorithms
+            for seed in self.seeds
+        ]
+
+    def spec(self, cell: dict[str, Any]) -> JobSpec:
+        """The job spec of one cell: the base spec, the cell's settings and the grid's budget."""
+        raw = json.loads(json.dumps(self.base_spec))
+        raw |= {"algorithm": cell["algorithm"], "dimension": cell["dimension"],
+                "seed": cell["seed"], "sim": self.sim, "eval_episodes": self.eval_episodes}  # fmt: skip
+        raw["shaping"] = raw.get("shaping", {}) | {"reward": cell["shaping"], "action": cell["shaping"]}
+        budget = raw.setdefault("budget", {})
+        budget["stop_at_success"] = None  # equal budgets: no run ends early
+        if self.max_episodes is not None:
+            budget["max_episodes"] = self.max_episodes
+        if self.max_seconds is not None:
+            budget["max_seconds"] = self.max_seconds
+        return JobSpec.model_validate(raw)
+
+
+# Small enough to finish in about 10-12 minutes on two cores; see docs/reproduction.md.
+QUICK = Grid(seeds=(0,), max_seconds=30.0, sim="kinematic", eval_episodes=200)
+
+
+def cell_key(cell: dict[str, Any]) -> str:
+    return f"{cell['algorithm']}-{cell['shaping']}-{cell['dimension']}d-seed{cell['seed']}"
+
+
+def read_results(out: Path) -> list[dict[str, Any]]:
+    path = out / RESULTS_FILE
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def run_cell(cell: dict[str, Any], spec_json: dict[str, Any], out: str) -> dict[str, Any]:
+    """Train one cell (in a worker process) and save its policy; returns its results row."""
+    import torch
+
+    from services.training import train
+
+    torch.set_num_threads(1)
+    result = train(spec_json)
+    run_dir = Path(out) / "runs" / cell_key(cell)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    result.policy.save(run_dir / "policy.pt")
+    return {"key": cell_key(cell), **cell, "spec": spec_json, "metrics": result.metrics,
+            "curve": result.curve}  # fmt: skip
+
+
+def run_grid(grid: Grid, out: Path, workers: int = 2, progress: bool = True) -> list[dict[str, Any]]:
+    """Run every cell not yet in ``out/results.jsonl``, then write the tables and figures.
+    Returns all rows of the results file."""
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    finished = {row["key"]: row["spec"] for row in read_results(out)}
+    todo = []
+    for cell in grid.cells():
+        spec_json = grid.spec(cell).model_dump(mode="json")
+        key = cell_key(cell)
+        if key not in finished:
+            todo.append((cell, spec_json))
+        elif finished[key] != spec_json:
+            raise FileExistsError(
+                f"{out / RESULTS_FILE} already holds {key} with another spec (budget or settings "
+                "changed); write this grid to another --out directory"
+            )
+    total = len(grid.cells())
+    bar = tqdm(total=total, initial=total - len(todo), unit="run", disable=not progress)
+    if todo:
+        workers = max(1, min(workers, os.cpu_count() or 1, 2, len(todo)))
+        context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch state
+        with ProcessPoolExecutor(workers, mp_context=context) as pool, \
+                (out / RESULTS_FILE).open("a") as results:  # fmt: skip
+            futures = [pool.submit(run_cell, cell, spec, str(out)) for cell, spec in todo]
+            for future in as_completed(futures):
+                row = future.result()
+                results.write(json.dumps(row) + "\n")
+                results.flush()  # a finished run survives an interrupted experiment
+                bar.set_postfix_str(f"{row['key']} success {row['metrics']['success_rate']:.2f}")
+                bar.update()
+    bar.close()
+    rows = read_results(out)
+    write_report(rows, out)
+    return rows
+
+
+# -- report -----------------------------------------------------------------------------------
+
+
+def write_report(rows: list[dict[str, Any]], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tables.md").write_text(tables_markdown(rows))
+    plot_figures(rows, out / "figures")
+
+
+def _groups(rows: Iterable[dict[str, Any]]) -> dict[tuple[str, str, int], list[dict[str, Any]]]:
+    groups: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        groups[(row["algorithm"], row["shaping"], row["dimension"])].append(row)
+    return groups
+
+
+def _present(rows, key: str, order: Iterable) -> list:
+    seen = {row[key] for row in rows}
+    return [v for v in order if v in seen]
+
+
+def _stat(group: list[dict[str, Any]] | None, metric: str, digits: int = 2) -> str:
+    """Mean over seeds, with the standard deviation when there are several."""
+    if not group:
+        return "-"
+    values = np.array([row["metrics"][metric] for row in group], float)
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{values.mean():.{digits}f} ± {values.std(ddof=1):.{digits}f}"
+
+
+def _markdown(header: list[str], body: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in body]) + "\n"
+
+
+# (metric, column label, digits). The paper's Table 2 has accuracy; Tables 3-4 return, variance and
+# accuracy. Held-out success and the samples each run got (equal wall time is not equal samples)
+# are ours.
+TABLE2 = (("train_accuracy", "accuracy", 3), ("success_rate", "held-out success", 3))
+TABLES34 = (
+    ("mean_return", "mean return", 2),
+    ("return_variance", "variance", 2),
+    *TABLE2,
+    ("episodes", "episodes", 0),
+)
+
+
+def tables_markdown(rows: list[dict[str, Any]]) -> str:
+    """Tables 2-4 in the paper's shape: per dimension, mean training return, its variance and
+    accuracy (success over all training episodes), plus held-out success, mean ± sd over seeds."""
+    groups = _groups(rows)
+    algorithms = _present(rows, "algorithm", ALGORITHMS)
+    shapings = _present(rows, "shaping", SHAPINGS)
+    dimensions = _present(rows, "dimension", DIMENSIONS)
+    seeds = defaultdict(set)
+    for row in rows:
+        seeds[row["algorithm"]].add(row["seed"])
+    budgets = {json.dumps(row["spec"]["budget"], sort_keys=True) for row in rows}
+    parts = [
+        "# Results\n",
+        f"{len(rows)} runs. Seeds: "
+        + "; ".join(f"{a}: {sorted(seeds[a])}" for a in algorithms)
+        + ". Budgets: " + ", ".join(f"`{b}`" for b in sorted(budgets)) + ".\n",
+        "Accuracy is the paper's: the success rate over all training episodes, from scratch. "
+        "Held-out success is the trained policy's, deterministic, on the spec's held-out targets. "
+        "Mean ± sample standard deviation over seeds.\n",
+    ]
+    for a in algorithms:  # Table 2: static ("old") against the shaped settings
+        parts.append(f"\n## Table 2 shape: {a}, accuracy by shaping\n")
+        header = ["target space"] + [f"{s} {label}" for _, label, _ in TABLE2 for s in shapings]
+        body = [
+            [f"{d}-D"] + [_stat(groups.get((a, s, d)), m, k) for m, _, k in TABLE2 for s in shapings]
+            for d in dimensions
+        ]  # fmt: skip
+        parts.append(_markdown(header, body))
+    for s in shapings:  # Tables 3 and 4: the algorithms side by side, one shaping
+        parts.append(f"\n## Tables 3-4 shape: {s} shaping, by algorithm\n")
+        header = ["target space"] + [f"{label} {a}" for _, label, _ in TABLES34 for a in algorithms]
+        body = [
+            [f"{d}-D"] + [_stat(groups.get((a, s, d)), m, k) for m, _, k in TABLES34 for a in algorithms]
+            for d in dimensions
+        ]  # fmt: skip
+        parts.append(_markdown(header, body))
+    return "".join(parts)
+
+
+def _mean_curve(group: list[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray]:
+    """The seeds' curve averaged window by window, over the windows all seeds reached."""
+    n = min(len(row["curve"][key]) for row in group)
+    x = np.array(group[0]["curve"]["episode"][:n])
+    return x, np.mean([row["curve"][key][:n] for row in group], axis=0)
+
+
+def plot_figures(rows: list[dict[str, Any]], directory: Path) -> list[Path]:
+    """Per shaping, the algorithms side by side; per algorithm, the shapings side by side; for
+    success per window (raw and smoothed) and mean return per window. One panel per dimension."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory.mkdir(parents=True, exist_ok=True)
+    groups = _groups(rows)
+    algorithms = _present(rows, "algorithm", ALGORITHMS)
+    shapings = _present(rows, "shaping", SHAPINGS)
+    dimensions = _present(rows, "dimension", DIMENSIONS)
+    colours = dict(zip(ALGORITHMS + SHAPINGS, plt.get_cmap("tab10").colors))
+    figures = []
+    views = [("shaping", s, algorithms, lambda line, s=s: (line, s)) for s in shapings]
+    views += [("algorithm", a, shapings, lambda line, a=a: (a, line)) for a in algorithms]
+    for fixed, value, lines, cell_of in views:
+        for metric, ylabel in (("success_rate", "success rate"), ("mean_return", "mean return")):
+            fig, axes = plt.subplots(1, len(dimensions), figsize=(5 * len(dimensions), 4), squeeze=False)
+            for ax, d in zip(axes[0], dimensions):
+                for line in lines:
+                    a, s = cell_of(line)
+                    group = groups.get((a, s, d))
+                    if not group:
+                        continue
+                    x, raw = _mean_curve(group, metric)
+                    _, smooth = _mean_curve(group, f"{metric}_smoothed")
+                    ax.plot(x, raw, color=colours[line], lw=0.7, alpha=0.35)
+                    ax.plot(x, smooth, color=colours[line], lw=2,
+                            label=f"{line} (n={len(group)})")  # fmt: skip
+                window = 50 if d == 3 else 20
+                ax.set_title(f"{d}-D target space")
+                ax.set_xlabel("training episode")
+                ax.set_ylabel(f"{ylabel} per {window} episodes")
+                if metric == "success_rate":
+                    ax.set_ylim(-0.02, 1.02)
+                ax.grid(alpha=0.3)
+                ax.legend(loc="best", fontsize=8)
+            what = "average success" if metric == "success_rate" else "average return"
+            fig.suptitle(f"{what} per window (thin) and smoothed (thick), {fixed} {value}; "
+                         "mean over seeds")  # fmt: skip
+            fig.tight_layout()
+            path = directory / f"{'success' if metric == 'success_rate' else 'return'}_{fixed}_{value}.png"
+            fig.savefig(path, dpi=100)
+            plt.close(fig)
+            figures.append(path)
+    return figures

@@ -1,0 +1,78 @@
+"""`handeye experiment` on a reduced grid: its outputs come from its runs, and it resumes."""
+
+import json
+
+import pytest
+
+from services import cli
+from services.experiment import Grid, cell_key, read_results, run_grid
+
+TINY = Grid(
+    algorithms=("ppo", "ddpg"),
+    shapings=("dass",),
+    dimensions=(1,),
+    seeds=(0,),
+    max_episodes=20,
+    sim="kinematic",
+    eval_episodes=10,
+    base_spec={"ppo": {"n_envs": 4, "rollout_steps": 256}, "sb3": {"ddpg": {"report_every_steps": 256}}},
+)
+
+
+@pytest.fixture(scope="module")
+def grid_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grid")
+    run_grid(TINY, out, workers=2, progress=False)
+    return out
+
+
+def test_one_row_per_cell_with_its_spec_and_policy(grid_out):
+    rows = read_results(grid_out)
+    assert sorted(r["key"] for r in rows) == sorted(cell_key(c) for c in TINY.cells())
+    for row in rows:
+        assert row["spec"]["algorithm"] == row["algorithm"]
+        assert row["spec"]["shaping"]["reward"] == row["spec"]["shaping"]["action"] == "dass"
+        assert row["spec"]["budget"]["max_episodes"] == 20
+        assert row["spec"]["budget"]["stop_at_success"] is None
+        assert row["metrics"]["episodes"] >= 20 and row["metrics"]["episodes_evaluated"] == 10
+        assert len(row["curve"]["success_rate"]) == row["metrics"]["episodes"] // 20
+        assert (grid_out / "runs" / row["key"] / "policy.pt").stat().st_size > 0
+
+
+def test_tables_hold_the_runs_numbers(grid_out):
+    tables = (grid_out / "tables.md").read_text()
+    assert "Table 2 shape: ppo" in tables and "Tables 3-4 shape: dass shaping" in tables
+    for row in read_results(grid_out):
+        m = row["metrics"]
+        assert f"mean return {row['algorithm']}" in tables
+        for value in (f"{m['mean_return']:.2f}", f"{m['train_accuracy']:.3f}", f"{m['success_rate']:.3f}"):
+            assert value in tables
+
+
+def test_figures_are_pngs(grid_out):
+    names = {p.name for p in (grid_out / "figures").iterdir()}
+    assert names == {
+        "success_shaping_dass.png", "return_shaping_dass.png",
+        "success_algorithm_ppo.png", "return_algorithm_ppo.png",
+        "success_algorithm_ddpg.png", "return_algorithm_ddpg.png",
+    }  # fmt: skip
+    for name in names:
+        data = (grid_out / "figures" / name).read_bytes()
+        assert data.startswith(b"\x89PNG") and len(data) > 10_000
+
+
+def test_resumes_without_rerunning_finished_cells(grid_out):
+    before = read_results(grid_out)
+    policy = grid_out / "runs" / before[0]["key"] / "policy.pt"
+    policy.unlink()  # a re-run would write it again
+    rows = run_grid(TINY, grid_out, progress=False)
+    assert rows == before and not policy.exists()
+
+
+def test_refuses_a_changed_budget_in_the_same_directory(grid_out, capsys):
+    argv = ["experiment", "--out", str(grid_out), "--algorithms", "ppo", "--shapings", "dass",
+            "--dimensions", "1", "--seeds", "0", "--max-episodes", "40", "--quiet"]  # fmt: skip
+    assert cli.main(argv) == 2
+    assert "another spec" in capsys.readouterr().err
+    assert len(read_results(grid_out)) == len(TINY.cells())
+    json.loads((grid_out / "results.jsonl").read_text().splitlines()[0])

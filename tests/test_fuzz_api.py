@@ -1,0 +1,72 @@
+"""Schemathesis over the service's own OpenAPI: for every operation, generated requests (valid and
+not) never get a 500, and every answer (status, headers, content type, body) matches the schema.
+
+The app runs in-process on a real SQLite file and the real Redis (a queue of the test's own), with
+budget ceilings so small that nothing it accepts could be a long training job, and no worker: what
+POST /jobs admits only waits in the queue, which is deleted afterwards. Bounded: a few dozen
+examples per operation.
+
+Every default check runs but one: ``positive_data_acceptance`` (a schema-valid request must not be
+refused). The JSON schema cannot say what the service rightly refuses with a 422: the DASS rule on
+gain sequences, unit quaternions, targets outside the model's box, and this service's own budget
+ceilings (the spec's defaults are above the ones set here)."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import schemathesis
+from schemathesis import GenerationMode
+from schemathesis.checks import positive_data_acceptance
+from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
+from hypothesis.errors import Unsatisfiable
+
+from api.main import create_app
+from services.registry.models import get_model
+from tests.conftest import TINY_JOB, register_untrained_model
+
+KEY = "fuzz-key"  # with it set, schemathesis also checks that guarded operations refuse bad keys
+
+
+@pytest.fixture
+def app(settings):
+    tiny = {"max_episodes": 64, "max_seconds": 5.0, "max_eval_episodes": 10, "max_queued_jobs": 20,
+            "api_key": KEY}  # fmt: skip
+    app = create_app(settings.model_copy(update=tiny))
+    with TestClient(app):  # runs the lifespan: database, queue and policy cache are set up
+        yield app
+
+
+def _known_ids(case, ids: dict[str, str]) -> None:
+    """Point the ids a case carries at a real model and its job: random ids only ever reach the
+    404 branch, and the rest of each request is what is worth fuzzing."""
+    for where in (case.path_parameters, case.query, case.body if isinstance(case.body, dict) else None):
+        for name, value in ids.items():
+            if where is not None and name in where:
+                where[name] = value
+
+
+def test_no_500_and_every_answer_matches_the_schema(app):
+    model_id = register_untrained_model(app.state.sessions, TINY_JOB)
+    with app.state.sessions() as session:
+        ids = {"model_id": model_id, "job_id": get_model(session, model_id).job_id}
+    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+    operations = [result.ok() for result in schema.get_all_operations()]
+    assert len(operations) >= 12
+
+    for operation, mode in itertools.product(operations, GenerationMode):
+
+        @given(case=operation.as_strategy(generation_mode=mode))
+        @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        def fuzz(case) -> None:
+            if mode is GenerationMode.POSITIVE:  # a negative case keeps its broken ids
+                _known_ids(case, ids)
+            case.call_and_validate(headers={"X-API-Key": KEY}, excluded_checks=[positive_data_acceptance])
+
+        try:
+            fuzz()
+        except Unsatisfiable:
+            # Nothing invalid to make: every parameter of this operation is a free string.
+            assert mode is GenerationMode.NEGATIVE, operation.label

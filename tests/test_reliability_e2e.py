@@ -1,0 +1,177 @@
+"""Faults a production cell sees, done for real to uvicorn and RQ workers as subprocesses: a
+worker SIGKILLed mid-job, a running job cancelled, the API and workers restarted, Redis stopped
+and started again. The service runs with an API key throughout, and its logs are read at the end
+to check the key never reached them."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+import uuid
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.camera import CameraPose
+from tests.conftest import SMALL_JOB, TINY_JOB, RedisServer, Service, service_env, wait_for_status
+
+pytestmark = pytest.mark.slow
+
+KEY = f"key-{uuid.uuid4().hex}"
+WRONG_KEY = f"wrong-{uuid.uuid4().hex}"
+AUTH = {"X-API-Key": KEY}
+# Trains until stopped: a job that is surely still running when the test acts on it.
+LONG_JOB = {**SMALL_JOB, "budget": {"max_episodes": 150_000, "max_seconds": 600, "stop_at_success": None}}
+
+
+def submit(base: str, spec: dict, **headers: str) -> str:
+    r = httpx.post(f"{base}/jobs", json=spec, headers={**AUTH, **headers}, timeout=30)
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+def wait_running(base: str, job_id: str, timeout_s: float = 90) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        job = httpx.get(f"{base}/jobs/{job_id}", timeout=10).json()
+        if job["status"] == "running" and job["progress"]:
+            return job
+        assert job["status"] in ("queued", "running"), job
+        assert time.monotonic() < deadline, f"job never reported progress: {job}"
+        time.sleep(0.3)
+
+
+def stop(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    proc.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def redis(tmp_path_factory) -> RedisServer:
+    """A Redis of this module's own, so one test can stop it and start it again."""
+    server = RedisServer(tmp_path_factory.mktemp("redis"))
+    server.start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory, redis) -> Service:
+    """One API and one worker shared by the tests below, which run in order."""
+    log_dir = tmp_path_factory.mktemp("faults")
+    env = service_env(log_dir / "data", "", "handeye-test", HANDEYE_API_KEY=KEY, HANDEYE_REDIS_URL=redis.url)
+    service = Service(env, log_dir)
+    service.start_api()
+    service.start_worker()
+    yield service
+    # SIGKILL: a worker that lived through the Redis outage can hang in RQ's warm shutdown, and
+    # how workers stop is not what this module tests.
+    for worker in service.workers:
+        worker.kill()
+    service.stop()
+
+
+def test_sigkilled_worker_fails_its_job_and_a_new_worker_drains_the_queue(service):
+    base = service.base_url
+    long_id = submit(base, LONG_JOB)
+    wait_running(base, long_id)
+    waiting = [submit(base, {**TINY_JOB, "seed": i}) for i in range(2)]
+
+    os.kill(service.workers[-1].pid, signal.SIGKILL)
+    job = wait_for_status(base, long_id, {"failed", "succeeded", "cancelled", "queued"}, timeout_s=120)
+    assert job["status"] == "failed" and "stopped sending heartbeats" in job["error"], job
+    assert all(httpx.get(f"{base}/jobs/{i}").json()["status"] == "queued" for i in waiting)
+
+    service.start_worker()
+    for job_id in waiting:
+        job = wait_for_status(base, job_id, {"succeeded", "failed", "cancelled"}, timeout_s=120)
+        assert job["status"] == "succeeded" and job["attempt"] == 1, job
+    assert httpx.get(f"{base}/jobs/{long_id}").json()["status"] == "failed"
+
+
+def test_cancelled_running_job_stops_and_frees_the_worker(service):
+    base = service.base_url
+    long_id = submit(base, LONG_JOB)
+    wait_running(base, long_id)
+    r = httpx.post(f"{base}/jobs/{long_id}/cancel", headers=AUTH)
+    assert r.status_code == 200 and r.json()["status"] == "cancelled"
+    frozen = r.json()["progress"]
+
+    # One worker: the next job runs only once the cancelled one has let go of it.
+    next_id = submit(base, TINY_JOB)
+    job = wait_for_status(base, next_id, {"succeeded", "failed", "cancelled"}, timeout_s=60)
+    assert job["status"] == "succeeded", job
+    cancelled = httpx.get(f"{base}/jobs/{long_id}").json()
+    assert cancelled["status"] == "cancelled" and cancelled["model_id"] is None
+    assert cancelled["progress"] == frozen  # its worker wrote nothing after the cancel
+    worker_log = service.logs(f"worker{len(service.workers) - 1}").splitlines()
+    assert any("job stopped" in line and long_id in line for line in worker_log)
+
+
+def test_restart_of_api_and_workers_loses_no_job_or_model(service):
+    base = service.base_url
+    for worker in service.workers:
+        if worker.poll() is None:
+            stop(worker)
+    queued = [submit(base, {**TINY_JOB, "seed": 10})]
+    before_jobs = httpx.get(f"{base}/jobs", params={"limit": 500}).json()
+    before_models = httpx.get(f"{base}/models", params={"limit": 500}).json()
+    assert before_models["total"] >= 3
+
+    stop(service.api)
+    service.start_api()
+    service.start_worker()
+    for job_id in queued:
+        job = wait_for_status(base, job_id, {"succeeded", "failed", "cancelled"}, timeout_s=120)
+        assert job["status"] == "succeeded" and job["attempt"] == 1, job
+
+    after = {j["id"]: j for j in httpx.get(f"{base}/jobs", params={"limit": 500}).json()["items"]}
+    for job in before_jobs["items"]:
+        if job["id"] not in queued:
+            assert after[job["id"]] == job  # untouched by the restart
+    models = httpx.get(f"{base}/models", params={"limit": 500}).json()
+    assert models["total"] == before_models["total"] + len(queued)
+    for model in before_models["items"]:
+        weights = httpx.get(f"{base}/models/{model['id']}/weights", headers=AUTH)
+        assert weights.status_code == 200 and weights.headers["X-Weights-SHA256"] == model["weights_sha256"]
+
+
+def test_redis_outage_refuses_submissions_and_recovers_by_itself(service, redis):
+    base = service.base_url
+    model = httpx.get(f"{base}/models").json()["items"][0]
+    lo, hi = model["target_box_base_m"]["lo"], model["target_box_base_m"]["hi"]
+    camera = CameraPose.from_quaternion(**model["camera_pose_base"])
+    target = ",".join(map(str, camera.to_camera([(a + b) / 2 for a, b in zip(lo, hi)])))
+    jobs_before = httpx.get(f"{base}/jobs").json()["total"]
+
+    redis.stop()
+    r = httpx.post(f"{base}/jobs", json=TINY_JOB, headers=AUTH, timeout=30)
+    assert r.status_code == 503 and int(r.headers["Retry-After"]) > 0, r.text
+    assert "Redis" in r.json()["detail"] and "no job was created" in r.json()["detail"]
+    assert httpx.get(f"{base}/jobs").json()["total"] == jobs_before
+    assert httpx.get(f"{base}/models").status_code == 200
+    answer = httpx.get(f"{base}/predict", params={"model_id": model["id"], "target": target})
+    assert answer.status_code == 200, answer.text
+    health = httpx.get(f"{base}/healthz")
+    assert health.status_code == 503 and health.json()["database"]["ok"] and not health.json()["redis"]["ok"]
+
+    redis.start()  # the same port, and empty: nothing of the service's survived in it
+    job_id = submit(base, TINY_JOB)
+    job = wait_for_status(base, job_id, {"succeeded", "failed", "cancelled"}, timeout_s=120)
+    assert job["status"] == "succeeded", job  # the worker that lived through the outage ran it
+    # (Such a worker's warm shutdown can hang in RQ's pubsub thread; docs/operations.md.)
+
+
+def test_the_api_key_is_never_logged(service):
+    base = service.base_url
+    assert httpx.post(f"{base}/jobs", json=TINY_JOB, headers={"X-API-Key": WRONG_KEY}).status_code == 401
+    assert httpx.get(f"{base}/models").status_code == 200
+    logs = [p.read_text(errors="replace") for p in Path(service.log_dir).glob("*.log")]
+    assert logs and any("api ready" in text for text in logs)
+    for text in logs:
+        assert KEY not in text and WRONG_KEY not in text
+
+
