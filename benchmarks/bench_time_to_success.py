@@ -67,8 +67,11 @@ def run(algorithm: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
             state["checks"].append((state["train_s"], state["env_steps"], success))
             for threshold in THRESHOLDS:
                 if success >= threshold and threshold not in state["reached"]:
-                    state["reached"][threshold] = {"seconds": state["train_s"], "env_steps":
-                                                   state["env_steps"], "episodes": state["episodes"]}  # fmt: skip
+                    state["reached"][threshold] = {
+                        "seconds": state["train_s"],
+                        "env_steps": state["env_steps"],
+                        "episodes": state["episodes"],
+                    }
             if max(THRESHOLDS) in state["reached"]:
                 state["confirm"] = evaluate(live, spec, 1000, spec.eval_seed + 1)
                 return False
@@ -81,7 +84,9 @@ def run(algorithm: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
             "train_s": state["train_s"], "env_steps": state["env_steps"]}  # fmt: skip
 
 
-def _median_time(runs: list[dict[str, Any]], threshold: float, key: str, cap: float) -> tuple[float, bool]:
+def _median_time(
+    runs: list[dict[str, Any]], threshold: float, key: str, cap: float
+) -> tuple[float, bool]:
     """Median over seeds, a run that never reached counting as the cap; flagged True when it is
     only a lower bound (so many runs missed that the median falls on one of them)."""
     values = [r["reached"][threshold][key] if threshold in r["reached"] else None for r in runs]
@@ -102,7 +107,7 @@ def main() -> None:
     parser.add_argument("--check-episodes", type=int, default=300, help="held-out targets a check")
     parser.add_argument("--peer-config", choices=["sb3", "table1"], default="sb3")
     parser.add_argument("--ours-ppo", type=json.loads, default={},
-                        help='overrides of our PPOConfig, JSON, e.g. \'{"minibatch_size": 64}\'')  # fmt: skip
+                        help="overrides of our PPOConfig, as JSON")  # fmt: skip
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", help="also write every run (with its checks) to this file")
     args = parser.parse_args()
@@ -163,7 +168,8 @@ def main() -> None:
             print(f"{t}: our PPO did not reach it within the cap; no ratio")
             continue
         bound = " (lower bound: the best peer never got there within the cap)" if peer_censored else ""
-        print(f"{t}: best peer {best}; its time / ours = {peer:.0f} / {ours:.0f} = "
+        print(f"{t}: best peer {best}; ours / best peer = {ours:.0f} / {peer:.0f} s = "
+              f"{'< ' if peer_censored else ''}{ours / peer:.2f}; speed-up of ours = "
               f"{'> ' if peer_censored else ''}{peer / ours:.1f}x{bound}")  # fmt: skip
     if args.json:
         with open(args.json, "w") as f:

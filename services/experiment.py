@@ -278,7 +278,8 @@ def plot_figures(rows: list[dict[str, Any]], directory: Path) -> list[Path]:
             fig.suptitle(f"{what} per window (thin) and smoothed (thick), {fixed} {value}; "
                          "mean over seeds")  # fmt: skip
             fig.tight_layout()
-            path = directory / f"{'success' if metric == 'success_rate' else 'return'}_{fixed}_{value}.png"
+            name = "success" if metric == "success_rate" else "return"
+            path = directory / f"{name}_{fixed}_{value}.png"
             fig.savefig(path, dpi=100)
             plt.close(fig)
             figures.append(path)

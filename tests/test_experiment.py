@@ -45,8 +45,8 @@ def test_tables_hold_the_runs_numbers(grid_out):
     for row in read_results(grid_out):
         m = row["metrics"]
         assert f"mean return {row['algorithm']}" in tables
-        for value in (f"{m['mean_return']:.2f}", f"{m['train_accuracy']:.3f}", f"{m['success_rate']:.3f}"):
-            assert value in tables
+        for metric, digits in (("mean_return", 2), ("train_accuracy", 3), ("success_rate", 3)):
+            assert f"{m[metric]:.{digits}f}" in tables
 
 
 def test_figures_are_pngs(grid_out):

@@ -45,8 +45,14 @@ def wait_running(base: str, job_id: str, timeout_s: float = 90) -> dict:
 
 
 def stop(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after 30 s, as compose's stop_grace_period does: an idle RQ worker can
+    hang in its warm shutdown (docs/operations.md), and callers stop only idle processes."""
     proc.terminate()
-    proc.wait(timeout=30)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
 
 
 @pytest.fixture(scope="module")
@@ -113,6 +119,8 @@ def test_cancelled_running_job_stops_and_frees_the_worker(service):
 
 def test_restart_of_api_and_workers_loses_no_job_or_model(service):
     base = service.base_url
+    running = httpx.get(f"{base}/jobs", params={"status": "running"}).json()
+    assert running["total"] == 0, running  # the restart happens at rest
     for worker in service.workers:
         if worker.poll() is None:
             stop(worker)
