@@ -1,9 +1,11 @@
-"""``handeye``: train and evaluate from the command line.
+"""``handeye``: train, evaluate, calibrate and run the service from the command line.
 
     handeye train --spec job.json --out runs/3d      # same JSON as POST /jobs
     handeye train --dimension 1 --max-episodes 3000 --out runs/1d
     handeye evaluate --model runs/3d --episodes 1000 --seed 7
     handeye experiment --quick --out runs/grid               # the paper's comparison, small budget
+    handeye calibrate --model runs/3d --noise-mm 0.5         # explicit T_base_cam from a policy
+    handeye compare-calibration --model runs/3d --out runs/cal   # ours beside OpenCV's solvers
     handeye serve --host 0.0.0.0 --port 8000                 # the HTTP API
     handeye worker                                           # one training worker
     handeye db upgrade                                       # apply the database migrations
