@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from services.camera import CameraPose
-from services.env import HandEyeEnv
+from services.env import HandEyeEnv, target_box
 from services.spec import JobSpec
 
 
@@ -75,8 +75,8 @@ def run_episodes(
 
 
 def held_out_targets(spec: JobSpec, episodes: int, seed: int) -> np.ndarray:
-    env = HandEyeEnv(spec)
-    return np.random.default_rng(seed).uniform(env.box_lo_m, env.box_hi_m, (episodes, 3))
+    lo_m, hi_m = target_box(spec)
+    return np.random.default_rng(seed).uniform(lo_m, hi_m, (episodes, 3))
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:

@@ -122,8 +122,8 @@ def train(
         "validation": state["validation"],
         "mean_return": float(returns.mean()) if len(returns) else 0.0,
         "return_variance": float(returns.var()) if len(returns) else 0.0,
-        "train_accuracy": float(np.mean([e["success"] for e in episodes])) if episodes else 0.0,
-        "final_rolling_success": float(np.mean([e["success"] for e in rolling])) if rolling else 0.0,
+        "train_accuracy": _success_rate(episodes),
+        "final_rolling_success": _success_rate(rolling),
         "success_window": window,
         "algorithm": spec.algorithm,
         "dimension": spec.dimension,
@@ -147,6 +147,10 @@ def learn(spec: JobSpec, on_rollout: Callable[[ppo.Rollout, Any], bool]):
     return baselines.learn(spec.algorithm, envs, cfg, spec.seed, on_rollout, spec_json)
 
 
+def _success_rate(episodes) -> float:
+    return float(np.mean([e["success"] for e in episodes])) if episodes else 0.0
+
+
 def _good_enough(summary: dict[str, Any], budget) -> bool:
     """Do these episodes meet the budget's stop rule (success rate, and median error if set)?"""
     if summary["success_rate"] < budget.stop_at_success:
@@ -164,7 +168,7 @@ def _progress(episodes, rolling, env_steps, elapsed, budget, rollout) -> dict[st
     return {
         "episodes": n,
         "env_steps": env_steps,
-        "rolling_success": float(np.mean([e["success"] for e in rolling])) if rolling else 0.0,
+        "rolling_success": _success_rate(rolling),
         "mean_return": float(np.mean([e["return"] for e in rolling])) if rolling else 0.0,
         "elapsed_s": elapsed,
         "eta_s": max(0.0, eta),
