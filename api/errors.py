@@ -19,7 +19,7 @@ from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 from sqlalchemy.exc import OperationalError
 
-from api.schemas import ErrorOut, FieldError, ValidationErrorOut
+from api.schemas import ErrorOut, FieldError, PredictBatchIn, ValidationErrorOut
 from services.spec import JobSpec
 
 log = logging.getLogger("handeye.api")
@@ -105,7 +105,8 @@ def validation_response(errors: list[FieldError]) -> JSONResponse:
 def install(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-        model = JobSpec if request.url.path == "/jobs" else None
+        # The body's model, for the allowed values of a bad body field (a query's are in its msg).
+        model = {"/jobs": JobSpec, "/predict": PredictBatchIn}.get(request.url.path)
         return validation_response(field_errors(exc.errors(), model))
 
     @app.exception_handler(OperationalError)

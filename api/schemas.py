@@ -4,14 +4,16 @@ the CLI's ``--spec`` reads; frames and units are in the field names (``_base``, 
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, field_validator
 
+from services.registry.calibration import record_of
 from services.registry.tables import JobStatus
 from services.spec import Camera
 
 Vec3 = tuple[float, float, float]
+Vec4 = tuple[float, float, float, float]
 
 # Page offsets stop at the largest INTEGER every database binds (SQLite: signed 64-bit).
 MAX_OFFSET = 2**63 - 1
@@ -111,6 +113,66 @@ class Metrics(BaseModel):
     episodes: int
 
 
+# -- calibration ------------------------------------------------------------------------------
+
+
+class CalibrationOk(BaseModel):
+    """``T_base_cam`` fitted from the policy's episodes after training, and how good it is."""
+
+    model_id: str
+    status: Literal["ok"]
+    T_base_cam: tuple[Vec4, Vec4, Vec4, Vec4] = Field(
+        description="camera to base, 4x4 row by row: p_base = R_base_cam p_cam + t_base_cam"
+    )
+    position_m: Vec3 = Field(description="the fitted camera position in the base frame (t_base_cam)")
+    quaternion_wxyz: Vec4 = Field(description="the fitted R_base_cam (camera axes OpenCV)")
+    rotation_error_deg: float = Field(description="angle between fitted and true R_base_cam (simulator truth)")
+    translation_error_mm: float = Field(description="fitted against true camera position (simulator truth)")
+    residual_rms_mm: float = Field(description="RMS residual of the inlier pairs")
+    residual_max_mm: float
+    pairs_used: int = Field(description="policy episodes: (camera-seen tip, fk tip) pairs")
+    inliers: int
+    touch_median_error_mm: float | None = Field(
+        description="new targets touched through the fit (IK + movej, physics): median tip error"
+    )
+    touch_p95_error_mm: float | None
+    touch_max_error_mm: float | None
+    mapping_median_error_mm: float | None = Field(
+        description="the fit's own share of the touch error: noiseless sightings mapped through it"
+    )
+    touches: int
+    touches_unreachable: int = Field(description="touch targets whose mapped goal had no IK solution")
+    policy_success_rate: float = Field(description="of the calibration episodes, on the physics sim")
+    noise_mm: float = Field(description="camera noise per axis the calibration ran with (the model's)")
+    pairing: Literal["tip", "target"]
+    seed: int
+    seconds: float = Field(description="how long the worker took to calibrate")
+
+
+class CalibrationUnavailableOut(BaseModel):
+    model_id: str
+    status: Literal["unavailable"]
+    reason: str = Field(description="why the model has no calibration, and what to do")
+
+
+CalibrationOut = Annotated[CalibrationOk | CalibrationUnavailableOut, Field(discriminator="status")]
+_calibration_out: TypeAdapter[CalibrationOk | CalibrationUnavailableOut] = TypeAdapter(CalibrationOut)
+
+
+def calibration_out(model) -> CalibrationOk | CalibrationUnavailableOut:
+    return _calibration_out.validate_python({**record_of(model), "model_id": model.id})
+
+
+class CalibrationSummary(BaseModel):
+    """The headline numbers; ``GET /models/{id}/calibration`` has the transform and the rest."""
+
+    status: Literal["ok", "unavailable"]
+    reason: str | None = None
+    rotation_error_deg: float | None = None
+    translation_error_mm: float | None = None
+    touch_median_error_mm: float | None = None
+
+
 class ModelOut(BaseModel):
     id: str
     job_id: str
@@ -124,6 +186,7 @@ class ModelOut(BaseModel):
     base_pose_world: Pose
     dh: DH = Field(description="UR10 DH parameters, for a client's own forward kinematics")
     joint_limits_rad: list[float]
+    calibration: CalibrationSummary
     weights_sha256: str
     weights_size_bytes: int
     created_at: datetime
@@ -137,6 +200,7 @@ class ModelOut(BaseModel):
             dimension=model.dimension,
             spec=model.spec,
             metrics=model.metrics,
+            calibration=CalibrationSummary.model_validate(record_of(model)),
             weights_sha256=model.weights_sha256,
             weights_size_bytes=model.weights_size_bytes,
             created_at=model.created_at,
@@ -166,21 +230,37 @@ class CameraPlacement(Camera):
         return v
 
 
+PredictMode = Literal["policy", "transform"]
+MODE_DESCRIPTION = (
+    "policy: the trained policy run closed-loop from the home pose (it never uses a camera pose). "
+    "transform: the target mapped to the base frame through the model's stored fitted T_base_cam "
+    "(GET /models/{id}/calibration), inverse kinematics from the home pose, one movej in the "
+    "physics simulator; no policy. With a camera placement, the placement is the simulator's true "
+    "camera while the fit is still the trained camera's, so the error shows how far a moved camera "
+    "puts the tip off."
+)
+
+
 class PredictBatchIn(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     model_id: str
     targets_cam_m: list[Vec3] = Field(min_length=1, description="targets as the camera sees them")
     camera: CameraPlacement | None = None
+    mode: PredictMode = Field("policy", description=MODE_DESCRIPTION)
 
 
 class PredictOut(BaseModel):
     model_id: str
+    mode: PredictMode
     target_cam_m: Vec3
     target_base_m: Vec3 = Field(description="the target in the base frame, via the true camera pose")
+    goal_base_m: Vec3 | None = Field(
+        None, description="transform mode: the target mapped through the fitted T_base_cam (the IK goal)"
+    )
     joint_goals_rad: list[float] = Field(description="6 joint goals, UR controller convention")
     tip_base_m: Vec3 = Field(description="where the simulated needle tip ended")
-    steps: int
+    steps: int = Field(description="policy steps taken; 1 in transform mode (one movej)")
     reached: bool
     final_error_m: float = Field(description="tip-target distance at the end (simulator truth)")
     detail: str | None = Field(description="why the target was not reached, if it was not")

@@ -148,6 +148,23 @@ def fit_rigid(p_cam_m: np.ndarray, p_base_m: np.ndarray, seed: int = 0) -> Rigid
     return RigidFit(T, inliers, r)
 
 
+def check_spread(spec: JobSpec) -> None:
+    """Refuse a target box that spans fewer than two axes: its tips lie on one line.
+
+    Kabsch's own collinearity test is not enough here: on the physics simulator the servos settle
+    a few micrometres off the line, so with a noiseless camera the points pass it and the fit looks
+    exact, while with any camera noise the rotation about the line is noise (8 deg, 0.2 m off at
+    0.5 mm). The box, not the measured points, says whether that rotation is observable.
+    """
+    lo, hi = target_box(spec)
+    spanned = int(np.count_nonzero(hi > lo))
+    if spanned < 2:
+        raise DegeneratePoints(
+            f"the model's target box spans {spanned} of 3 axes, so its targets lie on a line: the "
+            "rotation about that line is not observable, and a rigid transform needs points spread "
+            "in 2 or 3 dimensions; train a 2-D or 3-D model to calibrate the camera")
+
+
 def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     """(rotation error in degrees: the angle of R_est R_true^T; translation error in mm)."""
     dR = Rotation.from_matrix(T_est[:3, :3] @ T_true[:3, :3].T)
@@ -204,14 +221,20 @@ def touch_test(
     errors_m = np.full(n_touches, np.nan)
     for i, target in enumerate(targets_base_m):
         goal_base_m = transform(T_base_cam, rig.seen_camera_m(target))
-        rig.sim.reset(rig.q_home_rad)
         try:
             q_goal = kinematics.ik(goal_base_m, rig.q_home_rad)
         except kinematics.Unreachable:
             continue
-        _movej(rig.sim, q_goal)
-        errors_m[i] = np.linalg.norm(rig.sim.tip_base_m() - target)
+        errors_m[i] = np.linalg.norm(movej_from_home(rig.sim, rig.q_home_rad, q_goal) - target)
     return errors_m
+
+
+def movej_from_home(sim: UR10Sim, q_home_rad: np.ndarray, q_goal_rad: np.ndarray) -> np.ndarray:
+    """The arm at rest at home, then one ``movej`` to ``q_goal_rad``; returns the settled tip
+    (base frame, m). Each move starts from home, so no move depends on the one before it."""
+    sim.reset(q_home_rad)
+    _movej(sim, q_goal_rad)
+    return sim.tip_base_m()
 
 
 def _movej(sim: UR10Sim, q_goal_rad: np.ndarray, max_calls: int = 8) -> None:
@@ -242,8 +265,10 @@ def calibrate(
     noise too), ``camera`` its true camera pose. Everything runs on the physics simulator. The
     report: ``T_base_cam`` (4x4), its position and quaternion (w, x, y, z), the fit's residuals,
     the pairs used and the inliers kept, the touch test's median / p95 / max error, and, since
-    the simulator knows the truth, the rotation (deg) and translation (mm) errors.
+    the simulator knows the truth, the rotation (deg) and translation (mm) errors. Raises
+    DegeneratePoints for a model whose target box is a line (1-D).
     """
+    check_spread(spec)
     spec = physics_spec(spec, noise_mm)
     camera = camera or CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
     p_cam_m, p_base_m, episodes = collect_pairs(policy, spec, n_targets, seed, camera, pairing)

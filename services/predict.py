@@ -1,9 +1,12 @@
-"""Joint goals for camera-seen targets: the registered policy run closed-loop in the simulator.
+"""Joint goals for camera-seen targets: the registered policy run closed-loop in the simulator,
+or (transform mode) the model's stored calibration used the classical way.
 
 A target arrives as the camera sees it (camera frame, metres). The true camera pose (the model's,
 or a placement given with the request for a camera that has moved) puts it in the base frame, for
 the simulator only; the policy itself sees nothing but camera-frame errors, as on the real robot.
 Each target is one deterministic episode from the home pose; the joints it ends at are the goals.
+In transform mode the fitted ``T_base_cam`` maps the target to a base-frame goal, IK gives the
+joint goals, and one movej in the physics simulator shows where the tip really ends.
 
 Loaded policies are cached by (model id, weights sha256), each with a pool of environments (a
 MuJoCo state costs more to build than a kinematic episode takes to run), so a warm predict runs no
@@ -25,8 +28,10 @@ from pydantic import ValidationError
 
 from services.agents import load_policy
 from services.agents.ppo import Policy
+from services.calibration import movej_from_home, transform
 from services.camera import CameraPose
 from services.env import HandEyeEnv, target_box
+from services.robot import kinematics
 from services.spec import JobSpec
 
 
@@ -150,8 +155,10 @@ def predict(
         info = run_episode(loaded, p_base, true_camera)
         result = {
             "model_id": loaded.model_id,
+            "mode": "policy",
             "target_cam_m": p_cam.tolist(),
             "target_base_m": info["target_base_m"].tolist(),
+            "goal_base_m": None,
             "joint_goals_rad": info["joints_rad"].tolist(),
             "tip_base_m": info["tip_base_m"].tolist(),
             "steps": int(info["steps"]),
@@ -166,4 +173,60 @@ def predict(
                 f"{tolerance_m * 1000:g} mm (the model's held-out success is in its metrics)"
             )
         results.append(result)
+    return results
+
+
+def predict_transform(
+    loaded: LoadedModel,
+    targets_cam_m: np.ndarray,
+    T_base_cam: np.ndarray,
+    camera: CameraPose | None = None,
+) -> list[dict[str, Any]]:
+    """Joint goals through the fitted ``T_base_cam``, no policy: goal = R p_cam + t, IK from the
+    home pose, one movej in the physics simulator; the error is the settled tip's distance from
+    the target where the true camera (the model's, or ``camera``) puts it.
+
+    Every goal is solved before anything moves: raises TargetOutOfReach naming the first target
+    whose goal has no joint solution. There is no box check as in policy mode: the arm goes
+    wherever IK reaches, though the calibration's accuracy was measured inside the box.
+    """
+    true_camera = camera or loaded.camera
+    targets_cam_m = np.asarray(targets_cam_m, float)
+    goals_base_m = transform(T_base_cam, targets_cam_m)
+    tolerance_m = loaded.spec.tolerance_m
+    results = []
+    with loaded.env() as env:  # only its arm and home pose: no episode runs
+        q_goals_rad = []
+        for i, goal_base_m in enumerate(goals_base_m):
+            try:
+                q_goals_rad.append(kinematics.ik(goal_base_m, env.q_home_rad))
+            except kinematics.Unreachable as exc:
+                which = f"targets[{i}]: " if len(goals_base_m) > 1 else ""
+                raise TargetOutOfReach(
+                    f"{which}mapped through the model's calibration the target is "
+                    f"{np.round(goal_base_m, 5).tolist()} m (base frame), which the arm cannot reach: {exc}"
+                ) from exc
+        for p_cam, goal_base_m, q_goal_rad in zip(targets_cam_m, goals_base_m, q_goals_rad):
+            target_base_m = true_camera.to_base(p_cam)
+            tip_base_m = movej_from_home(env.sim, env.q_home_rad, q_goal_rad)
+            error_m = float(np.linalg.norm(tip_base_m - target_base_m))
+            reached = error_m <= tolerance_m
+            results.append({
+                "model_id": loaded.model_id,
+                "mode": "transform",
+                "target_cam_m": p_cam.tolist(),
+                "target_base_m": target_base_m.tolist(),
+                "goal_base_m": goal_base_m.tolist(),
+                "joint_goals_rad": q_goal_rad.tolist(),
+                "tip_base_m": tip_base_m.tolist(),
+                "steps": 1,
+                "reached": reached,
+                "final_error_m": error_m,
+                "detail": None if reached else (
+                    f"through the stored calibration the tip ended {error_m * 1000:.2f} mm from the "
+                    f"target, outside the model's tolerance of {tolerance_m * 1000:g} mm: the camera "
+                    "has moved since training, or the calibration is that far off here (its touch "
+                    "test is in GET /models/{id}/calibration)"
+                ),
+            })  # fmt: skip
     return results

@@ -63,6 +63,14 @@ class Settings(BaseSettings):
     recorded_episodes: int = Field(
         20, ge=1, le=1000, description="evaluation episodes written to each job's MCAP"
     )
+    # After training, the worker fits T_base_cam from this many policy episodes (physics sim) and
+    # checks it by touching this many new targets; the report is stored with the model.
+    calibration_targets: int = Field(
+        200, ge=3, le=10_000, description="policy episodes (point pairs) of a model's calibration"
+    )
+    calibration_touches: int = Field(
+        100, ge=1, le=10_000, description="touch-test targets checking a model's calibration"
+    )
     predict_cache_models: int = Field(8, ge=1, description="policies kept loaded for /predict")
     predict_max_targets: int = Field(256, ge=1, description="targets one POST /predict may carry")
 
@@ -78,11 +86,10 @@ class Settings(BaseSettings):
         return self
 
     def job_timeout_s(self, max_seconds: float, eval_episodes: int) -> int:
-        return int(
-            max_seconds
-            + self.job_timeout_margin_s
-            + self.job_timeout_per_eval_episode_s * (eval_episodes + self.recorded_episodes)
-        )
+        # A calibration target is one more episode and a touch one movej: each gets an
+        # evaluation episode's allowance, as the recorded episodes do.
+        episodes = eval_episodes + self.recorded_episodes + self.calibration_targets + self.calibration_touches
+        return int(max_seconds + self.job_timeout_margin_s + self.job_timeout_per_eval_episode_s * episodes)
 
 
 @lru_cache

@@ -109,22 +109,32 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def register_untrained_model(sessions, spec_json: dict) -> str:
-    """A model straight into the registry (an untrained policy): a model to serve without a
-    training run. Returns the model id."""
-    import io
-
+def untrained_policy(spec):
+    """A real policy network of the spec's shape with seeded random weights: no training run."""
     import torch
 
     from services.agents.ppo import ActorCritic, Policy
+    from services.env import target_box
+
+    lo, hi = target_box(spec)
+    n_act = int((hi > lo).sum())
+    torch.manual_seed(0)
+    return Policy(ActorCritic(3 + n_act, n_act), spec.model_dump(mode="json"))
+
+
+def register_untrained_model(sessions, spec_json: dict, calibration: dict | None = None) -> str:
+    """A model straight into the registry (an untrained policy): a model to serve without a
+    training run. ``calibration`` is what the worker would store (None: none, as before migration
+    0002). Returns the model id."""
+    import io
+
     from services.registry import jobs
     from services.spec import JobSpec
     from worker.tasks import geometry
 
     spec = JobSpec.model_validate(spec_json)
-    torch.manual_seed(0)
     weights = io.BytesIO()
-    Policy(ActorCritic(4, spec.dimension), spec.model_dump(mode="json")).save(weights)
+    untrained_policy(spec).save(weights)
     metrics = {"success_rate": 0.0, "median_error_mm": 50.0, "p95_error_mm": 90.0, "mean_return": 0.0,
                "return_variance": 0.0, "train_seconds": 0.0, "episodes": 0}  # fmt: skip
     with sessions() as session:
@@ -136,7 +146,7 @@ def register_untrained_model(sessions, spec_json: dict) -> str:
             metrics=metrics, curve={}, geometry=geometry(spec), weights=weights.getvalue(),
             artifacts={"curve.png": ("image/png", b"\x89PNG fake"),
                        "recording.mcap": ("application/octet-stream", b"mcap")},
-            progress={},
+            progress={}, calibration=calibration,
         ))  # fmt: skip
         session.commit()
     return model_id

@@ -15,6 +15,7 @@ from sqlalchemy import update
 
 from services.agents.ppo import ActorCritic, Policy
 from services.registry import jobs
+from services.registry.migrate import head_revision
 from services.registry.tables import Model
 from services.spec import JobSpec
 from worker.tasks import geometry
@@ -173,7 +174,8 @@ def test_cancel_queued_then_cancel_again_is_409(client):
     "method, path",
     [("get", "/jobs/nope"), ("post", "/jobs/nope/cancel"), ("get", "/jobs/nope/recording.mcap"),
      ("get", "/models/nope"), ("get", "/models/nope/weights"), ("get", "/models/nope/curve.png"),
-     ("get", "/predict?model_id=nope&target=0,0,0")],
+     ("get", "/models/nope/calibration"), ("get", "/predict?model_id=nope&target=0,0,0"),
+     ("get", "/predict?model_id=nope&target=0,0,0&mode=transform")],
 )  # fmt: skip
 def test_unknown_ids_are_404(client, method, path):
     r = getattr(client, method)(path)
@@ -206,7 +208,7 @@ def test_healthz_reports_database_and_redis(client, settings):
     h = client.get("/healthz")
     assert h.status_code == 200
     assert h.json()["database"]["ok"] and h.json()["redis"]["ok"]
-    assert "0001" in h.json()["database"]["detail"]
+    assert f"revision {head_revision()}" in h.json()["database"]["detail"]
 
 
 def test_healthz_503_when_redis_is_down(settings):
@@ -229,7 +231,8 @@ def test_openapi_docs(client):
     paths = client.get("/openapi.json").json()["paths"]
     for path in ("/jobs", "/jobs/{job_id}", "/jobs/{job_id}/cancel", "/jobs/{job_id}/recording.mcap",
                  "/models", "/models/{model_id}", "/models/{model_id}/weights",
-                 "/models/{model_id}/curve.png", "/predict", "/healthz"):  # fmt: skip
+                 "/models/{model_id}/curve.png", "/models/{model_id}/calibration", "/predict",
+                 "/healthz"):  # fmt: skip
         assert path in paths, path
 
 

@@ -63,6 +63,15 @@ def test_kabsch_refuses_collinear_points():
         kabsch(p_m, p_m)
 
 
+@pytest.mark.parametrize("noise_mm", [0.0, 0.5])
+def test_a_1d_model_is_refused_before_any_episode(noise_mm):
+    """Its tips lie on a line; on the physics sim the servos scatter them a few micrometres off it,
+    enough to pass Kabsch's collinearity test and give a rotation that is pure noise."""
+    spec = JobSpec.model_validate({"dimension": 1})
+    with pytest.raises(DegeneratePoints, match="lie on a line.*train a 2-D or 3-D model"):
+        calibrate(OracleController(spec), spec, n_targets=30, noise_mm=noise_mm, n_touches=5)
+
+
 def test_fit_rejects_planted_outliers():
     rng = np.random.default_rng(2)
     T_base_cam = random_transform(rng)

@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 from services.agents.ppo import Policy
 from services.camera import CameraPose
 from services.robot.kinematics import fk
-from tests.conftest import SMALL_JOB, wait_for_status
+from tests.conftest import SMALL_JOB, TINY_JOB, wait_for_status
 
 pytestmark = pytest.mark.slow
 
@@ -67,6 +67,14 @@ def test_train_register_predict_record(make_service, database_url):
     batch = httpx.post(f"{base}/predict", json={"model_id": model_id, "targets_cam_m": [target_cam_m.tolist()] * 2})
     assert batch.status_code == 200 and len(batch.json()["results"]) == 2
 
+    # A 1-D model is registered without a calibration, and says why; transform mode refuses it.
+    calibration = httpx.get(f"{base}/models/{model_id}/calibration").json()
+    assert calibration["status"] == "unavailable" and "line" in calibration["reason"], calibration
+    assert model["calibration"]["status"] == "unavailable"
+    r = httpx.get(f"{base}/predict", params={"model_id": model_id, "target": ",".join(map(str, target_cam_m)),
+                                             "mode": "transform"})  # fmt: skip
+    assert r.status_code == 409 and "2-D or 3-D" in r.json()["detail"]
+
     weights = httpx.get(f"{base}/models/{model_id}/weights")
     assert weights.headers["X-Weights-SHA256"] == model["weights_sha256"]
     assert Policy.load(io.BytesIO(weights.content)).spec["dimension"] == 1
@@ -85,6 +93,43 @@ def test_train_register_predict_record(make_service, database_url):
     assert [j["id"] for j in listed["items"]] == [job_id]
     health = httpx.get(f"{base}/healthz").json()
     assert health["database"]["ok"] and health["redis"]["ok"]
+
+
+def test_worker_calibrates_a_2d_model_and_predict_uses_it(make_service, database_url):
+    """A 2-D model trained for a few seconds: the policy is poor, but its tips are spread over the
+    box and the camera sees each one, so the fit is exact with a noiseless camera."""
+    service = make_service(database_url, HANDEYE_CALIBRATION_TARGETS="60", HANDEYE_CALIBRATION_TOUCHES="20")
+    service.start_api()
+    service.start_worker()
+    base = service.base_url
+    job_id = httpx.post(f"{base}/jobs", json={**TINY_JOB, "dimension": 2}).json()["id"]
+    job = wait_for_status(base, job_id, {"succeeded", "failed"}, timeout_s=120)
+    assert job["status"] == "succeeded", (job["error"], service.logs("worker0"))
+    model_id = job["model_id"]
+
+    calibration = httpx.get(f"{base}/models/{model_id}/calibration").json()
+    assert calibration["status"] == "ok", calibration
+    assert calibration["pairs_used"] == 60 and calibration["touches"] == 20  # the settings reached it
+    assert calibration["rotation_error_deg"] < 1e-6 and calibration["translation_error_mm"] < 1e-6
+    assert calibration["touch_median_error_mm"] < 0.05 and calibration["touches_unreachable"] == 0
+    model = httpx.get(f"{base}/models/{model_id}").json()
+    assert model["calibration"]["rotation_error_deg"] == calibration["rotation_error_deg"]
+    assert '"msg": "calibrated"' in service.logs("worker0")
+
+    lo, hi = np.array(model["target_box_base_m"]["lo"]), np.array(model["target_box_base_m"]["hi"])
+    camera = CameraPose.from_quaternion(**model["camera_pose_base"])
+    target_base_m = lo + 0.7 * (hi - lo)
+    target_cam_m = camera.to_camera(target_base_m)
+    r = httpx.get(f"{base}/predict", params={"model_id": model_id, "target": ",".join(map(str, target_cam_m)),
+                                             "mode": "transform"})  # fmt: skip
+    assert r.status_code == 200, r.text
+    answer = r.json()
+    assert answer["mode"] == "transform" and answer["reached"] and answer["final_error_m"] < 1e-4
+    tip_base_m, _ = fk(answer["joint_goals_rad"])
+    assert np.linalg.norm(tip_base_m - target_base_m) < 1e-3, answer
+    batch = httpx.post(f"{base}/predict", json={"model_id": model_id, "targets_cam_m": [target_cam_m.tolist()],
+                                                "mode": "transform"})  # fmt: skip
+    assert batch.status_code == 200 and batch.json()["results"][0]["joint_goals_rad"] == answer["joint_goals_rad"]
 
 
 def _wait_running_with_progress(base: str, job_id: str) -> dict:

@@ -3,7 +3,8 @@ not) never get a 500, and every answer (status, headers, content type, body) mat
 
 The app runs in-process on a real SQLite file and the real Redis (a queue of the test's own), with
 budget ceilings so small that nothing it accepts could be a long training job, and no worker: what
-POST /jobs admits only waits in the queue, which is deleted afterwards. Bounded: a few dozen
+POST /jobs admits only waits in the queue, which is deleted afterwards. The registered model is a
+calibrated 2-D one, so both /predict modes answer. Bounded: a few dozen
 examples per operation.
 
 Every default check runs but one: ``positive_data_acceptance`` (a schema-valid request must not be
@@ -25,7 +26,9 @@ from hypothesis.errors import Unsatisfiable
 
 from api.main import create_app
 from services.registry.models import get_model
-from tests.conftest import TINY_JOB, register_untrained_model
+from services.spec import JobSpec
+from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
+from worker.tasks import calibration_record
 
 KEY = "fuzz-key"  # with it set, schemathesis also checks that guarded operations refuse bad keys
 
@@ -49,7 +52,11 @@ def _known_ids(case, ids: dict[str, str]) -> None:
 
 
 def test_no_500_and_every_answer_matches_the_schema(app):
-    model_id = register_untrained_model(app.state.sessions, TINY_JOB)
+    # 2-D with the calibration the worker stores, so /predict?mode=transform answers too, not 409.
+    spec = JobSpec.model_validate({**TINY_JOB, "dimension": 2})
+    few = app.state.settings.model_copy(update={"calibration_targets": 20, "calibration_touches": 5})
+    calibration = calibration_record("fuzz", untrained_policy(spec), spec, few)
+    model_id = register_untrained_model(app.state.sessions, spec.model_dump(mode="json"), calibration)
     with app.state.sessions() as session:
         ids = {"model_id": model_id, "job_id": get_model(session, model_id).job_id}
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)

@@ -1,6 +1,7 @@
 """Admission limits and the registry database under stress, on real SQLite, PostgreSQL and Redis:
 every refusal names its limit and value; concurrent writers neither corrupt the database nor lock
-the API out; a database made by the first migration upgrades with its data intact."""
+the API out; a database made by the first migration upgrades with its data intact, and the
+calibration migration (0002) goes down and up again without losing a row."""
 
 from __future__ import annotations
 
@@ -11,14 +12,16 @@ import threading
 from datetime import datetime
 
 import pytest
+from alembic import command
 from alembic.script import ScriptDirectory
 from fastapi.testclient import TestClient
-from sqlalchemy import text
+from sqlalchemy import inspect, text
 
 from api.main import create_app
 from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
+from services.registry.calibration import record_of
 from services.registry.models import get_model, load_weights
 from services.registry.tables import Job, JobStatus
 from tests.conftest import REPO, TINY_JOB
@@ -194,5 +197,44 @@ def test_a_database_made_by_the_first_migration_upgrades_with_its_data(database_
         assert done.model_id == "b" * 32 and waiting.status == JobStatus.queued and waiting.max_attempts == 2
         model = get_model(session, "b" * 32)
         assert load_weights(session, model) == weights and model.metrics == {"success_rate": 1.0}
+        # 0002's column: the old model has no calibration, and says why.
+        assert model.calibration is None
+        assert record_of(model)["status"] == "unavailable" and "0002" in record_of(model)["reason"]
         assert jobs.claim(session, "c" * 32, "h:2") == 1  # the old queued job still runs
+    engine.dispose()
+
+
+def test_calibration_migration_downgrades_and_upgrades_with_the_data(database_url):
+    engine = make_engine(database_url)
+    upgrade(engine)
+    sessions = make_sessionmaker(engine)
+    calibration = {"status": "ok", "T_base_cam": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]}
+    with sessions() as session:
+        job = jobs.create_job(session, TINY_JOB, "key-2", 1)
+        session.commit()
+        attempt = jobs.claim(session, job.id, "h:1")
+        model_id = jobs.succeed(session, job.id, attempt, jobs.Registration(
+            algorithm="ppo", dimension=2, spec=TINY_JOB, metrics={"success_rate": 0.5}, curve={},
+            geometry={}, weights=b"w" * 64, artifacts={"curve.png": ("image/png", b"png")}, progress={},
+            calibration=calibration,
+        ))  # fmt: skip
+        session.commit()
+        assert get_model(session, model_id).calibration == calibration
+
+    with engine.connect() as connection:  # on SQLite a table copy, with the foreign keys on
+        command.downgrade(alembic_config(connection), _first_revision())
+        connection.commit()
+    assert current_revision(engine) == _first_revision()
+    assert "calibration" not in {c["name"] for c in inspect(engine).get_columns("models")}
+    assert {u["name"] for u in inspect(engine).get_unique_constraints("models")} == {"uq_models_job_id"}
+    assert [fk["referred_table"] for fk in inspect(engine).get_foreign_keys("models")] == ["jobs"]
+    with engine.connect() as c:
+        row = c.execute(text("SELECT job_id, weights, metrics FROM models WHERE id = :id"), {"id": model_id}).one()
+    assert row.job_id == job.id and bytes(row.weights) == b"w" * 64
+
+    upgrade(engine)
+    with sessions() as session:
+        model = get_model(session, model_id)
+        assert model.calibration is None and load_weights(session, model) == b"w" * 64
+        assert session.get(Job, job.id).model_id == model_id
     engine.dispose()

@@ -25,11 +25,13 @@ import torch
 from rq.timeouts import JobTimeoutException
 from sqlalchemy.orm import Session, sessionmaker
 
+from services.calibration import DegeneratePoints, calibrate
 from services.camera import CameraPose
 from services.env import target_box
 from services.evaluation import held_out_targets, run_episodes
 from services.plots import plot_learning_curve
 from services.recording import write_recording
+from services.registry import calibration as stored_calibration
 from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.tables import Job
@@ -136,8 +138,8 @@ def _reason(exc: BaseException, settings: Settings, spec: dict[str, Any]) -> str
         limit_s = settings.job_timeout_s(spec["budget"]["max_seconds"], spec["eval_episodes"])
         return (
             f"the job ran past its hard limit of {limit_s} s (budget.max_seconds plus "
-            "HANDEYE_JOB_TIMEOUT_MARGIN_S for evaluation and recording); lower eval_episodes or "
-            "raise HANDEYE_JOB_TIMEOUT_MARGIN_S"
+            "HANDEYE_JOB_TIMEOUT_MARGIN_S for evaluation, recording and calibration); lower "
+            "eval_episodes or HANDEYE_CALIBRATION_TARGETS, or raise HANDEYE_JOB_TIMEOUT_MARGIN_S"
         )
     if isinstance(exc, (KeyboardInterrupt, SystemExit)):
         return "the worker was shut down mid-job (SIGINT or SIGTERM); resubmit the job"
@@ -159,6 +161,7 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
     with tempfile.TemporaryDirectory() as tmp:
         png = plot_learning_curve(result.curve, Path(tmp) / "curve.png", _title(job_id, spec)).read_bytes()
     log.info("recorded", extra={"job_id": job_id, "episodes": n, "seconds": time.perf_counter() - t0})
+    calibration = calibration_record(job_id, result.policy, spec, settings)
     metrics = _finite(result.metrics)
     final_progress = {
         "episodes": metrics["episodes"],
@@ -181,7 +184,47 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
             "curve.png": ("image/png", png),
         },
         progress=final_progress,
+        calibration=calibration,
     )
+
+
+def calibration_record(job_id: str, policy, spec: JobSpec, settings: Settings) -> dict[str, Any]:
+    """What the registry stores as the model's calibration: ``T_base_cam`` fitted from the policy's
+    episodes and its accuracy (status ok), or why there is none (status unavailable).
+
+    It never fails the job: the policy is worth registering without a calibration. The one
+    exception is RQ's hard timeout, which stops the job here as anywhere else.
+    """
+    t0 = time.perf_counter()
+    try:
+        report = calibrate(
+            policy, spec, settings.calibration_targets, spec.eval_seed, n_touches=settings.calibration_touches
+        )
+    except JobTimeoutException:
+        raise
+    except DegeneratePoints as exc:
+        log.info("not calibrated: %s", exc, extra={"job_id": job_id})
+        return stored_calibration.unavailable(str(exc))
+    except Exception as exc:
+        log.exception("calibration failed; registering the model without it", extra={"job_id": job_id})
+        return stored_calibration.unavailable(
+            f"the calibration failed ({type(exc).__name__}: {exc}); the model was registered "
+            f"without one, and the worker log has the traceback under job id {job_id}"
+        )
+    seconds = time.perf_counter() - t0
+    log.info(
+        "calibrated",
+        extra={
+            "job_id": job_id,
+            "seconds": round(seconds, 3),
+            "pairs": report["pairs_used"],
+            "touches": report["touches"],
+            "rotation_error_deg": report["rotation_error_deg"],
+            "translation_error_mm": report["translation_error_mm"],
+            "touch_median_error_mm": report["touch_median_error_mm"],
+        },
+    )
+    return _finite({"status": stored_calibration.OK, **report, "seconds": seconds})
 
 
 def geometry(spec: JobSpec) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""``/models``: trained models, their metrics and geometry, weights and learning curves."""
+"""``/models``: trained models, their metrics and geometry, calibration, weights and learning curves."""
 
 from __future__ import annotations
 
@@ -9,7 +9,15 @@ from sqlalchemy.orm import Session
 
 from api.deps import ApiKeyDep, ReadSessionDep
 from api.responses import CORRUPT, INVALID, NOT_FOUND, UNAUTHORIZED, conflict
-from api.schemas import MAX_OFFSET, ModelList, ModelOut
+from api.schemas import (
+    MAX_OFFSET,
+    CalibrationOk,
+    CalibrationOut,
+    CalibrationUnavailableOut,
+    ModelList,
+    ModelOut,
+    calibration_out,
+)
 from services.registry.models import WeightsCorrupt, get_artifact, get_model, list_models, load_weights
 from services.registry.tables import Job, JobStatus, Model
 
@@ -54,6 +62,19 @@ def list_all(
 @router.get("/{model_id}", response_model=ModelOut, responses={**NOT_FOUND, **_STILL_TRAINING})
 def get_one(model_id: str, session: ReadSessionDep) -> ModelOut:
     return ModelOut.from_row(find_model(session, model_id))
+
+
+@router.get(
+    "/{model_id}/calibration", response_model=CalibrationOut, responses={**NOT_FOUND, **_STILL_TRAINING}
+)
+def get_calibration(model_id: str, session: ReadSessionDep) -> CalibrationOk | CalibrationUnavailableOut:
+    """The camera pose ``T_base_cam`` the worker fitted from the policy's episodes after training,
+    with its accuracy (fit residuals, touch test, errors against the simulator's true camera).
+
+    Always 200 for a registered model: ``status`` is ``ok`` with the report, or ``unavailable``
+    with the ``reason`` (a 1-D model, whose targets lie on a line; a calibration that failed; a
+    model registered before calibrations were stored). ``/predict?mode=transform`` uses it."""
+    return calibration_out(find_model(session, model_id))
 
 
 @router.get(

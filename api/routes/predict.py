@@ -1,4 +1,5 @@
-"""``/predict``: joint goals for camera-seen targets, from a registered policy run closed-loop."""
+"""``/predict``: joint goals for camera-seen targets, from a registered policy run closed-loop
+(``mode=policy``) or from the model's stored calibration (``mode=transform``)."""
 
 from __future__ import annotations
 
@@ -13,15 +14,23 @@ from pydantic import ValidationError
 from api.deps import CacheDep, ReadSessionDep, SettingsDep
 from api.routes.models import checked_weights, find_model
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
-from api.schemas import CameraPlacement, PredictBatchIn, PredictBatchOut, PredictOut
+from api.schemas import (
+    MODE_DESCRIPTION,
+    CameraPlacement,
+    PredictBatchIn,
+    PredictBatchOut,
+    PredictMode,
+    PredictOut,
+)
 from services import predict as predictor
 from services.camera import CameraPose
+from services.registry.calibration import CalibrationUnavailable, fitted_T_base_cam
 
 router = APIRouter(prefix="/predict", tags=["predict"])
 _ERRORS = {
     **NOT_FOUND,
-    **conflict("the model's job is still training, or the model is from a version whose spec "
-               "this one cannot read"),
+    **conflict("the model's job is still training, the model is from a version whose spec "
+               "this one cannot read, or mode=transform and the model has no calibration"),
     **INVALID,
     **CORRUPT,
 }  # fmt: skip
@@ -70,14 +79,28 @@ def _pose(camera: CameraPlacement | None) -> CameraPose | None:
     return CameraPose.from_quaternion(camera.position_m, camera.quaternion_wxyz)
 
 
-def _run(session, cache, model_id: str, targets_cam_m, camera: CameraPose | None, loc) -> list[dict]:
+def _run(
+    session, cache, model_id: str, targets_cam_m, camera: CameraPose | None, loc, mode: PredictMode
+) -> list[dict]:
     model = find_model(session, model_id)
+    T_base_cam = None
+    if mode == "transform":
+        try:
+            T_base_cam = fitted_T_base_cam(model)
+        except CalibrationUnavailable as exc:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"{exc}. mode=transform maps targets through it; use mode=policy (the default) for this model",
+            ) from exc
     try:
         loaded = cache.get(model.id, model.weights_sha256, lambda: checked_weights(session, model))
     except predictor.ModelIncompatible as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    targets_cam_m = np.asarray(targets_cam_m, float)
     try:
-        return predictor.predict(loaded, np.asarray(targets_cam_m, float), camera)
+        if T_base_cam is None:
+            return predictor.predict(loaded, targets_cam_m, camera)
+        return predictor.predict_transform(loaded, targets_cam_m, T_base_cam, camera)
     except predictor.TargetOutOfReach as exc:
         raise RequestValidationError([{"loc": loc, "type": "out_of_reach", "msg": str(exc)}]) from exc
 
@@ -94,11 +117,12 @@ def predict_one(
     camera_quaternion_wxyz: Annotated[
         str | None, Query(description="w,x,y,z: a moved camera's orientation R_base_cam")
     ] = None,
+    mode: Annotated[PredictMode, Query(description=MODE_DESCRIPTION)] = "policy",
 ) -> PredictOut:
     """Six joint goals that bring the needle tip to one camera-seen target."""
     target_cam_m = _csv("target", target, 3)
     camera = _placement(camera_position_m, camera_quaternion_wxyz)
-    (result,) = _run(session, cache, model_id, [target_cam_m], camera, ("query", "target"))
+    (result,) = _run(session, cache, model_id, [target_cam_m], camera, ("query", "target"), mode)
     return PredictOut(**result)
 
 
@@ -106,7 +130,8 @@ def predict_one(
 def predict_batch(
     body: PredictBatchIn, session: ReadSessionDep, cache: CacheDep, settings: SettingsDep
 ) -> PredictBatchOut:
-    """Joint goals for several camera-seen targets (one closed-loop episode each)."""
+    """Joint goals for several camera-seen targets (one closed-loop episode each, or one movej
+    each through the calibration with ``"mode": "transform"``)."""
     if len(body.targets_cam_m) > settings.predict_max_targets:
         raise RequestValidationError([{
             "loc": ("body", "targets_cam_m"), "type": "too_long",
@@ -114,6 +139,7 @@ def predict_batch(
                    f"(HANDEYE_PREDICT_MAX_TARGETS); got {len(body.targets_cam_m)}",
         }])  # fmt: skip
     results = _run(
-        session, cache, body.model_id, body.targets_cam_m, _pose(body.camera), ("body", "targets_cam_m")
-    )
+        session, cache, body.model_id, body.targets_cam_m, _pose(body.camera), ("body", "targets_cam_m"),
+        body.mode,
+    )  # fmt: skip
     return PredictBatchOut(model_id=body.model_id, results=[PredictOut(**r) for r in results])

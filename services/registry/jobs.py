@@ -144,6 +144,8 @@ class Registration:
     weights: bytes
     artifacts: dict[str, tuple[str, bytes]]  # name -> (media type, content)
     progress: dict[str, Any]
+    # The worker always gives one (status ok or unavailable); None stores "never calibrated".
+    calibration: dict[str, Any] | None = None
 
 
 def succeed(session: Session, job_id: str, attempt: int, reg: Registration) -> str | None:
@@ -162,6 +164,7 @@ def succeed(session: Session, job_id: str, attempt: int, reg: Registration) -> s
         metrics=reg.metrics,
         curve=reg.curve,
         geometry=reg.geometry,
+        calibration=reg.calibration,
         weights=reg.weights,
         weights_sha256=hashlib.sha256(reg.weights).hexdigest(),
         weights_size_bytes=len(reg.weights),

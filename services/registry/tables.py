@@ -115,6 +115,9 @@ class Model(Base):
     curve: Mapped[dict[str, Any]]
     # The geometry a client needs for its own forward kinematics, frozen at training time.
     geometry: Mapped[dict[str, Any]]
+    # T_base_cam fitted from the policy after training, or why there is none (a 1-D model);
+    # NULL for models registered before migration 0002. See services/registry/calibration.py.
+    calibration: Mapped[dict[str, Any] | None]
     weights_sha256: Mapped[str] = mapped_column(String(64))
     weights_size_bytes: Mapped[int] = mapped_column(Integer)
     weights: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
