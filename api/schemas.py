@@ -250,6 +250,19 @@ class PredictBatchIn(BaseModel):
     mode: PredictMode = Field("policy", description=MODE_DESCRIPTION)
 
 
+class TrainedRange(BaseModel):
+    rotation_deg: float = Field(description="+- degrees about each camera axis")
+    position_m: float = Field(description="+- metres along each base axis")
+
+
+class Placement(BaseModel):
+    rotation_deg: Vec3 = Field(description="the camera's turn from the model's nominal camera, "
+                               "intrinsic x-y-z about the camera axes")  # fmt: skip
+    offset_m: Vec3 = Field(description="the camera's shift from the nominal, base frame")
+    trained_range: TrainedRange = Field(description="the placements the model was trained on")
+    inside_trained_range: bool
+
+
 class PredictOut(BaseModel):
     model_id: str
     mode: PredictMode
@@ -263,6 +276,7 @@ class PredictOut(BaseModel):
     steps: int = Field(description="policy steps taken; 1 in transform mode (one movej)")
     reached: bool
     final_error_m: float = Field(description="tip-target distance at the end (simulator truth)")
+    placement: Placement = Field(description="the camera used, against the model's trained range")
     detail: str | None = Field(description="why the target was not reached, if it was not")
 
 

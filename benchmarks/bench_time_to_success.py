@@ -3,6 +3,7 @@ held-out success at 5 mm first reaches 0.95 and 0.99.
 
     python benchmarks/bench_time_to_success.py --ours-seeds 0 1 2 --peer-seeds 0 --cap-seconds 600
     python benchmarks/bench_time_to_success.py --peers sb3-ppo --peer-seeds 0 1 2   # the close peer
+    python benchmarks/bench_time_to_success.py --fast ...   # also ours with PPOConfig.fast()
 
 Every run is the default job spec (3-D, DASS reward and action, physics, 5 mm) with the algorithm
 and seed changed. Every ``--check-every`` training episodes (at the first report after it) the live
@@ -33,6 +34,7 @@ from typing import Any
 
 THRESHOLDS = (0.95, 0.99)
 PEERS = ("sac", "ddpg", "sb3-ppo")
+OURS = ("ppo", "ppo-fast")  # ppo-fast: our PPO with PPOConfig.fast(), the reach-only recipe
 
 
 def run(algorithm: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
@@ -45,8 +47,12 @@ def run(algorithm: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
     from services.training import learn
 
     torch.set_num_threads(1)
-    raw: dict[str, Any] = {"algorithm": algorithm, "dimension": 3, "seed": seed}
-    if algorithm == "ppo" and args["ours_ppo"]:
+    from services.agents.ppo import PPOConfig
+
+    raw: dict[str, Any] = {"algorithm": "ppo" if algorithm in OURS else algorithm, "dimension": 3, "seed": seed}
+    if algorithm == "ppo-fast":
+        raw["ppo"] = asdict(PPOConfig.fast())
+    elif algorithm == "ppo" and args["ours_ppo"]:
         raw["ppo"] = args["ours_ppo"]
     if args["peer_config"] == "sb3":
         raw["sb3"] = {name: asdict(cls.sb3_defaults()) for name, cls in
@@ -102,20 +108,26 @@ def main() -> None:
     parser.add_argument("--ours-seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--peer-seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--peers", nargs="+", default=list(PEERS), choices=PEERS)
+    parser.add_argument("--off-policy-seeds", nargs="+", type=int,
+                        help="seeds of SAC and DDPG, if not --peer-seeds (they run to the cap)")  # fmt: skip
     parser.add_argument("--cap-seconds", type=float, default=600.0, help="training time cap a run")
     parser.add_argument("--check-every", type=int, default=500, help="episodes between checks")
     parser.add_argument("--check-episodes", type=int, default=300, help="held-out targets a check")
     parser.add_argument("--peer-config", choices=["sb3", "table1"], default="sb3")
     parser.add_argument("--ours-ppo", type=json.loads, default={},
                         help="overrides of our PPOConfig, as JSON")  # fmt: skip
+    parser.add_argument("--fast", action="store_true", help="also run ours with PPOConfig.fast()")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", help="also write every run (with its checks) to this file")
     args = parser.parse_args()
     settings = {k: getattr(args, k) for k in
                 ("cap_seconds", "check_every", "check_episodes", "peer_config", "ours_ppo")}  # fmt: skip
 
-    jobs = [("ppo", s) for s in args.ours_seeds]
-    jobs += [(a, s) for s in args.peer_seeds for a in args.peers]
+    ours = ["ppo", "ppo-fast"] if args.fast else ["ppo"]
+    jobs = [(a, s) for s in args.ours_seeds for a in ours]
+    for a in args.peers:
+        seeds = args.off_policy_seeds if a in ("sac", "ddpg") and args.off_policy_seeds else args.peer_seeds
+        jobs += [(a, s) for s in seeds]
     jobs.sort(key=lambda job: job[1])  # interleaved by seed
     print(f"machine: nproc {os.cpu_count()}, processor {platform.processor() or platform.machine()!r}, "
           f"python {platform.python_version()}; load average at start {os.getloadavg()}")  # fmt: skip
@@ -129,7 +141,7 @@ def main() -> None:
             r = future.result()
             results.append(r)
             print(f"done {r['algorithm']} seed {r['seed']}: " + ", ".join(
-                f"{t}: {r['reached'][t]['seconds']:.0f} s" if t in r["reached"] else f"{t}: > cap"
+                f"{t}: {r['reached'][t]['seconds']:.1f} s" if t in r["reached"] else f"{t}: > cap"
                 for t in THRESHOLDS), flush=True)  # fmt: skip
     print(f"wall time of the benchmark {time.perf_counter() - t0:.0f} s; load average at end "
           f"{os.getloadavg()}\n")  # fmt: skip
@@ -138,11 +150,11 @@ def main() -> None:
     print("| algorithm | seed | s to 0.95 | steps to 0.95 | s to 0.99 | steps to 0.99 | "
           "confirm success (1000) | confirm median mm |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|")
-    for r in sorted(results, key=lambda r: (r["algorithm"] != "ppo", r["algorithm"], r["seed"])):
+    for r in sorted(results, key=lambda r: (r["algorithm"] not in OURS, r["algorithm"], r["seed"])):
         cells = []
         for t in THRESHOLDS:
             hit = r["reached"].get(t)
-            cells += [f"{hit['seconds']:.0f}", str(hit["env_steps"])] if hit else \
+            cells += [f"{hit['seconds']:.1f}", str(hit["env_steps"])] if hit else \
                 [f"> {cap:.0f}", f"> {r['env_steps']}"]  # fmt: skip
         c = r["confirm"]
         cells += [f"{c['success_rate']:.3f}", f"{c['median_error_mm']:.2f}"] if c else ["-", "-"]
@@ -151,26 +163,27 @@ def main() -> None:
     print("\n| algorithm | seeds | median s to 0.95 | median s to 0.99 | median steps to 0.99 |")
     print("|---|---|---|---|---|")
     medians: dict[str, dict[float, tuple[float, bool]]] = {}
-    for a in ["ppo", *args.peers]:
+    for a in [*ours, *args.peers]:
         runs = [r for r in results if r["algorithm"] == a]
         medians[a] = {t: _median_time(runs, t, "seconds", cap) for t in THRESHOLDS}
         steps, steps_censored = _median_time(runs, 0.99, "env_steps", cap)
-        fmt = lambda m: f"> {m[0]:.0f}" if m[1] else f"{m[0]:.0f}"  # noqa: E731
+        fmt = lambda m: f"> {m[0]:.1f}" if m[1] else f"{m[0]:.1f}"  # noqa: E731
         print(f"| {a} | {len(runs)} | {fmt(medians[a][0.95])} | {fmt(medians[a][0.99])} | "
               f"{'> ' if steps_censored else ''}{steps:.0f} |")  # fmt: skip
 
     print()
-    for t in THRESHOLDS:
-        ours, ours_censored = medians["ppo"][t]
-        best = min(args.peers, key=lambda a: medians[a][t][0])
-        peer, peer_censored = medians[best][t]
-        if ours_censored:
-            print(f"{t}: our PPO did not reach it within the cap; no ratio")
-            continue
-        bound = " (lower bound: the best peer never got there within the cap)" if peer_censored else ""
-        print(f"{t}: best peer {best}; ours / best peer = {ours:.0f} / {peer:.0f} s = "
-              f"{'< ' if peer_censored else ''}{ours / peer:.2f}; speed-up of ours = "
-              f"{'> ' if peer_censored else ''}{peer / ours:.1f}x{bound}")  # fmt: skip
+    for name in ours:
+        for t in THRESHOLDS:
+            mine, mine_censored = medians[name][t]
+            best = min(args.peers, key=lambda a: medians[a][t][0])
+            peer, peer_censored = medians[best][t]
+            if mine_censored:
+                print(f"{name} {t}: did not reach it within the cap; no ratio")
+                continue
+            bound = " (lower bound: the best peer never got there within the cap)" if peer_censored else ""
+            print(f"{name} {t}: best peer {best}; {name} / best peer = {mine:.1f} / {peer:.1f} s = "
+                  f"{'< ' if peer_censored else ''}{mine / peer:.3f}; speed-up = "
+                  f"{'> ' if peer_censored else ''}{peer / mine:.1f}x{bound}")  # fmt: skip
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"settings": settings, "runs": results}, f, indent=1)

@@ -67,3 +67,15 @@ class CameraPose:
 
     def to_base(self, p_cam_m: np.ndarray) -> np.ndarray:
         return self.R_base_cam @ np.asarray(p_cam_m, float) + self.position_m
+
+    def moved(self, rotation_deg, offset_m) -> "CameraPose":
+        """This camera turned by the intrinsic x-y-z angles ``rotation_deg`` about its own axes
+        and shifted by ``offset_m`` along the base axes."""
+        turn = Rotation.from_euler("xyz", np.asarray(rotation_deg, float), degrees=True).as_matrix()
+        return CameraPose(self.position_m + np.asarray(offset_m, float), self.R_base_cam @ turn)
+
+    def offset_from(self, nominal: "CameraPose") -> tuple[np.ndarray, np.ndarray]:
+        """``(rotation_deg, offset_m)`` with ``nominal.moved(rotation_deg, offset_m) == self``."""
+        turn = nominal.R_base_cam.T @ self.R_base_cam
+        rotation_deg = Rotation.from_matrix(turn).as_euler("xyz", degrees=True)
+        return rotation_deg, self.position_m - nominal.position_m

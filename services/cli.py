@@ -59,7 +59,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             "success": f"{p['rolling_success']:.3f}", "return": f"{p['mean_return']:.2f}",
         })  # fmt: skip
 
-    result = train(spec, progress=progress)
+    init = _load_model(args.warm_start)[0] if args.warm_start else None
+    result = train(spec, progress=progress, init=init)
     bar.close()
     result.policy.save(out / "policy.pt")
     (out / "spec.json").write_text(spec.model_dump_json(indent=2))
@@ -71,14 +72,16 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from services.agents import load_policy
-    from services.evaluation import evaluate
-    from services.spec import JobSpec
+    from services.evaluation import evaluate, evaluate_placements
+    from services.spec import CameraRange
 
-    path = Path(args.model)
-    policy = load_policy(path / "policy.pt" if path.is_dir() else path)
-    spec = JobSpec.model_validate(policy.spec)
-    print(json.dumps(evaluate(policy, spec, args.episodes, args.seed)))
+    policy, spec = _load_model(args.model)
+    if args.placements:
+        span = CameraRange(rotation_deg=args.range_deg, position_m=args.range_m)
+        report = evaluate_placements(policy, spec, span, args.placements, args.targets, args.seed)
+    else:
+        report = evaluate(policy, spec, args.episodes, args.seed)
+    print(json.dumps(report))
     return 0
 
 
@@ -197,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-episodes", type=int)
     t.add_argument("--max-seconds", type=float)
     t.add_argument("--stop-at-success", type=float)
+    t.add_argument("--warm-start", help="start from this trained model (a train --out directory)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
@@ -204,6 +208,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     e.add_argument("--episodes", type=int, default=1000)
     e.add_argument("--seed", type=int, default=1_000_003)
+    e.add_argument("--placements", type=int, default=0,
+                   help="evaluate on this many random camera placements instead (unseen ones)")
+    e.add_argument("--targets", type=int, default=20, help="targets per placement")
+    e.add_argument("--range-deg", type=float, default=20.0, help="placements: +- deg per camera axis")
+    e.add_argument("--range-m", type=float, default=0.1, help="placements: +- m per base axis")
     e.set_defaults(func=cmd_evaluate)
 
     x = sub.add_parser("experiment", help="the paper's comparison: a grid of runs, tables, figures")

@@ -23,7 +23,7 @@ from services.camera import CameraPose
 from services.robot import kinematics, workspace
 from services.robot.sim import UR10Sim
 from services.shaping import ActionFunction, RewardFunction
-from services.spec import JobSpec
+from services.spec import CameraRange, JobSpec
 
 ENV_ID = "HandEye-v0"
 
@@ -51,9 +51,11 @@ class HandEyeEnv(gym.Env):
         self.action_fn = ActionFunction(
             self.job.shaping, self.box_lo_m, self.box_hi_m, self.free_axes
         )
-        self.camera = CameraPose.from_quaternion(
+        self.nominal_camera = CameraPose.from_quaternion(
             self.job.camera.position_m, self.job.camera.quaternion_wxyz
         )
+        self.camera = self.nominal_camera
+        self._camera_pinned = False
         self.noise_m = self.job.camera.noise_mm / 1000.0
         self.sim = UR10Sim()
         home_tip_m = (self.box_lo_m + self.box_hi_m) / 2.0
@@ -64,11 +66,14 @@ class HandEyeEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode at the home pose. ``options`` may fix ``target_base_m`` and ``camera``
-        (a :class:`CameraPose`) for this and later episodes' camera."""
+        (a :class:`CameraPose`) for this and later episodes' camera. Without a fixed camera, a
+        spec with ``camera.randomise`` draws a new placement around the nominal each episode."""
         super().reset(seed=seed)
         options = options or {}
         if "camera" in options:
-            self.camera = options["camera"]
+            self.camera, self._camera_pinned = options["camera"], True
+        elif self.job.camera.randomise is not None and not self._camera_pinned:
+            self.camera = random_placement(self.nominal_camera, self.job.camera.randomise, self.np_random)
         if "target_base_m" in options:
             self.target_m = np.asarray(options["target_base_m"], dtype=float)
         else:
@@ -132,6 +137,13 @@ class HandEyeEnv(gym.Env):
             "target_base_m": self.target_m.copy(),
             "steps": self.steps,
         }
+
+
+def random_placement(nominal: CameraPose, span: CameraRange, rng: np.random.Generator) -> CameraPose:
+    """A placement drawn uniformly from the range around ``nominal`` (rotation first, then shift)."""
+    rotation_deg = rng.uniform(-span.rotation_deg, span.rotation_deg, 3)
+    offset_m = rng.uniform(-span.position_m, span.position_m, 3)
+    return nominal.moved(rotation_deg, offset_m)
 
 
 def _distance(a_m: np.ndarray, b_m: np.ndarray) -> float:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from services.camera import CameraPose
-from services.env import HandEyeEnv, target_box
-from services.spec import JobSpec
+from services.env import HandEyeEnv, random_placement, target_box
+from services.spec import CameraRange, JobSpec
 
 
 def run_episodes(
@@ -16,13 +16,14 @@ def run_episodes(
     spec: JobSpec,
     targets_base_m: np.ndarray,
     seed: int,
-    camera: CameraPose | None = None,
+    camera: CameraPose | Sequence[CameraPose] | None = None,
     n_envs: int = 16,
     keep_steps: int = 0,
 ) -> list[dict[str, Any]]:
     """Run one deterministic episode per target, ``n_envs`` at a time (one policy call per step).
 
-    Returns per episode: ``success``, ``final_error_m``, ``steps``, ``return``, final ``joints_rad``
+    ``camera`` is the true camera for every episode, or one per target (None: the spec's, or a
+    random placement per episode when the spec randomises it). Returns per episode: ``success``, ``final_error_m``, ``steps``, ``return``, final ``joints_rad``
     and ``tip_base_m``, and for the first ``keep_steps`` episodes the per-step ``trace``.
     """
     n = len(targets_base_m)
@@ -38,7 +39,7 @@ def run_episodes(
             return
         options: dict[str, Any] = {"target_base_m": targets_base_m[ep]}
         if camera is not None:
-            options["camera"] = camera
+            options["camera"] = camera if isinstance(camera, CameraPose) else camera[ep]
         obs, info = envs[slot].reset(seed=seed + slot if first else None, options=options)
         record = {"return": 0.0, "trace": [] if ep < keep_steps else None, "start": info}
         running[slot] = (ep, obs, record)
@@ -77,6 +78,32 @@ def run_episodes(
 def held_out_targets(spec: JobSpec, episodes: int, seed: int) -> np.ndarray:
     lo_m, hi_m = target_box(spec)
     return np.random.default_rng(seed).uniform(lo_m, hi_m, (episodes, 3))
+
+
+def random_placements(spec: JobSpec, n: int, span: CameraRange, seed: int) -> list[CameraPose]:
+    """``n`` camera placements drawn uniformly from ``span`` around the spec's camera."""
+    nominal = CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
+    rng = np.random.default_rng(seed)
+    return [random_placement(nominal, span, rng) for _ in range(n)]
+
+
+def evaluate_placements(
+    policy, spec: JobSpec, span: CameraRange, placements: int = 200, targets: int = 20, seed: int | None = None
+) -> dict[str, Any]:
+    """Held-out success on ``placements`` random unseen camera placements x ``targets`` targets
+    each; besides the summary, the worst placements' success rates (what a user should look at)."""
+    seed = spec.eval_seed if seed is None else seed
+    cameras = random_placements(spec, placements, span, seed)
+    per_episode = [camera for camera in cameras for _ in range(targets)]
+    results = run_episodes(policy, spec, held_out_targets(spec, len(per_episode), seed), seed, per_episode)
+    by_placement = np.array([r["success"] for r in results], float).reshape(placements, targets).mean(axis=1)
+    return summarise(results) | {
+        "placements": placements,
+        "targets_per_placement": targets,
+        "range": span.model_dump(),
+        "placement_success_min": float(by_placement.min()),
+        "placements_below_0.95": int((by_placement < 0.95).sum()),
+    }
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:

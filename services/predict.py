@@ -27,6 +27,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from services.agents import load_policy
+from services.agents.baselines import SB3Policy
 from services.agents.ppo import Policy
 from services.calibration import movej_from_home, transform
 from services.camera import CameraPose
@@ -47,7 +48,7 @@ class ModelIncompatible(RuntimeError):
 class LoadedModel:
     model_id: str
     weights_sha256: str
-    policy: Policy
+    policy: Policy | SB3Policy
     spec: JobSpec
     box_lo_m: np.ndarray
     box_hi_m: np.ndarray
@@ -122,6 +123,23 @@ def check_reachable(loaded: LoadedModel, target_base_m: np.ndarray) -> None:
             )
 
 
+def placement_report(loaded: LoadedModel, camera: CameraPose) -> dict[str, Any]:
+    """How far ``camera`` is from the model's nominal camera, and whether that is inside the range
+    of placements it was trained on (``camera.randomise``; none for a fixed-camera model)."""
+    rotation_deg, offset_m = camera.offset_from(loaded.camera)
+    span = loaded.spec.camera.randomise
+    # A hair of slack: a placement sent back as the nominal's own numbers round-trips through
+    # quaternions and text, and should still count as the trained camera.
+    max_deg, max_m = (span.rotation_deg, span.position_m) if span else (0.0, 0.0)
+    inside = bool(np.all(np.abs(rotation_deg) <= max_deg + 1e-3) and np.all(np.abs(offset_m) <= max_m + 1e-6))
+    return {
+        "rotation_deg": rotation_deg.tolist(),
+        "offset_m": offset_m.tolist(),
+        "trained_range": {"rotation_deg": max_deg, "position_m": max_m},
+        "inside_trained_range": inside,
+    }
+
+
 def run_episode(loaded: LoadedModel, target_base_m: np.ndarray, camera: CameraPose) -> dict[str, Any]:
     """The policy closed-loop from the home pose until the tip is within tolerance or time is up."""
     with loaded.env() as env:
@@ -142,6 +160,7 @@ def predict(
     """One closed-loop episode per camera-frame target; raises TargetOutOfReach naming the first
     target that is outside the model's box."""
     true_camera = camera or loaded.camera
+    placement = placement_report(loaded, true_camera)
     targets_cam_m = np.asarray(targets_cam_m, float)
     targets_base_m = np.array([true_camera.to_base(p) for p in targets_cam_m])
     for i, p_base in enumerate(targets_base_m):
@@ -164,6 +183,7 @@ def predict(
             "steps": int(info["steps"]),
             "reached": bool(info["success"]),
             "final_error_m": float(info["ttd_m"]),
+            "placement": placement,
             "detail": None,
         }
         if not result["reached"]:
@@ -172,6 +192,8 @@ def predict(
                 f"{result['steps']} steps, outside the model's tolerance of "
                 f"{tolerance_m * 1000:g} mm (the model's held-out success is in its metrics)"
             )
+            if not placement["inside_trained_range"]:
+                result["detail"] += "; the camera placement is outside the range the model was trained on"
         results.append(result)
     return results
 
@@ -191,6 +213,7 @@ def predict_transform(
     wherever IK reaches, though the calibration's accuracy was measured inside the box.
     """
     true_camera = camera or loaded.camera
+    placement = placement_report(loaded, true_camera)
     targets_cam_m = np.asarray(targets_cam_m, float)
     goals_base_m = transform(T_base_cam, targets_cam_m)
     tolerance_m = loaded.spec.tolerance_m
@@ -222,6 +245,7 @@ def predict_transform(
                 "steps": 1,
                 "reached": reached,
                 "final_error_m": error_m,
+                "placement": placement,
                 "detail": None if reached else (
                     f"through the stored calibration the tip ended {error_m * 1000:.2f} mm from the "
                     f"target, outside the model's tolerance of {tolerance_m * 1000:g} mm: the camera "

@@ -98,12 +98,25 @@ class Shaping(_Strict):
         return v
 
 
+class CameraRange(_Strict):
+    """Placements around the nominal camera pose: each episode draws a rotation about each camera
+    axis, uniform in +-``rotation_deg``, and a shift along each base axis, uniform in +-``position_m``.
+    A model trained so reaches targets for placements it never saw (``/predict`` says whether a
+    placement is inside the range)."""
+
+    rotation_deg: float = Field(0.0, ge=0, le=45, description="+- degrees about each camera axis")
+    position_m: float = Field(0.0, ge=0, le=0.5, description="+- metres along each base axis")
+
+
 class Camera(_Strict):
     """Pose of the camera (OpenCV optical axes) in the base frame, and its measurement noise."""
 
     position_m: tuple[float, float, float] = DEFAULT_CAMERA_POSITION_M
     quaternion_wxyz: tuple[float, float, float, float] = DEFAULT_CAMERA_QUATERNION_WXYZ
     noise_mm: float = Field(0.0, ge=0, le=50, description="std of Gaussian noise on each seen point")
+    randomise: CameraRange | None = Field(
+        None, description="train on random placements around this pose (None: this pose only)"
+    )
 
     @field_validator("position_m")
     @classmethod
@@ -148,6 +161,15 @@ class Budget(_Strict):
     )
 
 
+class WarmStart(_Strict):
+    """Start from a registered model instead of from scratch: for a camera that has moved, a
+    fine-tuning of the old policy needs far fewer episodes than a new one."""
+
+    model_id: str = Field(
+        pattern=r"^[0-9a-f]{32}$", description="id of a registered model of algorithm ppo, same dimension"
+    )
+
+
 class JobSpec(_Strict):
     dimension: int = Field(3, ge=1, le=3, description="target-space dimension (paper's boxes)")
     algorithm: Literal[ALGORITHMS] = "ppo"  # type: ignore[valid-type]
@@ -167,6 +189,15 @@ class JobSpec(_Strict):
     sb3: BaselineConfigs = Field(
         default_factory=BaselineConfigs, description="SB3 peers' hyper-parameters, by algorithm"
     )
+    warm_start: WarmStart | None = Field(None, description="service only: fine-tune a registered model")
     retries: int = Field(
         0, ge=0, le=1, description="service only: run again once if the worker dies mid-job"
     )
+
+    @model_validator(mode="after")
+    def _warm_start_is_ours(self) -> "JobSpec":
+        if self.warm_start is not None and self.algorithm != "ppo":
+            raise ValueError(
+                f"warm_start is for algorithm 'ppo' (ours); this job's algorithm is {self.algorithm!r}"
+            )
+        return self

@@ -67,7 +67,9 @@ def train(
     spec: JobSpec | dict[str, Any],
     progress: ProgressFn | None = None,
     should_stop: Callable[[], bool] | None = None,
+    init: ppo.Policy | None = None,
 ) -> TrainResult:
+    """Train the spec's algorithm; ``init`` (ours only) warm-starts from a trained policy."""
     spec = spec if isinstance(spec, JobSpec) else JobSpec.model_validate(spec)
     budget = spec.budget
     episodes: list[dict[str, Any]] = []
@@ -103,7 +105,7 @@ def train(
                 return False
         return True
 
-    policy = learn(spec, on_rollout)
+    policy = learn(spec, on_rollout, init)
     train_seconds = time.perf_counter() - t_start
 
     t_eval = time.perf_counter()
@@ -128,6 +130,7 @@ def train(
         "algorithm": spec.algorithm,
         "dimension": spec.dimension,
         "config": asdict(algorithm_config(spec)),
+        "warm_started": init is not None,
     }
     return TrainResult(policy, metrics, learning_curve(episodes, window))
 
@@ -137,13 +140,15 @@ def algorithm_config(spec: JobSpec):
     return spec.ppo if spec.algorithm == "ppo" else spec.sb3.for_algorithm(spec.algorithm)
 
 
-def learn(spec: JobSpec, on_rollout: Callable[[ppo.Rollout, Any], bool]):
+def learn(spec: JobSpec, on_rollout: Callable[[ppo.Rollout, Any], bool], init: ppo.Policy | None = None):
     """Train the spec's algorithm on fresh environments until ``on_rollout`` returns False."""
     cfg = algorithm_config(spec)
     envs = [HandEyeEnv(spec) for _ in range(cfg.n_envs)]
     spec_json = spec.model_dump(mode="json")
     if spec.algorithm == "ppo":
-        return ppo.learn(envs, cfg, spec.seed, on_rollout, spec_json)
+        return ppo.learn(envs, cfg, spec.seed, on_rollout, spec_json, init)
+    if init is not None:
+        raise ValueError(f"warm start is for algorithm 'ppo' (ours), not {spec.algorithm!r}")
     return baselines.learn(spec.algorithm, envs, cfg, spec.seed, on_rollout, spec_json)
 
 

@@ -131,6 +131,15 @@ def test_worker_calibrates_a_2d_model_and_predict_uses_it(make_service, database
                                                 "mode": "transform"})  # fmt: skip
     assert batch.status_code == 200 and batch.json()["results"][0]["joint_goals_rad"] == answer["joint_goals_rad"]
 
+    # a job warm-started from this model: the worker reads its weights from the registry
+    warm = {**TINY_JOB, "dimension": 2, "warm_start": {"model_id": model_id}}
+    warm_id = httpx.post(f"{base}/jobs", json=warm).json()["id"]
+    job = wait_for_status(base, warm_id, {"succeeded", "failed"}, timeout_s=120)
+    assert job["status"] == "succeeded", (job["error"], service.logs("worker0"))
+    warm_model = httpx.get(f"{base}/models/{job['model_id']}").json()
+    assert warm_model["metrics"]["warm_started"] is True
+    assert warm_model["spec"]["warm_start"] == {"model_id": model_id}
+
 
 def _wait_running_with_progress(base: str, job_id: str) -> dict:
     deadline = time.monotonic() + 90

@@ -25,6 +25,7 @@ import torch
 from rq.timeouts import JobTimeoutException
 from sqlalchemy.orm import Session, sessionmaker
 
+from services.agents import load_policy
 from services.calibration import DegeneratePoints, calibrate
 from services.camera import CameraPose
 from services.env import target_box
@@ -34,6 +35,7 @@ from services.recording import write_recording
 from services.registry import calibration as stored_calibration
 from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
+from services.registry.models import get_model, load_weights
 from services.registry.tables import Job
 from services.robot import kinematics, workspace
 from services.settings import Settings, get_settings
@@ -106,7 +108,8 @@ def run_job(job_id: str) -> str | None:
     try:
         torch.set_num_threads(1)
         spec = JobSpec.model_validate(job.spec)
-        result = train(spec, progress=beat.report, should_stop=beat.should_stop)
+        init = _warm_start_policy(sessions, spec)
+        result = train(spec, progress=beat.report, should_stop=beat.should_stop, init=init)
         if beat.should_stop():
             log.info("job stopped: cancelled or reaped", extra={"job_id": job_id})
             return None
@@ -133,6 +136,19 @@ def run_job(job_id: str) -> str | None:
     return model_id
 
 
+def _warm_start_policy(sessions: sessionmaker[Session], spec: JobSpec):
+    """The registered policy a warm-started job begins from (its weights' sha256 checked)."""
+    if spec.warm_start is None:
+        return None
+    model_id = spec.warm_start.model_id
+    with sessions() as session:
+        model = get_model(session, model_id)
+        if model is None:
+            raise LookupError(f"warm_start.model_id {model_id!r}: no such model in the registry (deleted?)")
+        weights = load_weights(session, model)
+    return load_policy(io.BytesIO(weights))
+
+
 def _reason(exc: BaseException, settings: Settings, spec: dict[str, Any]) -> str:
     if isinstance(exc, JobTimeoutException):
         limit_s = settings.job_timeout_s(spec["budget"]["max_seconds"], spec["eval_episodes"])
@@ -144,7 +160,7 @@ def _reason(exc: BaseException, settings: Settings, spec: dict[str, Any]) -> str
     if isinstance(exc, (KeyboardInterrupt, SystemExit)):
         return "the worker was shut down mid-job (SIGINT or SIGTERM); resubmit the job"
     if isinstance(exc, MemoryError):
-        return "the worker ran out of memory; lower ppo.n_envs or ppo.rollout_steps"
+        return "the worker ran out of memory; lower the algorithm's n_envs (ppo.n_envs, sb3.<peer>.n_envs) or ppo.rollout_steps"
     return f"{type(exc).__name__}: {exc} (the worker log has the traceback under this job id)"
 
 

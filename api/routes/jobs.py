@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 from redis.exceptions import RedisError
 from rq import Queue
 from sqlalchemy.exc import IntegrityError
@@ -25,8 +26,8 @@ from api.responses import (
 )
 from api.schemas import MAX_OFFSET, JobCreated, JobList, JobOut
 from services.registry import jobs
-from services.registry.models import get_artifact
-from services.registry.tables import Job, JobStatus
+from services.registry.models import get_artifact, get_model
+from services.registry.tables import Job, JobStatus, Model
 from services.settings import Settings
 from services.spec import JobSpec
 from worker.queue import enqueue
@@ -54,6 +55,38 @@ def _check_limits(spec: JobSpec, settings: Settings) -> None:
             })  # fmt: skip
     if errors:
         raise RequestValidationError(errors)
+
+
+def _check_warm_start(session: Session, spec: JobSpec) -> None:
+    """A warm start must name a registered model of ours whose network this job can load."""
+    if spec.warm_start is None:
+        return
+    problem = _warm_start_problem(get_model(session, spec.warm_start.model_id), spec)
+    if problem:
+        raise RequestValidationError([{
+            "loc": ("body", "warm_start", "model_id"), "type": "value_error", "msg": problem,
+        }])  # fmt: skip
+
+
+def _warm_start_problem(model: Model | None, spec: JobSpec) -> str | None:
+    model_id = spec.warm_start.model_id
+    if model is None:
+        return f"no model with id {model_id!r} is registered (GET /models lists them)"
+    if model.algorithm != "ppo":
+        return f"model {model_id} is algorithm {model.algorithm!r}; warm start needs a 'ppo' model"
+    try:
+        source = JobSpec.model_validate(model.spec)
+    except ValidationError:
+        return f"model {model_id} was trained with a spec this version cannot read; re-train it"
+    if (source.dimension, source.target_box_m, source.ppo.hidden) != (
+        spec.dimension, spec.target_box_m, spec.ppo.hidden
+    ):
+        return (
+            f"model {model_id} was trained for dimension {source.dimension}, target_box_m "
+            f"{source.target_box_m}, ppo.hidden {source.ppo.hidden}; a warm start needs the "
+            "same three (they fix the network's inputs and size)"
+        )
+    return None
 
 
 def _get_job(session, job_id: str) -> Job:
@@ -123,6 +156,7 @@ def submit_job(
 ) -> JobCreated:
     """Queue a training job. The same ``Idempotency-Key`` with the same body returns the same job."""
     _check_limits(spec, settings)
+    _check_warm_start(session, spec)
     spec_json = spec.model_dump(mode="json")
     job = jobs.job_by_idempotency_key(session, idempotency_key) if idempotency_key else None
     if job is None:

@@ -39,16 +39,24 @@ class PPOConfig:
     gamma: Annotated[float, Field(ge=0, le=1)] = 0.9  # Table 1: 0.99
     clip_ratio: Annotated[float, Field(gt=0, le=1)] = 0.2  # Table 1
     hidden: Annotated[int, Field(ge=1, le=1024)] = 128  # Fig. 5
-    log_std_init: Annotated[float, Field(ge=-10, le=2)] = -1.5
+    # Wide first (std 0.6: the mean is found in ~25k env steps), narrow last (precision).
+    log_std_init: Annotated[float, Field(ge=-10, le=2)] = -0.5
     # None: the log-std is learned. A number: it is not learned but moves linearly from
     # log_std_init to this over log_std_decay_steps env steps (precision comes from low noise).
     log_std_final: Annotated[float, Field(ge=-10, le=2)] | None = -3.5
-    log_std_decay_steps: Annotated[int, Field(ge=1, le=1 << 30)] = 400_000
+    log_std_decay_steps: Annotated[int, Field(ge=1, le=1 << 30)] = 300_000
     advantage: Literal["mc", "gae"] = "mc"  # "mc" is eq. (11), G - V
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
     value_coef: Annotated[float, Field(ge=0, le=100)] = 0.5
     entropy_coef: Annotated[float, Field(ge=0, le=1)] = 0.0
     max_grad_norm: Annotated[float, Field(gt=0, le=1000)] = 0.5
+
+    @classmethod
+    def fast(cls) -> "PPOConfig":
+        """The quickest to 0.99 at the 5 mm tolerance (a quarter of the rollout, so four times the
+        updates per sample; std 1 at first), at the cost of precision: its median final error
+        stays near 3 mm, where the default's gets under 2."""
+        return cls(rollout_steps=1024, log_std_init=0.0, log_std_decay_steps=200_000)
 
     @classmethod
     def table1(cls) -> "PPOConfig":
@@ -68,7 +76,7 @@ def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
 
 
 class ActorCritic(nn.Module):
-    def __init__(self, n_obs: int, n_act: int, hidden: int = 128, log_std_init: float = -1.5):
+    def __init__(self, n_obs: int, n_act: int, hidden: int = 128, log_std_init: float = -0.5):
         super().__init__()
         self.actor = mlp(n_obs, n_act, hidden)
         self.critic = mlp(n_obs, 1, hidden)
@@ -130,9 +138,14 @@ def learn(
     seed: int,
     on_rollout: Callable[[Rollout, Policy], bool],
     spec: dict[str, Any] | None = None,
+    init: Policy | None = None,
 ) -> Policy:
     """Train until ``on_rollout(rollout, live_policy)`` returns False; returns the policy,
-    carrying ``spec`` (the JSON of the job spec it was trained for)."""
+    carrying ``spec`` (the JSON of the job spec it was trained for).
+
+    ``init`` warm-starts from a trained policy (its actor, critic and log-std): the run is a
+    fine-tuning, so the learning-rate and log-std schedules start where they end (a std of 1 would
+    throw away the precision the policy has) unless the config sets none."""
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     n_env = len(envs)
@@ -140,6 +153,11 @@ def learn(
     n_obs = envs[0].observation_space.shape[0]
     n_act = envs[0].action_space.shape[0]
     net = ActorCritic(n_obs, n_act, cfg.hidden, cfg.log_std_init)
+    schedule_steps = 0  # env steps into the schedules
+    if init is not None:
+        _check_compatible(init.net, net)
+        net.load_state_dict(init.net.state_dict())
+        schedule_steps = max(cfg.learning_rate_decay_steps, cfg.log_std_decay_steps)
     net.log_std.requires_grad_(cfg.log_std_final is None)
     optimiser = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, eps=1e-5)
     policy = Policy(net, spec or {})
@@ -158,9 +176,9 @@ def learn(
     while True:
         t0 = time.perf_counter()
         for group in optimiser.param_groups:
-            group["lr"] = _learning_rate(cfg, env_steps)
+            group["lr"] = _learning_rate(cfg, schedule_steps + env_steps)
         if cfg.log_std_final is not None:
-            frac = min(1.0, env_steps / cfg.log_std_decay_steps)
+            frac = min(1.0, (schedule_steps + env_steps) / cfg.log_std_decay_steps)
             net.log_std.data.fill_(cfg.log_std_init + (cfg.log_std_final - cfg.log_std_init) * frac)
         episodes: list[dict[str, float]] = []
         for t in range(horizon):
@@ -206,6 +224,15 @@ def learn(
         rollout = Rollout(episodes, horizon * n_env, time.perf_counter() - t0, losses)
         if not on_rollout(rollout, policy):
             return policy
+
+
+def _check_compatible(source: ActorCritic, target: ActorCritic) -> None:
+    for what in ("n_obs", "n_act", "hidden"):
+        if getattr(source, what) != getattr(target, what):
+            raise ValueError(
+                f"cannot warm-start: the model's {what} is {getattr(source, what)}, this job's is "
+                f"{getattr(target, what)} (warm start needs the same dimension and network size)"
+            )
 
 
 def _learning_rate(cfg: PPOConfig, env_steps: int) -> float:

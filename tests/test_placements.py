@@ -1,0 +1,167 @@
+"""New camera placements: training on random placements (``camera.randomise``), evaluation on
+unseen ones, warm start from a registered model, and ``/predict`` saying whether a placement is
+inside the model's trained range. The learning itself (success on 200 placements, warm start's
+episode saving) is measured by benchmarks/bench_placements.py; these check the behaviour."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.agents import ppo
+from services.camera import CameraPose
+from services.env import HandEyeEnv
+from services.evaluation import evaluate_placements, random_placements
+from services.spec import CameraRange, JobSpec
+from services.training import train
+from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
+from tests.test_api import assert_422
+
+RANDOMISED_2D = {**TINY_JOB, "dimension": 2, "camera": {"randomise": {"rotation_deg": 20, "position_m": 0.1}}}
+
+
+def nominal(spec: JobSpec) -> CameraPose:
+    return CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
+
+
+def test_moved_and_offset_from_are_inverse():
+    camera = nominal(JobSpec())
+    moved = camera.moved([12.0, -7.5, 19.0], [0.05, -0.1, 0.02])
+    rotation_deg, offset_m = moved.offset_from(camera)
+    np.testing.assert_allclose(rotation_deg, [12.0, -7.5, 19.0], atol=1e-9)
+    np.testing.assert_allclose(offset_m, [0.05, -0.1, 0.02], atol=1e-12)
+    # the turn is about the camera's own axes: +z keeps the optical axis where it was
+    roll = camera.moved([0.0, 0.0, 30.0], [0.0, 0.0, 0.0])
+    np.testing.assert_allclose(roll.R_base_cam[:, 2], camera.R_base_cam[:, 2], atol=1e-12)
+
+
+def test_randomised_env_draws_a_placement_in_range_each_episode_reproducibly():
+    spec = JobSpec.model_validate(RANDOMISED_2D)
+
+    def offsets(seed):
+        env = HandEyeEnv(spec)
+        env.reset(seed=seed)
+        seen = [env.camera.offset_from(env.nominal_camera)]
+        for _ in range(30):
+            env.reset()
+            seen.append(env.camera.offset_from(env.nominal_camera))
+        return np.array([r for r, _ in seen]), np.array([o for _, o in seen])
+
+    rotation_deg, offset_m = offsets(3)
+    assert np.abs(rotation_deg).max() <= 20 + 1e-9 and np.abs(offset_m).max() <= 0.1 + 1e-12
+    assert len({tuple(np.round(r, 6)) for r in rotation_deg}) == len(rotation_deg)  # a new one each time
+    assert np.abs(rotation_deg).max() > 10  # the range is used, not a sliver of it
+    again_rotation_deg, again_offset_m = offsets(3)
+    np.testing.assert_array_equal(rotation_deg, again_rotation_deg)
+    np.testing.assert_array_equal(offset_m, again_offset_m)
+
+
+def test_a_camera_given_to_reset_is_kept_even_when_the_spec_randomises():
+    spec = JobSpec.model_validate(RANDOMISED_2D)
+    env = HandEyeEnv(spec)
+    given = nominal(spec).moved([5.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    env.reset(seed=0, options={"camera": given})
+    env.reset()
+    assert env.camera is given
+
+
+def test_fixed_camera_spec_never_moves_the_camera():
+    env = HandEyeEnv(JobSpec.model_validate(TINY_JOB))
+    env.reset(seed=0)
+    first = env.camera
+    env.reset()
+    assert env.camera is first
+
+
+def test_evaluate_placements_counts_every_placement_and_target():
+    spec = JobSpec.model_validate({**TINY_JOB, "dimension": 2})
+    span = CameraRange(rotation_deg=20, position_m=0.1)
+    report = evaluate_placements(untrained_policy(spec), spec, span, placements=4, targets=3, seed=7)
+    assert report["episodes"] == 12 and report["placements"] == 4 and report["targets_per_placement"] == 3
+    assert 0.0 <= report["placement_success_min"] <= report["success_rate"] <= 1.0
+    assert report["range"] == {"rotation_deg": 20.0, "position_m": 0.1}
+    # the placements are the seed's, and unseen ones: not the nominal camera
+    cameras = random_placements(spec, 4, span, 7)
+    assert all(np.abs(c.offset_from(nominal(spec))[0]).max() > 0.1 for c in cameras)
+
+
+# -- warm start ------------------------------------------------------------------------------------
+
+
+def test_warm_start_begins_from_the_model_at_the_end_of_its_schedules():
+    spec = JobSpec.model_validate({**TINY_JOB, "dimension": 2})
+    source = untrained_policy(spec)
+    obs = np.random.default_rng(0).normal(size=(32, 5)).astype(np.float32)
+    result = train(spec.model_copy(update={"budget": spec.budget.model_copy(update={"max_episodes": 1})}),
+                   init=source)  # fmt: skip
+    cfg = spec.ppo
+    assert float(result.policy.net.log_std.mean()) == pytest.approx(cfg.log_std_final)
+    # one update at the schedule's final learning rate moves the actor a little, not to scratch
+    drift = np.abs(result.policy.act(obs) - source.act(obs)).max()
+    assert 0 < drift < 0.05
+    assert result.metrics["warm_started"] is True
+
+
+def test_warm_start_from_a_network_of_another_shape_says_what_differs():
+    source = untrained_policy(JobSpec.model_validate({**TINY_JOB, "dimension": 2}))
+    with pytest.raises(ValueError, match="n_obs is 5, this job's is 4"):
+        train(JobSpec.model_validate(TINY_JOB), init=source)
+
+
+def test_warm_start_job_naming_no_model_or_an_incompatible_one_is_422(client):
+    model_2d = register_untrained_model(client.app.state.sessions, {**TINY_JOB, "dimension": 2})
+    unknown = {**TINY_JOB, "warm_start": {"model_id": "0" * 32}}
+    assert_422(client.post("/jobs", json=unknown), "warm_start.model_id", "no model", "GET /models")
+    other_dimension = {**TINY_JOB, "warm_start": {"model_id": model_2d}}
+    assert_422(client.post("/jobs", json=other_dimension), "warm_start.model_id", "dimension 2")
+    not_ours = {**TINY_JOB, "dimension": 2, "algorithm": "sac", "warm_start": {"model_id": model_2d}}
+    assert client.post("/jobs", json=not_ours).status_code == 422
+    malformed = {**TINY_JOB, "warm_start": {"model_id": "not-an-id"}}
+    assert_422(client.post("/jobs", json=malformed), "warm_start.model_id")
+    good = {**TINY_JOB, "dimension": 2, "warm_start": {"model_id": model_2d}}
+    assert client.post("/jobs", json=good).status_code == 202
+
+
+# -- /predict with a placement -------------------------------------------------------------------
+
+
+def _predict(client, model_id: str, camera: CameraPose, target_base_m) -> dict:
+    params = {
+        "model_id": model_id,
+        "target": ",".join(map(str, camera.to_camera(np.asarray(target_base_m)))),
+        "camera_position_m": ",".join(map(str, camera.position_m)),
+        "camera_quaternion_wxyz": ",".join(map(str, _quaternion(camera))),
+    }
+    r = client.get("/predict", params=params)
+    assert r.status_code == 200, r.text
+    return r.json()["placement"]
+
+
+def _quaternion(camera: CameraPose):
+    from services.camera import quaternion_from_R
+
+    return quaternion_from_R(camera.R_base_cam)
+
+
+def test_predict_says_whether_the_placement_is_inside_the_trained_range(client):
+    sessions = client.app.state.sessions
+    fixed = register_untrained_model(sessions, {**TINY_JOB, "dimension": 2})
+    randomised = register_untrained_model(sessions, RANDOMISED_2D)
+    spec = JobSpec.model_validate(RANDOMISED_2D)
+    home = nominal(spec)
+    env = HandEyeEnv(spec)
+    target = (env.box_lo_m + env.box_hi_m) / 2
+
+    assert _predict(client, fixed, home, target)["inside_trained_range"] is True
+    moved = home.moved([15.0, 0.0, -5.0], [0.1, 0.0, 0.0])
+    placement = _predict(client, fixed, moved, target)
+    assert placement["inside_trained_range"] is False
+    np.testing.assert_allclose(placement["rotation_deg"], [15.0, 0.0, -5.0], atol=1e-6)
+    np.testing.assert_allclose(placement["offset_m"], [0.1, 0.0, 0.0], atol=1e-9)
+    assert placement["trained_range"] == {"rotation_deg": 0.0, "position_m": 0.0}
+
+    assert _predict(client, randomised, moved, target)["inside_trained_range"] is True
+    too_far = home.moved([25.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    outside = _predict(client, randomised, too_far, target)
+    assert outside["inside_trained_range"] is False
+    assert outside["trained_range"] == {"rotation_deg": 20.0, "position_m": 0.1}
