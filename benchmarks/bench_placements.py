@@ -7,10 +7,12 @@ unseen placements, and warm start against training from scratch for a moved came
 1. Trains the default 3-D DASS model (fixed camera) and one with ``camera.randomise`` (+-20 deg
    about each camera axis, +-10 cm along each base axis), both seed 0, both to the default stop
    rule (held-out success 0.99 with median <= 2 mm) or the budget.
-2. Evaluates both on the same 200 random unseen placements x 20 targets (5 mm).
+2. Evaluates both on the same 200 random unseen placements x 20 targets (5 mm), in the trained
+   range and in two wider ones (+-30 and +-45 deg).
 3. Moves the camera 15 deg (about its x axis) and 10 cm (along base x), and trains for it from
-   scratch and warm-started from the fixed model, on the same seeds, to the same stop rule:
-   the episodes each needed, and their ratio.
+   scratch and warm-started from the fixed model, on the same seeds: the training episodes until
+   held-out success first reaches 0.99 at 5 mm, and until the default stop rule (0.99 with a
+   median <= 2 mm), and their ratios.
 
 Models are kept in ``--out`` (policy.pt, metrics.json), and a finished model is not trained again,
 so a run can be resumed. Prints markdown tables and writes ``--out``/results.json.
@@ -36,6 +38,8 @@ from services.spec import CameraRange, JobSpec
 from services.training import train
 
 SPAN = CameraRange(rotation_deg=20.0, position_m=0.1)
+# Beyond the trained range: where a fixed-camera policy's closed loop stops coping.
+WIDER = (CameraRange(rotation_deg=30.0, position_m=0.1), CameraRange(rotation_deg=45.0, position_m=0.1))
 MOVE_DEG, MOVE_M = (15.0, 0.0, 0.0), (0.1, 0.0, 0.0)
 
 
@@ -52,6 +56,32 @@ def trained(out: Path, name: str, spec: JobSpec, init=None) -> tuple[Any, dict[s
     print(f"trained {name}: {result.metrics['episodes']} episodes, {time.perf_counter() - t0:.0f} s, "
           f"stopped by {result.metrics['stopped_by']}", flush=True)  # fmt: skip
     return result.policy, result.metrics
+
+
+def episodes_to_success(spec: JobSpec, init=None, check_every: int = 250, cap_s: float = 300.0) -> dict[str, Any]:
+    """Training episodes until held-out success (300 targets, the validation seed) first reaches
+    0.99 at the tolerance, checked before training and every ``check_every`` episodes."""
+    from services.training import learn
+
+    if init is not None and evaluate(init, spec, 300, spec.eval_seed + 1)["success_rate"] >= 0.99:
+        return {"episodes": 0, "seconds": 0.0}
+    state = {"episodes": 0, "next": check_every, "reached": None, "t": 0.0}
+    resumed = time.perf_counter()
+
+    def on_rollout(rollout, live) -> bool:
+        nonlocal resumed
+        state["t"] += time.perf_counter() - resumed
+        state["episodes"] += len(rollout.episodes)
+        if state["episodes"] >= state["next"]:
+            state["next"] = state["episodes"] + check_every
+            if evaluate(live, spec, 300, spec.eval_seed + 1)["success_rate"] >= 0.99:
+                state["reached"] = {"episodes": state["episodes"], "seconds": state["t"]}
+                return False
+        resumed = time.perf_counter()
+        return state["t"] < cap_s
+
+    learn(spec, on_rollout, init)
+    return state["reached"] or {"episodes": None, "seconds": None, "capped_at_episodes": state["episodes"]}
 
 
 def moved_spec(base: JobSpec, seed: int) -> JobSpec:
@@ -86,17 +116,20 @@ def main() -> None:
     rows = []
     for name, spec in (("fixed", fixed_spec), ("randomised", randomised_spec)):
         policy, metrics = trained(args.out, name, spec)
-        unseen = evaluate_placements(policy, spec, SPAN, args.placements, args.targets, args.placement_seed)
-        rows.append((name, metrics, unseen))
-        results[name] = {"training": metrics, "unseen_placements": unseen}
-    print(f"\n{args.placements} unseen placements (+-{SPAN.rotation_deg:g} deg, +-{SPAN.position_m:g} m) "
-          f"x {args.targets} targets, 3-D, 5 mm:\n")  # fmt: skip
-    print("| model | training episodes | training s | success | median mm | p95 mm | worst placement | placements < 0.95 |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name, m, u in rows:
-        print(f"| {name} | {m['episodes']} | {m['train_seconds']:.0f} | {u['success_rate']:.3f} | "
-              f"{u['median_error_mm']:.2f} | {u['p95_error_mm']:.2f} | {u['placement_success_min']:.2f} | "
-              f"{u['placements_below_0.95']} |")  # fmt: skip
+        results[name] = {"training": metrics}
+        for span in (SPAN, *WIDER):
+            unseen = evaluate_placements(policy, spec, span, args.placements, args.targets, args.placement_seed)
+            rows.append((name, metrics, span, unseen))
+            results[name][f"unseen_{span.rotation_deg:g}deg_{span.position_m:g}m"] = unseen
+    print(f"\n{args.placements} unseen placements x {args.targets} targets, 3-D, 5 mm (the randomised "
+          f"model trained on +-{SPAN.rotation_deg:g} deg, +-{SPAN.position_m:g} m):\n")  # fmt: skip
+    print("| model | training episodes | training s | placements | success | median mm | p95 mm | "
+          "worst placement | placements < 0.95 |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, m, span, u in rows:
+        print(f"| {name} | {m['episodes']} | {m['train_seconds']:.0f} | +-{span.rotation_deg:g} deg, "
+              f"+-{span.position_m:g} m | {u['success_rate']:.3f} | {u['median_error_mm']:.2f} | "
+              f"{u['p95_error_mm']:.2f} | {u['placement_success_min']:.2f} | {u['placements_below_0.95']} |")  # fmt: skip
 
     if not args.skip_warm_start:
         fixed_policy, _ = trained(args.out, "fixed", fixed_spec)
@@ -106,19 +139,25 @@ def main() -> None:
             before = evaluate(fixed_policy, spec)
             _, scratch = trained(args.out, f"moved-scratch-{seed}", spec)
             _, warm = trained(args.out, f"moved-warm-{seed}", spec, init=fixed_policy)
-            runs.append({"seed": seed, "fixed_model_on_moved_camera": before, "scratch": scratch, "warm": warm})
+            first = {"scratch": episodes_to_success(spec), "warm": episodes_to_success(spec, fixed_policy)}
+            runs.append({"seed": seed, "fixed_model_on_moved_camera": before, "scratch": scratch, "warm": warm,
+                         "to_0.99": first})  # fmt: skip
         results["warm_start"] = runs
-        print(f"\nCamera moved {MOVE_DEG} deg (intrinsic x-y-z) and {MOVE_M} m; both to the stop rule "
-              "(held-out 0.99, median <= 2 mm):\n")  # fmt: skip
-        print("| seed | fixed model before | scratch episodes | scratch s | warm episodes | warm s | warm / scratch | warm held-out |")
+        print(f"\nCamera moved {MOVE_DEG} deg (intrinsic x-y-z) and {MOVE_M} m. 'to 0.99': training "
+              "episodes until held-out success first reaches 0.99 at 5 mm (300 targets, checked before "
+              "training and every 250 episodes); 'stop rule': until the default stop rule (0.99 and "
+              "median <= 2 mm on 500 targets):\n")  # fmt: skip
+        print("| seed | fixed model before (success, median mm) | scratch to 0.99 | warm to 0.99 | "
+              "scratch to stop rule | warm to stop rule | warm / scratch (stop rule) | warm held-out |")  # fmt: skip
         print("|---|---|---|---|---|---|---|---|")
         for r in runs:
-            s, w = r["scratch"], r["warm"]
-            print(f"| {r['seed']} | {r['fixed_model_on_moved_camera']['success_rate']:.3f} | {s['episodes']} | "
-                  f"{s['train_seconds']:.0f} | {w['episodes']} | {w['train_seconds']:.0f} | "
-                  f"{w['episodes'] / s['episodes']:.3f} | {w['success_rate']:.3f} |")  # fmt: skip
+            s, w, b, f = r["scratch"], r["warm"], r["fixed_model_on_moved_camera"], r["to_0.99"]
+            print(f"| {r['seed']} | {b['success_rate']:.3f}, {b['median_error_mm']:.2f} | "
+                  f"{f['scratch']['episodes']} | {f['warm']['episodes']} | {s['episodes']} ({s['train_seconds']:.0f} s) | "
+                  f"{w['episodes']} ({w['train_seconds']:.0f} s) | {w['episodes'] / s['episodes']:.3f} | "
+                  f"{w['success_rate']:.3f}, {w['median_error_mm']:.2f} mm |")  # fmt: skip
         ratio = statistics.median(r["warm"]["episodes"] / r["scratch"]["episodes"] for r in runs)
-        print(f"\nmedian warm / scratch episodes: {ratio:.3f}")
+        print(f"\nmedian warm / scratch episodes to the stop rule: {ratio:.3f}")
     (args.out / "results.json").write_text(json.dumps(results, indent=1))
 
 
