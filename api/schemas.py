@@ -6,7 +6,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, field_validator
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
 from services.registry.calibration import record_of
 from services.registry.tables import JobStatus
@@ -160,7 +160,14 @@ _calibration_out: TypeAdapter[CalibrationOk | CalibrationUnavailableOut] = TypeA
 
 
 def calibration_out(model) -> CalibrationOk | CalibrationUnavailableOut:
-    return _calibration_out.validate_python({**record_of(model), "model_id": model.id})
+    try:
+        return _calibration_out.validate_python({**record_of(model), "model_id": model.id})
+    except ValidationError:  # a record of another version's shape: say so rather than fail
+        return CalibrationUnavailableOut(
+            model_id=model.id, status="unavailable",
+            reason="the stored calibration has a shape this version cannot read; run `handeye "
+                   "calibrate` on the model's weights, or train its spec again",
+        )  # fmt: skip
 
 
 class CalibrationSummary(BaseModel):
@@ -256,8 +263,9 @@ class TrainedRange(BaseModel):
 
 
 class Placement(BaseModel):
-    rotation_deg: Vec3 = Field(description="the camera's turn from the model's nominal camera, "
-                               "intrinsic x-y-z about the camera axes")  # fmt: skip
+    rotation_deg: Vec3 = Field(description="the camera's turn from the model's nominal camera: "
+                               "extrinsic x-y-z Euler angles about the nominal camera's axes, "
+                               "R = R_nominal Rz Ry Rx")  # fmt: skip
     offset_m: Vec3 = Field(description="the camera's shift from the nominal, base frame")
     trained_range: TrainedRange = Field(description="the placements the model was trained on")
     inside_trained_range: bool

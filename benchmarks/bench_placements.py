@@ -9,13 +9,14 @@ unseen placements, and warm start against training from scratch for a moved came
    rule (held-out success 0.99 with median <= 2 mm) or the budget.
 2. Evaluates both on the same 200 random unseen placements x 20 targets (5 mm), in the trained
    range and in two wider ones (+-30 and +-45 deg).
-3. Moves the camera 15 deg (about its x axis) and 10 cm (along base x), and trains for it from
+3. Moves the camera ``--move-deg`` (15) about its x axis and 10 cm along base x, and trains for it from
    scratch and warm-started from the fixed model, on the same seeds: the training episodes until
    held-out success first reaches 0.99 at 5 mm, and until the default stop rule (0.99 with a
    median <= 2 mm), and their ratios.
 
 Models are kept in ``--out`` (policy.pt, metrics.json), and a finished model is not trained again,
-so a run can be resumed. Prints markdown tables and writes ``--out``/results.json.
+so a run can be resumed; it is reused whatever the flags say, so use a new ``--out`` after
+changing ``--max-seconds``. Prints markdown tables and writes ``--out``/results.json.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from services.training import train
 SPAN = CameraRange(rotation_deg=20.0, position_m=0.1)
 # Beyond the trained range: where a fixed-camera policy's closed loop stops coping.
 WIDER = (CameraRange(rotation_deg=30.0, position_m=0.1), CameraRange(rotation_deg=45.0, position_m=0.1))
-MOVE_DEG, MOVE_M = (15.0, 0.0, 0.0), (0.1, 0.0, 0.0)
+MOVE_M = (0.1, 0.0, 0.0)
 
 
 def trained(out: Path, name: str, spec: JobSpec, init=None) -> tuple[Any, dict[str, Any]]:
@@ -84,9 +85,9 @@ def episodes_to_success(spec: JobSpec, init=None, check_every: int = 250, cap_s:
     return state["reached"] or {"episodes": None, "seconds": None, "capped_at_episodes": state["episodes"]}
 
 
-def moved_spec(base: JobSpec, seed: int) -> JobSpec:
+def moved_spec(base: JobSpec, seed: int, move_deg: float) -> JobSpec:
     camera = CameraPose.from_quaternion(base.camera.position_m, base.camera.quaternion_wxyz)
-    moved = camera.moved(MOVE_DEG, MOVE_M)
+    moved = camera.moved((move_deg, 0.0, 0.0), MOVE_M)
     return base.model_copy(update={
         "seed": seed,
         "camera": base.camera.model_copy(update={
@@ -103,6 +104,7 @@ def main() -> None:
     parser.add_argument("--placement-seed", type=int, default=2_000_003, help="unseen in training")
     parser.add_argument("--warm-seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--max-seconds", type=float, default=900.0, help="budget of each training")
+    parser.add_argument("--move-deg", type=float, default=15.0, help="warm start: the camera's turn")
     parser.add_argument("--skip-warm-start", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -135,15 +137,15 @@ def main() -> None:
         fixed_policy, _ = trained(args.out, "fixed", fixed_spec)
         runs = []
         for seed in args.warm_seeds:
-            spec = moved_spec(fixed_spec, seed)
+            spec = moved_spec(fixed_spec, seed, args.move_deg)
             before = evaluate(fixed_policy, spec)
-            _, scratch = trained(args.out, f"moved-scratch-{seed}", spec)
-            _, warm = trained(args.out, f"moved-warm-{seed}", spec, init=fixed_policy)
+            _, scratch = trained(args.out, f"moved{args.move_deg:g}-scratch-{seed}", spec)
+            _, warm = trained(args.out, f"moved{args.move_deg:g}-warm-{seed}", spec, init=fixed_policy)
             first = {"scratch": episodes_to_success(spec), "warm": episodes_to_success(spec, fixed_policy)}
             runs.append({"seed": seed, "fixed_model_on_moved_camera": before, "scratch": scratch, "warm": warm,
                          "to_0.99": first})  # fmt: skip
         results["warm_start"] = runs
-        print(f"\nCamera moved {MOVE_DEG} deg (intrinsic x-y-z) and {MOVE_M} m. 'to 0.99': training "
+        print(f"\nCamera turned {args.move_deg:g} deg about its x axis and moved {MOVE_M} m. 'to 0.99': training "
               "episodes until held-out success first reaches 0.99 at 5 mm (300 targets, checked before "
               "training and every 250 episodes); 'stop rule': until the default stop rule (0.99 and "
               "median <= 2 mm on 500 targets):\n")  # fmt: skip

@@ -69,8 +69,9 @@ class CameraPose:
         return self.R_base_cam @ np.asarray(p_cam_m, float) + self.position_m
 
     def moved(self, rotation_deg, offset_m) -> "CameraPose":
-        """This camera turned by the intrinsic x-y-z angles ``rotation_deg`` about its own axes
-        and shifted by ``offset_m`` along the base axes."""
+        """This camera turned by ``rotation_deg``, extrinsic x-y-z Euler angles about its own
+        (unmoved) axes, i.e. ``R_base_cam @ Rz @ Ry @ Rx``, and shifted by ``offset_m`` along the
+        base axes."""
         turn = Rotation.from_euler("xyz", np.asarray(rotation_deg, float), degrees=True).as_matrix()
         return CameraPose(self.position_m + np.asarray(offset_m, float), self.R_base_cam @ turn)
 

@@ -280,6 +280,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, json.JSONDecodeError) as exc:
         print(f"handeye: {exc}", file=sys.stderr)
         return 2
+    except ValueError as exc:  # e.g. training.WarmStartMismatch: a message written for the user
+        print(f"handeye: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -128,10 +128,10 @@ def placement_report(loaded: LoadedModel, camera: CameraPose) -> dict[str, Any]:
     of placements it was trained on (``camera.randomise``; none for a fixed-camera model)."""
     rotation_deg, offset_m = camera.offset_from(loaded.camera)
     span = loaded.spec.camera.randomise
-    # A hair of slack: a placement sent back as the nominal's own numbers round-trips through
-    # quaternions and text, and should still count as the trained camera.
+    # Slack of 0.01 deg and 0.1 mm: the nominal's own pose sent back rounded to 4 decimals should
+    # still count as the trained camera.
     max_deg, max_m = (span.rotation_deg, span.position_m) if span else (0.0, 0.0)
-    inside = bool(np.all(np.abs(rotation_deg) <= max_deg + 1e-3) and np.all(np.abs(offset_m) <= max_m + 1e-6))
+    inside = bool(np.all(np.abs(rotation_deg) <= max_deg + 0.01) and np.all(np.abs(offset_m) <= max_m + 1e-4))
     return {
         "rotation_deg": rotation_deg.tolist(),
         "offset_m": offset_m.tolist(),
@@ -250,7 +250,7 @@ def predict_transform(
                     f"through the stored calibration the tip ended {error_m * 1000:.2f} mm from the "
                     f"target, outside the model's tolerance of {tolerance_m * 1000:g} mm: the camera "
                     "has moved since training, or the calibration is that far off here (its touch "
-                    "test is in GET /models/{id}/calibration)"
+                    f"test is in GET /models/{loaded.model_id}/calibration)"
                 ),
             })  # fmt: skip
     return results

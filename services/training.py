@@ -18,7 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from services.agents import baselines, ppo
-from services.env import HandEyeEnv
+from services.env import HandEyeEnv, target_box
 from services.evaluation import evaluate, summarise
 from services.spec import JobSpec
 
@@ -71,6 +71,10 @@ def train(
 ) -> TrainResult:
     """Train the spec's algorithm; ``init`` (ours only) warm-starts from a trained policy."""
     spec = spec if isinstance(spec, JobSpec) else JobSpec.model_validate(spec)
+    if init is not None:
+        problem = warm_start_problem(JobSpec.model_validate(init.spec), spec)
+        if problem:
+            raise WarmStartMismatch(f"cannot warm-start: {problem}")
     budget = spec.budget
     episodes: list[dict[str, Any]] = []
     rolling: deque[dict[str, Any]] = deque(maxlen=ROLLING_EPISODES)
@@ -150,6 +154,28 @@ def learn(spec: JobSpec, on_rollout: Callable[[ppo.Rollout, Any], bool], init: p
     if init is not None:
         raise ValueError(f"warm start is for algorithm 'ppo' (ours), not {spec.algorithm!r}")
     return baselines.learn(spec.algorithm, envs, cfg, spec.seed, on_rollout, spec_json)
+
+
+class WarmStartMismatch(ValueError):
+    """The model named for a warm start cannot start this job (the message says why)."""
+
+
+def warm_start_problem(source: JobSpec, spec: JobSpec) -> str | None:
+    """Why a model trained for ``source`` cannot warm-start a job for ``spec`` (None: it can).
+    The dimension, the target box and the network size fix the network's inputs and shape."""
+    if source.algorithm != "ppo":
+        return f"the model is algorithm {source.algorithm!r}; warm start needs a 'ppo' model"
+    lo, hi = target_box(source)
+    lo_job, hi_job = target_box(spec)
+    if (source.dimension, source.ppo.hidden) != (spec.dimension, spec.ppo.hidden) or not (
+        np.allclose(lo, lo_job) and np.allclose(hi, hi_job)
+    ):
+        return (
+            f"the model was trained for dimension {source.dimension}, target box {lo.tolist()} to "
+            f"{hi.tolist()} m, ppo.hidden {source.ppo.hidden}; this job has {spec.dimension}, "
+            f"{lo_job.tolist()} to {hi_job.tolist()} m, {spec.ppo.hidden}: a warm start needs the same"
+        )
+    return None
 
 
 def _success_rate(episodes) -> float:

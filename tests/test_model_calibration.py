@@ -230,3 +230,10 @@ def test_transform_without_a_calibration_is_409_with_the_reason(client, one_d, u
     body = {"model_id": uncalibrated, "targets_cam_m": [[0, 0, 1]], "mode": "transform"}
     r = client.post("/predict", json=body)
     assert r.status_code == 409 and "before calibrations were stored" in r.json()["detail"]
+
+
+def test_a_stored_calibration_of_an_unreadable_shape_is_unavailable_not_a_500(client):
+    model_id = register_untrained_model(client.app.state.sessions, SPEC_2D, {"status": "ok", "T_base_cam": "?"})
+    r = client.get(f"/models/{model_id}/calibration")
+    assert r.status_code == 200, r.text
+    assert r.json()["status"] == "unavailable" and "cannot read" in r.json()["reason"]

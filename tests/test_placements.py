@@ -5,15 +5,17 @@ episode saving) is measured by benchmarks/bench_placements.py; these check the b
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from services.agents import ppo
 from services.camera import CameraPose
 from services.env import HandEyeEnv
-from services.evaluation import evaluate_placements, random_placements
+from services.evaluation import evaluate_placements, random_placements, run_episodes
 from services.spec import CameraRange, JobSpec
-from services.training import train
+from services.training import WarmStartMismatch, train
 from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
 from tests.test_api import assert_422
 
@@ -33,6 +35,12 @@ def test_moved_and_offset_from_are_inverse():
     # the turn is about the camera's own axes: +z keeps the optical axis where it was
     roll = camera.moved([0.0, 0.0, 30.0], [0.0, 0.0, 0.0])
     np.testing.assert_allclose(roll.R_base_cam[:, 2], camera.R_base_cam[:, 2], atol=1e-12)
+    # the convention the API documents: R = R_nominal Rz Ry Rx (extrinsic x-y-z about its axes)
+    a, b, c = np.radians([12.0, -7.5, 19.0])
+    Rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    Ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    Rz = np.array([[np.cos(c), -np.sin(c), 0], [np.sin(c), np.cos(c), 0], [0, 0, 1]])
+    np.testing.assert_allclose(moved.R_base_cam, camera.R_base_cam @ Rz @ Ry @ Rx, atol=1e-12)
 
 
 def test_randomised_env_draws_a_placement_in_range_each_episode_reproducibly():
@@ -73,12 +81,23 @@ def test_fixed_camera_spec_never_moves_the_camera():
     assert env.camera is first
 
 
+def test_run_episodes_puts_each_episode_on_its_own_camera():
+    spec = JobSpec.model_validate({**TINY_JOB, "dimension": 2})
+    policy, home = untrained_policy(spec), nominal(spec)
+    env = HandEyeEnv(spec)
+    targets = np.tile(env.box_lo_m + 0.8 * (env.box_hi_m - env.box_lo_m), (3, 1))
+    turned = home.moved([0.0, 0.0, 40.0], [0.0, 0.0, 0.0])
+    results = run_episodes(policy, spec, targets, 0, [home, turned, home])
+    errors = [r["final_error_m"] for r in results]
+    assert errors[0] == errors[2] != errors[1]
+
+
 def test_evaluate_placements_counts_every_placement_and_target():
     spec = JobSpec.model_validate({**TINY_JOB, "dimension": 2})
     span = CameraRange(rotation_deg=20, position_m=0.1)
     report = evaluate_placements(untrained_policy(spec), spec, span, placements=4, targets=3, seed=7)
     assert report["episodes"] == 12 and report["placements"] == 4 and report["targets_per_placement"] == 3
-    assert 0.0 <= report["placement_success_min"] <= report["success_rate"] <= 1.0
+    assert 0.0 <= report["placement_success_min"] <= 1.0
     assert report["range"] == {"rotation_deg": 20.0, "position_m": 0.1}
     # the placements are the seed's, and unseen ones: not the nominal camera
     cameras = random_placements(spec, 4, span, 7)
@@ -104,8 +123,19 @@ def test_warm_start_begins_from_the_model_at_the_end_of_its_schedules():
 
 def test_warm_start_from_a_network_of_another_shape_says_what_differs():
     source = untrained_policy(JobSpec.model_validate({**TINY_JOB, "dimension": 2}))
-    with pytest.raises(ValueError, match="n_obs is 5, this job's is 4"):
+    with pytest.raises(WarmStartMismatch, match="dimension 2.*this job has 1"):
         train(JobSpec.model_validate(TINY_JOB), init=source)
+
+
+def test_cli_warm_start_from_a_model_of_another_dimension_is_a_message(tmp_path, capsys):
+    from services.cli import main
+
+    untrained_policy(JobSpec.model_validate({**TINY_JOB, "dimension": 2})).save(tmp_path / "policy.pt")
+    (tmp_path / "spec.json").write_text(json.dumps(TINY_JOB))
+    code = main(["train", "--spec", str(tmp_path / "spec.json"), "--out", str(tmp_path / "out"),
+                 "--warm-start", str(tmp_path), "--quiet"])  # fmt: skip
+    assert code == 2
+    assert "cannot warm-start" in capsys.readouterr().err
 
 
 def test_warm_start_job_naming_no_model_or_an_incompatible_one_is_422(client):

@@ -169,8 +169,8 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
     camera = CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
     n = min(settings.recorded_episodes, spec.eval_episodes)
     episodes = run_episodes(
-        result.policy, spec, held_out_targets(spec, n, spec.eval_seed), spec.eval_seed, keep_steps=n
-    )
+        result.policy, spec, held_out_targets(spec, n, spec.eval_seed), spec.eval_seed, camera, keep_steps=n
+    )  # on the camera the recording names: a randomised spec would otherwise draw one per episode
     recording = write_recording(episodes, camera, {"job_id": job_id, "spec": spec.model_dump_json()})
     weights = io.BytesIO()
     result.policy.save(weights)

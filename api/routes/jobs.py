@@ -30,6 +30,7 @@ from services.registry.models import get_artifact, get_model
 from services.registry.tables import Job, JobStatus, Model
 from services.settings import Settings
 from services.spec import JobSpec
+from services.training import warm_start_problem
 from worker.queue import enqueue
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=INVALID)
@@ -72,21 +73,12 @@ def _warm_start_problem(model: Model | None, spec: JobSpec) -> str | None:
     model_id = spec.warm_start.model_id
     if model is None:
         return f"no model with id {model_id!r} is registered (GET /models lists them)"
-    if model.algorithm != "ppo":
-        return f"model {model_id} is algorithm {model.algorithm!r}; warm start needs a 'ppo' model"
     try:
         source = JobSpec.model_validate(model.spec)
     except ValidationError:
         return f"model {model_id} was trained with a spec this version cannot read; re-train it"
-    if (source.dimension, source.target_box_m, source.ppo.hidden) != (
-        spec.dimension, spec.target_box_m, spec.ppo.hidden
-    ):
-        return (
-            f"model {model_id} was trained for dimension {source.dimension}, target_box_m "
-            f"{source.target_box_m}, ppo.hidden {source.ppo.hidden}; a warm start needs the "
-            "same three (they fix the network's inputs and size)"
-        )
-    return None
+    problem = warm_start_problem(source, spec)
+    return f"model {model_id}: {problem}" if problem else None
 
 
 def _get_job(session, job_id: str) -> Job:

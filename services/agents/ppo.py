@@ -53,9 +53,10 @@ class PPOConfig:
 
     @classmethod
     def fast(cls) -> "PPOConfig":
-        """The quickest to 0.99 at the 5 mm tolerance (a quarter of the rollout, so four times the
-        updates per sample; std 1 at first), at the cost of precision: its median final error
-        stays near 3 mm, where the default's gets under 2."""
+        """The quickest to 0.99 at the 5 mm tolerance (a quarter of the rollout, so the policy is
+        updated four times as often for the same optimiser steps per sample; std 1 at first), at
+        the cost of precision: its median final error stays near 3 mm, where the default's gets
+        under 2."""
         return cls(rollout_steps=1024, log_std_init=0.0, log_std_decay_steps=200_000)
 
     @classmethod
@@ -143,9 +144,9 @@ def learn(
     """Train until ``on_rollout(rollout, live_policy)`` returns False; returns the policy,
     carrying ``spec`` (the JSON of the job spec it was trained for).
 
-    ``init`` warm-starts from a trained policy (its actor, critic and log-std): the run is a
-    fine-tuning, so the learning-rate and log-std schedules start where they end (a std of 1 would
-    throw away the precision the policy has) unless the config sets none."""
+    ``init`` warm-starts from a trained policy (its actor and critic; its log-std only when the
+    config learns it): the run is a fine-tuning, so the learning-rate and log-std schedules start
+    where they end (a wide std would throw away the precision the policy has)."""
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     n_env = len(envs)
