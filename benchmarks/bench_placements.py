@@ -33,7 +33,7 @@ from typing import Any
 import torch
 
 from services.agents import load_policy
-from services.camera import CameraPose, quaternion_from_R
+from services.camera import quaternion_from_R
 from services.evaluation import evaluate, evaluate_placements
 from services.spec import CameraRange, JobSpec
 from services.training import train
@@ -86,7 +86,7 @@ def episodes_to_success(spec: JobSpec, init=None, check_every: int = 250, cap_s:
 
 
 def moved_spec(base: JobSpec, seed: int, move_deg: float) -> JobSpec:
-    camera = CameraPose.from_quaternion(base.camera.position_m, base.camera.quaternion_wxyz)
+    camera = base.camera.pose()
     moved = camera.moved((move_deg, 0.0, 0.0), MOVE_M)
     return base.model_copy(update={
         "seed": seed,

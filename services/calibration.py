@@ -270,7 +270,7 @@ def calibrate(
     """
     check_spread(spec)
     spec = physics_spec(spec, noise_mm)
-    camera = camera or CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
+    camera = camera or spec.camera.pose()
     p_cam_m, p_base_m, episodes = collect_pairs(policy, spec, n_targets, seed, camera, pairing)
     fit = fit_rigid(p_cam_m, p_base_m, seed)
     rotation_error_deg, translation_error_mm = pose_errors(fit.T_base_cam, camera.T_base_cam)

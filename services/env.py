@@ -51,9 +51,7 @@ class HandEyeEnv(gym.Env):
         self.action_fn = ActionFunction(
             self.job.shaping, self.box_lo_m, self.box_hi_m, self.free_axes
         )
-        self.nominal_camera = CameraPose.from_quaternion(
-            self.job.camera.position_m, self.job.camera.quaternion_wxyz
-        )
+        self.nominal_camera = self.job.camera.pose()
         self.camera = self.nominal_camera
         self._camera_pinned = False
         self.noise_m = self.job.camera.noise_mm / 1000.0

@@ -82,7 +82,7 @@ def held_out_targets(spec: JobSpec, episodes: int, seed: int) -> np.ndarray:
 
 def random_placements(spec: JobSpec, n: int, span: CameraRange, seed: int) -> list[CameraPose]:
     """``n`` camera placements drawn uniformly from ``span`` around the spec's camera."""
-    nominal = CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
+    nominal = spec.camera.pose()
     rng = np.random.default_rng([seed, 1])  # a stream of its own: held_out_targets draws from seed
     return [random_placement(nominal, span, rng) for _ in range(n)]
 

@@ -79,7 +79,7 @@ def load_model(model_id: str, weights_sha256: str, weights: bytes) -> LoadedMode
             f"({fields}); re-train it with this version"
         ) from exc
     lo, hi = target_box(spec)
-    camera = CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
+    camera = spec.camera.pose()
     return LoadedModel(model_id, weights_sha256, policy, spec, lo, hi, camera)
 
 

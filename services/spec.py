@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from services.agents.baselines import BaselineConfigs
 from services.agents.ppo import PPOConfig
+from services.camera import CameraPose
 
 # ppo: ours, the paper's. The rest are Stable-Baselines3's, on the same env (services/agents/baselines.py).
 ALGORITHMS = ("ppo", "sac", "ddpg", "sb3-ppo")
@@ -134,6 +135,10 @@ class Camera(_Strict):
                 f"quaternion_wxyz must be a unit quaternion (w, x, y, z); its norm is {norm:.6g}"
             )
         return tuple(c / norm for c in v)
+
+    def pose(self) -> CameraPose:
+        """This camera's pose (the nominal one, for a spec that randomises it)."""
+        return CameraPose.from_quaternion(self.position_m, self.quaternion_wxyz)
 
 
 class Box(_Strict):

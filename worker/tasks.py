@@ -27,7 +27,6 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from services.agents import load_policy
 from services.calibration import DegeneratePoints, calibrate
-from services.camera import CameraPose
 from services.env import target_box
 from services.evaluation import held_out_targets, run_episodes
 from services.plots import plot_learning_curve
@@ -166,7 +165,7 @@ def _reason(exc: BaseException, settings: Settings, spec: dict[str, Any]) -> str
 
 def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Settings) -> jobs.Registration:
     t0 = time.perf_counter()
-    camera = CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
+    camera = spec.camera.pose()
     n = min(settings.recorded_episodes, spec.eval_episodes)
     episodes = run_episodes(
         result.policy, spec, held_out_targets(spec, n, spec.eval_seed), spec.eval_seed, camera, keep_steps=n
