@@ -171,11 +171,15 @@ def warm_start_problem(source: JobSpec, spec: JobSpec) -> str | None:
         np.allclose(lo, lo_job) and np.allclose(hi, hi_job)
     ):
         return (
-            f"the model was trained for dimension {source.dimension}, target box {lo.tolist()} to "
-            f"{hi.tolist()} m, ppo.hidden {source.ppo.hidden}; this job has {spec.dimension}, "
-            f"{lo_job.tolist()} to {hi_job.tolist()} m, {spec.ppo.hidden}: a warm start needs the same"
+            f"the model was trained for dimension {source.dimension}, target box {_rounded_m(lo)} to "
+            f"{_rounded_m(hi)} m, ppo.hidden {source.ppo.hidden}; this job has {spec.dimension}, "
+            f"{_rounded_m(lo_job)} to {_rounded_m(hi_job)} m, {spec.ppo.hidden}: a warm start needs the same"
         )
     return None
+
+
+def _rounded_m(p_m: np.ndarray) -> list[float]:
+    return np.round(p_m, 4).tolist()  # to the 0.1 mm, for messages
 
 
 def _success_rate(episodes) -> float:
