@@ -23,8 +23,9 @@ def run_episodes(
     """Run one deterministic episode per target, ``n_envs`` at a time (one policy call per step).
 
     ``camera`` is the true camera for every episode, or one per target (None: the spec's, or a
-    random placement per episode when the spec randomises it). Returns per episode: ``success``, ``final_error_m``, ``steps``, ``return``, final ``joints_rad``
-    and ``tip_base_m``, and for the first ``keep_steps`` episodes the per-step ``trace``.
+    random placement per episode when the spec randomises it). Returns per episode: ``success``,
+    ``final_error_m``, ``steps``, ``return``, final ``joints_rad`` and ``tip_base_m``, and for the
+    first ``keep_steps`` episodes the per-step ``trace``.
     """
     n = len(targets_base_m)
     envs = [HandEyeEnv(spec) for _ in range(min(n_envs, n))]

@@ -151,8 +151,6 @@ def learn(spec: JobSpec, on_rollout: Callable[[ppo.Rollout, Any], bool], init: p
     spec_json = spec.model_dump(mode="json")
     if spec.algorithm == "ppo":
         return ppo.learn(envs, cfg, spec.seed, on_rollout, spec_json, init)
-    if init is not None:
-        raise ValueError(f"warm start is for algorithm 'ppo' (ours), not {spec.algorithm!r}")
     return baselines.learn(spec.algorithm, envs, cfg, spec.seed, on_rollout, spec_json)
 
 
@@ -163,8 +161,11 @@ class WarmStartMismatch(ValueError):
 def warm_start_problem(source: JobSpec, spec: JobSpec) -> str | None:
     """Why a model trained for ``source`` cannot warm-start a job for ``spec`` (None: it can).
     The dimension, the target box and the network size fix the network's inputs and shape."""
-    if source.algorithm != "ppo":
-        return f"the model is algorithm {source.algorithm!r}; warm start needs a 'ppo' model"
+    if source.algorithm != "ppo" or spec.algorithm != "ppo":
+        return (
+            f"warm start is for algorithm 'ppo' (ours); the model is {source.algorithm!r}, "
+            f"this job {spec.algorithm!r}"
+        )
     lo, hi = target_box(source)
     lo_job, hi_job = target_box(spec)
     if (source.dimension, source.ppo.hidden) != (spec.dimension, spec.ppo.hidden) or not (

@@ -156,7 +156,6 @@ def learn(
     net = ActorCritic(n_obs, n_act, cfg.hidden, cfg.log_std_init)
     schedule_steps = 0  # env steps into the schedules
     if init is not None:
-        _check_compatible(init.net, net)
         net.load_state_dict(init.net.state_dict())
         schedule_steps = max(cfg.learning_rate_decay_steps, cfg.log_std_decay_steps)
     net.log_std.requires_grad_(cfg.log_std_final is None)
@@ -225,15 +224,6 @@ def learn(
         rollout = Rollout(episodes, horizon * n_env, time.perf_counter() - t0, losses)
         if not on_rollout(rollout, policy):
             return policy
-
-
-def _check_compatible(source: ActorCritic, target: ActorCritic) -> None:
-    for what in ("n_obs", "n_act", "hidden"):
-        if getattr(source, what) != getattr(target, what):
-            raise ValueError(
-                f"cannot warm-start: the model's {what} is {getattr(source, what)}, this job's is "
-                f"{getattr(target, what)} (warm start needs the same dimension and network size)"
-            )
 
 
 def _learning_rate(cfg: PPOConfig, env_steps: int) -> float:
