@@ -35,9 +35,6 @@ TOOL_OFFSET_M = np.array([0.0, 0.0, TOOL_LENGTH_M])
 # (e.g. q = 0, -pi/2, pi/2, -pi/2, -pi/2, 0), so wrist_3 stays near shoulder_pan.
 R_BASE_TOOL_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
-# Distance of the flange (DH frame 6 origin) to the wrist centre (frame 5 origin) plus the needle:
-# with the tool orientation fixed, the wrist centre sits at a fixed offset from the tip.
-_WRIST_TO_TIP_M = D6_M + TOOL_LENGTH_M
 
 # Plain floats for the scalar IK loop: numpy scalars are several times slower there.
 _Q_LIMIT_RAD = Q_LIMIT_RAD.tolist()
@@ -70,15 +67,19 @@ def flange_pose(q_rad):
     return T_base_flange
 
 
-def fk(q_rad):
-    """Needle tip of joint vector `q_rad` (6,): (p_base_m (3,), R_base_tool (3, 3))."""
+def fk(q_rad, tool_offset_m=TOOL_OFFSET_M):
+    """Tool tip of joint vector `q_rad` (6,): (p_base_m (3,), R_base_tool (3, 3)).
+
+    `tool_offset_m` is the tip in the flange frame (default: the 15 cm needle)."""
     T_base_flange = flange_pose(q_rad)
     R_base_tool = T_base_flange[:3, :3]
-    return T_base_flange[:3, 3] + R_base_tool @ TOOL_OFFSET_M, R_base_tool
+    return T_base_flange[:3, 3] + R_base_tool @ np.asarray(tool_offset_m, float), R_base_tool
 
 
-def ik_solutions(p_tip_base_m, R_base_tool=R_BASE_TOOL_DOWN):
+def ik_solutions(p_tip_base_m, R_base_tool=R_BASE_TOOL_DOWN, tool_offset_m=TOOL_OFFSET_M):
     """All closed-form solutions (up to 8 6-tuples, angles not wrapped) for a tip pose.
+
+    `tool_offset_m` is the tip in the flange frame (default: the 15 cm needle).
 
     Branches: shoulder left/right (theta1), wrist up/down (theta5), elbow up/down (theta3).
     Raises Unreachable if no branch exists.
@@ -91,10 +92,13 @@ def ik_solutions(p_tip_base_m, R_base_tool=R_BASE_TOOL_DOWN):
     """
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_base_tool, float).tolist()
     px, py, pz = np.asarray(p_tip_base_m, float).tolist()
-    # Flange = tip minus the needle along tool z; wrist centre = flange minus d6 along tool z.
-    wx = px - _WRIST_TO_TIP_M * r02
-    wy = py - _WRIST_TO_TIP_M * r12
-    wz = pz - _WRIST_TO_TIP_M * r22
+    # Flange = tip minus the tool offset; wrist centre = flange minus d6 along tool z. With the
+    # tool orientation fixed, the wrist centre sits at a fixed offset (ox, oy, oz + d6) from the tip.
+    ox, oy, oz = np.asarray(tool_offset_m, float).tolist()
+    oz += D6_M
+    wx = px - (r00 * ox + r01 * oy + r02 * oz)
+    wy = py - (r10 * ox + r11 * oy + r12 * oz)
+    wz = pz - (r20 * ox + r21 * oy + r22 * oz)
 
     r_wrist_m = math.hypot(wx, wy)
     if r_wrist_m <= D4_M * (1.0 + 1e-9):
@@ -145,7 +149,7 @@ def ik_solutions(p_tip_base_m, R_base_tool=R_BASE_TOOL_DOWN):
     return solutions
 
 
-def ik(p_tip_base_m, q_near_rad, R_base_tool=R_BASE_TOOL_DOWN):
+def ik(p_tip_base_m, q_near_rad, R_base_tool=R_BASE_TOOL_DOWN, tool_offset_m=TOOL_OFFSET_M):
     """Joint vector (6,) placing the tip at `p_tip_base_m` with orientation `R_base_tool`.
 
     Of all branches, returns the one nearest to `q_near_rad` (sum of squared joint moves),
@@ -154,7 +158,7 @@ def ik(p_tip_base_m, q_near_rad, R_base_tool=R_BASE_TOOL_DOWN):
     """
     q_near = np.asarray(q_near_rad, float).tolist()
     best, best_cost = None, math.inf
-    for solution in ik_solutions(p_tip_base_m, R_base_tool):
+    for solution in ik_solutions(p_tip_base_m, R_base_tool, tool_offset_m):
         q, cost = [], 0.0
         for theta, near, limit in zip(solution, q_near, _Q_LIMIT_RAD):
             theta = near + math.remainder(theta - near, _TWO_PI)
