@@ -8,9 +8,10 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
+from services.env import home_joints_rad
 from services.registry.calibration import record_of
 from services.registry.tables import JobStatus
-from services.spec import Camera
+from services.spec import Camera, JobSpec
 
 Vec3 = tuple[float, float, float]
 Vec4 = tuple[float, float, float, float]
@@ -193,6 +194,10 @@ class ModelOut(BaseModel):
     base_pose_world: Pose
     dh: DH = Field(description="UR10 DH parameters, for a client's own forward kinematics")
     joint_limits_rad: list[float]
+    home_joints_rad: list[float] | None = Field(
+        description="the joints every training episode starts from: where a robot starts an "
+                    "episode of POST /models/{id}/act (null for a spec this version cannot read)"
+    )  # fmt: skip
     calibration: CalibrationSummary
     weights_sha256: str
     weights_size_bytes: int
@@ -200,7 +205,7 @@ class ModelOut(BaseModel):
 
     @classmethod
     def from_row(cls, model) -> "ModelOut":
-        return cls(
+        out = cls(
             id=model.id,
             job_id=model.job_id,
             algorithm=model.algorithm,
@@ -211,8 +216,19 @@ class ModelOut(BaseModel):
             weights_sha256=model.weights_sha256,
             weights_size_bytes=model.weights_size_bytes,
             created_at=model.created_at,
-            **model.geometry,
+            **{"home_joints_rad": None, **model.geometry},
         )
+        if out.home_joints_rad is None:  # registered before the geometry carried it
+            out.home_joints_rad = _home_joints_rad(model.spec)
+        return out
+
+
+def _home_joints_rad(spec: dict[str, Any]) -> list[float] | None:
+    """The same joints the environment starts from, from the model's spec."""
+    try:
+        return home_joints_rad(JobSpec.model_validate(spec)).tolist()
+    except ValidationError:
+        return None
 
 
 class ModelList(BaseModel):
@@ -291,6 +307,80 @@ class PredictOut(BaseModel):
 class PredictBatchOut(BaseModel):
     model_id: str
     results: list[PredictOut]
+
+
+# -- closed loop ------------------------------------------------------------------------------
+
+
+class ActIn(BaseModel):
+    """What the cell measured at rest, before its next move."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={"examples": [{
+            "target_cam_m": [0.0512, 0.1033, 1.6120],
+            "tip_cam_m": [0.0104, 0.0361, 1.7013],
+            "joints_rad": [-0.0236, -1.0905, 2.1167, -2.5970, -1.5708, -0.0236],
+            "prev_action": None,
+            "camera_noise_mm": 0.5,
+        }]},
+    )  # fmt: skip
+
+    target_cam_m: Vec3 = Field(description="the target as the camera sees it (camera frame, OpenCV axes, m)")
+    tip_cam_m: Vec3 = Field(description="the needle tip as the camera sees it now (camera frame, m)")
+    joints_rad: tuple[float, float, float, float, float, float] = Field(
+        description="the controller's actual joints, UR convention (rad)"
+    )
+    prev_action: list[float] | None = Field(
+        description="the previous answer's action in this episode; null at an episode's first step"
+    )
+    tool_offset_m: Vec3 | None = Field(
+        None, description="the tool tip in the flange frame (m); default: the model's needle"
+    )
+    camera_noise_mm: float | None = Field(
+        None, ge=0, le=50,
+        description="the camera's noise per axis on one seen point (mm), which done allows for; "
+                    "default: the noise the model was trained with",
+    )  # fmt: skip
+
+
+class ActOut(BaseModel):
+    """The next move. Send ``joint_goals_rad`` with movej, wait until the arm settles, look again
+    and post the next measurement with this answer's ``action`` as ``prev_action``."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "model_id": "ce991a2288aafca3826e37e9e0e5c9f2",
+        "joint_goals_rad": [-0.0791, -1.0021, 1.9838, -2.5525, -1.5708, -0.0791],
+        "tip_goal_base_m": [-0.7946, 0.3119, -0.2005],
+        "tip_base_m": [-0.8942, 0.2623, -0.1107],
+        "action": [1.0, 0.4960, -0.8982],
+        "seen_distance_m": 0.1381,
+        "tolerance_m": 0.005,
+        "done_threshold_m": 0.003355,
+        "camera_noise_mm": 0.5,
+        "done": False,
+        "step_m": 0.1429,
+        "tool_offset_m": [0.0, 0.0, 0.15],
+    }]})  # fmt: skip
+
+    model_id: str
+    joint_goals_rad: list[float] = Field(
+        description="6 joint goals (UR convention) for movej; the current joints when done"
+    )
+    tip_goal_base_m: Vec3 = Field(description="where the goals put the tip (base frame, m), inside the trained box")
+    tip_base_m: Vec3 = Field(description="the tip now, from the joints and the tool offset (base frame, m)")
+    action: list[float] = Field(description="the policy's action, in [-1, 1]: the next prev_action")
+    seen_distance_m: float = Field(description="|target_cam_m - tip_cam_m|: the distance the camera sees")
+    tolerance_m: float = Field(description="the model's tolerance")
+    done_threshold_m: float = Field(
+        description="done when the seen distance is at or below this: the tolerance less the "
+                    "camera noise's 99 % one-sided margin (docs/robot.md)"
+    )  # fmt: skip
+    camera_noise_mm: float = Field(description="the camera noise done allowed for")
+    done: bool = Field(description="the tip is within the tolerance (allowing for the noise): stop")
+    step_m: float = Field(description="how far the tip goal is from the tip now")
+    tool_offset_m: Vec3
 
 
 # -- health -----------------------------------------------------------------------------------

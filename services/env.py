@@ -36,6 +36,30 @@ def target_box(spec: JobSpec) -> tuple[np.ndarray, np.ndarray]:
     return np.array(lo, dtype=float), np.array(hi, dtype=float)
 
 
+def home_joints_rad(spec: JobSpec) -> np.ndarray:
+    """Where every episode starts: the needle vertical at the centre of the spec's box, on the
+    IK branch the workspace was laid out for."""
+    lo, hi = target_box(spec)
+    return kinematics.ik((lo + hi) / 2.0, workspace.home_joints_rad(spec.dimension))
+
+
+def clip_action(action) -> np.ndarray:
+    """The actor's output as the environment applies it: float32, clipped to [-1, 1]."""
+    return np.minimum(np.maximum(np.asarray(action, dtype=np.float32), -1.0), 1.0)
+
+
+def observation(
+    e_cam_m: np.ndarray, prev_action: np.ndarray, action_fn: ActionFunction
+) -> tuple[np.ndarray, float]:
+    """The policy's input and the seen distance, from the target-minus-tip error as the camera
+    sees it (camera frame, m) and the previous action: the error divided by the metres one unit of
+    action moves at the seen distance (so its size means the same in every DASS tier). The
+    environment and the closed-loop endpoint (services/closed_loop.py) both build it here."""
+    ttd_seen_m = math.sqrt(e_cam_m @ e_cam_m)  # the distance the robot can know
+    scale_m = action_fn.scale_m(ttd_seen_m)
+    return np.concatenate([e_cam_m / scale_m, prev_action]).astype(np.float32), ttd_seen_m
+
+
 class HandEyeEnv(gym.Env):
     metadata = {"render_modes": []}
 
@@ -56,8 +80,7 @@ class HandEyeEnv(gym.Env):
         self._camera_pinned = False
         self.noise_m = self.job.camera.noise_mm / 1000.0
         self.sim = UR10Sim()
-        home_tip_m = (self.box_lo_m + self.box_hi_m) / 2.0
-        self.q_home_rad = kinematics.ik(home_tip_m, workspace.home_joints_rad(self.job.dimension))
+        self.q_home_rad = home_joints_rad(self.job)
         self._physics = self.job.sim == "physics"
 
     # -- gymnasium API -------------------------------------------------------------------------
@@ -85,7 +108,7 @@ class HandEyeEnv(gym.Env):
         return self._observe(), self._info(success=self.ttd_m <= self.job.tolerance_m)
 
     def step(self, action):
-        action = np.minimum(np.maximum(np.asarray(action, dtype=np.float32), -1.0), 1.0)
+        action = clip_action(action)
         p_goal_m = self.action_fn.goal(action, self.tip_m, self.ttd_seen_m, self.np_random)
         info_extra: dict[str, Any] = {}
         try:
@@ -122,9 +145,8 @@ class HandEyeEnv(gym.Env):
         if self.noise_m > 0:
             n_target, n_tip = self.np_random.normal(0.0, self.noise_m, (2, 3))
             e_cam_m += n_target - n_tip
-        self.ttd_seen_m = math.sqrt(e_cam_m @ e_cam_m)  # the distance the robot can know
-        scale_m = self.action_fn.scale_m(self.ttd_seen_m)
-        return np.concatenate([e_cam_m / scale_m, self.prev_action]).astype(np.float32)
+        obs, self.ttd_seen_m = observation(e_cam_m, self.prev_action, self.action_fn)
+        return obs
 
     def _info(self, success: bool) -> dict[str, Any]:
         return {

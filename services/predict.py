@@ -33,6 +33,7 @@ from services.calibration import movej_from_home, transform
 from services.camera import CameraPose
 from services.env import HandEyeEnv, target_box
 from services.robot import kinematics
+from services.shaping import ActionFunction
 from services.spec import JobSpec
 
 
@@ -53,6 +54,7 @@ class LoadedModel:
     box_lo_m: np.ndarray
     box_hi_m: np.ndarray
     camera: CameraPose
+    action_fn: ActionFunction
     # Idle environments; a request takes one (or builds one when all are busy) and gives it back.
     _envs: queue.SimpleQueue = field(default_factory=queue.SimpleQueue, repr=False)
 
@@ -80,7 +82,9 @@ def load_model(model_id: str, weights_sha256: str, weights: bytes) -> LoadedMode
         ) from exc
     lo, hi = target_box(spec)
     camera = spec.camera.pose()
-    return LoadedModel(model_id, weights_sha256, policy, spec, lo, hi, camera)
+    free_axes = tuple(int(i) for i in np.flatnonzero(hi > lo))
+    action_fn = ActionFunction(spec.shaping, lo, hi, free_axes)
+    return LoadedModel(model_id, weights_sha256, policy, spec, lo, hi, camera, action_fn)
 
 
 class PolicyCache:

@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from services.agents import load_policy
 from services.calibration import DegeneratePoints, calibrate
-from services.env import target_box
+from services.env import home_joints_rad, target_box
 from services.evaluation import held_out_targets, run_episodes
 from services.plots import plot_learning_curve
 from services.recording import write_recording
@@ -263,6 +263,7 @@ def geometry(spec: JobSpec) -> dict[str, Any]:
             "alpha_rad": kinematics.DH_ALPHA_RAD.tolist(),
         },
         "joint_limits_rad": kinematics.Q_LIMIT_RAD.tolist(),
+        "home_joints_rad": home_joints_rad(spec).tolist(),
     }
 
 

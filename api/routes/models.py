@@ -18,6 +18,7 @@ from api.schemas import (
     ModelOut,
     calibration_out,
 )
+from services.predict import LoadedModel, ModelIncompatible, PolicyCache
 from services.registry.models import WeightsCorrupt, get_artifact, get_model, list_models, load_weights
 from services.registry.tables import Job, JobStatus, Model
 
@@ -47,6 +48,14 @@ def checked_weights(session: Session, model: Model) -> bytes:
         return load_weights(session, model)
     except WeightsCorrupt as exc:
         raise HTTPException(status.HTTP_500_INTERNAL_SERVER_ERROR, str(exc)) from exc
+
+
+def served_model(session: Session, cache: PolicyCache, model: Model) -> LoadedModel:
+    """The model's policy, loaded (or from the cache); 409 for a spec this version cannot read."""
+    try:
+        return cache.get(model.id, model.weights_sha256, lambda: checked_weights(session, model))
+    except ModelIncompatible as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
 @router.get("", response_model=ModelList)

@@ -1,0 +1,53 @@
+"""``POST /models/{id}/act``: one closed-loop step for a robot outside the service.
+
+Stateless: the answer depends only on the request and the model, and nothing is written, so it
+follows ``/predict``'s key rule. The client carries ``prev_action`` from one answer to the next.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, status
+from fastapi.exceptions import RequestValidationError
+
+from api.deps import CacheDep, ReadSessionDep
+from api.responses import CORRUPT, INVALID, NOT_FOUND, conflict
+from api.routes.models import find_model, served_model
+from api.schemas import ActIn, ActOut
+from services import closed_loop
+
+router = APIRouter(prefix="/models", tags=["robot"])
+
+
+@router.post(
+    "/{model_id}/act",
+    response_model=ActOut,
+    responses={
+        **NOT_FOUND, **INVALID, **CORRUPT,
+        **conflict("the model's job is still training, its spec is from another version, or its "
+                   "action shaping is static (goals with fresh noise every step)"),
+    },
+)  # fmt: skip
+def act(model_id: str, body: ActIn, session: ReadSessionDep, cache: CacheDep) -> ActOut:
+    """The next joint goals for what the robot's camera and controller measured now.
+
+    An episode: move the arm to the model's ``home_joints_rad``, then repeat: look (target and
+    needle tip in the camera frame), read the joints, post them here with the previous answer's
+    ``action``; stop when ``done``, else movej to ``joint_goals_rad`` and wait until the arm
+    settles. At most the model's ``spec.max_steps`` steps an episode (docs/robot.md)."""
+    loaded = served_model(session, cache, find_model(session, model_id))
+    seen = closed_loop.Measurement(
+        target_cam_m=np.array(body.target_cam_m),
+        tip_cam_m=np.array(body.tip_cam_m),
+        joints_rad=np.array(body.joints_rad),
+        prev_action=None if body.prev_action is None else np.array(body.prev_action),
+        tool_offset_m=None if body.tool_offset_m is None else np.array(body.tool_offset_m),
+        camera_noise_mm=body.camera_noise_mm,
+    )
+    try:
+        move = closed_loop.next_move(loaded, seen)
+    except closed_loop.StepRefused as exc:
+        raise RequestValidationError([{"loc": ("body", exc.field), "type": "refused", "msg": str(exc)}]) from exc
+    except closed_loop.ModelCannotStep as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    return ActOut(model_id=model_id, **move)

@@ -1,0 +1,176 @@
+"""``POST /models/{id}/act``: one closed-loop step from what a robot measured, through the real app
+(real SQLite registry, the policy loaded from its stored weights).
+
+The central promise: the endpoint builds the observation and the move exactly as the environment
+does, so one simulated episode stepped through ``/act`` gives the environment's joint goals."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+
+import numpy as np
+import pytest
+
+from services.agents import load_policy
+from services.closed_loop import DONE_CONFIDENCE, done_threshold_m
+from services.env import HandEyeEnv
+from services.robot import kinematics
+from tests.conftest import register_untrained_model
+
+SPEC_3D = {"dimension": 3, "sim": "physics", "eval_episodes": 10}
+
+
+@pytest.fixture
+def model_3d(client) -> str:
+    return register_untrained_model(client.app.state.sessions, SPEC_3D)
+
+
+def _body(env: HandEyeEnv, prev_action, **extra) -> dict:
+    """What a cell would measure in ``env``'s state: both points through the true camera."""
+    return {
+        "target_cam_m": env.camera.to_camera(env.target_m).tolist(),
+        "tip_cam_m": env.camera.to_camera(env.sim.tip_base_m()).tolist(),
+        "joints_rad": env.sim.joints_rad().tolist(),
+        "prev_action": prev_action,
+        "camera_noise_mm": 0.0,
+        **extra,
+    }
+
+
+def _home_env(client, model_id: str, spec: dict, near_home_m=None):
+    """The model's policy (from its stored weights) and an environment at the start of an
+    episode: a random target, or one ``near_home_m`` from the home tip."""
+    policy = load_policy(io.BytesIO(client.get(f"/models/{model_id}/weights").content))
+    env = HandEyeEnv(spec)
+    obs, _ = env.reset(seed=3)
+    if near_home_m is not None:
+        obs, _ = env.reset(seed=3, options={"target_base_m": env.sim.tip_base_m() + near_home_m})
+    return env, policy, obs
+
+
+@pytest.mark.parametrize("sim", ["physics", "kinematic"])
+def test_an_episode_through_act_gives_the_environments_joint_goals(client, sim):
+    spec = {**SPEC_3D, "sim": sim}
+    model_id = register_untrained_model(client.app.state.sessions, spec)
+    env, policy, obs = _home_env(client, model_id, spec)
+    prev_action = None
+    for step in range(env.job.max_steps):
+        answer = client.post(f"/models/{model_id}/act", json=_body(env, prev_action))
+        assert answer.status_code == 200, answer.text
+        move = answer.json()
+        action = policy.act(obs[None])[0]
+        obs, _, terminated, truncated, info = env.step(action)
+        # env.step commanded its joint goals to the servos (ctrl); /act must give the same goals.
+        np.testing.assert_allclose(move["joint_goals_rad"], env.sim.data.ctrl, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(move["action"], np.clip(action, -1, 1), rtol=0, atol=1e-7)
+        assert move["done"] is False and move["step_m"] > 0
+        prev_action = move["action"]
+        if terminated or truncated:
+            break
+    assert step == env.job.max_steps - 1  # an untrained policy: the whole episode was compared
+
+
+def test_done_when_the_seen_tip_is_on_the_target(client, model_3d):
+    env, _, _ = _home_env(client, model_3d, SPEC_3D, near_home_m=[0.001, 0.0, 0.0])
+    move = client.post(f"/models/{model_3d}/act", json=_body(env, None)).json()
+    assert move["done"] is True and move["step_m"] == 0.0
+    assert move["joint_goals_rad"] == env.sim.joints_rad().tolist()  # hold still
+    assert move["seen_distance_m"] == pytest.approx(0.001, abs=1e-9)
+
+
+def test_done_allows_for_the_camera_noise(client, model_3d):
+    env, _, _ = _home_env(client, model_3d, SPEC_3D, near_home_m=[0.004, 0.0, 0.0])  # inside 5 mm
+    quiet = client.post(f"/models/{model_3d}/act", json=_body(env, None, camera_noise_mm=0.0)).json()
+    noisy = client.post(f"/models/{model_3d}/act", json=_body(env, None, camera_noise_mm=0.5)).json()
+    assert quiet["done"] is True and quiet["done_threshold_m"] == 0.005
+    # At 0.5 mm per seen point, 4 mm seen could be 5.6 mm true more often than 1 % of the time.
+    assert noisy["done"] is False and noisy["done_threshold_m"] == pytest.approx(done_threshold_m(0.005, 0.5))
+    assert noisy["done_threshold_m"] == pytest.approx(0.005 - 2.3263 * math.sqrt(2) * 0.0005, abs=1e-6)
+    assert DONE_CONFIDENCE == 0.99
+
+
+def test_done_is_judged_by_the_truth_under_noise():
+    """Stopping on done with 0.5 mm noise: true distance within tolerance at >= 99 %, simulated
+    on seen distances drawn around true ones where a policy stops (4-6 mm)."""
+    rng = np.random.default_rng(0)
+    tol_m, sigma_m = 0.005, 0.0005
+    threshold = done_threshold_m(tol_m, sigma_m * 1000)
+    direction = rng.normal(size=(200_000, 3))
+    e_true = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(0.0, 0.008, (200_000, 1))
+    seen = np.linalg.norm(e_true + rng.normal(0, sigma_m, e_true.shape) - rng.normal(0, sigma_m, e_true.shape), axis=1)
+    stopped = seen <= threshold
+    true_ok = np.linalg.norm(e_true, axis=1)[stopped] <= tol_m
+    assert true_ok.mean() >= 0.995  # the worst case, a true distance right at the tolerance, is 99 %
+
+
+def test_the_model_record_says_where_episodes_start(client, model_3d):
+    record = client.get(f"/models/{model_3d}").json()
+    np.testing.assert_allclose(record["home_joints_rad"], HandEyeEnv(SPEC_3D).q_home_rad, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("change", "field", "words"),
+    [
+        ({"joints_rad": [0.0, 0.0, 4.0, 0.0, 0.0, 0.0]}, "joints_rad", "outside the UR10's limits"),
+        ({"joints_rad": [0.0] * 5}, "joints_rad", ""),
+        ({"target_cam_m": [0.0, float("nan"), 1.0]}, "target_cam_m", ""),
+        ({"tip_cam_m": [0.0, 0.0, -1.0]}, "tip_cam_m", "in front of it"),
+        ({"target_cam_m": [3.0, 0.0, 2.0]}, "target_cam_m", "trained on targets inside its box"),
+        ({"prev_action": [0.1, 0.2]}, "prev_action", "3 numbers in [-1, 1]"),
+        ({"prev_action": [0.1, 0.2, 1.5]}, "prev_action", "3 numbers in [-1, 1]"),
+        ({"tool_offset_m": [0.0, 0.0, 150.0]}, "tool_offset_m", "unit"),
+        ({"camera_noise_mm": 3.0}, "camera_noise_mm", "cannot tell"),
+        ({"camera_noise_mm": -1.0}, "camera_noise_mm", ""),
+        ({"velocity": 1.0}, "velocity", ""),
+    ],
+)
+def test_bad_measurements_are_refused_naming_the_field(client, model_3d, change, field, words):
+    env, _, _ = _home_env(client, model_3d, SPEC_3D)
+    body = json.dumps(_body(env, None) | change)  # NaN as JavaScript's literal, which json reads
+    r = client.post(f"/models/{model_3d}/act", content=body, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+    fields = [e["field"] for e in r.json()["detail"]]
+    assert any(f == field or f.startswith(field + ".") for f in fields), fields
+    assert words in r.json()["message"]
+
+
+def test_a_tip_outside_the_trained_box_or_a_tilted_tool_is_refused(client, model_3d):
+    env, _, _ = _home_env(client, model_3d, SPEC_3D)
+    q_far = kinematics.ik(env.sim.tip_base_m() + [0.0, 0.0, 0.35], env.q_home_rad)  # 5 cm over the box
+    r = client.post(f"/models/{model_3d}/act", json=_body(env, None, joints_rad=q_far.tolist()))
+    assert r.status_code == 422 and "beyond the 20 mm margin" in r.json()["message"], r.text
+    q_tilted = env.q_home_rad + [0.0, 0.0, 0.0, 0.2, 0.0, 0.0]  # wrist_1 turned 11 degrees
+    r = client.post(f"/models/{model_3d}/act", json=_body(env, None, joints_rad=q_tilted.tolist()))
+    assert r.status_code == 422 and "tilted 11.5 deg" in r.json()["message"], r.text
+
+
+def test_a_longer_tool_moves_the_tip_and_the_goals(client, model_3d):
+    env, _, _ = _home_env(client, model_3d, SPEC_3D)
+    needle = client.post(f"/models/{model_3d}/act", json=_body(env, None)).json()
+    tool = [0.0, 0.0, 0.16]
+    longer = client.post(f"/models/{model_3d}/act", json=_body(env, None, tool_offset_m=tool)).json()
+    assert longer["tip_base_m"][2] == pytest.approx(needle["tip_base_m"][2] - 0.01, abs=1e-9)
+    # The goals put the longer tool's tip on its own goal.
+    tip_m, _ = kinematics.fk(longer["joint_goals_rad"], tool)
+    np.testing.assert_allclose(tip_m, longer["tip_goal_base_m"], atol=1e-9)
+
+
+def test_unknown_model_is_404_and_static_action_shaping_is_409(client):
+    env = HandEyeEnv(SPEC_3D)
+    env.reset(seed=0)
+    r = client.post(f"/models/{'0' * 32}/act", json=_body(env, None))
+    assert r.status_code == 404
+    static = {**SPEC_3D, "shaping": {"action": "static"}}
+    model_id = register_untrained_model(client.app.state.sessions, static)
+    r = client.post(f"/models/{model_id}/act", json=_body(env, None))
+    assert r.status_code == 409 and "static action shaping" in r.json()["detail"]
+
+
+def test_act_is_in_the_openapi_with_examples(client):
+    schema = client.get("/openapi.json").json()
+    op = schema["paths"]["/models/{model_id}/act"]["post"]
+    assert {"200", "404", "409", "422"} <= set(op["responses"])
+    components = schema["components"]["schemas"]
+    assert components["ActIn"]["examples"] and components["ActOut"]["examples"]

@@ -1,0 +1,51 @@
+"""A pin on what the learner does: a tiny job (2-D, physics, two envs, a few rollouts) trained
+here gives these exact weights and metrics. A refactoring must leave it passing; a change that
+means to alter learning (defaults, maths, the environment) re-pins it on purpose and says so.
+
+The figures are this machine's (CPU kernels and library versions may change the last bits), the
+machine CI runs on; ``python tests/test_behaviour_pin.py`` prints the values to pin.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import torch
+
+from services.training import train
+
+SPEC = {
+    "dimension": 2,
+    "sim": "physics",
+    "seed": 7,
+    "budget": {"max_episodes": 96, "max_seconds": 600, "stop_at_success": None},
+    "eval_episodes": 20,
+    "ppo": {"n_envs": 2, "rollout_steps": 128, "epochs": 2},
+}
+PINNED = {
+    "weights_sha256": "bbeb131e00725ccbfbe4d0935ad60f9848b81076ae5e6986b36cec5cfe5686ed",
+    "episodes": 105,
+    "env_steps": 1536,
+    "success_rate": 1.0,
+    "median_error_mm": 4.321735242726298,
+    "mean_return": 5.611198466798814,
+}
+
+
+def pinned_values() -> dict:
+    torch.set_num_threads(1)
+    result = train(SPEC)
+    digest = hashlib.sha256()
+    for name, tensor in result.policy.net.state_dict().items():
+        digest.update(name.encode())
+        digest.update(tensor.detach().numpy().tobytes())
+    return {"weights_sha256": digest.hexdigest()} | {k: result.metrics[k] for k in list(PINNED)[1:]}
+
+
+def test_a_tiny_job_trains_to_the_pinned_weights_and_metrics():
+    assert pinned_values() == PINNED
+
+
+if __name__ == "__main__":
+    print(json.dumps(pinned_values(), indent=1))
