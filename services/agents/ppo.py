@@ -214,11 +214,11 @@ def learn(
                 idx, last = zip(*truncated_obs)
                 with torch.no_grad():
                     v_last = net.value(torch.as_tensor(np.stack(last))).numpy()
-                b_rew[t, list(idx)] += cfg.gamma * v_last
+                bootstrap_truncated(b_rew[t], list(idx), v_last, cfg.gamma)
 
         with torch.no_grad():
             v_next = net.value(torch.as_tensor(obs)).numpy()
-        b_ret, b_adv = _returns_and_advantages(b_rew, b_done, b_val, v_next, cfg)
+        b_ret, b_adv = returns_and_advantages(b_rew, b_done, b_val, v_next, cfg)
         losses = _update(net, optimiser, cfg, b_obs, b_act, b_logp, b_ret, b_adv)
         env_steps += horizon * n_env
         rollout = Rollout(episodes, horizon * n_env, time.perf_counter() - t0, losses)
@@ -233,7 +233,13 @@ def _learning_rate(cfg: PPOConfig, env_steps: int) -> float:
     return cfg.learning_rate + (cfg.learning_rate_final - cfg.learning_rate) * decay
 
 
-def _returns_and_advantages(rew, done, val, v_next, cfg: PPOConfig):
+def bootstrap_truncated(rew_t: np.ndarray, envs: list[int], v_last: np.ndarray, gamma: float) -> None:
+    """Episodes cut by the time limit are not over: their last reward gets the discounted value
+    of the state they were cut in, so that a step marked done still carries the future. In place."""
+    rew_t[envs] += gamma * v_last
+
+
+def returns_and_advantages(rew, done, val, v_next, cfg: PPOConfig):
     horizon = rew.shape[0]
     ret = np.zeros_like(rew)
     adv = np.zeros_like(rew)
@@ -254,6 +260,13 @@ def _returns_and_advantages(rew, done, val, v_next, cfg: PPOConfig):
     return ret, adv
 
 
+def clipped_surrogate_loss(ratio: torch.Tensor, adv: torch.Tensor, clip_ratio: float) -> torch.Tensor:
+    """Eqs. (6)-(7), negated for a minimiser: the mean of the smaller of the importance-sampled
+    and the clipped surrogate."""
+    surrogate = torch.min(ratio * adv, ratio.clamp(1 - clip_ratio, 1 + clip_ratio) * adv)
+    return -surrogate.mean()
+
+
 def _update(net, optimiser, cfg: PPOConfig, b_obs, b_act, b_logp, b_ret, b_adv) -> dict[str, float]:
     obs = torch.as_tensor(b_obs.reshape(-1, b_obs.shape[-1]))
     act = torch.as_tensor(b_act.reshape(-1, b_act.shape[-1]))
@@ -271,9 +284,7 @@ def _update(net, optimiser, cfg: PPOConfig, b_obs, b_act, b_logp, b_ret, b_adv) 
             ratio = (logp - logp_old[idx]).exp()
             a = adv[idx]
             a = (a - a.mean()) / (a.std() + 1e-8) if len(idx) > 1 else a
-            # eqs. (6)-(7): min of the importance-sampled and the clipped surrogate
-            surrogate = torch.min(ratio * a, ratio.clamp(1 - cfg.clip_ratio, 1 + cfg.clip_ratio) * a)
-            policy_loss = -surrogate.mean()
+            policy_loss = clipped_surrogate_loss(ratio, a, cfg.clip_ratio)
             value_loss = 0.5 * (net.value(obs[idx]) - ret[idx]).pow(2).mean()
             entropy = dist.entropy().sum(-1).mean()
             loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy
