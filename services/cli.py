@@ -6,6 +6,8 @@
     handeye experiment --quick --out runs/grid               # the paper's comparison, small budget
     handeye calibrate --model runs/3d --noise-mm 0.5         # explicit T_base_cam from a policy
     handeye compare-calibration --model runs/3d --out runs/cal   # ours beside OpenCV's solvers
+    handeye drive --api http://127.0.0.1:8000 --model ID --targets 50 --camera-offset-deg 20 \
+        --camera-offset-m 0.1 --noise-mm 0.5 --seed 0        # a hidden-camera cell over HTTP
     handeye serve --host 0.0.0.0 --port 8000                 # the HTTP API
     handeye worker                                           # one training worker
     handeye db upgrade                                       # apply the database migrations
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -146,6 +149,24 @@ def cmd_compare_calibration(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_drive(args: argparse.Namespace) -> int:
+    from services.cell.client import ServiceError
+    from services.cell.drive import drive
+    from services.cell.simulated import CellError
+
+    try:
+        # The key is read here, not as the option's default, so --help never prints it.
+        api_key = args.api_key or os.environ.get("HANDEYE_API_KEY") or None
+        report = drive(args.api, args.model, args.targets, args.camera_offset_deg, args.camera_offset_m,
+                       args.noise_mm, args.seed, args.touches, args.samples, api_key, args.dry_run,
+                       progress=not args.quiet)  # fmt: skip
+    except (ServiceError, CellError, ValueError) as exc:
+        print(f"handeye drive: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(report))
+    return 0
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -250,6 +271,43 @@ def build_parser() -> argparse.ArgumentParser:
     cc.add_argument("--plate-radius-m", dest="plate_radius_m", type=float, default=0.1,
                     help="marker plate radius: its rotation noise is noise / radius (rad)")  # fmt: skip
     cc.set_defaults(func=cmd_compare_calibration)
+
+    dr = sub.add_parser(
+        "drive", help="drive a simulated cell with a hidden camera over the HTTP API, calibrate it (JSON)",
+        description="The robot-side reference client: per target, movej home, then see, POST "
+        "/models/{id}/act, movej until done or the model's max_steps; then POST /calibrations with "
+        "the sightings and a touch test through /predict?mode=transform. The cell is a simulated UR10 "
+        "in its own process whose camera is the model's moved by a random turn and shift drawn from "
+        "--seed, never sent to the service; its truth scores every number. The last stdout line is "
+        "one JSON object; progress and per-target lines go to stderr.")  # fmt: skip
+    dr.add_argument("--api", default="http://127.0.0.1:8000",
+                    help="the service's base URL (default: %(default)s)")  # fmt: skip
+    dr.add_argument("--model", required=True, help="model id (GET /models)")
+    dr.add_argument("--targets", type=int, default=50,
+                    help="episodes, one target each, uniform in the model's box (default: %(default)s)")
+    dr.add_argument("--camera-offset-deg", dest="camera_offset_deg", type=float, default=0.0,
+                    help="hidden camera: uniform +- this turn about each camera axis "
+                    "(default: %(default)s)")
+    dr.add_argument("--camera-offset-m", dest="camera_offset_m", type=float, default=0.0,
+                    help="hidden camera: uniform +- this shift along each base axis "
+                    "(default: %(default)s)")
+    dr.add_argument("--noise-mm", dest="noise_mm", type=float, default=0.0,
+                    help="camera noise, std per axis of each seen point; also sent to /act, which "
+                    "allows for it in done (default: %(default)s)")  # fmt: skip
+    dr.add_argument("--seed", type=int, default=0,
+                    help="seeds the placement, targets, touches and camera noise (default: %(default)s)")
+    dr.add_argument("--touches", type=int, default=20,
+                    help="new targets of the touch test after calibrating (default: %(default)s)")
+    dr.add_argument("--samples", choices=["all", "final"], default="all",
+                    help="calibration pairs: every settled pose's sighting, or each episode's last "
+                    "(default: %(default)s)")  # fmt: skip
+    dr.add_argument("--api-key", dest="api_key",
+                    help="X-API-Key for POST /calibrations (default: $HANDEYE_API_KEY)")  # fmt: skip
+    dr.add_argument("--dry-run", dest="dry_run", action="store_true",
+                    help="print each joint goal instead of moving (what to run first on a real cell); "
+                    "the arm stays home, so calibration and touch test are skipped")  # fmt: skip
+    dr.add_argument("--quiet", action="store_true", help="no progress bar or per-target lines")
+    dr.set_defaults(func=cmd_drive)
 
     s = sub.add_parser("serve", help="run the HTTP API (settings from HANDEYE_* variables)")
     s.add_argument("--host", default="127.0.0.1")

@@ -1,0 +1,222 @@
+"""A small HTTP client of the handeye-rl API: the calls a robot cell makes.
+
+    client = HandEyeClient("http://127.0.0.1:8000", api_key=os.environ.get("HANDEYE_API_KEY"))
+    model = client.model(model_id)                       # home_joints_rad, spec, target box, ...
+    answer = client.act(model_id, target_cam_m, tip_cam_m, joints_rad, prev_action)
+    calibration = client.calibrate(samples, model_id=model_id)
+    goals = client.predict_transform(model_id, target_cam_m, calibration["id"])
+
+Every failure is one :class:`ServiceError` whose message says which call failed and why, in the
+service's own words: a 422's fields, a 401's key rule, a 404's missing id, a 503's retry delay, or
+the URL that could not be reached. Vectors are checked before they are sent (NaN is not JSON).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+from urllib.parse import quote
+
+import httpx
+import numpy as np
+
+DEFAULT_TIMEOUT_S = 30.0
+
+
+class ServiceError(RuntimeError):
+    """A call to the service failed. ``status`` is the HTTP status (None: no answer at all);
+    ``fields`` the ``(field, msg)`` pairs of a 422."""
+
+    def __init__(self, message: str, status: int | None = None, fields: Sequence[tuple[str, str]] = ()):
+        super().__init__(message)
+        self.status = status
+        self.fields = list(fields)
+
+    @classmethod
+    def from_response(cls, response: httpx.Response) -> "ServiceError":
+        """The error an answer of status >= 400 stands for, with the service's message."""
+        request = response.request
+        where = f"{request.method} {request.url.path}"
+        try:
+            body = response.json()
+        except ValueError:
+            body = None
+        detail = body.get("detail") if isinstance(body, dict) else None
+        fields: list[tuple[str, str]] = []
+        if isinstance(detail, list):  # a 422: every offending field with its message
+            fields = [(str(d.get("field", ".".join(map(str, d.get("loc", ()))))), str(d.get("msg", "")))
+                      for d in detail if isinstance(d, dict)]  # fmt: skip
+            text = body.get("message") or "; ".join(f"{f}: {m}" for f, m in fields)
+        elif detail is not None:
+            text = str(detail)
+        else:
+            text = response.text.strip()[:300] or response.reason_phrase
+        if response.status_code == 404 and text == "Not Found":  # no route at all, not a missing id
+            text += " (this service has no such endpoint: is it an older version?)"
+        if response.status_code == 401:
+            text += " (give the client the service's key: --api-key or HANDEYE_API_KEY)"
+        retry_after = response.headers.get("Retry-After")
+        if response.status_code in (429, 503) and retry_after:
+            text += f" (retry after {retry_after} s)"
+        return cls(f"{where}: HTTP {response.status_code}: {text}", response.status_code, fields)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One settled pose for a calibration: the tip as the camera saw it (camera frame, m) and the
+    controller's joints at that instant (rad)."""
+
+    tip_cam_m: np.ndarray
+    joints_rad: np.ndarray
+
+    def to_json(self) -> dict[str, list[float]]:
+        return {"tip_cam_m": _vector("tip_cam_m", self.tip_cam_m, 3),
+                "joints_rad": _vector("joints_rad", self.joints_rad, 6)}  # fmt: skip
+
+
+class HandEyeClient:
+    """The API at ``base_url``. ``api_key`` goes in ``X-API-Key`` on every call (the service asks
+    for it on the calls that write). ``http`` replaces the connection (e.g. FastAPI's TestClient,
+    which is an ``httpx.Client``); the client then uses that one's base URL."""
+
+    def __init__(
+        self,
+        base_url: str = "http://127.0.0.1:8000",
+        api_key: str | None = None,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        http: httpx.Client | None = None,
+    ):
+        self._owns_http = http is None
+        if http is None:
+            http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout_s)
+        self._http = http
+        self.base_url = str(self._http.base_url).rstrip("/")
+        self.timeout_s = timeout_s
+        self._headers = {"X-API-Key": api_key} if api_key else {}
+
+    def close(self) -> None:
+        if self._owns_http:
+            self._http.close()
+
+    def __enter__(self) -> "HandEyeClient":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # -- the calls --------------------------------------------------------------------------------
+
+    def model(self, model_id: str) -> dict[str, Any]:
+        """``GET /models/{id}``: the model record (``home_joints_rad``, ``spec``, ``target_box_base_m``,
+        ``tool_offset_m``, ``camera_pose_base``, ...)."""
+        return self._request("GET", f"/models/{_path(model_id)}")
+
+    def act(
+        self,
+        model_id: str,
+        target_cam_m: Sequence[float],
+        tip_cam_m: Sequence[float],
+        joints_rad: Sequence[float],
+        prev_action: Sequence[float] | None = None,
+        tool_offset_m: Sequence[float] | None = None,
+        camera_noise_mm: float | None = None,
+    ) -> dict[str, Any]:
+        """``POST /models/{id}/act``: the next move for what the cell measured at rest now.
+
+        ``prev_action`` is the previous answer's ``action`` in this episode (None at its first
+        step); ``camera_noise_mm`` the camera's noise per axis, which the service allows for when
+        it decides ``done``. The answer holds ``joint_goals_rad`` (for movej), ``action``, ``done``,
+        ``seen_distance_m``, ``tip_goal_base_m``, ``step_m``, ...
+        """
+        body: dict[str, Any] = {
+            "target_cam_m": _vector("target_cam_m", target_cam_m, 3),
+            "tip_cam_m": _vector("tip_cam_m", tip_cam_m, 3),
+            "joints_rad": _vector("joints_rad", joints_rad, 6),
+            "prev_action": None if prev_action is None else _vector("prev_action", prev_action),
+        }
+        if tool_offset_m is not None:
+            body["tool_offset_m"] = _vector("tool_offset_m", tool_offset_m, 3)
+        if camera_noise_mm is not None:
+            body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
+        return self._request("POST", f"/models/{_path(model_id)}/act", json=body)
+
+    def calibrate(
+        self,
+        samples: Sequence[Sample],
+        model_id: str | None = None,
+        tool_offset_m: Sequence[float] | None = None,
+    ) -> dict[str, Any]:
+        """``POST /calibrations``: ``T_base_cam`` fitted to the samples, stored; the answer has its
+        ``id``, ``T_base_cam``, ``residual_rms_mm``, ``n_inliers``, the sigmas, ..."""
+        body: dict[str, Any] = {"samples": [s.to_json() for s in samples]}
+        if model_id is not None:
+            body["model_id"] = model_id
+        if tool_offset_m is not None:
+            body["tool_offset_m"] = _vector("tool_offset_m", tool_offset_m, 3)
+        return self._request("POST", "/calibrations", json=body)
+
+    def check_calibration_access(self) -> None:
+        """Fail now, not after a whole session, if ``POST /calibrations`` would refuse this client.
+
+        Posts a body without samples: the service checks the key before it reads a body, so a
+        missing or wrong key is a 401 (raised here) and a good one a 422 for the missing samples
+        (expected: nothing is stored). A service without the endpoint answers 404 (raised)."""
+        try:
+            self._request("POST", "/calibrations", json={})
+        except ServiceError as exc:
+            if exc.status != 422:
+                raise
+            return
+        raise ServiceError("POST /calibrations accepted a body without samples; refusing to go on, since "
+                           "it may have stored an empty calibration")
+
+    def predict_transform(
+        self, model_id: str, target_cam_m: Sequence[float], calibration_id: str
+    ) -> dict[str, Any]:
+        """``GET /predict?mode=transform``: joint goals (from home, by IK) for a camera-seen target
+        mapped to the base frame through the stored calibration ``calibration_id``."""
+        target = ",".join(repr(v) for v in _vector("target_cam_m", target_cam_m, 3))
+        return self._request("GET", "/predict", params={
+            "model_id": model_id, "target": target, "mode": "transform", "calibration_id": calibration_id,
+        })  # fmt: skip
+
+    # -- plumbing ---------------------------------------------------------------------------------
+
+    def _request(self, method: str, path: str, **kwargs: Any) -> dict[str, Any]:
+        try:
+            response = self._http.request(method, path, headers=self._headers, **kwargs)
+        except httpx.TimeoutException as exc:
+            raise ServiceError(f"{method} {path}: the handeye service at {self.base_url} did not answer "
+                               f"within {self.timeout_s:g} s ({type(exc).__name__})") from exc
+        except httpx.TransportError as exc:  # connection refused, DNS, reset
+            raise ServiceError(f"{method} {path}: cannot reach the handeye service at {self.base_url}: "
+                               f"{exc or type(exc).__name__}") from exc
+        if response.status_code >= 400:
+            raise ServiceError.from_response(response)
+        try:
+            return response.json()
+        except ValueError as exc:
+            raise ServiceError(f"{method} {path}: HTTP {response.status_code} with a body that is not "
+                               f"JSON: {response.text[:200]!r}", response.status_code) from exc
+
+
+def _path(segment: str) -> str:
+    """An id as one path segment: a stray '/' or '?' cannot reach another endpoint."""
+    return quote(str(segment), safe="")
+
+
+def _vector(name: str, values: Sequence[float], n: int | None = None) -> list[float]:
+    v = [float(x) for x in np.asarray(values, dtype=float).ravel()]
+    if n is not None and len(v) != n:
+        raise ValueError(f"{name} must have {n} numbers, got {len(v)}")
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{name} must be finite, got {v}")
+    return v
+
+
+def _number(name: str, value: float) -> float:
+    x = float(value)
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return x

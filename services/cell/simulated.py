@@ -1,0 +1,309 @@
+"""A simulated UR10 cell in its own process: the robot and camera ``handeye drive`` talks to when
+there is no real cell.
+
+The child process owns everything a real cell has and the service must not see: the arm's physics
+(MuJoCo, the UR10's position servos; ``movej`` blocks until they settle, as a controller's does),
+the camera's true pose and its measurement noise, and where the target really is. The parent holds
+:class:`SimulatedCell`, a proxy that implements :class:`~services.cell.protocol.Robot` and
+:class:`~services.cell.protocol.Camera` over a pipe, so the client's code path is the one a real
+cell's would be: nothing but joint readings and camera sightings cross to it.
+
+Three sim-only calls stand for what the real world does by hand or cannot do at all:
+``place_target`` (someone puts the target down), ``truth`` (the true target and tip, for scoring)
+and ``camera_pose`` (the true camera, for scoring a calibration only).
+
+Why a separate process: the truth is out of the client's reach by construction (a bug cannot leak
+it into a request), and the client pays the same serialisation and waiting a real controller costs.
+The child is started with ``spawn``, so it shares no MuJoCo or torch state with the parent.
+
+Frames and units: joints in radians (UR convention), points in the base frame (``_base_m``) or the
+camera frame with OpenCV axes (``_cam_m``), metres; noise in mm per axis.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from services.camera import CameraPose
+from services.robot import kinematics, workspace
+from services.robot.sim import MAX_STEPS, UR10Sim
+
+# One move_to gives up after 4 s of simulated time; a movej keeps the goal and calls it again, up
+# to this many times (64 s), before it reports the arm did not settle (a goal the servos cannot
+# hold, which a real controller would report as a protective stop).
+_MAX_MOVE_CALLS = 16
+# Spawning the child imports numpy, scipy and MuJoCo: a few seconds on a loaded 2-core machine.
+_START_TIMEOUT_S = 120.0
+# The longest call is a movej across the box: well under a second of wall time.
+_CALL_TIMEOUT_S = 120.0
+# How often a waiting parent checks that the child is still alive.
+_POLL_S = 0.2
+
+# The calls the child answers; anything else is refused there.
+_METHODS = frozenset({"joints_rad", "movej", "see", "place_target", "truth", "camera_pose", "pid"})
+
+
+class CellError(RuntimeError):
+    """The simulated cell refused a call or its process died. The message is the child's own
+    (``TypeName: message``); ``child_traceback`` holds the child's traceback when there is one."""
+
+    def __init__(self, message: str, child_traceback: str | None = None):
+        super().__init__(message)
+        self.child_traceback = child_traceback
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """Everything the child needs to build the cell; pickled across the pipe once."""
+
+    camera: CameraPose
+    noise_mm: float
+    seed: int | Sequence[int]
+    q_start_rad: np.ndarray
+
+
+class _Cell:
+    """The cell itself, living in the child process. Plain methods; ``_serve`` dispatches to them."""
+
+    def __init__(self, config: CellConfig):
+        if not (np.isfinite(config.noise_mm) and config.noise_mm >= 0):
+            raise ValueError(f"noise_mm must be a finite number >= 0 (mm per axis), got {config.noise_mm}")
+        self._camera = config.camera
+        self._noise_m = float(config.noise_mm) / 1000.0
+        # The camera's own random stream: the same seed gives the same noise on every run.
+        self._rng = np.random.default_rng(config.seed)
+        self._target_base_m: np.ndarray | None = None
+        self._sim = UR10Sim()
+        self._sim.reset(_joint_vector(config.q_start_rad, "q_start_rad"))
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def joints_rad(self) -> np.ndarray:
+        return self._sim.joints_rad()
+
+    def movej(self, q_rad: Any) -> None:
+        """Drive the servos to ``q_rad`` and return once they have settled (every joint within
+        1.2e-5 rad of its goal and at rest, which keeps the tip within 0.05 mm of fk(q))."""
+        q_goal = _joint_vector(q_rad, "q_rad")
+        for _ in range(_MAX_MOVE_CALLS):
+            # move_to returns MAX_STEPS or more only when it gave up before the arm settled.
+            if self._sim.move_to(q_goal) < MAX_STEPS:
+                return
+        raise RuntimeError(
+            f"movej to {np.round(q_goal, 4).tolist()} rad did not settle within "
+            f"{_MAX_MOVE_CALLS * 4} s of simulated time; joints now "
+            f"{np.round(self._sim.joints_rad(), 4).tolist()} rad")
+
+    def see(self) -> tuple[np.ndarray, np.ndarray]:
+        """The target and the tip as the camera sees them: true point in the camera frame plus
+        independent Gaussian noise on each axis of each point."""
+        if self._target_base_m is None:
+            raise RuntimeError("the camera sees no target: place one first (place_target)")
+        target_cam_m = self._camera.to_camera(self._target_base_m)
+        tip_cam_m = self._camera.to_camera(self._sim.tip_base_m())
+        if self._noise_m > 0:
+            noise_target_m, noise_tip_m = self._rng.normal(0.0, self._noise_m, (2, 3))
+            target_cam_m, tip_cam_m = target_cam_m + noise_target_m, tip_cam_m + noise_tip_m
+        return target_cam_m, tip_cam_m
+
+    def place_target(self, p_base_m: Any) -> None:
+        p = np.asarray(p_base_m, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"p_base_m must be 3 finite numbers (base frame, m), got {p.tolist()}")
+        self._target_base_m = p.copy()
+        self._sim.set_target_marker(p)
+
+    def truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(target_base_m, tip_base_m)``: where they really are, for scoring only."""
+        if self._target_base_m is None:
+            raise RuntimeError("no target placed yet (place_target)")
+        return self._target_base_m.copy(), self._sim.tip_base_m()
+
+    def camera_pose(self) -> CameraPose:
+        return self._camera
+
+
+def _joint_vector(q_rad: Any, name: str) -> np.ndarray:
+    """Six finite joint angles inside the UR10's limits, or ValueError, as a controller refuses."""
+    q = np.asarray(q_rad, dtype=float)
+    if q.shape != (6,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"{name} must be 6 finite joint angles (rad), got shape {q.shape}: {q.tolist()}")
+    outside = np.abs(q) > kinematics.Q_LIMIT_RAD
+    if outside.any():
+        i = int(np.flatnonzero(outside)[0])
+        raise ValueError(
+            f"{name}[{i}] ({kinematics.JOINT_NAMES[i]}) = {q[i]:.4f} rad is outside the UR10's "
+            f"limit of +-{kinematics.Q_LIMIT_RAD[i]:.4f} rad")
+    return q
+
+
+def _serve(conn, config: CellConfig) -> None:
+    """The child's main loop: one request ``(method, args)`` in, one answer out, until the parent
+    sends None (close) or goes away. Every error is answered with its message and traceback, so
+    the parent can raise it; the child keeps serving after a refused call, as a controller does."""
+    try:
+        cell = _Cell(config)
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+        return
+    conn.send(("ok", os.getpid()))
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):  # the parent is gone: nobody is left to answer
+            return
+        if request is None:
+            conn.send(("ok", None))
+            return
+        name, args = request
+        try:
+            if name not in _METHODS:
+                raise AttributeError(f"the simulated cell has no call {name!r}")
+            result = getattr(cell, name)(*args)
+        except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises it
+            conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+        else:
+            conn.send(("ok", result))
+
+
+class SimulatedCell:
+    """A simulated UR10 and camera in a child process; implements Robot and Camera.
+
+    ``camera`` is the true camera pose (hidden from the service), ``noise_mm`` the camera's noise
+    (std per axis, per seen point), ``seed`` its random stream, ``q_start_rad`` where the arm stands
+    at rest when the cell starts (default: on the workspace's IK branch, near every home pose).
+    Use it as a context manager, or call :meth:`close`; the child is a daemon, so it never outlives
+    the parent either way. Errors in the child raise :class:`CellError` with its message.
+    """
+
+    # The simulated UR10's needle (the tip site of ur10.xml) in the flange frame, m: what a real
+    # integrator measures on their own tool and sends with every step and calibration.
+    tool_offset_m: tuple[float, float, float] = tuple(kinematics.TOOL_OFFSET_M.tolist())
+
+    def __init__(
+        self,
+        camera: CameraPose,
+        noise_mm: float = 0.0,
+        seed: int | Sequence[int] = 0,
+        q_start_rad: Sequence[float] | None = None,
+    ):
+        q_start = workspace.HOME_BRANCH_SEED_RAD if q_start_rad is None else q_start_rad
+        config = CellConfig(camera, float(noise_mm), seed, np.asarray(q_start, dtype=float))
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child_conn = ctx.Pipe()
+        self._process = ctx.Process(target=_serve, args=(child_conn, config), name="handeye-sim-cell",
+                                    daemon=True)  # fmt: skip
+        self._process.start()
+        # Only the child holds its end now, so the parent sees EOF as soon as the child dies.
+        child_conn.close()
+        self._closed = False
+        try:
+            self._pid: int = self._answer(_START_TIMEOUT_S, "start")
+        except BaseException:
+            self.close()
+            raise
+
+    # -- Robot ------------------------------------------------------------------------------------
+
+    def joints_rad(self) -> np.ndarray:
+        return self._call("joints_rad")
+
+    def movej(self, q_rad: Sequence[float]) -> None:
+        self._call("movej", np.asarray(q_rad, dtype=float))
+
+    # -- Camera -----------------------------------------------------------------------------------
+
+    def see(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._call("see")
+
+    # -- sim only: what the real world does by hand, or cannot do -------------------------------
+
+    def place_target(self, p_base_m: Sequence[float]) -> None:
+        """Put the target at ``p_base_m`` (base frame, m), as someone would by hand."""
+        self._call("place_target", np.asarray(p_base_m, dtype=float))
+
+    def truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(target_base_m, tip_base_m)`` as they really are: for scoring, never for driving."""
+        return self._call("truth")
+
+    def camera_pose(self) -> CameraPose:
+        """The true camera pose: for scoring a calibration only."""
+        return self._call("camera_pose")
+
+    @property
+    def pid(self) -> int:
+        """The child's process id, as the child itself reports it."""
+        return self._pid
+
+    # -- lifetime ---------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop the child: asked to exit first, terminated if it does not within 5 s."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._process.is_alive():
+            try:
+                self._conn.send(None)
+                if self._conn.poll(5.0):
+                    self._conn.recv()
+            except (EOFError, OSError):
+                pass
+            self._process.join(5.0)
+            if self._process.is_alive():
+                self._process.terminate()
+                self._process.join(5.0)
+        self._conn.close()
+
+    def __enter__(self) -> "SimulatedCell":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # -- the pipe ---------------------------------------------------------------------------------
+
+    def _call(self, name: str, *args: Any) -> Any:
+        if self._closed:
+            raise CellError(f"the simulated cell is closed; cannot call {name}")
+        try:
+            self._conn.send((name, args))
+        except (BrokenPipeError, OSError) as exc:
+            raise self._died(name) from exc
+        return self._answer(_CALL_TIMEOUT_S, name)
+
+    def _answer(self, timeout_s: float, what: str) -> Any:
+        deadline = time.monotonic() + timeout_s
+        while not self._conn.poll(_POLL_S):
+            if not self._process.is_alive() and not self._conn.poll(0):
+                raise self._died(what)
+            if time.monotonic() > deadline:
+                raise CellError(f"the simulated cell did not answer {what} within {timeout_s:g} s")
+        try:
+            answer = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            raise self._died(what) from exc
+        if answer[0] == "error":
+            _, message, child_traceback = answer
+            raise CellError(f"simulated cell, {what}: {message}", child_traceback)
+        return answer[1]
+
+    def _died(self, what: str) -> CellError:
+        self._process.join(1.0)
+        # The commonest way to die at start: spawn re-imports the parent's main script, and one that
+        # starts a cell at import time would start another, which multiprocessing refuses.
+        hint = ""
+        if what == "start":
+            hint = ("; its stderr has the reason (a script that starts a SimulatedCell must do so "
+                    "under `if __name__ == \"__main__\":`, since spawn re-imports the main module)")
+        return CellError(
+            f"the simulated cell's process (pid {self._process.pid}) exited with code "
+            f"{self._process.exitcode} during {what}{hint}")
