@@ -14,7 +14,7 @@ from fastapi import FastAPI
 
 from api import errors
 from api.limits import BodySizeLimit
-from api.routes import act, health, jobs, models, predict
+from api.routes import act, calibrations, health, jobs, models, predict
 from services.predict import PolicyCache
 from services.registry.db import make_engine, make_sessionmaker, redacted
 from services.registry.migrate import upgrade
@@ -67,6 +67,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     errors.install(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
-    for router in (jobs.router, models.router, act.router, predict.router, health.router):
+    for router in (jobs.router, models.router, act.router, predict.router, calibrations.router, health.router):
         app.include_router(router)
     return app

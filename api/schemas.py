@@ -3,14 +3,17 @@ the CLI's ``--spec`` reads; frames and units are in the field names (``_base``, 
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
 
+from services.calibration import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS
 from services.env import home_joints_rad
 from services.registry.calibration import record_of
 from services.registry.tables import JobStatus
+from services.robot import kinematics
 from services.spec import Camera, JobSpec
 
 Vec3 = tuple[float, float, float]
@@ -262,6 +265,12 @@ MODE_DESCRIPTION = (
     "camera while the fit is still the trained camera's, so the error shows how far a moved camera "
     "puts the tip off."
 )
+CALIBRATION_ID_DESCRIPTION = (
+    "mode=transform only: map the targets through this stored calibration (POST /calibrations, "
+    "fitted from a client's own samples) instead of the model's, and solve IK for its tool offset. "
+    "Its camera is the client's, so without a camera placement there is no ground truth: reached "
+    "and final_error_m are null; with one, the placement is taken as the true camera."
+)
 
 
 class PredictBatchIn(BaseModel):
@@ -271,6 +280,7 @@ class PredictBatchIn(BaseModel):
     targets_cam_m: list[Vec3] = Field(min_length=1, description="targets as the camera sees them")
     camera: CameraPlacement | None = None
     mode: PredictMode = Field("policy", description=MODE_DESCRIPTION)
+    calibration_id: str | None = Field(None, max_length=64, description=CALIBRATION_ID_DESCRIPTION)
 
 
 class TrainedRange(BaseModel):
@@ -298,8 +308,13 @@ class PredictOut(BaseModel):
     joint_goals_rad: list[float] = Field(description="6 joint goals, UR controller convention")
     tip_base_m: Vec3 = Field(description="where the simulated needle tip ended")
     steps: int = Field(description="policy steps taken; 1 in transform mode (one movej)")
-    reached: bool
-    final_error_m: float = Field(description="tip-target distance at the end (simulator truth)")
+    reached: bool | None = Field(
+        description="tip within the model's tolerance of the target (simulator truth); null with a "
+        "calibration_id and no camera placement: the client's camera has no ground truth here"
+    )
+    final_error_m: float | None = Field(
+        description="tip-target distance at the end (simulator truth); null when reached is null"
+    )
     placement: Placement = Field(description="the camera used, against the model's trained range")
     detail: str | None = Field(description="why the target was not reached, if it was not")
 
@@ -395,3 +410,176 @@ class Health(BaseModel):
     status: str = Field(description="ok when the database and Redis both answer")
     database: Check
     redis: Check
+
+
+# -- calibrations -----------------------------------------------------------------------------
+# T_base_cam fitted from samples a client collected on its own robot (POST /calibrations).
+
+_EXAMPLE_SAMPLES = [
+    {"tip_cam_m": [0.199174, 0.210368, 1.783913], "joints_rad": [-0.319803, -1.170523, 1.929246, -2.329519, -1.570796, -0.319803]},
+    {"tip_cam_m": [-0.021527, 0.098397, 1.450866], "joints_rad": [0.108794, -0.907162, 1.366032, -2.029666, -1.570796, 0.108794]},
+    {"tip_cam_m": [0.300911, 0.05402, 1.530862], "joints_rad": [-0.187811, -0.758278, 1.187438, -1.999956, -1.570796, -0.187811]},
+    {"tip_cam_m": [-0.110948, -0.140634, 1.729326], "joints_rad": [0.121741, -0.646908, 1.700327, -2.624215, -1.570796, 0.121741]},
+    {"tip_cam_m": [0.026249, -0.066555, 1.617515], "joints_rad": [0.02191, -0.740553, 1.528592, -2.358835, -1.570796, 0.02191]},
+    {"tip_cam_m": [0.269487, 0.209668, 1.777657], "joints_rad": [-0.374498, -1.125104, 1.833029, -2.278721, -1.570796, -0.374498]},
+    {"tip_cam_m": [0.214521, -0.064749, 1.984483], "joints_rad": [-0.385923, -0.662718, 1.911862, -2.81994, -1.570796, -0.385923]},
+    {"tip_cam_m": [0.108041, -0.306587, 1.772549], "joints_rad": [-0.078512, -0.348942, 1.339059, -2.560913, -1.570796, -0.078512]},
+    {"tip_cam_m": [0.110232, -0.134901, 1.56673], "joints_rad": [-0.019232, -0.587576, 1.256929, -2.240149, -1.570796, -0.019232]},
+    {"tip_cam_m": [-0.025234, 0.126122, 1.90276], "joints_rad": [-0.142127, -1.087106, 2.26587, -2.74956, -1.570796, -0.142127]},
+    {"tip_cam_m": [-0.164351, -0.272257, 1.810133], "joints_rad": [0.161314, -0.411625, 1.611609, -2.770781, -1.570796, 0.161314]},
+    {"tip_cam_m": [0.152114, -0.212022, 1.754927], "joints_rad": [-0.127887, -0.495908, 1.448685, -2.523573, -1.570796, -0.127887]},
+]  # fmt: skip
+
+SIGMA_DESCRIPTION = (
+    f"by bootstrap: the inlier samples resampled with replacement ({BOOTSTRAP_RESAMPLES} times, fixed "
+    "seed, so the same samples give the same sigmas) and each resample fitted by Kabsch; the sigma is "
+    "the RMS over resamples of the 3-D difference from the full fit (the total rotation angle, not "
+    f"per axis; the camera position's distance). Null below {MIN_BOOTSTRAP_INLIERS} inliers, where a "
+    "bootstrap says little"
+)
+
+
+# No camera that can see a needle tip sees it 100 m away; bounding the input keeps the fit finite.
+MAX_SEEN_DISTANCE_M = 100.0
+
+
+class CalibrationSample(BaseModel):
+    """One settled pose: what the client's camera saw of the needle tip, and the joints then."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    tip_cam_m: list[Annotated[float, Field(ge=-MAX_SEEN_DISTANCE_M, le=MAX_SEEN_DISTANCE_M)]] = Field(
+        min_length=3, max_length=3,
+        description="the needle tip as the client's camera sees it: camera frame (OpenCV axes: x "
+                    "right, y down, z forward), metres",
+    )  # fmt: skip
+    joints_rad: list[float] = Field(
+        min_length=6, max_length=6,
+        description="the controller's actual joints at that moment, UR convention (as getActualQ)",
+    )  # fmt: skip
+
+    @field_validator("joints_rad")
+    @classmethod
+    def _within_limits(cls, v: list[float]) -> list[float]:
+        for name, q_rad, limit_rad in zip(kinematics.JOINT_NAMES, v, kinematics.Q_LIMIT_RAD):
+            if abs(q_rad) > limit_rad:
+                raise ValueError(
+                    f"{name} = {q_rad:g} rad is outside the UR10's limits "
+                    f"[{-limit_rad:.6g}, {limit_rad:.6g}] rad: not a reading of a UR10's joints"
+                )
+        return v
+
+
+class CalibrationFromSamplesIn(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={"examples": [{"samples": _EXAMPLE_SAMPLES, "tool_offset_m": [0.0, 0.0, 0.15]}]},
+    )
+
+    samples: list[CalibrationSample] = Field(
+        description="at least 3, spread in 2 or 3 dimensions (not on one line); more and wider "
+                    "spread samples give smaller sigmas; at most HANDEYE_CALIBRATION_MAX_SAMPLES",
+        json_schema_extra={"minItems": 3},
+    )  # fmt: skip
+    tool_offset_m: list[float] = Field(
+        default_factory=lambda: kinematics.TOOL_OFFSET_M.tolist(),
+        min_length=3, max_length=3,
+        description="the tip the camera sees, in the flange frame (m); default the 15 cm needle",
+    )  # fmt: skip
+    model_id: str | None = Field(
+        None, max_length=64, description="the model the samples were collected with (GET /models), to link them"
+    )
+
+    @field_validator("samples")
+    @classmethod
+    def _enough(cls, v: list[CalibrationSample]) -> list[CalibrationSample]:
+        if len(v) < 3:
+            raise ValueError(
+                f"a rigid fit needs at least 3 samples not on one line (each gives 3 equations for "
+                f"the 6 unknowns of the camera pose, and 2 leave the rotation about their line "
+                f"free); got {len(v)}"
+            )
+        return v
+
+    @field_validator("tool_offset_m")
+    @classmethod
+    def _a_ur10_tool(cls, v: list[float]) -> list[float]:
+        length_m = math.hypot(*v)
+        if length_m > 1.0:
+            raise ValueError(f"the tool offset is {length_m:.3g} m long; a UR10 tool is at most 1 m")
+        return v
+
+
+class CalibrationRecordOut(BaseModel):
+    """A stored calibration. There is no simulator truth here: the camera is the client's."""
+
+    model_config = ConfigDict(
+        json_schema_extra={"examples": [{
+            "id": "5f0c1b7e9a2d4c3b8e6f1a0d9c8b7a65", "model_id": None,
+            "T_base_cam": [[-0.452265, 0.513687, 0.729097, -2.100079], [0.88586, 0.163876, 0.434047, -0.899188],
+                           [0.103482, 0.842182, -0.52917, 0.801143], [0.0, 0.0, 0.0, 1.0]],
+            "position_m": [-2.100079, -0.899188, 0.801143], "quaternion_wxyz": [0.213566, 0.477763, 0.732344, 0.435666],
+            "residual_rms_mm": 0.607047, "residual_max_mm": 0.973505,
+            "residuals_mm": [0.636806, 0.380842, 0.270893, 0.973505, 0.690593, 0.453624, 0.22322, 0.617493,
+                             0.714899, 0.751087, 0.531997, 0.615111],
+            "n_samples": 12, "n_inliers": 12, "inlier_mask": [True] * 12,
+            "rotation_sigma_deg": 0.049623, "translation_sigma_mm": 1.001614, "sigma_method": "bootstrap",
+            "bootstrap_resamples": 200, "sigma_detail": None, "tool_offset_m": [0.0, 0.0, 0.15],
+            "samples": _EXAMPLE_SAMPLES, "created_at": "2025-03-01T12:00:00Z",
+        }]},
+    )  # fmt: skip
+
+    id: str
+    model_id: str | None = Field(description="the model the samples were collected with, if given")
+    T_base_cam: tuple[Vec4, Vec4, Vec4, Vec4] = Field(
+        description="camera to base, 4x4 row by row: p_base = R_base_cam p_cam + t_base_cam"
+    )
+    position_m: Vec3 = Field(description="the camera's position in the base frame (t_base_cam)")
+    quaternion_wxyz: Vec4 = Field(description="R_base_cam (camera axes OpenCV), w >= 0")
+    residual_rms_mm: float = Field(description="RMS distance, over the inliers, of the seen tip mapped "
+                                   "through the fit from the tip computed from the joints")  # fmt: skip
+    residual_max_mm: float = Field(description="the largest inlier residual")
+    residuals_mm: list[float] = Field(description="every sample's residual, in the posted order")
+    n_samples: int
+    n_inliers: int = Field(description="samples the fit kept (outliers beyond the 99.9 % noise quantile)")
+    inlier_mask: list[bool] = Field(description="per sample, in the posted order: kept by the fit")
+    rotation_sigma_deg: float | None = Field(description="uncertainty of R_base_cam, deg, " + SIGMA_DESCRIPTION)
+    translation_sigma_mm: float | None = Field(
+        description="uncertainty of the camera position, mm, " + SIGMA_DESCRIPTION
+    )
+    sigma_method: Literal["bootstrap"]
+    bootstrap_resamples: int | None = Field(description="resamples behind the sigmas")
+    sigma_detail: str | None = Field(description="why the sigmas are null, if they are")
+    tool_offset_m: Vec3 = Field(description="the tip in the flange frame the fit used")
+    samples: list[CalibrationSample] | None = Field(
+        description="the posted samples, to repeat or audit the fit; null in GET /calibrations lists"
+    )
+    created_at: datetime
+
+    @classmethod
+    def from_row(cls, row, with_samples: bool = True) -> "CalibrationRecordOut":
+        no_sigma = (
+            None if row.rotation_sigma_deg is not None else
+            f"{row.n_inliers} inliers are too few for a bootstrap (at least {MIN_BOOTSTRAP_INLIERS}): its "
+            "resamples would repeat the same few samples; collect more samples for an uncertainty"
+        )  # fmt: skip
+        return cls(
+            id=row.id, model_id=row.model_id, T_base_cam=row.T_base_cam, position_m=row.position_m,
+            quaternion_wxyz=row.quaternion_wxyz, residual_rms_mm=row.residual_rms_mm,
+            residual_max_mm=row.residual_max_mm, residuals_mm=row.residuals_mm, n_samples=row.n_samples,
+            n_inliers=row.n_inliers, inlier_mask=row.inlier_mask, rotation_sigma_deg=row.rotation_sigma_deg,
+            translation_sigma_mm=row.translation_sigma_mm, sigma_method=row.sigma_method,
+            bootstrap_resamples=row.bootstrap_resamples, sigma_detail=no_sigma, tool_offset_m=row.tool_offset_m,
+            samples=row.samples if with_samples else None, created_at=row.created_at,
+        )  # fmt: skip
+
+
+class CalibrationRecordList(BaseModel):
+    items: list[CalibrationRecordOut]
+    total: int
+    limit: int
+    offset: int
+
+
+CalibrationFormat = Literal["json", "easy_handeye", "ros2"]

@@ -309,3 +309,149 @@ def _camera_rig(spec: JobSpec, camera: CameraPose, seed: list[int]) -> HandEyeEn
     rig = HandEyeEnv(spec)
     rig.reset(seed=int(np.random.SeedSequence(seed).generate_state(1)[0]), options={"camera": camera})
     return rig
+
+
+# -- calibration from samples a client collected on its own robot ------------------------------
+
+BOOTSTRAP_RESAMPLES = 200
+# Below this many inliers the pairs bootstrap says little: its resamples repeat the same few pairs
+# (with 3 inliers every usable resample is those 3 pairs again, so its spread is 0 by construction).
+# Measured on synthetic cells (60-point 3-D box, 0.5 mm camera noise, 100 cells each): the true
+# error was within 3 sigma in 90 of 100 cells with 6 inliers, 98 with 10, 100 with 15.
+MIN_BOOTSTRAP_INLIERS = 10
+# Tips closer than this (RMS) to one straight line leave the rotation about that line to the
+# camera noise: with 0.5 mm noise and 1 mm of spread it is off by tens of degrees. A real cell
+# spreads its samples over centimetres, so this refuses only samples that cannot calibrate.
+MIN_OFF_LINE_SPREAD_M = 1e-3
+_MAX_DRAWS_PER_RESAMPLE = 20
+
+
+@dataclass(frozen=True)
+class PoseSigma:
+    """The spread of a fitted ``T_base_cam`` under resampling (see :func:`bootstrap_pose_sigma`)."""
+
+    rotation_sigma_deg: float
+    translation_sigma_mm: float
+    resamples: int
+
+
+def bootstrap_pose_sigma(
+    p_cam_m: np.ndarray,
+    p_base_m: np.ndarray,
+    T_base_cam: np.ndarray,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = 0,
+) -> PoseSigma:
+    """How far ``T_base_cam`` would move with other samples of the same cell: a pairs bootstrap.
+
+    ``p_cam_m``, ``p_base_m`` are the fit's inlier pairs and ``T_base_cam`` the Kabsch fit of all
+    of them. Each resample draws as many pairs as there are, with replacement (seeded: the same
+    pairs give the same sigmas), and is fitted by Kabsch; draws whose pairs lie on one line are
+    drawn again. With ``dR_k`` the rotation from the full fit's ``R_base_cam`` to resample k's and
+    ``dt_k`` the distance between their camera positions (``t_base_cam``):
+
+    * ``rotation_sigma_deg = sqrt(mean_k angle(dR_k)^2)`` in degrees, the RMS of the *total*
+      rotation angle (not per axis: for an isotropic error it is sqrt(3) times the per-axis sigma);
+    * ``translation_sigma_mm = sqrt(mean_k |dt_k|^2)`` in mm, the RMS distance of the camera
+      position (again the 3-D norm, not one axis).
+
+    They estimate the RMS of the fit's own error against the true camera, from the samples'
+    scatter alone, so they include the camera's noise and the joints' error as they show in the
+    residuals, but not a bias every sample shares (a wrong tool offset, a wrong DH table).
+    Why a bootstrap and not the fit's covariance: it needs no noise model, and it sees the lever
+    of a far camera (position error = rotation error x distance) without linearising.
+    """
+    p_cam_m = np.asarray(p_cam_m, float)
+    p_base_m = np.asarray(p_base_m, float)
+    n = len(p_cam_m)
+    R_full, t_full = T_base_cam[:3, :3], T_base_cam[:3, 3]
+    rng = np.random.default_rng(seed)
+    angles_rad, shifts_m = [], []
+    for _ in range(resamples * _MAX_DRAWS_PER_RESAMPLE):
+        if len(angles_rad) == resamples:
+            break
+        idx = rng.integers(0, n, n)
+        try:
+            T = kabsch(p_cam_m[idx], p_base_m[idx])
+        except DegeneratePoints:
+            continue
+        angles_rad.append(Rotation.from_matrix(T[:3, :3] @ R_full.T).magnitude())
+        shifts_m.append(np.linalg.norm(T[:3, 3] - t_full))
+    if not angles_rad:
+        raise DegeneratePoints(f"no resample of the {n} pairs fixes a rigid transform")
+    return PoseSigma(
+        rotation_sigma_deg=float(np.degrees(np.sqrt(np.mean(np.square(angles_rad))))),
+        translation_sigma_mm=float(np.sqrt(np.mean(np.square(shifts_m))) * 1e3),
+        resamples=len(angles_rad),
+    )
+
+
+def off_line_spread_m(p_m: np.ndarray) -> float:
+    """RMS distance (m) of the points from their best-fit straight line: 0 when collinear."""
+    q = np.asarray(p_m, float) - np.mean(p_m, axis=0)
+    s = np.linalg.svd(q, compute_uv=False)
+    return float(np.sqrt(np.sum(s[1:] ** 2) / len(q)))
+
+
+def check_samples_spread(p_base_m: np.ndarray, p_cam_m: np.ndarray) -> None:
+    """Refuse samples whose tips lie on (or within a millimetre of) one line, in either frame:
+    the rotation about that line is not observable, whatever the fit would print."""
+    for frame, p_m in (("base frame, from the joints", p_base_m), ("camera frame, as seen", p_cam_m)):
+        spread_m = off_line_spread_m(p_m)
+        if spread_m < MIN_OFF_LINE_SPREAD_M:
+            raise DegeneratePoints(
+                f"the samples' tips ({frame}) lie on one line (RMS {spread_m * 1e3:.3f} mm off it; "
+                f"at least {MIN_OFF_LINE_SPREAD_M * 1e3:g} mm is needed): the camera's rotation about "
+                "that line is not observable; collect samples spread in 2 or 3 dimensions"
+            )
+
+
+def fit_samples(
+    tip_cam_m: np.ndarray,
+    joints_rad: np.ndarray,
+    tool_offset_m: np.ndarray = kinematics.TOOL_OFFSET_M,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """``T_base_cam`` from a client's samples: each the camera's sighting of the tip (camera
+    frame) and the controller's joints at the same settled pose.
+
+    The tip in the base frame comes from the joints through the UR10's published DH parameters and
+    ``tool_offset_m`` (the tip in the flange frame); :func:`fit_rigid` fits the pairs with outlier
+    rejection, and :func:`bootstrap_pose_sigma` gives the uncertainty from the inliers (``None``
+    sigmas below MIN_BOOTSTRAP_INLIERS inliers). There is no truth to compare with: the camera is
+    the client's. Seeded, so the same samples always give the same record. Raises DegeneratePoints
+    for samples that cannot fix a rigid transform.
+    """
+    p_cam_m = np.asarray(tip_cam_m, float)
+    p_base_m = np.array([kinematics.fk(q, tool_offset_m)[0] for q in np.asarray(joints_rad, float)])
+    if len(p_cam_m) < 3:
+        raise DegeneratePoints(f"a rigid fit needs at least 3 samples, got {len(p_cam_m)}")
+    check_samples_spread(p_base_m, p_cam_m)
+    try:
+        fit = fit_rigid(p_cam_m, p_base_m, seed)
+    except DegeneratePoints as exc:
+        raise DegeneratePoints(
+            f"the samples disagree with each other: after outlier rejection fewer than 3 off one "
+            f"line are left ({exc}); check that each sample's tip_cam_m and joints_rad were recorded "
+            "at the same settled pose, and with the tool_offset_m of the tool the camera sees"
+        ) from exc
+    n_inliers = int(fit.inliers.sum())
+    sigma = None
+    if n_inliers >= MIN_BOOTSTRAP_INLIERS:
+        sigma = bootstrap_pose_sigma(p_cam_m[fit.inliers], p_base_m[fit.inliers], fit.T_base_cam, seed=seed)
+    T = fit.T_base_cam
+    return {
+        "T_base_cam": T.tolist(),
+        "position_m": T[:3, 3].tolist(),
+        "quaternion_wxyz": quaternion_from_R(T[:3, :3]).tolist(),
+        "residual_rms_mm": fit.residual_rms_m * 1e3,
+        "residual_max_mm": float(fit.residuals_m[fit.inliers].max() * 1e3),
+        "residuals_mm": (fit.residuals_m * 1e3).tolist(),
+        "inlier_mask": fit.inliers.tolist(),
+        "n_samples": len(p_cam_m),
+        "n_inliers": n_inliers,
+        "rotation_sigma_deg": sigma.rotation_sigma_deg if sigma else None,
+        "translation_sigma_mm": sigma.translation_sigma_mm if sigma else None,
+        "sigma_method": "bootstrap",
+        "bootstrap_resamples": sigma.resamples if sigma else None,
+    }

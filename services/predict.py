@@ -207,17 +207,29 @@ def predict_transform(
     targets_cam_m: np.ndarray,
     T_base_cam: np.ndarray,
     camera: CameraPose | None = None,
+    *,
+    calibration_id: str | None = None,
+    tool_offset_m: np.ndarray | None = None,
 ) -> list[dict[str, Any]]:
     """Joint goals through the fitted ``T_base_cam``, no policy: goal = R p_cam + t, IK from the
     home pose, one movej in the physics simulator; the error is the settled tip's distance from
     the target where the true camera (the model's, or ``camera``) puts it.
 
+    With ``calibration_id`` the fit is a client's stored calibration of its own camera, whose true
+    pose the service does not know: only ``camera`` can say where it is, and without one
+    ``reached`` and ``final_error_m`` are None and ``target_base_m`` is the target mapped through
+    the fit. ``tool_offset_m`` (the calibration's tool) is the tip IK places and the tip reported;
+    None is the model's needle.
+
     Every goal is solved before anything moves: raises TargetOutOfReach naming the first target
     whose goal has no joint solution. There is no box check as in policy mode: the arm goes
     wherever IK reaches, though the calibration's accuracy was measured inside the box.
     """
-    true_camera = camera or loaded.camera
-    placement = placement_report(loaded, true_camera)
+    true_camera = camera if calibration_id is not None else camera or loaded.camera
+    fitted_camera = CameraPose(T_base_cam[:3, 3].copy(), T_base_cam[:3, :3].copy())
+    placement = placement_report(loaded, true_camera or fitted_camera)
+    source = f"calibration {calibration_id}" if calibration_id is not None else "the model's calibration"
+    ik_tool_m = kinematics.TOOL_OFFSET_M if tool_offset_m is None else np.asarray(tool_offset_m, float)
     targets_cam_m = np.asarray(targets_cam_m, float)
     goals_base_m = transform(T_base_cam, targets_cam_m)
     tolerance_m = loaded.spec.tolerance_m
@@ -226,35 +238,61 @@ def predict_transform(
         q_goals_rad = []
         for i, goal_base_m in enumerate(goals_base_m):
             try:
-                q_goals_rad.append(kinematics.ik(goal_base_m, env.q_home_rad))
+                q_goals_rad.append(kinematics.ik(goal_base_m, env.q_home_rad, tool_offset_m=ik_tool_m))
             except kinematics.Unreachable as exc:
                 which = f"targets[{i}]: " if len(goals_base_m) > 1 else ""
                 raise TargetOutOfReach(
-                    f"{which}mapped through the model's calibration the target is "
+                    f"{which}mapped through {source} the target is "
                     f"{np.round(goal_base_m, 5).tolist()} m (base frame), which the arm cannot reach: {exc}"
                 ) from exc
         for p_cam, goal_base_m, q_goal_rad in zip(targets_cam_m, goals_base_m, q_goals_rad):
-            target_base_m = true_camera.to_base(p_cam)
             tip_base_m = movej_from_home(env.sim, env.q_home_rad, q_goal_rad)
-            error_m = float(np.linalg.norm(tip_base_m - target_base_m))
-            reached = error_m <= tolerance_m
-            results.append({
+            if tool_offset_m is not None:  # the client's tool, not the simulator's needle
+                tip_base_m = kinematics.fk(env.sim.joints_rad(), ik_tool_m)[0]
+            result = {
                 "model_id": loaded.model_id,
                 "mode": "transform",
                 "target_cam_m": p_cam.tolist(),
-                "target_base_m": target_base_m.tolist(),
                 "goal_base_m": goal_base_m.tolist(),
                 "joint_goals_rad": q_goal_rad.tolist(),
                 "tip_base_m": tip_base_m.tolist(),
                 "steps": 1,
+                "placement": placement,
+            }
+            if true_camera is None:
+                results.append({**result, "target_base_m": goal_base_m.tolist(), "reached": None,
+                                "final_error_m": None, "detail": _no_ground_truth(calibration_id)})  # fmt: skip
+                continue
+            target_base_m = true_camera.to_base(p_cam)
+            error_m = float(np.linalg.norm(tip_base_m - target_base_m))
+            reached = error_m <= tolerance_m
+            if calibration_id is not None:
+                why = (
+                    f"calibration {calibration_id} is that far off for this camera (its sigmas are in "
+                    f"GET /calibrations/{calibration_id})"
+                )
+            else:
+                why = (
+                    "the camera has moved since training, or the calibration is that far off here (its "
+                    f"touch test is in GET /models/{loaded.model_id}/calibration)"
+                )
+            results.append({
+                **result,
+                "target_base_m": target_base_m.tolist(),
                 "reached": reached,
                 "final_error_m": error_m,
-                "placement": placement,
                 "detail": None if reached else (
-                    f"through the stored calibration the tip ended {error_m * 1000:.2f} mm from the "
-                    f"target, outside the model's tolerance of {tolerance_m * 1000:g} mm: the camera "
-                    "has moved since training, or the calibration is that far off here (its touch "
-                    f"test is in GET /models/{loaded.model_id}/calibration)"
+                    f"through {source} the tip ended {error_m * 1000:.2f} mm from the "
+                    f"target, outside the model's tolerance of {tolerance_m * 1000:g} mm: {why}"
                 ),
             })  # fmt: skip
     return results
+
+
+def _no_ground_truth(calibration_id: str) -> str:
+    return (
+        f"no ground truth: calibration {calibration_id} is of a client's camera, whose true pose the "
+        "service does not know, so reached and final_error_m are null; target_base_m is the target "
+        "mapped through the calibration and tip_base_m where the simulated arm's tip settles at the "
+        "joint goals (give a camera placement to have the simulator judge them)"
+    )

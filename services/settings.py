@@ -73,6 +73,11 @@ class Settings(BaseSettings):
     )
     predict_cache_models: int = Field(8, ge=1, description="policies kept loaded for /predict")
     predict_max_targets: int = Field(256, ge=1, description="targets one POST /predict may carry")
+    # POST /calibrations: the fit, its bootstrap and the stored record grow with the samples (a
+    # body of 10,000 samples is about 1.5 MB, so HANDEYE_MAX_BODY_BYTES may bind first).
+    calibration_max_samples: int = Field(
+        10_000, ge=3, description="samples one POST /calibrations may carry (422 beyond)"
+    )
 
     log_level: str = "INFO"
     sqlite_busy_timeout_s: float = Field(30.0, gt=0)

@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, status
 from fastapi.exceptions import RequestValidationError
 
 from api.deps import CacheDep, ReadSessionDep
-from api.responses import CORRUPT, INVALID, NOT_FOUND, conflict
+from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
 from api.routes.models import find_model, served_model
 from api.schemas import ActIn, ActOut
 from services import closed_loop
@@ -23,7 +23,7 @@ router = APIRouter(prefix="/models", tags=["robot"])
     "/{model_id}/act",
     response_model=ActOut,
     responses={
-        **NOT_FOUND, **INVALID, **CORRUPT,
+        **NOT_FOUND, **INVALID, **CORRUPT, **UNREADABLE, **TOO_LARGE,
         **conflict("the model's job is still training, its spec is from another version, or its "
                    "action shaping is static (goals with fresh noise every step)"),
     },

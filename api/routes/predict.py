@@ -15,6 +15,7 @@ from api.deps import CacheDep, ReadSessionDep, SettingsDep
 from api.routes.models import checked_weights, find_model
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
 from api.schemas import (
+    CALIBRATION_ID_DESCRIPTION,
     MODE_DESCRIPTION,
     CameraPlacement,
     PredictBatchIn,
@@ -25,6 +26,8 @@ from api.schemas import (
 from services import predict as predictor
 from services.camera import CameraPose
 from services.registry.calibration import CalibrationUnavailable, fitted_T_base_cam
+from services.registry.calibrations import T_base_cam_of, get_calibration
+from services.registry.tables import Calibration
 
 router = APIRouter(prefix="/predict", tags=["predict"])
 _ERRORS = {
@@ -79,12 +82,35 @@ def _pose(camera: CameraPlacement | None) -> CameraPose | None:
     return CameraPose.from_quaternion(camera.position_m, camera.quaternion_wxyz)
 
 
+def _client_calibration(session, calibration_id: str | None, mode: PredictMode, loc) -> Calibration | None:
+    """The stored calibration ``calibration_id`` names (422 on it when unknown, or not for transform)."""
+    if calibration_id is None:
+        return None
+    if mode != "transform":
+        raise RequestValidationError([{
+            "loc": loc, "type": "value_error",
+            "msg": "calibration_id is for mode=transform (the target mapped through that calibration); "
+                   "mode=policy runs the policy, which uses no calibration",
+        }])  # fmt: skip
+    calibration = get_calibration(session, calibration_id)
+    if calibration is None:
+        raise RequestValidationError([{
+            "loc": loc, "type": "not_found",
+            "msg": f"no calibration with id {calibration_id!r} is stored (GET /calibrations lists them)",
+        }])  # fmt: skip
+    return calibration
+
+
 def _run(
-    session, cache, model_id: str, targets_cam_m, camera: CameraPose | None, loc, mode: PredictMode
+    session, cache, model_id: str, targets_cam_m, camera: CameraPose | None, loc, mode: PredictMode,
+    calibration_id: str | None = None, calibration_loc=None,
 ) -> list[dict]:
+    calibration = _client_calibration(session, calibration_id, mode, calibration_loc)
     model = find_model(session, model_id)
     T_base_cam = None
-    if mode == "transform":
+    if calibration is not None:
+        T_base_cam = T_base_cam_of(calibration)
+    elif mode == "transform":
         try:
             T_base_cam = fitted_T_base_cam(model)
         except CalibrationUnavailable as exc:
@@ -100,6 +126,11 @@ def _run(
     try:
         if T_base_cam is None:
             return predictor.predict(loaded, targets_cam_m, camera)
+        if calibration is not None:
+            return predictor.predict_transform(
+                loaded, targets_cam_m, T_base_cam, camera,
+                calibration_id=calibration.id, tool_offset_m=np.asarray(calibration.tool_offset_m, float),
+            )  # fmt: skip
         return predictor.predict_transform(loaded, targets_cam_m, T_base_cam, camera)
     except predictor.TargetOutOfReach as exc:
         raise RequestValidationError([{"loc": loc, "type": "out_of_reach", "msg": str(exc)}]) from exc
@@ -118,11 +149,15 @@ def predict_one(
         str | None, Query(description="w,x,y,z: a moved camera's orientation R_base_cam")
     ] = None,
     mode: Annotated[PredictMode, Query(description=MODE_DESCRIPTION)] = "policy",
+    calibration_id: Annotated[str | None, Query(max_length=64, description=CALIBRATION_ID_DESCRIPTION)] = None,
 ) -> PredictOut:
     """Six joint goals that bring the needle tip to one camera-seen target."""
     target_cam_m = _csv("target", target, 3)
     camera = _placement(camera_position_m, camera_quaternion_wxyz)
-    (result,) = _run(session, cache, model_id, [target_cam_m], camera, ("query", "target"), mode)
+    (result,) = _run(
+        session, cache, model_id, [target_cam_m], camera, ("query", "target"), mode,
+        calibration_id, ("query", "calibration_id"),
+    )  # fmt: skip
     return PredictOut(**result)
 
 
@@ -140,6 +175,6 @@ def predict_batch(
         }])  # fmt: skip
     results = _run(
         session, cache, body.model_id, body.targets_cam_m, _pose(body.camera), ("body", "targets_cam_m"),
-        body.mode,
+        body.mode, body.calibration_id, ("body", "calibration_id"),
     )  # fmt: skip
     return PredictBatchOut(model_id=body.model_id, results=[PredictOut(**r) for r in results])

@@ -1,4 +1,5 @@
-"""The registry's tables: jobs, the models they produce, and each job's artifacts (MCAP, PNG).
+"""The registry's tables: jobs, the models they produce, each job's artifacts (MCAP, PNG), and the
+calibrations clients fitted from samples of their own robots.
 
 The schema is created only by the Alembic migrations in ``migrations/``; these mappings must match
 them (a test compares the two). Large payloads (weights, recordings) live in the database as blobs,
@@ -16,6 +17,7 @@ from typing import Any
 from sqlalchemy import (
     JSON,
     DateTime,
+    Float,
     ForeignKey,
     Integer,
     LargeBinary,
@@ -138,3 +140,36 @@ class Artifact(Base):
     size_bytes: Mapped[int] = mapped_column(Integer)
     data: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Calibration(Base):
+    """``T_base_cam`` fitted from samples a client collected on its own robot (POST /calibrations).
+
+    The camera is the client's, so there is no simulator truth here: the record is the fit, its
+    residuals and its bootstrap uncertainty. The posted samples are kept (deferred: lists never
+    read them) so anyone can repeat the fit and audit it. See services/registry/calibrations.py.
+    """
+
+    __tablename__ = "calibrations"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    # The model it was collected with, if the client said; NULL for a calibration of its own.
+    model_id: Mapped[str | None] = mapped_column(ForeignKey("models.id"), index=True)
+    # Lower-case column: PostgreSQL folds unquoted names, and hand-written SQL should not need quotes.
+    T_base_cam: Mapped[list[list[float]]] = mapped_column("t_base_cam", JSON)
+    position_m: Mapped[list[float]] = mapped_column(JSON)
+    quaternion_wxyz: Mapped[list[float]] = mapped_column(JSON)
+    residual_rms_mm: Mapped[float] = mapped_column(Float)
+    residual_max_mm: Mapped[float] = mapped_column(Float)
+    residuals_mm: Mapped[list[float]] = mapped_column(JSON)
+    n_samples: Mapped[int] = mapped_column(Integer)
+    n_inliers: Mapped[int] = mapped_column(Integer)
+    inlier_mask: Mapped[list[bool]] = mapped_column(JSON)
+    # NULL when too few inliers for a bootstrap (services.calibration.MIN_BOOTSTRAP_INLIERS).
+    rotation_sigma_deg: Mapped[float | None] = mapped_column(Float)
+    translation_sigma_mm: Mapped[float | None] = mapped_column(Float)
+    sigma_method: Mapped[str] = mapped_column(String(32))
+    bootstrap_resamples: Mapped[int | None] = mapped_column(Integer)
+    tool_offset_m: Mapped[list[float]] = mapped_column(JSON)
+    samples: Mapped[list[dict[str, Any]]] = mapped_column(JSON, deferred=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)

@@ -1,0 +1,175 @@
+"""``/calibrations``: ``T_base_cam`` fitted from samples a client collected on its own robot,
+stored, listed, and exported for ROS (easy_handeye2's file, static_transform_publisher's arguments)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi.exceptions import RequestValidationError
+
+from api.deps import ApiKeyDep, ReadSessionDep, SessionDep, SettingsDep
+from api.responses import INVALID, NOT_FOUND, TOO_LARGE, UNAUTHORIZED, UNREADABLE
+from api.schemas import (
+    MAX_OFFSET,
+    CalibrationFormat,
+    CalibrationFromSamplesIn,
+    CalibrationRecordList,
+    CalibrationRecordOut,
+)
+from services import calibration_export as export
+from services.calibration import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS, DegeneratePoints, fit_samples
+from services.registry.calibrations import create_calibration, get_calibration, list_calibrations
+from services.registry.models import get_model
+from services.registry.tables import Calibration
+
+router = APIRouter(prefix="/calibrations", tags=["calibrations"], responses=INVALID)
+
+_FIT = (
+    "Each sample is one settled pose: the needle tip as the client's camera saw it (camera frame, "
+    "OpenCV axes) and the controller's joints. The service computes the tip in the base frame from "
+    "the joints (the UR10's published DH parameters and `tool_offset_m`), fits `T_base_cam` to the "
+    "pairs with outlier rejection (least median of squares, then refits on the inliers; "
+    "`inlier_mask` says which were kept), and gives its uncertainty **by bootstrap**: the inlier "
+    f"samples are resampled with replacement {BOOTSTRAP_RESAMPLES} times (fixed seed: the same samples "
+    "give the same answer), each resample is fitted by Kabsch, and `rotation_sigma_deg` / "
+    "`translation_sigma_mm` are the RMS over resamples of the rotation angle and of the camera-position "
+    "distance between the resample's fit and the full fit (3-D totals, not per axis; null below "
+    f"{MIN_BOOTSTRAP_INLIERS} inliers). "
+    "There is no ground truth: the camera is the client's."
+)
+_FORMATS = {
+    200: {
+        "description": "the record (format=json), easy_handeye2's calibration file (format=easy_handeye) "
+        "or the arguments of `ros2 run tf2_ros static_transform_publisher` (format=ros2)",
+        "content": {media: {"schema": {"type": "string"}} for media in ("application/yaml", "text/plain")},
+    }
+}  # fmt: skip
+_FORMAT = Query(description="json: the record; easy_handeye: the YAML easy_handeye2 saves (eye_on_base); "
+                "ros2: the arguments of ros2 run tf2_ros static_transform_publisher")  # fmt: skip
+_ROBOT_BASE_FRAME = Query(description="the UR controller's base frame (ur_description calls it base)")
+_NAME = Query(description="easy_handeye2's calibration name (its file is <name>.calib); default handeye_rl_<id>")
+
+
+def _find(session, calibration_id: str, with_samples: bool = False) -> Calibration:
+    calibration = get_calibration(session, calibration_id, with_samples)
+    if calibration is None:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND,
+            f"no calibration with id {calibration_id!r} (GET /calibrations lists them)",
+        )
+    return calibration
+
+
+def _check_names(name: str | None, **frames: str) -> None:
+    """422 naming every frame query parameter that is not a ROS frame name, and a bad ``name``."""
+    problems = [(param, export.frame_name_problem(value)) for param, value in frames.items()]
+    if name is not None:
+        problems.append(("name", export.calibration_name_problem(name)))
+    errors = [{"loc": ("query", param), "type": "value_error", "msg": msg} for param, msg in problems if msg]
+    if errors:
+        raise RequestValidationError(errors)
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=CalibrationRecordOut,
+    dependencies=[ApiKeyDep],
+    responses={**UNAUTHORIZED, **UNREADABLE, **TOO_LARGE},
+    summary="Fit and store T_base_cam from samples of the client's robot and camera",
+    description=_FIT,
+)
+def create(
+    body: CalibrationFromSamplesIn, response: Response, session: SessionDep, settings: SettingsDep
+) -> CalibrationRecordOut:
+    """The OpenAPI description is ``_FIT``: how the samples become ``T_base_cam`` and its sigmas."""
+    if len(body.samples) > settings.calibration_max_samples:
+        raise RequestValidationError([{
+            "loc": ("body", "samples"), "type": "too_long",
+            "msg": f"at most {settings.calibration_max_samples} samples a calibration "
+                   f"(HANDEYE_CALIBRATION_MAX_SAMPLES); got {len(body.samples)}",
+        }])  # fmt: skip
+    if body.model_id is not None and get_model(session, body.model_id) is None:
+        raise RequestValidationError([{
+            "loc": ("body", "model_id"), "type": "not_found",
+            "msg": f"no model with id {body.model_id!r} is registered (GET /models lists them); "
+                   "leave model_id out to store the calibration on its own",
+        }])  # fmt: skip
+    samples = [s.model_dump() for s in body.samples]
+    try:
+        fit = fit_samples(
+            np.array([s["tip_cam_m"] for s in samples]),
+            np.array([s["joints_rad"] for s in samples]),
+            np.asarray(body.tool_offset_m, float),
+        )
+    except DegeneratePoints as exc:
+        error = {"loc": ("body", "samples"), "type": "degenerate", "msg": str(exc)}
+        raise RequestValidationError([error]) from exc
+    calibration = create_calibration(session, fit, samples, body.tool_offset_m, body.model_id)
+    session.commit()
+    response.headers["Location"] = f"/calibrations/{calibration.id}"
+    return CalibrationRecordOut.from_row(calibration)
+
+
+@router.get("", response_model=CalibrationRecordList)
+def list_all(
+    session: ReadSessionDep,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
+    model_id: Annotated[str | None, Query(max_length=64, description="only this model's calibrations")] = None,
+) -> CalibrationRecordList:
+    """Stored calibrations, newest first, without their samples (GET one for those)."""
+    rows, total = list_calibrations(session, limit, offset, model_id)
+    items = [CalibrationRecordOut.from_row(c, with_samples=False) for c in rows]
+    return CalibrationRecordList(items=items, total=total, limit=limit, offset=offset)
+
+
+@router.get("/{calibration_id}", response_model=CalibrationRecordOut, responses={**NOT_FOUND, **_FORMATS})
+def get_one(
+    calibration_id: str,
+    session: ReadSessionDep,
+    format: Annotated[CalibrationFormat, _FORMAT] = "json",
+    robot_base_frame: Annotated[str, _ROBOT_BASE_FRAME] = "base",
+    robot_effector_frame: Annotated[str, Query(description="the flange frame")] = "tool0",
+    tracking_base_frame: Annotated[str, Query(description="the camera (optical) frame")] = "camera_color_optical_frame",
+    tracking_marker_frame: Annotated[str, Query(description="what the camera tracked")] = "needle_tip",
+    name: Annotated[str | None, _NAME] = None,
+) -> CalibrationRecordOut | Response:
+    """One calibration with its samples; ``format`` exports it for ROS. Both exports publish
+    ``robot_base_frame`` -> ``tracking_base_frame``: the camera's pose in the base frame
+    (``T_base_cam``). Use: ``ros2 run tf2_ros static_transform_publisher $(curl -s
+    '.../calibrations/{id}?format=ros2')``, or save the easy_handeye YAML as
+    ``~/.ros2/easy_handeye2/calibrations/<name>.calib`` and ``ros2 launch easy_handeye2
+    publish.launch.py name:=<name>``."""
+    _check_names(
+        name, robot_base_frame=robot_base_frame, robot_effector_frame=robot_effector_frame,
+        tracking_base_frame=tracking_base_frame, tracking_marker_frame=tracking_marker_frame,
+    )  # fmt: skip
+    calibration = _find(session, calibration_id, with_samples=format == "json")
+    name = name if name is not None else f"handeye_rl_{calibration.id}"
+    if format == "json":
+        return CalibrationRecordOut.from_row(calibration)
+    if format == "ros2":
+        args = export.static_transform_publisher_args(
+            calibration.position_m, calibration.quaternion_wxyz,
+            frame_id=robot_base_frame, child_frame_id=tracking_base_frame,
+        )  # fmt: skip
+        return Response(args, media_type="text/plain")
+    sigma = (
+        f"sigmas (bootstrap): rotation {calibration.rotation_sigma_deg:.4g} deg, camera position "
+        f"{calibration.translation_sigma_mm:.4g} mm"
+        if calibration.rotation_sigma_deg is not None else "sigmas: none (too few inliers for a bootstrap)"
+    )  # fmt: skip
+    text = export.easy_handeye_yaml(
+        calibration.position_m, calibration.quaternion_wxyz, name=name,
+        robot_base_frame=robot_base_frame, robot_effector_frame=robot_effector_frame,
+        tracking_base_frame=tracking_base_frame, tracking_marker_frame=tracking_marker_frame,
+        comment=f"handeye-rl calibration {calibration.id}: {calibration.n_inliers} of {calibration.n_samples} "
+                f"samples kept, residual RMS {calibration.residual_rms_mm:.3g} mm, {sigma}",
+    )  # fmt: skip
+    return Response(
+        text, media_type="application/yaml",
+        headers={"Content-Disposition": f'attachment; filename="{name}.calib"'},
+    )  # fmt: skip

@@ -1,0 +1,109 @@
+"""A fitted ``T_base_cam`` in the forms ROS cells read: easy_handeye2's calibration file and the
+arguments of ``ros2 run tf2_ros static_transform_publisher``.
+
+Both publish the same transform: parent ``robot_base_frame``, child ``tracking_base_frame``, i.e.
+the camera's pose in the robot base frame (``T_base_cam``: p_base = R p_cam + t). Frames:
+
+* the base is the UR controller's DH base frame, which ur_description calls ``base`` (its
+  ``base_link`` is turned 180 degrees about z from it), hence the default ``base``;
+* the camera frame has OpenCV's axes (x right, y down, z forward), which is ROS's optical-frame
+  convention (REP 103), hence a ``..._optical_frame`` as the default tracking base.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import yaml
+
+# A tf2 frame id: names of letters, digits and underscores, not starting with a digit, optionally
+# joined by "/" (a namespace); no leading "/" (tf2 in ROS 2 refuses one).
+_FRAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
+_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+MAX_NAME_LENGTH = 255
+
+
+def frame_name_problem(name: str) -> str | None:
+    """Why ``name`` is not a usable ROS frame id, or None."""
+    if len(name) > MAX_NAME_LENGTH:
+        return f"a frame name has at most {MAX_NAME_LENGTH} characters, got {len(name)}"
+    if _FRAME_RE.fullmatch(name):
+        return None
+    return (
+        f"{name!r} is not a ROS frame name: letters, digits and underscores, not starting with a "
+        "digit, optionally namespaced with '/' (e.g. ur/base), with no leading '/' (tf2 in ROS 2 "
+        "refuses it) and no spaces"
+    )
+
+
+def calibration_name_problem(name: str) -> str | None:
+    """Why ``name`` cannot name an easy_handeye2 calibration (it becomes ``<name>.calib``), or None."""
+    if len(name) <= MAX_NAME_LENGTH and _NAME_RE.fullmatch(name):
+        return None
+    return (
+        f"{name!r} cannot name a calibration file: up to {MAX_NAME_LENGTH} letters, digits, '_', "
+        "'-' and '.', not starting with '-' or '.'"
+    )
+
+
+def _xyzw(quaternion_wxyz) -> list[float]:
+    w, x, y, z = (float(v) for v in quaternion_wxyz)
+    return [x, y, z, w]
+
+
+def easy_handeye_yaml(
+    position_m,
+    quaternion_wxyz,
+    *,
+    name: str,
+    robot_base_frame: str,
+    robot_effector_frame: str,
+    tracking_base_frame: str,
+    tracking_marker_frame: str,
+    comment: str = "",
+) -> str:
+    """The YAML easy_handeye2 saves for an eye-on-base calibration (``~/.ros2/easy_handeye2/
+    calibrations/<name>.calib``), which its ``publish.launch.py name:=<name>`` publishes.
+
+    Its keys are those of easy_handeye2_msgs/HandeyeCalibration: ``parameters`` (the
+    HandeyeCalibrationParameters message) and ``transform`` (a geometry_msgs/Transform). The
+    effector and marker frames are not part of an eye-on-base transform; they are recorded because
+    the message has them.
+    """
+    x, y, z, w = _xyzw(quaternion_wxyz)
+    tx, ty, tz = (float(v) for v in position_m)
+    document = {
+        "parameters": {
+            "name": name,
+            "calibration_type": "eye_on_base",
+            "robot_base_frame": robot_base_frame,
+            "robot_effector_frame": robot_effector_frame,
+            "tracking_base_frame": tracking_base_frame,
+            "tracking_marker_frame": tracking_marker_frame,
+            "freehand_robot_movement": False,
+            "move_group_namespace": "/",
+            "move_group": "manipulator",
+        },
+        "transform": {
+            "translation": {"x": tx, "y": ty, "z": tz},
+            "rotation": {"x": x, "y": y, "z": z, "w": w},
+        },
+    }
+    header = [
+        f"# transform: {robot_base_frame} -> {tracking_base_frame}, the camera's pose in the robot "
+        "base frame (T_base_cam: p_base = R p_cam + t), metres; rotation a unit quaternion",
+        f"# {tracking_base_frame} has OpenCV's camera axes (x right, y down, z forward), as a ROS optical frame",
+        *(f"# {line}" for line in comment.splitlines()),
+    ]
+    return "\n".join(header) + "\n" + yaml.safe_dump(document, sort_keys=False, default_flow_style=False)
+
+
+def static_transform_publisher_args(position_m, quaternion_wxyz, *, frame_id: str, child_frame_id: str) -> str:
+    """The arguments of ``ros2 run tf2_ros static_transform_publisher`` (named form) publishing
+    ``child_frame_id``'s pose in ``frame_id``; floats written to round-trip exactly."""
+    x, y, z, w = _xyzw(quaternion_wxyz)
+    tx, ty, tz = (float(v) for v in np.asarray(position_m, float))
+    values = (("x", tx), ("y", ty), ("z", tz), ("qx", x), ("qy", y), ("qz", z), ("qw", w))
+    named = " ".join(f"--{key} {value!r}" for key, value in values)
+    return f"{named} --frame-id {frame_id} --child-frame-id {child_frame_id}\n"

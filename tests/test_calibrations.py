@@ -1,0 +1,440 @@
+"""Calibration from samples a client collected (``/calibrations``), end to end through the real app
+on real SQLite (one test on PostgreSQL) and Redis: a synthetic cell whose true camera only the test
+knows, the fit and its bootstrap sigmas against that truth, outliers, every refusal, the registry
+migration from revision 0002 with data, the ROS exports, and ``/predict`` through a stored
+calibration."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shlex
+from datetime import datetime
+
+import numpy as np
+import pytest
+import yaml
+from alembic import command
+from fastapi.testclient import TestClient
+from sqlalchemy import inspect, text
+from sqlalchemy.exc import IntegrityError
+
+from api.main import create_app
+from services.calibration import pose_errors
+from services.camera import CameraPose, quaternion_from_R
+from services.env import target_box
+from services.registry.calibrations import create_calibration, get_calibration
+from services.registry.db import make_engine, make_sessionmaker
+from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
+from services.registry.models import get_model, load_weights
+from services.robot import kinematics, workspace
+from services.spec import Camera, JobSpec
+from tests.conftest import register_untrained_model
+
+KEY = "calibration key"
+NOISE_M = 0.5e-3
+BOX_LO_M, BOX_HI_M = target_box(JobSpec())
+Q_HOME_RAD = workspace.home_joints_rad(3)
+
+
+def true_camera(rotation_deg=(5, -3, 8), offset_m=(0.05, 0, -0.02)) -> CameraPose:
+    """The client's camera: the default one turned and shifted, never told to the service."""
+    return Camera().pose().moved(rotation_deg, offset_m)
+
+
+def cell_samples(
+    camera: CameraPose, seed: int, n: int = 60, noise_m: float = NOISE_M, tool_offset_m=kinematics.TOOL_OFFSET_M
+) -> list[dict]:
+    """What a client records: joints from IK of random points of the 3-D box, and the camera's
+    sighting of the tip there with Gaussian noise (per axis)."""
+    rng = np.random.default_rng(seed)
+    samples = []
+    for p_base_m in rng.uniform(BOX_LO_M, BOX_HI_M, (n, 3)):
+        q_rad = kinematics.ik(p_base_m, Q_HOME_RAD, tool_offset_m=tool_offset_m)
+        tip_base_m = kinematics.fk(q_rad, tool_offset_m)[0]
+        tip_cam_m = camera.to_camera(tip_base_m) + rng.normal(0.0, noise_m, 3)
+        samples.append({"tip_cam_m": tip_cam_m.tolist(), "joints_rad": q_rad.tolist()})
+    return samples
+
+
+def T_of(record: dict) -> np.ndarray:
+    return np.asarray(record["T_base_cam"], float)
+
+
+def post(client, samples, **extra):
+    return client.post("/calibrations", json={"samples": samples, **extra})
+
+
+def field_errors(r) -> dict[str, str]:
+    assert r.status_code == 422, r.text
+    return {e["field"]: e["msg"] for e in r.json()["detail"]}
+
+
+# -- the fit and its uncertainty ---------------------------------------------------------------
+
+
+def test_a_cell_is_fitted_within_its_sigmas_and_stored(client):
+    camera = true_camera()
+    samples = cell_samples(camera, seed=1)
+    r = post(client, samples)
+    assert r.status_code == 201, r.text
+    record = r.json()
+    assert r.headers["location"] == f"/calibrations/{record['id']}"
+    rotation_error_deg, translation_error_mm = pose_errors(T_of(record), camera.T_base_cam)
+    assert rotation_error_deg < 0.1 and translation_error_mm < 2.0, (rotation_error_deg, translation_error_mm)
+    assert np.allclose(record["position_m"], T_of(record)[:3, 3])
+    assert np.allclose(record["quaternion_wxyz"], quaternion_from_R(T_of(record)[:3, :3]))
+    assert record["n_samples"] == 60 and record["n_inliers"] >= 58 and len(record["inlier_mask"]) == 60
+    # Residuals are the 3-D noise: RMS sqrt(3) x 0.5 mm, less what the six fitted parameters absorb.
+    assert 0.6 < record["residual_rms_mm"] < 1.1
+    # Sigmas: positive, the size of the true error, and covering it.
+    assert record["sigma_method"] == "bootstrap" and record["bootstrap_resamples"] == 200
+    assert 0.005 < record["rotation_sigma_deg"] < 0.1 and 0.1 < record["translation_sigma_mm"] < 3.0
+    assert rotation_error_deg <= 3 * record["rotation_sigma_deg"]
+    assert translation_error_mm <= 3 * record["translation_sigma_mm"]
+    assert record["model_id"] is None and record["tool_offset_m"] == [0.0, 0.0, 0.15]
+    assert record["samples"] == samples  # kept, to repeat the fit
+
+    # Stored as answered; the same samples fit again to the same numbers (seeded).
+    stored = client.get(f"/calibrations/{record['id']}").json()
+    assert stored == record
+    again = post(client, samples).json()
+    assert again["id"] != record["id"]
+    assert {k: again[k] for k in ("T_base_cam", "rotation_sigma_deg", "translation_sigma_mm")} == {
+        k: record[k] for k in ("T_base_cam", "rotation_sigma_deg", "translation_sigma_mm")
+    }
+
+
+def test_outliers_are_left_out_of_the_fit(client):
+    camera = true_camera()
+    samples = cell_samples(camera, seed=2)
+    rng = np.random.default_rng(3)
+    wrong = [4, 17, 30, 51]
+    for i in wrong:  # a sighting of something else: 2-5 cm off
+        direction = rng.normal(size=3)
+        samples[i]["tip_cam_m"] = (np.array(samples[i]["tip_cam_m"]) + direction / np.linalg.norm(direction)
+                                   * rng.uniform(0.02, 0.05)).tolist()  # fmt: skip
+    record = post(client, samples).json()
+    mask = record["inlier_mask"]
+    assert [mask[i] for i in wrong] == [False] * 4
+    assert sum(mask) >= 54 and record["n_inliers"] == sum(mask)
+    assert min(record["residuals_mm"][i] for i in wrong) > 15
+    rotation_error_deg, translation_error_mm = pose_errors(T_of(record), camera.T_base_cam)
+    assert rotation_error_deg < 0.1 and translation_error_mm < 2.0
+
+
+def test_sigmas_cover_the_true_error_over_20_cells(client):
+    """Deterministic: 20 seeded cells, each its own camera placement (within 10 deg / 10 cm of the
+    default) and samples; the true errors are within 3 sigma in at least 18, and the sigmas are
+    the size of the errors, not a safe overestimate (median ratio between 1/3 and 3)."""
+    covered, ratios = 0, []
+    for seed in range(20):
+        rng = np.random.default_rng([seed, 99])
+        camera = true_camera(rng.uniform(-10, 10, 3), rng.uniform(-0.1, 0.1, 3))
+        record = post(client, cell_samples(camera, seed=100 + seed)).json()
+        rotation_error_deg, translation_error_mm = pose_errors(T_of(record), camera.T_base_cam)
+        rotation_sigma_deg, translation_sigma_mm = record["rotation_sigma_deg"], record["translation_sigma_mm"]
+        covered += rotation_error_deg <= 3 * rotation_sigma_deg and translation_error_mm <= 3 * translation_sigma_mm
+        ratios.append((rotation_error_deg / rotation_sigma_deg, translation_error_mm / translation_sigma_mm))
+    assert covered >= 18, covered
+    median = np.median(ratios, axis=0)
+    assert np.all(median > 1 / 3) and np.all(median < 3), median
+
+
+def test_the_tool_offset_is_the_tip_the_fit_uses(client):
+    camera, tool_m = true_camera(), [0.01, -0.02, 0.2]
+    samples = cell_samples(camera, seed=4, tool_offset_m=np.array(tool_m))
+    right = post(client, samples, tool_offset_m=tool_m).json()
+    assert right["tool_offset_m"] == tool_m and right["residual_rms_mm"] < 1.1
+    rotation_error_deg, translation_error_mm = pose_errors(T_of(right), camera.T_base_cam)
+    assert rotation_error_deg < 0.1 and translation_error_mm < 2.0
+    # With the default needle instead, every tip is off by the same base-frame vector (the needle
+    # is kept vertical): the residuals cannot see it, the camera position takes all of it.
+    wrong = post(client, samples).json()
+    shift_mm = np.linalg.norm(kinematics.R_BASE_TOOL_DOWN @ (np.array(tool_m) - kinematics.TOOL_OFFSET_M)) * 1e3
+    assert wrong["residual_rms_mm"] < 1.1
+    assert abs(pose_errors(T_of(wrong), camera.T_base_cam)[1] - shift_mm) < 3.0
+
+
+def test_too_few_inliers_for_a_bootstrap_give_null_sigmas_saying_why(client):
+    record = post(client, cell_samples(true_camera(), seed=5, n=5)).json()
+    assert record["n_samples"] == 5
+    assert record["rotation_sigma_deg"] is None and record["translation_sigma_mm"] is None
+    assert "too few for a bootstrap" in record["sigma_detail"]
+
+
+# -- refusals ------------------------------------------------------------------------------------
+
+
+def test_every_bad_body_is_a_422_naming_the_field(client):
+    camera = true_camera()
+    good = cell_samples(camera, seed=6, n=8)
+
+    errors = field_errors(post(client, good[:2]))
+    assert "at least 3 samples" in errors["samples"] and "got 2" in errors["samples"]
+
+    # On one line (base frame): the rotation about it cannot be seen.
+    line = []
+    for s in np.linspace(0, 1, 10):
+        q_rad = kinematics.ik(BOX_LO_M + s * (BOX_HI_M - BOX_LO_M), Q_HOME_RAD)
+        line.append({"tip_cam_m": camera.to_camera(kinematics.fk(q_rad)[0]).tolist(), "joints_rad": q_rad.tolist()})
+    errors = field_errors(post(client, line))
+    assert "lie on one line" in errors["samples"] and "not observable" in errors["samples"]
+
+    nan = json.dumps({"samples": good}).replace(str(good[3]["tip_cam_m"][1]), "NaN", 1)
+    r = client.post("/calibrations", content=nan, headers={"Content-Type": "application/json"})
+    assert "finite" in field_errors(r)["samples.3.tip_cam_m.1"]
+
+    five = [dict(s) for s in good]
+    five[2] = {**five[2], "joints_rad": five[2]["joints_rad"][:5]}
+    assert "at least 6 items" in field_errors(post(client, five))["samples.2.joints_rad"]
+
+    outside = [dict(s) for s in good]
+    outside[5] = {**outside[5], "joints_rad": [0.0, -1.0, 3.5, 0.0, -1.5, 0.0]}
+    msg = field_errors(post(client, outside))["samples.5.joints_rad"]
+    assert "elbow = 3.5 rad is outside the UR10's limits" in msg
+
+    errors = field_errors(post(client, good, model_id="0" * 32))
+    assert "no model with id" in errors["model_id"]
+
+    errors = field_errors(post(client, [{**good[0], "pose": [1, 2, 3]}, *good[1:]]))
+    assert "samples.0.pose" in errors  # extra fields are refused, not ignored
+
+    far = [good[0], {**good[1], "tip_cam_m": [0, 0, 1e6]}, *good[2:]]
+    assert "less than or equal to 100" in field_errors(post(client, far))["samples.1.tip_cam_m.2"]
+    assert "tool_offset_m" in field_errors(post(client, good, tool_offset_m=[0.0, 0.0, 5.0]))
+    assert client.get("/calibrations").json()["total"] == 0  # nothing refused was stored
+
+
+def test_more_samples_than_the_setting_allows_is_a_422_naming_it(settings):
+    with TestClient(create_app(settings.model_copy(update={"calibration_max_samples": 10}))) as c:
+        errors = field_errors(post(c, cell_samples(true_camera(), seed=7, n=11)))
+        assert "HANDEYE_CALIBRATION_MAX_SAMPLES" in errors["samples"] and "got 11" in errors["samples"]
+        assert post(c, cell_samples(true_camera(), seed=7, n=10)).status_code == 201
+
+
+def test_posting_needs_the_key_when_one_is_set_and_reading_does_not(settings):
+    with TestClient(create_app(settings.model_copy(update={"api_key": KEY}))) as c:
+        samples = cell_samples(true_camera(), seed=8, n=12)
+        for headers in ({}, {"X-API-Key": "wrong"}):
+            assert c.post("/calibrations", json={"samples": samples}, headers=headers).status_code == 401
+        # The key is checked before the body: a client can test its key with an empty body.
+        assert c.post("/calibrations", json={}).status_code == 401
+        assert c.post("/calibrations", json={}, headers={"X-API-Key": KEY}).status_code == 422
+        assert c.get("/calibrations").json()["total"] == 0
+        r = c.post("/calibrations", json={"samples": samples}, headers={"X-API-Key": KEY})
+        assert r.status_code == 201
+        assert c.get(r.headers["location"]).status_code == 200
+        assert c.get(r.headers["location"] + "?format=ros2").status_code == 200
+        assert "security" in c.get("/openapi.json").json()["paths"]["/calibrations"]["post"]
+
+
+# -- reading back ----------------------------------------------------------------------------------
+
+
+def test_get_one_list_newest_first_pages_and_the_model_filter(client):
+    model_id = register_untrained_model(client.app.state.sessions, {"dimension": 3, "sim": "kinematic"})
+    camera = true_camera()
+    ids = []
+    for seed in range(5):
+        extra = {"model_id": model_id} if seed % 2 == 0 else {}
+        ids.append(post(client, cell_samples(camera, seed=20 + seed, n=12), **extra).json()["id"])
+    newest_first = ids[::-1]
+
+    page = client.get("/calibrations?limit=2&offset=1").json()
+    assert page["total"] == 5 and page["limit"] == 2 and page["offset"] == 1
+    assert [c["id"] for c in page["items"]] == newest_first[1:3]
+    assert all(c["samples"] is None for c in page["items"])  # lists stay small
+    everything = client.get("/calibrations").json()
+    assert [c["id"] for c in everything["items"]] == newest_first
+    created = [datetime.fromisoformat(c["created_at"]) for c in everything["items"]]
+    assert created == sorted(created, reverse=True)
+
+    linked = client.get(f"/calibrations?model_id={model_id}").json()
+    assert linked["total"] == 3 and [c["id"] for c in linked["items"]] == [ids[4], ids[2], ids[0]]
+    assert all(c["model_id"] == model_id for c in linked["items"])
+    assert client.get("/calibrations?model_id=nobody").json() == {"items": [], "total": 0, "limit": 50, "offset": 0}
+
+    one = client.get(f"/calibrations/{ids[0]}").json()
+    assert one["id"] == ids[0] and one["model_id"] == model_id and len(one["samples"]) == 12
+
+    r = client.get("/calibrations/" + "f" * 32)
+    assert r.status_code == 404 and "no calibration with id" in r.json()["detail"]
+    assert client.get("/calibrations?limit=0").status_code == 422
+
+
+def test_on_postgresql_too(settings, pg_url):
+    with TestClient(create_app(settings.model_copy(update={"database_url": pg_url}))) as c:
+        camera = true_camera()
+        model_id = register_untrained_model(c.app.state.sessions, {"dimension": 3, "sim": "kinematic"})
+        r = post(c, cell_samples(camera, seed=9), model_id=model_id)
+        assert r.status_code == 201, r.text
+        record = r.json()
+        rotation_error_deg, translation_error_mm = pose_errors(T_of(record), camera.T_base_cam)
+        assert rotation_error_deg < 0.1 and translation_error_mm < 2.0
+        assert c.get(r.headers["location"]).json() == record
+        assert c.get(f"/calibrations?model_id={model_id}").json()["total"] == 1
+        assert yaml.safe_load(c.get(r.headers["location"] + "?format=easy_handeye").text)["transform"]
+
+
+# -- exports -----------------------------------------------------------------------------------------
+
+
+def test_easy_handeye_export_is_the_file_easy_handeye2_saves(client):
+    record = post(client, cell_samples(true_camera(), seed=10)).json()
+    r = client.get(f"/calibrations/{record['id']}?format=easy_handeye")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/yaml")
+    assert r.headers["content-disposition"] == f'attachment; filename="handeye_rl_{record["id"]}.calib"'
+    assert "camera's pose in the robot base frame" in r.text  # the comment says which way it goes
+    calib = yaml.safe_load(r.text)
+    assert set(calib) == {"parameters", "transform"}
+    assert calib["parameters"] == {
+        "name": f"handeye_rl_{record['id']}", "calibration_type": "eye_on_base",
+        "robot_base_frame": "base", "robot_effector_frame": "tool0",
+        "tracking_base_frame": "camera_color_optical_frame", "tracking_marker_frame": "needle_tip",
+        "freehand_robot_movement": False, "move_group_namespace": "/", "move_group": "manipulator",
+    }  # fmt: skip
+    t, q = calib["transform"]["translation"], calib["transform"]["rotation"]
+    assert [t["x"], t["y"], t["z"]] == record["position_m"]
+    w, x, y, z = record["quaternion_wxyz"]
+    assert [q["x"], q["y"], q["z"], q["w"]] == [x, y, z, w]
+    R = CameraPose.from_quaternion([0, 0, 0], [q["w"], q["x"], q["y"], q["z"]]).R_base_cam
+    assert np.allclose(R, T_of(record)[:3, :3], atol=1e-12)
+
+    named = client.get(
+        f"/calibrations/{record['id']}?format=easy_handeye&robot_base_frame=ur/base&name=cell-3"
+        "&tracking_base_frame=zed_left_camera_optical_frame&robot_effector_frame=flange"
+    )  # fmt: skip
+    params = yaml.safe_load(named.text)["parameters"]
+    assert params["robot_base_frame"] == "ur/base" and params["name"] == "cell-3"
+    assert params["tracking_base_frame"] == "zed_left_camera_optical_frame"
+    assert params["robot_effector_frame"] == "flange"
+
+
+def test_ros2_export_is_static_transform_publisher_arguments(client):
+    record = post(client, cell_samples(true_camera(), seed=11)).json()
+    r = client.get(f"/calibrations/{record['id']}?format=ros2&tracking_base_frame=cam_optical")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    args = shlex.split(r.text)
+    named = dict(zip(args[::2], args[1::2]))
+    assert list(named) == ["--x", "--y", "--z", "--qx", "--qy", "--qz", "--qw", "--frame-id", "--child-frame-id"]
+    assert [float(named[k]) for k in ("--x", "--y", "--z")] == record["position_m"]
+    w, x, y, z = record["quaternion_wxyz"]
+    assert [float(named[k]) for k in ("--qx", "--qy", "--qz", "--qw")] == [x, y, z, w]
+    assert named["--frame-id"] == "base" and named["--child-frame-id"] == "cam_optical"
+
+
+def test_bad_frame_names_and_formats_are_422s(client):
+    calibration_id = post(client, cell_samples(true_camera(), seed=12, n=12)).json()["id"]
+    path = f"/calibrations/{calibration_id}"
+    errors = field_errors(client.get(f"{path}?format=easy_handeye&robot_base_frame=/base&tracking_base_frame=my cam"))
+    assert "leading '/'" in errors["robot_base_frame"] and "not a ROS frame name" in errors["tracking_base_frame"]
+    errors = field_errors(client.get(f"{path}?format=ros2&tracking_marker_frame=1tip"))
+    assert "not a ROS frame name" in errors["tracking_marker_frame"]
+    assert "name" in field_errors(client.get(f"{path}?format=easy_handeye&name=../../etc/passwd"))
+    assert "format" in field_errors(client.get(f"{path}?format=urdf"))
+    assert client.get("/calibrations/" + "0" * 32 + "?format=ros2").status_code == 404
+
+
+# -- /predict through a stored calibration ------------------------------------------------------------
+
+
+def test_predict_transform_through_a_client_calibration(client):
+    model_id = register_untrained_model(client.app.state.sessions, {"dimension": 3, "sim": "kinematic"})
+    camera = true_camera()
+    calibration_id = post(client, cell_samples(camera, seed=13), model_id=model_id).json()["id"]
+    rng = np.random.default_rng(14)
+    targets_base_m = rng.uniform(BOX_LO_M, BOX_HI_M, (5, 3))
+    targets_cam_m = [camera.to_camera(p) for p in targets_base_m]
+
+    for target_base_m, target_cam_m in zip(targets_base_m, targets_cam_m):
+        r = client.get("/predict", params={
+            "model_id": model_id, "mode": "transform", "calibration_id": calibration_id,
+            "target": ",".join(repr(float(v)) for v in target_cam_m),
+        })  # fmt: skip
+        assert r.status_code == 200, r.text
+        out = r.json()
+        tip_m = kinematics.fk(out["joint_goals_rad"])[0]
+        assert np.linalg.norm(tip_m - target_base_m) < 2e-3  # by the test's own truth
+        assert out["reached"] is None and out["final_error_m"] is None and "no ground truth" in out["detail"]
+        assert np.allclose(out["target_base_m"], out["goal_base_m"]) and np.linalg.norm(
+            np.array(out["tip_base_m"]) - out["goal_base_m"]) < 1e-3  # fmt: skip
+
+    batch = {"model_id": model_id, "mode": "transform", "calibration_id": calibration_id,
+             "targets_cam_m": [p.tolist() for p in targets_cam_m]}  # fmt: skip
+    results = client.post("/predict", json=batch).json()["results"]
+    assert len(results) == 5 and all(r["final_error_m"] is None for r in results)
+    # With the true camera as a placement the simulator judges the touches.
+    placement = {"position_m": camera.position_m.tolist(),
+                 "quaternion_wxyz": quaternion_from_R(camera.R_base_cam).tolist()}  # fmt: skip
+    judged = client.post("/predict", json={**batch, "camera": placement}).json()["results"]
+    assert all(r["reached"] is True and r["final_error_m"] < 2e-3 for r in judged), judged
+
+    target = ",".join(repr(float(v)) for v in targets_cam_m[0])
+    policy = {"model_id": model_id, "target": target, "calibration_id": calibration_id}
+    errors = field_errors(client.get("/predict", params=policy))
+    assert "for mode=transform" in errors["calibration_id"]
+    errors = field_errors(client.post("/predict", json={**batch, "calibration_id": "0" * 32}))
+    assert "no calibration with id" in errors["calibration_id"]
+    # Without calibration_id, transform mode still wants the model's own calibration (it has none).
+    assert client.get(f"/predict?model_id={model_id}&target={target}&mode=transform").status_code == 409
+
+
+# -- the migration -----------------------------------------------------------------------------------
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request, tmp_path) -> str:
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'm.sqlite3'}"
+    return request.getfixturevalue("pg_url")
+
+
+def test_a_database_at_0002_upgrades_with_its_models_and_calibrations_link_to_them(database_url):
+    engine = make_engine(database_url)
+    upgrade(engine, "0002")
+    created = datetime(2025, 2, 3, 4, 5, 6)
+    weights = b"\x01weights of revision 0002\xfe" * 40
+    with engine.begin() as c:  # rows as revision 0002's code wrote them: plain SQL on its schema
+        c.execute(text(
+            "INSERT INTO jobs (id, status, spec, spec_sha256, attempt, max_attempts, created_at)"
+            " VALUES (:id, 'succeeded', '{\"dimension\": 3}', 'abc', 1, 1, :t)"
+        ), {"id": "a" * 32, "t": created})  # fmt: skip
+        c.execute(text(
+            "INSERT INTO models (id, job_id, algorithm, dimension, spec, metrics, curve, geometry, calibration,"
+            " weights_sha256, weights_size_bytes, weights, created_at) VALUES (:id, :job, 'ppo', 3, '{}',"
+            " '{\"success_rate\": 1.0}', '{}', '{}', '{\"status\": \"unavailable\", \"reason\": \"r\"}',"
+            " :sha, :n, :w, :t)"
+        ), {"id": "b" * 32, "job": "a" * 32, "sha": hashlib.sha256(weights).hexdigest(),
+            "n": len(weights), "w": weights, "t": created})  # fmt: skip
+    assert "calibrations" not in inspect(engine).get_table_names()
+
+    upgrade(engine)
+    assert current_revision(engine) == head_revision() == "0003"
+    sessions = make_sessionmaker(engine)
+    fit = {"T_base_cam": np.eye(4).tolist(), "position_m": [0.0, 0.0, 0.0], "quaternion_wxyz": [1.0, 0, 0, 0],
+           "residual_rms_mm": 0.5, "residual_max_mm": 0.9, "residuals_mm": [0.5, 0.4, 0.6], "n_samples": 3,
+           "n_inliers": 3, "inlier_mask": [True, True, True], "rotation_sigma_deg": None,
+           "translation_sigma_mm": None, "sigma_method": "bootstrap", "bootstrap_resamples": None}  # fmt: skip
+    samples = [{"tip_cam_m": [0.1, 0.2, 1.5], "joints_rad": [0.0, -1.0, 1.5, -2.0, -1.57, 0.0]}] * 3
+    with sessions() as session:
+        model = get_model(session, "b" * 32)  # the old model survives, weights and all
+        assert load_weights(session, model) == weights and model.metrics == {"success_rate": 1.0}
+        assert model.created_at.replace(tzinfo=None) == created and model.job.status == "succeeded"
+        calibration_id = create_calibration(session, fit, samples, [0.0, 0.0, 0.15], model.id).id
+        session.commit()
+    with sessions() as session:
+        stored = get_calibration(session, calibration_id, with_samples=True)
+        assert stored.model_id == "b" * 32 and stored.samples == samples and stored.T_base_cam == np.eye(4).tolist()
+        assert stored.created_at.tzinfo is not None
+    with sessions() as session:  # the link is a foreign key: no calibration of a model that is not there
+        with pytest.raises(IntegrityError):
+            create_calibration(session, fit, samples, [0.0, 0.0, 0.15], "c" * 32)
+
+    with engine.connect() as connection:  # and back: the table goes, the model stays
+        command.downgrade(alembic_config(connection), "0002")
+        connection.commit()
+    assert current_revision(engine) == "0002" and "calibrations" not in inspect(engine).get_table_names()
+    with engine.connect() as c:
+        assert c.execute(text("SELECT weights_size_bytes FROM models")).scalar_one() == len(weights)
+    engine.dispose()
