@@ -4,6 +4,9 @@ means to alter learning (defaults, maths, the environment) re-pins it on purpose
 
 The figures are this machine's (CPU kernels and library versions may change the last bits), the
 machine CI runs on; ``python tests/test_behaviour_pin.py`` prints the values to pin.
+
+Re-pinned on purpose once: moves caught in a servo limit cycle now settle (services/robot/sim.py,
+SETTLE_FALLBACK_STEPS), and this run had one.
 """
 
 from __future__ import annotations
@@ -24,12 +27,12 @@ SPEC = {
     "ppo": {"n_envs": 2, "rollout_steps": 128, "epochs": 2},
 }
 PINNED = {
-    "weights_sha256": "bbeb131e00725ccbfbe4d0935ad60f9848b81076ae5e6986b36cec5cfe5686ed",
+    "weights_sha256": "8a7d361be2673ad5909e324afd257529eba4f5f69ed1a0d11bb83b9181961f53",
     "episodes": 105,
     "env_steps": 1536,
     "success_rate": 1.0,
-    "median_error_mm": 4.321735242726298,
-    "mean_return": 5.611198466798814,
+    "median_error_mm": 4.321733291681628,
+    "mean_return": 5.611198538307524,
 }
 
 

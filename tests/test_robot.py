@@ -9,7 +9,7 @@ from services.robot import kinematics as K
 from services.robot.kinematics import (
     A2_M, A3_M, D1_M, D4_M, D5_M, D6_M, Q_LIMIT_RAD, R_BASE_TOOL_DOWN, TOOL_LENGTH_M,
     Unreachable, fk, ik, ik_solutions)
-from services.robot.sim import UR10Sim
+from services.robot.sim import MAX_STEPS, SETTLE_ANGLE_RAD, UR10Sim
 from services.robot.workspace import (
     BASE_POSE_WORLD, T_WORLD_BASE, TARGET_BOX_WORLD_M, home_joints_rad, home_tip_base_m,
     target_box_base_m, world_to_base)
@@ -168,6 +168,37 @@ def test_move_to_settles_at_goal(move_m):
     assert steps < 200
     assert np.linalg.norm(sim.tip_base_m() - fk(q_goal)[0]) <= 5e-5
     assert np.linalg.norm(sim.tip_base_m() - p_goal) <= 5e-5
+
+
+def test_every_move_settles_even_a_servo_limit_cycle():
+    """10,000 moves in the three boxes (half box-to-box, half a DASS-sized step from a random
+    point) all settle within MAX_STEPS at their goal, among them the moves whose shoulder_pan
+    servo falls into a torque-limit cycle on implicitfast (the first one found is pinned)."""
+    cycling = (  # start, goal: shoulder_pan flips at +-330 N m every step on implicitfast
+        [-0.18412073223156036, -1.5438833386391573, 2.12681188366875, -2.153725215006037,
+         -1.5707964008174495, -0.18412079035329815],
+        [-0.19894872456703871, -1.5407167217059734, 2.123769948981365, -2.153849554070287,
+         -1.5707963267948966, -0.19894872456703871],
+    )  # fmt: skip
+    moves = [tuple(np.array(q) for q in cycling)]
+    for dimension in (1, 2, 3):
+        rng = np.random.default_rng(dimension)
+        lo, hi = target_box_base_m(dimension)
+        home = home_joints_rad(dimension)
+        for i in range(3333):
+            p0 = rng.uniform(lo, hi)
+            step = rng.normal(size=3)
+            step *= rng.choice([0.1, 0.05, 0.025, 0.0125]) / np.linalg.norm(step)
+            p1 = rng.uniform(lo, hi) if i % 2 else np.clip(p0 + step, lo, hi)
+            q0 = ik(p0, home)
+            moves.append((q0, ik(p1, q0)))
+    sim = UR10Sim()
+    unsettled = 0
+    for q0, q1 in moves:
+        sim.reset(q0)
+        unsettled += sim.move_to(q1) >= MAX_STEPS
+        assert np.abs(sim.joints_rad() - q1).max() < SETTLE_ANGLE_RAD
+    assert unsettled == 0 and len(moves) == 10_000
 
 
 def test_kinematic_mode_and_markers():

@@ -21,12 +21,32 @@ STEPS_PER_CHECK = 4
 MIN_STEPS = 8
 # Gives up after 4 s of simulated time; a corner-to-corner move across a box takes ~70 steps.
 MAX_STEPS = 250
+# A move not settled by then is caught in a limit cycle: a servo at its torque limit on every
+# step, its sign flipping each step (0.2 % of moves: implicitfast integrates a clamped actuator's
+# kv damping explicitly, and at 16 ms that overshoots). The rest of the move then runs at half the
+# step, where the cycle dies out: over 10,000 random moves in the three boxes, 20 never settled
+# without the switch, none with it, the slowest after 109 steps' time (tests/test_robot.py).
+# The full implicit integrator at 16 ms was tried too: it only lets the cycle drift, for ~150 steps.
+SETTLE_FALLBACK_STEPS = 96
 
 
 @functools.cache
 def load_model():
     """The compiled UR10 model, parsed once per process and shared by every UR10Sim."""
     return mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+
+
+# The settling model's step is the model's divided by this.
+SETTLING_SUBSTEPS = 2
+
+
+@functools.cache
+def _settling_model():
+    """The same model at a finer time step, for moves caught in a limit cycle; the same sizes,
+    so it steps any UR10Sim's MjData."""
+    model = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+    model.opt.timestep /= SETTLING_SUBSTEPS
+    return model
 
 
 class UR10Sim:
@@ -49,18 +69,21 @@ class UR10Sim:
     def move_to(self, q_goal_rad):
         """Command joint goals and integrate the dynamics until the arm settles; returns substeps.
 
-        Stops after MAX_STEPS even if not settled; the caller compares joints_rad() with the goal.
+        Stops after MAX_STEPS even if not settled (then the return value is MAX_STEPS or more); the
+        caller compares joints_rad() with the goal.
         """
         m, d = self.model, self.data
         d.ctrl[:] = q_goal_rad
         goal = d.ctrl
         mujoco.mj_step(m, d, nstep=MIN_STEPS)
-        steps = MIN_STEPS
+        steps, substeps = MIN_STEPS, 1
         while steps < MAX_STEPS:
             if (np.abs(d.qpos - goal).max() < SETTLE_ANGLE_RAD
                     and np.abs(d.qvel).max() < SETTLE_SPEED_RAD_S):
                 break
-            mujoco.mj_step(m, d, nstep=STEPS_PER_CHECK)
+            if steps == SETTLE_FALLBACK_STEPS:
+                m, substeps = _settling_model(), SETTLING_SUBSTEPS
+            mujoco.mj_step(m, d, nstep=STEPS_PER_CHECK * substeps)
             steps += STEPS_PER_CHECK
         # mj_step leaves site positions one step behind qpos: bring them up to date.
         mujoco.mj_kinematics(m, d)

@@ -34,7 +34,9 @@ cost of a step.
   omega*dt = 0.96 (wrists 1.6), where the implicit damping makes each step contract the error
   fastest (a scalar model settles in ~16 steps here against ~30 at omega*dt = 0.4), and a move
   settles in ~14 (3 mm) to ~40 (17 cm) steps. Stiffer servos at this step go unstable through the
-  joints' coupling; that was measured, not guessed.
+  joints' coupling; that was measured, not guessed. A servo at its torque limit loses that implicit
+  damping and can fall into a two-step limit cycle (0.2 % of moves); UR10Sim.move_to finishes such
+  a move at half the step (services/robot/sim.py, SETTLE_FALLBACK_STEPS).
   -->
   <option integrator="implicitfast" timestep="0.016"/>
 
