@@ -1,5 +1,5 @@
 """``handeye drive`` end to end with real processes: the API (uvicorn) and an RQ worker as
-subprocesses, real Redis and SQLite, a 2-D model trained through the service, and the client in
+subprocesses, real Redis and SQLite or PostgreSQL, a 2-D model trained through the service, and the client in
 its own process driving its simulated cell (its own child process) with a camera placement the
 service never sees. Slow (a training run), so marked ``slow``; it runs by default."""
 
@@ -26,9 +26,14 @@ DRIVE_JOB = {
 }
 
 
-def test_drive_reaches_targets_and_calibrates_a_hidden_camera_over_http(make_service):
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request) -> str:
+    return "" if request.param == "sqlite" else request.getfixturevalue("pg_url")
+
+
+def test_drive_reaches_targets_and_calibrates_a_hidden_camera_over_http(make_service, database_url):
     # The worker's own calibration after training is not what is tested here: keep it short.
-    service = make_service(HANDEYE_CALIBRATION_TARGETS="20", HANDEYE_CALIBRATION_TOUCHES="5")
+    service = make_service(database_url, HANDEYE_CALIBRATION_TARGETS="20", HANDEYE_CALIBRATION_TOUCHES="5")
     service.start_api()
     service.start_worker()
     base = service.base_url

@@ -114,7 +114,8 @@ class Model(Base):
     dimension: Mapped[int] = mapped_column(Integer)
     spec: Mapped[dict[str, Any]]
     metrics: Mapped[dict[str, Any]]
-    curve: Mapped[dict[str, Any]]
+    # The learning curve (hundreds of kB for a long run) is read by no request: deferred like the weights.
+    curve: Mapped[dict[str, Any]] = mapped_column(deferred=True)
     # The geometry a client needs for its own forward kinematics, frozen at training time.
     geometry: Mapped[dict[str, Any]]
     # T_base_cam fitted from the policy after training, or why there is none (a 1-D model);
