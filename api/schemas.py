@@ -7,7 +7,7 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, TypeAdapter, ValidationError, field_validator
 
 from services.calibration import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS
 from services.env import home_joints_rad
@@ -16,8 +16,9 @@ from services.registry.tables import JobStatus
 from services.robot import kinematics
 from services.spec import Camera, JobSpec
 
-Vec3 = tuple[float, float, float]
-Vec4 = tuple[float, float, float, float]
+# Strict numbers: FastAPI validates the parsed JSON, where lax floats would take true as 1.0.
+Vec3 = tuple[StrictFloat, StrictFloat, StrictFloat]
+Vec4 = tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat]
 
 # Page offsets stop at the largest INTEGER every database binds (SQLite: signed 64-bit).
 MAX_OFFSET = 2**63 - 1
@@ -344,16 +345,16 @@ class ActIn(BaseModel):
 
     target_cam_m: Vec3 = Field(description="the target as the camera sees it (camera frame, OpenCV axes, m)")
     tip_cam_m: Vec3 = Field(description="the needle tip as the camera sees it now (camera frame, m)")
-    joints_rad: tuple[float, float, float, float, float, float] = Field(
+    joints_rad: tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat, StrictFloat, StrictFloat] = Field(
         description="the controller's actual joints, UR convention (rad)"
     )
-    prev_action: list[float] | None = Field(
+    prev_action: list[StrictFloat] | None = Field(
         description="the previous answer's action in this episode; null at an episode's first step"
     )
     tool_offset_m: Vec3 | None = Field(
         None, description="the tool tip in the flange frame (m); default: the model's needle"
     )
-    camera_noise_mm: float | None = Field(
+    camera_noise_mm: StrictFloat | None = Field(
         None, ge=0, le=50,
         description="the camera's noise per axis on one seen point (mm), which done allows for; "
                     "default: the noise the model was trained with",
@@ -448,12 +449,12 @@ class CalibrationSample(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    tip_cam_m: list[Annotated[float, Field(ge=-MAX_SEEN_DISTANCE_M, le=MAX_SEEN_DISTANCE_M)]] = Field(
+    tip_cam_m: list[Annotated[StrictFloat, Field(ge=-MAX_SEEN_DISTANCE_M, le=MAX_SEEN_DISTANCE_M)]] = Field(
         min_length=3, max_length=3,
         description="the needle tip as the client's camera sees it: camera frame (OpenCV axes: x "
                     "right, y down, z forward), metres",
     )  # fmt: skip
-    joints_rad: list[float] = Field(
+    joints_rad: list[StrictFloat] = Field(
         min_length=6, max_length=6,
         description="the controller's actual joints at that moment, UR convention (as getActualQ)",
     )  # fmt: skip
@@ -482,7 +483,7 @@ class CalibrationFromSamplesIn(BaseModel):
                     "spread samples give smaller sigmas; at most HANDEYE_CALIBRATION_MAX_SAMPLES",
         json_schema_extra={"minItems": 3},
     )  # fmt: skip
-    tool_offset_m: list[float] = Field(
+    tool_offset_m: list[StrictFloat] = Field(
         default_factory=lambda: kinematics.TOOL_OFFSET_M.tolist(),
         min_length=3, max_length=3,
         description="the tip the camera sees, in the flange frame (m); default the 15 cm needle",
