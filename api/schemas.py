@@ -462,12 +462,9 @@ class CalibrationSample(BaseModel):
     @field_validator("joints_rad")
     @classmethod
     def _within_limits(cls, v: list[float]) -> list[float]:
-        for name, q_rad, limit_rad in zip(kinematics.JOINT_NAMES, v, kinematics.Q_LIMIT_RAD):
-            if abs(q_rad) > limit_rad:
-                raise ValueError(
-                    f"{name} = {q_rad:g} rad is outside the UR10's limits "
-                    f"[{-limit_rad:.6g}, {limit_rad:.6g}] rad: not a reading of a UR10's joints"
-                )
+        violation = kinematics.limit_violation(v)
+        if violation:
+            raise ValueError(f"{violation}: not a reading of a UR10's joints")
         return v
 
 
@@ -507,8 +504,11 @@ class CalibrationFromSamplesIn(BaseModel):
     @classmethod
     def _a_ur10_tool(cls, v: list[float]) -> list[float]:
         length_m = math.hypot(*v)
-        if length_m > 1.0:
-            raise ValueError(f"the tool offset is {length_m:.3g} m long; a UR10 tool is at most 1 m")
+        if length_m > kinematics.MAX_TOOL_OFFSET_M:
+            raise ValueError(
+                f"the tool offset is {length_m:.3g} m long; at most {kinematics.MAX_TOOL_OFFSET_M} m "
+                "is allowed: check the unit (metres, flange frame; the model's needle is [0, 0, 0.15])"
+            )
         return v
 
 

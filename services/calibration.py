@@ -435,6 +435,14 @@ def fit_samples(
             f"line are left ({exc}); check that each sample's tip_cam_m and joints_rad were recorded "
             "at the same settled pose, and with the tool_offset_m of the tool the camera sees"
         ) from exc
+    # The outliers may have been all that lifted the samples off a line: check what the fit kept.
+    try:
+        check_samples_spread(p_base_m[fit.inliers], p_cam_m[fit.inliers])
+    except DegeneratePoints as exc:
+        raise DegeneratePoints(
+            f"{exc} (after {int((~fit.inliers).sum())} of {len(p_cam_m)} samples were rejected as "
+            "outliers)"
+        ) from exc
     n_inliers = int(fit.inliers.sum())
     sigma = None
     if n_inliers >= MIN_BOOTSTRAP_INLIERS:

@@ -13,10 +13,11 @@ When to stop (``done``). The camera measures both points with noise, so the seen
 true one plus noise. The step is done when the seen distance is within the tolerance less a
 margin, ``z * sqrt(2) * sigma``: ``sigma`` is the camera's noise per axis on one seen point, the
 error is the difference of two seen points (hence ``sqrt(2)``), and ``z`` is the one-sided normal
-quantile of ``DONE_CONFIDENCE``. Near the tolerance the true distance differs from the seen one
-mostly by the noise along the error's direction, a normal variable of std ``sqrt(2) * sigma``;
-so a client that stops on ``done`` is within the tolerance by the truth it cannot see with
-probability ``DONE_CONFIDENCE`` (the noise across the error only lengthens the seen distance).
+quantile of ``DONE_CONFIDENCE``. Near the tolerance the seen distance differs from the true one
+mostly by the noise along the error's direction, a normal variable of std ``sqrt(2) * sigma``
+(the noise across it only lengthens the seen distance). So one check of a tip whose true distance
+is at the tolerance says done with probability at most ``1 - DONE_CONFIDENCE``, and less the
+farther out it is; a tip that lingers just outside for several steps gets that chance at each.
 
 Frames: ``_cam`` camera frame (OpenCV axes), ``_base`` the UR base frame; metres and radians.
 """
@@ -33,7 +34,7 @@ from services.env import clip_action, observation
 from services.predict import LoadedModel
 from services.robot import kinematics
 
-# A client that stops on done is within the tolerance with this probability, by the truth.
+# One check of a tip truly at the tolerance says done with probability 1 - DONE_CONFIDENCE at most.
 DONE_CONFIDENCE = 0.99
 _DONE_Z = float(norm.ppf(DONE_CONFIDENCE))
 # The tip may stand this far outside the trained box: the policy's goals are clipped to the box
@@ -42,8 +43,9 @@ _DONE_Z = float(norm.ppf(DONE_CONFIDENCE))
 TIP_SLACK_M = 0.02
 # The IK keeps the needle vertical; a tool tilted more than this was not put there by the policy.
 MAX_TOOL_TILT_DEG = 2.0
-# A tool offset longer than this is no needle on a UR10 flange: most likely a unit error (mm).
-MAX_TOOL_OFFSET_M = 0.5
+# No policy step turns a joint this far (0.18 rad at most in 6,000 random measurements): a larger
+# turn is an IK branch change or a wrist flip, which no cell should make between two sightings.
+MAX_JOINT_STEP_RAD = 0.5
 
 
 class StepRefused(ValueError):
@@ -103,7 +105,7 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
     joints_rad = _joints(seen.joints_rad)
     prev_action = _prev_action(seen.prev_action, n_act)
     tip_base_m = _tip_base_m(loaded, joints_rad, tool_offset_m)
-    e_cam_m = _seen_error_cam_m(loaded, seen.target_cam_m, seen.tip_cam_m)
+    e_cam_m = _seen_error_cam_m(loaded, seen.target_cam_m, seen.tip_cam_m, tip_base_m)
 
     obs, seen_distance_m = observation(e_cam_m, prev_action, loaded.action_fn)
     move = {
@@ -124,11 +126,21 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
         }
     action = clip_action(loaded.policy.act(obs[None])[0])
     tip_goal_base_m = loaded.action_fn.goal(action, tip_base_m, seen_distance_m, rng=None)
+    field = "tool_offset_m" if seen.tool_offset_m is not None else "joints_rad"
     try:
         q_goal_rad = kinematics.ik(tip_goal_base_m, joints_rad, tool_offset_m=tool_offset_m)
     except kinematics.Unreachable as exc:
-        field = "tool_offset_m" if seen.tool_offset_m is not None else "joints_rad"
         raise StepRefused(field, f"the next tip goal cannot be reached from these joints: {exc}") from exc
+    turn_rad = np.abs(q_goal_rad - joints_rad)
+    if turn_rad.max() > MAX_JOINT_STEP_RAD:
+        i = int(turn_rad.argmax())
+        raise StepRefused(
+            field,
+            f"the next tip goal {np.round(tip_goal_base_m, 4).tolist()} m turns joint {i} "
+            f"({kinematics.JOINT_NAMES[i]}) by {turn_rad[i]:.3f} rad, more than the "
+            f"{MAX_JOINT_STEP_RAD} rad a policy step ever needs (an IK branch change or a wrist "
+            "flip): start the episode at the model's home_joints_rad",
+        )
     return move | {
         "done": False,
         "joint_goals_rad": q_goal_rad.tolist(),
@@ -142,25 +154,21 @@ def _tool_offset(tool_offset_m: np.ndarray | None) -> np.ndarray:
     if tool_offset_m is None:
         return kinematics.TOOL_OFFSET_M
     offset = np.asarray(tool_offset_m, float)
-    if np.linalg.norm(offset) > MAX_TOOL_OFFSET_M:
+    if np.linalg.norm(offset) > kinematics.MAX_TOOL_OFFSET_M:
         raise StepRefused(
             "tool_offset_m",
-            f"a tool tip {np.linalg.norm(offset):.3f} m from the flange; at most {MAX_TOOL_OFFSET_M} m "
-            "is allowed: check the unit (metres, flange frame; the model's needle is [0, 0, 0.15])",
+            f"a tool tip {np.linalg.norm(offset):.3f} m from the flange; at most "
+            f"{kinematics.MAX_TOOL_OFFSET_M} m is allowed: check the unit (metres, flange frame; the "
+            "model's needle is [0, 0, 0.15])",
         )
     return offset
 
 
 def _joints(joints_rad: np.ndarray) -> np.ndarray:
-    q = np.asarray(joints_rad, float)
-    for i, (angle, limit) in enumerate(zip(q, kinematics.Q_LIMIT_RAD)):
-        if abs(angle) > limit:
-            raise StepRefused(
-                "joints_rad",
-                f"joints_rad[{i}] ({kinematics.JOINT_NAMES[i]}) is {angle:.4f} rad, outside the "
-                f"UR10's limits [-{limit:.4f}, {limit:.4f}] rad",
-            )
-    return q
+    violation = kinematics.limit_violation(joints_rad)
+    if violation:
+        raise StepRefused("joints_rad", violation)
+    return np.asarray(joints_rad, float)
 
 
 def _prev_action(prev_action: np.ndarray | None, n_act: int) -> np.ndarray:
@@ -202,7 +210,9 @@ def _tip_base_m(loaded: LoadedModel, joints_rad: np.ndarray, tool_offset_m: np.n
     return tip_base_m
 
 
-def _seen_error_cam_m(loaded: LoadedModel, target_cam_m: np.ndarray, tip_cam_m: np.ndarray) -> np.ndarray:
+def _seen_error_cam_m(
+    loaded: LoadedModel, target_cam_m: np.ndarray, tip_cam_m: np.ndarray, tip_base_m: np.ndarray
+) -> np.ndarray:
     target = np.asarray(target_cam_m, float)
     tip = np.asarray(tip_cam_m, float)
     for field, p in (("target_cam_m", target), ("tip_cam_m", tip)):
@@ -213,14 +223,16 @@ def _seen_error_cam_m(loaded: LoadedModel, target_cam_m: np.ndarray, tip_cam_m: 
                 "(camera frame, OpenCV axes: x right, y down, z forward, metres)",
             )
     e_cam_m = target - tip
-    # Tip and target both in the box (the tip within its margin): no farther apart than this.
-    reach_m = float(np.linalg.norm(loaded.box_hi_m - loaded.box_lo_m)) + 2 * TIP_SLACK_M
+    # Distances are the same in every frame: a target inside the box is no farther from this tip
+    # than the box's farthest corner (plus the margins of a noisy sighting and of the tip).
+    farthest_corner_m = np.maximum(np.abs(tip_base_m - loaded.box_lo_m), np.abs(tip_base_m - loaded.box_hi_m))
+    reach_m = float(np.linalg.norm(farthest_corner_m)) + 2 * TIP_SLACK_M
     distance_m = float(np.linalg.norm(e_cam_m))
     if distance_m > reach_m:
         raise StepRefused(
             "target_cam_m",
             f"the camera sees the target {distance_m:.3f} m from the tip; the policy was trained "
-            f"on targets inside its box, at most {reach_m:.3f} m from a tip in it: move the target "
+            f"on targets inside its box, at most {reach_m:.3f} m from this tip: move the target "
             "into the model's target box (or check the units: metres)",
         )
     return e_cam_m

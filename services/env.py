@@ -36,6 +36,11 @@ def target_box(spec: JobSpec) -> tuple[np.ndarray, np.ndarray]:
     return np.array(lo, dtype=float), np.array(hi, dtype=float)
 
 
+def free_axes(box_lo_m: np.ndarray, box_hi_m: np.ndarray) -> tuple[int, ...]:
+    """The base-frame axes a target box spans: the action's components, in order."""
+    return tuple(int(i) for i in np.flatnonzero(box_hi_m > box_lo_m))
+
+
 def home_joints_rad(spec: JobSpec) -> np.ndarray:
     """Where every episode starts: the needle vertical at the centre of the spec's box, on the
     IK branch the workspace was laid out for."""
@@ -66,7 +71,7 @@ class HandEyeEnv(gym.Env):
     def __init__(self, spec: JobSpec | dict[str, Any] | None = None):
         self.job = spec if isinstance(spec, JobSpec) else JobSpec.model_validate(spec or {})
         self.box_lo_m, self.box_hi_m = target_box(self.job)
-        self.free_axes = tuple(int(i) for i in np.flatnonzero(self.box_hi_m > self.box_lo_m))
+        self.free_axes = free_axes(self.box_lo_m, self.box_hi_m)
         n_act = len(self.free_axes)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3 + n_act,), dtype=np.float32)

@@ -31,7 +31,7 @@ from services.agents.baselines import SB3Policy
 from services.agents.ppo import Policy
 from services.calibration import movej_from_home, transform
 from services.camera import CameraPose
-from services.env import HandEyeEnv, target_box
+from services.env import HandEyeEnv, free_axes, target_box
 from services.robot import kinematics
 from services.shaping import ActionFunction
 from services.spec import JobSpec
@@ -82,8 +82,7 @@ def load_model(model_id: str, weights_sha256: str, weights: bytes) -> LoadedMode
         ) from exc
     lo, hi = target_box(spec)
     camera = spec.camera.pose()
-    free_axes = tuple(int(i) for i in np.flatnonzero(hi > lo))
-    action_fn = ActionFunction(spec.shaping, lo, hi, free_axes)
+    action_fn = ActionFunction(spec.shaping, lo, hi, free_axes(lo, hi))
     return LoadedModel(model_id, weights_sha256, policy, spec, lo, hi, camera, action_fn)
 
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from services.agents import load_policy
+from services import closed_loop
 from services.closed_loop import DONE_CONFIDENCE, done_threshold_m
 from services.env import HandEyeEnv
 from services.robot import kinematics
@@ -50,9 +51,9 @@ def _home_env(client, model_id: str, spec: dict, near_home_m=None):
     return env, policy, obs
 
 
-@pytest.mark.parametrize("sim", ["physics", "kinematic"])
-def test_an_episode_through_act_gives_the_environments_joint_goals(client, sim):
-    spec = {**SPEC_3D, "sim": sim}
+@pytest.mark.parametrize(("sim", "dimension"), [("physics", 3), ("kinematic", 3), ("physics", 2), ("physics", 1)])
+def test_an_episode_through_act_gives_the_environments_joint_goals(client, sim, dimension):
+    spec = {**SPEC_3D, "sim": sim, "dimension": dimension}
     model_id = register_untrained_model(client.app.state.sessions, spec)
     env, policy, obs = _home_env(client, model_id, spec)
     prev_action = None
@@ -91,18 +92,25 @@ def test_done_allows_for_the_camera_noise(client, model_3d):
     assert DONE_CONFIDENCE == 0.99
 
 
-def test_done_is_judged_by_the_truth_under_noise():
-    """Stopping on done with 0.5 mm noise: true distance within tolerance at >= 99 %, simulated
-    on seen distances drawn around true ones where a policy stops (4-6 mm)."""
+@pytest.mark.parametrize("sigma_mm", [0.2, 0.5, 1.0])
+def test_a_tip_truly_at_the_tolerance_is_seen_done_at_most_1_percent_of_checks(sigma_mm):
+    """The rule's promise, on 200,000 noisy sightings of a tip exactly at the tolerance (5 mm) in
+    random directions: done in at most 1 - DONE_CONFIDENCE of them; farther out, less often."""
     rng = np.random.default_rng(0)
-    tol_m, sigma_m = 0.005, 0.0005
-    threshold = done_threshold_m(tol_m, sigma_m * 1000)
-    direction = rng.normal(size=(200_000, 3))
-    e_true = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(0.0, 0.008, (200_000, 1))
-    seen = np.linalg.norm(e_true + rng.normal(0, sigma_m, e_true.shape) - rng.normal(0, sigma_m, e_true.shape), axis=1)
-    stopped = seen <= threshold
-    true_ok = np.linalg.norm(e_true, axis=1)[stopped] <= tol_m
-    assert true_ok.mean() >= 0.995  # the worst case, a true distance right at the tolerance, is 99 %
+    tol_m, sigma_m = 0.005, sigma_mm / 1000
+    threshold_m = done_threshold_m(tol_m, sigma_mm)
+
+    def done_rate(true_distance_m: float) -> float:
+        direction = rng.normal(size=(200_000, 3))
+        e_true = direction / np.linalg.norm(direction, axis=1, keepdims=True) * true_distance_m
+        e_seen = e_true + rng.normal(0, sigma_m, e_true.shape) - rng.normal(0, sigma_m, e_true.shape)
+        return float(np.mean(np.linalg.norm(e_seen, axis=1) <= threshold_m))
+
+    at_tolerance = done_rate(tol_m)
+    assert 0.0 < at_tolerance <= 1 - DONE_CONFIDENCE
+    assert done_rate(tol_m + sigma_m) < at_tolerance / 3
+    if threshold_m > 4 * math.sqrt(2) * sigma_m:  # room inside: a tip on the target is seen done
+        assert done_rate(0.0) > 0.99
 
 
 def test_the_model_record_says_where_episodes_start(client, model_3d):
@@ -144,6 +152,16 @@ def test_a_tip_outside_the_trained_box_or_a_tilted_tool_is_refused(client, model
     q_tilted = env.q_home_rad + [0.0, 0.0, 0.0, 0.2, 0.0, 0.0]  # wrist_1 turned 11 degrees
     r = client.post(f"/models/{model_3d}/act", json=_body(env, None, joints_rad=q_tilted.tolist()))
     assert r.status_code == 422 and "tilted 11.5 deg" in r.json()["message"], r.text
+
+
+def test_a_move_that_turns_a_joint_too_far_is_refused(client, model_3d, monkeypatch):
+    """A safety net that a policy step never reaches (0.18 rad at most when probed): lowered
+    here so that the first move of an episode trips it, naming the joint."""
+    env, _, _ = _home_env(client, model_3d, SPEC_3D)
+    monkeypatch.setattr(closed_loop, "MAX_JOINT_STEP_RAD", 1e-4)
+    r = client.post(f"/models/{model_3d}/act", json=_body(env, None))
+    assert r.status_code == 422 and "more than the 0.0001 rad a policy step ever needs" in r.text, r.text
+    assert r.json()["detail"][0]["field"] == "joints_rad"
 
 
 def test_a_longer_tool_moves_the_tip_and_the_goals(client, model_3d):

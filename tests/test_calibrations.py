@@ -123,6 +123,25 @@ def test_outliers_are_left_out_of_the_fit(client):
     assert rotation_error_deg < 0.1 and translation_error_mm < 2.0
 
 
+def test_samples_on_a_line_but_for_one_outlier_are_refused(client):
+    """Spread that only an outlier gave: the fit rejects it and what it kept is a line, so the
+    rotation about it is unobservable; nothing is stored."""
+    camera = true_camera()
+    lo, hi = target_box(JobSpec(dimension=1))
+    rng = np.random.default_rng(5)
+    samples = []
+    for p_base_m in rng.uniform(lo, hi, (40, 3)):
+        q_rad = kinematics.ik(p_base_m, workspace.home_joints_rad(1))
+        tip_cam_m = camera.to_camera(kinematics.fk(q_rad)[0]) + rng.normal(0.0, NOISE_M, 3)
+        samples.append({"tip_cam_m": tip_cam_m.tolist(), "joints_rad": q_rad.tolist()})
+    q_off = kinematics.ik((lo + hi) / 2 + [0.0, 0.0, 0.2], workspace.home_joints_rad(1))
+    off_line_cam_m = camera.to_camera(kinematics.fk(q_off)[0]) + [0.03, 0.0, 0.0]  # and a bad sighting
+    samples.append({"tip_cam_m": off_line_cam_m.tolist(), "joints_rad": q_off.tolist()})
+    errors = field_errors(post(client, samples))
+    assert "lie on one line" in errors["samples"] and "rejected as outliers" in errors["samples"]
+    assert client.get("/calibrations").json()["total"] == 0
+
+
 def test_sigmas_cover_the_true_error_over_20_cells(client):
     """Deterministic: 20 seeded cells, each its own camera placement (within 10 deg / 10 cm of the
     default) and samples; the true errors are within 3 sigma in at least 18, and the sigmas are
@@ -192,7 +211,7 @@ def test_every_bad_body_is_a_422_naming_the_field(client):
     outside = [dict(s) for s in good]
     outside[5] = {**outside[5], "joints_rad": [0.0, -1.0, 3.5, 0.0, -1.5, 0.0]}
     msg = field_errors(post(client, outside))["samples.5.joints_rad"]
-    assert "elbow = 3.5 rad is outside the UR10's limits" in msg
+    assert "joint 2 (elbow) is 3.5000 rad, outside the UR10's limits" in msg
 
     errors = field_errors(post(client, good, model_id="0" * 32))
     assert "no model with id" in errors["model_id"]

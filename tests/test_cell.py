@@ -93,7 +93,7 @@ def test_child_errors_surface_with_the_childs_message_and_the_cell_keeps_serving
         assert "Traceback" in info.value.child_traceback
         with pytest.raises(CellError, match="must be 6 finite joint angles"):
             fresh.movej([0.0] * 5)
-        with pytest.raises(CellError, match=r"q_rad\[2\] \(elbow\) = 4.0000 rad is outside"):
+        with pytest.raises(CellError, match=r"q_rad: joint 2 \(elbow\) is 4.0000 rad, outside"):
             fresh.movej([0.0, -1.0, 4.0, -1.5, -1.5, 0.0])
         with pytest.raises(CellError, match="3 finite numbers"):
             fresh.place_target([0.0, float("nan"), 0.0])

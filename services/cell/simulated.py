@@ -136,12 +136,9 @@ def _joint_vector(q_rad: Any, name: str) -> np.ndarray:
     q = np.asarray(q_rad, dtype=float)
     if q.shape != (6,) or not np.all(np.isfinite(q)):
         raise ValueError(f"{name} must be 6 finite joint angles (rad), got shape {q.shape}: {q.tolist()}")
-    outside = np.abs(q) > kinematics.Q_LIMIT_RAD
-    if outside.any():
-        i = int(np.flatnonzero(outside)[0])
-        raise ValueError(
-            f"{name}[{i}] ({kinematics.JOINT_NAMES[i]}) = {q[i]:.4f} rad is outside the UR10's "
-            f"limit of +-{kinematics.Q_LIMIT_RAD[i]:.4f} rad")
+    violation = kinematics.limit_violation(q)
+    if violation:
+        raise ValueError(f"{name}: {violation}")
     return q
 
 

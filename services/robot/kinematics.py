@@ -29,6 +29,8 @@ Q_LIMIT_RAD = np.array([2 * math.pi, 2 * math.pi, math.pi, 2 * math.pi, 2 * math
 # Needle tip in the flange (DH frame 6) frame: a 15 cm needle along the flange z axis.
 TOOL_LENGTH_M = 0.15
 TOOL_OFFSET_M = np.array([0.0, 0.0, TOOL_LENGTH_M])
+# A tool tip farther than this from the flange is no tool for this arm: most likely a unit error.
+MAX_TOOL_OFFSET_M = 0.5
 
 # Needle pointing straight down (tool z = -base z), tool x along base y, tool y along base x.
 # This is the flange orientation of the UR's usual tool-down poses at wrist_3 = shoulder_pan
@@ -42,6 +44,17 @@ _TWO_PI = 2 * math.pi
 
 # Below this |sin| a wrist or elbow angle is treated as singular: joint speeds would blow up.
 _SINGULAR_SIN = 1e-6
+
+
+def limit_violation(q_rad) -> str | None:
+    """Why ``q_rad`` is no reading of a UR10's joints (the first joint outside its limits), or None."""
+    for i, (angle, limit) in enumerate(zip(np.asarray(q_rad, float).tolist(), _Q_LIMIT_RAD)):
+        if abs(angle) > limit:
+            return (
+                f"joint {i} ({JOINT_NAMES[i]}) is {angle:.4f} rad, outside the UR10's limits "
+                f"[-{limit:.4f}, {limit:.4f}] rad"
+            )
+    return None
 
 
 class Unreachable(ValueError):

@@ -81,7 +81,7 @@ class UR10Sim:
             if (np.abs(d.qpos - goal).max() < SETTLE_ANGLE_RAD
                     and np.abs(d.qvel).max() < SETTLE_SPEED_RAD_S):
                 break
-            if steps == SETTLE_FALLBACK_STEPS:
+            if steps >= SETTLE_FALLBACK_STEPS and substeps == 1:
                 m, substeps = _settling_model(), SETTLING_SUBSTEPS
             mujoco.mj_step(m, d, nstep=STEPS_PER_CHECK * substeps)
             steps += STEPS_PER_CHECK
