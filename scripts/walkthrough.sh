@@ -118,6 +118,7 @@ print(json.dumps({k: d[k] for k in ("reached_fraction", "median_error_mm", "mean
     "n_samples", "n_inliers", "rotation_error_deg", "translation_error_mm", "rotation_sigma_deg",
     "translation_sigma_mm", "touch_median_error_mm", "act_latency_ms_p50")}, indent=1))'
 CAL_ID="$(tail -1 "$OUT/drive" | json 'd["calibration_id"]')"
+[[ "$CAL_ID" != None ]] || { echo "no calibration: $(tail -1 "$OUT/drive" | json 'd["calibration_error"]')"; exit 1; }
 
 say curl -s "$BASE/calibrations/$CAL_ID"
 curl -sS "$BASE/calibrations/$CAL_ID" | python3 -c 'import json, sys; d = json.load(sys.stdin)
