@@ -1,1 +1,1 @@
-"""The HTTP API: thin routes over the registry, the queue and :mod:`services.predict`."""
+"""The HTTP API: thin routes over the registry, the queue and :mod:`services.serving.predict`."""

@@ -12,7 +12,7 @@ from fastapi.security import APIKeyHeader
 from rq import Queue
 from sqlalchemy.orm import Session
 
-from services.predict import PolicyCache
+from services.serving.predict import PolicyCache
 from services.settings import Settings
 
 

@@ -15,7 +15,7 @@ from fastapi import FastAPI
 from api import errors
 from api.limits import BodySizeLimit
 from api.routes import act, calibrations, health, jobs, models, predict
-from services.predict import PolicyCache
+from services.serving.predict import PolicyCache
 from services.registry.db import make_engine, make_sessionmaker, redacted
 from services.registry.migrate import upgrade
 from services.settings import Settings, get_settings

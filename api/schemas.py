@@ -9,9 +9,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, TypeAdapter, ValidationError, field_validator
 
-from services.calibration import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS
-from services.env import home_joints_rad
-from services.registry.calibration import record_of
+from services.calibration.fit import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS
+from services.task.env import home_joints_rad
+from services.registry.model_calibration import record_of
 from services.registry.tables import JobStatus
 from services.robot import kinematics
 from services.spec import Camera, JobSpec

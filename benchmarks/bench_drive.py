@@ -11,7 +11,7 @@ loopback, SQLite in a temporary directory) and trains the randomised-camera reci
 / +-``--offset-m`` of the model's nominal camera, reaches ``--targets`` targets with
 ``--noise-mm`` of camera noise, posts the sightings as a calibration and touches ``--touches``
 new targets through it (``/predict?mode=transform&calibration_id=``). Everything is judged by the
-cell's own ground truth. Last, ``/act`` latency: ``services.closed_loop.next_move`` in this
+cell's own ground truth. Last, ``/act`` latency: ``services.serving.closed_loop.next_move`` in this
 process, and one HTTP client on loopback.
 
 Prints markdown tables and one JSON line; writes ``--out`` (benchmarks/results/drive.json).
@@ -33,8 +33,8 @@ import numpy as np
 
 from bench_load import Stack, machine
 from services.cell.drive import drive
-from services.closed_loop import Measurement, next_move
-from services.predict import load_model
+from services.serving.closed_loop import Measurement, next_move
+from services.serving.predict import load_model
 from services.robot import kinematics
 
 # The randomised-camera recipe a real cell uses: +-20 deg about each camera axis, +-10 cm along

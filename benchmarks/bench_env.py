@@ -17,7 +17,7 @@ import time
 import mujoco
 import numpy as np
 
-from services.env import HandEyeEnv
+from services.task.env import HandEyeEnv
 from services.robot.sim import UR10Sim
 
 

@@ -35,7 +35,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from services.camera import CameraPose
+from services.task.camera import CameraPose
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_CLIENTS, MAX_SECONDS, MAX_JOBS = 64, 300.0, 50
@@ -93,7 +93,7 @@ class Stack:
         self.procs: list[subprocess.Popen] = []
         self._spawn("redis", ["redis-server", "--port", str(redis_port), "--bind", "127.0.0.1",
                               "--save", "", "--appendonly", "no"])  # fmt: skip
-        self._spawn("api", [sys.executable, "-m", "services.cli", "serve", "--host", "127.0.0.1",
+        self._spawn("api", [sys.executable, "-m", "handeye", "serve", "--host", "127.0.0.1",
                             "--port", str(self.api_port)])  # fmt: skip
         for i in range(workers):
             self._spawn(f"worker{i}", [sys.executable, "-m", "worker"])

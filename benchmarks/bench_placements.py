@@ -32,11 +32,11 @@ from typing import Any
 
 import torch
 
-from services.agents import load_policy
-from services.camera import quaternion_from_R
-from services.evaluation import evaluate, evaluate_placements
+from services.learning.policy import load_policy
+from services.task.camera import quaternion_from_R
+from services.learning.evaluation import evaluate, evaluate_placements
 from services.spec import CameraRange, JobSpec
-from services.training import train
+from services.learning.training import train
 
 SPAN = CameraRange(rotation_deg=20.0, position_m=0.1)
 # Beyond the trained range: where a fixed-camera policy's closed loop stops coping.
@@ -62,7 +62,7 @@ def trained(out: Path, name: str, spec: JobSpec, init=None) -> tuple[Any, dict[s
 def episodes_to_success(spec: JobSpec, init=None, check_every: int = 250, cap_s: float = 300.0) -> dict[str, Any]:
     """Training episodes until held-out success (300 targets, the validation seed) first reaches
     0.99 at the tolerance, checked before training and every ``check_every`` episodes."""
-    from services.training import learn
+    from services.learning.training import learn
 
     if init is not None and evaluate(init, spec, 300, spec.eval_seed + 1)["success_rate"] >= 0.99:
         return {"episodes": 0, "seconds": 0.0}

@@ -22,7 +22,7 @@ from urllib.parse import urlparse
 import httpx
 import numpy as np
 
-from services.camera import CameraPose
+from services.task.camera import CameraPose
 
 MAX_REQUESTS, MAX_SECONDS = 20_000, 300.0
 

@@ -41,13 +41,13 @@ def run(algorithm: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
     """One training run with periodic held-out checks; returns when each threshold was reached."""
     import torch
 
-    from services.agents.baselines import DDPGConfig, SACConfig, SB3PPOConfig
-    from services.evaluation import evaluate
+    from services.learning.baselines import DDPGConfig, SACConfig, SB3PPOConfig
+    from services.learning.evaluation import evaluate
     from services.spec import JobSpec
-    from services.training import learn
+    from services.learning.training import learn
 
     torch.set_num_threads(1)
-    from services.agents.ppo import PPOConfig
+    from services.learning.ppo import PPOConfig
 
     raw: dict[str, Any] = {"algorithm": "ppo" if algorithm in OURS else algorithm, "dimension": 3, "seed": seed}
     if algorithm == "ppo-fast":

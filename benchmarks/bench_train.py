@@ -16,8 +16,8 @@ import platform
 import statistics
 from dataclasses import asdict
 
-from services.agents.ppo import PPOConfig
-from services.training import train
+from services.learning.ppo import PPOConfig
+from services.learning.training import train
 
 RUNS = {
     "1d-dass": {"dimension": 1},

@@ -95,7 +95,7 @@ HANDEYE=(handeye)
 ACT="$("$PY" - "$OUT/model" "$TARGET" <<'PY'
 import json, sys
 import numpy as np
-from services.camera import CameraPose
+from services.task.camera import CameraPose
 from services.robot import kinematics
 m = json.load(open(sys.argv[1]))
 camera = CameraPose.from_quaternion(**m["camera_pose_base"])
@@ -131,7 +131,7 @@ curl -sS "$BASE/calibrations/$CAL_ID?format=ros2"; echo
 # The same target as the cell's camera (turned and shifted, as drive drew it) sees it.
 CELL_TARGET="$("$PY" - "$OUT/model" "$OUT/drive" "$TARGET" <<'PY'
 import json, sys
-from services.camera import CameraPose
+from services.task.camera import CameraPose
 m, d = json.load(open(sys.argv[1])), json.loads(open(sys.argv[2]).read().splitlines()[-1])
 nominal = CameraPose.from_quaternion(**m["camera_pose_base"])
 cell_camera = nominal.moved(d["camera_rotation_deg"], d["camera_shift_m"])

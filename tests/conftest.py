@@ -113,8 +113,8 @@ def untrained_policy(spec):
     """A real policy network of the spec's shape with seeded random weights: no training run."""
     import torch
 
-    from services.agents.ppo import ActorCritic, Policy
-    from services.env import target_box
+    from services.learning.ppo import ActorCritic, Policy
+    from services.task.env import target_box
 
     lo, hi = target_box(spec)
     n_act = int((hi > lo).sum())
@@ -198,7 +198,7 @@ class Service:
         return subprocess.Popen(argv, cwd=REPO, env=self.env, stdout=log, stderr=subprocess.STDOUT)
 
     def start_api(self) -> None:
-        self.api = self._spawn("api", [sys.executable, "-m", "services.cli", "serve", "--port", str(self.port)])
+        self.api = self._spawn("api", [sys.executable, "-m", "handeye", "serve", "--port", str(self.port)])
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             assert self.api.poll() is None, self.logs("api")

@@ -13,10 +13,10 @@ import math
 import numpy as np
 import pytest
 
-from services.agents import load_policy
-from services import closed_loop
-from services.closed_loop import DONE_CONFIDENCE, done_threshold_m
-from services.env import HandEyeEnv
+from services.learning.policy import load_policy
+from services.serving import closed_loop
+from services.serving.closed_loop import DONE_CONFIDENCE, done_threshold_m
+from services.task.env import HandEyeEnv
 from services.robot import kinematics
 from tests.conftest import register_untrained_model
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 from sqlalchemy import update
 
-from services.agents.ppo import ActorCritic, Policy
+from services.learning.ppo import ActorCritic, Policy
 from services.registry import jobs
 from services.registry.migrate import head_revision
 from services.registry.tables import Model
@@ -267,7 +267,7 @@ def model_id(client) -> str:
 def _target(client, model_id: str, fraction: float) -> str:
     m = client.get(f"/models/{model_id}").json()
     lo, hi = np.array(m["target_box_base_m"]["lo"]), np.array(m["target_box_base_m"]["hi"])
-    from services.camera import CameraPose
+    from services.task.camera import CameraPose
 
     cam = CameraPose.from_quaternion(**m["camera_pose_base"])
     return ",".join(map(str, cam.to_camera(lo + fraction * (hi - lo))))
@@ -327,7 +327,7 @@ def test_predict_batch_bad_body_is_422(client, model_id):
 def test_predict_with_a_moved_camera(client, model_id):
     """The same base-frame target seen from a moved camera gives the same base target."""
     m = client.get(f"/models/{model_id}").json()
-    from services.camera import CameraPose, look_at, quaternion_from_R
+    from services.task.camera import CameraPose, look_at, quaternion_from_R
 
     lo, hi = np.array(m["target_box_base_m"]["lo"]), np.array(m["target_box_base_m"]["hi"])
     p_base = lo + 0.6 * (hi - lo)

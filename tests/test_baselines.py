@@ -5,11 +5,11 @@ import io
 import numpy as np
 import pytest
 
-from services.agents import load_policy
-from services.agents.baselines import SB3Policy
-from services.predict import load_model, predict
+from services.learning.policy import load_policy
+from services.learning.baselines import SB3Policy
+from services.serving.predict import load_model, predict
 from services.spec import JobSpec
-from services.training import train
+from services.learning.training import train
 
 PEERS = ("sac", "ddpg", "sb3-ppo")
 # Reports every 256 env steps so a tiny episode budget still ends after a few reports.

@@ -16,7 +16,7 @@ import json
 
 import torch
 
-from services.training import train
+from services.learning.training import train
 
 SPEC = {
     "dimension": 2,

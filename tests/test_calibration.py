@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from services.calibration import DegeneratePoints, calibrate, fit_rigid, kabsch, pose_errors, transform
-from services.classical import MIN_ROTATION_DEG, classical_estimates, plate_mount, sample_poses
-from services.cli import main
-from services.env import HandEyeEnv
+from services.calibration.fit import DegeneratePoints, fit_rigid, kabsch, pose_errors, transform
+from services.calibration.from_policy import calibrate
+from services.calibration.classical import MIN_ROTATION_DEG, classical_estimates, plate_mount, sample_poses
+from handeye.cli import main
+from services.task.env import HandEyeEnv
 from services.robot.kinematics import flange_pose
 from services.spec import JobSpec
-from services.training import train
+from services.learning.training import train
 
 
 def random_transform(rng: np.random.Generator) -> np.ndarray:

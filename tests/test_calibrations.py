@@ -20,13 +20,13 @@ from sqlalchemy import inspect, text
 from sqlalchemy.exc import IntegrityError
 
 from api.main import create_app
-from services.calibration import pose_errors
-from services.camera import CameraPose, quaternion_from_R
-from services.env import target_box
-from services.registry.calibrations import create_calibration, get_calibration
+from services.calibration.fit import pose_errors
+from services.task.camera import CameraPose, quaternion_from_R
+from services.task.env import target_box
+from services.registry.client_calibrations import create_calibration, get_calibration
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
-from services.registry.models import get_model, load_weights
+from services.registry.trained_models import get_model, load_weights
 from services.robot import kinematics, workspace
 from services.spec import Camera, JobSpec
 from tests.conftest import register_untrained_model

@@ -17,8 +17,8 @@ from services.cell.drive import drive
 from services.cell.dry_run import DryRunRobot
 from services.cell.protocol import Camera, Robot
 from services.cell.simulated import CellError, SimulatedCell
-from services.cli import main
-from services.env import home_joints_rad, target_box
+from handeye.cli import main
+from services.task.env import home_joints_rad, target_box
 from services.robot import kinematics
 from services.spec import JobSpec
 from tests.conftest import free_port, register_untrained_model

@@ -10,7 +10,7 @@ import subprocess
 
 import yaml
 
-from services.cli import build_parser
+from handeye.cli import build_parser
 from services.settings import Settings
 from tests.conftest import REPO
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from services.agents.ppo import Policy
-from services.camera import CameraPose
+from services.learning.ppo import Policy
+from services.task.camera import CameraPose
 from services.robot.kinematics import fk
 from tests.conftest import SMALL_JOB, TINY_JOB, wait_for_status
 

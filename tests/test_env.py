@@ -6,8 +6,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from scipy.spatial.transform import Rotation
 
-from services.camera import CameraPose
-from services.env import ENV_ID, HandEyeEnv
+from services.task.camera import CameraPose
+from services.task.env import ENV_ID, HandEyeEnv
 from services.robot import kinematics
 from services.spec import JobSpec
 

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from services import cli
-from services.experiment import Grid, cell_key, read_results, run_grid
+from handeye import cli
+from services.learning.experiment import Grid, cell_key, read_results, run_grid
 
 TINY = Grid(
     algorithms=("ppo", "ddpg"),

@@ -25,7 +25,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis.errors import Unsatisfiable
 
 from api.main import create_app
-from services.registry.models import get_model
+from services.registry.trained_models import get_model
 from services.spec import JobSpec
 from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
 from worker.tasks import calibration_record

@@ -12,7 +12,7 @@ import json
 import numpy as np
 import pytest
 
-from services.camera import CameraPose
+from services.task.camera import CameraPose
 from services.robot.kinematics import fk
 from services.spec import JobSpec
 from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy

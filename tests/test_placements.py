@@ -10,12 +10,12 @@ import json
 import numpy as np
 import pytest
 
-from services.agents import ppo
-from services.camera import CameraPose
-from services.env import HandEyeEnv
-from services.evaluation import evaluate_placements, random_placements, run_episodes
+from services.learning import ppo
+from services.task.camera import CameraPose
+from services.task.env import HandEyeEnv
+from services.learning.evaluation import evaluate_placements, random_placements, run_episodes
 from services.spec import CameraRange, JobSpec
-from services.training import WarmStartMismatch, train
+from services.learning.training import WarmStartMismatch, train
 from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
 from tests.test_api import assert_422
 
@@ -128,7 +128,7 @@ def test_warm_start_from_a_network_of_another_shape_says_what_differs():
 
 
 def test_cli_warm_start_from_a_model_of_another_dimension_is_a_message(tmp_path, capsys):
-    from services.cli import main
+    from handeye.cli import main
 
     untrained_policy(JobSpec.model_validate({**TINY_JOB, "dimension": 2})).save(tmp_path / "policy.pt")
     (tmp_path / "spec.json").write_text(json.dumps(TINY_JOB))
@@ -168,7 +168,7 @@ def _predict(client, model_id: str, camera: CameraPose, target_base_m) -> dict:
 
 
 def _quaternion(camera: CameraPose):
-    from services.camera import quaternion_from_R
+    from services.task.camera import quaternion_from_R
 
     return quaternion_from_R(camera.R_base_cam)
 

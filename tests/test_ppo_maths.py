@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.agents.ppo import PPOConfig, bootstrap_truncated, clipped_surrogate_loss, returns_and_advantages
+from services.learning.ppo import PPOConfig, bootstrap_truncated, clipped_surrogate_loss, returns_and_advantages
 
 F = np.float32
 

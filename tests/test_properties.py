@@ -8,14 +8,14 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.camera import (
+from services.task.camera import (
     CameraPose,
     R_from_quaternion,
     R_mujoco_from_opencv,
     look_at,
     quaternion_from_R,
 )
-from services.shaping import ActionFunction, RewardFunction, dass_reward, progress_reward, tier
+from services.task.shaping import ActionFunction, RewardFunction, dass_reward, progress_reward, tier
 from services.spec import Shaping
 
 # Bounded and without per-example deadlines: a loaded CI machine must not make a property flaky.

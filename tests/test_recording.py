@@ -9,10 +9,10 @@ import numpy as np
 import torch
 from mcap.reader import make_reader
 
-from services.agents.ppo import ActorCritic, Policy
-from services.camera import CameraPose
-from services.evaluation import held_out_targets, run_episodes
-from services.recording import write_recording
+from services.learning.ppo import ActorCritic, Policy
+from services.task.camera import CameraPose
+from services.learning.evaluation import held_out_targets, run_episodes
+from services.outputs.recording import write_recording
 from services.robot.kinematics import TOOL_OFFSET_M, flange_pose
 from services.spec import JobSpec
 

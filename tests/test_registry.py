@@ -15,7 +15,7 @@ from sqlalchemy import inspect, text, update
 from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
-from services.registry.models import WeightsCorrupt, get_model, load_weights
+from services.registry.trained_models import WeightsCorrupt, get_model, load_weights
 from services.registry.tables import Base, Job, JobStatus, Model, utcnow
 
 SPEC = {"dimension": 1, "budget": {"max_seconds": 60, "max_episodes": 10}, "eval_episodes": 10}

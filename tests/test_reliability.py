@@ -21,8 +21,8 @@ from api.main import create_app
 from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
-from services.registry.calibration import record_of
-from services.registry.models import get_model, load_weights
+from services.registry.model_calibration import record_of
+from services.registry.trained_models import get_model, load_weights
 from services.registry.tables import Job, JobStatus
 from tests.conftest import REPO, TINY_JOB
 

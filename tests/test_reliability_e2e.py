@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from services.camera import CameraPose
+from services.task.camera import CameraPose
 from tests.conftest import SMALL_JOB, TINY_JOB, RedisServer, Service, service_env, wait_for_status
 
 pytestmark = pytest.mark.slow

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from services.shaping import (
+from services.task.shaping import (
     ActionFunction,
     RewardFunction,
     dass_reward,

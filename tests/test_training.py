@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from services import cli
-from services.agents.ppo import Policy
-from services.training import learning_curve, train
+from handeye import cli
+from services.learning.ppo import Policy
+from services.learning.training import learning_curve, train
 
 TINY = {
     "dimension": 1,

@@ -25,21 +25,22 @@ import torch
 from rq.timeouts import JobTimeoutException
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.agents import load_policy
-from services.calibration import DegeneratePoints, calibrate
-from services.env import home_joints_rad, target_box
-from services.evaluation import held_out_targets, run_episodes
-from services.plots import plot_learning_curve
-from services.recording import write_recording
-from services.registry import calibration as stored_calibration
+from services.learning.policy import load_policy
+from services.calibration.fit import DegeneratePoints
+from services.calibration.from_policy import calibrate
+from services.task.env import home_joints_rad, target_box
+from services.learning.evaluation import held_out_targets, run_episodes
+from services.outputs.plots import plot_learning_curve
+from services.outputs.recording import write_recording
+from services.registry import model_calibration as stored_calibration
 from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
-from services.registry.models import get_model, load_weights
+from services.registry.trained_models import get_model, load_weights
 from services.registry.tables import Job
 from services.robot import kinematics, workspace
 from services.settings import Settings, get_settings
 from services.spec import JobSpec
-from services.training import TrainResult, train
+from services.learning.training import TrainResult, train
 
 log = logging.getLogger("handeye.worker")
 

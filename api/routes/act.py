@@ -14,7 +14,7 @@ from api.deps import CacheDep, ReadSessionDep
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
 from api.routes.models import find_model, served_model
 from api.schemas import ActIn, ActOut
-from services import closed_loop
+from services.serving import closed_loop
 
 router = APIRouter(prefix="/models", tags=["robot"])
 

@@ -18,10 +18,10 @@ from api.schemas import (
     CalibrationRecordList,
     CalibrationRecordOut,
 )
-from services import calibration_export as export
-from services.calibration import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS, DegeneratePoints, fit_samples
-from services.registry.calibrations import create_calibration, get_calibration, list_calibrations
-from services.registry.models import get_model
+from services.calibration import export
+from services.calibration.fit import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS, DegeneratePoints, fit_samples
+from services.registry.client_calibrations import create_calibration, get_calibration, list_calibrations
+from services.registry.trained_models import get_model
 from services.registry.tables import Calibration
 
 router = APIRouter(prefix="/calibrations", tags=["calibrations"], responses=INVALID)

@@ -26,11 +26,11 @@ from api.responses import (
 )
 from api.schemas import MAX_OFFSET, JobCreated, JobList, JobOut
 from services.registry import jobs
-from services.registry.models import get_artifact, get_model
+from services.registry.trained_models import get_artifact, get_model
 from services.registry.tables import Job, JobStatus, Model
 from services.settings import Settings
 from services.spec import JobSpec
-from services.training import warm_start_problem
+from services.learning.training import warm_start_problem
 from worker.queue import enqueue
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=INVALID)

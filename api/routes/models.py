@@ -18,8 +18,8 @@ from api.schemas import (
     ModelOut,
     calibration_out,
 )
-from services.predict import LoadedModel, ModelIncompatible, PolicyCache
-from services.registry.models import WeightsCorrupt, get_artifact, get_model, list_models, load_weights
+from services.serving.predict import LoadedModel, ModelIncompatible, PolicyCache
+from services.registry.trained_models import WeightsCorrupt, get_artifact, get_model, list_models, load_weights
 from services.registry.tables import Job, JobStatus, Model
 
 router = APIRouter(prefix="/models", tags=["models"], responses=INVALID)
@@ -96,7 +96,7 @@ def get_calibration(model_id: str, session: ReadSessionDep) -> CalibrationOk | C
     },
 )  # fmt: skip
 def get_weights(model_id: str, session: ReadSessionDep) -> Response:
-    """The policy as a torch file (``services.agents.ppo.Policy.load`` reads it), checked against
+    """The policy as a torch file (``services.learning.ppo.Policy.load`` reads it), checked against
     its sha256 before it is sent."""
     model = find_model(session, model_id)
     return Response(

@@ -23,10 +23,10 @@ from api.schemas import (
     PredictMode,
     PredictOut,
 )
-from services import predict as predictor
-from services.camera import CameraPose
-from services.registry.calibration import CalibrationUnavailable, fitted_T_base_cam
-from services.registry.calibrations import T_base_cam_of, get_calibration
+from services.serving import predict as predictor
+from services.task.camera import CameraPose
+from services.registry.model_calibration import CalibrationUnavailable, fitted_T_base_cam
+from services.registry.client_calibrations import T_base_cam_of, get_calibration
 from services.registry.tables import Calibration
 
 router = APIRouter(prefix="/predict", tags=["predict"])

@@ -34,7 +34,8 @@ from typing import Any, Literal, Sequence, TextIO
 
 import numpy as np
 
-from services.camera import CameraPose
+from services.calibration.fit import pose_errors
+from services.task.camera import CameraPose
 from services.cell.client import HandEyeClient, Sample, ServiceError
 from services.cell.dry_run import DryRunRobot
 from services.cell.protocol import Camera, Robot
@@ -310,8 +311,6 @@ def _calibrate(client: HandEyeClient, model_id: str, cell: SimulatedCell, episod
                mode: SampleMode) -> dict[str, Any]:  # fmt: skip
     """POST the samples, score the answer against the cell's true camera. A 422 (e.g. a 1-D model,
     whose tips lie on a line) is reported in ``calibration_error``; other failures are raised."""
-    from services.calibration import pose_errors  # imports torch: only once there is something to fit
-
     chosen = [s for e in episodes for s in e.samples] if mode == "all" else [e.samples[-1] for e in episodes]
     try:
         answer = client.calibrate(chosen, model_id=model_id, tool_offset_m=SimulatedCell.tool_offset_m)

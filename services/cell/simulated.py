@@ -31,7 +31,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from services.camera import CameraPose
+from services.task.camera import CameraPose
 from services.robot import kinematics, workspace
 from services.robot.sim import MAX_STEPS, UR10Sim
 

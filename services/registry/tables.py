@@ -119,7 +119,7 @@ class Model(Base):
     # The geometry a client needs for its own forward kinematics, frozen at training time.
     geometry: Mapped[dict[str, Any]]
     # T_base_cam fitted from the policy after training, or why there is none (a 1-D model);
-    # NULL for models registered before migration 0002. See services/registry/calibration.py.
+    # NULL for models registered before migration 0002. See services/registry/model_calibration.py.
     calibration: Mapped[dict[str, Any] | None]
     weights_sha256: Mapped[str] = mapped_column(String(64))
     weights_size_bytes: Mapped[int] = mapped_column(Integer)
@@ -148,7 +148,7 @@ class Calibration(Base):
 
     The camera is the client's, so there is no simulator truth here: the record is the fit, its
     residuals and its bootstrap uncertainty. The posted samples are kept (deferred: lists never
-    read them) so anyone can repeat the fit and audit it. See services/registry/calibrations.py.
+    read them) so anyone can repeat the fit and audit it. See services/registry/client_calibrations.py.
     """
 
     __tablename__ = "calibrations"
@@ -166,7 +166,7 @@ class Calibration(Base):
     n_samples: Mapped[int] = mapped_column(Integer)
     n_inliers: Mapped[int] = mapped_column(Integer)
     inlier_mask: Mapped[list[bool]] = mapped_column(JSON)
-    # NULL when too few inliers for a bootstrap (services.calibration.MIN_BOOTSTRAP_INLIERS).
+    # NULL when too few inliers for a bootstrap (services.calibration.fit.MIN_BOOTSTRAP_INLIERS).
     rotation_sigma_deg: Mapped[float | None] = mapped_column(Float)
     translation_sigma_mm: Mapped[float | None] = mapped_column(Float)
     sigma_method: Mapped[str] = mapped_column(String(32))

@@ -26,14 +26,15 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from pydantic import ValidationError
 
-from services.agents import load_policy
-from services.agents.baselines import SB3Policy
-from services.agents.ppo import Policy
-from services.calibration import movej_from_home, transform
-from services.camera import CameraPose
-from services.env import HandEyeEnv, free_axes, target_box
+from services.learning.policy import load_policy
+from services.learning.baselines import SB3Policy
+from services.learning.ppo import Policy
+from services.calibration.fit import transform
+from services.calibration.from_policy import movej_from_home
+from services.task.camera import CameraPose
+from services.task.env import HandEyeEnv, free_axes, target_box
 from services.robot import kinematics
-from services.shaping import ActionFunction
+from services.task.shaping import ActionFunction
 from services.spec import JobSpec
 
 

@@ -17,9 +17,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from services.agents import baselines, ppo
-from services.env import HandEyeEnv, target_box
-from services.evaluation import evaluate, summarise
+from services.learning import baselines, ppo
+from services.task.env import HandEyeEnv, target_box
+from services.learning.evaluation import evaluate, summarise
 from services.spec import JobSpec
 
 SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve

@@ -5,7 +5,7 @@ A real cell does not know where its camera is, and neither does the policy: it s
 target-minus-tip error in the camera frame. So one step needs nothing but what the cell measures
 (the target and the needle tip as its camera sees them, the controller's joints) and the previous
 action of the episode. The observation and the move are built exactly as the environment builds
-them (:func:`services.env.observation`, the spec's action function, the IK seeded with the
+them (:func:`services.task.env.observation`, the spec's action function, the IK seeded with the
 current joints), so a policy behaves identically in the simulator and on the robot; the endpoint
 is stateless and the client carries ``prev_action`` from one answer to the next.
 
@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import norm
 
-from services.env import clip_action, observation
-from services.predict import LoadedModel
+from services.task.env import clip_action, observation
+from services.serving.predict import LoadedModel
 from services.robot import kinematics
 
 # One check of a tip truly at the tolerance says done with probability 1 - DONE_CONFIDENCE at most.

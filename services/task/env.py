@@ -19,10 +19,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from services.camera import CameraPose
+from services.task.camera import CameraPose
 from services.robot import kinematics, workspace
 from services.robot.sim import UR10Sim
-from services.shaping import ActionFunction, RewardFunction
+from services.task.shaping import ActionFunction, RewardFunction
 from services.spec import CameraRange, JobSpec
 
 ENV_ID = "HandEye-v0"
@@ -59,7 +59,7 @@ def observation(
     """The policy's input and the seen distance, from the target-minus-tip error as the camera
     sees it (camera frame, m) and the previous action: the error divided by the metres one unit of
     action moves at the seen distance (so its size means the same in every DASS tier). The
-    environment and the closed-loop endpoint (services/closed_loop.py) both build it here."""
+    environment and the closed-loop endpoint (services/serving/closed_loop.py) both build it here."""
     ttd_seen_m = math.sqrt(e_cam_m @ e_cam_m)  # the distance the robot can know
     scale_m = action_fn.scale_m(ttd_seen_m)
     return np.concatenate([e_cam_m / scale_m, prev_action]).astype(np.float32), ttd_seen_m
@@ -176,4 +176,4 @@ def _distance(a_m: np.ndarray, b_m: np.ndarray) -> float:
     return math.sqrt(d @ d)
 
 
-gym.register(ENV_ID, entry_point="services.env:HandEyeEnv")
+gym.register(ENV_ID, entry_point="services.task.env:HandEyeEnv")

@@ -30,9 +30,10 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from services.calibration import calibrate, fit_rigid, physics_spec, pose_errors, touch_test
-from services.camera import CameraPose, look_at
-from services.env import HandEyeEnv
+from services.calibration.fit import fit_rigid, pose_errors
+from services.calibration.from_policy import calibrate, physics_spec, touch_test
+from services.task.camera import CameraPose, look_at
+from services.task.env import HandEyeEnv
 from services.robot import kinematics
 from services.spec import JobSpec
 

@@ -1,7 +1,7 @@
 """The calibration stored with each model, and how it is read back.
 
 After training, the worker fits ``T_base_cam`` from the policy's episodes
-(:func:`services.calibration.calibrate`) and stores a record in ``models.calibration``:
+(:func:`services.calibration.from_policy.calibrate`) and stores a record in ``models.calibration``:
 
 * ``{"status": "ok", <the calibration report>, "seconds": ...}``, or
 * ``{"status": "unavailable", "reason": "..."}`` when the model cannot be calibrated (a 1-D model)

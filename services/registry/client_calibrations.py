@@ -1,5 +1,5 @@
 """Calibrations clients fitted from samples of their own robots (table ``calibrations``): store,
-read back, list. Not to be confused with :mod:`services.registry.calibration`, the one calibration
+read back, list. Not to be confused with :mod:`services.registry.model_calibration`, the one calibration
 the worker fits for each model from simulated episodes. Callers commit."""
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ def create_calibration(
     tool_offset_m: list[float],
     model_id: str | None,
 ) -> Calibration:
-    """A new row from :func:`services.calibration.fit_samples`'s record and the samples it fitted."""
+    """A new row from :func:`services.calibration.fit.fit_samples`'s record and the samples it fitted."""
     calibration = Calibration(model_id=model_id, tool_offset_m=list(tool_offset_m), samples=samples, **fit)
     session.add(calibration)
     session.flush()

@@ -45,8 +45,8 @@ def _spec_from_args(args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from services.plots import plot_learning_curve
-    from services.training import train
+    from services.outputs.plots import plot_learning_curve
+    from services.learning.training import train
 
     spec = _spec_from_args(args)
     out = Path(args.out)
@@ -75,7 +75,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from services.evaluation import evaluate, evaluate_placements
+    from services.learning.evaluation import evaluate, evaluate_placements
     from services.spec import CameraRange
 
     policy, spec = _load_model(args.model)
@@ -91,7 +91,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_experiment(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from services.experiment import QUICK, Grid, run_grid
+    from services.learning.experiment import QUICK, Grid, run_grid
 
     grid = QUICK if args.quick else Grid()
     overrides = {name: getattr(args, name) for name in ("max_episodes", "max_seconds", "sim",
@@ -107,7 +107,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def _load_model(model: str):
-    from services.agents import load_policy
+    from services.learning.policy import load_policy
     from services.spec import JobSpec
 
     path = Path(model)
@@ -116,7 +116,8 @@ def _load_model(model: str):
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from services.calibration import DegeneratePoints, calibrate
+    from services.calibration.fit import DegeneratePoints
+    from services.calibration.from_policy import calibrate
 
     policy, spec = _load_model(args.model)
     try:
@@ -129,7 +130,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_compare_calibration(args: argparse.Namespace) -> int:
-    from services.classical import compare, markdown_table, plot
+    from services.calibration.classical import compare, markdown_table, plot
 
     policy, spec = _load_model(args.model)
     out = Path(args.out)

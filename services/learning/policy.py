@@ -12,7 +12,7 @@ from typing import BinaryIO
 
 import torch
 
-from services.agents import baselines, ppo
+from services.learning import baselines, ppo
 
 
 def load_policy(file: str | Path | BinaryIO) -> ppo.Policy | baselines.SB3Policy:

@@ -92,7 +92,7 @@ def run_cell(cell: dict[str, Any], spec_json: dict[str, Any], out: str) -> dict[
     """Train one cell (in a worker process) and save its policy; returns its results row."""
     import torch
 
-    from services.training import train
+    from services.learning.training import train
 
     torch.set_num_threads(1)
     result = train(spec_json)

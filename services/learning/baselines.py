@@ -1,9 +1,9 @@
 """The paper's peers: Stable-Baselines3's SAC and DDPG (§VI), and SB3's PPO as the off-the-shelf
 twin of ours, trained on the same ``HandEyeEnv`` instances with the same reward and action shaping.
 
-``learn`` has the contract of :func:`services.agents.ppo.learn`: every ``report_every_steps``
+``learn`` has the contract of :func:`services.learning.ppo.learn`: every ``report_every_steps``
 env steps it hands the finished episodes to ``on_rollout(rollout, live_policy)`` as a
-:class:`~services.agents.ppo.Rollout`, and stops when that returns False, so ``train(spec)`` keeps
+:class:`~services.learning.ppo.Rollout`, and stops when that returns False, so ``train(spec)`` keeps
 one set of bookkeeping, stop rules, metrics and curves for every algorithm.
 
 Defaults are Table 1 where a setting has a meaning for the algorithm (batch 2^6, learning rate
@@ -34,7 +34,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import DummyVecEnv
 from torch import nn
 
-from services.agents.ppo import Rollout
+from services.learning.ppo import Rollout
 
 # SB3 needs a total; training really ends when on_rollout says so (train's budgets).
 _UNBOUNDED_STEPS = 1 << 40

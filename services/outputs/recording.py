@@ -21,7 +21,7 @@ from typing import Any, Iterable
 import numpy as np
 from mcap.writer import Writer
 
-from services.camera import CameraPose, quaternion_from_R
+from services.task.camera import CameraPose, quaternion_from_R
 from services.robot.kinematics import TOOL_OFFSET_M, flange_pose
 
 STEP_S = 0.1
@@ -222,7 +222,7 @@ def _episode_messages(index: int, episode: dict[str, Any], camera: CameraPose, t
 def write_recording(
     episodes: list[dict[str, Any]], camera: CameraPose, metadata: dict[str, str]
 ) -> bytes:
-    """MCAP bytes for episodes from :func:`services.evaluation.run_episodes` with a ``trace``."""
+    """MCAP bytes for episodes from :func:`services.learning.evaluation.run_episodes` with a ``trace``."""
     buffer = io.BytesIO()
     writer = Writer(buffer)
     writer.start(profile="", library="handeye-rl")

@@ -6,8 +6,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from services.camera import CameraPose
-from services.env import HandEyeEnv, random_placement, target_box
+from services.task.camera import CameraPose
+from services.task.env import HandEyeEnv, random_placement, target_box
 from services.spec import CameraRange, JobSpec
 
 

@@ -1,0 +1,7 @@
+"""``python -m handeye``: the same as the ``handeye`` command."""
+
+import sys
+
+from handeye.cli import main
+
+sys.exit(main())

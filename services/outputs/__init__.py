@@ -1,0 +1,1 @@
+"""What a job leaves besides its model: the MCAP recording and the learning-curve figure."""
