@@ -26,7 +26,7 @@ def get_read_session(request: Request) -> Iterator[Session]:
         yield session
 
 
-def get_settings(request: Request) -> Settings:
+def app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -40,7 +40,7 @@ def get_cache(request: Request) -> PolicyCache:
 
 SessionDep = Annotated[Session, Depends(get_session)]
 ReadSessionDep = Annotated[Session, Depends(get_read_session)]
-SettingsDep = Annotated[Settings, Depends(get_settings)]
+SettingsDep = Annotated[Settings, Depends(app_settings)]
 QueueDep = Annotated[Queue, Depends(get_queue)]
 CacheDep = Annotated[PolicyCache, Depends(get_cache)]
 

@@ -14,7 +14,7 @@ from services.task.env import home_joints_rad
 from services.registry.model_calibration import record_of
 from services.registry.tables import JobStatus
 from services.robot import kinematics
-from services.spec import Camera, JobSpec
+from services.spec import CameraSpec, JobSpec
 
 # Strict numbers: FastAPI validates the parsed JSON, where lax floats would take true as 1.0.
 Vec3 = tuple[StrictFloat, StrictFloat, StrictFloat]
@@ -90,12 +90,12 @@ class JobList(BaseModel):
 # -- models -----------------------------------------------------------------------------------
 
 
-class Pose(BaseModel):
+class PoseOut(BaseModel):
     position_m: Vec3
     quaternion_wxyz: tuple[float, float, float, float]
 
 
-class Box(BaseModel):
+class BoxOut(BaseModel):
     lo: Vec3
     hi: Vec3
 
@@ -192,10 +192,10 @@ class ModelOut(BaseModel):
     dimension: int
     spec: dict[str, Any]
     metrics: Metrics
-    camera_pose_base: Pose = Field(description="the camera (OpenCV axes) in the base frame")
-    target_box_base_m: Box
+    camera_pose_base: PoseOut = Field(description="the camera (OpenCV axes) in the base frame")
+    target_box_base_m: BoxOut
     tool_offset_m: Vec3 = Field(description="needle tip in the flange frame")
-    base_pose_world: Pose
+    base_pose_world: PoseOut
     dh: DH = Field(description="UR10 DH parameters, for a client's own forward kinematics")
     joint_limits_rad: list[float]
     home_joints_rad: list[float] | None = Field(
@@ -245,7 +245,7 @@ class ModelList(BaseModel):
 # -- predict ----------------------------------------------------------------------------------
 
 
-class CameraPlacement(Camera):
+class CameraPlacement(CameraSpec):
     """A camera pose replacing the model's own (a camera that has moved). Position and quaternion
     are checked as in the job spec; the measurement noise stays the model's."""
 

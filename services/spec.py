@@ -109,7 +109,7 @@ class CameraRange(_Strict):
     position_m: float = Field(0.0, ge=0, le=0.5, description="+- metres along each base axis")
 
 
-class Camera(_Strict):
+class CameraSpec(_Strict):
     """Pose of the camera (OpenCV optical axes) in the base frame, and its measurement noise."""
 
     position_m: tuple[float, float, float] = DEFAULT_CAMERA_POSITION_M
@@ -179,7 +179,7 @@ class JobSpec(_Strict):
     dimension: int = Field(3, ge=1, le=3, description="target-space dimension (paper's boxes)")
     algorithm: Literal[ALGORITHMS] = "ppo"  # type: ignore[valid-type]
     shaping: Shaping = Shaping()
-    camera: Camera = Camera()
+    camera: CameraSpec = CameraSpec()
     tolerance_m: float = Field(0.005, gt=0, le=0.1, description="success when TTD <= this")
     seed: int = Field(0, ge=0, lt=2**31)
     budget: Budget = Budget()

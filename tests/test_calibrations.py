@@ -28,7 +28,7 @@ from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
 from services.registry.trained_models import get_model, load_weights
 from services.robot import kinematics, workspace
-from services.spec import Camera, JobSpec
+from services.spec import CameraSpec, JobSpec
 from tests.conftest import register_untrained_model
 
 KEY = "calibration key"
@@ -39,7 +39,7 @@ Q_HOME_RAD = workspace.home_joints_rad(3)
 
 def true_camera(rotation_deg=(5, -3, 8), offset_m=(0.05, 0, -0.02)) -> CameraPose:
     """The client's camera: the default one turned and shifted, never told to the service."""
-    return Camera().pose().moved(rotation_deg, offset_m)
+    return CameraSpec().pose().moved(rotation_deg, offset_m)
 
 
 def cell_samples(

@@ -31,7 +31,7 @@ SETTLE_FALLBACK_STEPS = 96
 
 
 @functools.cache
-def load_model():
+def compiled_model():
     """The compiled UR10 model, parsed once per process and shared by every UR10Sim."""
     return mujoco.MjModel.from_xml_path(str(MODEL_PATH))
 
@@ -53,7 +53,7 @@ class UR10Sim:
     """One UR10 state (MjData) on the shared model. All positions are in the base frame."""
 
     def __init__(self):
-        self.model = load_model()
+        self.model = compiled_model()
         self.data = mujoco.MjData(self.model)
         self._tip_site = self.model.site("tip").id
         self._target_mocap = self.model.body("target").mocapid[0]
