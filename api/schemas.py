@@ -335,11 +335,11 @@ class ActIn(BaseModel):
         extra="forbid",
         allow_inf_nan=False,
         json_schema_extra={"examples": [{
-            "target_cam_m": [0.0512, 0.1033, 1.6120],
-            "tip_cam_m": [0.0104, 0.0361, 1.7013],
-            "joints_rad": [-0.0236, -1.0905, 2.1167, -2.5970, -1.5708, -0.0236],
+            "target_cam_m": [-0.11876, -0.121157, 1.732921],
+            "tip_cam_m": [-7.7e-05, -0.000382, 1.721627],
+            "joints_rad": [-0.0142007, -0.8734833, 1.821274, -2.518587, -1.5707963, -0.0142007],
             "prev_action": None,
-            "camera_noise_mm": 0.5,
+            "camera_noise_mm": 0.2,
         }]},
     )  # fmt: skip
 
@@ -365,18 +365,19 @@ class ActOut(BaseModel):
     """The next move. Send ``joint_goals_rad`` with movej, wait until the arm settles, look again
     and post the next measurement with this answer's ``action`` as ``prev_action``."""
 
+    # A real answer (the README walkthrough's 2-D model at its home pose).
     model_config = ConfigDict(json_schema_extra={"examples": [{
-        "model_id": "ce991a2288aafca3826e37e9e0e5c9f2",
-        "joint_goals_rad": [-0.0791, -1.0021, 1.9838, -2.5525, -1.5708, -0.0791],
-        "tip_goal_base_m": [-0.7946, 0.3119, -0.2005],
-        "tip_base_m": [-0.8942, 0.2623, -0.1107],
-        "action": [1.0, 0.4960, -0.8982],
-        "seen_distance_m": 0.1381,
+        "model_id": "342ccd0ecf36e79f37a4df2b35fff402",
+        "joint_goals_rad": [0.044774, -0.794044, 1.795796, -2.572548, -1.570796, 0.044774],
+        "tip_goal_base_m": [-0.84487, -0.201959, -0.16054],
+        "tip_base_m": [-0.84487, -0.151959, -0.11054],
+        "action": [-1.0, -1.0],
+        "seen_distance_m": 0.169705,
         "tolerance_m": 0.005,
-        "done_threshold_m": 0.003355,
-        "camera_noise_mm": 0.5,
+        "done_threshold_m": 0.004342,
+        "camera_noise_mm": 0.2,
         "done": False,
-        "step_m": 0.1429,
+        "step_m": 0.070711,
         "tool_offset_m": [0.0, 0.0, 0.15],
     }]})  # fmt: skip
 

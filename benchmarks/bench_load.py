@@ -38,24 +38,15 @@ import numpy as np
 from services.task.camera import CameraPose
 
 REPO = Path(__file__).resolve().parents[1]
+# Run as a script, only benchmarks/ is on the path; tests/jobs.py is under the repository root.
+sys.path.insert(0, str(REPO))
+# The tests' jobs: the burst is of TINY_JOB (a few seconds: it measures the queue and the workers,
+# not learning); the served model is SMALL_JOB's (trained long enough that most predict episodes
+# end before max_steps).
+from tests.jobs import SMALL_JOB, TINY_JOB  # noqa: E402
+
 MAX_CLIENTS, MAX_SECONDS, MAX_JOBS = 64, 300.0, 50
 FINAL = {"succeeded", "failed", "cancelled"}
-# A 1-D job of a few seconds: the burst measures the queue and the workers, not learning.
-BURST_JOB = {
-    "dimension": 1,
-    "sim": "kinematic",
-    "budget": {"max_episodes": 64, "max_seconds": 30, "stop_at_success": None},
-    "eval_episodes": 5,
-    "ppo": {"n_envs": 2, "rollout_steps": 64, "epochs": 1},
-}
-# The served model: trained long enough that most predict episodes end before max_steps.
-MODEL_JOB = {
-    "dimension": 1,
-    "sim": "kinematic",
-    "budget": {"max_episodes": 100_000, "max_seconds": 90, "stop_at_success": 0.95},
-    "eval_episodes": 100,
-    "ppo": {"rollout_steps": 1024},
-}
 
 
 def free_port() -> int:
@@ -197,7 +188,7 @@ def job_burst(stack: Stack, n_jobs: int, workers: int) -> dict:
     def submit(i: int) -> None:
         with httpx.Client(base_url=stack.base_url, timeout=60) as http:
             barrier.wait()
-            r = http.post("/jobs", json={**BURST_JOB, "seed": 100 + i}, headers={"Idempotency-Key": f"burst-{i}"})
+            r = http.post("/jobs", json={**TINY_JOB, "seed": 100 + i}, headers={"Idempotency-Key": f"burst-{i}"})
             answers[i] = r.status_code
             ids[i] = r.json().get("id") if r.status_code == 202 else None
 
@@ -249,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-load-") as tmp:
         stack = Stack(Path(tmp), args.workers)
         try:
-            model_job_id = httpx.post(f"{stack.base_url}/jobs", json=MODEL_JOB).json()["id"]
+            model_job_id = httpx.post(f"{stack.base_url}/jobs", json=SMALL_JOB).json()["id"]
             (model_job,) = wait_final(stack.base_url, [model_job_id], timeout_s=300)
             if model_job["status"] != "succeeded":
                 raise SystemExit(f"the model job {model_job['status']}: {model_job['error']}")

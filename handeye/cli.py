@@ -20,7 +20,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 from pydantic import ValidationError
 
@@ -45,7 +45,7 @@ def _spec_from_args(args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from services.outputs.plots import plot_learning_curve
+    from services.outputs.plots import curve_title, plot_learning_curve
     from services.learning.training import train
 
     spec = _spec_from_args(args)
@@ -69,7 +69,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     (out / "spec.json").write_text(spec.model_dump_json(indent=2))
     (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2))
     (out / "curve.json").write_text(json.dumps(result.curve))
-    plot_learning_curve(result.curve, out / "curve.png", _title(spec))
+    plot_learning_curve(result.curve, out / "curve.png", curve_title(spec))
     print(json.dumps({k: result.metrics[k] for k in _HEADLINE}))
     return 0
 
@@ -200,12 +200,14 @@ _HEADLINE = ("success_rate", "median_error_mm", "p95_error_mm", "train_seconds",
              "env_steps", "mean_return", "return_variance", "stopped_by")  # fmt: skip
 
 
-def _title(spec) -> str:
-    s = spec.shaping
-    return f"{spec.dimension}-D, {spec.algorithm}, reward {s.reward}, action {s.action}, seed {spec.seed}"
-
-
 def build_parser() -> argparse.ArgumentParser:
+    from services.spec import ALGORITHMS, JobSpec, ShapingKind
+
+    # The choices and defaults the spec defines, so the CLI cannot drift from POST /jobs.
+    shaping_kinds = get_args(ShapingKind)
+    sims = get_args(JobSpec.model_fields["sim"].annotation)
+    eval_seed = JobSpec.model_fields["eval_seed"].default
+
     parser = argparse.ArgumentParser(prog="handeye", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -215,9 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--dimension", type=int)
     t.add_argument("--algorithm")
     t.add_argument("--seed", type=int)
-    t.add_argument("--sim", choices=["physics", "kinematic"])
-    t.add_argument("--reward", choices=["static", "adaptive", "dass"])
-    t.add_argument("--action", choices=["static", "adaptive", "dass"])
+    t.add_argument("--sim", choices=sims)
+    t.add_argument("--reward", choices=shaping_kinds)
+    t.add_argument("--action", choices=shaping_kinds)
     t.add_argument("--tolerance-m", dest="tolerance_m", type=float)
     t.add_argument("--max-episodes", type=int)
     t.add_argument("--max-seconds", type=float)
@@ -229,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="evaluate a trained policy on held-out targets")
     e.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     e.add_argument("--episodes", type=int, default=1000)
-    e.add_argument("--seed", type=int, default=1_000_003)
+    e.add_argument("--seed", type=int, default=eval_seed)
     e.add_argument("--placements", type=int, default=0,
                    help="evaluate on this many random camera placements instead (unseen ones)")
     e.add_argument("--targets", type=int, default=20, help="targets per placement")
@@ -240,13 +242,13 @@ def build_parser() -> argparse.ArgumentParser:
     x = sub.add_parser("experiment", help="the paper's comparison: a grid of runs, tables, figures")
     x.add_argument("--out", required=True, help="directory for results.jsonl, tables.md, figures/")
     x.add_argument("--quick", action="store_true", help="small preset: 1 seed, 30 s a run, kinematic")
-    x.add_argument("--algorithms", nargs="+", choices=["ppo", "sac", "ddpg", "sb3-ppo"])
-    x.add_argument("--shapings", nargs="+", choices=["static", "adaptive", "dass"])
+    x.add_argument("--algorithms", nargs="+", choices=ALGORITHMS)
+    x.add_argument("--shapings", nargs="+", choices=shaping_kinds)
     x.add_argument("--dimensions", nargs="+", type=int, choices=[1, 2, 3])
     x.add_argument("--seeds", nargs="+", type=int)
     x.add_argument("--max-episodes", type=int, help="episode budget of each run")
     x.add_argument("--max-seconds", type=float, help="wall-time budget of each run")
-    x.add_argument("--sim", choices=["physics", "kinematic"])
+    x.add_argument("--sim", choices=sims)
     x.add_argument("--eval-episodes", type=int, help="held-out episodes after each run")
     x.add_argument("--spec", help="job spec JSON with any other settings, shared by every run")
     x.add_argument("--workers", type=int, default=2, help="parallel runs (at most 2, the cores)")

@@ -12,11 +12,11 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from services.learning.baselines import BaselineConfigs
-from services.learning.ppo import PPOConfig
+from services.learning.configs import BaselineConfigs, PPOConfig
 from services.task.camera import CameraPose
 
-# ppo: ours, the paper's. The rest are Stable-Baselines3's, on the same env (services/learning/baselines.py).
+# ppo: ours, the paper's. The rest are Stable-Baselines3's, on the same env (services/learning/baselines.py);
+# services.learning.training.LEARNERS has one learner for each.
 ALGORITHMS = ("ppo", "sac", "ddpg", "sb3-ppo")
 ShapingKind = Literal["static", "adaptive", "dass"]
 

@@ -24,32 +24,11 @@ from rq import Queue
 from sqlalchemy import create_engine, text
 
 from services.settings import Settings
+from tests.jobs import SMALL_JOB, TINY_JOB  # noqa: F401  (the tests import them from here)
 
 REPO = Path(__file__).resolve().parents[1]
 REDIS_URL = f"redis://127.0.0.1:6379/{os.environ.get('HANDEYE_TEST_REDIS_DB', '13')}"
 PG_ADMIN_URL = os.environ.get("HANDEYE_TEST_PG_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/postgres")
-
-# A 1-D job the core trains to ~100 % held-out success in 20-60 s on one core (kinematic sim,
-# smaller rollouts than the paper's so the budget holds more policy updates).
-SMALL_JOB = {
-    "dimension": 1,
-    "sim": "kinematic",
-    "budget": {"max_episodes": 100_000, "max_seconds": 90, "stop_at_success": 0.95},
-    "eval_episodes": 100,
-    "ppo": {"rollout_steps": 1024},
-}
-
-
-# A job that trains in a few seconds (a worker's first job pays a few more for warm-up): for tests
-# of the service's plumbing, where what is learned does not matter.
-TINY_JOB = {
-    "dimension": 1,
-    "sim": "kinematic",
-    "budget": {"max_episodes": 64, "max_seconds": 30, "stop_at_success": None},
-    "eval_episodes": 5,
-    "ppo": {"n_envs": 2, "rollout_steps": 64, "epochs": 1},
-}
-
 
 @pytest.fixture
 def queue_name() -> Iterator[str]:
@@ -130,7 +109,7 @@ def register_untrained_model(sessions, spec_json: dict, calibration: dict | None
 
     from services.registry import jobs
     from services.spec import JobSpec
-    from worker.tasks import geometry
+    from services.task.env import model_geometry
 
     spec = JobSpec.model_validate(spec_json)
     weights = io.BytesIO()
@@ -143,7 +122,7 @@ def register_untrained_model(sessions, spec_json: dict, calibration: dict | None
         attempt = jobs.claim(session, job.id, "test")
         model_id = jobs.succeed(session, job.id, attempt, jobs.Registration(
             algorithm="ppo", dimension=spec.dimension, spec=spec.model_dump(mode="json"),
-            metrics=metrics, curve={}, geometry=geometry(spec), weights=weights.getvalue(),
+            metrics=metrics, curve={}, geometry=model_geometry(spec), weights=weights.getvalue(),
             artifacts={"curve.png": ("image/png", b"\x89PNG fake"),
                        "recording.mcap": ("application/octet-stream", b"mcap")},
             progress={}, calibration=calibration,

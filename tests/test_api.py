@@ -18,7 +18,7 @@ from services.registry import jobs
 from services.registry.migrate import head_revision
 from services.registry.tables import Model
 from services.spec import JobSpec
-from worker.tasks import geometry
+from services.task.env import model_geometry
 
 GOOD = {"dimension": 1, "sim": "kinematic", "budget": {"max_episodes": 1000, "max_seconds": 60}}
 
@@ -257,7 +257,7 @@ def model_id(client) -> str:
         attempt = jobs.claim(session, job.id, "test")
         mid = jobs.succeed(session, job.id, attempt, jobs.Registration(
             algorithm="ppo", dimension=1, spec=spec.model_dump(mode="json"), metrics=metrics,
-            curve=curve, geometry=geometry(spec), weights=weights.getvalue(),
+            curve=curve, geometry=model_geometry(spec), weights=weights.getvalue(),
             artifacts={"curve.png": ("image/png", b"\x89PNG fake")}, progress={"episodes": 40},
         ))  # fmt: skip
         session.commit()

@@ -1,12 +1,14 @@
 """The SB3 peers (SAC, DDPG, SB3 PPO) through the same train(spec), persistence and /predict path."""
 
 import io
+from dataclasses import fields
 
 import numpy as np
 import pytest
 
 from services.learning.policy import load_policy
 from services.learning.baselines import SB3Policy
+from services.learning.configs import DDPGConfig, SACConfig
 from services.serving.predict import load_model, predict
 from services.spec import JobSpec
 from services.learning.training import train
@@ -96,3 +98,13 @@ def test_spec_takes_peer_overrides_and_refuses_unknown_ones():
         JobSpec.model_validate({"sb3": {"ddpg": {"batchsize": 8}}})
     with pytest.raises(ValueError):
         JobSpec.model_validate({"algorithm": "td3"})
+
+
+def test_the_peer_configs_keep_their_field_order():
+    # The order is the spec JSON's, stored and saved inside every policy file: SAC and DDPG share
+    # base dataclasses, and DDPG's own field must stay where it always was.
+    off_policy = ["n_envs", "learning_rate", "buffer_size", "batch_size", "tau", "gamma"]
+    updates = ["learning_starts", "train_freq", "gradient_steps", "report_every_steps", "hidden", "layers"]
+    assert [f.name for f in fields(SACConfig)] == off_policy + updates
+    assert [f.name for f in fields(DDPGConfig)] == off_policy + ["action_noise_std"] + updates
+    assert list(JobSpec().model_dump()["sb3"]["ddpg"]) == off_policy + ["action_noise_std"] + updates

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from services.learning.ppo import PPOConfig, bootstrap_truncated, clipped_surrogate_loss, returns_and_advantages
+from services.learning.configs import PPOConfig
+from services.learning.ppo import bootstrap_truncated, clipped_surrogate_loss, returns_and_advantages
 
 F = np.float32
 

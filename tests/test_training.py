@@ -1,5 +1,6 @@
 """The learner and the training loop: repeatability, persistence, metrics, the CLI."""
 
+import inspect
 import json
 
 import numpy as np
@@ -7,7 +8,8 @@ import pytest
 
 from handeye import cli
 from services.learning.ppo import Policy
-from services.learning.training import learning_curve, train
+from services.learning.training import LEARNERS, learning_curve, train
+from services.spec import ALGORITHMS
 
 TINY = {
     "dimension": 1,
@@ -85,3 +87,9 @@ def test_cli_reports_a_bad_spec_without_a_traceback(tmp_path, capsys):
     assert cli.main(["train", "--spec", str(spec), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert "dimension" in err and "less than or equal to 3" in err
+
+
+def test_every_algorithm_of_the_spec_has_a_learner_and_no_other():
+    assert tuple(LEARNERS) == ALGORITHMS
+    signatures = {tuple(inspect.signature(learn).parameters) for learn in LEARNERS.values()}
+    assert signatures == {("spec", "envs", "on_rollout", "init")}

@@ -3,12 +3,16 @@ its id to a worker."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from redis import Redis
+from redis.exceptions import RedisError
 from rq import Queue
 from rq.exceptions import NoSuchJobError
 from rq.job import Job as RQJob
 from rq.job import JobStatus as RQJobStatus
 
+from services.registry.admission import QueueUnavailable
 from services.registry.tables import Job
 from services.settings import Settings
 
@@ -48,6 +52,27 @@ def enqueue(queue: Queue, settings: Settings, job: Job) -> None:
         failure_ttl=7 * 24 * 3600,
         description=f"handeye job {job.id} attempt {job.attempt + 1}",
     )
+
+
+@dataclass(frozen=True)
+class RQJobQueue:
+    """This queue as job admission takes it (``services.registry.admission.JobQueue``): Redis
+    errors become QueueUnavailable, which the registry layer knows without knowing Redis."""
+
+    queue: Queue
+    settings: Settings
+
+    def ping(self) -> None:
+        try:
+            self.queue.connection.ping()
+        except RedisError as exc:
+            raise QueueUnavailable(str(exc)) from exc
+
+    def put(self, job: Job) -> None:
+        try:
+            enqueue(self.queue, self.settings, job)
+        except RedisError as exc:
+            raise QueueUnavailable(str(exc)) from exc
 
 
 def is_enqueued(queue: Queue, job: Job) -> bool:

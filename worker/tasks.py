@@ -20,24 +20,23 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from rq.timeouts import JobTimeoutException
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.learning.policy import load_policy
+from services.learning.policy import Policy, load_policy
 from services.calibration.fit import DegeneratePoints
 from services.calibration.from_policy import calibrate
-from services.task.env import home_joints_rad, target_box
+from services.task.env import model_geometry
 from services.learning.evaluation import held_out_targets, run_episodes
-from services.outputs.plots import plot_learning_curve
+from services.outputs.jsonable import json_default
+from services.outputs.plots import curve_title, plot_learning_curve
 from services.outputs.recording import write_recording
 from services.registry import model_calibration as stored_calibration
 from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.trained_models import get_model, load_weights
 from services.registry.tables import Job
-from services.robot import kinematics, workspace
 from services.settings import Settings, get_settings
 from services.spec import JobSpec
 from services.learning.training import TrainResult, train
@@ -136,7 +135,7 @@ def run_job(job_id: str) -> str | None:
     return model_id
 
 
-def _warm_start_policy(sessions: sessionmaker[Session], spec: JobSpec):
+def _warm_start_policy(sessions: sessionmaker[Session], spec: JobSpec) -> Policy | None:
     """The registered policy a warm-started job begins from (its weights' sha256 checked)."""
     if spec.warm_start is None:
         return None
@@ -175,7 +174,7 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
     weights = io.BytesIO()
     result.policy.save(weights)
     with tempfile.TemporaryDirectory() as tmp:
-        png = plot_learning_curve(result.curve, Path(tmp) / "curve.png", _title(job_id, spec)).read_bytes()
+        png = plot_learning_curve(result.curve, Path(tmp) / "curve.png", curve_title(spec, job_id)).read_bytes()
     log.info("recorded", extra={"job_id": job_id, "episodes": n, "seconds": time.perf_counter() - t0})
     calibration = calibration_record(job_id, result.policy, spec, settings)
     metrics = _finite(result.metrics)
@@ -193,7 +192,7 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
         spec=spec.model_dump(mode="json"),
         metrics=metrics,
         curve=_finite(result.curve),
-        geometry=geometry(spec),
+        geometry=model_geometry(spec),
         weights=weights.getvalue(),
         artifacts={
             "recording.mcap": ("application/octet-stream", recording),
@@ -204,7 +203,7 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
     )
 
 
-def calibration_record(job_id: str, policy, spec: JobSpec, settings: Settings) -> dict[str, Any]:
+def calibration_record(job_id: str, policy: Policy, spec: JobSpec, settings: Settings) -> dict[str, Any]:
     """What the registry stores as the model's calibration: ``T_base_cam`` fitted from the policy's
     episodes and its accuracy (status ok), or why there is none (status unavailable).
 
@@ -243,44 +242,6 @@ def calibration_record(job_id: str, policy, spec: JobSpec, settings: Settings) -
     return _finite({"status": stored_calibration.OK, **report, "seconds": seconds})
 
 
-def geometry(spec: JobSpec) -> dict[str, Any]:
-    """Everything a client needs for its own forward kinematics of this model's robot and camera."""
-    lo, hi = target_box(spec)
-    base_position_world_m, base_quaternion_world = workspace.BASE_POSE_WORLD
-    return {
-        "camera_pose_base": {
-            "position_m": list(spec.camera.position_m),
-            "quaternion_wxyz": list(spec.camera.quaternion_wxyz),
-        },
-        "target_box_base_m": {"lo": lo.tolist(), "hi": hi.tolist()},
-        "tool_offset_m": kinematics.TOOL_OFFSET_M.tolist(),
-        "base_pose_world": {
-            "position_m": base_position_world_m.tolist(),
-            "quaternion_wxyz": base_quaternion_world.tolist(),
-        },
-        "dh": {
-            "d_m": kinematics.DH_D_M.tolist(),
-            "a_m": kinematics.DH_A_M.tolist(),
-            "alpha_rad": kinematics.DH_ALPHA_RAD.tolist(),
-        },
-        "joint_limits_rad": kinematics.Q_LIMIT_RAD.tolist(),
-        "home_joints_rad": home_joints_rad(spec).tolist(),
-    }
-
-
-def _title(job_id: str, spec: JobSpec) -> str:
-    s = spec.shaping
-    return f"job {job_id}: {spec.dimension}-D {spec.algorithm}, reward {s.reward}, action {s.action}"
-
-
 def _finite(value: Any) -> Any:
     """A JSON-ready copy: PostgreSQL's json type refuses NaN and infinities, so they become null."""
-    return json.loads(json.dumps(value, default=_plain), parse_constant=lambda _: None)
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+    return json.loads(json.dumps(value, default=json_default), parse_constant=lambda _: None)

@@ -10,9 +10,8 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, status
 from fastapi.exceptions import RequestValidationError
 
-from api.deps import CacheDep, ReadSessionDep
+from api.deps import ModelsDep
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
-from api.routes.models import find_model, served_model
 from api.schemas import ActIn, ActOut
 from services.serving import closed_loop
 
@@ -28,14 +27,14 @@ router = APIRouter(prefix="/models", tags=["robot"])
                    "action shaping is static (goals with fresh noise every step)"),
     },
 )  # fmt: skip
-def act(model_id: str, body: ActIn, session: ReadSessionDep, cache: CacheDep) -> ActOut:
+def act(model_id: str, body: ActIn, models: ModelsDep) -> ActOut:
     """The next joint goals for what the robot's camera and controller measured now.
 
     An episode: move the arm to the model's ``home_joints_rad``, then repeat: look (target and
     needle tip in the camera frame), read the joints, post them here with the previous answer's
     ``action``; stop when ``done``, else movej to ``joint_goals_rad`` and wait until the arm
     settles. At most the model's ``spec.max_steps`` steps an episode (docs/robot.md)."""
-    loaded = served_model(session, cache, find_model(session, model_id))
+    loaded = models.served(models.find(model_id))  # not a dependency: a bad body's 422 comes first
     seen = closed_loop.Measurement(
         target_cam_m=np.array(body.target_cam_m),
         tip_cam_m=np.array(body.tip_cam_m),

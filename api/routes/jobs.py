@@ -7,10 +7,6 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
-from pydantic import ValidationError
-from redis.exceptions import RedisError
-from rq import Queue
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from api.deps import ApiKeyDep, QueueDep, ReadSessionDep, SessionDep, SettingsDep
@@ -25,13 +21,13 @@ from api.responses import (
     conflict,
 )
 from api.schemas import MAX_OFFSET, JobCreated, JobList, JobOut
-from services.registry import jobs
-from services.registry.trained_models import get_artifact, get_model
+from services.registry import admission, jobs
+from services.registry.trained_models import SpecUnreadable, get_artifact, get_model, model_spec
 from services.registry.tables import Job, JobStatus, Model
 from services.settings import Settings
 from services.spec import JobSpec
-from services.learning.training import warm_start_problem
-from worker.queue import enqueue
+from services.learning.warm_start import warm_start_problem
+from worker.queue import RQJobQueue
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=INVALID)
 log = logging.getLogger("handeye.api")
@@ -74,9 +70,9 @@ def _warm_start_problem(model: Model | None, spec: JobSpec) -> str | None:
     if model is None:
         return f"no model with id {model_id!r} is registered (GET /models lists them)"
     try:
-        source = JobSpec.model_validate(model.spec)
-    except ValidationError:
-        return f"model {model_id} was trained with a spec this version cannot read; re-train it"
+        source = model_spec(model)
+    except SpecUnreadable as exc:
+        return str(exc)
     problem = warm_start_problem(source, spec)
     return f"model {model_id}: {problem}" if problem else None
 
@@ -88,47 +84,13 @@ def _get_job(session, job_id: str) -> Job:
     return job
 
 
-def _unavailable(settings: Settings, exc: RedisError) -> HTTPException:
+def _unavailable(settings: Settings, exc: admission.QueueUnavailable) -> HTTPException:
     return HTTPException(
         status.HTTP_503_SERVICE_UNAVAILABLE,
         f"the job queue (Redis at {settings.redis_url}) is unreachable ({exc}); no job was "
         f"created, retry in {settings.retry_after_s} s",
         headers={"Retry-After": str(settings.retry_after_s)},
     )
-
-
-def _create_and_enqueue(
-    session: Session, queue: Queue, settings: Settings, spec: JobSpec, spec_json: dict, key: str | None
-) -> Job:
-    """A new queued job, both in the registry and in Redis, or neither (then 503 or 429)."""
-    try:
-        queue.connection.ping()  # Redis known down: refuse before anything is written
-    except RedisError as exc:
-        raise _unavailable(settings, exc) from exc
-    queued = jobs.count_queued(session)
-    if queued >= settings.max_queued_jobs:
-        raise HTTPException(
-            status.HTTP_429_TOO_MANY_REQUESTS,
-            f"{queued} jobs are queued, this service's limit (HANDEYE_MAX_QUEUED_JOBS="
-            f"{settings.max_queued_jobs}); retry once some have started",
-            headers={"Retry-After": str(settings.retry_after_s)},
-        )
-    try:
-        job = jobs.create_job(session, spec_json, key, max_attempts=1 + spec.retries)
-        session.commit()
-    except IntegrityError:  # the same key, submitted concurrently: the other request won
-        session.rollback()
-        return jobs.job_by_idempotency_key(session, key)
-    try:
-        enqueue(queue, settings, job)
-    except RedisError as exc:
-        # Redis went away since the ping: take the row back, so the 503 leaves no job behind (if
-        # the RQ job did reach Redis, its worker finds no row and skips it).
-        jobs.withdraw(session, job.id)
-        session.commit()
-        raise _unavailable(settings, exc) from exc
-    log.info("job queued", extra={"job_id": job.id})
-    return job
 
 
 @router.post(
@@ -149,19 +111,30 @@ def submit_job(
     """Queue a training job. The same ``Idempotency-Key`` with the same body returns the same job."""
     _check_limits(spec, settings)
     _check_warm_start(session, spec)
-    spec_json = spec.model_dump(mode="json")
-    job = jobs.job_by_idempotency_key(session, idempotency_key) if idempotency_key else None
-    if job is None:
-        job = _create_and_enqueue(session, queue, settings, spec, spec_json, idempotency_key)
-    if job.spec_sha256 != jobs.spec_sha256(spec_json):
+    try:
+        admitted = admission.admit(
+            session, RQJobQueue(queue, settings), spec, idempotency_key, settings.max_queued_jobs
+        )
+    except admission.QueueUnavailable as exc:
+        raise _unavailable(settings, exc) from exc
+    except admission.QueueFull as exc:
+        raise HTTPException(
+            status.HTTP_429_TOO_MANY_REQUESTS,
+            f"{exc.queued} jobs are queued, this service's limit (HANDEYE_MAX_QUEUED_JOBS="
+            f"{exc.limit}); retry once some have started",
+            headers={"Retry-After": str(settings.retry_after_s)},
+        ) from exc
+    except admission.IdempotencyKeyReused as exc:
         raise RequestValidationError([{
             "loc": ("header", "idempotency-key"),
             "type": "idempotency_key_reused",
-            "msg": f"this Idempotency-Key was used for job {job.id} with a different body; "
+            "msg": f"this Idempotency-Key was used for job {exc.job_id} with a different body; "
                    "use a new key for a new job",
-        }])  # fmt: skip
-    response.headers["Location"] = f"/jobs/{job.id}"
-    return JobCreated.model_validate(job)
+        }]) from exc  # fmt: skip
+    if admitted.queued_now:
+        log.info("job queued", extra={"job_id": admitted.job.id})
+    response.headers["Location"] = f"/jobs/{admitted.job.id}"
+    return JobCreated.model_validate(admitted.job)
 
 
 @router.get("", response_model=JobList)

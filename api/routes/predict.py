@@ -11,8 +11,7 @@ from fastapi import APIRouter, HTTPException, Query, status
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
-from api.deps import CacheDep, ReadSessionDep, SettingsDep
-from api.routes.models import checked_weights, find_model
+from api.deps import Models, ModelsDep, ReadSessionDep, SettingsDep
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
 from api.schemas import (
     CALIBRATION_ID_DESCRIPTION,
@@ -102,11 +101,11 @@ def _client_calibration(session, calibration_id: str | None, mode: PredictMode, 
 
 
 def _run(
-    session, cache, model_id: str, targets_cam_m, camera: CameraPose | None, loc, mode: PredictMode,
-    calibration_id: str | None = None, calibration_loc=None,
+    session, models: Models, model_id: str, targets_cam_m, camera: CameraPose | None, loc,
+    mode: PredictMode, calibration_id: str | None = None, calibration_loc=None,
 ) -> list[dict]:
     calibration = _client_calibration(session, calibration_id, mode, calibration_loc)
-    model = find_model(session, model_id)
+    model = models.find(model_id)
     T_base_cam = None
     if calibration is not None:
         T_base_cam = T_base_cam_of(calibration)
@@ -118,10 +117,7 @@ def _run(
                 status.HTTP_409_CONFLICT,
                 f"{exc}. mode=transform maps targets through it; use mode=policy (the default) for this model",
             ) from exc
-    try:
-        loaded = cache.get(model.id, model.weights_sha256, lambda: checked_weights(session, model))
-    except predictor.ModelIncompatible as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    loaded = models.served(model)
     targets_cam_m = np.asarray(targets_cam_m, float)
     try:
         if T_base_cam is None:
@@ -139,7 +135,7 @@ def _run(
 @router.get("", response_model=PredictOut, responses=_ERRORS)
 def predict_one(
     session: ReadSessionDep,
-    cache: CacheDep,
+    models: ModelsDep,
     model_id: Annotated[str, Query(description="a model id from GET /models")],
     target: Annotated[str, Query(description="x,y,z: the target as the camera sees it (camera frame, m)")],
     camera_position_m: Annotated[
@@ -155,7 +151,7 @@ def predict_one(
     target_cam_m = _csv("target", target, 3)
     camera = _placement(camera_position_m, camera_quaternion_wxyz)
     (result,) = _run(
-        session, cache, model_id, [target_cam_m], camera, ("query", "target"), mode,
+        session, models, model_id, [target_cam_m], camera, ("query", "target"), mode,
         calibration_id, ("query", "calibration_id"),
     )  # fmt: skip
     return PredictOut(**result)
@@ -163,7 +159,7 @@ def predict_one(
 
 @router.post("", response_model=PredictBatchOut, responses={**_ERRORS, **UNREADABLE, **TOO_LARGE})
 def predict_batch(
-    body: PredictBatchIn, session: ReadSessionDep, cache: CacheDep, settings: SettingsDep
+    body: PredictBatchIn, session: ReadSessionDep, models: ModelsDep, settings: SettingsDep
 ) -> PredictBatchOut:
     """Joint goals for several camera-seen targets (one closed-loop episode each, or one movej
     each through the calibration with ``"mode": "transform"``)."""
@@ -174,7 +170,7 @@ def predict_batch(
                    f"(HANDEYE_PREDICT_MAX_TARGETS); got {len(body.targets_cam_m)}",
         }])  # fmt: skip
     results = _run(
-        session, cache, body.model_id, body.targets_cam_m, _pose(body.camera), ("body", "targets_cam_m"),
+        session, models, body.model_id, body.targets_cam_m, _pose(body.camera), ("body", "targets_cam_m"),
         body.mode, body.calibration_id, ("body", "calibration_id"),
     )  # fmt: skip
     return PredictBatchOut(model_id=body.model_id, results=[PredictOut(**r) for r in results])

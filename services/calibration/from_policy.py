@@ -33,7 +33,8 @@ from typing import Any, Literal
 import numpy as np
 
 from services.calibration.fit import DegeneratePoints, fit_rigid, pose_errors, transform
-from services.learning.evaluation import run_episodes
+from services.learning.evaluation import EvaluatedEpisode, run_episodes
+from services.learning.policy import Policy
 from services.robot import kinematics
 from services.robot.sim import MAX_STEPS, UR10Sim
 from services.spec import JobSpec
@@ -67,13 +68,13 @@ def physics_spec(spec: JobSpec, noise_mm: float | None = None) -> JobSpec:
 
 
 def collect_pairs(
-    policy,
+    policy: Policy,
     spec: JobSpec,
     n_targets: int,
     seed: int,
     camera: CameraPose,
     pairing: Pairing = "tip",
-) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]]]:
+) -> tuple[np.ndarray, np.ndarray, list[EvaluatedEpisode]]:
     """Run the policy once per held-out target; returns (p_cam_m, p_base_m, episodes).
 
     ``p_base_m`` is the final tip from the joint readings (fk), what the robot controller reports.
@@ -139,7 +140,7 @@ def _movej(sim: UR10Sim, q_goal_rad: np.ndarray, max_calls: int = 8) -> None:
 
 
 def calibrate(
-    policy,
+    policy: Policy,
     spec: JobSpec,
     n_targets: int = 200,
     seed: int = 0,

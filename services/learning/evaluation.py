@@ -6,20 +6,32 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from services.learning.policy import Episode, Policy
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv, random_placement, target_box
 from services.spec import CameraRange, JobSpec
 
 
+class EvaluatedEpisode(Episode):
+    """A held-out episode: the learners' record, where the arm ended and how the episode started
+    (the environment's reset info), and for a kept episode every step (action, reward, step info)."""
+
+    joints_rad: list[float]
+    tip_base_m: list[float]
+    target_base_m: list[float]
+    start: dict[str, Any]
+    trace: list[dict[str, Any]] | None
+
+
 def run_episodes(
-    policy,
+    policy: Policy,
     spec: JobSpec,
     targets_base_m: np.ndarray,
     seed: int,
     camera: CameraPose | Sequence[CameraPose] | None = None,
     n_envs: int = 16,
     keep_steps: int = 0,
-) -> list[dict[str, Any]]:
+) -> list[EvaluatedEpisode]:
     """Run one deterministic episode per target, ``n_envs`` at a time (one policy call per step).
 
     ``camera`` is the true camera for every episode, or one per target (None: the spec's, or a
@@ -29,7 +41,7 @@ def run_episodes(
     """
     n = len(targets_base_m)
     envs = [HandEyeEnv(spec) for _ in range(min(n_envs, n))]
-    results: list[dict[str, Any] | None] = [None] * n
+    results: list[EvaluatedEpisode | None] = [None] * n
     running: dict[int, tuple[int, np.ndarray, dict]] = {}  # env slot -> (episode, obs, record)
     queue = iter(range(n))
 
@@ -89,7 +101,12 @@ def random_placements(spec: JobSpec, n: int, span: CameraRange, seed: int) -> li
 
 
 def evaluate_placements(
-    policy, spec: JobSpec, span: CameraRange, placements: int = 200, targets: int = 20, seed: int | None = None
+    policy: Policy,
+    spec: JobSpec,
+    span: CameraRange,
+    placements: int = 200,
+    targets: int = 20,
+    seed: int | None = None,
 ) -> dict[str, Any]:
     """Held-out success on ``placements`` random unseen camera placements x ``targets`` targets
     each; besides the summary, the worst placements' success rates (what a user should look at)."""
@@ -107,7 +124,7 @@ def evaluate_placements(
     }
 
 
-def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
+def summarise(results: Sequence[Episode]) -> dict[str, Any]:
     errors_mm = np.array([r["final_error_m"] for r in results]) * 1000.0
     success = np.array([r["success"] for r in results])
     steps = np.array([r["steps"] for r in results])
@@ -121,7 +138,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def evaluate(policy, spec: JobSpec, episodes: int | None = None, seed: int | None = None) -> dict:
+def evaluate(policy: Policy, spec: JobSpec, episodes: int | None = None, seed: int | None = None) -> dict:
     """Success rate, median / p95 final error (mm) and mean steps to success on held-out targets."""
     episodes = spec.eval_episodes if episodes is None else episodes
     seed = spec.eval_seed if seed is None else seed

@@ -1,24 +1,95 @@
-"""Learners: ours (``ppo``, the paper's) and the Stable-Baselines3 peers (``baselines``).
+"""What every learner shares: the :class:`Policy` interface, the :data:`Episode` and
+:class:`Rollout` records a learner reports while it trains, and the policy file.
 
-Every algorithm saves one file format (a torch file of tensors, the algorithm and the spec, read
-with ``weights_only=True``); :func:`load_policy` reads any of them.
+Every algorithm saves one file format: a torch file holding a dict ``{"format":
+"handeye-policy/1", "algorithm", "spec", ...}``, the rest being what that algorithm needs to rebuild
+its network (tensors and plain data only). It is read with ``weights_only=True``, so loading a file
+runs no code from it. :func:`load_policy` reads any of them; it imports a learner's module only for
+that learner's file, so serving our PPO never loads Stable-Baselines3.
 """
 
 from __future__ import annotations
 
-import io
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO, Protocol, TypedDict
 
+import numpy as np
 import torch
 
-from services.learning import baselines, ppo
+POLICY_FORMAT = "handeye-policy/1"
+
+PolicyFile = str | Path | BinaryIO
 
 
-def load_policy(file: str | Path | BinaryIO) -> ppo.Policy | baselines.SB3Policy:
-    """The policy saved at ``file`` (a path or a binary file object), whichever algorithm made it."""
-    data = Path(file).read_bytes() if isinstance(file, (str, Path)) else file.read()
-    algorithm = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)["algorithm"]
-    if algorithm == "ppo":
-        return ppo.Policy.load(io.BytesIO(data))
-    return baselines.SB3Policy.load(io.BytesIO(data))
+class Policy(Protocol):
+    """A trained policy: deterministic actions for the environment's observations, and the job
+    spec it was trained for (which fixes the observations it understands)."""
+
+    spec: dict[str, Any]  # the JSON of the JobSpec it was trained for
+    algorithm: str  # one of services.spec.ALGORITHMS
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Action(s) in [-1, 1] for one observation or a batch of them."""
+
+    def save(self, path: PolicyFile) -> None:
+        """Write the policy file (:func:`save_policy_file`)."""
+
+
+# A finished training episode, as every learner reports it. The functional form because
+# "return" is a Python keyword.
+Episode = TypedDict(
+    "Episode", {"return": float, "steps": int, "success": bool, "final_error_m": float}
+)
+
+
+def episode_record(ep_return: float, steps: int, info: dict[str, Any]) -> Episode:
+    """The record of an episode that ended with the environment's ``info``."""
+    return {
+        "return": float(ep_return),
+        "steps": int(steps),
+        "success": bool(info["success"]),
+        "final_error_m": float(info["ttd_m"]),
+    }
+
+
+@dataclass
+class Rollout:
+    """What one rollout (or, for the SB3 peers, one report interval) produced, for the caller's
+    bookkeeping."""
+
+    episodes: list[Episode]  # the episodes that finished in it
+    env_steps: int
+    seconds: float
+    losses: dict[str, float]
+
+
+# Called after every rollout with the live policy; training stops when it returns False.
+OnRollout = Callable[[Rollout, Policy], bool]
+
+
+def save_policy_file(
+    path: PolicyFile, algorithm: str, spec: dict[str, Any], payload: dict[str, Any]
+) -> None:
+    """Write a policy file: the header, then ``payload`` (the algorithm's shape and tensors) in
+    its own order, so the same policy always saves to the same bytes."""
+    torch.save({"format": POLICY_FORMAT, "algorithm": algorithm, "spec": spec, **payload}, path)
+
+
+def read_policy_file(file: PolicyFile) -> dict[str, Any]:
+    """The dict a policy file holds, read without running any code from it."""
+    return torch.load(file, map_location="cpu", weights_only=True)
+
+
+def load_policy(file: PolicyFile) -> Policy:
+    """The policy saved at ``file`` (a path or a binary file object), whatever its algorithm."""
+    saved = read_policy_file(file)
+    # Imported here: each learner's module imports this one, and only an SB3 file needs SB3.
+    if saved["algorithm"] == "ppo":
+        from services.learning import ppo
+
+        return ppo.Policy.from_saved(saved)
+    from services.learning import baselines
+
+    return baselines.SB3Policy.from_saved(saved)

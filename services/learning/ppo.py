@@ -10,61 +10,26 @@ one thread: on two cores, several torch threads per process slow everything down
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
-from typing import Annotated, Any, Callable, Literal
+from typing import Any
 
 import numpy as np
 import torch
-from pydantic import ConfigDict, Field
 from torch import nn
 from torch.distributions import Normal
 
-
-@dataclass
-class PPOConfig:
-    """Hyper-parameters. Where ours differ from Table 1 the paper's value is in the comment;
-    :meth:`table1` gives the paper's set exactly. Ours were chosen by measurement (BENCHMARKS.md)."""
-
-    __pydantic_config__ = ConfigDict(extra="forbid")
-
-    n_envs: Annotated[int, Field(ge=1, le=256)] = 16  # environments stepped together
-    rollout_steps: Annotated[int, Field(ge=16, le=1 << 20)] = 4096  # Table 1 "target steps" 2^12, all envs
-    minibatch_size: Annotated[int, Field(ge=1, le=1 << 16)] = 256  # Table 1: 2^6
-    epochs: Annotated[int, Field(ge=1, le=100)] = 8  # Table 1 "repeated times" 2^3
-    learning_rate: Annotated[float, Field(gt=0, le=1)] = 1e-3  # Table 1: 2^-14, actor and critic
-    # Linear decay to learning_rate_final over this many env steps (0: no decay), then constant:
-    # a step count, not wall time, so the same spec and seed still give the same model.
-    learning_rate_final: Annotated[float, Field(gt=0, le=1)] = 1e-4
-    learning_rate_decay_steps: Annotated[int, Field(ge=0, le=1 << 30)] = 400_000
-    gamma: Annotated[float, Field(ge=0, le=1)] = 0.9  # Table 1: 0.99
-    clip_ratio: Annotated[float, Field(gt=0, le=1)] = 0.2  # Table 1
-    hidden: Annotated[int, Field(ge=1, le=1024)] = 128  # Fig. 5
-    # Wide first (std 0.6: the mean is found in ~25k env steps), narrow last (precision).
-    log_std_init: Annotated[float, Field(ge=-10, le=2)] = -0.5
-    # None: the log-std is learned. A number: it is not learned but moves linearly from
-    # log_std_init to this over log_std_decay_steps env steps (precision comes from low noise).
-    log_std_final: Annotated[float, Field(ge=-10, le=2)] | None = -3.5
-    log_std_decay_steps: Annotated[int, Field(ge=1, le=1 << 30)] = 300_000
-    advantage: Literal["mc", "gae"] = "mc"  # "mc" is eq. (11), G - V
-    gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
-    value_coef: Annotated[float, Field(ge=0, le=100)] = 0.5
-    entropy_coef: Annotated[float, Field(ge=0, le=1)] = 0.0
-    max_grad_norm: Annotated[float, Field(gt=0, le=1000)] = 0.5
-
-    @classmethod
-    def fast(cls) -> "PPOConfig":
-        """The quickest to 0.99 at the 5 mm tolerance (a quarter of the rollout, so the policy is
-        updated four times as often for the same optimiser steps per sample; std 1 at first), at
-        the cost of precision: its median final error stays near 3 mm, where the default's gets
-        under 2."""
-        return cls(rollout_steps=1024, log_std_init=0.0, log_std_decay_steps=200_000)
-
-    @classmethod
-    def table1(cls) -> "PPOConfig":
-        return cls(
-            minibatch_size=64, learning_rate=2**-14, learning_rate_decay_steps=0, gamma=0.99,
-            log_std_final=None,
-        )
+from services.learning.configs import PPOConfig
+from services.learning.policy import (
+    Episode,
+    OnRollout,
+    PolicyFile,
+    Rollout,
+    episode_record,
+    read_policy_file,
+    save_policy_file,
+)
+from services.learning.policy import Policy as AnyPolicy  # the interface; Policy here is ours
+from services.spec import JobSpec
+from services.task.env import HandEyeEnv
 
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
@@ -92,7 +57,8 @@ class ActorCritic(nn.Module):
 
 
 class Policy:
-    """A trained actor with the spec it was trained for. Inference is deterministic (the mean)."""
+    """A trained actor with the spec it was trained for, a :class:`services.learning.policy.Policy`.
+    Inference is deterministic (the mean)."""
 
     def __init__(self, net: ActorCritic, spec: dict[str, Any], algorithm: str = "ppo"):
         self.net, self.spec, self.algorithm = net.eval(), spec, algorithm
@@ -103,50 +69,35 @@ class Policy:
         mean = self.net.actor(torch.as_tensor(obs, dtype=torch.float32))
         return mean.clamp(-1.0, 1.0).numpy()
 
-    def save(self, path) -> None:
-        torch.save(
-            {
-                "format": "handeye-policy/1",
-                "algorithm": self.algorithm,
-                "spec": self.spec,
-                "shape": {"n_obs": self.net.n_obs, "n_act": self.net.n_act, "hidden": self.net.hidden},
-                "state_dict": self.net.state_dict(),
-            },
-            path,
-        )
+    def save(self, path: PolicyFile) -> None:
+        shape = {"n_obs": self.net.n_obs, "n_act": self.net.n_act, "hidden": self.net.hidden}
+        payload = {"shape": shape, "state_dict": self.net.state_dict()}
+        save_policy_file(path, self.algorithm, self.spec, payload)
 
     @classmethod
-    def load(cls, path) -> "Policy":
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-        net = ActorCritic(**blob["shape"])
-        net.load_state_dict(blob["state_dict"])
-        return cls(net, blob["spec"], blob["algorithm"])
+    def load(cls, file: PolicyFile) -> Policy:
+        """Our policy saved at ``file`` (``policy.load_policy`` reads any algorithm's)."""
+        return cls.from_saved(read_policy_file(file))
 
-
-@dataclass
-class Rollout:
-    """What one rollout produced, for the caller's bookkeeping."""
-
-    episodes: list[dict[str, float]]  # finished episodes: return, steps, success, final_error_m
-    env_steps: int
-    seconds: float
-    losses: dict[str, float]
+    @classmethod
+    def from_saved(cls, saved: dict[str, Any]) -> Policy:
+        """The policy a read policy file holds."""
+        net = ActorCritic(**saved["shape"])
+        net.load_state_dict(saved["state_dict"])
+        return cls(net, saved["spec"], saved["algorithm"])
 
 
 def learn(
-    envs: list,
-    cfg: PPOConfig,
-    seed: int,
-    on_rollout: Callable[[Rollout, Policy], bool],
-    spec: dict[str, Any] | None = None,
-    init: Policy | None = None,
+    spec: JobSpec, envs: list[HandEyeEnv], on_rollout: OnRollout, init: AnyPolicy | None = None
 ) -> Policy:
-    """Train until ``on_rollout(rollout, live_policy)`` returns False; returns the policy,
-    carrying ``spec`` (the JSON of the job spec it was trained for).
+    """Train ``spec.ppo`` on ``envs`` until ``on_rollout(rollout, live_policy)`` returns False;
+    returns the policy, carrying the spec's JSON (the signature of every learner, see
+    ``services.learning.training.LEARNERS``).
 
-    ``init`` warm-starts from a trained policy (its actor and critic; its log-std only when the
-    config learns it): the run is a fine-tuning, so the learning-rate and log-std schedules start
-    where they end (a wide std would throw away the precision the policy has)."""
+    ``init`` warm-starts from a trained policy of ours (its actor and critic; its log-std only
+    when the config learns it): the run is a fine-tuning, so the learning-rate and log-std
+    schedules start where they end (a wide std would throw away the precision the policy has)."""
+    cfg, seed = spec.ppo, spec.seed
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     n_env = len(envs)
@@ -156,11 +107,13 @@ def learn(
     net = ActorCritic(n_obs, n_act, cfg.hidden, cfg.log_std_init)
     schedule_steps = 0  # env steps into the schedules
     if init is not None:
+        if not isinstance(init, Policy):
+            raise TypeError(f"a warm start needs a policy of ours (ppo), not an {init.algorithm!r} one")
         net.load_state_dict(init.net.state_dict())
         schedule_steps = max(cfg.learning_rate_decay_steps, cfg.log_std_decay_steps)
     net.log_std.requires_grad_(cfg.log_std_final is None)
     optimiser = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, eps=1e-5)
-    policy = Policy(net, spec or {})
+    policy = Policy(net, spec.model_dump(mode="json"))
 
     obs = np.stack([env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)])
     ep_return = np.zeros(n_env)
@@ -180,7 +133,7 @@ def learn(
         if cfg.log_std_final is not None:
             frac = min(1.0, (schedule_steps + env_steps) / cfg.log_std_decay_steps)
             net.log_std.data.fill_(cfg.log_std_init + (cfg.log_std_final - cfg.log_std_init) * frac)
-        episodes: list[dict[str, float]] = []
+        episodes: list[Episode] = []
         for t in range(horizon):
             obs_t = torch.as_tensor(obs)
             with torch.no_grad():
@@ -199,14 +152,7 @@ def learn(
                 if terminated or truncated:
                     if truncated:  # a time limit, not a true end: bootstrap from the last state
                         truncated_obs.append((i, o))
-                    episodes.append(
-                        {
-                            "return": float(ep_return[i]),
-                            "steps": int(ep_length[i]),
-                            "success": bool(info["success"]),
-                            "final_error_m": float(info["ttd_m"]),
-                        }
-                    )
+                    episodes.append(episode_record(ep_return[i], ep_length[i], info))
                     ep_return[i], ep_length[i] = 0.0, 0
                     o, _ = env.reset()
                 obs[i] = o

@@ -13,14 +13,17 @@ from __future__ import annotations
 import time
 from collections import deque
 from dataclasses import asdict, dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
 from services.learning import baselines, ppo
-from services.task.env import HandEyeEnv, target_box
+from services.learning.configs import PPOConfig, SB3Config
 from services.learning.evaluation import evaluate, summarise
+from services.learning.policy import Episode, OnRollout, Policy, Rollout
+from services.learning.warm_start import WarmStartMismatch, warm_start_problem
 from services.spec import JobSpec
+from services.task.env import HandEyeEnv
 
 SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve
 VALIDATION_EPISODES = 500
@@ -29,18 +32,41 @@ ROLLING_EPISODES = 500  # rolling training success is over this many latest epis
 ProgressFn = Callable[[dict[str, Any]], None]
 
 
+class Learner(Protocol):
+    """Trains the spec's algorithm on ``envs`` until ``on_rollout(rollout, live_policy)`` returns
+    False, warm-started from ``init`` where the learner can; returns the policy."""
+
+    def __call__(
+        self,
+        spec: JobSpec,
+        envs: list[HandEyeEnv],
+        on_rollout: OnRollout,
+        init: Policy | None = None,
+    ) -> Policy: ...
+
+
+# One learner per algorithm of services.spec.ALGORITHMS (a test holds the two together): adding an
+# algorithm is its own module, its config in services.learning.configs, and a row here.
+LEARNERS: dict[str, Learner] = {
+    "ppo": ppo.learn,
+    "sac": baselines.learn,
+    "ddpg": baselines.learn,
+    "sb3-ppo": baselines.learn,
+}
+
+
 def success_window(dimension: int) -> int:
     return 50 if dimension == 3 else 20
 
 
 @dataclass
 class TrainResult:
-    policy: ppo.Policy | baselines.SB3Policy
+    policy: Policy
     metrics: dict[str, Any]
     curve: dict[str, list[float]]
 
 
-def learning_curve(episodes: list[dict[str, Any]], window: int) -> dict[str, Any]:
+def learning_curve(episodes: list[Episode], window: int) -> dict[str, Any]:
     n = len(episodes) // window
     success = np.array([e["success"] for e in episodes[: n * window]], float).reshape(n, window)
     returns = np.array([e["return"] for e in episodes[: n * window]]).reshape(n, window)
@@ -67,7 +93,7 @@ def train(
     spec: JobSpec | dict[str, Any],
     progress: ProgressFn | None = None,
     should_stop: Callable[[], bool] | None = None,
-    init: ppo.Policy | None = None,
+    init: Policy | None = None,
 ) -> TrainResult:
     """Train the spec's algorithm; ``init`` (ours only) warm-starts from a trained policy."""
     spec = spec if isinstance(spec, JobSpec) else JobSpec.model_validate(spec)
@@ -76,12 +102,12 @@ def train(
         if problem:
             raise WarmStartMismatch(f"cannot warm-start: {problem}")
     budget = spec.budget
-    episodes: list[dict[str, Any]] = []
-    rolling: deque[dict[str, Any]] = deque(maxlen=ROLLING_EPISODES)
+    episodes: list[Episode] = []
+    rolling: deque[Episode] = deque(maxlen=ROLLING_EPISODES)
     state = {"env_steps": 0, "stopped_by": "max_episodes", "validation": None}
     t_start = time.perf_counter()
 
-    def on_rollout(rollout: ppo.Rollout, live) -> bool:
+    def on_rollout(rollout: Rollout, live: Policy) -> bool:
         episodes.extend(rollout.episodes)
         rolling.extend(rollout.episodes)
         state["env_steps"] += rollout.env_steps
@@ -139,48 +165,15 @@ def train(
     return TrainResult(policy, metrics, learning_curve(episodes, window))
 
 
-def algorithm_config(spec: JobSpec):
+def algorithm_config(spec: JobSpec) -> PPOConfig | SB3Config:
     """The hyper-parameters of the spec's algorithm: ``spec.ppo`` for ours, ``spec.sb3.<peer>``."""
     return spec.ppo if spec.algorithm == "ppo" else spec.sb3.for_algorithm(spec.algorithm)
 
 
-def learn(spec: JobSpec, on_rollout: Callable[[ppo.Rollout, Any], bool], init: ppo.Policy | None = None):
+def learn(spec: JobSpec, on_rollout: OnRollout, init: Policy | None = None) -> Policy:
     """Train the spec's algorithm on fresh environments until ``on_rollout`` returns False."""
-    cfg = algorithm_config(spec)
-    envs = [HandEyeEnv(spec) for _ in range(cfg.n_envs)]
-    spec_json = spec.model_dump(mode="json")
-    if spec.algorithm == "ppo":
-        return ppo.learn(envs, cfg, spec.seed, on_rollout, spec_json, init)
-    return baselines.learn(spec.algorithm, envs, cfg, spec.seed, on_rollout, spec_json)
-
-
-class WarmStartMismatch(ValueError):
-    """The model named for a warm start cannot start this job (the message says why)."""
-
-
-def warm_start_problem(source: JobSpec, spec: JobSpec) -> str | None:
-    """Why a model trained for ``source`` cannot warm-start a job for ``spec`` (None: it can).
-    The dimension, the target box and the network size fix the network's inputs and shape."""
-    if source.algorithm != "ppo" or spec.algorithm != "ppo":
-        return (
-            f"warm start is for algorithm 'ppo' (ours); the model is {source.algorithm!r}, "
-            f"this job {spec.algorithm!r}"
-        )
-    lo, hi = target_box(source)
-    lo_job, hi_job = target_box(spec)
-    if (source.dimension, source.ppo.hidden) != (spec.dimension, spec.ppo.hidden) or not (
-        np.allclose(lo, lo_job) and np.allclose(hi, hi_job)
-    ):
-        return (
-            f"the model was trained for dimension {source.dimension}, target box {_rounded_m(lo)} to "
-            f"{_rounded_m(hi)} m, ppo.hidden {source.ppo.hidden}; this job has {spec.dimension}, "
-            f"{_rounded_m(lo_job)} to {_rounded_m(hi_job)} m, {spec.ppo.hidden}: a warm start needs the same"
-        )
-    return None
-
-
-def _rounded_m(p_m: np.ndarray) -> list[float]:
-    return np.round(p_m, 4).tolist()  # to the 0.1 mm, for messages
+    envs = [HandEyeEnv(spec) for _ in range(algorithm_config(spec).n_envs)]
+    return LEARNERS[spec.algorithm](spec, envs, on_rollout, init)
 
 
 def _success_rate(episodes) -> float:

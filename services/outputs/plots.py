@@ -7,6 +7,8 @@ from typing import Any
 
 import matplotlib
 
+from services.spec import JobSpec
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
@@ -35,3 +37,11 @@ def plot_learning_curve(curve: dict[str, Any], path: str | Path, title: str = ""
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def curve_title(spec: JobSpec, job_id: str | None = None) -> str:
+    """What a learning-curve figure is of: the job (by id, when the service trained it, or by seed
+    from the command line, where there is no id) and its algorithm and shaping."""
+    s = spec.shaping
+    run = f"{spec.dimension}-D {spec.algorithm}, reward {s.reward}, action {s.action}"
+    return f"job {job_id}: {run}" if job_id is not None else f"{run}, seed {spec.seed}"

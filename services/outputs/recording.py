@@ -18,9 +18,9 @@ import io
 import json
 from typing import Any, Iterable
 
-import numpy as np
 from mcap.writer import Writer
 
+from services.outputs.jsonable import json_default
 from services.task.camera import CameraPose, quaternion_from_R
 from services.robot.kinematics import TOOL_OFFSET_M, flange_pose
 
@@ -242,17 +242,9 @@ def write_recording(
         for t_ns, topic, msg in _episode_messages(index, episode, camera, t0_ns, step_ns):
             writer.add_message(
                 channel_id=channels[topic], log_time=t_ns, publish_time=t_ns,
-                data=json.dumps(msg, default=_plain).encode(), sequence=sequence,
+                data=json.dumps(msg, default=json_default).encode(), sequence=sequence,
             )  # fmt: skip
             sequence += 1
         t0_ns += (len(episode["trace"]) + 2) * step_ns
     writer.finish()
     return buffer.getvalue()
-
-
-def _plain(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")

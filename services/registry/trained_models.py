@@ -4,14 +4,21 @@ from __future__ import annotations
 
 import hashlib
 
+from pydantic import ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, undefer
 
 from services.registry.tables import Artifact, Model
+from services.spec import JobSpec
 
 
 class WeightsCorrupt(RuntimeError):
     """Stored weights no longer hash to the sha256 recorded when they were registered."""
+
+
+class SpecUnreadable(ValueError):
+    """A model's stored spec does not validate against this version's JobSpec (it was trained by
+    a version whose spec had other fields or bounds)."""
 
 
 def get_model(session: Session, model_id: str) -> Model | None:
@@ -24,6 +31,16 @@ def list_models(session: Session, limit: int, offset: int) -> tuple[list[Model],
         select(Model).order_by(Model.created_at.desc(), Model.id).limit(limit).offset(offset)
     ).all()
     return list(rows), total
+
+
+def model_spec(model: Model) -> JobSpec:
+    """The spec the model was trained with, as this version reads it."""
+    try:
+        return JobSpec.model_validate(model.spec)
+    except ValidationError as exc:
+        raise SpecUnreadable(
+            f"model {model.id} was trained with a spec this version cannot read; re-train it"
+        ) from exc
 
 
 def load_weights(session: Session, model: Model) -> bytes:

@@ -1,6 +1,7 @@
 """MuJoCo simulation of the UR10 with its needle, in the UR DH base frame (the model's world)."""
 
 import functools
+from collections.abc import Callable
 from pathlib import Path
 
 import mujoco
@@ -61,10 +62,7 @@ class UR10Sim:
 
     def reset(self, q_rad):
         """Place the arm at rest at `q_rad`, servos holding it there."""
-        self.data.qpos[:] = q_rad
-        self.data.qvel[:] = 0.0
-        self.data.ctrl[:] = q_rad
-        mujoco.mj_forward(self.model, self.data)
+        self._place_at_rest(q_rad, mujoco.mj_forward)
 
     def move_to(self, q_goal_rad):
         """Command joint goals and integrate the dynamics until the arm settles; returns substeps.
@@ -91,10 +89,18 @@ class UR10Sim:
 
     def set_joints(self, q_rad):
         """Kinematic mode: teleport the arm to `q_rad` at rest, no dynamics."""
+        self._place_at_rest(q_rad, mujoco.mj_kinematics)
+
+    def _place_at_rest(
+        self, q_rad, propagate: Callable[[mujoco.MjModel, mujoco.MjData], None]
+    ) -> None:
+        """The arm at `q_rad`, still, its servos commanded to hold it; then `propagate` updates
+        what follows from the joints: mj_forward all of it, as the dynamics will step from here;
+        mj_kinematics only the poses, all that kinematic mode reads."""
         self.data.qpos[:] = q_rad
         self.data.qvel[:] = 0.0
         self.data.ctrl[:] = q_rad
-        mujoco.mj_kinematics(self.model, self.data)
+        propagate(self.model, self.data)
 
     def tip_base_m(self):
         """Needle tip position (3,), metres, base frame."""

@@ -26,9 +26,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from pydantic import ValidationError
 
-from services.learning.policy import load_policy
-from services.learning.baselines import SB3Policy
-from services.learning.ppo import Policy
+from services.learning.policy import Policy, load_policy
 from services.calibration.fit import transform
 from services.calibration.from_policy import movej_from_home
 from services.task.camera import CameraPose
@@ -50,7 +48,7 @@ class ModelIncompatible(RuntimeError):
 class LoadedModel:
     model_id: str
     weights_sha256: str
-    policy: Policy | SB3Policy
+    policy: Policy
     spec: JobSpec
     box_lo_m: np.ndarray
     box_hi_m: np.ndarray

@@ -21,6 +21,7 @@ import numpy as np
 
 from services.task.camera import CameraPose
 from services.robot import kinematics, workspace
+from services.robot.geometry import geometry_record
 from services.robot.sim import UR10Sim
 from services.task.shaping import ActionFunction, RewardFunction
 from services.spec import CameraRange, JobSpec
@@ -46,6 +47,17 @@ def home_joints_rad(spec: JobSpec) -> np.ndarray:
     IK branch the workspace was laid out for."""
     lo, hi = target_box(spec)
     return kinematics.ik((lo + hi) / 2.0, workspace.home_joints_rad(spec.dimension))
+
+
+def model_geometry(spec: JobSpec) -> dict[str, Any]:
+    """The geometry record the registry stores with a model trained on this spec: what a client
+    needs for its own kinematics of the robot, the camera and the target box."""
+    return geometry_record(
+        camera_position_m=spec.camera.position_m,
+        camera_quaternion_wxyz=spec.camera.quaternion_wxyz,
+        target_box_m=target_box(spec),
+        home_joints_rad=home_joints_rad(spec),
+    )
 
 
 def clip_action(action) -> np.ndarray:

@@ -6,7 +6,7 @@ TTD > a, 1 when b < TTD <= a, 2 when c < TTD <= b, 3 otherwise, with thresholds 
 Sign of the progress reward: the paper prints (12) as ``(TTD_current - TTD_previous) * k``, which
 would pay the agent for moving *away* from the target. Its reported returns (about 7, at most 9,
 for reaching the target) only fit progress being positive, so we use
-``(TTD_previous - TTD_current) * k`` everywhere (DESIGN.md section 2).
+``(TTD_previous - TTD_current) * k`` everywhere (docs/design.md section 2).
 """
 
 from __future__ import annotations

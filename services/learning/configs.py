@@ -1,0 +1,173 @@
+"""Hyper-parameters of every learner: ours (:class:`PPOConfig`) and the Stable-Baselines3 peers'.
+
+They are the job spec's ``ppo`` and ``sb3`` fields, so every process reads them: this module imports
+neither torch nor Stable-Baselines3 (nor gymnasium), and the spec, the API and the shaping code load
+without them. Fields are ``Annotated[..., Field(...)]`` on plain dataclasses, which pydantic
+validates inside the spec (``__pydantic_config__`` forbids unknown keys).
+
+Field names, defaults and their order are part of the service's contract: a job's spec JSON is
+stored, hashed for idempotency and saved inside every policy file, so they are changed only on
+purpose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Annotated, Literal
+
+from pydantic import ConfigDict, Field
+
+_Pos = Annotated[int, Field(ge=1, le=1 << 24)]
+_Rate = Annotated[float, Field(gt=0, le=1)]
+_Unit = Annotated[float, Field(ge=0, le=1)]
+
+
+@dataclass
+class PPOConfig:
+    """Hyper-parameters. Where ours differ from Table 1 the paper's value is in the comment;
+    :meth:`table1` gives the paper's set exactly. Ours were chosen by measurement (BENCHMARKS.md)."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    n_envs: Annotated[int, Field(ge=1, le=256)] = 16  # environments stepped together
+    rollout_steps: Annotated[int, Field(ge=16, le=1 << 20)] = 4096  # Table 1 "target steps" 2^12, all envs
+    minibatch_size: Annotated[int, Field(ge=1, le=1 << 16)] = 256  # Table 1: 2^6
+    epochs: Annotated[int, Field(ge=1, le=100)] = 8  # Table 1 "repeated times" 2^3
+    learning_rate: Annotated[float, Field(gt=0, le=1)] = 1e-3  # Table 1: 2^-14, actor and critic
+    # Linear decay to learning_rate_final over this many env steps (0: no decay), then constant:
+    # a step count, not wall time, so the same spec and seed still give the same model.
+    learning_rate_final: Annotated[float, Field(gt=0, le=1)] = 1e-4
+    learning_rate_decay_steps: Annotated[int, Field(ge=0, le=1 << 30)] = 400_000
+    gamma: Annotated[float, Field(ge=0, le=1)] = 0.9  # Table 1: 0.99
+    clip_ratio: Annotated[float, Field(gt=0, le=1)] = 0.2  # Table 1
+    hidden: Annotated[int, Field(ge=1, le=1024)] = 128  # Fig. 5
+    # Wide first (std 0.6: the mean is found in ~25k env steps), narrow last (precision).
+    log_std_init: Annotated[float, Field(ge=-10, le=2)] = -0.5
+    # None: the log-std is learned. A number: it is not learned but moves linearly from
+    # log_std_init to this over log_std_decay_steps env steps (precision comes from low noise).
+    log_std_final: Annotated[float, Field(ge=-10, le=2)] | None = -3.5
+    log_std_decay_steps: Annotated[int, Field(ge=1, le=1 << 30)] = 300_000
+    advantage: Literal["mc", "gae"] = "mc"  # "mc" is eq. (11), G - V
+    gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
+    value_coef: Annotated[float, Field(ge=0, le=100)] = 0.5
+    entropy_coef: Annotated[float, Field(ge=0, le=1)] = 0.0
+    max_grad_norm: Annotated[float, Field(gt=0, le=1000)] = 0.5
+
+    @classmethod
+    def fast(cls) -> PPOConfig:
+        """The quickest to 0.99 at the 5 mm tolerance (a quarter of the rollout, so the policy is
+        updated four times as often for the same optimiser steps per sample; std 1 at first), at
+        the cost of precision: its median final error stays near 3 mm, where the default's gets
+        under 2."""
+        return cls(rollout_steps=1024, log_std_init=0.0, log_std_decay_steps=200_000)
+
+    @classmethod
+    def table1(cls) -> PPOConfig:
+        return cls(
+            minibatch_size=64, learning_rate=2**-14, learning_rate_decay_steps=0, gamma=0.99,
+            log_std_final=None,
+        )
+
+
+# SAC and DDPG share every setting but DDPG's action noise, which sits in the middle of DDPG's
+# fields. A dataclass takes its bases' fields in reverse MRO order, so the bases are listed
+# last-first: ``SACConfig(_OffPolicyUpdates, _OffPolicyReplay)`` has the replay fields, then the
+# update fields, the order (so the JSON, key for key) the two configs have always had.
+
+
+@dataclass
+class _OffPolicyReplay:
+    """The off-policy peers' replay and target settings: Table 1 where it has them."""
+
+    n_envs: Annotated[int, Field(ge=1, le=64)] = 1
+    learning_rate: _Rate = 2**-14  # Table 1, actor and critic (SB3: SAC 3e-4, DDPG 1e-3)
+    buffer_size: _Pos = 1 << 12  # Table 1 "memory size" (SB3: 1e6)
+    batch_size: _Pos = 64  # Table 1 (SB3: 256)
+    tau: _Unit = 2**-8  # Table 1 target-network update (SB3: 0.005)
+    gamma: _Unit = 0.99  # Table 1
+
+
+@dataclass
+class _OffPolicyUpdates:
+    """The off-policy peers' update cadence (SB3's defaults), report interval and networks."""
+
+    learning_starts: Annotated[int, Field(ge=0, le=1 << 24)] = 100  # SB3's default
+    train_freq: _Pos = 1  # env steps between updates (SB3's default)
+    gradient_steps: _Pos = 1  # updates each time (SB3's default)
+    # Budgets, early stopping and cancellation are checked at each report. An update a step makes
+    # these peers ~10x slower per step than our PPO, which reports every 2^12 steps; 2^9 keeps the
+    # checks about as far apart in wall time, so a wall-time budget is not overrun by a minute.
+    report_every_steps: Annotated[int, Field(ge=1, le=1 << 20)] = 512
+    hidden: Annotated[int, Field(ge=1, le=1024)] = 128  # Fig. 5, as ours
+    layers: Annotated[int, Field(ge=1, le=8)] = 3  # Fig. 5, as ours
+
+
+@dataclass
+class _ActionNoise:
+    """DDPG's Gaussian exploration on the action."""
+
+    # SB3's DDPG explores with no noise unless given some; 0.1 is the paper's omega (eq. 4).
+    action_noise_std: Annotated[float, Field(ge=0, le=1)] = 0.1
+
+
+@dataclass
+class SACConfig(_OffPolicyUpdates, _OffPolicyReplay):
+    """SB3 SAC; the entropy coefficient is learned (SB3's "auto")."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    @classmethod
+    def sb3_defaults(cls) -> SACConfig:
+        return cls(learning_rate=3e-4, buffer_size=1_000_000, batch_size=256, tau=0.005)
+
+
+@dataclass
+class DDPGConfig(_OffPolicyUpdates, _ActionNoise, _OffPolicyReplay):
+    """SB3 DDPG with Gaussian exploration noise on the action."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    @classmethod
+    def sb3_defaults(cls) -> DDPGConfig:
+        return cls(learning_rate=1e-3, buffer_size=1_000_000, batch_size=256, tau=0.005)
+
+
+@dataclass
+class SB3PPOConfig:
+    """SB3 PPO. ``gae_lambda=1`` makes its advantage the paper's ``G_t - V(s_t)`` (eq. 11)."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    n_envs: Annotated[int, Field(ge=1, le=256)] = 16  # as ours
+    n_steps: Annotated[int, Field(ge=1, le=1 << 16)] = 256  # x 16 envs = Table 1 target steps 2^12
+    batch_size: Annotated[int, Field(ge=2, le=1 << 16)] = 64  # Table 1
+    n_epochs: Annotated[int, Field(ge=1, le=100)] = 8  # Table 1 "repeated times" 2^3
+    learning_rate: _Rate = 2**-14  # Table 1 (SB3: 3e-4)
+    gamma: _Unit = 0.99  # Table 1
+    clip_range: Annotated[float, Field(gt=0, le=1)] = 0.2  # Table 1
+    gae_lambda: _Unit = 1.0  # SB3: 0.95
+    report_every_steps: Annotated[int, Field(ge=1, le=1 << 20)] = 4096  # a rollout, as ours
+    hidden: Annotated[int, Field(ge=1, le=1024)] = 128
+    layers: Annotated[int, Field(ge=1, le=8)] = 3
+
+    @classmethod
+    def sb3_defaults(cls) -> SB3PPOConfig:
+        return cls(learning_rate=3e-4, gae_lambda=0.95)
+
+
+SB3Config = SACConfig | DDPGConfig | SB3PPOConfig
+
+
+@dataclass
+class BaselineConfigs:
+    """The spec's ``sb3`` field: one config per peer; only the one ``algorithm`` names is used."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    sac: SACConfig = field(default_factory=SACConfig)
+    ddpg: DDPGConfig = field(default_factory=DDPGConfig)
+    ppo: SB3PPOConfig = field(default_factory=SB3PPOConfig)
+
+    def for_algorithm(self, algorithm: str) -> SB3Config:
+        configs: dict[str, SB3Config] = {"sac": self.sac, "ddpg": self.ddpg, "sb3-ppo": self.ppo}
+        return configs[algorithm]

@@ -1,0 +1,83 @@
+"""What may import what (docs/architecture.md), checked on the source: every ``import`` and
+``from ... import`` of a project module, at the top of a file or inside a function, must be one
+its package is allowed. A new dependency that points the wrong way fails here, not in review."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("services", "api", "worker", "handeye")
+
+# package -> the project modules (and their submodules) it may import. Lower layers know nothing
+# of higher ones; the domain (services) knows nothing of its processes (api, worker, handeye).
+ALLOWED: dict[str, set[str]] = {
+    "services": set(),  # the package itself; a module no rule below covers may import nothing
+    "services.robot": {"services.robot"},
+    "services.task.camera": set(),
+    "services.learning.configs": set(),
+    "services.spec": {"services.task.camera", "services.learning.configs"},
+    "services.settings": set(),
+    "services.task": {"services.task", "services.robot", "services.spec"},
+    "services.learning": {"services.learning", "services.task", "services.robot", "services.spec"},
+    "services.calibration": {"services.calibration", "services.learning", "services.task", "services.robot", "services.spec"},
+    "services.outputs": {"services.outputs", "services.task", "services.robot", "services.spec"},
+    "services.serving": {
+        "services.serving", "services.calibration", "services.learning", "services.task", "services.robot",
+        "services.spec",
+    },
+    "services.registry": {"services.registry", "services.spec"},
+    # The robot side talks to the service over HTTP only: no registry, serving or learning.
+    "services.cell": {"services.cell", "services.calibration.fit", "services.task.camera", "services.robot"},
+    "worker": {"worker", "services"},
+    "api": {"api", "services", "worker.queue", "worker.reaper"},
+    "handeye": {"handeye", "services", "api", "worker"},
+}
+
+
+def _module_of(path: Path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _rule_for(module: str) -> tuple[str, set[str]]:
+    """The most specific package rule that covers ``module``."""
+    owners = [p for p in ALLOWED if module == p or module.startswith(p + ".")]
+    assert owners, f"{module} is in no package of ALLOWED: add its rule (and docs/architecture.md)"
+    owner = max(owners, key=len)
+    return owner, ALLOWED[owner]
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, alias.name) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            # "from services.serving import predict" imports services.serving.predict
+            found += [(node.lineno, f"{node.module}.{alias.name}") for alias in node.names]
+    return [(line, name) for line, name in found if name.split(".")[0] in PACKAGES]
+
+
+def _allowed(target: str, allowed: set[str]) -> bool:
+    return any(target == a or target.startswith(a + ".") or a.startswith(target + ".") for a in allowed)
+
+
+def test_every_import_points_the_allowed_way():
+    violations = []
+    for package in PACKAGES:
+        for path in sorted((REPO / package).rglob("*.py")):
+            module = _module_of(path)
+            owner, allowed = _rule_for(module)
+            for line, target in _imports(path):
+                # "from services.task import env" names the package too: judge the module it names.
+                if not _allowed(target, allowed):
+                    violations.append(f"{path.relative_to(REPO)}:{line}: {module} imports {target} ({owner} may not)")
+    assert not violations, "\n".join(violations)
+
+
+def test_the_rules_cover_every_package_and_only_real_ones():
+    modules = {_module_of(p) for package in PACKAGES for p in (REPO / package).rglob("*.py")}
+    for rule in ALLOWED:
+        assert any(m == rule or m.startswith(rule + ".") for m in modules), f"no module under {rule}"
