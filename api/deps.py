@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-from typing import Annotated, Iterator
+from collections.abc import Iterator
+from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyHeader
@@ -74,9 +75,7 @@ class Models:
                 "succeeds (poll GET /jobs/{id} for model_id)",
             )
         if job is not None:
-            raise HTTPException(
-                status.HTTP_404_NOT_FOUND, f"job {model_id} {job.status}; it has no model"
-            )
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {model_id} {job.status}; it has no model")
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no model with id {model_id!r}")
 
     def weights(self, model: Model) -> bytes:

@@ -9,7 +9,8 @@ import dataclasses
 import logging
 import types
 import typing
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 import annotated_types
 from fastapi import FastAPI, Request
@@ -24,11 +25,11 @@ from services.spec import JobSpec
 
 log = logging.getLogger("handeye.api")
 
-_BOUNDS = (
+_BOUNDS: tuple[tuple[type, str, str], ...] = (
     (annotated_types.Gt, "gt", "<"),
     (annotated_types.Ge, "ge", "<="),
 )
-_UPPER = (
+_UPPER: tuple[tuple[type, str, str], ...] = (
     (annotated_types.Lt, "lt", "<"),
     (annotated_types.Le, "le", "<="),
 )
@@ -53,7 +54,8 @@ def _unwrap_optional(tp: Any) -> Any:
 
 def allowed(model: type, path: Iterable[str | int]) -> str | None:
     """The bounds or choices of the field at ``path`` in ``model`` (e.g. ``1 <= dimension <= 3``)."""
-    tp, info, name = model, None, None
+    tp: Any = model
+    info, name = None, None
     for part in path:
         if isinstance(part, int):
             continue  # an element of a tuple or list: its bounds are the field's own

@@ -15,8 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 def too_large(max_bytes: int, got: str) -> str:
     return (
-        f"the request body is {got}; this service accepts at most {max_bytes} bytes "
-        "(HANDEYE_MAX_BODY_BYTES)"
+        f"the request body is {got}; this service accepts at most {max_bytes} bytes (HANDEYE_MAX_BODY_BYTES)"
     )
 
 

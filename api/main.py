@@ -15,9 +15,9 @@ from fastapi import FastAPI
 from api import errors
 from api.limits import BodySizeLimit
 from api.routes import act, calibrations, health, jobs, models, predict
-from services.serving.predict import PolicyCache
 from services.registry.db import make_engine, make_sessionmaker, redacted
 from services.registry.migrate import upgrade
+from services.serving.predict import PolicyCache
 from services.settings import Settings, get_settings
 from worker.queue import job_queue, redis_connection
 from worker.reaper import Reaper
@@ -67,6 +67,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     errors.install(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
-    for router in (jobs.router, models.router, act.router, predict.router, calibrations.router, health.router):
+    for router in (
+        jobs.router,
+        models.router,
+        act.router,
+        predict.router,
+        calibrations.router,
+        health.router,
+    ):
         app.include_router(router)
     return app

@@ -8,13 +8,14 @@ from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, TypeAdapter, ValidationError, field_validator
+from pydantic.json_schema import JsonValue
 
 from services.calibration.fit import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS
-from services.task.env import home_joints_rad
 from services.registry.model_calibration import record_of
 from services.registry.tables import JobStatus
 from services.robot import kinematics
 from services.spec import CameraSpec, JobSpec
+from services.task.env import home_joints_rad
 
 # Strict numbers: FastAPI validates the parsed JSON, where lax floats would take true as 1.0.
 Vec3 = tuple[StrictFloat, StrictFloat, StrictFloat]
@@ -131,7 +132,9 @@ class CalibrationOk(BaseModel):
     )
     position_m: Vec3 = Field(description="the fitted camera position in the base frame (t_base_cam)")
     quaternion_wxyz: Vec4 = Field(description="the fitted R_base_cam (camera axes OpenCV)")
-    rotation_error_deg: float = Field(description="angle between fitted and true R_base_cam (simulator truth)")
+    rotation_error_deg: float = Field(
+        description="angle between fitted and true R_base_cam (simulator truth)"
+    )
     translation_error_mm: float = Field(description="fitted against true camera position (simulator truth)")
     residual_rms_mm: float = Field(description="RMS residual of the inlier pairs")
     residual_max_mm: float
@@ -169,10 +172,11 @@ def calibration_out(model) -> CalibrationOk | CalibrationUnavailableOut:
         return _calibration_out.validate_python({**record_of(model), "model_id": model.id})
     except ValidationError:  # a record of another version's shape: say so rather than fail
         return CalibrationUnavailableOut(
-            model_id=model.id, status="unavailable",
+            model_id=model.id,
+            status="unavailable",
             reason="the stored calibration has a shape this version cannot read; run `handeye "
-                   "calibrate` on the model's weights, or train its spec again",
-        )  # fmt: skip
+            "calibrate` on the model's weights, or train its spec again",
+        )
 
 
 class CalibrationSummary(BaseModel):
@@ -200,15 +204,15 @@ class ModelOut(BaseModel):
     joint_limits_rad: list[float]
     home_joints_rad: list[float] | None = Field(
         description="the joints every training episode starts from: where a robot starts an "
-                    "episode of POST /models/{id}/act (null for a spec this version cannot read)"
-    )  # fmt: skip
+        "episode of POST /models/{id}/act (null for a spec this version cannot read)"
+    )
     calibration: CalibrationSummary
     weights_sha256: str
     weights_size_bytes: int
     created_at: datetime
 
     @classmethod
-    def from_row(cls, model) -> "ModelOut":
+    def from_row(cls, model) -> ModelOut:
         out = cls(
             id=model.id,
             job_id=model.job_id,
@@ -290,9 +294,11 @@ class TrainedRange(BaseModel):
 
 
 class Placement(BaseModel):
-    rotation_deg: Vec3 = Field(description="the camera's turn from the model's nominal camera: "
-                               "extrinsic x-y-z Euler angles about the nominal camera's axes, "
-                               "R = R_nominal Rz Ry Rx")  # fmt: skip
+    rotation_deg: Vec3 = Field(
+        description="the camera's turn from the model's nominal camera: "
+        "extrinsic x-y-z Euler angles about the nominal camera's axes, "
+        "R = R_nominal Rz Ry Rx"
+    )
     offset_m: Vec3 = Field(description="the camera's shift from the nominal, base frame")
     trained_range: TrainedRange = Field(description="the placements the model was trained on")
     inside_trained_range: bool
@@ -334,14 +340,18 @@ class ActIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
         allow_inf_nan=False,
-        json_schema_extra={"examples": [{
-            "target_cam_m": [-0.11876, -0.121157, 1.732921],
-            "tip_cam_m": [-7.7e-05, -0.000382, 1.721627],
-            "joints_rad": [-0.0142007, -0.8734833, 1.821274, -2.518587, -1.5707963, -0.0142007],
-            "prev_action": None,
-            "camera_noise_mm": 0.2,
-        }]},
-    )  # fmt: skip
+        json_schema_extra={
+            "examples": [
+                {
+                    "target_cam_m": [-0.11876, -0.121157, 1.732921],
+                    "tip_cam_m": [-7.7e-05, -0.000382, 1.721627],
+                    "joints_rad": [-0.0142007, -0.8734833, 1.821274, -2.518587, -1.5707963, -0.0142007],
+                    "prev_action": None,
+                    "camera_noise_mm": 0.2,
+                }
+            ]
+        },
+    )
 
     target_cam_m: Vec3 = Field(description="the target as the camera sees it (camera frame, OpenCV axes, m)")
     tip_cam_m: Vec3 = Field(description="the needle tip as the camera sees it now (camera frame, m)")
@@ -355,10 +365,12 @@ class ActIn(BaseModel):
         None, description="the tool tip in the flange frame (m); default: the model's needle"
     )
     camera_noise_mm: StrictFloat | None = Field(
-        None, ge=0, le=50,
+        None,
+        ge=0,
+        le=50,
         description="the camera's noise per axis on one seen point (mm), which done allows for; "
-                    "default: the noise the model was trained with",
-    )  # fmt: skip
+        "default: the noise the model was trained with",
+    )
 
 
 class ActOut(BaseModel):
@@ -366,34 +378,42 @@ class ActOut(BaseModel):
     and post the next measurement with this answer's ``action`` as ``prev_action``."""
 
     # A real answer (the README walkthrough's 2-D model at its home pose).
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "model_id": "342ccd0ecf36e79f37a4df2b35fff402",
-        "joint_goals_rad": [0.044774, -0.794044, 1.795796, -2.572548, -1.570796, 0.044774],
-        "tip_goal_base_m": [-0.84487, -0.201959, -0.16054],
-        "tip_base_m": [-0.84487, -0.151959, -0.11054],
-        "action": [-1.0, -1.0],
-        "seen_distance_m": 0.169705,
-        "tolerance_m": 0.005,
-        "done_threshold_m": 0.004342,
-        "camera_noise_mm": 0.2,
-        "done": False,
-        "step_m": 0.070711,
-        "tool_offset_m": [0.0, 0.0, 0.15],
-    }]})  # fmt: skip
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "model_id": "342ccd0ecf36e79f37a4df2b35fff402",
+                    "joint_goals_rad": [0.044774, -0.794044, 1.795796, -2.572548, -1.570796, 0.044774],
+                    "tip_goal_base_m": [-0.84487, -0.201959, -0.16054],
+                    "tip_base_m": [-0.84487, -0.151959, -0.11054],
+                    "action": [-1.0, -1.0],
+                    "seen_distance_m": 0.169705,
+                    "tolerance_m": 0.005,
+                    "done_threshold_m": 0.004342,
+                    "camera_noise_mm": 0.2,
+                    "done": False,
+                    "step_m": 0.070711,
+                    "tool_offset_m": [0.0, 0.0, 0.15],
+                }
+            ]
+        }
+    )
 
     model_id: str
     joint_goals_rad: list[float] = Field(
         description="6 joint goals (UR convention) for movej; the current joints when done"
     )
-    tip_goal_base_m: Vec3 = Field(description="where the goals put the tip (base frame, m), inside the trained box")
+    tip_goal_base_m: Vec3 = Field(
+        description="where the goals put the tip (base frame, m), inside the trained box"
+    )
     tip_base_m: Vec3 = Field(description="the tip now, from the joints and the tool offset (base frame, m)")
     action: list[float] = Field(description="the policy's action, in [-1, 1]: the next prev_action")
     seen_distance_m: float = Field(description="|target_cam_m - tip_cam_m|: the distance the camera sees")
     tolerance_m: float = Field(description="the model's tolerance")
     done_threshold_m: float = Field(
         description="done when the seen distance is at or below this: the tolerance less the "
-                    "camera noise's 99 % one-sided margin (docs/robot.md)"
-    )  # fmt: skip
+        "camera noise's 99 % one-sided margin (docs/robot.md)"
+    )
     camera_noise_mm: float = Field(description="the camera noise done allowed for")
     done: bool = Field(description="the tip is within the tolerance (allowing for the noise): stop")
     step_m: float = Field(description="how far the tip goal is from the tip now")
@@ -417,20 +437,56 @@ class Health(BaseModel):
 # -- calibrations -----------------------------------------------------------------------------
 # T_base_cam fitted from samples a client collected on its own robot (POST /calibrations).
 
-_EXAMPLE_SAMPLES = [
-    {"tip_cam_m": [0.199174, 0.210368, 1.783913], "joints_rad": [-0.319803, -1.170523, 1.929246, -2.329519, -1.570796, -0.319803]},
-    {"tip_cam_m": [-0.021527, 0.098397, 1.450866], "joints_rad": [0.108794, -0.907162, 1.366032, -2.029666, -1.570796, 0.108794]},
-    {"tip_cam_m": [0.300911, 0.05402, 1.530862], "joints_rad": [-0.187811, -0.758278, 1.187438, -1.999956, -1.570796, -0.187811]},
-    {"tip_cam_m": [-0.110948, -0.140634, 1.729326], "joints_rad": [0.121741, -0.646908, 1.700327, -2.624215, -1.570796, 0.121741]},
-    {"tip_cam_m": [0.026249, -0.066555, 1.617515], "joints_rad": [0.02191, -0.740553, 1.528592, -2.358835, -1.570796, 0.02191]},
-    {"tip_cam_m": [0.269487, 0.209668, 1.777657], "joints_rad": [-0.374498, -1.125104, 1.833029, -2.278721, -1.570796, -0.374498]},
-    {"tip_cam_m": [0.214521, -0.064749, 1.984483], "joints_rad": [-0.385923, -0.662718, 1.911862, -2.81994, -1.570796, -0.385923]},
-    {"tip_cam_m": [0.108041, -0.306587, 1.772549], "joints_rad": [-0.078512, -0.348942, 1.339059, -2.560913, -1.570796, -0.078512]},
-    {"tip_cam_m": [0.110232, -0.134901, 1.56673], "joints_rad": [-0.019232, -0.587576, 1.256929, -2.240149, -1.570796, -0.019232]},
-    {"tip_cam_m": [-0.025234, 0.126122, 1.90276], "joints_rad": [-0.142127, -1.087106, 2.26587, -2.74956, -1.570796, -0.142127]},
-    {"tip_cam_m": [-0.164351, -0.272257, 1.810133], "joints_rad": [0.161314, -0.411625, 1.611609, -2.770781, -1.570796, 0.161314]},
-    {"tip_cam_m": [0.152114, -0.212022, 1.754927], "joints_rad": [-0.127887, -0.495908, 1.448685, -2.523573, -1.570796, -0.127887]},
-]  # fmt: skip
+_EXAMPLE_SAMPLES: list[JsonValue] = [
+    {
+        "tip_cam_m": [0.199174, 0.210368, 1.783913],
+        "joints_rad": [-0.319803, -1.170523, 1.929246, -2.329519, -1.570796, -0.319803],
+    },
+    {
+        "tip_cam_m": [-0.021527, 0.098397, 1.450866],
+        "joints_rad": [0.108794, -0.907162, 1.366032, -2.029666, -1.570796, 0.108794],
+    },
+    {
+        "tip_cam_m": [0.300911, 0.05402, 1.530862],
+        "joints_rad": [-0.187811, -0.758278, 1.187438, -1.999956, -1.570796, -0.187811],
+    },
+    {
+        "tip_cam_m": [-0.110948, -0.140634, 1.729326],
+        "joints_rad": [0.121741, -0.646908, 1.700327, -2.624215, -1.570796, 0.121741],
+    },
+    {
+        "tip_cam_m": [0.026249, -0.066555, 1.617515],
+        "joints_rad": [0.02191, -0.740553, 1.528592, -2.358835, -1.570796, 0.02191],
+    },
+    {
+        "tip_cam_m": [0.269487, 0.209668, 1.777657],
+        "joints_rad": [-0.374498, -1.125104, 1.833029, -2.278721, -1.570796, -0.374498],
+    },
+    {
+        "tip_cam_m": [0.214521, -0.064749, 1.984483],
+        "joints_rad": [-0.385923, -0.662718, 1.911862, -2.81994, -1.570796, -0.385923],
+    },
+    {
+        "tip_cam_m": [0.108041, -0.306587, 1.772549],
+        "joints_rad": [-0.078512, -0.348942, 1.339059, -2.560913, -1.570796, -0.078512],
+    },
+    {
+        "tip_cam_m": [0.110232, -0.134901, 1.56673],
+        "joints_rad": [-0.019232, -0.587576, 1.256929, -2.240149, -1.570796, -0.019232],
+    },
+    {
+        "tip_cam_m": [-0.025234, 0.126122, 1.90276],
+        "joints_rad": [-0.142127, -1.087106, 2.26587, -2.74956, -1.570796, -0.142127],
+    },
+    {
+        "tip_cam_m": [-0.164351, -0.272257, 1.810133],
+        "joints_rad": [0.161314, -0.411625, 1.611609, -2.770781, -1.570796, 0.161314],
+    },
+    {
+        "tip_cam_m": [0.152114, -0.212022, 1.754927],
+        "joints_rad": [-0.127887, -0.495908, 1.448685, -2.523573, -1.570796, -0.127887],
+    },
+]
 
 SIGMA_DESCRIPTION = (
     f"by bootstrap: the inlier samples resampled with replacement ({BOOTSTRAP_RESAMPLES} times, fixed "
@@ -451,14 +507,16 @@ class CalibrationSample(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     tip_cam_m: list[Annotated[StrictFloat, Field(ge=-MAX_SEEN_DISTANCE_M, le=MAX_SEEN_DISTANCE_M)]] = Field(
-        min_length=3, max_length=3,
+        min_length=3,
+        max_length=3,
         description="the needle tip as the client's camera sees it: camera frame (OpenCV axes: x "
-                    "right, y down, z forward), metres",
-    )  # fmt: skip
+        "right, y down, z forward), metres",
+    )
     joints_rad: list[StrictFloat] = Field(
-        min_length=6, max_length=6,
+        min_length=6,
+        max_length=6,
         description="the controller's actual joints at that moment, UR convention (as getActualQ)",
-    )  # fmt: skip
+    )
 
     @field_validator("joints_rad")
     @classmethod
@@ -478,16 +536,19 @@ class CalibrationFromSamplesIn(BaseModel):
 
     samples: list[CalibrationSample] = Field(
         description="at least 3, spread in 2 or 3 dimensions (not on one line); more and wider "
-                    "spread samples give smaller sigmas; at most HANDEYE_CALIBRATION_MAX_SAMPLES",
+        "spread samples give smaller sigmas; at most HANDEYE_CALIBRATION_MAX_SAMPLES",
         json_schema_extra={"minItems": 3},
-    )  # fmt: skip
+    )
     tool_offset_m: list[StrictFloat] = Field(
         default_factory=lambda: kinematics.TOOL_OFFSET_M.tolist(),
-        min_length=3, max_length=3,
+        min_length=3,
+        max_length=3,
         description="the tip the camera sees, in the flange frame (m); default the 15 cm needle",
-    )  # fmt: skip
+    )
     model_id: str | None = Field(
-        None, max_length=64, description="the model the samples were collected with (GET /models), to link them"
+        None,
+        max_length=64,
+        description="the model the samples were collected with (GET /models), to link them",
     )
 
     @field_validator("samples")
@@ -517,20 +578,50 @@ class CalibrationRecordOut(BaseModel):
     """A stored calibration. There is no simulator truth here: the camera is the client's."""
 
     model_config = ConfigDict(
-        json_schema_extra={"examples": [{
-            "id": "5f0c1b7e9a2d4c3b8e6f1a0d9c8b7a65", "model_id": None,
-            "T_base_cam": [[-0.452265, 0.513687, 0.729097, -2.100079], [0.88586, 0.163876, 0.434047, -0.899188],
-                           [0.103482, 0.842182, -0.52917, 0.801143], [0.0, 0.0, 0.0, 1.0]],
-            "position_m": [-2.100079, -0.899188, 0.801143], "quaternion_wxyz": [0.213566, 0.477763, 0.732344, 0.435666],
-            "residual_rms_mm": 0.607047, "residual_max_mm": 0.973505,
-            "residuals_mm": [0.636806, 0.380842, 0.270893, 0.973505, 0.690593, 0.453624, 0.22322, 0.617493,
-                             0.714899, 0.751087, 0.531997, 0.615111],
-            "n_samples": 12, "n_inliers": 12, "inlier_mask": [True] * 12,
-            "rotation_sigma_deg": 0.049623, "translation_sigma_mm": 1.001614, "sigma_method": "bootstrap",
-            "bootstrap_resamples": 200, "sigma_detail": None, "tool_offset_m": [0.0, 0.0, 0.15],
-            "samples": _EXAMPLE_SAMPLES, "created_at": "2025-03-01T12:00:00Z",
-        }]},
-    )  # fmt: skip
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": "5f0c1b7e9a2d4c3b8e6f1a0d9c8b7a65",
+                    "model_id": None,
+                    "T_base_cam": [
+                        [-0.452265, 0.513687, 0.729097, -2.100079],
+                        [0.88586, 0.163876, 0.434047, -0.899188],
+                        [0.103482, 0.842182, -0.52917, 0.801143],
+                        [0.0, 0.0, 0.0, 1.0],
+                    ],
+                    "position_m": [-2.100079, -0.899188, 0.801143],
+                    "quaternion_wxyz": [0.213566, 0.477763, 0.732344, 0.435666],
+                    "residual_rms_mm": 0.607047,
+                    "residual_max_mm": 0.973505,
+                    "residuals_mm": [
+                        0.636806,
+                        0.380842,
+                        0.270893,
+                        0.973505,
+                        0.690593,
+                        0.453624,
+                        0.22322,
+                        0.617493,
+                        0.714899,
+                        0.751087,
+                        0.531997,
+                        0.615111,
+                    ],
+                    "n_samples": 12,
+                    "n_inliers": 12,
+                    "inlier_mask": [True] * 12,
+                    "rotation_sigma_deg": 0.049623,
+                    "translation_sigma_mm": 1.001614,
+                    "sigma_method": "bootstrap",
+                    "bootstrap_resamples": 200,
+                    "sigma_detail": None,
+                    "tool_offset_m": [0.0, 0.0, 0.15],
+                    "samples": _EXAMPLE_SAMPLES,
+                    "created_at": "2025-03-01T12:00:00Z",
+                }
+            ]
+        },
+    )
 
     id: str
     model_id: str | None = Field(description="the model the samples were collected with, if given")
@@ -539,14 +630,18 @@ class CalibrationRecordOut(BaseModel):
     )
     position_m: Vec3 = Field(description="the camera's position in the base frame (t_base_cam)")
     quaternion_wxyz: Vec4 = Field(description="R_base_cam (camera axes OpenCV), w >= 0")
-    residual_rms_mm: float = Field(description="RMS distance, over the inliers, of the seen tip mapped "
-                                   "through the fit from the tip computed from the joints")  # fmt: skip
+    residual_rms_mm: float = Field(
+        description="RMS distance, over the inliers, of the seen tip mapped "
+        "through the fit from the tip computed from the joints"
+    )
     residual_max_mm: float = Field(description="the largest inlier residual")
     residuals_mm: list[float] = Field(description="every sample's residual, in the posted order")
     n_samples: int
     n_inliers: int = Field(description="samples the fit kept (outliers beyond the 99.9 % noise quantile)")
     inlier_mask: list[bool] = Field(description="per sample, in the posted order: kept by the fit")
-    rotation_sigma_deg: float | None = Field(description="uncertainty of R_base_cam, deg, " + SIGMA_DESCRIPTION)
+    rotation_sigma_deg: float | None = Field(
+        description="uncertainty of R_base_cam, deg, " + SIGMA_DESCRIPTION
+    )
     translation_sigma_mm: float | None = Field(
         description="uncertainty of the camera position, mm, " + SIGMA_DESCRIPTION
     )
@@ -560,21 +655,34 @@ class CalibrationRecordOut(BaseModel):
     created_at: datetime
 
     @classmethod
-    def from_row(cls, row, with_samples: bool = True) -> "CalibrationRecordOut":
+    def from_row(cls, row, with_samples: bool = True) -> CalibrationRecordOut:
         no_sigma = (
-            None if row.rotation_sigma_deg is not None else
-            f"{row.n_inliers} inliers are too few for a bootstrap (at least {MIN_BOOTSTRAP_INLIERS}): its "
-            "resamples would repeat the same few samples; collect more samples for an uncertainty"
-        )  # fmt: skip
+            None
+            if row.rotation_sigma_deg is not None
+            else f"{row.n_inliers} inliers are too few for a bootstrap (at least {MIN_BOOTSTRAP_INLIERS}): "
+            "its resamples would repeat the same few samples; collect more samples for an uncertainty"
+        )
         return cls(
-            id=row.id, model_id=row.model_id, T_base_cam=row.T_base_cam, position_m=row.position_m,
-            quaternion_wxyz=row.quaternion_wxyz, residual_rms_mm=row.residual_rms_mm,
-            residual_max_mm=row.residual_max_mm, residuals_mm=row.residuals_mm, n_samples=row.n_samples,
-            n_inliers=row.n_inliers, inlier_mask=row.inlier_mask, rotation_sigma_deg=row.rotation_sigma_deg,
-            translation_sigma_mm=row.translation_sigma_mm, sigma_method=row.sigma_method,
-            bootstrap_resamples=row.bootstrap_resamples, sigma_detail=no_sigma, tool_offset_m=row.tool_offset_m,
-            samples=row.samples if with_samples else None, created_at=row.created_at,
-        )  # fmt: skip
+            id=row.id,
+            model_id=row.model_id,
+            T_base_cam=row.T_base_cam,
+            position_m=row.position_m,
+            quaternion_wxyz=row.quaternion_wxyz,
+            residual_rms_mm=row.residual_rms_mm,
+            residual_max_mm=row.residual_max_mm,
+            residuals_mm=row.residuals_mm,
+            n_samples=row.n_samples,
+            n_inliers=row.n_inliers,
+            inlier_mask=row.inlier_mask,
+            rotation_sigma_deg=row.rotation_sigma_deg,
+            translation_sigma_mm=row.translation_sigma_mm,
+            sigma_method=row.sigma_method,
+            bootstrap_resamples=row.bootstrap_resamples,
+            sigma_detail=no_sigma,
+            tool_offset_m=row.tool_offset_m,
+            samples=row.samples if with_samples else None,
+            created_at=row.created_at,
+        )
 
 
 class CalibrationRecordList(BaseModel):

@@ -30,12 +30,12 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-
 from bench_load import Stack, machine
+
 from services.cell.drive import drive
+from services.robot import kinematics
 from services.serving.closed_loop import Measurement, next_move
 from services.serving.predict import load_model
-from services.robot import kinematics
 
 # The randomised-camera recipe a real cell uses: +-20 deg about each camera axis, +-10 cm along
 # each base axis, trained with the camera noise it will see.
@@ -56,7 +56,9 @@ def train_model(base_url: str, spec: dict) -> str:
     if state["status"] != "succeeded":
         raise SystemExit(f"training failed: {state['error']}")
     p = state["progress"]
-    print(f"trained in {p['elapsed_s']:.0f} s, {p['env_steps']} env steps, {p['episodes']} episodes", flush=True)
+    print(
+        f"trained in {p['elapsed_s']:.0f} s, {p['env_steps']} env steps, {p['episodes']} episodes", flush=True
+    )
     return state["model_id"]
 
 
@@ -90,13 +92,18 @@ def act_latency(base_url: str, model_id: str, calls: int) -> dict:
             over_http.append(time.perf_counter() - t0)
 
     def ms(x: list[float]) -> dict:
-        return {"p50_ms": round(float(np.percentile(x, 50)) * 1e3, 3), "p95_ms": round(float(np.percentile(x, 95)) * 1e3, 3)}
+        return {
+            "p50_ms": round(float(np.percentile(x, 50)) * 1e3, 3),
+            "p95_ms": round(float(np.percentile(x, 95)) * 1e3, 3),
+        }
 
     return {"calls": calls, "in_process": ms(in_process), "http": ms(over_http)}
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--api", help="a running service (default: start one and train the model)")
     parser.add_argument("--model", help="a model id on --api (default: train the randomised recipe)")
     parser.add_argument("--placements", type=int, default=20)
@@ -117,30 +124,45 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.api is None:
             stack = Stack(Path(tempfile.mkdtemp(prefix="bench-drive-")), workers=1)
-        base_url = args.api or stack.base_url
+            base_url = stack.base_url
+        else:
+            base_url = args.api
         model_id = args.model or train_model(base_url, DRIVE_JOB)
         rows = []
         for seed in range(args.placements):
             report = drive(
-                base_url, model_id, targets=args.targets, camera_offset_deg=args.offset_deg,
-                camera_offset_m=args.offset_m, noise_mm=args.noise_mm, seed=seed,
-                touches=args.touches, samples=args.samples, progress=False, out=io.StringIO(),
-            )  # fmt: skip
+                base_url,
+                model_id,
+                targets=args.targets,
+                camera_offset_deg=args.offset_deg,
+                camera_offset_m=args.offset_m,
+                noise_mm=args.noise_mm,
+                seed=seed,
+                touches=args.touches,
+                samples=args.samples,
+                progress=False,
+                out=io.StringIO(),
+            )
             report.pop("episodes")
             rows.append(report)
-            print(f"placement {seed}: reached {report['reached_fraction']:.3f}, median "
-                  f"{report['median_error_mm']:.2f} mm, max steps {report['max_steps_taken']}, calibration "
-                  f"{report['rotation_error_deg']:.4f} deg / {report['translation_error_mm']:.3f} mm "
-                  f"(sigma {report['rotation_sigma_deg']:.4f} / {report['translation_sigma_mm']:.3f}), "
-                  f"touch {report['touch_median_error_mm']:.2f} mm", flush=True)  # fmt: skip
+            print(
+                f"placement {seed}: reached {report['reached_fraction']:.3f}, median "
+                f"{report['median_error_mm']:.2f} mm, max steps {report['max_steps_taken']}, calibration "
+                f"{report['rotation_error_deg']:.4f} deg / {report['translation_error_mm']:.3f} mm "
+                f"(sigma {report['rotation_sigma_deg']:.4f} / {report['translation_sigma_mm']:.3f}), "
+                f"touch {report['touch_median_error_mm']:.2f} mm",
+                flush=True,
+            )
         latency = act_latency(base_url, model_id, args.latency_calls)
     finally:
         if stack is not None:
             stack.stop()
 
     def covered(r: dict) -> bool:
-        return (r["rotation_error_deg"] <= 3 * r["rotation_sigma_deg"]
-                and r["translation_error_mm"] <= 3 * r["translation_sigma_mm"])  # fmt: skip
+        return (
+            r["rotation_error_deg"] <= 3 * r["rotation_sigma_deg"]
+            and r["translation_error_mm"] <= 3 * r["translation_sigma_mm"]
+        )
 
     reached = [r["reached_fraction"] for r in rows]
     summary = {
@@ -160,15 +182,27 @@ def main(argv: list[str] | None = None) -> int:
         "act_latency": latency,
         "seconds": round(time.perf_counter() - started, 1),
     }
-    print("\n| placement | reached | median mm | max steps | rot err deg | 3 sigma | trans err mm | 3 sigma | touch mm |")
+    print(
+        "\n| placement | reached | median mm | max steps | rot err deg | 3 sigma "
+        "| trans err mm | 3 sigma | touch mm |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for seed, r in enumerate(rows):
-        print(f"| {seed} | {r['reached_fraction']:.3f} | {r['median_error_mm']:.2f} | {r['max_steps_taken']} | "
-              f"{r['rotation_error_deg']:.4f} | {3 * r['rotation_sigma_deg']:.4f} | {r['translation_error_mm']:.3f} | "
-              f"{3 * r['translation_sigma_mm']:.3f} | {r['touch_median_error_mm']:.2f} |")  # fmt: skip
+        print(
+            f"| {seed} | {r['reached_fraction']:.3f} | {r['median_error_mm']:.2f} | {r['max_steps_taken']} | "
+            f"{r['rotation_error_deg']:.4f} | {3 * r['rotation_sigma_deg']:.4f} | "
+            f"{r['translation_error_mm']:.3f} | "
+            f"{3 * r['translation_sigma_mm']:.3f} | {r['touch_median_error_mm']:.2f} |"
+        )
     print("\n" + json.dumps(summary))
-    result = {"command": "python " + " ".join(sys.argv), "machine": machine(), "args": vars(args),
-              "model_id": model_id, "summary": summary, "placements": rows}  # fmt: skip
+    result = {
+        "command": "python " + " ".join(sys.argv),
+        "machine": machine(),
+        "args": vars(args),
+        "model_id": model_id,
+        "summary": summary,
+        "placements": rows,
+    }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1))
     return 0

@@ -17,8 +17,8 @@ import time
 import mujoco
 import numpy as np
 
-from services.task.env import HandEyeEnv
 from services.robot.sim import UR10Sim
+from services.task.env import HandEyeEnv
 
 
 def raw_mj_step_per_s(n: int) -> float:
@@ -64,8 +64,10 @@ def main() -> None:
                 substeps.setdefault(f"{mode}, {stream}", []).append(sub)
 
     raw = statistics.median(rows["raw mj_step"])
-    print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}, "
-          f"mujoco {mujoco.__version__}; {args.repeats} repeats of {args.steps} env steps")  # fmt: skip
+    print(
+        f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}, "
+        f"mujoco {mujoco.__version__}; {args.repeats} repeats of {args.steps} env steps"
+    )
     print("| stream | median steps/s | mj_step substeps per env step | raw mj_step / env step |")
     print("|---|---|---|---|")
     print(f"| raw mj_step | {raw:,.0f} | 1 | 1 |")

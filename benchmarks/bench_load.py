@@ -59,10 +59,20 @@ def machine() -> dict:
     model = ""
     cpuinfo = Path("/proc/cpuinfo")
     if cpuinfo.exists():
-        model = next((line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
-                      if line.startswith("model name")), "")  # fmt: skip
-    return {"cpus": os.cpu_count(), "cpu": model or platform.processor(), "python": platform.python_version(),
-            "system": f"{platform.system()} {platform.release()}"}  # fmt: skip
+        model = next(
+            (
+                line.split(":", 1)[1].strip()
+                for line in cpuinfo.read_text().splitlines()
+                if line.startswith("model name")
+            ),
+            "",
+        )
+    return {
+        "cpus": os.cpu_count(),
+        "cpu": model or platform.processor(),
+        "python": platform.python_version(),
+        "system": f"{platform.system()} {platform.release()}",
+    }
 
 
 class Stack:
@@ -82,17 +92,33 @@ class Stack:
             "HANDEYE_MAX_QUEUED_JOBS": str(MAX_JOBS + 1),
         }
         self.procs: list[subprocess.Popen] = []
-        self._spawn("redis", ["redis-server", "--port", str(redis_port), "--bind", "127.0.0.1",
-                              "--save", "", "--appendonly", "no"])  # fmt: skip
-        self._spawn("api", [sys.executable, "-m", "handeye", "serve", "--host", "127.0.0.1",
-                            "--port", str(self.api_port)])  # fmt: skip
+        self._spawn(
+            "redis",
+            [
+                "redis-server",
+                "--port",
+                str(redis_port),
+                "--bind",
+                "127.0.0.1",
+                "--save",
+                "",
+                "--appendonly",
+                "no",
+            ],
+        )
+        self._spawn(
+            "api",
+            [sys.executable, "-m", "handeye", "serve", "--host", "127.0.0.1", "--port", str(self.api_port)],
+        )
         for i in range(workers):
             self._spawn(f"worker{i}", [sys.executable, "-m", "worker"])
         self._wait_healthy(workers)
 
     def _spawn(self, name: str, argv: list[str]) -> None:
         log = open(self.workdir / f"{name}.log", "ab")
-        self.procs.append(subprocess.Popen(argv, cwd=REPO, env=self.env, stdout=log, stderr=subprocess.STDOUT))
+        self.procs.append(
+            subprocess.Popen(argv, cwd=REPO, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        )
 
     def _wait_healthy(self, workers: int) -> None:
         deadline = time.monotonic() + 120
@@ -188,7 +214,9 @@ def job_burst(stack: Stack, n_jobs: int, workers: int) -> dict:
     def submit(i: int) -> None:
         with httpx.Client(base_url=stack.base_url, timeout=60) as http:
             barrier.wait()
-            r = http.post("/jobs", json={**TINY_JOB, "seed": 100 + i}, headers={"Idempotency-Key": f"burst-{i}"})
+            r = http.post(
+                "/jobs", json={**TINY_JOB, "seed": 100 + i}, headers={"Idempotency-Key": f"burst-{i}"}
+            )
             answers[i] = r.status_code
             ids[i] = r.json().get("id") if r.status_code == 202 else None
 
@@ -206,8 +234,9 @@ def job_burst(stack: Stack, n_jobs: int, workers: int) -> dict:
     models = {j["model_id"] for j in jobs if j["model_id"]}
     run_s = [
         (datetime.fromisoformat(j["finished_at"]) - datetime.fromisoformat(j["started_at"])).total_seconds()
-        for j in jobs if j["started_at"] and j["finished_at"]
-    ]  # fmt: skip
+        for j in jobs
+        if j["started_at"] and j["finished_at"]
+    ]
     return {
         "jobs": n_jobs,
         "workers": workers,
@@ -250,13 +279,22 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             stack.stop()
 
-    result = {"machine": machine(), "model_success_rate": model["metrics"]["success_rate"],
-              "predict": predict, "burst": burst}  # fmt: skip
+    result = {
+        "machine": machine(),
+        "model_success_rate": model["metrics"]["success_rate"],
+        "predict": predict,
+        "burst": burst,
+    }
     p, b = predict, burst
-    print(f"/predict: {p['clients']} clients for {p['seconds']} s: {p['requests']} requests, {p['errors']} errors, "
-          f"{p['throughput_rps']} req/s, p50 {p['p50_ms']} ms, p99 {p['p99_ms']} ms, max {p['max_ms']} ms")
-    print(f"jobs: {b['jobs']} at once through {b['workers']} workers: {b['succeeded']} succeeded, {b['lost']} lost, "
-          f"{len(b['run_twice'])} run twice, {b['distinct_models']} models, {b['wall_s']} s")  # fmt: skip
+    print(
+        f"/predict: {p['clients']} clients for {p['seconds']} s: {p['requests']} requests, "
+        f"{p['errors']} errors, {p['throughput_rps']} req/s, p50 {p['p50_ms']} ms, p99 {p['p99_ms']} ms, "
+        f"max {p['max_ms']} ms"
+    )
+    print(
+        f"jobs: {b['jobs']} at once through {b['workers']} workers: {b['succeeded']} succeeded, "
+        f"{b['lost']} lost, {len(b['run_twice'])} run twice, {b['distinct_models']} models, {b['wall_s']} s"
+    )
     print(json.dumps(result))
     broken = p["errors"] or b["succeeded"] != b["jobs"] or b["lost"] or b["run_twice"] or b["attempts_over_1"]
     return 1 if broken else 0

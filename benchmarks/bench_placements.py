@@ -32,11 +32,11 @@ from typing import Any
 
 import torch
 
-from services.learning.policy import load_policy
-from services.task.camera import quaternion_from_R
 from services.learning.evaluation import evaluate, evaluate_placements
-from services.spec import CameraRange, JobSpec
+from services.learning.policy import load_policy
 from services.learning.training import train
+from services.spec import CameraRange, JobSpec
+from services.task.camera import quaternion_from_R
 
 SPAN = CameraRange(rotation_deg=20.0, position_m=0.1)
 # Beyond the trained range: where a fixed-camera policy's closed loop stops coping.
@@ -54,19 +54,24 @@ def trained(out: Path, name: str, spec: JobSpec, init=None) -> tuple[Any, dict[s
     folder.mkdir(parents=True, exist_ok=True)
     result.policy.save(folder / "policy.pt")
     (folder / "metrics.json").write_text(json.dumps(result.metrics, indent=1))
-    print(f"trained {name}: {result.metrics['episodes']} episodes, {time.perf_counter() - t0:.0f} s, "
-          f"stopped by {result.metrics['stopped_by']}", flush=True)  # fmt: skip
+    print(
+        f"trained {name}: {result.metrics['episodes']} episodes, {time.perf_counter() - t0:.0f} s, "
+        f"stopped by {result.metrics['stopped_by']}",
+        flush=True,
+    )
     return result.policy, result.metrics
 
 
-def episodes_to_success(spec: JobSpec, init=None, check_every: int = 250, cap_s: float = 300.0) -> dict[str, Any]:
+def episodes_to_success(
+    spec: JobSpec, init=None, check_every: int = 250, cap_s: float = 300.0
+) -> dict[str, Any]:
     """Training episodes until held-out success (300 targets, the validation seed) first reaches
     0.99 at the tolerance, checked before training and every ``check_every`` episodes."""
     from services.learning.training import learn
 
     if init is not None and evaluate(init, spec, 300, spec.eval_seed + 1)["success_rate"] >= 0.99:
         return {"episodes": 0, "seconds": 0.0}
-    state = {"episodes": 0, "next": check_every, "reached": None, "t": 0.0}
+    state: dict[str, Any] = {"episodes": 0, "next": check_every, "reached": None, "t": 0.0}
     resumed = time.perf_counter()
 
     def on_rollout(rollout, live) -> bool:
@@ -88,12 +93,17 @@ def episodes_to_success(spec: JobSpec, init=None, check_every: int = 250, cap_s:
 def moved_spec(base: JobSpec, seed: int, move_deg: float) -> JobSpec:
     camera = base.camera.pose()
     moved = camera.moved((move_deg, 0.0, 0.0), MOVE_M)
-    return base.model_copy(update={
-        "seed": seed,
-        "camera": base.camera.model_copy(update={
-            "position_m": tuple(moved.position_m), "quaternion_wxyz": tuple(quaternion_from_R(moved.R_base_cam)),
-        }),
-    })  # fmt: skip
+    return base.model_copy(
+        update={
+            "seed": seed,
+            "camera": base.camera.model_copy(
+                update={
+                    "position_m": tuple(moved.position_m),
+                    "quaternion_wxyz": tuple(quaternion_from_R(moved.R_base_cam)),
+                }
+            ),
+        }
+    )
 
 
 def main() -> None:
@@ -108,8 +118,11 @@ def main() -> None:
     parser.add_argument("--skip-warm-start", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print(f"machine: nproc {os.cpu_count()}, {platform.processor() or platform.machine()}, "
-          f"python {platform.python_version()}, load {os.getloadavg()}", flush=True)  # fmt: skip
+    print(
+        f"machine: nproc {os.cpu_count()}, {platform.processor() or platform.machine()}, "
+        f"python {platform.python_version()}, load {os.getloadavg()}",
+        flush=True,
+    )
     budget = {"max_seconds": args.max_seconds}
     fixed_spec = JobSpec.model_validate({"budget": budget})
     randomised_spec = JobSpec.model_validate({"budget": budget, "camera": {"randomise": SPAN.model_dump()}})
@@ -120,18 +133,26 @@ def main() -> None:
         policy, metrics = trained(args.out, name, spec)
         results[name] = {"training": metrics}
         for span in (SPAN, *WIDER):
-            unseen = evaluate_placements(policy, spec, span, args.placements, args.targets, args.placement_seed)
+            unseen = evaluate_placements(
+                policy, spec, span, args.placements, args.targets, args.placement_seed
+            )
             rows.append((name, metrics, span, unseen))
             results[name][f"unseen_{span.rotation_deg:g}deg_{span.position_m:g}m"] = unseen
-    print(f"\n{args.placements} unseen placements x {args.targets} targets, 3-D, 5 mm (the randomised "
-          f"model trained on +-{SPAN.rotation_deg:g} deg, +-{SPAN.position_m:g} m):\n")  # fmt: skip
-    print("| model | training episodes | training s | placements | success | median mm | p95 mm | "
-          "worst placement | placements < 0.95 |")  # fmt: skip
+    print(
+        f"\n{args.placements} unseen placements x {args.targets} targets, 3-D, 5 mm (the randomised "
+        f"model trained on +-{SPAN.rotation_deg:g} deg, +-{SPAN.position_m:g} m):\n"
+    )
+    print(
+        "| model | training episodes | training s | placements | success | median mm | p95 mm | "
+        "worst placement | placements < 0.95 |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for name, m, span, u in rows:
-        print(f"| {name} | {m['episodes']} | {m['train_seconds']:.0f} | +-{span.rotation_deg:g} deg, "
-              f"+-{span.position_m:g} m | {u['success_rate']:.3f} | {u['median_error_mm']:.2f} | "
-              f"{u['p95_error_mm']:.2f} | {u['placement_success_min']:.2f} | {u['placements_below_0.95']} |")  # fmt: skip
+        print(
+            f"| {name} | {m['episodes']} | {m['train_seconds']:.0f} | +-{span.rotation_deg:g} deg, "
+            f"+-{span.position_m:g} m | {u['success_rate']:.3f} | {u['median_error_mm']:.2f} | "
+            f"{u['p95_error_mm']:.2f} | {u['placement_success_min']:.2f} | {u['placements_below_0.95']} |"
+        )
 
     if not args.skip_warm_start:
         fixed_policy, _ = trained(args.out, "fixed", fixed_spec)
@@ -142,22 +163,36 @@ def main() -> None:
             _, scratch = trained(args.out, f"moved{args.move_deg:g}-scratch-{seed}", spec)
             _, warm = trained(args.out, f"moved{args.move_deg:g}-warm-{seed}", spec, init=fixed_policy)
             first = {"scratch": episodes_to_success(spec), "warm": episodes_to_success(spec, fixed_policy)}
-            runs.append({"seed": seed, "fixed_model_on_moved_camera": before, "scratch": scratch, "warm": warm,
-                         "to_0.99": first})  # fmt: skip
+            runs.append(
+                {
+                    "seed": seed,
+                    "fixed_model_on_moved_camera": before,
+                    "scratch": scratch,
+                    "warm": warm,
+                    "to_0.99": first,
+                }
+            )
         results["warm_start"] = runs
-        print(f"\nCamera turned {args.move_deg:g} deg about its x axis and moved {MOVE_M} m. 'to 0.99': training "
-              "episodes until held-out success first reaches 0.99 at 5 mm (300 targets, checked before "
-              "training and every 250 episodes); 'stop rule': until the default stop rule (0.99 and "
-              "median <= 2 mm on 500 targets):\n")  # fmt: skip
-        print("| seed | fixed model before (success, median mm) | scratch to 0.99 | warm to 0.99 | "
-              "scratch to stop rule | warm to stop rule | warm / scratch (stop rule) | warm held-out |")  # fmt: skip
+        print(
+            f"\nCamera turned {args.move_deg:g} deg about its x axis and moved {MOVE_M} m. 'to 0.99': "
+            "training episodes until held-out success first reaches 0.99 at 5 mm (300 targets, checked "
+            "before training and every 250 episodes); 'stop rule': until the default stop rule (0.99 and "
+            "median <= 2 mm on 500 targets):\n"
+        )
+        print(
+            "| seed | fixed model before (success, median mm) | scratch to 0.99 | warm to 0.99 | "
+            "scratch to stop rule | warm to stop rule | warm / scratch (stop rule) | warm held-out |"
+        )
         print("|---|---|---|---|---|---|---|---|")
         for r in runs:
             s, w, b, f = r["scratch"], r["warm"], r["fixed_model_on_moved_camera"], r["to_0.99"]
-            print(f"| {r['seed']} | {b['success_rate']:.3f}, {b['median_error_mm']:.2f} | "
-                  f"{f['scratch']['episodes']} | {f['warm']['episodes']} | {s['episodes']} ({s['train_seconds']:.0f} s) | "
-                  f"{w['episodes']} ({w['train_seconds']:.0f} s) | {w['episodes'] / s['episodes']:.3f} | "
-                  f"{w['success_rate']:.3f}, {w['median_error_mm']:.2f} mm |")  # fmt: skip
+            print(
+                f"| {r['seed']} | {b['success_rate']:.3f}, {b['median_error_mm']:.2f} | "
+                f"{f['scratch']['episodes']} | {f['warm']['episodes']} | "
+                f"{s['episodes']} ({s['train_seconds']:.0f} s) | "
+                f"{w['episodes']} ({w['train_seconds']:.0f} s) | {w['episodes'] / s['episodes']:.3f} | "
+                f"{w['success_rate']:.3f}, {w['median_error_mm']:.2f} mm |"
+            )
         ratio = statistics.median(r["warm"]["episodes"] / r["scratch"]["episodes"] for r in runs)
         print(f"\nmedian warm / scratch episodes to the stop rule: {ratio:.3f}")
     (args.out / "results.json").write_text(json.dumps(results, indent=1))

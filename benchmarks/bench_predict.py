@@ -17,6 +17,7 @@ import socket
 import sys
 import threading
 import time
+from typing import Any
 from urllib.parse import urlparse
 
 import httpx
@@ -60,7 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     max_seconds = min(args.max_seconds, MAX_SECONDS)
 
     with httpx.Client(base_url=args.base_url, timeout=30) as http:
-        model_id = args.model_id or next(iter(http.get("/models", params={"limit": 1}).json()["items"]), {}).get("id")
+        model_id = args.model_id or next(
+            iter(http.get("/models", params={"limit": 1}).json()["items"]), dict[str, Any]()
+        ).get("id")
         if model_id is None:
             print("no model registered yet: train one first (scripts/walkthrough.sh)", file=sys.stderr)
             return 1
@@ -102,7 +105,9 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     latencies_s.append(dt)
                     body = r.json()
-                    reached.extend([body["reached"]] if args.batch == 1 else [x["reached"] for x in body["results"]])
+                    reached.extend(
+                        [body["reached"]] if args.batch == 1 else [x["reached"] for x in body["results"]]
+                    )
 
     threads = [threading.Thread(target=client) for _ in range(args.clients)]
     for t in threads:
@@ -111,21 +116,25 @@ def main(argv: list[str] | None = None) -> int:
         t.join()
     wall_s = time.perf_counter() - t_start
     lat_ms = np.array(latencies_s) * 1000
-    print(json.dumps({
-        "base_url": args.base_url,
-        "model_id": model_id,
-        "clients": args.clients,
-        "batch": args.batch,
-        "requests_ok": len(latencies_s),
-        "errors": len(errors),
-        "first_error": errors[0] if errors else None,
-        "wall_s": round(wall_s, 3),
-        "latency_p50_ms": round(float(np.percentile(lat_ms, 50)), 3) if len(lat_ms) else None,
-        "latency_p99_ms": round(float(np.percentile(lat_ms, 99)), 3) if len(lat_ms) else None,
-        "throughput_rps": round(len(latencies_s) / wall_s, 1),
-        "targets_per_s": round(len(reached) / wall_s, 1),
-        "reached_fraction": round(float(np.mean(reached)), 4) if reached else None,
-    }))  # fmt: skip
+    print(
+        json.dumps(
+            {
+                "base_url": args.base_url,
+                "model_id": model_id,
+                "clients": args.clients,
+                "batch": args.batch,
+                "requests_ok": len(latencies_s),
+                "errors": len(errors),
+                "first_error": errors[0] if errors else None,
+                "wall_s": round(wall_s, 3),
+                "latency_p50_ms": round(float(np.percentile(lat_ms, 50)), 3) if len(lat_ms) else None,
+                "latency_p99_ms": round(float(np.percentile(lat_ms, 99)), 3) if len(lat_ms) else None,
+                "throughput_rps": round(len(latencies_s) / wall_s, 1),
+                "targets_per_s": round(len(reached) / wall_s, 1),
+                "reached_fraction": round(float(np.mean(reached)), 4) if reached else None,
+            }
+        )
+    )
     return 0 if not errors else 1
 
 

@@ -41,6 +41,7 @@ def bench_ik(rng):
     def run(calls):
         for i in range(calls):
             ik(goals[i % len(goals)], q_near)
+
     return median_us(run, 5_000)
 
 
@@ -61,6 +62,7 @@ def bench_move_to(sim, rng, move_m, moves=300):
         sim.reset(home_joints_rad(DIMENSION))
         for q_goal in q_goals[:calls]:
             steps.append(sim.move_to(q_goal))
+
     us = median_us(run, moves)
     sim.reset(home_joints_rad(DIMENSION))
     peak_speed = np.zeros(6)
@@ -80,14 +82,18 @@ def bench_move_to(sim, rng, move_m, moves=300):
 def main():
     rng = np.random.default_rng(0)
     sim = UR10Sim()
-    print(f"mj_step            {bench_mj_step(sim):7.2f} us/step "
-          f"(timestep {sim.model.opt.timestep * 1e3:.0f} ms)")
+    print(
+        f"mj_step            {bench_mj_step(sim):7.2f} us/step "
+        f"(timestep {sim.model.opt.timestep * 1e3:.0f} ms)"
+    )
     print(f"ik                 {bench_ik(rng):7.2f} us/call")
     for move_m in (0.17, 0.03, 0.003):
         us, steps, error_m, peak = bench_move_to(sim, rng, move_m)
-        print(f"move_to {move_m * 1e3:5.0f} mm   {us:7.1f} us/move, {steps:5.1f} substeps, "
-              f"max tip error {error_m * 1e3:.4f} mm, peak joint speed "
-              f"{np.array2string(peak, precision=2)} rad/s")
+        print(
+            f"move_to {move_m * 1e3:5.0f} mm   {us:7.1f} us/move, {steps:5.1f} substeps, "
+            f"max tip error {error_m * 1e3:.4f} mm, peak joint speed "
+            f"{np.array2string(peak, precision=2)} rad/s"
+        )
 
 
 if __name__ == "__main__":

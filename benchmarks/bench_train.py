@@ -15,25 +15,40 @@ import json
 import platform
 import statistics
 from dataclasses import asdict
+from typing import Any
 
 from services.learning.ppo import PPOConfig
 from services.learning.training import train
 
-RUNS = {
+RUNS: dict[str, dict[str, Any]] = {
     "1d-dass": {"dimension": 1},
     "2d-dass": {"dimension": 2},
     "3d-dass": {"dimension": 3},
-    "3d-static": {"dimension": 3, "shaping": {"reward": "static", "action": "static"},
-                  "budget": {"max_seconds": 300, "stop_at_success": None}},  # fmt: skip
+    "3d-static": {
+        "dimension": 3,
+        "shaping": {"reward": "static", "action": "static"},
+        "budget": {"max_seconds": 300, "stop_at_success": None},
+    },
     # Ablations of our PPO choices, one change each from the default.
     "3d-dass-gamma0.99": {"dimension": 3, "ppo": {"gamma": 0.99}},
     "3d-dass-learned-logstd": {"dimension": 3, "ppo": {"log_std_final": None}},
     # Our learner with Table 1's hyper-parameters exactly, for the same five minutes.
-    "3d-dass-table1": {"dimension": 3, "ppo": asdict(PPOConfig.table1()),
-                       "budget": {"max_seconds": 300, "stop_at_success": None}},  # fmt: skip
+    "3d-dass-table1": {
+        "dimension": 3,
+        "ppo": asdict(PPOConfig.table1()),
+        "budget": {"max_seconds": 300, "stop_at_success": None},
+    },
 }
-COLUMNS = ("success_rate", "median_error_mm", "p95_error_mm", "train_seconds", "episodes",
-           "env_steps", "env_steps_per_second", "stopped_by")  # fmt: skip
+COLUMNS = (
+    "success_rate",
+    "median_error_mm",
+    "p95_error_mm",
+    "train_seconds",
+    "episodes",
+    "env_steps",
+    "env_steps_per_second",
+    "stopped_by",
+)
 
 
 def main() -> None:

@@ -29,8 +29,13 @@ def _spec_from_args(args: argparse.Namespace):
     from services.spec import JobSpec
 
     raw: dict[str, Any] = json.loads(Path(args.spec).read_text()) if args.spec else {}
-    for flag, key in (("dimension", "dimension"), ("seed", "seed"), ("sim", "sim"),
-                      ("tolerance_m", "tolerance_m"), ("algorithm", "algorithm")):  # fmt: skip
+    for flag, key in (
+        ("dimension", "dimension"),
+        ("seed", "seed"),
+        ("sim", "sim"),
+        ("tolerance_m", "tolerance_m"),
+        ("algorithm", "algorithm"),
+    ):
         if getattr(args, flag) is not None:
             raw[key] = getattr(args, flag)
     for flag in ("reward", "action"):
@@ -45,22 +50,31 @@ def _spec_from_args(args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from services.outputs.plots import curve_title, plot_learning_curve
     from services.learning.training import train
+    from services.outputs.plots import curve_title, plot_learning_curve
 
     spec = _spec_from_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # The bar fills with the wall-time budget; training usually stops earlier, at the success goal.
-    bar = tqdm(total=round(spec.budget.max_seconds), unit="s", dynamic_ncols=True,
-               disable=args.quiet, bar_format="{l_bar}{bar}| {n:.0f}/{total}s budget{postfix}")  # fmt: skip
+    bar = tqdm(
+        total=round(spec.budget.max_seconds),
+        unit="s",
+        dynamic_ncols=True,
+        disable=args.quiet,
+        bar_format="{l_bar}{bar}| {n:.0f}/{total}s budget{postfix}",
+    )
 
     def progress(p: dict[str, Any]) -> None:
         bar.n = min(p["elapsed_s"], bar.total)
-        bar.set_postfix({
-            "episodes": p["episodes"], "steps": p["env_steps"],
-            "success": f"{p['rolling_success']:.3f}", "return": f"{p['mean_return']:.2f}",
-        })  # fmt: skip
+        bar.set_postfix(
+            {
+                "episodes": p["episodes"],
+                "steps": p["env_steps"],
+                "success": f"{p['rolling_success']:.3f}",
+                "return": f"{p['mean_return']:.2f}",
+            }
+        )
 
     init = _load_model(args.warm_start)[0] if args.warm_start else None
     result = train(spec, progress=progress, init=init)
@@ -94,8 +108,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from services.learning.experiment import QUICK, Grid, run_grid
 
     grid = QUICK if args.quick else Grid()
-    overrides = {name: getattr(args, name) for name in ("max_episodes", "max_seconds", "sim",
-                 "eval_episodes") if getattr(args, name) is not None}  # fmt: skip
+    overrides = {
+        name: getattr(args, name)
+        for name in ("max_episodes", "max_seconds", "sim", "eval_episodes")
+        if getattr(args, name) is not None
+    }
     for name in ("algorithms", "shapings", "dimensions", "seeds"):
         if getattr(args, name) is not None:
             overrides[name] = tuple(getattr(args, name))
@@ -135,17 +152,25 @@ def cmd_compare_calibration(args: argparse.Namespace) -> int:
     policy, spec = _load_model(args.model)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = compare(policy, spec, tuple(args.noise_mm), args.seeds, args.targets, args.touches,
-                   args.plate_radius_m)  # fmt: skip
+    rows = compare(
+        policy, spec, tuple(args.noise_mm), args.seeds, args.targets, args.touches, args.plate_radius_m
+    )
     (out / "calibration_rows.json").write_text(json.dumps(rows, indent=1))
-    command = (f"handeye compare-calibration --model {args.model} --out {args.out} --noise-mm "
-               f"{' '.join(f'{n:g}' for n in args.noise_mm)} --seeds {args.seeds} "
-               f"--targets {args.targets} --touches {args.touches} "
-               f"--plate-radius-m {args.plate_radius_m:g}")  # fmt: skip
+    command = (
+        f"handeye compare-calibration --model {args.model} --out {args.out} --noise-mm "
+        f"{' '.join(f'{n:g}' for n in args.noise_mm)} --seeds {args.seeds} "
+        f"--targets {args.targets} --touches {args.touches} "
+        f"--plate-radius-m {args.plate_radius_m:g}"
+    )
     table = markdown_table(rows)
     (out / "calibration.md").write_text(f"Made by `{command}`.\n\n{table}")
-    plot(rows, out / "calibration.png", f"Eye-to-hand calibration, simulated UR10: {args.targets} pairs or "
-         f"poses a run, plate rotation noise = noise / {args.plate_radius_m:g} m, medians of {args.seeds} seeds")
+    plot(
+        rows,
+        out / "calibration.png",
+        f"Eye-to-hand calibration, simulated UR10: {args.targets} pairs or "
+        f"poses a run, plate rotation noise = noise / {args.plate_radius_m:g} m, "
+        f"medians of {args.seeds} seeds",
+    )
     print(table + f"\n{out / 'calibration.md'}, calibration.png and calibration_rows.json written")
     return 0
 
@@ -158,9 +183,20 @@ def cmd_drive(args: argparse.Namespace) -> int:
     try:
         # The key is read here, not as the option's default, so --help never prints it.
         api_key = args.api_key or os.environ.get("HANDEYE_API_KEY") or None
-        report = drive(args.api, args.model, args.targets, args.camera_offset_deg, args.camera_offset_m,
-                       args.noise_mm, args.seed, args.touches, args.samples, api_key, args.dry_run,
-                       progress=not args.quiet)  # fmt: skip
+        report = drive(
+            args.api,
+            args.model,
+            args.targets,
+            args.camera_offset_deg,
+            args.camera_offset_m,
+            args.noise_mm,
+            args.seed,
+            args.touches,
+            args.samples,
+            api_key,
+            args.dry_run,
+            progress=not args.quiet,
+        )
     except (ServiceError, CellError, ValueError) as exc:
         print(f"handeye drive: {exc}", file=sys.stderr)
         return 2
@@ -196,8 +232,17 @@ def cmd_db_upgrade(args: argparse.Namespace) -> int:
     return 0
 
 
-_HEADLINE = ("success_rate", "median_error_mm", "p95_error_mm", "train_seconds", "episodes",
-             "env_steps", "mean_return", "return_variance", "stopped_by")  # fmt: skip
+_HEADLINE = (
+    "success_rate",
+    "median_error_mm",
+    "p95_error_mm",
+    "train_seconds",
+    "episodes",
+    "env_steps",
+    "mean_return",
+    "return_variance",
+    "stopped_by",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -232,8 +277,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     e.add_argument("--episodes", type=int, default=1000)
     e.add_argument("--seed", type=int, default=eval_seed)
-    e.add_argument("--placements", type=int, default=0,
-                   help="evaluate on this many random camera placements instead (unseen ones)")
+    e.add_argument(
+        "--placements",
+        type=int,
+        default=0,
+        help="evaluate on this many random camera placements instead (unseen ones)",
+    )
     e.add_argument("--targets", type=int, default=20, help="targets per placement")
     e.add_argument("--range-deg", type=float, default=20.0, help="placements: +- deg per camera axis")
     e.add_argument("--range-m", type=float, default=0.1, help="placements: +- m per base axis")
@@ -259,8 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     c.add_argument("--targets", type=int, default=200, help="episodes, one point pair each")
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--noise-mm", dest="noise_mm", type=float,
-                   help="camera noise per axis (default: the model's spec)")  # fmt: skip
+    c.add_argument(
+        "--noise-mm", dest="noise_mm", type=float, help="camera noise per axis (default: the model's spec)"
+    )
     c.add_argument("--touches", type=int, default=100, help="new targets of the touch test")
     c.set_defaults(func=cmd_calibrate)
 
@@ -271,44 +321,86 @@ def build_parser() -> argparse.ArgumentParser:
     cc.add_argument("--seeds", type=int, default=5, help="runs per noise level (medians reported)")
     cc.add_argument("--targets", type=int, default=200, help="pairs (ours) or poses (classical) a run")
     cc.add_argument("--touches", type=int, default=50, help="touch-test targets per run")
-    cc.add_argument("--plate-radius-m", dest="plate_radius_m", type=float, default=0.1,
-                    help="marker plate radius: its rotation noise is noise / radius (rad)")  # fmt: skip
+    cc.add_argument(
+        "--plate-radius-m",
+        dest="plate_radius_m",
+        type=float,
+        default=0.1,
+        help="marker plate radius: its rotation noise is noise / radius (rad)",
+    )
     cc.set_defaults(func=cmd_compare_calibration)
 
     dr = sub.add_parser(
-        "drive", help="drive a simulated cell with a hidden camera over the HTTP API, calibrate it (JSON)",
+        "drive",
+        help="drive a simulated cell with a hidden camera over the HTTP API, calibrate it (JSON)",
         description="The robot-side reference client: per target, movej home, then see, POST "
         "/models/{id}/act, movej until done or the model's max_steps; then POST /calibrations with "
         "the sightings and a touch test through /predict?mode=transform. The cell is a simulated UR10 "
         "in its own process whose camera is the model's moved by a random turn and shift drawn from "
         "--seed, never sent to the service; its truth scores every number. The last stdout line is "
-        "one JSON object; progress and per-target lines go to stderr.")  # fmt: skip
-    dr.add_argument("--api", default="http://127.0.0.1:8000",
-                    help="the service's base URL (default: %(default)s)")  # fmt: skip
+        "one JSON object; progress and per-target lines go to stderr.",
+    )
+    dr.add_argument(
+        "--api", default="http://127.0.0.1:8000", help="the service's base URL (default: %(default)s)"
+    )
     dr.add_argument("--model", required=True, help="model id (GET /models)")
-    dr.add_argument("--targets", type=int, default=50,
-                    help="episodes, one target each, uniform in the model's box (default: %(default)s)")
-    dr.add_argument("--camera-offset-deg", dest="camera_offset_deg", type=float, default=0.0,
-                    help="hidden camera: uniform +- this turn about each camera axis "
-                    "(default: %(default)s)")
-    dr.add_argument("--camera-offset-m", dest="camera_offset_m", type=float, default=0.0,
-                    help="hidden camera: uniform +- this shift along each base axis "
-                    "(default: %(default)s)")
-    dr.add_argument("--noise-mm", dest="noise_mm", type=float, default=0.0,
-                    help="camera noise, std per axis of each seen point; also sent to /act, which "
-                    "allows for it in done (default: %(default)s)")  # fmt: skip
-    dr.add_argument("--seed", type=int, default=0,
-                    help="seeds the placement, targets, touches and camera noise (default: %(default)s)")
-    dr.add_argument("--touches", type=int, default=20,
-                    help="new targets of the touch test after calibrating (default: %(default)s)")
-    dr.add_argument("--samples", choices=["all", "final"], default="all",
-                    help="calibration pairs: every settled pose's sighting, or each episode's last "
-                    "(default: %(default)s)")  # fmt: skip
-    dr.add_argument("--api-key", dest="api_key",
-                    help="X-API-Key for POST /calibrations (default: $HANDEYE_API_KEY)")  # fmt: skip
-    dr.add_argument("--dry-run", dest="dry_run", action="store_true",
-                    help="print each joint goal instead of moving (what to run first on a real cell); "
-                    "the arm stays home, so calibration and touch test are skipped")  # fmt: skip
+    dr.add_argument(
+        "--targets",
+        type=int,
+        default=50,
+        help="episodes, one target each, uniform in the model's box (default: %(default)s)",
+    )
+    dr.add_argument(
+        "--camera-offset-deg",
+        dest="camera_offset_deg",
+        type=float,
+        default=0.0,
+        help="hidden camera: uniform +- this turn about each camera axis (default: %(default)s)",
+    )
+    dr.add_argument(
+        "--camera-offset-m",
+        dest="camera_offset_m",
+        type=float,
+        default=0.0,
+        help="hidden camera: uniform +- this shift along each base axis (default: %(default)s)",
+    )
+    dr.add_argument(
+        "--noise-mm",
+        dest="noise_mm",
+        type=float,
+        default=0.0,
+        help="camera noise, std per axis of each seen point; also sent to /act, which "
+        "allows for it in done (default: %(default)s)",
+    )
+    dr.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seeds the placement, targets, touches and camera noise (default: %(default)s)",
+    )
+    dr.add_argument(
+        "--touches",
+        type=int,
+        default=20,
+        help="new targets of the touch test after calibrating (default: %(default)s)",
+    )
+    dr.add_argument(
+        "--samples",
+        choices=["all", "final"],
+        default="all",
+        help="calibration pairs: every settled pose's sighting, or each episode's last "
+        "(default: %(default)s)",
+    )
+    dr.add_argument(
+        "--api-key", dest="api_key", help="X-API-Key for POST /calibrations (default: $HANDEYE_API_KEY)"
+    )
+    dr.add_argument(
+        "--dry-run",
+        dest="dry_run",
+        action="store_true",
+        help="print each joint goal instead of moving (what to run first on a real cell); "
+        "the arm stays home, so calibration and touch test are skipped",
+    )
     dr.add_argument("--quiet", action="store_true", help="no progress bar or per-target lines")
     dr.set_defaults(func=cmd_drive)
 

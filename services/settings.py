@@ -83,7 +83,7 @@ class Settings(BaseSettings):
     sqlite_busy_timeout_s: float = Field(30.0, gt=0)
 
     @model_validator(mode="after")
-    def _defaults(self) -> "Settings":
+    def _defaults(self) -> Settings:
         if not self.database_url:
             self.database_url = f"sqlite:///{(self.data_dir / 'handeye.sqlite3').resolve()}"
         if not self.api_key:  # compose passes an unset variable through as ""
@@ -93,7 +93,9 @@ class Settings(BaseSettings):
     def job_timeout_s(self, max_seconds: float, eval_episodes: int) -> int:
         # A calibration target is one more episode and a touch one movej: each gets an
         # evaluation episode's allowance, as the recorded episodes do.
-        episodes = eval_episodes + self.recorded_episodes + self.calibration_targets + self.calibration_touches
+        episodes = (
+            eval_episodes + self.recorded_episodes + self.calibration_targets + self.calibration_touches
+        )
         return int(max_seconds + self.job_timeout_margin_s + self.job_timeout_per_eval_episode_s * episodes)
 
 

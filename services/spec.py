@@ -8,7 +8,7 @@ controller's DH base frame); lengths are metres unless a name says otherwise.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -17,7 +17,8 @@ from services.task.camera import CameraPose
 
 # ppo: ours, the paper's. The rest are Stable-Baselines3's, on the same env (services/learning/baselines.py);
 # services.learning.training.LEARNERS has one learner for each.
-ALGORITHMS = ("ppo", "sac", "ddpg", "sb3-ppo")
+Algorithm = Literal["ppo", "sac", "ddpg", "sb3-ppo"]
+ALGORITHMS: tuple[str, ...] = get_args(Algorithm)
 ShapingKind = Literal["static", "adaptive", "dass"]
 
 # A camera on a stand across the cell, 1.7 m from the centre of the 3-D box, looking down at it
@@ -148,8 +149,8 @@ class Box(_Strict):
     hi: tuple[float, float, float]
 
     @model_validator(mode="after")
-    def _ordered(self) -> "Box":
-        for i, (lo, hi) in enumerate(zip(self.lo, self.hi)):
+    def _ordered(self) -> Box:
+        for i, (lo, hi) in enumerate(zip(self.lo, self.hi, strict=True)):
             if lo > hi:
                 raise ValueError(f"lo[{i}]={lo} is above hi[{i}]={hi}")
         return self
@@ -177,7 +178,7 @@ class WarmStart(_Strict):
 
 class JobSpec(_Strict):
     dimension: int = Field(3, ge=1, le=3, description="target-space dimension (paper's boxes)")
-    algorithm: Literal[ALGORITHMS] = "ppo"  # type: ignore[valid-type]
+    algorithm: Algorithm = "ppo"
     shaping: Shaping = Shaping()
     camera: CameraSpec = CameraSpec()
     tolerance_m: float = Field(0.005, gt=0, le=0.1, description="success when TTD <= this")
@@ -195,12 +196,10 @@ class JobSpec(_Strict):
         default_factory=BaselineConfigs, description="SB3 peers' hyper-parameters, by algorithm"
     )
     warm_start: WarmStart | None = Field(None, description="service only: fine-tune a registered model")
-    retries: int = Field(
-        0, ge=0, le=1, description="service only: run again once if the worker dies mid-job"
-    )
+    retries: int = Field(0, ge=0, le=1, description="service only: run again once if the worker dies mid-job")
 
     @model_validator(mode="after")
-    def _warm_start_is_ours(self) -> "JobSpec":
+    def _warm_start_is_ours(self) -> JobSpec:
         if self.warm_start is not None and self.algorithm != "ppo":
             raise ValueError(
                 f"warm_start is for algorithm 'ppo' (ours); this job's algorithm is {self.algorithm!r}"

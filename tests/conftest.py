@@ -14,8 +14,9 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
+from typing import Any
 
 import httpx
 import pytest
@@ -29,6 +30,7 @@ from tests.jobs import SMALL_JOB, TINY_JOB  # noqa: F401  (the tests import them
 REPO = Path(__file__).resolve().parents[1]
 REDIS_URL = f"redis://127.0.0.1:6379/{os.environ.get('HANDEYE_TEST_REDIS_DB', '13')}"
 PG_ADMIN_URL = os.environ.get("HANDEYE_TEST_PG_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/postgres")
+
 
 @pytest.fixture
 def queue_name() -> Iterator[str]:
@@ -56,7 +58,8 @@ def service_env(data_dir: Path, database_url: str, queue_name: str, **extra: str
 @pytest.fixture
 def settings(tmp_path: Path, queue_name: str) -> Settings:
     env = service_env(tmp_path, "", queue_name)
-    return Settings(**{k.removeprefix("HANDEYE_").lower(): v for k, v in env.items()})
+    values: dict[str, Any] = {k.removeprefix("HANDEYE_").lower(): v for k, v in env.items()}
+    return Settings(**values)
 
 
 @pytest.fixture
@@ -114,20 +117,42 @@ def register_untrained_model(sessions, spec_json: dict, calibration: dict | None
     spec = JobSpec.model_validate(spec_json)
     weights = io.BytesIO()
     untrained_policy(spec).save(weights)
-    metrics = {"success_rate": 0.0, "median_error_mm": 50.0, "p95_error_mm": 90.0, "mean_return": 0.0,
-               "return_variance": 0.0, "train_seconds": 0.0, "episodes": 0}  # fmt: skip
+    metrics = {
+        "success_rate": 0.0,
+        "median_error_mm": 50.0,
+        "p95_error_mm": 90.0,
+        "mean_return": 0.0,
+        "return_variance": 0.0,
+        "train_seconds": 0.0,
+        "episodes": 0,
+    }
     with sessions() as session:
         job = jobs.create_job(session, spec.model_dump(mode="json"), None, 1)
         session.commit()
         attempt = jobs.claim(session, job.id, "test")
-        model_id = jobs.succeed(session, job.id, attempt, jobs.Registration(
-            algorithm="ppo", dimension=spec.dimension, spec=spec.model_dump(mode="json"),
-            metrics=metrics, curve={}, geometry=model_geometry(spec), weights=weights.getvalue(),
-            artifacts={"curve.png": ("image/png", b"\x89PNG fake"),
-                       "recording.mcap": ("application/octet-stream", b"mcap")},
-            progress={}, calibration=calibration,
-        ))  # fmt: skip
+        assert attempt is not None
+        model_id = jobs.succeed(
+            session,
+            job.id,
+            attempt,
+            jobs.Registration(
+                algorithm="ppo",
+                dimension=spec.dimension,
+                spec=spec.model_dump(mode="json"),
+                metrics=metrics,
+                curve={},
+                geometry=model_geometry(spec),
+                weights=weights.getvalue(),
+                artifacts={
+                    "curve.png": ("image/png", b"\x89PNG fake"),
+                    "recording.mcap": ("application/octet-stream", b"mcap"),
+                },
+                progress={},
+                calibration=calibration,
+            ),
+        )
         session.commit()
+    assert model_id is not None
     return model_id
 
 
@@ -142,8 +167,17 @@ class RedisServer:
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> None:
-        argv = ["redis-server", "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
-                "--appendonly", "no"]  # fmt: skip
+        argv = [
+            "redis-server",
+            "--port",
+            str(self.port),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            "",
+            "--appendonly",
+            "no",
+        ]
         log = open(self.log_dir / f"redis-{self.port}.log", "ab")
         self.proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 10

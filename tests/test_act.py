@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from services.learning.policy import load_policy
+from services.robot import kinematics
 from services.serving import closed_loop
 from services.serving.closed_loop import DONE_CONFIDENCE, done_threshold_m
 from services.task.env import HandEyeEnv
-from services.robot import kinematics
 from tests.conftest import register_untrained_model
 
 SPEC_3D = {"dimension": 3, "sim": "physics", "eval_episodes": 10}
@@ -51,13 +51,16 @@ def _home_env(client, model_id: str, spec: dict, near_home_m=None):
     return env, policy, obs
 
 
-@pytest.mark.parametrize(("sim", "dimension"), [("physics", 3), ("kinematic", 3), ("physics", 2), ("physics", 1)])
+@pytest.mark.parametrize(
+    ("sim", "dimension"), [("physics", 3), ("kinematic", 3), ("physics", 2), ("physics", 1)]
+)
 def test_an_episode_through_act_gives_the_environments_joint_goals(client, sim, dimension):
     spec = {**SPEC_3D, "sim": sim, "dimension": dimension}
     model_id = register_untrained_model(client.app.state.sessions, spec)
     env, policy, obs = _home_env(client, model_id, spec)
-    prev_action = None
-    for step in range(env.job.max_steps):
+    prev_action, steps = None, 0
+    for _ in range(env.job.max_steps):
+        steps += 1
         answer = client.post(f"/models/{model_id}/act", json=_body(env, prev_action))
         assert answer.status_code == 200, answer.text
         move = answer.json()
@@ -70,7 +73,7 @@ def test_an_episode_through_act_gives_the_environments_joint_goals(client, sim, 
         prev_action = move["action"]
         if terminated or truncated:
             break
-    assert step == env.job.max_steps - 1  # an untrained policy: the whole episode was compared
+    assert steps == env.job.max_steps  # an untrained policy: the whole episode was compared
 
 
 def test_done_when_the_seen_tip_is_on_the_target(client, model_3d):

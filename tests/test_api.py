@@ -74,7 +74,11 @@ def test_nan_and_inf_anywhere(client, body, field):
     "shaping, field, words",
     [
         ({"reward_gains": [10, 20, 15, 80]}, "shaping.reward_gains", ("DASS rule", "must not fall")),
-        ({"action_gains_m": [0.1, 0.05, 0.06, 0.01]}, "shaping.action_gains_m", ("DASS rule", "must not grow")),
+        (
+            {"action_gains_m": [0.1, 0.05, 0.06, 0.01]},
+            "shaping.action_gains_m",
+            ("DASS rule", "must not grow"),
+        ),
         ({"thresholds_m": [0.1, 0.2, 0.05]}, "shaping.thresholds_m", ("strictly decreasing",)),
         ({"thresholds_m": [0.1, 0.05, -0.01]}, "shaping.thresholds_m", ("positive",)),
     ],
@@ -112,9 +116,17 @@ def test_unknown_field_and_bad_json_are_422_not_500(client):
 
 @pytest.mark.parametrize(
     "body",
-    ["null", '"x"', '{"ppo": {"n_envs": 1e9}}', '{"seed": 1.5}', '{"target_box_m": {"lo": [1,1,1], "hi": [0,0,0]}}',
-     '{"max_steps": "lots"}', '{"camera": {"position_m": [100, 0, 0]}}', '{"retries": 2}'],
-)  # fmt: skip
+    [
+        "null",
+        '"x"',
+        '{"ppo": {"n_envs": 1e9}}',
+        '{"seed": 1.5}',
+        '{"target_box_m": {"lo": [1,1,1], "hi": [0,0,0]}}',
+        '{"max_steps": "lots"}',
+        '{"camera": {"position_m": [100, 0, 0]}}',
+        '{"retries": 2}',
+    ],
+)
 def test_more_bad_bodies_never_500(client, body):
     r = post_raw(client, body)
     assert r.status_code == 422, r.text
@@ -145,7 +157,9 @@ def test_idempotency_key(client):
     assert again.headers["location"] == first.headers["location"]
     other = client.post("/jobs", json={**GOOD, "seed": 7}, headers={"Idempotency-Key": "k-1"})
     assert_422(other, "idempotency-key", "different body")
-    assert client.post("/jobs", json=GOOD, headers={"Idempotency-Key": "k-2"}).json()["id"] != first.json()["id"]
+    assert (
+        client.post("/jobs", json=GOOD, headers={"Idempotency-Key": "k-2"}).json()["id"] != first.json()["id"]
+    )
     assert client.get("/jobs").json()["total"] == 2
 
 
@@ -172,11 +186,18 @@ def test_cancel_queued_then_cancel_again_is_409(client):
 
 @pytest.mark.parametrize(
     "method, path",
-    [("get", "/jobs/nope"), ("post", "/jobs/nope/cancel"), ("get", "/jobs/nope/recording.mcap"),
-     ("get", "/models/nope"), ("get", "/models/nope/weights"), ("get", "/models/nope/curve.png"),
-     ("get", "/models/nope/calibration"), ("get", "/predict?model_id=nope&target=0,0,0"),
-     ("get", "/predict?model_id=nope&target=0,0,0&mode=transform")],
-)  # fmt: skip
+    [
+        ("get", "/jobs/nope"),
+        ("post", "/jobs/nope/cancel"),
+        ("get", "/jobs/nope/recording.mcap"),
+        ("get", "/models/nope"),
+        ("get", "/models/nope/weights"),
+        ("get", "/models/nope/curve.png"),
+        ("get", "/models/nope/calibration"),
+        ("get", "/predict?model_id=nope&target=0,0,0"),
+        ("get", "/predict?model_id=nope&target=0,0,0&mode=transform"),
+    ],
+)
 def test_unknown_ids_are_404(client, method, path):
     r = getattr(client, method)(path)
     assert r.status_code == 404 and "nope" in r.json()["detail"]
@@ -229,10 +250,19 @@ def test_healthz_503_when_redis_is_down(settings):
 def test_openapi_docs(client):
     assert client.get("/docs").status_code == 200
     paths = client.get("/openapi.json").json()["paths"]
-    for path in ("/jobs", "/jobs/{job_id}", "/jobs/{job_id}/cancel", "/jobs/{job_id}/recording.mcap",
-                 "/models", "/models/{model_id}", "/models/{model_id}/weights",
-                 "/models/{model_id}/curve.png", "/models/{model_id}/calibration", "/predict",
-                 "/healthz"):  # fmt: skip
+    for path in (
+        "/jobs",
+        "/jobs/{job_id}",
+        "/jobs/{job_id}/cancel",
+        "/jobs/{job_id}/recording.mcap",
+        "/models",
+        "/models/{model_id}",
+        "/models/{model_id}/weights",
+        "/models/{model_id}/curve.png",
+        "/models/{model_id}/calibration",
+        "/predict",
+        "/healthz",
+    ):
         assert path in paths, path
 
 
@@ -246,21 +276,46 @@ def model_id(client) -> str:
     policy = Policy(ActorCritic(4, 1), spec.model_dump(mode="json"))
     weights = io.BytesIO()
     policy.save(weights)
-    curve = {"window": 20, "episode": [20, 40], "success_rate": [0.1, 0.2],
-             "success_rate_smoothed": [0.1, 0.15], "mean_return": [1.0, 2.0],
-             "mean_return_smoothed": [1.0, 1.5]}  # fmt: skip
-    metrics = {"success_rate": 0.0, "median_error_mm": 50.0, "p95_error_mm": 90.0, "mean_return": 1.5,
-               "return_variance": 0.25, "train_seconds": 1.0, "episodes": 40}  # fmt: skip
+    curve = {
+        "window": 20,
+        "episode": [20, 40],
+        "success_rate": [0.1, 0.2],
+        "success_rate_smoothed": [0.1, 0.15],
+        "mean_return": [1.0, 2.0],
+        "mean_return_smoothed": [1.0, 1.5],
+    }
+    metrics = {
+        "success_rate": 0.0,
+        "median_error_mm": 50.0,
+        "p95_error_mm": 90.0,
+        "mean_return": 1.5,
+        "return_variance": 0.25,
+        "train_seconds": 1.0,
+        "episodes": 40,
+    }
     with client.app.state.sessions() as session:
         job = jobs.create_job(session, spec.model_dump(mode="json"), None, 1)
         session.commit()
         attempt = jobs.claim(session, job.id, "test")
-        mid = jobs.succeed(session, job.id, attempt, jobs.Registration(
-            algorithm="ppo", dimension=1, spec=spec.model_dump(mode="json"), metrics=metrics,
-            curve=curve, geometry=model_geometry(spec), weights=weights.getvalue(),
-            artifacts={"curve.png": ("image/png", b"\x89PNG fake")}, progress={"episodes": 40},
-        ))  # fmt: skip
+        assert attempt is not None
+        mid = jobs.succeed(
+            session,
+            job.id,
+            attempt,
+            jobs.Registration(
+                algorithm="ppo",
+                dimension=1,
+                spec=spec.model_dump(mode="json"),
+                metrics=metrics,
+                curve=curve,
+                geometry=model_geometry(spec),
+                weights=weights.getvalue(),
+                artifacts={"curve.png": ("image/png", b"\x89PNG fake")},
+                progress={"episodes": 40},
+            ),
+        )
         session.commit()
+    assert mid is not None
     return mid
 
 
@@ -275,8 +330,20 @@ def _target(client, model_id: str, fraction: float) -> str:
 
 def test_model_has_the_contract_fields(client, model_id):
     m = client.get(f"/models/{model_id}").json()
-    for key in ("id", "job_id", "algorithm", "dimension", "spec", "metrics", "camera_pose_base",
-                "target_box_base_m", "tool_offset_m", "weights_sha256", "created_at", "base_pose_world"):  # fmt: skip
+    for key in (
+        "id",
+        "job_id",
+        "algorithm",
+        "dimension",
+        "spec",
+        "metrics",
+        "camera_pose_base",
+        "target_box_base_m",
+        "tool_offset_m",
+        "weights_sha256",
+        "created_at",
+        "base_pose_world",
+    ):
         assert key in m, key
     assert set(m["camera_pose_base"]) == {"position_m", "quaternion_wxyz"}
     assert set(m["target_box_base_m"]) == {"lo", "hi"}
@@ -289,7 +356,15 @@ def test_predict_answers_the_contract(client, model_id):
     r = client.get("/predict", params={"model_id": model_id, "target": _target(client, model_id, 0.3)})
     assert r.status_code == 200, r.text
     a = r.json()
-    for key in ("model_id", "joint_goals_rad", "tip_base_m", "target_base_m", "steps", "reached", "final_error_m"):
+    for key in (
+        "model_id",
+        "joint_goals_rad",
+        "tip_base_m",
+        "target_base_m",
+        "steps",
+        "reached",
+        "final_error_m",
+    ):
         assert key in a
     assert len(a["joint_goals_rad"]) == 6 and all(math.isfinite(q) for q in a["joint_goals_rad"])
     assert a["reached"] or "mm from the target" in a["detail"]  # an untrained policy usually misses
@@ -304,11 +379,16 @@ def test_predict_target_out_of_reach_is_422_with_reason(client, model_id):
 
 @pytest.mark.parametrize(
     "params, field",
-    [({"target": "1,2"}, "target"), ({"target": "1,2,nan"}, "target"), ({"target": "a,b,c"}, "target"),
-     ({"target": "0,0,inf"}, "target"), ({"camera_position_m": "0,0,1"}, "camera_quaternion_wxyz"),
-     ({"camera_position_m": "0,0,1", "camera_quaternion_wxyz": "0,0,0,0"}, "camera_quaternion_wxyz"),
-     ({"camera_position_m": "0,nan,1", "camera_quaternion_wxyz": "1,0,0,0"}, "camera_position_m")],
-)  # fmt: skip
+    [
+        ({"target": "1,2"}, "target"),
+        ({"target": "1,2,nan"}, "target"),
+        ({"target": "a,b,c"}, "target"),
+        ({"target": "0,0,inf"}, "target"),
+        ({"camera_position_m": "0,0,1"}, "camera_quaternion_wxyz"),
+        ({"camera_position_m": "0,0,1", "camera_quaternion_wxyz": "0,0,0,0"}, "camera_quaternion_wxyz"),
+        ({"camera_position_m": "0,nan,1", "camera_quaternion_wxyz": "1,0,0,0"}, "camera_position_m"),
+    ],
+)
 def test_predict_bad_query_is_422(client, model_id, params, field):
     params = {"model_id": model_id, "target": "0,0,0", **params}
     assert_422(client.get("/predict", params=params), field)
@@ -316,11 +396,14 @@ def test_predict_bad_query_is_422(client, model_id, params, field):
 
 def test_predict_batch_bad_body_is_422(client, model_id):
     assert_422(client.post("/predict", json={"model_id": model_id, "targets_cam_m": []}), "targets_cam_m")
-    body = '{"model_id": "%s", "targets_cam_m": [[0, NaN, 0]]}' % model_id
+    body = f'{{"model_id": "{model_id}", "targets_cam_m": [[0, NaN, 0]]}}'
     r = client.post("/predict", content=body, headers={"content-type": "application/json"})
     assert_422(r, "targets_cam_m.0.1", "finite")
-    moved = {"model_id": model_id, "targets_cam_m": [[0, 0, 0]],
-             "camera": {"position_m": [0, 0, 0], "quaternion_wxyz": [2, 0, 0, 0]}}  # fmt: skip
+    moved = {
+        "model_id": model_id,
+        "targets_cam_m": [[0, 0, 0]],
+        "camera": {"position_m": [0, 0, 0], "quaternion_wxyz": [2, 0, 0, 0]},
+    }
     assert_422(client.post("/predict", json=moved), "camera.quaternion_wxyz", "unit quaternion")
 
 
@@ -334,10 +417,15 @@ def test_predict_with_a_moved_camera(client, model_id):
     eye = np.array([1.0, -1.5, 1.2])
     q = quaternion_from_R(look_at(eye, p_base))
     cam = CameraPose.from_quaternion(eye, q)
-    r = client.get("/predict", params={
-        "model_id": model_id, "target": ",".join(map(str, cam.to_camera(p_base))),
-        "camera_position_m": ",".join(map(str, eye)), "camera_quaternion_wxyz": ",".join(map(str, q)),
-    })  # fmt: skip
+    r = client.get(
+        "/predict",
+        params={
+            "model_id": model_id,
+            "target": ",".join(map(str, cam.to_camera(p_base))),
+            "camera_position_m": ",".join(map(str, eye)),
+            "camera_quaternion_wxyz": ",".join(map(str, q)),
+        },
+    )
     assert r.status_code == 200, r.text
     np.testing.assert_allclose(r.json()["target_base_m"], p_base, atol=1e-9)
 

@@ -21,10 +21,20 @@ ALLOWED: dict[str, set[str]] = {
     "services.settings": set(),
     "services.task": {"services.task", "services.robot", "services.spec"},
     "services.learning": {"services.learning", "services.task", "services.robot", "services.spec"},
-    "services.calibration": {"services.calibration", "services.learning", "services.task", "services.robot", "services.spec"},
+    "services.calibration": {
+        "services.calibration",
+        "services.learning",
+        "services.task",
+        "services.robot",
+        "services.spec",
+    },
     "services.outputs": {"services.outputs", "services.task", "services.robot", "services.spec"},
     "services.serving": {
-        "services.serving", "services.calibration", "services.learning", "services.task", "services.robot",
+        "services.serving",
+        "services.calibration",
+        "services.learning",
+        "services.task",
+        "services.robot",
         "services.spec",
     },
     "services.registry": {"services.registry", "services.spec"},
@@ -73,7 +83,9 @@ def test_every_import_points_the_allowed_way():
             for line, target in _imports(path):
                 # "from services.task import env" names the package too: judge the module it names.
                 if not _allowed(target, allowed):
-                    violations.append(f"{path.relative_to(REPO)}:{line}: {module} imports {target} ({owner} may not)")
+                    violations.append(
+                        f"{path.relative_to(REPO)}:{line}: {module} imports {target} ({owner} may not)"
+                    )
     assert not violations, "\n".join(violations)
 
 

@@ -6,12 +6,12 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from services.learning.policy import load_policy
 from services.learning.baselines import SB3Policy
 from services.learning.configs import DDPGConfig, SACConfig
+from services.learning.policy import load_policy
+from services.learning.training import train
 from services.serving.predict import load_model, predict
 from services.spec import JobSpec
-from services.learning.training import train
 
 PEERS = ("sac", "ddpg", "sb3-ppo")
 # Reports every 256 env steps so a tiny episode budget still ends after a few reports.

@@ -16,6 +16,7 @@ import json
 
 import torch
 
+from services.learning import ppo
 from services.learning.training import train
 
 SPEC = {
@@ -39,6 +40,7 @@ PINNED = {
 def pinned_values() -> dict:
     torch.set_num_threads(1)
     result = train(SPEC)
+    assert isinstance(result.policy, ppo.Policy)
     digest = hashlib.sha256()
     for name, tensor in result.policy.net.state_dict().items():
         digest.update(name.encode())

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from handeye.cli import main
+from services.calibration.classical import MIN_ROTATION_DEG, classical_estimates, plate_mount, sample_poses
 from services.calibration.fit import DegeneratePoints, fit_rigid, kabsch, pose_errors, transform
 from services.calibration.from_policy import calibrate
-from services.calibration.classical import MIN_ROTATION_DEG, classical_estimates, plate_mount, sample_poses
-from handeye.cli import main
-from services.task.env import HandEyeEnv
+from services.learning.training import train
 from services.robot.kinematics import flange_pose
 from services.spec import JobSpec
-from services.learning.training import train
+from services.task.env import HandEyeEnv
 
 
 def random_transform(rng: np.random.Generator) -> np.ndarray:
@@ -133,21 +133,35 @@ def test_classical_poses_are_distinct_in_orientation():
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory) -> str:
     """A 3-D policy trained for a few seconds: poor, but tip-paired calibration needs only spread."""
-    spec = JobSpec.model_validate({
-        "sim": "kinematic", "eval_episodes": 10, "ppo": {"rollout_steps": 1024},
-        "budget": {"max_episodes": 300, "stop_at_success": None},
-    })  # fmt: skip
+    spec = JobSpec.model_validate(
+        {
+            "sim": "kinematic",
+            "eval_episodes": 10,
+            "ppo": {"rollout_steps": 1024},
+            "budget": {"max_episodes": 300, "stop_at_success": None},
+        }
+    )
     out = tmp_path_factory.mktemp("model")
     train(spec).policy.save(out / "policy.pt")
     return str(out)
 
 
 def test_cli_calibrate_prints_the_report(tiny_model, capsys):
-    code = main(["calibrate", "--model", tiny_model, "--targets", "40", "--touches", "5", "--noise-mm", "0.5"])
+    code = main(
+        ["calibrate", "--model", tiny_model, "--targets", "40", "--touches", "5", "--noise-mm", "0.5"]
+    )
     assert code == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    required = {"T_base_cam", "rotation_error_deg", "translation_error_mm", "residual_rms_mm",
-                "touch_median_error_mm", "touch_p95_error_mm", "inliers", "pairs_used"}  # fmt: skip
+    required = {
+        "T_base_cam",
+        "rotation_error_deg",
+        "translation_error_mm",
+        "residual_rms_mm",
+        "touch_median_error_mm",
+        "touch_p95_error_mm",
+        "inliers",
+        "pairs_used",
+    }
     assert required <= report.keys()
     T = np.array(report["T_base_cam"])
     assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
@@ -156,11 +170,34 @@ def test_cli_calibrate_prints_the_report(tiny_model, capsys):
 
 def test_cli_compare_calibration_writes_table_and_plot(tiny_model, tmp_path, capsys):
     out = tmp_path / "compare"
-    argv = ["compare-calibration", "--model", tiny_model, "--out", str(out), "--noise-mm", "0", "0.5",
-            "--seeds", "1", "--targets", "12", "--touches", "2"]  # fmt: skip
+    argv = [
+        "compare-calibration",
+        "--model",
+        tiny_model,
+        "--out",
+        str(out),
+        "--noise-mm",
+        "0",
+        "0.5",
+        "--seeds",
+        "1",
+        "--targets",
+        "12",
+        "--touches",
+        "2",
+    ]
     assert main(argv) == 0
     table = (out / "calibration.md").read_text()
-    for method in ("ours: policy, tip-paired", "Tsai", "Park", "Horaud", "Andreff", "Daniilidis", "Shah", "Li"):
+    for method in (
+        "ours: policy, tip-paired",
+        "Tsai",
+        "Park",
+        "Horaud",
+        "Andreff",
+        "Daniilidis",
+        "Shah",
+        "Li",
+    ):
         assert f"| {method} |" in table
     assert (out / "calibration.png").stat().st_size > 10_000
     rows = json.loads((out / "calibration_rows.json").read_text())

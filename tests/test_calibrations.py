@@ -21,14 +21,14 @@ from sqlalchemy.exc import IntegrityError
 
 from api.main import create_app
 from services.calibration.fit import pose_errors
-from services.task.camera import CameraPose, quaternion_from_R
-from services.task.env import target_box
 from services.registry.client_calibrations import create_calibration, get_calibration
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
 from services.registry.trained_models import get_model, load_weights
 from services.robot import kinematics, workspace
 from services.spec import CameraSpec, JobSpec
+from services.task.camera import CameraPose, quaternion_from_R
+from services.task.env import target_box
 from tests.conftest import register_untrained_model
 
 KEY = "calibration key"
@@ -43,7 +43,11 @@ def true_camera(rotation_deg=(5, -3, 8), offset_m=(0.05, 0, -0.02)) -> CameraPos
 
 
 def cell_samples(
-    camera: CameraPose, seed: int, n: int = 60, noise_m: float = NOISE_M, tool_offset_m=kinematics.TOOL_OFFSET_M
+    camera: CameraPose,
+    seed: int,
+    n: int = 60,
+    noise_m: float = NOISE_M,
+    tool_offset_m=kinematics.TOOL_OFFSET_M,
 ) -> list[dict]:
     """What a client records: joints from IK of random points of the 3-D box, and the camera's
     sighting of the tip there with Gaussian noise (per axis)."""
@@ -112,8 +116,10 @@ def test_outliers_are_left_out_of_the_fit(client):
     wrong = [4, 17, 30, 51]
     for i in wrong:  # a sighting of something else: 2-5 cm off
         direction = rng.normal(size=3)
-        samples[i]["tip_cam_m"] = (np.array(samples[i]["tip_cam_m"]) + direction / np.linalg.norm(direction)
-                                   * rng.uniform(0.02, 0.05)).tolist()  # fmt: skip
+        samples[i]["tip_cam_m"] = (
+            np.array(samples[i]["tip_cam_m"])
+            + direction / np.linalg.norm(direction) * rng.uniform(0.02, 0.05)
+        ).tolist()
     record = post(client, samples).json()
     mask = record["inlier_mask"]
     assert [mask[i] for i in wrong] == [False] * 4
@@ -152,8 +158,13 @@ def test_sigmas_cover_the_true_error_over_20_cells(client):
         camera = true_camera(rng.uniform(-10, 10, 3), rng.uniform(-0.1, 0.1, 3))
         record = post(client, cell_samples(camera, seed=100 + seed)).json()
         rotation_error_deg, translation_error_mm = pose_errors(T_of(record), camera.T_base_cam)
-        rotation_sigma_deg, translation_sigma_mm = record["rotation_sigma_deg"], record["translation_sigma_mm"]
-        covered += rotation_error_deg <= 3 * rotation_sigma_deg and translation_error_mm <= 3 * translation_sigma_mm
+        rotation_sigma_deg, translation_sigma_mm = (
+            record["rotation_sigma_deg"],
+            record["translation_sigma_mm"],
+        )
+        covered += (
+            rotation_error_deg <= 3 * rotation_sigma_deg and translation_error_mm <= 3 * translation_sigma_mm
+        )
         ratios.append((rotation_error_deg / rotation_sigma_deg, translation_error_mm / translation_sigma_mm))
     assert covered >= 18, covered
     median = np.median(ratios, axis=0)
@@ -170,7 +181,9 @@ def test_the_tool_offset_is_the_tip_the_fit_uses(client):
     # With the default needle instead, every tip is off by the same base-frame vector (the needle
     # is kept vertical): the residuals cannot see it, the camera position takes all of it.
     wrong = post(client, samples).json()
-    shift_mm = np.linalg.norm(kinematics.R_BASE_TOOL_DOWN @ (np.array(tool_m) - kinematics.TOOL_OFFSET_M)) * 1e3
+    shift_mm = (
+        np.linalg.norm(kinematics.R_BASE_TOOL_DOWN @ (np.array(tool_m) - kinematics.TOOL_OFFSET_M)) * 1e3
+    )
     assert wrong["residual_rms_mm"] < 1.1
     assert abs(pose_errors(T_of(wrong), camera.T_base_cam)[1] - shift_mm) < 3.0
 
@@ -196,7 +209,9 @@ def test_every_bad_body_is_a_422_naming_the_field(client):
     line = []
     for s in np.linspace(0, 1, 10):
         q_rad = kinematics.ik(BOX_LO_M + s * (BOX_HI_M - BOX_LO_M), Q_HOME_RAD)
-        line.append({"tip_cam_m": camera.to_camera(kinematics.fk(q_rad)[0]).tolist(), "joints_rad": q_rad.tolist()})
+        line.append(
+            {"tip_cam_m": camera.to_camera(kinematics.fk(q_rad)[0]).tolist(), "joints_rad": q_rad.tolist()}
+        )
     errors = field_errors(post(client, line))
     assert "lie on one line" in errors["samples"] and "not observable" in errors["samples"]
 
@@ -272,7 +287,12 @@ def test_get_one_list_newest_first_pages_and_the_model_filter(client):
     linked = client.get(f"/calibrations?model_id={model_id}").json()
     assert linked["total"] == 3 and [c["id"] for c in linked["items"]] == [ids[4], ids[2], ids[0]]
     assert all(c["model_id"] == model_id for c in linked["items"])
-    assert client.get("/calibrations?model_id=nobody").json() == {"items": [], "total": 0, "limit": 50, "offset": 0}
+    assert client.get("/calibrations?model_id=nobody").json() == {
+        "items": [],
+        "total": 0,
+        "limit": 50,
+        "offset": 0,
+    }
 
     one = client.get(f"/calibrations/{ids[0]}").json()
     assert one["id"] == ids[0] and one["model_id"] == model_id and len(one["samples"]) == 12
@@ -283,9 +303,10 @@ def test_get_one_list_newest_first_pages_and_the_model_filter(client):
 
 
 def test_on_postgresql_too(settings, pg_url):
-    with TestClient(create_app(settings.model_copy(update={"database_url": pg_url}))) as c:
+    app = create_app(settings.model_copy(update={"database_url": pg_url}))
+    with TestClient(app) as c:
         camera = true_camera()
-        model_id = register_untrained_model(c.app.state.sessions, {"dimension": 3, "sim": "kinematic"})
+        model_id = register_untrained_model(app.state.sessions, {"dimension": 3, "sim": "kinematic"})
         r = post(c, cell_samples(camera, seed=9), model_id=model_id)
         assert r.status_code == 201, r.text
         record = r.json()
@@ -308,11 +329,16 @@ def test_easy_handeye_export_is_the_file_easy_handeye2_saves(client):
     calib = yaml.safe_load(r.text)
     assert set(calib) == {"parameters", "transform"}
     assert calib["parameters"] == {
-        "name": f"handeye_rl_{record['id']}", "calibration_type": "eye_on_base",
-        "robot_base_frame": "base", "robot_effector_frame": "tool0",
-        "tracking_base_frame": "camera_color_optical_frame", "tracking_marker_frame": "needle_tip",
-        "freehand_robot_movement": False, "move_group_namespace": "/", "move_group": "manipulator",
-    }  # fmt: skip
+        "name": f"handeye_rl_{record['id']}",
+        "calibration_type": "eye_on_base",
+        "robot_base_frame": "base",
+        "robot_effector_frame": "tool0",
+        "tracking_base_frame": "camera_color_optical_frame",
+        "tracking_marker_frame": "needle_tip",
+        "freehand_robot_movement": False,
+        "move_group_namespace": "/",
+        "move_group": "manipulator",
+    }
     t, q = calib["transform"]["translation"], calib["transform"]["rotation"]
     assert [t["x"], t["y"], t["z"]] == record["position_m"]
     w, x, y, z = record["quaternion_wxyz"]
@@ -323,7 +349,7 @@ def test_easy_handeye_export_is_the_file_easy_handeye2_saves(client):
     named = client.get(
         f"/calibrations/{record['id']}?format=easy_handeye&robot_base_frame=ur/base&name=cell-3"
         "&tracking_base_frame=zed_left_camera_optical_frame&robot_effector_frame=flange"
-    )  # fmt: skip
+    )
     params = yaml.safe_load(named.text)["parameters"]
     assert params["robot_base_frame"] == "ur/base" and params["name"] == "cell-3"
     assert params["tracking_base_frame"] == "zed_left_camera_optical_frame"
@@ -335,8 +361,18 @@ def test_ros2_export_is_static_transform_publisher_arguments(client):
     r = client.get(f"/calibrations/{record['id']}?format=ros2&tracking_base_frame=cam_optical")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
     args = shlex.split(r.text)
-    named = dict(zip(args[::2], args[1::2]))
-    assert list(named) == ["--x", "--y", "--z", "--qx", "--qy", "--qz", "--qw", "--frame-id", "--child-frame-id"]
+    named = dict(zip(args[::2], args[1::2], strict=True))
+    assert list(named) == [
+        "--x",
+        "--y",
+        "--z",
+        "--qx",
+        "--qy",
+        "--qz",
+        "--qw",
+        "--frame-id",
+        "--child-frame-id",
+    ]
     assert [float(named[k]) for k in ("--x", "--y", "--z")] == record["position_m"]
     w, x, y, z = record["quaternion_wxyz"]
     assert [float(named[k]) for k in ("--qx", "--qy", "--qz", "--qw")] == [x, y, z, w]
@@ -346,8 +382,13 @@ def test_ros2_export_is_static_transform_publisher_arguments(client):
 def test_bad_frame_names_and_formats_are_422s(client):
     calibration_id = post(client, cell_samples(true_camera(), seed=12, n=12)).json()["id"]
     path = f"/calibrations/{calibration_id}"
-    errors = field_errors(client.get(f"{path}?format=easy_handeye&robot_base_frame=/base&tracking_base_frame=my cam"))
-    assert "leading '/'" in errors["robot_base_frame"] and "not a ROS frame name" in errors["tracking_base_frame"]
+    errors = field_errors(
+        client.get(f"{path}?format=easy_handeye&robot_base_frame=/base&tracking_base_frame=my cam")
+    )
+    assert (
+        "leading '/'" in errors["robot_base_frame"]
+        and "not a ROS frame name" in errors["tracking_base_frame"]
+    )
     errors = field_errors(client.get(f"{path}?format=ros2&tracking_marker_frame=1tip"))
     assert "not a ROS frame name" in errors["tracking_marker_frame"]
     assert "name" in field_errors(client.get(f"{path}?format=easy_handeye&name=../../etc/passwd"))
@@ -366,26 +407,39 @@ def test_predict_transform_through_a_client_calibration(client):
     targets_base_m = rng.uniform(BOX_LO_M, BOX_HI_M, (5, 3))
     targets_cam_m = [camera.to_camera(p) for p in targets_base_m]
 
-    for target_base_m, target_cam_m in zip(targets_base_m, targets_cam_m):
-        r = client.get("/predict", params={
-            "model_id": model_id, "mode": "transform", "calibration_id": calibration_id,
-            "target": ",".join(repr(float(v)) for v in target_cam_m),
-        })  # fmt: skip
+    for target_base_m, target_cam_m in zip(targets_base_m, targets_cam_m, strict=True):
+        r = client.get(
+            "/predict",
+            params={
+                "model_id": model_id,
+                "mode": "transform",
+                "calibration_id": calibration_id,
+                "target": ",".join(repr(float(v)) for v in target_cam_m),
+            },
+        )
         assert r.status_code == 200, r.text
         out = r.json()
         tip_m = kinematics.fk(out["joint_goals_rad"])[0]
         assert np.linalg.norm(tip_m - target_base_m) < 2e-3  # by the test's own truth
         assert out["reached"] is None and out["final_error_m"] is None and "no ground truth" in out["detail"]
-        assert np.allclose(out["target_base_m"], out["goal_base_m"]) and np.linalg.norm(
-            np.array(out["tip_base_m"]) - out["goal_base_m"]) < 1e-3  # fmt: skip
+        assert (
+            np.allclose(out["target_base_m"], out["goal_base_m"])
+            and np.linalg.norm(np.array(out["tip_base_m"]) - out["goal_base_m"]) < 1e-3
+        )
 
-    batch = {"model_id": model_id, "mode": "transform", "calibration_id": calibration_id,
-             "targets_cam_m": [p.tolist() for p in targets_cam_m]}  # fmt: skip
+    batch = {
+        "model_id": model_id,
+        "mode": "transform",
+        "calibration_id": calibration_id,
+        "targets_cam_m": [p.tolist() for p in targets_cam_m],
+    }
     results = client.post("/predict", json=batch).json()["results"]
     assert len(results) == 5 and all(r["final_error_m"] is None for r in results)
     # With the true camera as a placement the simulator judges the touches.
-    placement = {"position_m": camera.position_m.tolist(),
-                 "quaternion_wxyz": quaternion_from_R(camera.R_base_cam).tolist()}  # fmt: skip
+    placement = {
+        "position_m": camera.position_m.tolist(),
+        "quaternion_wxyz": quaternion_from_R(camera.R_base_cam).tolist(),
+    }
     judged = client.post("/predict", json={**batch, "camera": placement}).json()["results"]
     assert all(r["reached"] is True and r["final_error_m"] < 2e-3 for r in judged), judged
 
@@ -415,36 +469,66 @@ def test_a_database_at_0002_upgrades_with_its_models_and_calibrations_link_to_th
     created = datetime(2025, 2, 3, 4, 5, 6)
     weights = b"\x01weights of revision 0002\xfe" * 40
     with engine.begin() as c:  # rows as revision 0002's code wrote them: plain SQL on its schema
-        c.execute(text(
-            "INSERT INTO jobs (id, status, spec, spec_sha256, attempt, max_attempts, created_at)"
-            " VALUES (:id, 'succeeded', '{\"dimension\": 3}', 'abc', 1, 1, :t)"
-        ), {"id": "a" * 32, "t": created})  # fmt: skip
-        c.execute(text(
-            "INSERT INTO models (id, job_id, algorithm, dimension, spec, metrics, curve, geometry, calibration,"
-            " weights_sha256, weights_size_bytes, weights, created_at) VALUES (:id, :job, 'ppo', 3, '{}',"
-            " '{\"success_rate\": 1.0}', '{}', '{}', '{\"status\": \"unavailable\", \"reason\": \"r\"}',"
-            " :sha, :n, :w, :t)"
-        ), {"id": "b" * 32, "job": "a" * 32, "sha": hashlib.sha256(weights).hexdigest(),
-            "n": len(weights), "w": weights, "t": created})  # fmt: skip
+        c.execute(
+            text(
+                "INSERT INTO jobs (id, status, spec, spec_sha256, attempt, max_attempts, created_at)"
+                " VALUES (:id, 'succeeded', '{\"dimension\": 3}', 'abc', 1, 1, :t)"
+            ),
+            {"id": "a" * 32, "t": created},
+        )
+        c.execute(
+            text(
+                "INSERT INTO models (id, job_id, algorithm, dimension, spec, metrics, curve, geometry,"
+                " calibration, weights_sha256, weights_size_bytes, weights, created_at)"
+                " VALUES (:id, :job, 'ppo', 3, '{}',"
+                ' \'{"success_rate": 1.0}\', \'{}\', \'{}\', \'{"status": "unavailable", "reason": "r"}\','
+                " :sha, :n, :w, :t)"
+            ),
+            {
+                "id": "b" * 32,
+                "job": "a" * 32,
+                "sha": hashlib.sha256(weights).hexdigest(),
+                "n": len(weights),
+                "w": weights,
+                "t": created,
+            },
+        )
     assert "calibrations" not in inspect(engine).get_table_names()
 
     upgrade(engine)
     assert current_revision(engine) == head_revision() == "0003"
     sessions = make_sessionmaker(engine)
-    fit = {"T_base_cam": np.eye(4).tolist(), "position_m": [0.0, 0.0, 0.0], "quaternion_wxyz": [1.0, 0, 0, 0],
-           "residual_rms_mm": 0.5, "residual_max_mm": 0.9, "residuals_mm": [0.5, 0.4, 0.6], "n_samples": 3,
-           "n_inliers": 3, "inlier_mask": [True, True, True], "rotation_sigma_deg": None,
-           "translation_sigma_mm": None, "sigma_method": "bootstrap", "bootstrap_resamples": None}  # fmt: skip
+    fit = {
+        "T_base_cam": np.eye(4).tolist(),
+        "position_m": [0.0, 0.0, 0.0],
+        "quaternion_wxyz": [1.0, 0, 0, 0],
+        "residual_rms_mm": 0.5,
+        "residual_max_mm": 0.9,
+        "residuals_mm": [0.5, 0.4, 0.6],
+        "n_samples": 3,
+        "n_inliers": 3,
+        "inlier_mask": [True, True, True],
+        "rotation_sigma_deg": None,
+        "translation_sigma_mm": None,
+        "sigma_method": "bootstrap",
+        "bootstrap_resamples": None,
+    }
     samples = [{"tip_cam_m": [0.1, 0.2, 1.5], "joints_rad": [0.0, -1.0, 1.5, -2.0, -1.57, 0.0]}] * 3
     with sessions() as session:
         model = get_model(session, "b" * 32)  # the old model survives, weights and all
+        assert model is not None
         assert load_weights(session, model) == weights and model.metrics == {"success_rate": 1.0}
         assert model.created_at.replace(tzinfo=None) == created and model.job.status == "succeeded"
         calibration_id = create_calibration(session, fit, samples, [0.0, 0.0, 0.15], model.id).id
         session.commit()
     with sessions() as session:
         stored = get_calibration(session, calibration_id, with_samples=True)
-        assert stored.model_id == "b" * 32 and stored.samples == samples and stored.T_base_cam == np.eye(4).tolist()
+        assert stored is not None
+        assert (
+            stored.model_id == "b" * 32
+            and stored.samples == samples
+            and stored.T_base_cam == np.eye(4).tolist()
+        )
         assert stored.created_at.tzinfo is not None
     with sessions() as session:  # the link is a foreign key: no calibration of a model that is not there
         with pytest.raises(IntegrityError):

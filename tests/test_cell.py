@@ -12,15 +12,15 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api.main import create_app
+from handeye.cli import main
 from services.cell.client import HandEyeClient, Sample, ServiceError
 from services.cell.drive import drive
 from services.cell.dry_run import DryRunRobot
 from services.cell.protocol import Camera, Robot
 from services.cell.simulated import CellError, SimulatedCell
-from handeye.cli import main
-from services.task.env import home_joints_rad, target_box
 from services.robot import kinematics
 from services.spec import JobSpec
+from services.task.env import home_joints_rad, target_box
 from tests.conftest import free_port, register_untrained_model
 
 SPEC_3D = JobSpec()
@@ -90,7 +90,7 @@ def test_child_errors_surface_with_the_childs_message_and_the_cell_keeps_serving
     with SimulatedCell(CAMERA) as fresh:
         with pytest.raises(CellError, match="place one first") as info:
             fresh.see()
-        assert "Traceback" in info.value.child_traceback
+        assert info.value.child_traceback is not None and "Traceback" in info.value.child_traceback
         with pytest.raises(CellError, match="must be 6 finite joint angles"):
             fresh.movej([0.0] * 5)
         with pytest.raises(CellError, match=r"q_rad: joint 2 \(elbow\) is 4.0000 rad, outside"):
@@ -199,9 +199,20 @@ def test_client_over_real_http(make_service):
 def test_drive_dry_run_steps_every_episode_and_never_moves(client):
     model_id = register_untrained_model(client.app.state.sessions, {"dimension": 2, "sim": "kinematic"})
     out = io.StringIO()
-    report = drive("", model_id, targets=2, camera_offset_deg=5.0, camera_offset_m=0.02, noise_mm=0.5,
-                   seed=3, touches=4, dry_run=True, progress=True, out=out,
-                   client=HandEyeClient(http=client))  # fmt: skip
+    report = drive(
+        "",
+        model_id,
+        targets=2,
+        camera_offset_deg=5.0,
+        camera_offset_m=0.02,
+        noise_mm=0.5,
+        seed=3,
+        touches=4,
+        dry_run=True,
+        progress=True,
+        out=out,
+        client=HandEyeClient(http=client),
+    )
     assert report["dry_run"] is True and report["targets"] == 2 and len(report["episodes"]) == 2
     assert report["calibration_id"] is None and "dry run" in report["calibration_error"]
     assert report["touch_median_error_mm"] is None
@@ -211,10 +222,23 @@ def test_drive_dry_run_steps_every_episode_and_never_moves(client):
     printed = out.getvalue()
     assert printed.count("dry run: movej") == 2 * (1 + 16)  # home, then each step's goal
     assert "target 2/2" in printed
-    for key in ("reached_fraction", "median_error_mm", "p95_error_mm", "max_error_mm", "mean_steps",
-                "rotation_error_deg", "translation_error_mm", "rotation_sigma_deg", "translation_sigma_mm",
-                "n_samples", "n_inliers", "camera_offset_deg", "camera_offset_m", "noise_mm",
-                "seed"):  # fmt: skip
+    for key in (
+        "reached_fraction",
+        "median_error_mm",
+        "p95_error_mm",
+        "max_error_mm",
+        "mean_steps",
+        "rotation_error_deg",
+        "translation_error_mm",
+        "rotation_sigma_deg",
+        "translation_sigma_mm",
+        "n_samples",
+        "n_inliers",
+        "camera_offset_deg",
+        "camera_offset_m",
+        "noise_mm",
+        "seed",
+    ):
         assert key in report, key
 
 
@@ -222,29 +246,50 @@ def test_drive_calibrates_from_the_samples_and_touches_through_the_calibration(c
     """An untrained policy misses, but its settled poses spread over the box and a noiseless
     camera sees each one: the calibration is exact, and so are the touches through it."""
     model_id = register_untrained_model(client.app.state.sessions, {"dimension": 2, "sim": "kinematic"})
-    report = drive("", model_id, targets=3, camera_offset_deg=10.0, camera_offset_m=0.05, noise_mm=0.0,
-                   seed=5, touches=3, progress=False, client=HandEyeClient(http=client))  # fmt: skip
+    report = drive(
+        "",
+        model_id,
+        targets=3,
+        camera_offset_deg=10.0,
+        camera_offset_m=0.05,
+        noise_mm=0.0,
+        seed=5,
+        touches=3,
+        progress=False,
+        client=HandEyeClient(http=client),
+    )
     assert report["placement_inside_trained_range"] is False  # a fixed-camera model, a moved camera
     assert report["calibration_error"] is None and isinstance(report["calibration_id"], str)
     # "all": one sample per settled pose, home included, so one more than the moves each episode.
     assert report["n_samples"] == report["samples_sent"] == sum(e["steps"] + 1 for e in report["episodes"])
     assert report["rotation_error_deg"] < 1e-3 and report["translation_error_mm"] < 0.05, report
     assert report["touches_unreachable"] == 0 and report["touch_median_error_mm"] < 0.2, report
-    final = drive("", model_id, targets=3, camera_offset_deg=10.0, camera_offset_m=0.05, seed=5, touches=0,
-                  samples="final", progress=False, client=HandEyeClient(http=client))  # fmt: skip
+    final = drive(
+        "",
+        model_id,
+        targets=3,
+        camera_offset_deg=10.0,
+        camera_offset_m=0.05,
+        seed=5,
+        touches=0,
+        samples="final",
+        progress=False,
+        client=HandEyeClient(http=client),
+    )
     assert final["n_samples"] == 3 and final["touch_median_error_mm"] is None
     assert [e["error_mm"] for e in final["episodes"]] == [e["error_mm"] for e in report["episodes"]]  # seeded
 
 
 def test_drive_checks_the_key_before_it_drives(settings):
     keyed = settings.model_copy(update={"api_key": "sesame"})
-    with TestClient(create_app(keyed)) as c:
-        model_id = register_untrained_model(c.app.state.sessions, {"dimension": 2, "sim": "kinematic"})
+    app = create_app(keyed)
+    with TestClient(app) as c:
+        model_id = register_untrained_model(app.state.sessions, {"dimension": 2, "sim": "kinematic"})
         out = io.StringIO()
         with pytest.raises(ServiceError, match="POST /calibrations: HTTP 401") as info:
             drive("", model_id, targets=2, out=out, client=HandEyeClient(http=c))
         assert info.value.status == 401 and "target 1" not in out.getvalue()  # no episode was run
-        assert HandEyeClient(api_key="sesame", http=c).check_calibration_access() is None
+        HandEyeClient(api_key="sesame", http=c).check_calibration_access()  # raises if refused
         assert c.get("/calibrations", headers={"X-API-Key": "sesame"}).json()["items"] == []  # nothing stored
 
 

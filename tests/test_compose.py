@@ -54,7 +54,7 @@ def test_compose_parses_and_scales():
 
 
 def test_every_command_compose_names_exists():
-    for name, service in _compose()["services"].items():
+    for service in _compose()["services"].values():
         _check_command(service["command"])
         test = service["healthcheck"]["test"]
         assert test[0] == "CMD"

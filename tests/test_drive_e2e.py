@@ -43,9 +43,28 @@ def test_drive_reaches_targets_and_calibrates_a_hidden_camera_over_http(make_ser
     assert job["status"] == "succeeded", (job["error"], service.logs("worker0"))
     model_id = job["model_id"]
 
-    argv = [sys.executable, "-m", "handeye", "drive", "--api", base, "--model", model_id,
-            "--targets", "12", "--camera-offset-deg", "5", "--camera-offset-m", "0.03",
-            "--noise-mm", "0.2", "--seed", "1", "--touches", "5"]  # fmt: skip
+    argv = [
+        sys.executable,
+        "-m",
+        "handeye",
+        "drive",
+        "--api",
+        base,
+        "--model",
+        model_id,
+        "--targets",
+        "12",
+        "--camera-offset-deg",
+        "5",
+        "--camera-offset-m",
+        "0.03",
+        "--noise-mm",
+        "0.2",
+        "--seed",
+        "1",
+        "--touches",
+        "5",
+    ]
     done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, (done.stderr[-4000:], service.logs("api"))
     report = json.loads(done.stdout.strip().splitlines()[-1])

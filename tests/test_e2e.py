@@ -15,8 +15,8 @@ import pytest
 from mcap.reader import make_reader
 
 from services.learning.ppo import Policy
-from services.task.camera import CameraPose
 from services.robot.kinematics import fk
+from services.task.camera import CameraPose
 from tests.conftest import SMALL_JOB, TINY_JOB, wait_for_status
 
 pytestmark = pytest.mark.slow
@@ -46,8 +46,15 @@ def test_train_register_predict_record(make_service, database_url):
 
     model = httpx.get(f"{base}/models/{model_id}").json()
     assert model["job_id"] == job_id and model["dimension"] == 1 and model["algorithm"] == "ppo"
-    for key in ("success_rate", "median_error_mm", "p95_error_mm", "mean_return", "return_variance",
-                "train_seconds", "episodes"):  # fmt: skip
+    for key in (
+        "success_rate",
+        "median_error_mm",
+        "p95_error_mm",
+        "mean_return",
+        "return_variance",
+        "train_seconds",
+        "episodes",
+    ):
         assert key in model["metrics"], key
     lo, hi = np.array(model["target_box_base_m"]["lo"]), np.array(model["target_box_base_m"]["hi"])
 
@@ -55,7 +62,9 @@ def test_train_register_predict_record(make_service, database_url):
     camera = CameraPose.from_quaternion(**model["camera_pose_base"])
     target_base_m = lo + 0.3 * (hi - lo)
     target_cam_m = camera.to_camera(target_base_m)
-    r = httpx.get(f"{base}/predict", params={"model_id": model_id, "target": ",".join(map(str, target_cam_m))})
+    r = httpx.get(
+        f"{base}/predict", params={"model_id": model_id, "target": ",".join(map(str, target_cam_m))}
+    )
     assert r.status_code == 200, r.text
     answer = r.json()
     assert answer["model_id"] == model_id and len(answer["joint_goals_rad"]) == 6
@@ -64,15 +73,19 @@ def test_train_register_predict_record(make_service, database_url):
     assert np.linalg.norm(tip_base_m - target_base_m) <= 0.005, answer
     assert answer["reached"] and answer["final_error_m"] <= 0.005
 
-    batch = httpx.post(f"{base}/predict", json={"model_id": model_id, "targets_cam_m": [target_cam_m.tolist()] * 2})
+    batch = httpx.post(
+        f"{base}/predict", json={"model_id": model_id, "targets_cam_m": [target_cam_m.tolist()] * 2}
+    )
     assert batch.status_code == 200 and len(batch.json()["results"]) == 2
 
     # A 1-D model is registered without a calibration, and says why; transform mode refuses it.
     calibration = httpx.get(f"{base}/models/{model_id}/calibration").json()
     assert calibration["status"] == "unavailable" and "line" in calibration["reason"], calibration
     assert model["calibration"]["status"] == "unavailable"
-    r = httpx.get(f"{base}/predict", params={"model_id": model_id, "target": ",".join(map(str, target_cam_m)),
-                                             "mode": "transform"})  # fmt: skip
+    r = httpx.get(
+        f"{base}/predict",
+        params={"model_id": model_id, "target": ",".join(map(str, target_cam_m)), "mode": "transform"},
+    )
     assert r.status_code == 409 and "2-D or 3-D" in r.json()["detail"]
 
     weights = httpx.get(f"{base}/models/{model_id}/weights")
@@ -84,7 +97,9 @@ def test_train_register_predict_record(make_service, database_url):
     recording = httpx.get(f"{base}/jobs/{job_id}/recording.mcap")
     assert recording.status_code == 200
     reader = make_reader(io.BytesIO(recording.content))
-    schemas = {s.name for s in reader.get_summary().schemas.values()}
+    summary = reader.get_summary()
+    assert summary is not None
+    schemas = {s.name for s in summary.schemas.values()}
     assert {"foxglove.FrameTransform", "foxglove.SceneUpdate", "handeye.Step"} <= schemas
     steps = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/handeye/step"])]
     assert steps and {"joints_rad", "action", "reward", "ttd_m"} <= steps[0].keys()
@@ -120,16 +135,23 @@ def test_worker_calibrates_a_2d_model_and_predict_uses_it(make_service, database
     camera = CameraPose.from_quaternion(**model["camera_pose_base"])
     target_base_m = lo + 0.7 * (hi - lo)
     target_cam_m = camera.to_camera(target_base_m)
-    r = httpx.get(f"{base}/predict", params={"model_id": model_id, "target": ",".join(map(str, target_cam_m)),
-                                             "mode": "transform"})  # fmt: skip
+    r = httpx.get(
+        f"{base}/predict",
+        params={"model_id": model_id, "target": ",".join(map(str, target_cam_m)), "mode": "transform"},
+    )
     assert r.status_code == 200, r.text
     answer = r.json()
     assert answer["mode"] == "transform" and answer["reached"] and answer["final_error_m"] < 1e-4
     tip_base_m, _ = fk(answer["joint_goals_rad"])
     assert np.linalg.norm(tip_base_m - target_base_m) < 1e-3, answer
-    batch = httpx.post(f"{base}/predict", json={"model_id": model_id, "targets_cam_m": [target_cam_m.tolist()],
-                                                "mode": "transform"})  # fmt: skip
-    assert batch.status_code == 200 and batch.json()["results"][0]["joint_goals_rad"] == answer["joint_goals_rad"]
+    batch = httpx.post(
+        f"{base}/predict",
+        json={"model_id": model_id, "targets_cam_m": [target_cam_m.tolist()], "mode": "transform"},
+    )
+    assert (
+        batch.status_code == 200
+        and batch.json()["results"][0]["joint_goals_rad"] == answer["joint_goals_rad"]
+    )
 
     # a job warm-started from this model: the worker reads its weights from the registry
     warm = {**TINY_JOB, "dimension": 2, "warm_start": {"model_id": model_id}}

@@ -6,10 +6,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from scipy.spatial.transform import Rotation
 
-from services.task.camera import CameraPose
-from services.task.env import ENV_ID, HandEyeEnv
 from services.robot import kinematics
 from services.spec import JobSpec
+from services.task.camera import CameraPose
+from services.task.env import ENV_ID, HandEyeEnv
 
 
 def test_registered_env_passes_gymnasiums_checker():
@@ -22,13 +22,14 @@ def test_registered_env_passes_gymnasiums_checker():
 @pytest.mark.parametrize("dimension", [1, 2, 3])
 def test_targets_fall_in_the_box_and_episodes_start_home(dimension):
     env = HandEyeEnv({"dimension": dimension, "sim": "kinematic"})
-    home = None
+    home: np.ndarray | None = None
     for seed in range(20):
         _, info = env.reset(seed=seed)
         assert np.all(info["target_base_m"] >= env.box_lo_m - 1e-12)
         assert np.all(info["target_base_m"] <= env.box_hi_m + 1e-12)
         home = info["tip_base_m"] if home is None else home
         np.testing.assert_allclose(info["tip_base_m"], home, atol=1e-9)
+    assert home is not None
     np.testing.assert_allclose(home, (env.box_lo_m + env.box_hi_m) / 2, atol=1e-4)
 
 
@@ -36,7 +37,7 @@ def test_observation_is_the_error_in_the_camera_frame():
     env = HandEyeEnv({"sim": "kinematic"})
     obs, info = env.reset(seed=3)
     e_base = info["target_base_m"] - info["tip_base_m"]
-    scale = env.action_fn.scale_m(np.linalg.norm(e_base))
+    scale = env.action_fn.scale_m(float(np.linalg.norm(e_base)))
     np.testing.assert_allclose(obs[:3], env.camera.R_base_cam.T @ e_base / scale, rtol=1e-5)
 
     # Rotating the camera by Q rotates what it sees by Q's inverse, and nothing else changes.

@@ -52,10 +52,13 @@ def test_tables_hold_the_runs_numbers(grid_out):
 def test_figures_are_pngs(grid_out):
     names = {p.name for p in (grid_out / "figures").iterdir()}
     assert names == {
-        "success_shaping_dass.png", "return_shaping_dass.png",
-        "success_algorithm_ppo.png", "return_algorithm_ppo.png",
-        "success_algorithm_ddpg.png", "return_algorithm_ddpg.png",
-    }  # fmt: skip
+        "success_shaping_dass.png",
+        "return_shaping_dass.png",
+        "success_algorithm_ppo.png",
+        "return_algorithm_ppo.png",
+        "success_algorithm_ddpg.png",
+        "return_algorithm_ddpg.png",
+    }
     for name in names:
         data = (grid_out / "figures" / name).read_bytes()
         assert data.startswith(b"\x89PNG") and len(data) > 10_000
@@ -70,8 +73,22 @@ def test_resumes_without_rerunning_finished_cells(grid_out):
 
 
 def test_refuses_a_changed_budget_in_the_same_directory(grid_out, capsys):
-    argv = ["experiment", "--out", str(grid_out), "--algorithms", "ppo", "--shapings", "dass",
-            "--dimensions", "1", "--seeds", "0", "--max-episodes", "40", "--quiet"]  # fmt: skip
+    argv = [
+        "experiment",
+        "--out",
+        str(grid_out),
+        "--algorithms",
+        "ppo",
+        "--shapings",
+        "dass",
+        "--dimensions",
+        "1",
+        "--seeds",
+        "0",
+        "--max-episodes",
+        "40",
+        "--quiet",
+    ]
     assert cli.main(argv) == 2
     assert "another spec" in capsys.readouterr().err
     assert len(read_results(grid_out)) == len(TINY.cells())

@@ -15,14 +15,16 @@ ceilings (the spec's defaults are above the ones set here)."""
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 
 import pytest
 import schemathesis
-from schemathesis import GenerationMode
-from schemathesis.checks import positive_data_acceptance
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis.errors import Unsatisfiable
+from schemathesis import GenerationMode
+from schemathesis.checks import positive_data_acceptance
+from schemathesis.core.result import Ok
 
 from api.main import create_app
 from services.registry.trained_models import get_model
@@ -35,8 +37,13 @@ KEY = "fuzz-key"  # with it set, schemathesis also checks that guarded operation
 
 @pytest.fixture
 def app(settings):
-    tiny = {"max_episodes": 64, "max_seconds": 5.0, "max_eval_episodes": 10, "max_queued_jobs": 20,
-            "api_key": KEY}  # fmt: skip
+    tiny = {
+        "max_episodes": 64,
+        "max_seconds": 5.0,
+        "max_eval_episodes": 10,
+        "max_queued_jobs": 20,
+        "api_key": KEY,
+    }
     app = create_app(settings.model_copy(update=tiny))
     with TestClient(app):  # runs the lifespan: database, queue and policy cache are set up
         yield app
@@ -51,6 +58,19 @@ def _known_ids(case, ids: dict[str, str]) -> None:
                 where[name] = value
 
 
+def _fuzz(operation, mode: GenerationMode, ids: dict[str, str]) -> Callable[[], None]:
+    """The hypothesis test of one operation in one generation mode."""
+
+    @given(case=operation.as_strategy(generation_mode=mode))
+    @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+    def fuzz(case) -> None:
+        if mode is GenerationMode.POSITIVE:  # a negative case keeps its broken ids
+            _known_ids(case, ids)
+        case.call_and_validate(headers={"X-API-Key": KEY}, excluded_checks=[positive_data_acceptance])
+
+    return fuzz
+
+
 def test_no_500_and_every_answer_matches_the_schema(app):
     # 2-D with the calibration the worker stores, so /predict?mode=transform answers too, not 409.
     spec = JobSpec.model_validate({**TINY_JOB, "dimension": 2})
@@ -58,22 +78,18 @@ def test_no_500_and_every_answer_matches_the_schema(app):
     calibration = calibration_record("fuzz", untrained_policy(spec), spec, few)
     model_id = register_untrained_model(app.state.sessions, spec.model_dump(mode="json"), calibration)
     with app.state.sessions() as session:
-        ids = {"model_id": model_id, "job_id": get_model(session, model_id).job_id}
+        model = get_model(session, model_id)
+        assert model is not None
+        ids = {"model_id": model_id, "job_id": model.job_id}
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
-    operations = [result.ok() for result in schema.get_all_operations()]
+    results = list(schema.get_all_operations())
+    assert all(isinstance(result, Ok) for result in results), results
+    operations = [result.ok() for result in results if isinstance(result, Ok)]
     assert len(operations) >= 12
 
     for operation, mode in itertools.product(operations, GenerationMode):
-
-        @given(case=operation.as_strategy(generation_mode=mode))
-        @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), database=None)
-        def fuzz(case) -> None:
-            if mode is GenerationMode.POSITIVE:  # a negative case keeps its broken ids
-                _known_ids(case, ids)
-            case.call_and_validate(headers={"X-API-Key": KEY}, excluded_checks=[positive_data_acceptance])
-
         try:
-            fuzz()
+            _fuzz(operation, mode, ids)()
         except Unsatisfiable:
             # Nothing invalid to make: every parameter of this operation is a free string.
             assert mode is GenerationMode.NEGATIVE, operation.label

@@ -12,9 +12,9 @@ import json
 import numpy as np
 import pytest
 
-from services.task.camera import CameraPose
 from services.robot.kinematics import fk
 from services.spec import JobSpec
+from services.task.camera import CameraPose
 from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
 from tests.test_api import assert_422
 from worker.tasks import calibration_record
@@ -46,7 +46,9 @@ def uncalibrated(client) -> str:
     return register_untrained_model(client.app.state.sessions, SPEC_2D)
 
 
-def seen(client, model_id: str, fraction: float, shift_base_m=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+def seen(
+    client, model_id: str, fraction: float, shift_base_m=(0.0, 0.0, 0.0)
+) -> tuple[np.ndarray, np.ndarray]:
     """(target in the base frame, the same target as the model's camera sees it)."""
     m = client.get(f"/models/{model_id}").json()
     lo, hi = np.array(m["target_box_base_m"]["lo"]), np.array(m["target_box_base_m"]["hi"])
@@ -96,11 +98,28 @@ def test_calibration_endpoint_returns_the_fit(client, calibrated):
     assert r.status_code == 200, r.text
     c = r.json()
     assert c["model_id"] == calibrated and c["status"] == "ok"
-    for key in ("T_base_cam", "position_m", "quaternion_wxyz", "rotation_error_deg", "translation_error_mm",
-                "residual_rms_mm", "residual_max_mm", "pairs_used", "inliers", "touch_median_error_mm",
-                "touch_p95_error_mm", "touch_max_error_mm", "mapping_median_error_mm", "touches",
-                "touches_unreachable", "policy_success_rate", "noise_mm", "pairing", "seed",
-                "seconds"):  # fmt: skip
+    for key in (
+        "T_base_cam",
+        "position_m",
+        "quaternion_wxyz",
+        "rotation_error_deg",
+        "translation_error_mm",
+        "residual_rms_mm",
+        "residual_max_mm",
+        "pairs_used",
+        "inliers",
+        "touch_median_error_mm",
+        "touch_p95_error_mm",
+        "touch_max_error_mm",
+        "mapping_median_error_mm",
+        "touches",
+        "touches_unreachable",
+        "policy_success_rate",
+        "noise_mm",
+        "pairing",
+        "seed",
+        "seconds",
+    ):
         assert key in c, key
     T = np.array(c["T_base_cam"])
     camera = CameraPose.from_quaternion(**client.get(f"/models/{calibrated}").json()["camera_pose_base"])
@@ -128,8 +147,13 @@ def test_a_model_without_stored_calibration_says_it_predates_them(client, uncali
     assert r.json()["status"] == "unavailable"
     assert "before calibrations were stored" in r.json()["reason"] and "0002" in r.json()["reason"]
     summary = client.get(f"/models/{uncalibrated}").json()["calibration"]
-    assert summary == {"status": "unavailable", "reason": r.json()["reason"], "rotation_error_deg": None,
-                       "translation_error_mm": None, "touch_median_error_mm": None}  # fmt: skip
+    assert summary == {
+        "status": "unavailable",
+        "reason": r.json()["reason"],
+        "rotation_error_deg": None,
+        "translation_error_mm": None,
+        "touch_median_error_mm": None,
+    }
 
 
 def test_calibration_of_an_unknown_or_training_model(client):
@@ -193,11 +217,16 @@ def test_transform_mode_with_a_moved_camera_shows_how_far_off_it_puts_the_tip(cl
     trained = CameraPose.from_quaternion(**m["camera_pose_base"])
     moved = CameraPose(trained.position_m + [0.03, 0.0, 0.0], trained.R_base_cam)
     p_base_m, _ = seen(client, calibrated, 0.5)
-    r = client.get("/predict", params={
-        "model_id": calibrated, "target": csv(moved.to_camera(p_base_m)), "mode": "transform",
-        "camera_position_m": csv(moved.position_m),
-        "camera_quaternion_wxyz": csv(m["camera_pose_base"]["quaternion_wxyz"]),
-    })  # fmt: skip
+    r = client.get(
+        "/predict",
+        params={
+            "model_id": calibrated,
+            "target": csv(moved.to_camera(p_base_m)),
+            "mode": "transform",
+            "camera_position_m": csv(moved.position_m),
+            "camera_quaternion_wxyz": csv(m["camera_pose_base"]["quaternion_wxyz"]),
+        },
+    )
     assert r.status_code == 200, r.text
     a = r.json()
     np.testing.assert_allclose(a["target_base_m"], p_base_m, atol=1e-9)
@@ -233,7 +262,9 @@ def test_transform_without_a_calibration_is_409_with_the_reason(client, one_d, u
 
 
 def test_a_stored_calibration_of_an_unreadable_shape_is_unavailable_not_a_500(client):
-    model_id = register_untrained_model(client.app.state.sessions, SPEC_2D, {"status": "ok", "T_base_cam": "?"})
+    model_id = register_untrained_model(
+        client.app.state.sessions, SPEC_2D, {"status": "ok", "T_base_cam": "?"}
+    )
     r = client.get(f"/models/{model_id}/calibration")
     assert r.status_code == 200, r.text
     assert r.json()["status"] == "unavailable" and "cannot read" in r.json()["reason"]

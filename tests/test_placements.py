@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from services.learning import ppo
+from services.learning.evaluation import evaluate_placements, random_placements, run_episodes
+from services.learning.training import WarmStartMismatch, train
+from services.spec import CameraRange, JobSpec
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv
-from services.learning.evaluation import evaluate_placements, random_placements, run_episodes
-from services.spec import CameraRange, JobSpec
-from services.learning.training import WarmStartMismatch, train
 from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
 from tests.test_api import assert_422
 
@@ -111,8 +111,10 @@ def test_warm_start_begins_from_the_model_at_the_end_of_its_schedules():
     spec = JobSpec.model_validate({**TINY_JOB, "dimension": 2})
     source = untrained_policy(spec)
     obs = np.random.default_rng(0).normal(size=(32, 5)).astype(np.float32)
-    result = train(spec.model_copy(update={"budget": spec.budget.model_copy(update={"max_episodes": 1})}),
-                   init=source)  # fmt: skip
+    result = train(
+        spec.model_copy(update={"budget": spec.budget.model_copy(update={"max_episodes": 1})}), init=source
+    )
+    assert isinstance(result.policy, ppo.Policy)
     cfg = spec.ppo
     assert float(result.policy.net.log_std.mean()) == pytest.approx(cfg.log_std_final)
     # one update at the schedule's final learning rate moves the actor a little, not to scratch
@@ -132,8 +134,18 @@ def test_cli_warm_start_from_a_model_of_another_dimension_is_a_message(tmp_path,
 
     untrained_policy(JobSpec.model_validate({**TINY_JOB, "dimension": 2})).save(tmp_path / "policy.pt")
     (tmp_path / "spec.json").write_text(json.dumps(TINY_JOB))
-    code = main(["train", "--spec", str(tmp_path / "spec.json"), "--out", str(tmp_path / "out"),
-                 "--warm-start", str(tmp_path), "--quiet"])  # fmt: skip
+    code = main(
+        [
+            "train",
+            "--spec",
+            str(tmp_path / "spec.json"),
+            "--out",
+            str(tmp_path / "out"),
+            "--warm-start",
+            str(tmp_path),
+            "--quiet",
+        ]
+    )
     assert code == 2
     assert "cannot warm-start" in capsys.readouterr().err
 

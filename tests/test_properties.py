@@ -8,6 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from services.spec import Shaping
 from services.task.camera import (
     CameraPose,
     R_from_quaternion,
@@ -16,7 +17,6 @@ from services.task.camera import (
     quaternion_from_R,
 )
 from services.task.shaping import ActionFunction, RewardFunction, dass_reward, progress_reward, tier
-from services.spec import Shaping
 
 # Bounded and without per-example deadlines: a loaded CI machine must not make a property flaky.
 bounded = settings(max_examples=100, deadline=None)
@@ -114,9 +114,13 @@ def test_static_reward_takes_only_its_two_values(prev, now, s, tolerance):
 
 @bounded
 @given(
-    shapings(), boxes(), st.lists(st.floats(-5, 5), min_size=3, max_size=3), point, ttd,
+    shapings(),
+    boxes(),
+    st.lists(st.floats(-5, 5), min_size=3, max_size=3),
+    point,
+    ttd,
     st.integers(0, 2**32 - 1),
-)  # fmt: skip
+)
 def test_goals_never_leave_the_box_and_fixed_axes_stay_fixed(s, box, a, p_tip, d, seed):
     lo, hi, free = box
     fn = ActionFunction(s, lo, hi, free)

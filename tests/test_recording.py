@@ -9,12 +9,12 @@ import numpy as np
 import torch
 from mcap.reader import make_reader
 
-from services.learning.ppo import ActorCritic, Policy
-from services.task.camera import CameraPose
 from services.learning.evaluation import held_out_targets, run_episodes
+from services.learning.ppo import ActorCritic, Policy
 from services.outputs.recording import write_recording
 from services.robot.kinematics import TOOL_OFFSET_M, flange_pose
 from services.spec import JobSpec
+from services.task.camera import CameraPose
 
 
 def _recording(n: int = 3):
@@ -30,6 +30,7 @@ def test_recording_opens_with_foxglove_schemas_and_all_steps():
     episodes, data = _recording()
     reader = make_reader(io.BytesIO(data))
     summary = reader.get_summary()
+    assert summary is not None
     schemas = {s.id: s for s in summary.schemas.values()}
     channels = {c.topic: c for c in summary.channels.values()}
     assert {t: schemas[c.schema_id].name for t, c in channels.items()} == {

@@ -15,15 +15,19 @@ from sqlalchemy import inspect, text, update
 from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
-from services.registry.trained_models import WeightsCorrupt, get_model, load_weights
 from services.registry.tables import Base, Job, JobStatus, Model, utcnow
+from services.registry.trained_models import WeightsCorrupt, get_model, load_weights
 
 SPEC = {"dimension": 1, "budget": {"max_seconds": 60, "max_episodes": 10}, "eval_episodes": 10}
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
 def engine(request, tmp_path):
-    url = f"sqlite:///{tmp_path / 'r.sqlite3'}" if request.param == "sqlite" else request.getfixturevalue("pg_url")
+    url = (
+        f"sqlite:///{tmp_path / 'r.sqlite3'}"
+        if request.param == "sqlite"
+        else request.getfixturevalue("pg_url")
+    )
     engine = make_engine(url)
     upgrade(engine)
     yield engine
@@ -67,6 +71,7 @@ def _running(sessions, max_attempts: int = 1) -> tuple[str, int]:
         s.commit()
         attempt = jobs.claim(s, job.id, "host:1")
         s.commit()
+    assert attempt is not None
     return job.id, attempt
 
 
@@ -124,26 +129,37 @@ def test_reaper_requeues_once_when_attempts_remain(sessions):
 def _register(sessions, weights: bytes) -> str:
     job_id, attempt = _running(sessions)
     reg = jobs.Registration(
-        algorithm="ppo", dimension=1, spec=SPEC, metrics={"success_rate": 1.0}, curve={},
-        geometry={}, weights=weights, artifacts={"recording.mcap": ("application/octet-stream", b"m")},
+        algorithm="ppo",
+        dimension=1,
+        spec=SPEC,
+        metrics={"success_rate": 1.0},
+        curve={},
+        geometry={},
+        weights=weights,
+        artifacts={"recording.mcap": ("application/octet-stream", b"m")},
         progress={},
-    )  # fmt: skip
+    )
     with sessions() as s:
         model_id = jobs.succeed(s, job_id, attempt, reg)
         s.commit()
         assert s.get(Job, job_id).model_id == model_id
         assert jobs.succeed(s, job_id, attempt, reg) is None  # a second success writes nothing
+    assert model_id is not None
     return model_id
 
 
 def test_weights_checked_on_every_load(sessions):
     model_id = _register(sessions, b"\x00weights\xff" * 100)
     with sessions() as s:
-        assert load_weights(s, get_model(s, model_id)) == b"\x00weights\xff" * 100
+        model = get_model(s, model_id)
+        assert model is not None
+        assert load_weights(s, model) == b"\x00weights\xff" * 100
         s.execute(update(Model).where(Model.id == model_id).values(weights=b"tampered"))
         s.commit()
+        model = get_model(s, model_id)
+        assert model is not None
         with pytest.raises(WeightsCorrupt, match="refusing"):
-            load_weights(s, get_model(s, model_id))
+            load_weights(s, model)
 
 
 def test_list_jobs_filters_and_counts(sessions):

@@ -22,8 +22,8 @@ from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
 from services.registry.model_calibration import record_of
-from services.registry.trained_models import get_model, load_weights
 from services.registry.tables import Job, JobStatus
+from services.registry.trained_models import get_model, load_weights
 from tests.conftest import REPO, TINY_JOB
 
 
@@ -60,7 +60,10 @@ def test_body_over_the_limit_is_413_naming_it(settings):
 
 def test_full_queue_is_429_naming_the_limit(settings):
     with limited(settings, max_queued_jobs=2) as c:
-        ids = [c.post("/jobs", json=TINY_JOB, headers={"Idempotency-Key": f"k{i}"}).json()["id"] for i in range(2)]
+        ids = [
+            c.post("/jobs", json=TINY_JOB, headers={"Idempotency-Key": f"k{i}"}).json()["id"]
+            for i in range(2)
+        ]
         r = c.post("/jobs", json={**TINY_JOB, "seed": 9})
         assert r.status_code == 429 and int(r.headers["Retry-After"]) > 0
         assert "HANDEYE_MAX_QUEUED_JOBS=2" in r.json()["detail"]
@@ -127,36 +130,44 @@ print(ok)
 
 def test_concurrent_progress_writers_never_lock_out_the_api(settings):
     beats = 150
-    with TestClient(create_app(settings.model_copy(update={"heartbeat_timeout_s": 3600.0}))) as c:
+    app = create_app(settings.model_copy(update={"heartbeat_timeout_s": 3600.0}))
+    with TestClient(app) as c:
         running = []
-        with c.app.state.sessions() as session:
+        with app.state.sessions() as session:
             for _ in range(4):
                 job = jobs.create_job(session, TINY_JOB, None, 1)
                 session.commit()
                 running.append((job.id, jobs.claim(session, job.id, "bench")))
                 session.commit()
         writers = [
-            subprocess.Popen([sys.executable, "-c", _WRITER, settings.database_url, job_id, str(attempt),
-                              str(beats)], cwd=REPO, stdout=subprocess.PIPE, text=True)
+            subprocess.Popen(
+                [sys.executable, "-c", _WRITER, settings.database_url, job_id, str(attempt), str(beats)],
+                cwd=REPO,
+                stdout=subprocess.PIPE,
+                text=True,
+            )
             for job_id, attempt in running
-        ]  # fmt: skip
+        ]
         answers = []
         while any(w.poll() is None for w in writers):
             answers.append(c.get("/jobs", params={"status": "running"}).status_code)
             answers.append(c.post("/jobs", json=TINY_JOB).status_code)
         assert [int(w.communicate()[0]) for w in writers] == [beats] * 4
         assert set(answers) == {200, 202}
-        with c.app.state.sessions() as session:
+        with app.state.sessions() as session:
             assert session.execute(text("PRAGMA integrity_check")).scalar() == "ok"
             for job_id, _ in running:
-                assert session.get(Job, job_id).progress["episodes"] == beats - 1
+                job = session.get(Job, job_id)
+                assert job is not None and job.progress["episodes"] == beats - 1
 
 
 # -- migrations -------------------------------------------------------------------------------------
 
 
 def _first_revision() -> str:
-    return ScriptDirectory.from_config(alembic_config()).get_base()
+    base = ScriptDirectory.from_config(alembic_config()).get_base()
+    assert base is not None
+    return base
 
 
 def test_a_database_made_by_the_first_migration_upgrades_with_its_data(database_url):
@@ -166,40 +177,61 @@ def test_a_database_made_by_the_first_migration_upgrades_with_its_data(database_
     created = datetime(2025, 1, 2, 3, 4, 5)
     # Rows written the way the first revision's code wrote them: plain SQL against its schema.
     job = {"id": "a" * 32, "spec": '{"dimension": 1}', "progress": '{"episodes": 64}', "t": created}
-    model = {"id": "b" * 32, "job": "a" * 32, "metrics": '{"success_rate": 1.0}', "w": weights,
-             "sha": hashlib.sha256(weights).hexdigest(), "n": len(weights), "t": created}  # fmt: skip
+    model = {
+        "id": "b" * 32,
+        "job": "a" * 32,
+        "metrics": '{"success_rate": 1.0}',
+        "w": weights,
+        "sha": hashlib.sha256(weights).hexdigest(),
+        "n": len(weights),
+        "t": created,
+    }
     with engine.begin() as c:
-        c.execute(text(
-            "INSERT INTO jobs (id, status, spec, spec_sha256, idempotency_key, progress, error, attempt,"
-            " max_attempts, worker, created_at, started_at, finished_at, heartbeat_at) VALUES (:id,"
-            " 'succeeded', :spec, 'abc', 'key-1', :progress, NULL, 1, 1, 'h:1', :t, :t, :t, :t)"
-        ), job)  # fmt: skip
-        c.execute(text(
-            "INSERT INTO models (id, job_id, algorithm, dimension, spec, metrics, curve, geometry,"
-            " weights_sha256, weights_size_bytes, weights, created_at) VALUES"
-            " (:id, :job, 'ppo', 1, '{}', :metrics, '{}', '{}', :sha, :n, :w, :t)"
-        ), model)  # fmt: skip
-        c.execute(text(
-            "INSERT INTO artifacts (job_id, name, media_type, sha256, size_bytes, data, created_at)"
-            " VALUES (:job, 'recording.mcap', 'application/octet-stream', 'x', 4, :d, :t)"
-        ), {"job": "a" * 32, "d": b"mcap", "t": created})  # fmt: skip
-        c.execute(text(
-            "INSERT INTO jobs (id, status, spec, spec_sha256, attempt, max_attempts, created_at)"
-            " VALUES (:id, 'queued', '{}', 'def', 0, 2, :t)"
-        ), {"id": "c" * 32, "t": created})  # fmt: skip
+        c.execute(
+            text(
+                "INSERT INTO jobs (id, status, spec, spec_sha256, idempotency_key, progress, error, attempt,"
+                " max_attempts, worker, created_at, started_at, finished_at, heartbeat_at) VALUES (:id,"
+                " 'succeeded', :spec, 'abc', 'key-1', :progress, NULL, 1, 1, 'h:1', :t, :t, :t, :t)"
+            ),
+            job,
+        )
+        c.execute(
+            text(
+                "INSERT INTO models (id, job_id, algorithm, dimension, spec, metrics, curve, geometry,"
+                " weights_sha256, weights_size_bytes, weights, created_at) VALUES"
+                " (:id, :job, 'ppo', 1, '{}', :metrics, '{}', '{}', :sha, :n, :w, :t)"
+            ),
+            model,
+        )
+        c.execute(
+            text(
+                "INSERT INTO artifacts (job_id, name, media_type, sha256, size_bytes, data, created_at)"
+                " VALUES (:job, 'recording.mcap', 'application/octet-stream', 'x', 4, :d, :t)"
+            ),
+            {"job": "a" * 32, "d": b"mcap", "t": created},
+        )
+        c.execute(
+            text(
+                "INSERT INTO jobs (id, status, spec, spec_sha256, attempt, max_attempts, created_at)"
+                " VALUES (:id, 'queued', '{}', 'def', 0, 2, :t)"
+            ),
+            {"id": "c" * 32, "t": created},
+        )
 
     upgrade(engine)
     assert current_revision(engine) == head_revision()
     with make_sessionmaker(engine)() as session:
         done, waiting = session.get(Job, "a" * 32), session.get(Job, "c" * 32)
+        assert done is not None and waiting is not None
         assert done.status == JobStatus.succeeded and done.progress == {"episodes": 64}
         assert done.idempotency_key == "key-1" and done.created_at.replace(tzinfo=None) == created
         assert done.model_id == "b" * 32 and waiting.status == JobStatus.queued and waiting.max_attempts == 2
-        model = get_model(session, "b" * 32)
-        assert load_weights(session, model) == weights and model.metrics == {"success_rate": 1.0}
+        stored = get_model(session, "b" * 32)
+        assert stored is not None
+        assert load_weights(session, stored) == weights and stored.metrics == {"success_rate": 1.0}
         # 0002's column: the old model has no calibration, and says why.
-        assert model.calibration is None
-        assert record_of(model)["status"] == "unavailable" and "0002" in record_of(model)["reason"]
+        assert stored.calibration is None
+        assert record_of(stored)["status"] == "unavailable" and "0002" in record_of(stored)["reason"]
         assert jobs.claim(session, "c" * 32, "h:2") == 1  # the old queued job still runs
     engine.dispose()
 
@@ -208,18 +240,36 @@ def test_calibration_migration_downgrades_and_upgrades_with_the_data(database_ur
     engine = make_engine(database_url)
     upgrade(engine)
     sessions = make_sessionmaker(engine)
-    calibration = {"status": "ok", "T_base_cam": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]}
+    calibration = {
+        "status": "ok",
+        "T_base_cam": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]],
+    }
     with sessions() as session:
         job = jobs.create_job(session, TINY_JOB, "key-2", 1)
         session.commit()
         attempt = jobs.claim(session, job.id, "h:1")
-        model_id = jobs.succeed(session, job.id, attempt, jobs.Registration(
-            algorithm="ppo", dimension=2, spec=TINY_JOB, metrics={"success_rate": 0.5}, curve={},
-            geometry={}, weights=b"w" * 64, artifacts={"curve.png": ("image/png", b"png")}, progress={},
-            calibration=calibration,
-        ))  # fmt: skip
+        assert attempt is not None
+        model_id = jobs.succeed(
+            session,
+            job.id,
+            attempt,
+            jobs.Registration(
+                algorithm="ppo",
+                dimension=2,
+                spec=TINY_JOB,
+                metrics={"success_rate": 0.5},
+                curve={},
+                geometry={},
+                weights=b"w" * 64,
+                artifacts={"curve.png": ("image/png", b"png")},
+                progress={},
+                calibration=calibration,
+            ),
+        )
         session.commit()
-        assert get_model(session, model_id).calibration == calibration
+        assert model_id is not None
+        model = get_model(session, model_id)
+        assert model is not None and model.calibration == calibration
 
     with engine.connect() as connection:  # on SQLite a table copy, with the foreign keys on
         command.downgrade(alembic_config(connection), _first_revision())
@@ -229,12 +279,16 @@ def test_calibration_migration_downgrades_and_upgrades_with_the_data(database_ur
     assert {u["name"] for u in inspect(engine).get_unique_constraints("models")} == {"uq_models_job_id"}
     assert [fk["referred_table"] for fk in inspect(engine).get_foreign_keys("models")] == ["jobs"]
     with engine.connect() as c:
-        row = c.execute(text("SELECT job_id, weights, metrics FROM models WHERE id = :id"), {"id": model_id}).one()
+        row = c.execute(
+            text("SELECT job_id, weights, metrics FROM models WHERE id = :id"), {"id": model_id}
+        ).one()
     assert row.job_id == job.id and bytes(row.weights) == b"w" * 64
 
     upgrade(engine)
     with sessions() as session:
         model = get_model(session, model_id)
+        assert model is not None
         assert model.calibration is None and load_weights(session, model) == b"w" * 64
-        assert session.get(Job, job.id).model_id == model_id
+        job_after = session.get(Job, job.id)
+        assert job_after is not None and job_after.model_id == model_id
     engine.dispose()

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -56,7 +57,7 @@ def stop(proc: subprocess.Popen) -> None:
 
 
 @pytest.fixture(scope="module")
-def redis(tmp_path_factory) -> RedisServer:
+def redis(tmp_path_factory) -> Iterator[RedisServer]:
     """A Redis of this module's own, so one test can stop it and start it again."""
     server = RedisServer(tmp_path_factory.mktemp("redis"))
     server.start()
@@ -65,7 +66,7 @@ def redis(tmp_path_factory) -> RedisServer:
 
 
 @pytest.fixture(scope="module")
-def service(tmp_path_factory, redis) -> Service:
+def service(tmp_path_factory, redis) -> Iterator[Service]:
     """One API and one worker shared by the tests below, which run in order."""
     log_dir = tmp_path_factory.mktemp("faults")
     env = service_env(log_dir / "data", "", "handeye-test", HANDEYE_API_KEY=KEY, HANDEYE_REDIS_URL=redis.url)
@@ -152,7 +153,7 @@ def test_redis_outage_refuses_submissions_and_recovers_by_itself(service, redis)
     model = httpx.get(f"{base}/models").json()["items"][0]
     lo, hi = model["target_box_base_m"]["lo"], model["target_box_base_m"]["hi"]
     camera = CameraPose.from_quaternion(**model["camera_pose_base"])
-    target = ",".join(map(str, camera.to_camera([(a + b) / 2 for a, b in zip(lo, hi)])))
+    target = ",".join(map(str, camera.to_camera([(a + b) / 2 for a, b in zip(lo, hi, strict=True)])))
     jobs_before = httpx.get(f"{base}/jobs").json()["total"]
 
     redis.stop()
@@ -181,5 +182,3 @@ def test_the_api_key_is_never_logged(service):
     assert logs and any("api ready" in text for text in logs)
     for text in logs:
         assert KEY not in text and WRONG_KEY not in text
-
-

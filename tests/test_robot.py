@@ -7,19 +7,37 @@ import pytest
 
 from services.robot import kinematics as K
 from services.robot.kinematics import (
-    A2_M, A3_M, D1_M, D4_M, D5_M, D6_M, Q_LIMIT_RAD, R_BASE_TOOL_DOWN, TOOL_LENGTH_M,
-    Unreachable, fk, ik, ik_solutions)
+    A2_M,
+    A3_M,
+    D1_M,
+    D4_M,
+    D5_M,
+    D6_M,
+    Q_LIMIT_RAD,
+    R_BASE_TOOL_DOWN,
+    TOOL_LENGTH_M,
+    Unreachable,
+    fk,
+    ik,
+    ik_solutions,
+)
 from services.robot.sim import MAX_STEPS, SETTLE_ANGLE_RAD, UR10Sim
 from services.robot.workspace import (
-    BASE_POSE_WORLD, T_WORLD_BASE, TARGET_BOX_WORLD_M, home_joints_rad, home_tip_base_m,
-    target_box_base_m, world_to_base)
+    BASE_POSE_WORLD,
+    T_WORLD_BASE,
+    TARGET_BOX_WORLD_M,
+    home_joints_rad,
+    home_tip_base_m,
+    target_box_base_m,
+    world_to_base,
+)
 
 DIMENSIONS = (1, 2, 3)
 
 
 def box_grid(dimension, n):
     lo, hi = target_box_base_m(dimension)
-    axes = [np.linspace(a, b, n) if b > a else [a] for a, b in zip(lo, hi)]
+    axes = [np.linspace(a, b, n) if b > a else [a] for a, b in zip(lo, hi, strict=True)]
     return [np.array(p) for p in itertools.product(*axes)]
 
 
@@ -35,8 +53,7 @@ def test_zero_pose_matches_dh_by_hand():
     # At q = 0 the arm lies stretched along base -x (a2, a3 < 0), the shoulder and wrist offsets
     # d4 and d6 point along -y, d5 points down and the needle continues along -y.
     p, R = fk(np.zeros(6))
-    np.testing.assert_allclose(p, [A2_M + A3_M, -(D4_M + D6_M + TOOL_LENGTH_M), D1_M - D5_M],
-                               atol=1e-12)
+    np.testing.assert_allclose(p, [A2_M + A3_M, -(D4_M + D6_M + TOOL_LENGTH_M), D1_M - D5_M], atol=1e-12)
     np.testing.assert_allclose(R[:, 2], [0, -1, 0], atol=1e-12)
 
 
@@ -117,8 +134,10 @@ def test_box_reachable_on_home_branch_with_margins(dimension):
         assert math.hypot(wrist_m[0], wrist_m[1]) > D4_M + 0.4
         # The other branches are far, so seeding with the current joints keeps this one.
         others = [s for s in ik_solutions(p) if not same_angles(s, q)]
-        assert min(np.linalg.norm(np.remainder(np.subtract(s, q) + np.pi, 2 * np.pi) - np.pi)
-                   for s in others) > 1.5
+        assert (
+            min(np.linalg.norm(np.remainder(np.subtract(s, q) + np.pi, 2 * np.pi) - np.pi) for s in others)
+            > 1.5
+        )
 
 
 def test_unreachable_goal_raises_with_reason():
@@ -179,7 +198,7 @@ def test_every_move_settles_even_a_servo_limit_cycle():
          -1.5707964008174495, -0.18412079035329815],
         [-0.19894872456703871, -1.5407167217059734, 2.123769948981365, -2.153849554070287,
          -1.5707963267948966, -0.19894872456703871],
-    )  # fmt: skip
+    )  # fmt: skip # two pinned 6-joint vectors, one per row, not one float per line
     moves = [tuple(np.array(q) for q in cycling)]
     for dimension in (1, 2, 3):
         rng = np.random.default_rng(dimension)

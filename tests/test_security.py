@@ -44,7 +44,10 @@ def test_mutations_and_downloads_need_the_key(keyed, model_id):
         call = getattr(keyed, method)
         for headers in ({}, {"X-API-Key": ""}):
             r = call(path, headers=headers, **kwargs)
-            assert r.status_code == 401 and "needs the service's API key in the X-API-Key header" in r.json()["detail"]
+            assert (
+                r.status_code == 401
+                and "needs the service's API key in the X-API-Key header" in r.json()["detail"]
+            )
         for wrong in ("wrong", KEY[:-1], KEY + "!", KEY.upper()):
             r = call(path, headers={"X-API-Key": wrong}, **kwargs)
             assert r.status_code == 401 and "does not match" in r.json()["detail"], (path, wrong)
@@ -91,11 +94,16 @@ def test_the_key_is_not_in_the_settings_repr_nor_in_any_log_record(settings, cap
 
 @pytest.mark.parametrize(
     "path",
-    ["/jobs/..%2F..%2F..%2Fetc%2Fpasswd/recording.mcap", "/jobs/%2e%2e/%2e%2e/etc/passwd",
-     "/models/..%2F..%2Fetc%2Fpasswd/weights", "/models/%2Fetc%2Fpasswd/curve.png",
-     "/models/....//....//etc/passwd/weights", "/jobs/%00/recording.mcap",
-     "/models/" + "a" * 5000 + "/weights"],
-)  # fmt: skip
+    [
+        "/jobs/..%2F..%2F..%2Fetc%2Fpasswd/recording.mcap",
+        "/jobs/%2e%2e/%2e%2e/etc/passwd",
+        "/models/..%2F..%2Fetc%2Fpasswd/weights",
+        "/models/%2Fetc%2Fpasswd/curve.png",
+        "/models/....//....//etc/passwd/weights",
+        "/jobs/%00/recording.mcap",
+        "/models/" + "a" * 5000 + "/weights",
+    ],
+)
 def test_downloads_cannot_leave_the_registry(client, path):
     """Artifacts are rows looked up by id and a fixed name, never a path on disk: whatever the
     path says, the answer is a 404 (or the router's own 404), never a file."""

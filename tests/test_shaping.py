@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from services.spec import JobSpec, Shaping
 from services.task.shaping import (
     ActionFunction,
     RewardFunction,
@@ -12,7 +13,6 @@ from services.task.shaping import (
     static_reward,
     tier,
 )
-from services.spec import JobSpec, Shaping
 
 PAPER_TIERS = (0.173, 0.0866, 0.0433)
 PAPER_DELTA = (10.0, 20.0, 40.0, 80.0)

@@ -2,11 +2,13 @@
 
 import inspect
 import json
+from typing import cast
 
 import numpy as np
 import pytest
 
 from handeye import cli
+from services.learning.policy import Episode
 from services.learning.ppo import Policy
 from services.learning.training import LEARNERS, learning_curve, train
 from services.spec import ALGORITHMS
@@ -57,7 +59,8 @@ def test_metrics_and_curves_are_consistent():
 
 
 def test_learning_curve_windows_and_smoothing():
-    episodes = [{"success": i % 2 == 0, "return": float(i)} for i in range(100)]
+    # only what the curve reads: success and return
+    episodes = cast(list[Episode], [{"success": i % 2 == 0, "return": float(i)} for i in range(100)])
     curve = learning_curve(episodes, 20)
     assert curve["success_rate"] == [0.5] * 5
     assert curve["mean_return"] == [9.5, 29.5, 49.5, 69.5, 89.5]
@@ -70,8 +73,16 @@ def test_cli_train_and_evaluate(tmp_path, capsys):
     out = tmp_path / "run"
     assert cli.main(["train", "--spec", str(spec), "--out", str(out), "--quiet"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
-    for key in ("success_rate", "median_error_mm", "p95_error_mm", "train_seconds", "episodes",
-                "env_steps", "mean_return", "return_variance"):  # fmt: skip
+    for key in (
+        "success_rate",
+        "median_error_mm",
+        "p95_error_mm",
+        "train_seconds",
+        "episodes",
+        "env_steps",
+        "mean_return",
+        "return_variance",
+    ):
         assert key in metrics
     assert (out / "policy.pt").exists() and (out / "curve.png").stat().st_size > 10_000
     capsys.readouterr()

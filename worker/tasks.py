@@ -24,22 +24,22 @@ import torch
 from rq.timeouts import JobTimeoutException
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.learning.policy import Policy, load_policy
 from services.calibration.fit import DegeneratePoints
 from services.calibration.from_policy import calibrate
-from services.task.env import model_geometry
 from services.learning.evaluation import held_out_targets, run_episodes
+from services.learning.policy import Policy, load_policy
+from services.learning.training import TrainResult, train
 from services.outputs.jsonable import json_default
 from services.outputs.plots import curve_title, plot_learning_curve
 from services.outputs.recording import write_recording
-from services.registry import model_calibration as stored_calibration
 from services.registry import jobs
+from services.registry import model_calibration as stored_calibration
 from services.registry.db import make_engine, make_sessionmaker
-from services.registry.trained_models import get_model, load_weights
 from services.registry.tables import Job
+from services.registry.trained_models import get_model, load_weights
 from services.settings import Settings, get_settings
 from services.spec import JobSpec
-from services.learning.training import TrainResult, train
+from services.task.env import model_geometry
 
 log = logging.getLogger("handeye.worker")
 
@@ -125,8 +125,10 @@ def run_job(job_id: str) -> str | None:
     finally:
         beat.stop()
     if model_id is None:
-        log.info("trained, but the job was cancelled or reaped meanwhile; nothing registered",
-                 extra={"job_id": job_id})  # fmt: skip
+        log.info(
+            "trained, but the job was cancelled or reaped meanwhile; nothing registered",
+            extra={"job_id": job_id},
+        )
         return None
     log.info(
         "job succeeded",
@@ -159,7 +161,10 @@ def _reason(exc: BaseException, settings: Settings, spec: dict[str, Any]) -> str
     if isinstance(exc, (KeyboardInterrupt, SystemExit)):
         return "the worker was shut down mid-job (SIGINT or SIGTERM); resubmit the job"
     if isinstance(exc, MemoryError):
-        return "the worker ran out of memory; lower the algorithm's n_envs (ppo.n_envs, sb3.<peer>.n_envs) or ppo.rollout_steps"
+        return (
+            "the worker ran out of memory; lower the algorithm's n_envs (ppo.n_envs, sb3.<peer>.n_envs) "
+            "or ppo.rollout_steps"
+        )
     return f"{type(exc).__name__}: {exc} (the worker log has the traceback under this job id)"
 
 
@@ -174,7 +179,9 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
     weights = io.BytesIO()
     result.policy.save(weights)
     with tempfile.TemporaryDirectory() as tmp:
-        png = plot_learning_curve(result.curve, Path(tmp) / "curve.png", curve_title(spec, job_id)).read_bytes()
+        png = plot_learning_curve(
+            result.curve, Path(tmp) / "curve.png", curve_title(spec, job_id)
+        ).read_bytes()
     log.info("recorded", extra={"job_id": job_id, "episodes": n, "seconds": time.perf_counter() - t0})
     calibration = calibration_record(job_id, result.policy, spec, settings)
     metrics = _finite(result.metrics)

@@ -28,6 +28,12 @@ jobs:
         run: |
           pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
           pip install -e '.[test]'
+      - name: Lint and format (ruff)
+        run: |
+          ruff check .
+          ruff format --check .
+      - name: Types (mypy)
+        run: mypy
       - name: Tests (real Redis, SQLite and PostgreSQL)
         run: pytest -ra --durations=15
 

@@ -22,11 +22,17 @@ router = APIRouter(prefix="/models", tags=["robot"])
     "/{model_id}/act",
     response_model=ActOut,
     responses={
-        **NOT_FOUND, **INVALID, **CORRUPT, **UNREADABLE, **TOO_LARGE,
-        **conflict("the model's job is still training, its spec is from another version, or its "
-                   "action shaping is static (goals with fresh noise every step)"),
+        **NOT_FOUND,
+        **INVALID,
+        **CORRUPT,
+        **UNREADABLE,
+        **TOO_LARGE,
+        **conflict(
+            "the model's job is still training, its spec is from another version, or its "
+            "action shaping is static (goals with fresh noise every step)"
+        ),
     },
-)  # fmt: skip
+)
 def act(model_id: str, body: ActIn, models: ModelsDep) -> ActOut:
     """The next joint goals for what the robot's camera and controller measured now.
 
@@ -46,7 +52,9 @@ def act(model_id: str, body: ActIn, models: ModelsDep) -> ActOut:
     try:
         move = closed_loop.next_move(loaded, seen)
     except closed_loop.StepRefused as exc:
-        raise RequestValidationError([{"loc": ("body", exc.field), "type": "refused", "msg": str(exc)}]) from exc
+        raise RequestValidationError(
+            [{"loc": ("body", exc.field), "type": "refused", "msg": str(exc)}]
+        ) from exc
     except closed_loop.ModelCannotStep as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     return ActOut(model_id=model_id, **move)

@@ -10,7 +10,7 @@ from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 
 from api.deps import ApiKeyDep, ReadSessionDep, SessionDep, SettingsDep
-from api.responses import INVALID, NOT_FOUND, TOO_LARGE, UNAUTHORIZED, UNREADABLE
+from api.responses import INVALID, NOT_FOUND, TOO_LARGE, UNAUTHORIZED, UNREADABLE, Responses
 from api.schemas import (
     MAX_OFFSET,
     CalibrationFormat,
@@ -21,8 +21,8 @@ from api.schemas import (
 from services.calibration import export
 from services.calibration.fit import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS, DegeneratePoints, fit_samples
 from services.registry.client_calibrations import create_calibration, get_calibration, list_calibrations
-from services.registry.trained_models import get_model
 from services.registry.tables import Calibration
+from services.registry.trained_models import get_model
 
 router = APIRouter(prefix="/calibrations", tags=["calibrations"], responses=INVALID)
 
@@ -39,17 +39,21 @@ _FIT = (
     f"{MIN_BOOTSTRAP_INLIERS} inliers). "
     "There is no ground truth: the camera is the client's."
 )
-_FORMATS = {
+_FORMATS: Responses = {
     200: {
         "description": "the record (format=json), easy_handeye2's calibration file (format=easy_handeye) "
         "or the arguments of `ros2 run tf2_ros static_transform_publisher` (format=ros2)",
         "content": {media: {"schema": {"type": "string"}} for media in ("application/yaml", "text/plain")},
     }
-}  # fmt: skip
-_FORMAT = Query(description="json: the record; easy_handeye: the YAML easy_handeye2 saves (eye_on_base); "
-                "ros2: the arguments of ros2 run tf2_ros static_transform_publisher")  # fmt: skip
+}
+_FORMAT = Query(
+    description="json: the record; easy_handeye: the YAML easy_handeye2 saves (eye_on_base); "
+    "ros2: the arguments of ros2 run tf2_ros static_transform_publisher"
+)
 _ROBOT_BASE_FRAME = Query(description="the UR controller's base frame (ur_description calls it base)")
-_NAME = Query(description="easy_handeye2's calibration name (its file is <name>.calib); default handeye_rl_<id>")
+_NAME = Query(
+    description="easy_handeye2's calibration name (its file is <name>.calib); default handeye_rl_<id>"
+)
 
 
 def _find(session, calibration_id: str, with_samples: bool = False) -> Calibration:
@@ -86,17 +90,27 @@ def create(
 ) -> CalibrationRecordOut:
     """The OpenAPI description is ``_FIT``: how the samples become ``T_base_cam`` and its sigmas."""
     if len(body.samples) > settings.calibration_max_samples:
-        raise RequestValidationError([{
-            "loc": ("body", "samples"), "type": "too_long",
-            "msg": f"at most {settings.calibration_max_samples} samples a calibration "
-                   f"(HANDEYE_CALIBRATION_MAX_SAMPLES); got {len(body.samples)}",
-        }])  # fmt: skip
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("body", "samples"),
+                    "type": "too_long",
+                    "msg": f"at most {settings.calibration_max_samples} samples a calibration "
+                    f"(HANDEYE_CALIBRATION_MAX_SAMPLES); got {len(body.samples)}",
+                }
+            ]
+        )
     if body.model_id is not None and get_model(session, body.model_id) is None:
-        raise RequestValidationError([{
-            "loc": ("body", "model_id"), "type": "not_found",
-            "msg": f"no model with id {body.model_id!r} is registered (GET /models lists them); "
-                   "leave model_id out to store the calibration on its own",
-        }])  # fmt: skip
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("body", "model_id"),
+                    "type": "not_found",
+                    "msg": f"no model with id {body.model_id!r} is registered (GET /models lists them); "
+                    "leave model_id out to store the calibration on its own",
+                }
+            ]
+        )
     samples = [s.model_dump() for s in body.samples]
     try:
         fit = fit_samples(
@@ -118,7 +132,9 @@ def list_all(
     session: ReadSessionDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
-    model_id: Annotated[str | None, Query(max_length=64, description="only this model's calibrations")] = None,
+    model_id: Annotated[
+        str | None, Query(max_length=64, description="only this model's calibrations")
+    ] = None,
 ) -> CalibrationRecordList:
     """Stored calibrations, newest first, without their samples (GET one for those)."""
     rows, total = list_calibrations(session, limit, offset, model_id)
@@ -133,7 +149,9 @@ def get_one(
     format: Annotated[CalibrationFormat, _FORMAT] = "json",
     robot_base_frame: Annotated[str, _ROBOT_BASE_FRAME] = "base",
     robot_effector_frame: Annotated[str, Query(description="the flange frame")] = "tool0",
-    tracking_base_frame: Annotated[str, Query(description="the camera (optical) frame")] = "camera_color_optical_frame",
+    tracking_base_frame: Annotated[
+        str, Query(description="the camera (optical) frame")
+    ] = "camera_color_optical_frame",
     tracking_marker_frame: Annotated[str, Query(description="what the camera tracked")] = "needle_tip",
     name: Annotated[str | None, _NAME] = None,
 ) -> CalibrationRecordOut | Response:
@@ -144,32 +162,43 @@ def get_one(
     ``~/.ros2/easy_handeye2/calibrations/<name>.calib`` and ``ros2 launch easy_handeye2
     publish.launch.py name:=<name>``."""
     _check_names(
-        name, robot_base_frame=robot_base_frame, robot_effector_frame=robot_effector_frame,
-        tracking_base_frame=tracking_base_frame, tracking_marker_frame=tracking_marker_frame,
-    )  # fmt: skip
+        name,
+        robot_base_frame=robot_base_frame,
+        robot_effector_frame=robot_effector_frame,
+        tracking_base_frame=tracking_base_frame,
+        tracking_marker_frame=tracking_marker_frame,
+    )
     calibration = _find(session, calibration_id, with_samples=format == "json")
     name = name if name is not None else f"handeye_rl_{calibration.id}"
     if format == "json":
         return CalibrationRecordOut.from_row(calibration)
     if format == "ros2":
         args = export.static_transform_publisher_args(
-            calibration.position_m, calibration.quaternion_wxyz,
-            frame_id=robot_base_frame, child_frame_id=tracking_base_frame,
-        )  # fmt: skip
+            calibration.position_m,
+            calibration.quaternion_wxyz,
+            frame_id=robot_base_frame,
+            child_frame_id=tracking_base_frame,
+        )
         return Response(args, media_type="text/plain")
     sigma = (
         f"sigmas (bootstrap): rotation {calibration.rotation_sigma_deg:.4g} deg, camera position "
         f"{calibration.translation_sigma_mm:.4g} mm"
-        if calibration.rotation_sigma_deg is not None else "sigmas: none (too few inliers for a bootstrap)"
-    )  # fmt: skip
+        if calibration.rotation_sigma_deg is not None
+        else "sigmas: none (too few inliers for a bootstrap)"
+    )
     text = export.easy_handeye_yaml(
-        calibration.position_m, calibration.quaternion_wxyz, name=name,
-        robot_base_frame=robot_base_frame, robot_effector_frame=robot_effector_frame,
-        tracking_base_frame=tracking_base_frame, tracking_marker_frame=tracking_marker_frame,
-        comment=f"handeye-rl calibration {calibration.id}: {calibration.n_inliers} of {calibration.n_samples} "
-                f"samples kept, residual RMS {calibration.residual_rms_mm:.3g} mm, {sigma}",
-    )  # fmt: skip
+        calibration.position_m,
+        calibration.quaternion_wxyz,
+        name=name,
+        robot_base_frame=robot_base_frame,
+        robot_effector_frame=robot_effector_frame,
+        tracking_base_frame=tracking_base_frame,
+        tracking_marker_frame=tracking_marker_frame,
+        comment=f"handeye-rl calibration {calibration.id}: {calibration.n_inliers} of "
+        f"{calibration.n_samples} samples kept, residual RMS {calibration.residual_rms_mm:.3g} mm, {sigma}",
+    )
     return Response(
-        text, media_type="application/yaml",
+        text,
+        media_type="application/yaml",
         headers={"Content-Disposition": f'attachment; filename="{name}.calib"'},
-    )  # fmt: skip
+    )

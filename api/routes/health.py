@@ -24,7 +24,9 @@ def _database(request: Request) -> Check:
     except SQLAlchemyError as exc:
         return Check(ok=False, detail=f"{redacted(str(engine.url))}: {exc.__class__.__name__}: {exc}")
     if revision != head:
-        return Check(ok=False, detail=f"schema at revision {revision}, code expects {head}: run handeye db upgrade")
+        return Check(
+            ok=False, detail=f"schema at revision {revision}, code expects {head}: run handeye db upgrade"
+        )
     return Check(ok=True, detail=f"{engine.url.get_backend_name()} at schema revision {revision}")
 
 

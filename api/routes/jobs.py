@@ -21,12 +21,12 @@ from api.responses import (
     conflict,
 )
 from api.schemas import MAX_OFFSET, JobCreated, JobList, JobOut
+from services.learning.warm_start import warm_start_problem
 from services.registry import admission, jobs
-from services.registry.trained_models import SpecUnreadable, get_artifact, get_model, model_spec
 from services.registry.tables import Job, JobStatus, Model
+from services.registry.trained_models import SpecUnreadable, get_artifact, get_model, model_spec
 from services.settings import Settings
 from services.spec import JobSpec
-from services.learning.warm_start import warm_start_problem
 from worker.queue import RQJobQueue
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=INVALID)
@@ -39,17 +39,19 @@ def _check_limits(spec: JobSpec, settings: Settings) -> None:
         ("budget", "max_episodes", spec.budget.max_episodes, settings.max_episodes, "HANDEYE_MAX_EPISODES"),
         ("budget", "max_seconds", spec.budget.max_seconds, settings.max_seconds, "HANDEYE_MAX_SECONDS"),
         ("eval_episodes", None, spec.eval_episodes, settings.max_eval_episodes, "HANDEYE_MAX_EVAL_EPISODES"),
-    )  # fmt: skip
+    )
     errors = []
     for group, name, value, ceiling, env in limits:
         if value > ceiling:
             loc = ("body", group, name) if name else ("body", group)
-            errors.append({
-                "loc": loc,
-                "type": "less_than_equal",
-                "msg": f"Input should be less than or equal to {ceiling:g}, this service's limit "
-                       f"({env}); got {value:g}",
-            })  # fmt: skip
+            errors.append(
+                {
+                    "loc": loc,
+                    "type": "less_than_equal",
+                    "msg": f"Input should be less than or equal to {ceiling:g}, this service's limit "
+                    f"({env}); got {value:g}",
+                }
+            )
     if errors:
         raise RequestValidationError(errors)
 
@@ -58,15 +60,21 @@ def _check_warm_start(session: Session, spec: JobSpec) -> None:
     """A warm start must name a registered model of ours whose network this job can load."""
     if spec.warm_start is None:
         return
-    problem = _warm_start_problem(get_model(session, spec.warm_start.model_id), spec)
-    if problem:
-        raise RequestValidationError([{
-            "loc": ("body", "warm_start", "model_id"), "type": "value_error", "msg": problem,
-        }])  # fmt: skip
-
-
-def _warm_start_problem(model: Model | None, spec: JobSpec) -> str | None:
     model_id = spec.warm_start.model_id
+    problem = _warm_start_problem(get_model(session, model_id), model_id, spec)
+    if problem:
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("body", "warm_start", "model_id"),
+                    "type": "value_error",
+                    "msg": problem,
+                }
+            ]
+        )
+
+
+def _warm_start_problem(model: Model | None, model_id: str, spec: JobSpec) -> str | None:
     if model is None:
         return f"no model with id {model_id!r} is registered (GET /models lists them)"
     try:
@@ -125,12 +133,16 @@ def submit_job(
             headers={"Retry-After": str(settings.retry_after_s)},
         ) from exc
     except admission.IdempotencyKeyReused as exc:
-        raise RequestValidationError([{
-            "loc": ("header", "idempotency-key"),
-            "type": "idempotency_key_reused",
-            "msg": f"this Idempotency-Key was used for job {exc.job_id} with a different body; "
-                   "use a new key for a new job",
-        }]) from exc  # fmt: skip
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("header", "idempotency-key"),
+                    "type": "idempotency_key_reused",
+                    "msg": f"this Idempotency-Key was used for job {exc.job_id} with a different body; "
+                    "use a new key for a new job",
+                }
+            ]
+        ) from exc
     if admitted.queued_now:
         log.info("job queued", extra={"job_id": admitted.job.id})
     response.headers["Location"] = f"/jobs/{admitted.job.id}"
@@ -175,17 +187,22 @@ def cancel_job(job_id: str, session: SessionDep, queue: QueueDep) -> JobOut:
     response_class=Response,
     dependencies=[ApiKeyDep],
     responses={
-        **UNAUTHORIZED, **NOT_FOUND, **conflict("the job has not succeeded yet"),
+        **UNAUTHORIZED,
+        **NOT_FOUND,
+        **conflict("the job has not succeeded yet"),
         200: {"content": {"application/octet-stream": {}}},
     },
-)  # fmt: skip
+)
 def get_recording(job_id: str, session: ReadSessionDep) -> Response:
     """The job's evaluation episodes as MCAP (Foxglove JSON schemas)."""
     job = _get_job(session, job_id)
     artifact = get_artifact(session, job_id, "recording.mcap")
     if artifact is None:
         if job.status in (JobStatus.queued, JobStatus.running):
-            raise HTTPException(status.HTTP_409_CONFLICT, f"job {job_id} is {job.status}; its recording comes when it succeeds")
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"job {job_id} is {job.status}; its recording comes when it succeeds",
+            )
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job_id} {job.status} without a recording")
     return Response(
         artifact.data,

@@ -56,10 +56,13 @@ def get_calibration(model: ModelDep) -> CalibrationOk | CalibrationUnavailableOu
     response_class=Response,
     dependencies=[ApiKeyDep],
     responses={
-        **UNAUTHORIZED, **NOT_FOUND, **_STILL_TRAINING, **CORRUPT,
+        **UNAUTHORIZED,
+        **NOT_FOUND,
+        **_STILL_TRAINING,
+        **CORRUPT,
         200: {"content": {"application/octet-stream": {}}},
     },
-)  # fmt: skip
+)
 def get_weights(model: ModelDep, models: ModelsDep) -> Response:
     """The policy as a torch file (``services.learning.ppo.Policy.load`` reads it), checked against
     its sha256 before it is sent."""
@@ -79,9 +82,12 @@ def get_weights(model: ModelDep, models: ModelsDep) -> Response:
     response_class=Response,
     dependencies=[ApiKeyDep],
     responses={
-        **UNAUTHORIZED, **NOT_FOUND, **_STILL_TRAINING, 200: {"content": {"image/png": {}}},
+        **UNAUTHORIZED,
+        **NOT_FOUND,
+        **_STILL_TRAINING,
+        200: {"content": {"image/png": {}}},
     },
-)  # fmt: skip
+)
 def get_curve(model: ModelDep, session: ReadSessionDep) -> Response:
     """Success-rate and return learning curves of the training run."""
     artifact = get_artifact(session, model.job_id, "curve.png")

@@ -22,20 +22,22 @@ from api.schemas import (
     PredictMode,
     PredictOut,
 )
+from services.registry.client_calibrations import T_base_cam_of, get_calibration
+from services.registry.model_calibration import CalibrationUnavailable, fitted_T_base_cam
+from services.registry.tables import Calibration
 from services.serving import predict as predictor
 from services.task.camera import CameraPose
-from services.registry.model_calibration import CalibrationUnavailable, fitted_T_base_cam
-from services.registry.client_calibrations import T_base_cam_of, get_calibration
-from services.registry.tables import Calibration
 
 router = APIRouter(prefix="/predict", tags=["predict"])
 _ERRORS = {
     **NOT_FOUND,
-    **conflict("the model's job is still training, the model is from a version whose spec "
-               "this one cannot read, or mode=transform and the model has no calibration"),
+    **conflict(
+        "the model's job is still training, the model is from a version whose spec "
+        "this one cannot read, or mode=transform and the model has no calibration"
+    ),
     **INVALID,
     **CORRUPT,
-}  # fmt: skip
+}
 
 
 def _csv(name: str, raw: str, n: int) -> tuple[float, ...]:
@@ -45,11 +47,15 @@ def _csv(name: str, raw: str, n: int) -> tuple[float, ...]:
     except ValueError:
         values = ()
     if len(values) != n or not all(math.isfinite(v) for v in values):
-        raise RequestValidationError([{
-            "loc": ("query", name),
-            "type": "value_error",
-            "msg": f"expected {n} finite numbers separated by commas, got {raw!r}",
-        }])  # fmt: skip
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("query", name),
+                    "type": "value_error",
+                    "msg": f"expected {n} finite numbers separated by commas, got {raw!r}",
+                }
+            ]
+        )
     return values
 
 
@@ -58,10 +64,15 @@ def _placement(position: str | None, quaternion: str | None) -> CameraPose | Non
         return None
     if position is None or quaternion is None:
         missing = "camera_position_m" if position is None else "camera_quaternion_wxyz"
-        raise RequestValidationError([{
-            "loc": ("query", missing), "type": "missing",
-            "msg": "a camera placement needs both camera_position_m and camera_quaternion_wxyz",
-        }])  # fmt: skip
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("query", missing),
+                    "type": "missing",
+                    "msg": "a camera placement needs both camera_position_m and camera_quaternion_wxyz",
+                }
+            ]
+        )
     try:
         camera = CameraPlacement(
             position_m=_csv("camera_position_m", position, 3),
@@ -69,9 +80,9 @@ def _placement(position: str | None, quaternion: str | None) -> CameraPose | Non
         )
     except ValidationError as exc:
         names = {"position_m": "camera_position_m", "quaternion_wxyz": "camera_quaternion_wxyz"}
-        raise RequestValidationError([
-            {**e, "loc": ("query", names.get(str(e["loc"][0]), str(e["loc"][0])))} for e in exc.errors()
-        ]) from exc  # fmt: skip
+        raise RequestValidationError(
+            [{**e, "loc": ("query", names.get(str(e["loc"][0]), str(e["loc"][0])))} for e in exc.errors()]
+        ) from exc
     return _pose(camera)
 
 
@@ -86,23 +97,41 @@ def _client_calibration(session, calibration_id: str | None, mode: PredictMode, 
     if calibration_id is None:
         return None
     if mode != "transform":
-        raise RequestValidationError([{
-            "loc": loc, "type": "value_error",
-            "msg": "calibration_id is for mode=transform (the target mapped through that calibration); "
-                   "mode=policy runs the policy, which uses no calibration",
-        }])  # fmt: skip
+        raise RequestValidationError(
+            [
+                {
+                    "loc": loc,
+                    "type": "value_error",
+                    "msg": "calibration_id is for mode=transform (the target mapped through that "
+                    "calibration); mode=policy runs the policy, which uses no calibration",
+                }
+            ]
+        )
     calibration = get_calibration(session, calibration_id)
     if calibration is None:
-        raise RequestValidationError([{
-            "loc": loc, "type": "not_found",
-            "msg": f"no calibration with id {calibration_id!r} is stored (GET /calibrations lists them)",
-        }])  # fmt: skip
+        raise RequestValidationError(
+            [
+                {
+                    "loc": loc,
+                    "type": "not_found",
+                    "msg": f"no calibration with id {calibration_id!r} is stored "
+                    "(GET /calibrations lists them)",
+                }
+            ]
+        )
     return calibration
 
 
 def _run(
-    session, models: Models, model_id: str, targets_cam_m, camera: CameraPose | None, loc,
-    mode: PredictMode, calibration_id: str | None = None, calibration_loc=None,
+    session,
+    models: Models,
+    model_id: str,
+    targets_cam_m,
+    camera: CameraPose | None,
+    loc,
+    mode: PredictMode,
+    calibration_id: str | None = None,
+    calibration_loc=None,
 ) -> list[dict]:
     calibration = _client_calibration(session, calibration_id, mode, calibration_loc)
     model = models.find(model_id)
@@ -115,7 +144,8 @@ def _run(
         except CalibrationUnavailable as exc:
             raise HTTPException(
                 status.HTTP_409_CONFLICT,
-                f"{exc}. mode=transform maps targets through it; use mode=policy (the default) for this model",
+                f"{exc}. mode=transform maps targets through it; use mode=policy (the default) "
+                "for this model",
             ) from exc
     loaded = models.served(model)
     targets_cam_m = np.asarray(targets_cam_m, float)
@@ -124,9 +154,13 @@ def _run(
             return predictor.predict(loaded, targets_cam_m, camera)
         if calibration is not None:
             return predictor.predict_transform(
-                loaded, targets_cam_m, T_base_cam, camera,
-                calibration_id=calibration.id, tool_offset_m=np.asarray(calibration.tool_offset_m, float),
-            )  # fmt: skip
+                loaded,
+                targets_cam_m,
+                T_base_cam,
+                camera,
+                calibration_id=calibration.id,
+                tool_offset_m=np.asarray(calibration.tool_offset_m, float),
+            )
         return predictor.predict_transform(loaded, targets_cam_m, T_base_cam, camera)
     except predictor.TargetOutOfReach as exc:
         raise RequestValidationError([{"loc": loc, "type": "out_of_reach", "msg": str(exc)}]) from exc
@@ -145,15 +179,24 @@ def predict_one(
         str | None, Query(description="w,x,y,z: a moved camera's orientation R_base_cam")
     ] = None,
     mode: Annotated[PredictMode, Query(description=MODE_DESCRIPTION)] = "policy",
-    calibration_id: Annotated[str | None, Query(max_length=64, description=CALIBRATION_ID_DESCRIPTION)] = None,
+    calibration_id: Annotated[
+        str | None, Query(max_length=64, description=CALIBRATION_ID_DESCRIPTION)
+    ] = None,
 ) -> PredictOut:
     """Six joint goals that bring the needle tip to one camera-seen target."""
     target_cam_m = _csv("target", target, 3)
     camera = _placement(camera_position_m, camera_quaternion_wxyz)
     (result,) = _run(
-        session, models, model_id, [target_cam_m], camera, ("query", "target"), mode,
-        calibration_id, ("query", "calibration_id"),
-    )  # fmt: skip
+        session,
+        models,
+        model_id,
+        [target_cam_m],
+        camera,
+        ("query", "target"),
+        mode,
+        calibration_id,
+        ("query", "calibration_id"),
+    )
     return PredictOut(**result)
 
 
@@ -164,13 +207,25 @@ def predict_batch(
     """Joint goals for several camera-seen targets (one closed-loop episode each, or one movej
     each through the calibration with ``"mode": "transform"``)."""
     if len(body.targets_cam_m) > settings.predict_max_targets:
-        raise RequestValidationError([{
-            "loc": ("body", "targets_cam_m"), "type": "too_long",
-            "msg": f"at most {settings.predict_max_targets} targets a request "
-                   f"(HANDEYE_PREDICT_MAX_TARGETS); got {len(body.targets_cam_m)}",
-        }])  # fmt: skip
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("body", "targets_cam_m"),
+                    "type": "too_long",
+                    "msg": f"at most {settings.predict_max_targets} targets a request "
+                    f"(HANDEYE_PREDICT_MAX_TARGETS); got {len(body.targets_cam_m)}",
+                }
+            ]
+        )
     results = _run(
-        session, models, body.model_id, body.targets_cam_m, _pose(body.camera), ("body", "targets_cam_m"),
-        body.mode, body.calibration_id, ("body", "calibration_id"),
-    )  # fmt: skip
+        session,
+        models,
+        body.model_id,
+        body.targets_cam_m,
+        _pose(body.camera),
+        ("body", "targets_cam_m"),
+        body.mode,
+        body.calibration_id,
+        ("body", "calibration_id"),
+    )
     return PredictBatchOut(model_id=body.model_id, results=[PredictOut(**r) for r in results])

@@ -54,7 +54,9 @@ def upgrade() -> None:
     op.create_index("ix_models_created_at", "models", ["created_at"])
     op.create_table(
         "artifacts",
-        sa.Column("job_id", sa.String(32), sa.ForeignKey("jobs.id", name="fk_artifacts_job_id"), primary_key=True),
+        sa.Column(
+            "job_id", sa.String(32), sa.ForeignKey("jobs.id", name="fk_artifacts_job_id"), primary_key=True
+        ),
         sa.Column("name", sa.String(64), primary_key=True),
         sa.Column("media_type", sa.String(64), nullable=False),
         sa.Column("sha256", sa.String(64), nullable=False),

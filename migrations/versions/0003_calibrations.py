@@ -22,7 +22,10 @@ def upgrade() -> None:
         "calibrations",
         sa.Column("id", sa.String(32), primary_key=True),
         sa.Column(
-            "model_id", sa.String(32), sa.ForeignKey("models.id", name="fk_calibrations_model_id"), nullable=True
+            "model_id",
+            sa.String(32),
+            sa.ForeignKey("models.id", name="fk_calibrations_model_id"),
+            nullable=True,
         ),
         sa.Column("t_base_cam", sa.JSON(), nullable=False),
         sa.Column("position_m", sa.JSON(), nullable=False),

@@ -1,1 +1,2 @@
-"""Calibration: the rigid fit and its uncertainty, the policy's own calibration, the classical solvers, exports."""
+"""Calibration: the rigid fit and its uncertainty, the policy's own calibration, the classical solvers,
+exports."""

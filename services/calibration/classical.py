@@ -31,11 +31,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from services.calibration.fit import fit_rigid, pose_errors
-from services.calibration.from_policy import calibrate, physics_spec, touch_test
-from services.task.camera import CameraPose, look_at
-from services.task.env import HandEyeEnv
+from services.calibration.from_policy import Pairing, calibrate, physics_spec, touch_test
 from services.robot import kinematics
 from services.spec import JobSpec
+from services.task.camera import CameraPose, look_at
+from services.task.env import HandEyeEnv
 
 # A plate 20 cm across: its rim is 0.1 m from its centre.
 PLATE_RADIUS_M = 0.1
@@ -66,6 +66,7 @@ ROBOT_WORLD_METHODS = {
 POINT_METHOD = "tip points (Kabsch)"
 OURS = "ours: policy, tip-paired"
 OURS_TARGET = "ours: policy, target-paired"
+_PAIRINGS: tuple[tuple[str, Pairing], ...] = ((OURS, "tip"), (OURS_TARGET, "target"))
 
 
 def invert(T: np.ndarray) -> np.ndarray:
@@ -98,7 +99,8 @@ def _visible(T_base_marker: np.ndarray, camera: CameraPose) -> bool:
     facing = T_base_marker[:3, 2] @ to_camera / distance
     on_axis = -camera.R_base_cam[:, 2] @ to_camera / distance
     return facing >= math.cos(math.radians(MAX_VIEW_ANGLE_DEG)) and on_axis >= math.cos(
-        math.radians(MAX_OFF_AXIS_DEG))
+        math.radians(MAX_OFF_AXIS_DEG)
+    )
 
 
 def sample_poses(
@@ -130,8 +132,7 @@ def sample_poses(
             continue
         poses.append(q)
         quaternions = np.vstack([quaternions, q_tool])
-    raise RuntimeError(
-        f"found only {len(poses)} of {n} distinct visible poses in {MAX_SAMPLING_TRIES} tries")
+    raise RuntimeError(f"found only {len(poses)} of {n} distinct visible poses in {MAX_SAMPLING_TRIES} tries")
 
 
 def measure_marker(
@@ -151,9 +152,12 @@ def hand_eye(T_base_flange: list[np.ndarray], T_cam_marker: list[np.ndarray], me
     inverted robot poses (base to gripper, ``T_flange_base``); its "cam2gripper" is then cam2base."""
     T_flange_base = [invert(T) for T in T_base_flange]
     R, t = cv2.calibrateHandEye(
-        [T[:3, :3] for T in T_flange_base], [T[:3, 3:] for T in T_flange_base],
-        [T[:3, :3] for T in T_cam_marker], [T[:3, 3:] for T in T_cam_marker], method=method,
-    )  # fmt: skip
+        [T[:3, :3] for T in T_flange_base],
+        [T[:3, 3:] for T in T_flange_base],
+        [T[:3, :3] for T in T_cam_marker],
+        [T[:3, 3:] for T in T_cam_marker],
+        method=method,
+    )
     return homogeneous(R, t)
 
 
@@ -166,9 +170,12 @@ def robot_world_hand_eye(
     plays its "world", the flange its "base" and our base its "gripper", so its "base2gripper"
     input is our ``T_base_flange`` and its "gripper2cam" output is ``T_cam_base``."""
     _, _, R, t = cv2.calibrateRobotWorldHandEye(
-        [T[:3, :3] for T in T_cam_marker], [T[:3, 3:] for T in T_cam_marker],
-        [T[:3, :3] for T in T_base_flange], [T[:3, 3:] for T in T_base_flange], method=method,
-    )  # fmt: skip
+        [T[:3, :3] for T in T_cam_marker],
+        [T[:3, 3:] for T in T_cam_marker],
+        [T[:3, :3] for T in T_base_flange],
+        [T[:3, 3:] for T in T_base_flange],
+        method=method,
+    )
     return invert(homogeneous(R, t))
 
 
@@ -217,17 +224,20 @@ def compare(
         for seed in range(seeds):
             reports = {
                 name: calibrate(policy, spec, n, seed, noise_mm, n_touches, pairing=pairing)
-                for name, pairing in ((OURS, "tip"), (OURS_TARGET, "target"))
+                for name, pairing in _PAIRINGS
             }
             for name, T_base_cam in classical_estimates(rig, n, noise_mm, seed, plate_radius_m).items():
                 rotation_error_deg, translation_error_mm = pose_errors(T_base_cam, rig.camera.T_base_cam)
                 touch_mm = touch_test(T_base_cam, noisy_spec, n_touches, seed, rig.camera) * 1e3
-                reports[name] = {"rotation_error_deg": rotation_error_deg,
-                                 "translation_error_mm": translation_error_mm,
-                                 "touch_median_error_mm": float(np.nanmedian(touch_mm))}  # fmt: skip
+                reports[name] = {
+                    "rotation_error_deg": rotation_error_deg,
+                    "translation_error_mm": translation_error_mm,
+                    "touch_median_error_mm": float(np.nanmedian(touch_mm)),
+                }
             for method, report in reports.items():
-                rows.append({"method": method, "noise_mm": noise_mm, "seed": seed,
-                             **{k: report[k] for k in _ERRORS}})  # fmt: skip
+                rows.append(
+                    {"method": method, "noise_mm": noise_mm, "seed": seed, **{k: report[k] for k in _ERRORS}}
+                )
     return rows
 
 
@@ -272,6 +282,7 @@ def plot(rows: list[dict[str, Any]], path: str | Path, title: str = "") -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
+    import matplotlib
     import matplotlib.pyplot as plt
 
     table = medians(rows)
@@ -284,16 +295,20 @@ def plot(rows: list[dict[str, Any]], path: str | Path, title: str = "") -> Path:
     fig, axes = plt.subplots(1, 3, figsize=(16, 6))
     markers = "s^vD<>px*h"
     # tab10 without its grey, which is ours (target-paired).
-    colours = iter(c for i, c in enumerate(plt.get_cmap("tab10").colors) if i != 7)
+    colours = iter(c for i, c in enumerate(matplotlib.color_sequences["tab10"]) if i != 7)
     for i, (method, by_noise) in enumerate(table.items()):
         noises = list(by_noise)
         ours = method.startswith("ours")
         colour = {OURS: "black", OURS_TARGET: "darkgrey"}.get(method) or next(colours)
-        style = {"lw": 2.6 if ours else 1.2, "marker": "o" if ours else markers[i % len(markers)],
-                 "color": colour, "ls": "--" if method == POINT_METHOD else "-"}  # fmt: skip
-        for ax, (key, _, _) in zip(axes, panels):
+        style = {
+            "lw": 2.6 if ours else 1.2,
+            "marker": "o" if ours else markers[i % len(markers)],
+            "color": colour,
+            "ls": "--" if method == POINT_METHOD else "-",
+        }
+        for ax, (key, _, _) in zip(axes, panels, strict=True):
             ax.plot(noises, [by_noise[n][key] for n in noises], label=method, **style)
-    for ax, (_, label, linthresh) in zip(axes, panels):
+    for ax, (_, label, linthresh) in zip(axes, panels, strict=True):
         ax.set_yscale("symlog", linthresh=linthresh)
         ax.set_xlabel("camera noise per axis (mm)")
         ax.set_ylabel(f"median {label}")

@@ -93,13 +93,16 @@ def easy_handeye_yaml(
     header = [
         f"# transform: {robot_base_frame} -> {tracking_base_frame}, the camera's pose in the robot "
         "base frame (T_base_cam: p_base = R p_cam + t), metres; rotation a unit quaternion",
-        f"# {tracking_base_frame} has OpenCV's camera axes (x right, y down, z forward), as a ROS optical frame",
+        f"# {tracking_base_frame} has OpenCV's camera axes (x right, y down, z forward), "
+        "as a ROS optical frame",
         *(f"# {line}" for line in comment.splitlines()),
     ]
     return "\n".join(header) + "\n" + yaml.safe_dump(document, sort_keys=False, default_flow_style=False)
 
 
-def static_transform_publisher_args(position_m, quaternion_wxyz, *, frame_id: str, child_frame_id: str) -> str:
+def static_transform_publisher_args(
+    position_m, quaternion_wxyz, *, frame_id: str, child_frame_id: str
+) -> str:
     """The arguments of ``ros2 run tf2_ros static_transform_publisher`` (named form) publishing
     ``child_frame_id``'s pose in ``frame_id``; floats written to round-trip exactly."""
     x, y, z, w = _xyzw(quaternion_wxyz)

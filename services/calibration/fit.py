@@ -75,7 +75,8 @@ def kabsch(p_cam_m: np.ndarray, p_base_m: np.ndarray) -> np.ndarray:
     if spread[1] <= 1e-9 * max(spread[0], 1e-12):
         raise DegeneratePoints(
             "the points lie on one line: the rotation about it is not observable "
-            "(a 1-D target box cannot calibrate a camera; use a 2-D or 3-D model)")
+            "(a 1-D target box cannot calibrate a camera; use a 2-D or 3-D model)"
+        )
     U, _, Vt = np.linalg.svd(q_cam.T @ q_base)
     d = np.sign(np.linalg.det(Vt.T @ U.T))
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
@@ -138,7 +139,6 @@ def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     return float(np.degrees(dR.magnitude())), float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1e3)
 
 
-
 BOOTSTRAP_RESAMPLES = 200
 # Below this many inliers the pairs bootstrap says little: its resamples repeat the same few pairs
 # (with 3 inliers every usable resample is those 3 pairs again, so its spread is 0 by construction).
@@ -192,7 +192,8 @@ def bootstrap_pose_sigma(
     n = len(p_cam_m)
     R_full, t_full = T_base_cam[:3, :3], T_base_cam[:3, 3]
     rng = np.random.default_rng(seed)
-    angles_rad, shifts_m = [], []
+    angles_rad: list[float] = []
+    shifts_m: list[np.floating[Any]] = []
     for _ in range(resamples * _MAX_DRAWS_PER_RESAMPLE):
         if len(angles_rad) == resamples:
             break
@@ -266,8 +267,7 @@ def fit_samples(
         check_samples_spread(p_base_m[fit.inliers], p_cam_m[fit.inliers])
     except DegeneratePoints as exc:
         raise DegeneratePoints(
-            f"{exc} (after {int((~fit.inliers).sum())} of {len(p_cam_m)} samples were rejected as "
-            "outliers)"
+            f"{exc} (after {int((~fit.inliers).sum())} of {len(p_cam_m)} samples were rejected as outliers)"
         ) from exc
     n_inliers = int(fit.inliers.sum())
     sigma = None

@@ -34,7 +34,7 @@ import numpy as np
 
 from services.calibration.fit import DegeneratePoints, fit_rigid, pose_errors, transform
 from services.learning.evaluation import EvaluatedEpisode, run_episodes
-from services.learning.policy import Policy
+from services.learning.policy import Actor
 from services.robot import kinematics
 from services.robot.sim import MAX_STEPS, UR10Sim
 from services.spec import JobSpec
@@ -58,7 +58,8 @@ def check_spread(spec: JobSpec) -> None:
         raise DegeneratePoints(
             f"the model's target box spans {spanned} of 3 axes, so its targets lie on a line: the "
             "rotation about that line is not observable, and a rigid transform needs points spread "
-            "in 2 or 3 dimensions; train a 2-D or 3-D model to calibrate the camera")
+            "in 2 or 3 dimensions; train a 2-D or 3-D model to calibrate the camera"
+        )
 
 
 def physics_spec(spec: JobSpec, noise_mm: float | None = None) -> JobSpec:
@@ -68,7 +69,7 @@ def physics_spec(spec: JobSpec, noise_mm: float | None = None) -> JobSpec:
 
 
 def collect_pairs(
-    policy: Policy,
+    policy: Actor,
     spec: JobSpec,
     n_targets: int,
     seed: int,
@@ -140,7 +141,7 @@ def _movej(sim: UR10Sim, q_goal_rad: np.ndarray, max_calls: int = 8) -> None:
 
 
 def calibrate(
-    policy: Policy,
+    policy: Actor,
     spec: JobSpec,
     n_targets: int = 200,
     seed: int = 0,

@@ -14,12 +14,14 @@ the URL that could not be reached. Vectors are checked before they are sent (NaN
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 from urllib.parse import quote
 
 import httpx
 import numpy as np
+from numpy.typing import ArrayLike
 
 DEFAULT_TIMEOUT_S = 30.0
 
@@ -34,7 +36,7 @@ class ServiceError(RuntimeError):
         self.fields = list(fields)
 
     @classmethod
-    def from_response(cls, response: httpx.Response) -> "ServiceError":
+    def from_response(cls, response: httpx.Response) -> ServiceError:
         """The error an answer of status >= 400 stands for, with the service's message."""
         request = response.request
         where = f"{request.method} {request.url.path}"
@@ -45,8 +47,11 @@ class ServiceError(RuntimeError):
         detail = body.get("detail") if isinstance(body, dict) else None
         fields: list[tuple[str, str]] = []
         if isinstance(detail, list):  # a 422: every offending field with its message
-            fields = [(str(d.get("field", ".".join(map(str, d.get("loc", ()))))), str(d.get("msg", "")))
-                      for d in detail if isinstance(d, dict)]  # fmt: skip
+            fields = [
+                (str(d.get("field", ".".join(map(str, d.get("loc", ()))))), str(d.get("msg", "")))
+                for d in detail
+                if isinstance(d, dict)
+            ]
             text = body.get("message") or "; ".join(f"{f}: {m}" for f, m in fields)
         elif detail is not None:
             text = str(detail)
@@ -71,8 +76,10 @@ class Sample:
     joints_rad: np.ndarray
 
     def to_json(self) -> dict[str, list[float]]:
-        return {"tip_cam_m": _vector("tip_cam_m", self.tip_cam_m, 3),
-                "joints_rad": _vector("joints_rad", self.joints_rad, 6)}  # fmt: skip
+        return {
+            "tip_cam_m": _vector("tip_cam_m", self.tip_cam_m, 3),
+            "joints_rad": _vector("joints_rad", self.joints_rad, 6),
+        }
 
 
 class HandEyeClient:
@@ -99,7 +106,7 @@ class HandEyeClient:
         if self._owns_http:
             self._http.close()
 
-    def __enter__(self) -> "HandEyeClient":
+    def __enter__(self) -> HandEyeClient:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -115,11 +122,11 @@ class HandEyeClient:
     def act(
         self,
         model_id: str,
-        target_cam_m: Sequence[float],
-        tip_cam_m: Sequence[float],
-        joints_rad: Sequence[float],
-        prev_action: Sequence[float] | None = None,
-        tool_offset_m: Sequence[float] | None = None,
+        target_cam_m: ArrayLike,
+        tip_cam_m: ArrayLike,
+        joints_rad: ArrayLike,
+        prev_action: ArrayLike | None = None,
+        tool_offset_m: ArrayLike | None = None,
         camera_noise_mm: float | None = None,
     ) -> dict[str, Any]:
         """``POST /models/{id}/act``: the next move for what the cell measured at rest now.
@@ -145,7 +152,7 @@ class HandEyeClient:
         self,
         samples: Sequence[Sample],
         model_id: str | None = None,
-        tool_offset_m: Sequence[float] | None = None,
+        tool_offset_m: ArrayLike | None = None,
     ) -> dict[str, Any]:
         """``POST /calibrations``: ``T_base_cam`` fitted to the samples, stored; the answer has its
         ``id``, ``T_base_cam``, ``residual_rms_mm``, ``n_inliers``, the sigmas, ..."""
@@ -168,18 +175,27 @@ class HandEyeClient:
             if exc.status != 422:
                 raise
             return
-        raise ServiceError("POST /calibrations accepted a body without samples; refusing to go on, since "
-                           "it may have stored an empty calibration")
+        raise ServiceError(
+            "POST /calibrations accepted a body without samples; refusing to go on, since "
+            "it may have stored an empty calibration"
+        )
 
     def predict_transform(
-        self, model_id: str, target_cam_m: Sequence[float], calibration_id: str
+        self, model_id: str, target_cam_m: ArrayLike, calibration_id: str
     ) -> dict[str, Any]:
         """``GET /predict?mode=transform``: joint goals (from home, by IK) for a camera-seen target
         mapped to the base frame through the stored calibration ``calibration_id``."""
         target = ",".join(repr(v) for v in _vector("target_cam_m", target_cam_m, 3))
-        return self._request("GET", "/predict", params={
-            "model_id": model_id, "target": target, "mode": "transform", "calibration_id": calibration_id,
-        })  # fmt: skip
+        return self._request(
+            "GET",
+            "/predict",
+            params={
+                "model_id": model_id,
+                "target": target,
+                "mode": "transform",
+                "calibration_id": calibration_id,
+            },
+        )
 
     # -- plumbing ---------------------------------------------------------------------------------
 
@@ -187,18 +203,25 @@ class HandEyeClient:
         try:
             response = self._http.request(method, path, headers=self._headers, **kwargs)
         except httpx.TimeoutException as exc:
-            raise ServiceError(f"{method} {path}: the handeye service at {self.base_url} did not answer "
-                               f"within {self.timeout_s:g} s ({type(exc).__name__})") from exc
+            raise ServiceError(
+                f"{method} {path}: the handeye service at {self.base_url} did not answer "
+                f"within {self.timeout_s:g} s ({type(exc).__name__})"
+            ) from exc
         except httpx.TransportError as exc:  # connection refused, DNS, reset
-            raise ServiceError(f"{method} {path}: cannot reach the handeye service at {self.base_url}: "
-                               f"{exc or type(exc).__name__}") from exc
+            raise ServiceError(
+                f"{method} {path}: cannot reach the handeye service at {self.base_url}: "
+                f"{exc or type(exc).__name__}"
+            ) from exc
         if response.status_code >= 400:
             raise ServiceError.from_response(response)
         try:
             return response.json()
         except ValueError as exc:
-            raise ServiceError(f"{method} {path}: HTTP {response.status_code} with a body that is not "
-                               f"JSON: {response.text[:200]!r}", response.status_code) from exc
+            raise ServiceError(
+                f"{method} {path}: HTTP {response.status_code} with a body that is not "
+                f"JSON: {response.text[:200]!r}",
+                response.status_code,
+            ) from exc
 
 
 def _path(segment: str) -> str:
@@ -206,7 +229,7 @@ def _path(segment: str) -> str:
     return quote(str(segment), safe="")
 
 
-def _vector(name: str, values: Sequence[float], n: int | None = None) -> list[float]:
+def _vector(name: str, values: ArrayLike, n: int | None = None) -> list[float]:
     v = [float(x) for x in np.asarray(values, dtype=float).ravel()]
     if n is not None and len(v) != n:
         raise ValueError(f"{name} must have {n} numbers, got {len(v)}")

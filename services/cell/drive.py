@@ -30,16 +30,17 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal, Sequence, TextIO
+from typing import Any, Literal, TextIO
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from services.calibration.fit import pose_errors
-from services.task.camera import CameraPose
 from services.cell.client import HandEyeClient, Sample, ServiceError
 from services.cell.dry_run import DryRunRobot
 from services.cell.protocol import Camera, Robot
 from services.cell.simulated import SimulatedCell
+from services.task.camera import CameraPose
 
 SampleMode = Literal["all", "final"]
 SAMPLE_MODES: tuple[SampleMode, ...] = ("all", "final")
@@ -72,11 +73,12 @@ class ModelGeometry:
     camera_randomise: dict[str, float] | None
 
     @classmethod
-    def from_record(cls, model: dict[str, Any]) -> "ModelGeometry":
+    def from_record(cls, model: dict[str, Any]) -> ModelGeometry:
         if model.get("home_joints_rad") is None:
             raise ServiceError(
                 f"model {model.get('id')} has no home_joints_rad: this service version cannot "
-                "step it (it needs GET /models/{id} with home_joints_rad and POST /models/{id}/act)")
+                "step it (it needs GET /models/{id} with home_joints_rad and POST /models/{id}/act)"
+            )
         box = model["target_box_base_m"]
         return cls(
             home_joints_rad=np.asarray(model["home_joints_rad"], float),
@@ -98,9 +100,9 @@ def run_episode(
     model_id: str,
     robot: Robot,
     camera: Camera,
-    home_joints_rad: Sequence[float],
+    home_joints_rad: ArrayLike,
     max_steps: int,
-    tool_offset_m: Sequence[float] | None = None,
+    tool_offset_m: ArrayLike | None = None,
     camera_noise_mm: float | None = None,
 ) -> Episode:
     """One episode from home towards the target the camera sees, over ``/act`` only.
@@ -121,8 +123,9 @@ def run_episode(
             return episode
         start = time.perf_counter()
         try:
-            answer = client.act(model_id, target_cam_m, tip_cam_m, joints_rad, prev_action,
-                                tool_offset_m, camera_noise_mm)  # fmt: skip
+            answer = client.act(
+                model_id, target_cam_m, tip_cam_m, joints_rad, prev_action, tool_offset_m, camera_noise_mm
+            )
         except ServiceError as exc:
             if exc.status != 422 or episode.moves == 0:
                 raise
@@ -185,24 +188,37 @@ def drive(
         if not dry_run:  # a missing key would otherwise show only after the whole session
             client.check_calibration_access()
         camera, rotation_deg, shift_m = draw_placement(
-            geometry.nominal_camera, camera_offset_deg, camera_offset_m, seed)
+            geometry.nominal_camera, camera_offset_deg, camera_offset_m, seed
+        )
         targets_base_m = geometry.draw_targets(targets, [seed, 1])
         report: dict[str, Any] = {
-            "api": client.base_url, "model_id": model_id, "targets": targets,
-            "camera_offset_deg": camera_offset_deg, "camera_offset_m": camera_offset_m,
-            "noise_mm": noise_mm, "seed": seed, "samples": samples, "dry_run": dry_run,
-            "camera_rotation_deg": rotation_deg.tolist(), "camera_shift_m": shift_m.tolist(),
-            "tolerance_m": geometry.tolerance_m, "max_steps": geometry.max_steps,
+            "api": client.base_url,
+            "model_id": model_id,
+            "targets": targets,
+            "camera_offset_deg": camera_offset_deg,
+            "camera_offset_m": camera_offset_m,
+            "noise_mm": noise_mm,
+            "seed": seed,
+            "samples": samples,
+            "dry_run": dry_run,
+            "camera_rotation_deg": rotation_deg.tolist(),
+            "camera_shift_m": shift_m.tolist(),
+            "tolerance_m": geometry.tolerance_m,
+            "max_steps": geometry.max_steps,
             "trained_camera_randomise": geometry.camera_randomise,
             "placement_inside_trained_range": _inside(rotation_deg, shift_m, geometry.camera_randomise),
-        }  # fmt: skip
+        }
         with SimulatedCell(camera, noise_mm, seed=[seed, 3], q_start_rad=geometry.home_joints_rad) as cell:
             robot: Robot = DryRunRobot(cell, out) if dry_run else cell
             if dry_run:
-                print("dry run: the arm reports its joints but never moves; each goal is printed "
-                      "instead, and the calibration and touch test are skipped", file=out)  # fmt: skip
-            episodes, rows = _drive_targets(client, model_id, cell, robot, geometry, targets_base_m,
-                                            noise_mm, progress, out)  # fmt: skip
+                print(
+                    "dry run: the arm reports its joints but never moves; each goal is printed "
+                    "instead, and the calibration and touch test are skipped",
+                    file=out,
+                )
+            episodes, rows = _drive_targets(
+                client, model_id, cell, robot, geometry, targets_base_m, noise_mm, progress, out
+            )
             report |= _episode_summary(episodes, rows)
             if dry_run:
                 report |= _no_calibration("dry run: nothing moved") | _no_touches(touches)
@@ -211,8 +227,9 @@ def drive(
                 if report["calibration_id"] is None:
                     report |= _no_touches(touches)
                 else:
-                    report |= _touch_test(client, model_id, cell, geometry, report["calibration_id"],
-                                          touches, seed)  # fmt: skip
+                    report |= _touch_test(
+                        client, model_id, cell, geometry, report["calibration_id"], touches, seed
+                    )
         report["wall_s"] = round(time.monotonic() - started, 3)
         report["episodes"] = rows
         return report
@@ -228,22 +245,35 @@ def _inside(rotation_deg: np.ndarray, shift_m: np.ndarray, randomise: dict[str, 
     return bool(np.abs(rotation_deg).max() <= max_deg + 1e-9 and np.abs(shift_m).max() <= max_m + 1e-12)
 
 
-def _check_args(targets: int, offset_deg: float, offset_m: float, noise_mm: float, touches: int,
-                samples: str) -> None:  # fmt: skip
+def _check_args(
+    targets: int, offset_deg: float, offset_m: float, noise_mm: float, touches: int, samples: str
+) -> None:
     if targets < 1:
         raise ValueError(f"targets must be at least 1, got {targets}")
     if touches < 0:
         raise ValueError(f"touches must be 0 or more, got {touches}")
-    for name, value in (("camera_offset_deg", offset_deg), ("camera_offset_m", offset_m),
-                        ("noise_mm", noise_mm)):  # fmt: skip
+    for name, value in (
+        ("camera_offset_deg", offset_deg),
+        ("camera_offset_m", offset_m),
+        ("noise_mm", noise_mm),
+    ):
         if not (np.isfinite(value) and value >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {value}")
     if samples not in SAMPLE_MODES:
         raise ValueError(f"samples must be one of {', '.join(SAMPLE_MODES)}, got {samples!r}")
 
 
-def _drive_targets(client, model_id, cell: SimulatedCell, robot: Robot, geometry: ModelGeometry,
-                   targets_base_m: np.ndarray, noise_mm: float, progress: bool, out: TextIO):  # fmt: skip
+def _drive_targets(
+    client,
+    model_id,
+    cell: SimulatedCell,
+    robot: Robot,
+    geometry: ModelGeometry,
+    targets_base_m: np.ndarray,
+    noise_mm: float,
+    progress: bool,
+    out: TextIO,
+):
     from tqdm import tqdm
 
     episodes: list[Episode] = []
@@ -253,23 +283,35 @@ def _drive_targets(client, model_id, cell: SimulatedCell, robot: Robot, geometry
     try:
         for i, target_base_m in enumerate(targets_base_m):
             cell.place_target(target_base_m)
-            episode = run_episode(client, model_id, robot, cell, geometry.home_joints_rad, geometry.max_steps,
-                                  SimulatedCell.tool_offset_m, noise_mm)  # fmt: skip
+            episode = run_episode(
+                client,
+                model_id,
+                robot,
+                cell,
+                geometry.home_joints_rad,
+                geometry.max_steps,
+                SimulatedCell.tool_offset_m,
+                noise_mm,
+            )
             true_target_m, true_tip_m = cell.truth()
             error_mm = float(np.linalg.norm(true_tip_m - true_target_m) * 1e3)
             row = {
-                "target_base_m": target_base_m.tolist(), "reached": error_mm <= geometry.tolerance_m * 1e3,
-                "error_mm": error_mm, "steps": episode.moves, "done": episode.done,
+                "target_base_m": target_base_m.tolist(),
+                "reached": error_mm <= geometry.tolerance_m * 1e3,
+                "error_mm": error_mm,
+                "steps": episode.moves,
+                "done": episode.done,
                 "refused": episode.refused,
-            }  # fmt: skip
+            }
             episodes.append(episode)
             rows.append(row)
             errors_mm.append(error_mm)
             reached = sum(r["reached"] for r in rows)
             if progress:
                 bar.write(_target_line(i, len(targets_base_m), row), file=out)
-            bar.set_postfix(reached=f"{reached}/{i + 1}", median_mm=f"{np.median(errors_mm):.2f}",
-                            refresh=False)  # fmt: skip
+            bar.set_postfix(
+                reached=f"{reached}/{i + 1}", median_mm=f"{np.median(errors_mm):.2f}", refresh=False
+            )
             bar.update()
     finally:
         bar.close()
@@ -277,8 +319,10 @@ def _drive_targets(client, model_id, cell: SimulatedCell, robot: Robot, geometry
 
 
 def _target_line(i: int, n: int, row: dict[str, Any]) -> str:
-    line = (f"target {i + 1}/{n}: {'reached' if row['reached'] else 'MISSED '} {row['error_mm']:8.3f} mm "
-            f"in {row['steps']:2d} steps")  # fmt: skip
+    line = (
+        f"target {i + 1}/{n}: {'reached' if row['reached'] else 'MISSED '} {row['error_mm']:8.3f} mm "
+        f"in {row['steps']:2d} steps"
+    )
     if row["done"]:
         line += ", done"
     if row["refused"]:
@@ -307,8 +351,9 @@ def _episode_summary(episodes: list[Episode], rows: list[dict[str, Any]]) -> dic
     }
 
 
-def _calibrate(client: HandEyeClient, model_id: str, cell: SimulatedCell, episodes: list[Episode],
-               mode: SampleMode) -> dict[str, Any]:  # fmt: skip
+def _calibrate(
+    client: HandEyeClient, model_id: str, cell: SimulatedCell, episodes: list[Episode], mode: SampleMode
+) -> dict[str, Any]:
     """POST the samples, score the answer against the cell's true camera. A 422 (e.g. a 1-D model,
     whose tips lie on a line) is reported in ``calibration_error``; other failures are raised."""
     chosen = [s for e in episodes for s in e.samples] if mode == "all" else [e.samples[-1] for e in episodes]
@@ -319,7 +364,8 @@ def _calibrate(client: HandEyeClient, model_id: str, cell: SimulatedCell, episod
             raise
         return _no_calibration(str(exc)) | {"samples_sent": len(chosen)}
     rotation_error_deg, translation_error_mm = pose_errors(
-        np.asarray(answer["T_base_cam"], float), cell.camera_pose().T_base_cam)
+        np.asarray(answer["T_base_cam"], float), cell.camera_pose().T_base_cam
+    )
     rotation_sigma_deg = answer.get("rotation_sigma_deg")
     translation_sigma_mm = answer.get("translation_sigma_mm")
     return {
@@ -344,14 +390,31 @@ def _within(error: float, sigma: float | None, k: float = 3.0) -> bool | None:
 
 
 def _no_calibration(reason: str) -> dict[str, Any]:
-    keys = ("calibration_id", "samples_sent", "n_samples", "n_inliers", "residual_rms_mm",
-            "rotation_error_deg", "translation_error_mm", "rotation_sigma_deg", "translation_sigma_mm",
-            "rotation_within_3_sigma", "translation_within_3_sigma")  # fmt: skip
+    keys = (
+        "calibration_id",
+        "samples_sent",
+        "n_samples",
+        "n_inliers",
+        "residual_rms_mm",
+        "rotation_error_deg",
+        "translation_error_mm",
+        "rotation_sigma_deg",
+        "translation_sigma_mm",
+        "rotation_within_3_sigma",
+        "translation_within_3_sigma",
+    )
     return dict.fromkeys(keys) | {"calibration_error": reason}
 
 
-def _touch_test(client: HandEyeClient, model_id: str, cell: SimulatedCell, geometry: ModelGeometry,
-                calibration_id: str, touches: int, seed: int) -> dict[str, Any]:  # fmt: skip
+def _touch_test(
+    client: HandEyeClient,
+    model_id: str,
+    cell: SimulatedCell,
+    geometry: ModelGeometry,
+    calibration_id: str,
+    touches: int,
+    seed: int,
+) -> dict[str, Any]:
     """New targets, each seen by the camera from home, mapped through the stored calibration by
     ``/predict?mode=transform`` and moved to in one movej; the error is the cell's truth. A target
     the service refuses (422 on ``target``: outside the box or out of reach through this
@@ -383,5 +446,10 @@ def _touch_test(client: HandEyeClient, model_id: str, cell: SimulatedCell, geome
 
 
 def _no_touches(touches: int) -> dict[str, Any]:
-    return {"touches": touches, "touches_unreachable": None, "touch_median_error_mm": None,
-            "touch_p95_error_mm": None, "touch_max_error_mm": None}  # fmt: skip
+    return {
+        "touches": touches,
+        "touches_unreachable": None,
+        "touch_median_error_mm": None,
+        "touch_p95_error_mm": None,
+        "touch_max_error_mm": None,
+    }

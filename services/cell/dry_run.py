@@ -32,6 +32,8 @@ class DryRunRobot:
         q = np.asarray(q_rad, dtype=float)
         self.goals_rad.append(q.copy())
         now = np.asarray(self._robot.joints_rad(), dtype=float)
-        print(f"dry run: movej {np.round(q, 5).tolist()} rad (largest joint move "
-              f"{np.degrees(np.abs(q - now).max()):.2f} deg), not sent",
-              file=self._out or sys.stderr)  # fmt: skip
+        print(
+            f"dry run: movej {np.round(q, 5).tolist()} rad (largest joint move "
+            f"{np.degrees(np.abs(q - now).max()):.2f} deg), not sent",
+            file=self._out or sys.stderr,
+        )

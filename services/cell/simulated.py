@@ -26,14 +26,16 @@ import multiprocessing
 import os
 import time
 import traceback
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from services.task.camera import CameraPose
 from services.robot import kinematics, workspace
 from services.robot.sim import MAX_STEPS, UR10Sim
+from services.task.camera import CameraPose
 
 # One move_to gives up after 4 s of simulated time; a movej keeps the goal and calls it again, up
 # to this many times (64 s), before it reports the arm did not settle (a goal the servos cannot
@@ -100,7 +102,8 @@ class _Cell:
         raise RuntimeError(
             f"movej to {np.round(q_goal, 4).tolist()} rad did not settle within "
             f"{_MAX_MOVE_CALLS * 4} s of simulated time; joints now "
-            f"{np.round(self._sim.joints_rad(), 4).tolist()} rad")
+            f"{np.round(self._sim.joints_rad(), 4).tolist()} rad"
+        )
 
     def see(self) -> tuple[np.ndarray, np.ndarray]:
         """The target and the tip as the camera sees them: true point in the camera frame plus
@@ -190,14 +193,15 @@ class SimulatedCell:
         camera: CameraPose,
         noise_mm: float = 0.0,
         seed: int | Sequence[int] = 0,
-        q_start_rad: Sequence[float] | None = None,
+        q_start_rad: ArrayLike | None = None,
     ):
         q_start = workspace.HOME_BRANCH_SEED_RAD if q_start_rad is None else q_start_rad
         config = CellConfig(camera, float(noise_mm), seed, np.asarray(q_start, dtype=float))
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
-        self._process = ctx.Process(target=_serve, args=(child_conn, config), name="handeye-sim-cell",
-                                    daemon=True)  # fmt: skip
+        self._process = ctx.Process(
+            target=_serve, args=(child_conn, config), name="handeye-sim-cell", daemon=True
+        )
         self._process.start()
         # Only the child holds its end now, so the parent sees EOF as soon as the child dies.
         child_conn.close()
@@ -213,7 +217,7 @@ class SimulatedCell:
     def joints_rad(self) -> np.ndarray:
         return self._call("joints_rad")
 
-    def movej(self, q_rad: Sequence[float]) -> None:
+    def movej(self, q_rad: ArrayLike) -> None:
         self._call("movej", np.asarray(q_rad, dtype=float))
 
     # -- Camera -----------------------------------------------------------------------------------
@@ -223,7 +227,7 @@ class SimulatedCell:
 
     # -- sim only: what the real world does by hand, or cannot do -------------------------------
 
-    def place_target(self, p_base_m: Sequence[float]) -> None:
+    def place_target(self, p_base_m: ArrayLike) -> None:
         """Put the target at ``p_base_m`` (base frame, m), as someone would by hand."""
         self._call("place_target", np.asarray(p_base_m, dtype=float))
 
@@ -260,7 +264,7 @@ class SimulatedCell:
                 self._process.join(5.0)
         self._conn.close()
 
-    def __enter__(self) -> "SimulatedCell":
+    def __enter__(self) -> SimulatedCell:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -299,8 +303,11 @@ class SimulatedCell:
         # starts a cell at import time would start another, which multiprocessing refuses.
         hint = ""
         if what == "start":
-            hint = ("; its stderr has the reason (a script that starts a SimulatedCell must do so "
-                    "under `if __name__ == \"__main__\":`, since spawn re-imports the main module)")
+            hint = (
+                "; its stderr has the reason (a script that starts a SimulatedCell must do so "
+                'under `if __name__ == "__main__":`, since spawn re-imports the main module)'
+            )
         return CellError(
             f"the simulated cell's process (pid {self._process.pid}) exited with code "
-            f"{self._process.exitcode} during {what}{hint}")
+            f"{self._process.exitcode} during {what}{hint}"
+        )

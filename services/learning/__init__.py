@@ -1,1 +1,2 @@
-"""Learning: our PPO (the paper's learner), the Stable-Baselines3 peers, the policy file, training, evaluation and the experiment grid."""
+"""Learning: our PPO (the paper's learner), the Stable-Baselines3 peers, the policy file, training,
+evaluation and the experiment grid."""

@@ -20,6 +20,7 @@ code when it is loaded.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
@@ -50,6 +51,19 @@ from services.task.env import HandEyeEnv
 # SB3 needs a total; training really ends when on_rollout says so (train's budgets).
 _UNBOUNDED_STEPS = 1 << 40
 
+
+def _width(space: gym.Space) -> int:
+    """The length of a flat (Box) space, as the environment declares its observations and actions."""
+    if space.shape is None:
+        raise TypeError(f"{space} has no shape")
+    return space.shape[0]
+
+
+def _returning(env: HandEyeEnv) -> Callable[[], gym.Env]:
+    """The env factory DummyVecEnv wants, for an env that exists already."""
+    return lambda: env
+
+
 _CLASSES: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ddpg": DDPG, "sb3-ppo": PPO}
 _CONFIGS: dict[str, type[SB3Config]] = {
     "sac": SACConfig,
@@ -60,7 +74,8 @@ _CONFIGS: dict[str, type[SB3Config]] = {
 
 class SB3Policy:
     """A trained SB3 policy with the spec it was trained for, a
-    :class:`services.learning.policy.Policy`. Inference is deterministic (SAC: the squashed mean; DDPG: the actor; PPO: the mean, clipped)."""
+    :class:`services.learning.policy.Policy`. Inference is deterministic (SAC: the squashed mean; DDPG:
+    the actor; PPO: the mean, clipped)."""
 
     def __init__(self, net: BasePolicy, spec: dict[str, Any], algorithm: str, config: dict[str, Any]):
         self.net, self.spec, self.algorithm, self.config = net, spec, algorithm, config
@@ -71,7 +86,7 @@ class SB3Policy:
         return action
 
     def save(self, path: PolicyFile) -> None:
-        n_obs, n_act = self.net.observation_space.shape[0], self.net.action_space.shape[0]
+        n_obs, n_act = _width(self.net.observation_space), _width(self.net.action_space)
         shape = {"n_obs": n_obs, "n_act": n_act}
         payload = {"config": self.config, "shape": shape, "state_dict": self.net.state_dict()}
         save_policy_file(path, self.algorithm, self.spec, payload)
@@ -99,15 +114,20 @@ def learn(
         raise ValueError(f"warm start is for algorithm 'ppo' (ours), not {spec.algorithm!r}")
     algorithm, cfg, seed = spec.algorithm, spec.sb3.for_algorithm(spec.algorithm), spec.seed
     torch.set_num_threads(1)
-    vec_env = DummyVecEnv([lambda env=env: env for env in envs])
+    vec_env = DummyVecEnv([_returning(env) for env in envs])
     model = _CLASSES[algorithm](
-        "MlpPolicy", vec_env, seed=seed, device="cpu", verbose=0,
-        **_algorithm_kwargs(algorithm, cfg, vec_env.action_space.shape[0]),
-    )  # fmt: skip
+        "MlpPolicy",
+        vec_env,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+        **_algorithm_kwargs(algorithm, cfg, _width(vec_env.action_space)),
+    )
     policy = SB3Policy(model.policy, spec.model_dump(mode="json"), algorithm, asdict(cfg))
     callback = _Bookkeeping(policy, on_rollout, cfg.report_every_steps)
     # log_interval=None: SB3 would otherwise clear its logged losses every few episodes.
-    model.learn(_UNBOUNDED_STEPS, callback=callback, log_interval=None)
+    # SB3's learners test log_interval for None, though they annotate it int.
+    model.learn(_UNBOUNDED_STEPS, callback=callback, log_interval=None)  # type: ignore[arg-type]
     policy.net.set_training_mode(False)
     return policy
 
@@ -168,10 +188,19 @@ def _algorithm_kwargs(algorithm: str, cfg, n_act: int) -> dict[str, Any]:
         "policy_kwargs": _policy_kwargs(algorithm, cfg),
     }
     if algorithm == "sb3-ppo":
-        return kwargs | {"n_steps": cfg.n_steps, "n_epochs": cfg.n_epochs,
-                         "clip_range": cfg.clip_range, "gae_lambda": cfg.gae_lambda}  # fmt: skip
-    kwargs |= {"buffer_size": cfg.buffer_size, "tau": cfg.tau, "learning_starts": cfg.learning_starts,
-               "train_freq": cfg.train_freq, "gradient_steps": cfg.gradient_steps}  # fmt: skip
+        return kwargs | {
+            "n_steps": cfg.n_steps,
+            "n_epochs": cfg.n_epochs,
+            "clip_range": cfg.clip_range,
+            "gae_lambda": cfg.gae_lambda,
+        }
+    kwargs |= {
+        "buffer_size": cfg.buffer_size,
+        "tau": cfg.tau,
+        "learning_starts": cfg.learning_starts,
+        "train_freq": cfg.train_freq,
+        "gradient_steps": cfg.gradient_steps,
+    }
     if algorithm == "ddpg" and cfg.action_noise_std > 0:
         kwargs["action_noise"] = NormalActionNoise(np.zeros(n_act), np.full(n_act, cfg.action_noise_std))
     return kwargs

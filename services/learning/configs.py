@@ -64,7 +64,10 @@ class PPOConfig:
     @classmethod
     def table1(cls) -> PPOConfig:
         return cls(
-            minibatch_size=64, learning_rate=2**-14, learning_rate_decay_steps=0, gamma=0.99,
+            minibatch_size=64,
+            learning_rate=2**-14,
+            learning_rate_decay_steps=0,
+            gamma=0.99,
             log_std_final=None,
         )
 

@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any, cast
 
 import numpy as np
 
-from services.learning.policy import Episode, Policy
+from services.learning.policy import Actor, Episode, Policy
+from services.spec import CameraRange, JobSpec
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv, random_placement, target_box
-from services.spec import CameraRange, JobSpec
 
 
 class EvaluatedEpisode(Episode):
@@ -24,7 +25,7 @@ class EvaluatedEpisode(Episode):
 
 
 def run_episodes(
-    policy: Policy,
+    policy: Actor,
     spec: JobSpec,
     targets_base_m: np.ndarray,
     seed: int,
@@ -62,14 +63,12 @@ def run_episodes(
     while running:
         slots = sorted(running)
         actions = policy.act(np.stack([running[s][1] for s in slots]))
-        for slot, action in zip(slots, actions):
+        for slot, action in zip(slots, actions, strict=True):
             ep, _, record = running[slot]
             obs, reward, terminated, truncated, info = envs[slot].step(action)
             record["return"] += reward
             if record["trace"] is not None:
-                record["trace"].append(
-                    {"action": action.tolist(), "reward": reward, **_jsonable(info)}
-                )
+                record["trace"].append({"action": action.tolist(), "reward": reward, **_jsonable(info)})
             if terminated or truncated:
                 results[ep] = {
                     "success": bool(info["success"]),
@@ -85,7 +84,7 @@ def run_episodes(
                 start(slot, first=False)
             else:
                 running[slot] = (ep, obs, record)
-    return results  # type: ignore[return-value]
+    return cast(list[EvaluatedEpisode], results)  # every slot is filled once the loop ends
 
 
 def held_out_targets(spec: JobSpec, episodes: int, seed: int) -> np.ndarray:

@@ -21,10 +21,11 @@ import json
 import multiprocessing
 import os
 from collections import defaultdict
+from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -61,8 +62,13 @@ class Grid:
     def spec(self, cell: dict[str, Any]) -> JobSpec:
         """The job spec of one cell: the base spec, the cell's settings and the grid's budget."""
         raw = json.loads(json.dumps(self.base_spec))
-        raw |= {"algorithm": cell["algorithm"], "dimension": cell["dimension"],
-                "seed": cell["seed"], "sim": self.sim, "eval_episodes": self.eval_episodes}  # fmt: skip
+        raw |= {
+            "algorithm": cell["algorithm"],
+            "dimension": cell["dimension"],
+            "seed": cell["seed"],
+            "sim": self.sim,
+            "eval_episodes": self.eval_episodes,
+        }
         raw["shaping"] = raw.get("shaping", {}) | {"reward": cell["shaping"], "action": cell["shaping"]}
         budget = raw.setdefault("budget", {})
         budget["stop_at_success"] = None  # equal budgets: no run ends early
@@ -99,8 +105,13 @@ def run_cell(cell: dict[str, Any], spec_json: dict[str, Any], out: str) -> dict[
     run_dir = Path(out) / "runs" / cell_key(cell)
     run_dir.mkdir(parents=True, exist_ok=True)
     result.policy.save(run_dir / "policy.pt")
-    return {"key": cell_key(cell), **cell, "spec": spec_json, "metrics": result.metrics,
-            "curve": result.curve}  # fmt: skip
+    return {
+        "key": cell_key(cell),
+        **cell,
+        "spec": spec_json,
+        "metrics": result.metrics,
+        "curve": result.curve,
+    }
 
 
 def run_grid(grid: Grid, out: Path, workers: int = 2, progress: bool = True) -> list[dict[str, Any]]:
@@ -126,8 +137,10 @@ def run_grid(grid: Grid, out: Path, workers: int = 2, progress: bool = True) -> 
     if todo:
         workers = max(1, min(workers, os.cpu_count() or 1, 2, len(todo)))
         context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch state
-        with ProcessPoolExecutor(workers, mp_context=context) as pool, \
-                (out / RESULTS_FILE).open("a") as results:  # fmt: skip
+        with (
+            ProcessPoolExecutor(workers, mp_context=context) as pool,
+            (out / RESULTS_FILE).open("a") as results,
+        ):
             futures = [pool.submit(run_cell, cell, spec, str(out)) for cell, spec in todo]
             for future in as_completed(futures):
                 row = future.result()
@@ -204,7 +217,9 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
         "# Results\n",
         f"{len(rows)} runs. Seeds: "
         + "; ".join(f"{a}: {sorted(seeds[a])}" for a in algorithms)
-        + ". Budgets: " + ", ".join(f"`{b}`" for b in sorted(budgets)) + ".\n",
+        + ". Budgets: "
+        + ", ".join(f"`{b}`" for b in sorted(budgets))
+        + ".\n",
         "Accuracy is the paper's: the success rate over all training episodes, from scratch. "
         "Held-out success is the trained policy's, deterministic, on the spec's held-out targets. "
         "Mean ± sample standard deviation over seeds.\n",
@@ -215,7 +230,7 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
         body = [
             [f"{d}-D"] + [_stat(groups.get((a, s, d)), m, k) for m, _, k in TABLE2 for s in shapings]
             for d in dimensions
-        ]  # fmt: skip
+        ]
         parts.append(_markdown(header, body))
     for s in shapings:  # Tables 3 and 4: the algorithms side by side, one shaping
         parts.append(f"\n## Tables 3-4 shape: {s} shaping, by algorithm\n")
@@ -223,7 +238,7 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
         body = [
             [f"{d}-D"] + [_stat(groups.get((a, s, d)), m, k) for m, _, k in TABLES34 for a in algorithms]
             for d in dimensions
-        ]  # fmt: skip
+        ]
         parts.append(_markdown(header, body))
     return "".join(parts)
 
@@ -241,6 +256,7 @@ def plot_figures(rows: list[dict[str, Any]], directory: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
+    import matplotlib
     import matplotlib.pyplot as plt
 
     directory.mkdir(parents=True, exist_ok=True)
@@ -248,14 +264,15 @@ def plot_figures(rows: list[dict[str, Any]], directory: Path) -> list[Path]:
     algorithms = _present(rows, "algorithm", ALGORITHMS)
     shapings = _present(rows, "shaping", SHAPINGS)
     dimensions = _present(rows, "dimension", DIMENSIONS)
-    colours = dict(zip(ALGORITHMS + SHAPINGS, plt.get_cmap("tab10").colors))
+    # 7 names take tab10's first 7 colours: strict=False on purpose.
+    colours = dict(zip(ALGORITHMS + SHAPINGS, matplotlib.color_sequences["tab10"], strict=False))
     figures = []
     views = [("shaping", s, algorithms, lambda line, s=s: (line, s)) for s in shapings]
     views += [("algorithm", a, shapings, lambda line, a=a: (a, line)) for a in algorithms]
     for fixed, value, lines, cell_of in views:
         for metric, ylabel in (("success_rate", "success rate"), ("mean_return", "mean return")):
             fig, axes = plt.subplots(1, len(dimensions), figsize=(5 * len(dimensions), 4), squeeze=False)
-            for ax, d in zip(axes[0], dimensions):
+            for ax, d in zip(axes[0], dimensions, strict=True):
                 for line in lines:
                     a, s = cell_of(line)
                     group = groups.get((a, s, d))
@@ -264,8 +281,7 @@ def plot_figures(rows: list[dict[str, Any]], directory: Path) -> list[Path]:
                     x, raw = _mean_curve(group, metric)
                     _, smooth = _mean_curve(group, f"{metric}_smoothed")
                     ax.plot(x, raw, color=colours[line], lw=0.7, alpha=0.35)
-                    ax.plot(x, smooth, color=colours[line], lw=2,
-                            label=f"{line} (n={len(group)})")  # fmt: skip
+                    ax.plot(x, smooth, color=colours[line], lw=2, label=f"{line} (n={len(group)})")
                 window = 50 if d == 3 else 20
                 ax.set_title(f"{d}-D target space")
                 ax.set_xlabel("training episode")
@@ -275,8 +291,7 @@ def plot_figures(rows: list[dict[str, Any]], directory: Path) -> list[Path]:
                 ax.grid(alpha=0.3)
                 ax.legend(loc="best", fontsize=8)
             what = "average success" if metric == "success_rate" else "average return"
-            fig.suptitle(f"{what} per window (thin) and smoothed (thick), {fixed} {value}; "
-                         "mean over seeds")  # fmt: skip
+            fig.suptitle(f"{what} per window (thin) and smoothed (thick), {fixed} {value}; mean over seeds")
             fig.tight_layout()
             name = "success" if metric == "success_rate" else "return"
             path = directory / f"{name}_{fixed}_{value}.png"

@@ -23,15 +23,19 @@ POLICY_FORMAT = "handeye-policy/1"
 PolicyFile = str | Path | BinaryIO
 
 
-class Policy(Protocol):
+class Actor(Protocol):
+    """What running episodes needs of a policy (evaluation, calibration): deterministic actions."""
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Action(s) in [-1, 1] for one observation or a batch of them."""
+
+
+class Policy(Actor, Protocol):
     """A trained policy: deterministic actions for the environment's observations, and the job
     spec it was trained for (which fixes the observations it understands)."""
 
     spec: dict[str, Any]  # the JSON of the JobSpec it was trained for
     algorithm: str  # one of services.spec.ALGORITHMS
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Action(s) in [-1, 1] for one observation or a batch of them."""
 
     def save(self, path: PolicyFile) -> None:
         """Write the policy file (:func:`save_policy_file`)."""
@@ -39,9 +43,7 @@ class Policy(Protocol):
 
 # A finished training episode, as every learner reports it. The functional form because
 # "return" is a Python keyword.
-Episode = TypedDict(
-    "Episode", {"return": float, "steps": int, "success": bool, "final_error_m": float}
-)
+Episode = TypedDict("Episode", {"return": float, "steps": int, "success": bool, "final_error_m": float})
 
 
 def episode_record(ep_return: float, steps: int, info: dict[str, Any]) -> Episode:
@@ -69,9 +71,7 @@ class Rollout:
 OnRollout = Callable[[Rollout, Policy], bool]
 
 
-def save_policy_file(
-    path: PolicyFile, algorithm: str, spec: dict[str, Any], payload: dict[str, Any]
-) -> None:
+def save_policy_file(path: PolicyFile, algorithm: str, spec: dict[str, Any], payload: dict[str, Any]) -> None:
     """Write a policy file: the header, then ``payload`` (the algorithm's shape and tensors) in
     its own order, so the same policy always saves to the same bytes."""
     torch.save({"format": POLICY_FORMAT, "algorithm": algorithm, "spec": spec, **payload}, path)

@@ -34,11 +34,14 @@ from services.task.env import HandEyeEnv
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
     return nn.Sequential(
-        nn.Linear(n_in, hidden), nn.ReLU(),
-        nn.Linear(hidden, hidden), nn.ReLU(),
-        nn.Linear(hidden, hidden), nn.Hardswish(),
+        nn.Linear(n_in, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, hidden),
+        nn.Hardswish(),
         nn.Linear(hidden, n_out),
-    )  # fmt: skip
+    )
 
 
 class ActorCritic(nn.Module):
@@ -157,7 +160,7 @@ def learn(
                     o, _ = env.reset()
                 obs[i] = o
             if truncated_obs:
-                idx, last = zip(*truncated_obs)
+                idx, last = zip(*truncated_obs, strict=True)
                 with torch.no_grad():
                     v_last = net.value(torch.as_tensor(np.stack(last))).numpy()
                 bootstrap_truncated(b_rew[t], list(idx), v_last, cfg.gamma)

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -104,7 +105,7 @@ def train(
     budget = spec.budget
     episodes: list[Episode] = []
     rolling: deque[Episode] = deque(maxlen=ROLLING_EPISODES)
-    state = {"env_steps": 0, "stopped_by": "max_episodes", "validation": None}
+    state: dict[str, Any] = {"env_steps": 0, "stopped_by": "max_episodes", "validation": None}
     t_start = time.perf_counter()
 
     def on_rollout(rollout: Rollout, live: Policy) -> bool:

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import io
 import json
-from typing import Any, Iterable
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 from mcap.writer import Writer
 
 from services.outputs.jsonable import json_default
-from services.task.camera import CameraPose, quaternion_from_R
 from services.robot.kinematics import TOOL_OFFSET_M, flange_pose
+from services.task.camera import CameraPose, quaternion_from_R
 
 STEP_S = 0.1
 BASE_FRAME, FLANGE_FRAME, TIP_FRAME, CAMERA_FRAME = "base", "flange", "tip", "camera"
@@ -121,7 +122,7 @@ EPISODE_SCHEMA = {
         "target_base_m": _NUMBERS,
     },
 }
-TOPICS = {
+TOPICS: dict[str, dict[str, Any]] = {
     "/tf": FRAME_TRANSFORM_SCHEMA,
     "/markers": SCENE_UPDATE_SCHEMA,
     "/handeye/step": STEP_SCHEMA,
@@ -134,7 +135,7 @@ def _time(t_ns: int) -> dict[str, int]:
 
 
 def _xyz(p) -> dict[str, float]:
-    return dict(zip("xyz", map(float, p)))
+    return dict(zip("xyz", map(float, p), strict=True))
 
 
 def _xyzw(quaternion_wxyz) -> dict[str, float]:
@@ -164,7 +165,7 @@ def _sphere(t_ns: int, name: str, p, radius_m: float, rgba) -> dict[str, Any]:
             {
                 "pose": {"position": _xyz(p), "orientation": _xyzw((1.0, 0.0, 0.0, 0.0))},
                 "size": _xyz([2 * radius_m] * 3),
-                "color": dict(zip("rgba", rgba)),
+                "color": dict(zip("rgba", rgba, strict=True)),
             }
         ],
     }
@@ -172,55 +173,75 @@ def _sphere(t_ns: int, name: str, p, radius_m: float, rgba) -> dict[str, Any]:
 
 def _state_messages(t_ns: int, joints_rad, tip_base_m, target_base_m) -> Iterable[tuple[str, dict]]:
     T_base_flange = flange_pose(joints_rad)
-    yield "/tf", _transform(
-        t_ns, BASE_FRAME, FLANGE_FRAME, T_base_flange[:3, 3], quaternion_from_R(T_base_flange[:3, :3])
+    yield (
+        "/tf",
+        _transform(
+            t_ns, BASE_FRAME, FLANGE_FRAME, T_base_flange[:3, 3], quaternion_from_R(T_base_flange[:3, :3])
+        ),
     )
-    yield "/markers", {
-        "deletions": [],
-        "entities": [
-            _sphere(t_ns, "target", target_base_m, TARGET_RADIUS_M, (0.9, 0.2, 0.2, 0.8)),
-            _sphere(t_ns, "tip", tip_base_m, TIP_RADIUS_M, (0.2, 0.8, 0.3, 1.0)),
-        ],
-    }
+    yield (
+        "/markers",
+        {
+            "deletions": [],
+            "entities": [
+                _sphere(t_ns, "target", target_base_m, TARGET_RADIUS_M, (0.9, 0.2, 0.2, 0.8)),
+                _sphere(t_ns, "tip", tip_base_m, TIP_RADIUS_M, (0.2, 0.8, 0.3, 1.0)),
+            ],
+        },
+    )
 
 
-def _episode_messages(index: int, episode: dict[str, Any], camera: CameraPose, t0_ns: int, step_ns: int):
+def _episode_messages(index: int, episode: Mapping[str, Any], camera: CameraPose, t0_ns: int, step_ns: int):
     identity = (1.0, 0.0, 0.0, 0.0)
     yield t0_ns, "/tf", _transform(t0_ns, FLANGE_FRAME, TIP_FRAME, TOOL_OFFSET_M, identity)
-    yield t0_ns, "/tf", _transform(
-        t0_ns, BASE_FRAME, CAMERA_FRAME, camera.position_m, quaternion_from_R(camera.R_base_cam)
+    yield (
+        t0_ns,
+        "/tf",
+        _transform(t0_ns, BASE_FRAME, CAMERA_FRAME, camera.position_m, quaternion_from_R(camera.R_base_cam)),
     )
     start = episode["start"]
-    for topic, msg in _state_messages(t0_ns, start["joints_rad"], start["tip_base_m"], start["target_base_m"]):
+    for topic, msg in _state_messages(
+        t0_ns, start["joints_rad"], start["tip_base_m"], start["target_base_m"]
+    ):
         yield t0_ns, topic, msg
     t_ns = t0_ns
     for k, step in enumerate(episode["trace"]):
         t_ns = t0_ns + (k + 1) * step_ns
-        for topic, msg in _state_messages(t_ns, step["joints_rad"], step["tip_base_m"], step["target_base_m"]):
+        for topic, msg in _state_messages(
+            t_ns, step["joints_rad"], step["tip_base_m"], step["target_base_m"]
+        ):
             yield t_ns, topic, msg
-        yield t_ns, "/handeye/step", {
+        yield (
+            t_ns,
+            "/handeye/step",
+            {
+                "episode": index,
+                "step": int(step["steps"]),
+                "joints_rad": list(step["joints_rad"]),
+                "action": list(step["action"]),
+                "reward": float(step["reward"]),
+                "ttd_m": float(step["ttd_m"]),
+                "success": bool(step["success"]),
+                "tip_base_m": list(step["tip_base_m"]),
+                "target_base_m": list(step["target_base_m"]),
+            },
+        )
+    yield (
+        t_ns,
+        "/handeye/episode",
+        {
             "episode": index,
-            "step": int(step["steps"]),
-            "joints_rad": list(step["joints_rad"]),
-            "action": list(step["action"]),
-            "reward": float(step["reward"]),
-            "ttd_m": float(step["ttd_m"]),
-            "success": bool(step["success"]),
-            "tip_base_m": list(step["tip_base_m"]),
-            "target_base_m": list(step["target_base_m"]),
-        }
-    yield t_ns, "/handeye/episode", {
-        "episode": index,
-        "success": bool(episode["success"]),
-        "final_error_m": float(episode["final_error_m"]),
-        "steps": int(episode["steps"]),
-        "return": float(episode["return"]),
-        "target_base_m": list(episode["target_base_m"]),
-    }
+            "success": bool(episode["success"]),
+            "final_error_m": float(episode["final_error_m"]),
+            "steps": int(episode["steps"]),
+            "return": float(episode["return"]),
+            "target_base_m": list(episode["target_base_m"]),
+        },
+    )
 
 
 def write_recording(
-    episodes: list[dict[str, Any]], camera: CameraPose, metadata: dict[str, str]
+    episodes: Sequence[Mapping[str, Any]], camera: CameraPose, metadata: dict[str, str]
 ) -> bytes:
     """MCAP bytes for episodes from :func:`services.learning.evaluation.run_episodes` with a ``trace``."""
     buffer = io.BytesIO()
@@ -241,9 +262,12 @@ def write_recording(
             raise ValueError(f"episode {index} has no trace: run_episodes(..., keep_steps=N) keeps it")
         for t_ns, topic, msg in _episode_messages(index, episode, camera, t0_ns, step_ns):
             writer.add_message(
-                channel_id=channels[topic], log_time=t_ns, publish_time=t_ns,
-                data=json.dumps(msg, default=json_default).encode(), sequence=sequence,
-            )  # fmt: skip
+                channel_id=channels[topic],
+                log_time=t_ns,
+                publish_time=t_ns,
+                data=json.dumps(msg, default=json_default).encode(),
+                sequence=sequence,
+            )
             sequence += 1
         t0_ns += (len(episode["trace"]) + 2) * step_ns
     writer.finish()

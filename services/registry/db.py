@@ -32,7 +32,9 @@ def make_engine(url: str, busy_timeout_s: float = 30.0) -> Engine:
         # A deferred transaction that reads, then writes, fails at once with SQLITE_BUSY when
         # another process wrote in between; taking the write lock up front makes it wait instead.
         # Read-only sessions begin deferred, so readers never queue behind each other.
-        connection.exec_driver_sql(f"BEGIN {connection.get_execution_options().get('sqlite_begin', 'IMMEDIATE')}")
+        connection.exec_driver_sql(
+            f"BEGIN {connection.get_execution_options().get('sqlite_begin', 'IMMEDIATE')}"
+        )
 
     return engine
 

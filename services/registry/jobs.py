@@ -11,9 +11,10 @@ import hashlib
 import json
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, cast
 
 from sqlalchemy import delete, func, select, text, update
+from sqlalchemy.engine import CursorResult, Result
 from sqlalchemy.orm import Session
 
 from services.registry.tables import Artifact, Job, JobStatus, Model, utcnow
@@ -52,10 +53,16 @@ def count_queued(session: Session) -> int:
     return session.scalar(select(func.count()).where(Job.status == JobStatus.queued)) or 0
 
 
+def _rows(result: Result[Any]) -> CursorResult[Any]:
+    """An UPDATE's or DELETE's result, which is a cursor's (with a rowcount): Session.execute is
+    typed for any statement."""
+    return cast(CursorResult[Any], result)
+
+
 def withdraw(session: Session, job_id: str) -> bool:
     """Delete a job that never started (its enqueue failed): as if it had never been submitted."""
-    result = session.execute(
-        delete(Job).where(Job.id == job_id, Job.status == JobStatus.queued, Job.attempt == 0)
+    result = _rows(
+        session.execute(delete(Job).where(Job.id == job_id, Job.status == JobStatus.queued, Job.attempt == 0))
     )
     return result.rowcount == 1
 
@@ -64,16 +71,12 @@ def job_by_idempotency_key(session: Session, key: str) -> Job | None:
     return session.scalars(select(Job).where(Job.idempotency_key == key)).one_or_none()
 
 
-def list_jobs(
-    session: Session, status: JobStatus | None, limit: int, offset: int
-) -> tuple[list[Job], int]:
+def list_jobs(session: Session, status: JobStatus | None, limit: int, offset: int) -> tuple[list[Job], int]:
     query = select(Job)
     if status is not None:
         query = query.where(Job.status == status)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    rows = session.scalars(
-        query.order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)
-    ).all()
+    rows = session.scalars(query.order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)).all()
     return list(rows), total
 
 
@@ -81,8 +84,10 @@ def _transition(
     session: Session, job_id: str, from_attempt: int, from_status: JobStatus, /, **values
 ) -> bool:
     where = [Job.id == job_id, Job.status == from_status, Job.attempt == from_attempt]
-    result = session.execute(
-        update(Job).where(*where).values(**values).execution_options(synchronize_session=False)
+    result = _rows(
+        session.execute(
+            update(Job).where(*where).values(**values).execution_options(synchronize_session=False)
+        )
     )
     return result.rowcount == 1
 
@@ -95,10 +100,18 @@ def claim(session: Session, job_id: str, worker: str) -> int | None:
     if current is None:
         return None
     ok = _transition(
-        session, job_id, current, JobStatus.queued,
-        status=JobStatus.running, attempt=current + 1, worker=worker, started_at=now,
-        heartbeat_at=now, error=None, progress=None,
-    )  # fmt: skip
+        session,
+        job_id,
+        current,
+        JobStatus.queued,
+        status=JobStatus.running,
+        attempt=current + 1,
+        worker=worker,
+        started_at=now,
+        heartbeat_at=now,
+        error=None,
+        progress=None,
+    )
     return current + 1 if ok else None
 
 
@@ -111,9 +124,7 @@ def heartbeat(session: Session, job_id: str, attempt: int, progress: dict[str, A
     return _transition(session, job_id, attempt, JobStatus.running, **values)
 
 
-def fail(
-    session: Session, job_id: str, attempt: int, error: str, frm: JobStatus = JobStatus.running
-) -> bool:
+def fail(session: Session, job_id: str, attempt: int, error: str, frm: JobStatus = JobStatus.running) -> bool:
     return _transition(
         session, job_id, attempt, frm, status=JobStatus.failed, error=error, finished_at=utcnow()
     )
@@ -124,9 +135,14 @@ def cancel(session: Session, job: Job) -> bool:
     if job.status not in (JobStatus.queued, JobStatus.running):
         return False
     ok = _transition(
-        session, job.id, job.attempt, JobStatus(job.status),
-        status=JobStatus.cancelled, finished_at=utcnow(), error="cancelled by request",
-    )  # fmt: skip
+        session,
+        job.id,
+        job.attempt,
+        JobStatus(job.status),
+        status=JobStatus.cancelled,
+        finished_at=utcnow(),
+        error="cancelled by request",
+    )
     session.refresh(job)
     return ok
 
@@ -152,9 +168,14 @@ def succeed(session: Session, job_id: str, attempt: int, reg: Registration) -> s
     """Register the model and artifacts and mark the job succeeded, in the caller's transaction;
     returns the model id, or None (nothing written) if the job stopped being this attempt's."""
     if not _transition(
-        session, job_id, attempt, JobStatus.running,
-        status=JobStatus.succeeded, finished_at=utcnow(), progress=reg.progress,
-    ):  # fmt: skip
+        session,
+        job_id,
+        attempt,
+        JobStatus.running,
+        status=JobStatus.succeeded,
+        finished_at=utcnow(),
+        progress=reg.progress,
+    ):
         return None
     model = Model(
         job_id=job_id,
@@ -210,15 +231,24 @@ def reap_stale(session: Session, heartbeat_timeout_s: float, now: datetime | Non
         )
         if job.attempt < job.max_attempts:
             ok = _transition(
-                session, job.id, job.attempt, JobStatus.running,
-                status=JobStatus.queued, error=f"{why}; queued again", heartbeat_at=None,
-            )  # fmt: skip
+                session,
+                job.id,
+                job.attempt,
+                JobStatus.running,
+                status=JobStatus.queued,
+                error=f"{why}; queued again",
+                heartbeat_at=None,
+            )
         else:
             ok = _transition(
-                session, job.id, job.attempt, JobStatus.running,
-                status=JobStatus.failed, finished_at=now,
-                error=f"{why}. Resubmit the job (set \"retries\": 1 in the spec to retry automatically).",
-            )  # fmt: skip
+                session,
+                job.id,
+                job.attempt,
+                JobStatus.running,
+                status=JobStatus.failed,
+                finished_at=now,
+                error=f'{why}. Resubmit the job (set "retries": 1 in the spec to retry automatically).',
+            )
         if ok:
             reaped.append(Reaped(job.id, job.attempt < job.max_attempts, job.attempt))
     return reaped

@@ -8,9 +8,9 @@ lock beside the SQLite file) lets one migrate while the others wait and then fin
 from __future__ import annotations
 
 import fcntl
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 from alembic import command
 from alembic.config import Config

@@ -44,8 +44,8 @@ def model_spec(model: Model) -> JobSpec:
 
 
 def load_weights(session: Session, model: Model) -> bytes:
-    weights = session.scalar(select(Model.weights).where(Model.id == model.id))
-    actual = hashlib.sha256(weights or b"").hexdigest()
+    weights = session.scalar(select(Model.weights).where(Model.id == model.id)) or b""
+    actual = hashlib.sha256(weights).hexdigest()
     if actual != model.weights_sha256:
         raise WeightsCorrupt(
             f"weights of model {model.id} hash to sha256 {actual}, not the registered "
@@ -57,5 +57,7 @@ def load_weights(session: Session, model: Model) -> bytes:
 
 def get_artifact(session: Session, job_id: str, name: str) -> Artifact | None:
     return session.scalars(
-        select(Artifact).where(Artifact.job_id == job_id, Artifact.name == name).options(undefer(Artifact.data))
+        select(Artifact)
+        .where(Artifact.job_id == job_id, Artifact.name == name)
+        .options(undefer(Artifact.data))
     ).one_or_none()

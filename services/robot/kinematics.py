@@ -8,8 +8,10 @@ DH (standard, Craig's "distal" form): T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha
 """
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 # Published UR10 (CB3, not UR10e) DH parameters, metres and radians.
 D1_M = 0.1273
@@ -46,9 +48,10 @@ _TWO_PI = 2 * math.pi
 _SINGULAR_SIN = 1e-6
 
 
-def limit_violation(q_rad) -> str | None:
+def limit_violation(q_rad: ArrayLike) -> str | None:
     """Why ``q_rad`` is no reading of a UR10's joints (the first joint outside its limits), or None."""
-    for i, (angle, limit) in enumerate(zip(np.asarray(q_rad, float).tolist(), _Q_LIMIT_RAD)):
+    # strict=False, as zip always was here: the length of a caller's vector is the caller's to check.
+    for i, (angle, limit) in enumerate(zip(np.asarray(q_rad, float).tolist(), _Q_LIMIT_RAD, strict=False)):
         if abs(angle) > limit:
             return (
                 f"joint {i} ({JOINT_NAMES[i]}) is {angle:.4f} rad, outside the UR10's limits "
@@ -61,26 +64,28 @@ class Unreachable(ValueError):
     """The tip goal has no joint solution (out of reach, singular, or outside the joint limits)."""
 
 
-def _dh(theta_rad, d_m, a_m, alpha_rad):
+def _dh(theta_rad: float, d_m: float, a_m: float, alpha_rad: float) -> np.ndarray:
     ct, st = math.cos(theta_rad), math.sin(theta_rad)
     ca, sa = math.cos(alpha_rad), math.sin(alpha_rad)
-    return np.array([
-        [ct, -st * ca, st * sa, a_m * ct],
-        [st, ct * ca, -ct * sa, a_m * st],
-        [0.0, sa, ca, d_m],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
+    return np.array(
+        [
+            [ct, -st * ca, st * sa, a_m * ct],
+            [st, ct * ca, -ct * sa, a_m * st],
+            [0.0, sa, ca, d_m],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
-def flange_pose(q_rad):
+def flange_pose(q_rad: Iterable[float]) -> np.ndarray:
     """T_base_flange (4x4): the product of the six DH transforms."""
     T_base_flange = np.eye(4)
-    for theta, d, a, alpha in zip(q_rad, DH_D_M, DH_A_M, DH_ALPHA_RAD):
+    for theta, d, a, alpha in zip(q_rad, DH_D_M, DH_A_M, DH_ALPHA_RAD, strict=False):  # q_rad: 6 angles
         T_base_flange = T_base_flange @ _dh(theta, d, a, alpha)
     return T_base_flange
 
 
-def fk(q_rad, tool_offset_m=TOOL_OFFSET_M):
+def fk(q_rad: Iterable[float], tool_offset_m: ArrayLike = TOOL_OFFSET_M) -> tuple[np.ndarray, np.ndarray]:
     """Tool tip of joint vector `q_rad` (6,): (p_base_m (3,), R_base_tool (3, 3)).
 
     `tool_offset_m` is the tip in the flange frame (default: the 15 cm needle)."""
@@ -89,7 +94,11 @@ def fk(q_rad, tool_offset_m=TOOL_OFFSET_M):
     return T_base_flange[:3, 3] + R_base_tool @ np.asarray(tool_offset_m, float), R_base_tool
 
 
-def ik_solutions(p_tip_base_m, R_base_tool=R_BASE_TOOL_DOWN, tool_offset_m=TOOL_OFFSET_M):
+def ik_solutions(
+    p_tip_base_m: ArrayLike,
+    R_base_tool: ArrayLike = R_BASE_TOOL_DOWN,
+    tool_offset_m: ArrayLike = TOOL_OFFSET_M,
+) -> list[tuple[float, ...]]:
     """All closed-form solutions (up to 8 6-tuples, angles not wrapped) for a tip pose.
 
     `tool_offset_m` is the tip in the flange frame (default: the 15 cm needle).
@@ -117,11 +126,12 @@ def ik_solutions(p_tip_base_m, R_base_tool=R_BASE_TOOL_DOWN, tool_offset_m=TOOL_
     if r_wrist_m <= D4_M * (1.0 + 1e-9):
         raise Unreachable(
             f"singular: wrist centre {r_wrist_m:.4f} m from the base axis, needs > d4={D4_M} m "
-            f"(shoulder singularity); tip goal {px:.4f}, {py:.4f}, {pz:.4f} m in the base frame")
+            f"(shoulder singularity); tip goal {px:.4f}, {py:.4f}, {pz:.4f} m in the base frame"
+        )
     psi = math.atan2(wy, wx)
     phi = math.acos(D4_M / r_wrist_m)
 
-    solutions = []
+    solutions: list[tuple[float, ...]] = []
     why_not = ""
     for theta1 in (psi + math.pi / 2 + phi, psi + math.pi / 2 - phi):
         c1, s1 = math.cos(theta1), math.sin(theta1)
@@ -150,7 +160,8 @@ def ik_solutions(p_tip_base_m, R_base_tool=R_BASE_TOOL_DOWN, tool_offset_m=TOOL_
                 why_not = (
                     f"out of reach: joint 4 would be {math.hypot(x, y):.4f} m from the shoulder, "
                     f"the arm spans {abs(A2_M) - abs(A3_M):.4f}..{abs(A2_M) + abs(A3_M):.4f} m "
-                    "(elbow straight or folded)")
+                    "(elbow straight or folded)"
+                )
                 continue
             for s3 in (s3_abs, -s3_abs):
                 theta3 = math.atan2(s3, c3)
@@ -162,7 +173,12 @@ def ik_solutions(p_tip_base_m, R_base_tool=R_BASE_TOOL_DOWN, tool_offset_m=TOOL_
     return solutions
 
 
-def ik(p_tip_base_m, q_near_rad, R_base_tool=R_BASE_TOOL_DOWN, tool_offset_m=TOOL_OFFSET_M):
+def ik(
+    p_tip_base_m: ArrayLike,
+    q_near_rad: ArrayLike,
+    R_base_tool: ArrayLike = R_BASE_TOOL_DOWN,
+    tool_offset_m: ArrayLike = TOOL_OFFSET_M,
+) -> np.ndarray:
     """Joint vector (6,) placing the tip at `p_tip_base_m` with orientation `R_base_tool`.
 
     Of all branches, returns the one nearest to `q_near_rad` (sum of squared joint moves),
@@ -170,10 +186,12 @@ def ik(p_tip_base_m, q_near_rad, R_base_tool=R_BASE_TOOL_DOWN, tool_offset_m=TOO
     Staying near the current joints keeps the arm on its branch. Raises Unreachable.
     """
     q_near = np.asarray(q_near_rad, float).tolist()
-    best, best_cost = None, math.inf
+    best: list[float] | None = None
+    best_cost = math.inf
     for solution in ik_solutions(p_tip_base_m, R_base_tool, tool_offset_m):
-        q, cost = [], 0.0
-        for theta, near, limit in zip(solution, q_near, _Q_LIMIT_RAD):
+        q: list[float] = []
+        cost = 0.0
+        for theta, near, limit in zip(solution, q_near, _Q_LIMIT_RAD, strict=False):  # 6 each
             theta = near + math.remainder(theta - near, _TWO_PI)
             # The nearest representative may overshoot a limit; the next one in is then nearest.
             if theta > limit:
@@ -191,5 +209,6 @@ def ik(p_tip_base_m, q_near_rad, R_base_tool=R_BASE_TOOL_DOWN, tool_offset_m=TOO
     if best is None:
         raise Unreachable(
             "limits: every IK branch for tip goal "
-            f"{np.round(np.asarray(p_tip_base_m, float), 4).tolist()} m puts a joint outside its limit")
+            f"{np.round(np.asarray(p_tip_base_m, float), 4).tolist()} m puts a joint outside its limit"
+        )
     return np.array(best)

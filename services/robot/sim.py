@@ -6,6 +6,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+from numpy.typing import ArrayLike
 
 MODEL_PATH = Path(__file__).with_name("ur10.xml")
 
@@ -32,7 +33,7 @@ SETTLE_FALLBACK_STEPS = 96
 
 
 @functools.cache
-def compiled_model():
+def compiled_model() -> mujoco.MjModel:
     """The compiled UR10 model, parsed once per process and shared by every UR10Sim."""
     return mujoco.MjModel.from_xml_path(str(MODEL_PATH))
 
@@ -42,7 +43,7 @@ SETTLING_SUBSTEPS = 2
 
 
 @functools.cache
-def _settling_model():
+def _settling_model() -> mujoco.MjModel:
     """The same model at a finer time step, for moves caught in a limit cycle; the same sizes,
     so it steps any UR10Sim's MjData."""
     model = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
@@ -53,18 +54,18 @@ def _settling_model():
 class UR10Sim:
     """One UR10 state (MjData) on the shared model. All positions are in the base frame."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.model = compiled_model()
         self.data = mujoco.MjData(self.model)
         self._tip_site = self.model.site("tip").id
         self._target_mocap = self.model.body("target").mocapid[0]
         self._camera_mocap = self.model.body("camera").mocapid[0]
 
-    def reset(self, q_rad):
+    def reset(self, q_rad: ArrayLike) -> None:
         """Place the arm at rest at `q_rad`, servos holding it there."""
         self._place_at_rest(q_rad, mujoco.mj_forward)
 
-    def move_to(self, q_goal_rad):
+    def move_to(self, q_goal_rad: ArrayLike) -> int:
         """Command joint goals and integrate the dynamics until the arm settles; returns substeps.
 
         Stops after MAX_STEPS even if not settled (then the return value is MAX_STEPS or more); the
@@ -76,8 +77,7 @@ class UR10Sim:
         mujoco.mj_step(m, d, nstep=MIN_STEPS)
         steps, substeps = MIN_STEPS, 1
         while steps < MAX_STEPS:
-            if (np.abs(d.qpos - goal).max() < SETTLE_ANGLE_RAD
-                    and np.abs(d.qvel).max() < SETTLE_SPEED_RAD_S):
+            if np.abs(d.qpos - goal).max() < SETTLE_ANGLE_RAD and np.abs(d.qvel).max() < SETTLE_SPEED_RAD_S:
                 break
             if steps >= SETTLE_FALLBACK_STEPS and substeps == 1:
                 m, substeps = _settling_model(), SETTLING_SUBSTEPS
@@ -87,12 +87,12 @@ class UR10Sim:
         mujoco.mj_kinematics(m, d)
         return steps
 
-    def set_joints(self, q_rad):
+    def set_joints(self, q_rad: ArrayLike) -> None:
         """Kinematic mode: teleport the arm to `q_rad` at rest, no dynamics."""
         self._place_at_rest(q_rad, mujoco.mj_kinematics)
 
     def _place_at_rest(
-        self, q_rad, propagate: Callable[[mujoco.MjModel, mujoco.MjData], None]
+        self, q_rad: ArrayLike, propagate: Callable[[mujoco.MjModel, mujoco.MjData], None]
     ) -> None:
         """The arm at `q_rad`, still, its servos commanded to hold it; then `propagate` updates
         what follows from the joints: mj_forward all of it, as the dynamics will step from here;
@@ -102,19 +102,19 @@ class UR10Sim:
         self.data.ctrl[:] = q_rad
         propagate(self.model, self.data)
 
-    def tip_base_m(self):
+    def tip_base_m(self) -> np.ndarray:
         """Needle tip position (3,), metres, base frame."""
         return self.data.site_xpos[self._tip_site].copy()
 
-    def joints_rad(self):
+    def joints_rad(self) -> np.ndarray:
         return self.data.qpos.copy()
 
-    def set_target_marker(self, p_base_m):
+    def set_target_marker(self, p_base_m: ArrayLike) -> None:
         self.data.mocap_pos[self._target_mocap] = p_base_m
         # Mocap poses reach the body and site frames (and a renderer) only through kinematics.
         mujoco.mj_kinematics(self.model, self.data)
 
-    def set_camera_pose(self, position_m, quaternion_wxyz):
+    def set_camera_pose(self, position_m: ArrayLike, quaternion_wxyz: ArrayLike) -> None:
         """Pose of the MuJoCo camera frame (looks along -z, y up) in the base frame."""
         self.data.mocap_pos[self._camera_mocap] = position_m
         self.data.mocap_quat[self._camera_mocap] = quaternion_wxyz

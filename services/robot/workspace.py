@@ -7,6 +7,7 @@ DH base frame, so the boxes are mapped through T_WORLD_BASE once, below.
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from services.robot.kinematics import ik
 
@@ -53,7 +54,7 @@ BASE_POSE_WORLD = (
 HOME_BRANCH_SEED_RAD = np.array([0.0, -0.9, 1.8, -2.5, -math.pi / 2, 0.0])
 
 
-def target_box_base_m(dimension):
+def target_box_base_m(dimension: int) -> tuple[np.ndarray, np.ndarray]:
     """(lo (3,), hi (3,)) of the 1-, 2- or 3-D target box in the base frame, lo <= hi."""
     lo_world = np.array([lo for lo, _ in TARGET_BOX_WORLD_M[dimension]])
     hi_world = np.array([hi for _, hi in TARGET_BOX_WORLD_M[dimension]])
@@ -61,17 +62,17 @@ def target_box_base_m(dimension):
     return np.minimum(*corners_base), np.maximum(*corners_base)
 
 
-def world_to_base(p_world_m):
+def world_to_base(p_world_m: ArrayLike) -> np.ndarray:
     R_world_base, p_world_base = T_WORLD_BASE[:3, :3], T_WORLD_BASE[:3, 3]
     return R_world_base.T @ (np.asarray(p_world_m, float) - p_world_base)
 
 
-def home_tip_base_m(dimension):
+def home_tip_base_m(dimension: int) -> np.ndarray:
     """Centre of the target box, base frame: where each episode starts."""
     lo, hi = target_box_base_m(dimension)
     return (lo + hi) / 2
 
 
-def home_joints_rad(dimension):
+def home_joints_rad(dimension: int) -> np.ndarray:
     """Joints with the needle vertical at the box centre, on HOME_BRANCH."""
     return ik(home_tip_base_m(dimension), HOME_BRANCH_SEED_RAD)

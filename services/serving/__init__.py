@@ -1,1 +1,2 @@
-"""Serving trained models: joint goals for camera-seen targets (``/predict``) and one closed-loop step (``/act``)."""
+"""Serving trained models: joint goals for camera-seen targets (``/predict``) and one closed-loop step
+(``/act``)."""

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import norm
 
-from services.task.env import clip_action, observation
-from services.serving.predict import LoadedModel
 from services.robot import kinematics
+from services.serving.predict import LoadedModel
+from services.task.env import clip_action, observation
 
 # One check of a tip truly at the tolerance says done with probability 1 - DONE_CONFIDENCE at most.
 DONE_CONFIDENCE = 0.99

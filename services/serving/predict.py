@@ -19,21 +19,23 @@ import io
 import queue
 import threading
 from collections import OrderedDict
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pydantic import ValidationError
 
-from services.learning.policy import Policy, load_policy
 from services.calibration.fit import transform
 from services.calibration.from_policy import movej_from_home
+from services.learning.policy import Policy, load_policy
+from services.robot import kinematics
+from services.spec import JobSpec
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv, free_axes, target_box
-from services.robot import kinematics
 from services.task.shaping import ActionFunction
-from services.spec import JobSpec
 
 
 class TargetOutOfReach(ValueError):
@@ -157,7 +159,7 @@ def run_episode(loaded: LoadedModel, target_base_m: np.ndarray, camera: CameraPo
 
 
 def predict(
-    loaded: LoadedModel, targets_cam_m: np.ndarray, camera: CameraPose | None = None
+    loaded: LoadedModel, targets_cam_m: ArrayLike, camera: CameraPose | None = None
 ) -> list[dict[str, Any]]:
     """One closed-loop episode per camera-frame target; raises TargetOutOfReach naming the first
     target that is outside the model's box."""
@@ -169,10 +171,12 @@ def predict(
         try:
             check_reachable(loaded, p_base)
         except TargetOutOfReach as exc:
-            raise TargetOutOfReach(f"targets[{i}]: {exc}") if len(targets_base_m) > 1 else exc
+            if len(targets_base_m) == 1:
+                raise
+            raise TargetOutOfReach(f"targets[{i}]: {exc}") from exc
     tolerance_m = loaded.spec.tolerance_m
     results = []
-    for p_cam, p_base in zip(targets_cam_m, targets_base_m):
+    for p_cam, p_base in zip(targets_cam_m, targets_base_m, strict=True):
         info = run_episode(loaded, p_base, true_camera)
         result = {
             "model_id": loaded.model_id,
@@ -243,7 +247,7 @@ def predict_transform(
                     f"{which}mapped through {source} the target is "
                     f"{np.round(goal_base_m, 5).tolist()} m (base frame), which the arm cannot reach: {exc}"
                 ) from exc
-        for p_cam, goal_base_m, q_goal_rad in zip(targets_cam_m, goals_base_m, q_goals_rad):
+        for p_cam, goal_base_m, q_goal_rad in zip(targets_cam_m, goals_base_m, q_goals_rad, strict=True):
             tip_base_m = movej_from_home(env.sim, env.q_home_rad, q_goal_rad)
             if tool_offset_m is not None:  # the client's tool, not the simulator's needle
                 tip_base_m = kinematics.fk(env.sim.joints_rad(), ik_tool_m)[0]
@@ -258,8 +262,15 @@ def predict_transform(
                 "placement": placement,
             }
             if true_camera is None:
-                results.append({**result, "target_base_m": goal_base_m.tolist(), "reached": None,
-                                "final_error_m": None, "detail": _no_ground_truth(calibration_id)})  # fmt: skip
+                results.append(
+                    {
+                        **result,
+                        "target_base_m": goal_base_m.tolist(),
+                        "reached": None,
+                        "final_error_m": None,
+                        "detail": _no_ground_truth(calibration_id),
+                    }
+                )
                 continue
             target_base_m = true_camera.to_base(p_cam)
             error_m = float(np.linalg.norm(tip_base_m - target_base_m))
@@ -274,20 +285,24 @@ def predict_transform(
                     "the camera has moved since training, or the calibration is that far off here (its "
                     f"touch test is in GET /models/{loaded.model_id}/calibration)"
                 )
-            results.append({
-                **result,
-                "target_base_m": target_base_m.tolist(),
-                "reached": reached,
-                "final_error_m": error_m,
-                "detail": None if reached else (
-                    f"through {source} the tip ended {error_m * 1000:.2f} mm from the "
-                    f"target, outside the model's tolerance of {tolerance_m * 1000:g} mm: {why}"
-                ),
-            })  # fmt: skip
+            results.append(
+                {
+                    **result,
+                    "target_base_m": target_base_m.tolist(),
+                    "reached": reached,
+                    "final_error_m": error_m,
+                    "detail": None
+                    if reached
+                    else (
+                        f"through {source} the tip ended {error_m * 1000:.2f} mm from the "
+                        f"target, outside the model's tolerance of {tolerance_m * 1000:g} mm: {why}"
+                    ),
+                }
+            )
     return results
 
 
-def _no_ground_truth(calibration_id: str) -> str:
+def _no_ground_truth(calibration_id: str | None) -> str:
     return (
         f"no ground truth: calibration {calibration_id} is of a client's camera, whose true pose the "
         "service does not know, so reached and final_error_m are null; target_base_m is the target "

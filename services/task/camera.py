@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 # MuJoCo camera axes expressed in OpenCV camera axes: x stays, y and z flip.
@@ -51,7 +52,7 @@ class CameraPose:
     R_base_cam: np.ndarray
 
     @classmethod
-    def from_quaternion(cls, position_m, quaternion_wxyz) -> "CameraPose":
+    def from_quaternion(cls, position_m, quaternion_wxyz) -> CameraPose:
         return cls(np.asarray(position_m, dtype=float), R_from_quaternion(quaternion_wxyz))
 
     @property
@@ -61,21 +62,21 @@ class CameraPose:
         T[:3, 3] = self.position_m
         return T
 
-    def to_camera(self, p_base_m: np.ndarray) -> np.ndarray:
+    def to_camera(self, p_base_m: ArrayLike) -> np.ndarray:
         """A base-frame point as the camera sees it (camera frame, metres)."""
         return self.R_base_cam.T @ (np.asarray(p_base_m, float) - self.position_m)
 
-    def to_base(self, p_cam_m: np.ndarray) -> np.ndarray:
+    def to_base(self, p_cam_m: ArrayLike) -> np.ndarray:
         return self.R_base_cam @ np.asarray(p_cam_m, float) + self.position_m
 
-    def moved(self, rotation_deg, offset_m) -> "CameraPose":
+    def moved(self, rotation_deg, offset_m) -> CameraPose:
         """This camera turned by ``rotation_deg``, extrinsic x-y-z Euler angles about its own
         (unmoved) axes, i.e. ``R_base_cam @ Rz @ Ry @ Rx``, and shifted by ``offset_m`` along the
         base axes."""
         turn = Rotation.from_euler("xyz", np.asarray(rotation_deg, float), degrees=True).as_matrix()
         return CameraPose(self.position_m + np.asarray(offset_m, float), self.R_base_cam @ turn)
 
-    def offset_from(self, nominal: "CameraPose") -> tuple[np.ndarray, np.ndarray]:
+    def offset_from(self, nominal: CameraPose) -> tuple[np.ndarray, np.ndarray]:
         """``(rotation_deg, offset_m)`` with ``nominal.moved(rotation_deg, offset_m) == self``."""
         turn = nominal.R_base_cam.T @ self.R_base_cam
         rotation_deg = Rotation.from_matrix(turn).as_euler("xyz", degrees=True)

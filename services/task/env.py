@@ -19,12 +19,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from services.task.camera import CameraPose
 from services.robot import kinematics, workspace
 from services.robot.geometry import geometry_record
 from services.robot.sim import UR10Sim
-from services.task.shaping import ActionFunction, RewardFunction
 from services.spec import CameraRange, JobSpec
+from services.task.camera import CameraPose
+from services.task.shaping import ActionFunction, RewardFunction
 
 ENV_ID = "HandEye-v0"
 
@@ -78,6 +78,8 @@ def observation(
 
 
 class HandEyeEnv(gym.Env):
+    action_space: gym.spaces.Box
+    observation_space: gym.spaces.Box
     metadata = {"render_modes": []}
 
     def __init__(self, spec: JobSpec | dict[str, Any] | None = None):
@@ -89,9 +91,7 @@ class HandEyeEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3 + n_act,), dtype=np.float32)
 
         self.reward_fn = RewardFunction(self.job.shaping, self.job.tolerance_m)
-        self.action_fn = ActionFunction(
-            self.job.shaping, self.box_lo_m, self.box_hi_m, self.free_axes
-        )
+        self.action_fn = ActionFunction(self.job.shaping, self.box_lo_m, self.box_hi_m, self.free_axes)
         self.nominal_camera = self.job.camera.pose()
         self.camera = self.nominal_camera
         self._camera_pinned = False

@@ -98,12 +98,14 @@ class ActionFunction:
         return s.action_gains_m[tier(ttd_m, s.thresholds_m)]
 
     def goal(
-        self, a: np.ndarray, p_tip_base_m: np.ndarray, ttd_m: float, rng: np.random.Generator
+        self, a: np.ndarray, p_tip_base_m: np.ndarray, ttd_m: float, rng: np.random.Generator | None
     ) -> np.ndarray:
         """Tip goal for action ``a``: eq. (4) (absolute, with exploration noise), (13) or (15)."""
         s = self.shaping
         a = _unit_clip(np.asarray(a, dtype=float))
         if s.action == "static":
+            if rng is None:
+                raise ValueError("static action shaping (eq. 4) draws exploration noise: it needs an rng")
             # |N(0,1) * omega| is clipped to 0.1 as the paper states, in action units.
             noise = np.clip(rng.standard_normal(a.shape) * s.static_noise, -0.1, 0.1)
             p_goal = self._centre_m + (self._to_base @ _unit_clip(a + noise)) * self._half_extent_m
