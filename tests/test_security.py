@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api.main import create_app
-from tests.conftest import TINY_JOB, register_untrained_model
+from tests.conftest import TINY_JOB, free_port, register_untrained_model
 
 KEY = "correct horse battery staple"
 
@@ -90,6 +90,22 @@ def test_the_key_is_not_in_the_settings_repr_nor_in_any_log_record(settings, cap
     assert caplog.records
     for record in caplog.records:
         assert KEY not in record.getMessage() and KEY not in str(record.__dict__)
+
+
+def test_a_redis_password_is_in_no_answer_nor_log_line_when_redis_is_down(settings, caplog):
+    """Issue "Hardening", D1: the Redis URL's password was printed by /healthz (open to anyone)
+    and by POST /jobs's 503 when Redis did not answer."""
+    caplog.set_level(logging.DEBUG)
+    secret = "redis-secret-pw"
+    down = settings.model_copy(update={"redis_url": f"redis://:{secret}@127.0.0.1:{free_port()}/0"})
+    with TestClient(create_app(down)) as c:
+        health = c.get("/healthz")
+        submitted = c.post("/jobs", json=TINY_JOB)
+    assert health.status_code == 503 and submitted.status_code == 503
+    assert "redis://:***@127.0.0.1" in health.json()["redis"]["detail"]
+    assert "redis://:***@127.0.0.1" in submitted.json()["detail"]
+    for text in (health.text, submitted.text, *(str(r.__dict__) for r in caplog.records)):
+        assert secret not in text
 
 
 @pytest.mark.parametrize(

@@ -37,7 +37,7 @@ def _redis(request: Request) -> Check:
         workers = Worker.count(queue=queue)
         queued = queue.count
     except RedisError as exc:
-        return Check(ok=False, detail=f"{request.app.state.settings.redis_url}: {exc}")
+        return Check(ok=False, detail=f"{redacted(request.app.state.settings.redis_url)}: {exc}")
     return Check(ok=True, detail=f"queue {queue.name}: {queued} waiting, {workers} workers")
 
 

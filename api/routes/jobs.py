@@ -23,6 +23,7 @@ from api.responses import (
 from api.schemas import MAX_OFFSET, JobCreated, JobList, JobOut
 from services.learning.warm_start import warm_start_problem
 from services.registry import admission, jobs
+from services.registry.db import redacted
 from services.registry.tables import Job, JobStatus, Model
 from services.registry.trained_models import SpecUnreadable, get_artifact, get_model, model_spec
 from services.settings import Settings
@@ -95,7 +96,7 @@ def _get_job(session, job_id: str) -> Job:
 def _unavailable(settings: Settings, exc: admission.QueueUnavailable) -> HTTPException:
     return HTTPException(
         status.HTTP_503_SERVICE_UNAVAILABLE,
-        f"the job queue (Redis at {settings.redis_url}) is unreachable ({exc}); no job was "
+        f"the job queue (Redis at {redacted(settings.redis_url)}) is unreachable ({exc}); no job was "
         f"created, retry in {settings.retry_after_s} s",
         headers={"Retry-After": str(settings.retry_after_s)},
     )
