@@ -18,7 +18,7 @@ from services.registry import jobs
 from services.registry.migrate import head_revision
 from services.registry.tables import Model
 from services.spec import JobSpec
-from services.task.env import model_geometry
+from services.task.env import model_geometry, target_box
 
 GOOD = {"dimension": 1, "sim": "kinematic", "budget": {"max_episodes": 1000, "max_seconds": 60}}
 
@@ -131,6 +131,19 @@ def test_more_bad_bodies_never_500(client, body):
     r = post_raw(client, body)
     assert r.status_code == 422, r.text
     assert all(e["field"] and e["msg"] for e in r.json()["detail"])
+
+
+def test_a_target_box_the_arm_cannot_reach_is_a_422_naming_the_corner(client):
+    """Issue "Hardening", D3: such a box was accepted and failed in the worker."""
+    far = {**GOOD, "target_box_m": {"lo": [10, 10, 10], "hi": [10.2, 10, 10]}}
+    error = assert_422(client.post("/jobs", json=far), "target_box_m", "cannot reach this target box")
+    assert "its centre [10.1, 10.0, 10.0] m" in error["msg"] and "out of reach" in error["msg"], error
+    lo, hi = target_box(JobSpec(dimension=2))
+    half_out = {**GOOD, "target_box_m": {"lo": lo.tolist(), "hi": (hi + [0.0, 0.0, 1.5]).tolist()}}
+    assert_422(client.post("/jobs", json=half_out), "target_box_m", "its corner")
+    assert client.app.state.queue.count == 0
+    inside = {**GOOD, "target_box_m": {"lo": lo.tolist(), "hi": hi.tolist()}}
+    assert client.post("/jobs", json=inside).status_code == 202
 
 
 # -- jobs --------------------------------------------------------------------------------------

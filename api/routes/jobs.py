@@ -28,6 +28,7 @@ from services.registry.tables import Job, JobStatus, Model
 from services.registry.trained_models import SpecUnreadable, get_artifact, get_model, model_spec
 from services.settings import Settings
 from services.spec import JobSpec
+from services.task.env import box_out_of_reach
 from worker.queue import RQJobQueue
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=INVALID)
@@ -55,6 +56,25 @@ def _check_limits(spec: JobSpec, settings: Settings) -> None:
             )
     if errors:
         raise RequestValidationError(errors)
+
+
+def _check_reachable(spec: JobSpec) -> None:
+    """A target box the arm cannot reach fails here with the corner and the reason, not in the worker."""
+    if spec.target_box_m is None:
+        return  # the paper's boxes: the base was placed so that all of them are reachable
+    problem = box_out_of_reach(spec)
+    if problem:
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("body", "target_box_m"),
+                    "type": "value_error",
+                    "msg": f"the UR10 cannot reach this target box with the needle vertical: {problem} "
+                    "(base frame; the paper's boxes lie 0.59-1.09 m in front of the base, "
+                    "GET /models shows their target_box_base_m)",
+                }
+            ]
+        )
 
 
 def _check_warm_start(session: Session, spec: JobSpec) -> None:
@@ -119,6 +139,7 @@ def submit_job(
 ) -> JobCreated:
     """Queue a training job. The same ``Idempotency-Key`` with the same body returns the same job."""
     _check_limits(spec, settings)
+    _check_reachable(spec)
     _check_warm_start(session, spec)
     try:
         admitted = admission.admit(

@@ -13,6 +13,7 @@ ground-truth tip-target distance (TTD).
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -47,6 +48,22 @@ def home_joints_rad(spec: JobSpec) -> np.ndarray:
     IK branch the workspace was laid out for."""
     lo, hi = target_box(spec)
     return kinematics.ik((lo + hi) / 2.0, workspace.home_joints_rad(spec.dimension))
+
+
+def box_out_of_reach(spec: JobSpec) -> str | None:
+    """Why the arm cannot work the spec's target box with the needle vertical, or None: the
+    centre, where every episode starts, and every corner must have a joint solution."""
+    lo, hi = target_box(spec)
+    try:
+        q_home_rad = home_joints_rad(spec)
+    except kinematics.Unreachable as exc:
+        return f"its centre {np.round((lo + hi) / 2, 4).tolist()} m, where every episode starts: {exc}"
+    for corner in itertools.product(*zip(lo, hi, strict=True)):
+        try:
+            kinematics.ik(np.array(corner), q_home_rad)
+        except kinematics.Unreachable as exc:
+            return f"its corner {np.round(corner, 4).tolist()} m: {exc}"
+    return None
 
 
 def model_geometry(spec: JobSpec) -> dict[str, Any]:
