@@ -9,10 +9,12 @@ import json
 
 import numpy as np
 import pytest
+from sqlalchemy import update
 
 from services.learning import ppo
 from services.learning.evaluation import evaluate_placements, random_placements, run_episodes
 from services.learning.training import WarmStartMismatch, train
+from services.registry.tables import Model
 from services.spec import CameraRange, JobSpec
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv
@@ -162,6 +164,17 @@ def test_warm_start_job_naming_no_model_or_an_incompatible_one_is_422(client):
     assert_422(client.post("/jobs", json=malformed), "warm_start.model_id")
     good = {**TINY_JOB, "dimension": 2, "warm_start": {"model_id": model_2d}}
     assert client.post("/jobs", json=good).status_code == 202
+
+
+def test_warm_start_from_a_model_whose_weights_are_corrupt_is_422(client):
+    """Issue "Hardening", D8: it was accepted and failed in the worker."""
+    model_2d = register_untrained_model(client.app.state.sessions, {**TINY_JOB, "dimension": 2})
+    with client.app.state.sessions() as session:
+        session.execute(update(Model).where(Model.id == model_2d).values(weights=b"not the weights"))
+        session.commit()
+    job = {**TINY_JOB, "dimension": 2, "warm_start": {"model_id": model_2d}}
+    assert_422(client.post("/jobs", json=job), "warm_start.model_id", "cannot warm-start", "sha256")
+    assert client.app.state.queue.count == 0
 
 
 # -- /predict with a placement -------------------------------------------------------------------

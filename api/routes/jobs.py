@@ -25,7 +25,14 @@ from services.learning.warm_start import warm_start_problem
 from services.registry import admission, jobs
 from services.registry.db import redacted
 from services.registry.tables import Job, JobStatus, Model
-from services.registry.trained_models import SpecUnreadable, get_artifact, get_model, model_spec
+from services.registry.trained_models import (
+    SpecUnreadable,
+    WeightsCorrupt,
+    get_artifact,
+    get_model,
+    load_weights,
+    model_spec,
+)
 from services.settings import Settings
 from services.spec import JobSpec
 from services.task.env import box_out_of_reach
@@ -82,7 +89,7 @@ def _check_warm_start(session: Session, spec: JobSpec) -> None:
     if spec.warm_start is None:
         return
     model_id = spec.warm_start.model_id
-    problem = _warm_start_problem(get_model(session, model_id), model_id, spec)
+    problem = _warm_start_problem(session, get_model(session, model_id), model_id, spec)
     if problem:
         raise RequestValidationError(
             [
@@ -95,7 +102,7 @@ def _check_warm_start(session: Session, spec: JobSpec) -> None:
         )
 
 
-def _warm_start_problem(model: Model | None, model_id: str, spec: JobSpec) -> str | None:
+def _warm_start_problem(session: Session, model: Model | None, model_id: str, spec: JobSpec) -> str | None:
     if model is None:
         return f"no model with id {model_id!r} is registered (GET /models lists them)"
     try:
@@ -103,7 +110,13 @@ def _warm_start_problem(model: Model | None, model_id: str, spec: JobSpec) -> st
     except SpecUnreadable as exc:
         return str(exc)
     problem = warm_start_problem(source, spec)
-    return f"model {model_id}: {problem}" if problem else None
+    if problem:
+        return f"model {model_id}: {problem}"
+    try:  # the worker would load them; corrupt weights fail the job there, so refuse them here
+        load_weights(session, model)
+    except WeightsCorrupt as exc:
+        return f"cannot warm-start from it: {exc}"
+    return None
 
 
 def _get_job(session, job_id: str) -> Job:
