@@ -73,6 +73,16 @@ def test_openapi_declares_the_key(keyed):
     assert "security" not in spec["paths"]["/models/{model_id}"]["get"]
 
 
+def test_without_a_key_the_openapi_asks_for_none(client):
+    """Issue "Hardening", D5: the schema declared X-API-Key (and 401s) that an open service never asks for."""
+    spec = client.get("/openapi.json").json()
+    assert "securitySchemes" not in spec.get("components", {})
+    for path, operations in spec["paths"].items():
+        for method, operation in operations.items():
+            assert "security" not in operation and "401" not in operation["responses"], (method, path)
+    assert client.get("/models/" + "0" * 32 + "/weights").status_code == 404  # open, as the schema says
+
+
 def test_no_key_means_open_with_a_warning_at_start_up(settings, caplog):
     caplog.set_level(logging.WARNING, logger="handeye.api")
     with TestClient(create_app(settings)) as c:
