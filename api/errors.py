@@ -14,11 +14,14 @@ from typing import Any
 
 import annotated_types
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 from sqlalchemy.exc import OperationalError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from api.schemas import ErrorOut, FieldError, PredictBatchIn, ValidationErrorOut
 from services.spec import JobSpec
@@ -104,12 +107,31 @@ def validation_response(errors: list[FieldError]) -> JSONResponse:
     return JSONResponse(status_code=422, content=body.model_dump(mode="json"))
 
 
+def _methods_on(request: Request) -> str:
+    methods: set[str] = set()
+    for route in request.app.state.api_routes:
+        match, _ = route.matches(request.scope)
+        if match is not Match.NONE:
+            methods |= getattr(route, "methods", None) or set()
+    return ", ".join(sorted(methods))
+
+
 def install(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         # The body's model, for the allowed values of a bad body field (a query's are in its msg).
         model = {"/jobs": JobSpec, "/predict": PredictBatchIn}.get(request.url.path)
         return validation_response(field_errors(exc.errors(), model))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 405:
+            # Starlette names the methods of the first route on the path only (POST /jobs, not
+            # GET too): name every route's on this path.
+            exc = StarletteHTTPException(
+                405, exc.detail, headers={**(exc.headers or {}), "Allow": _methods_on(request)}
+            )
+        return await http_exception_handler(request, exc)
 
     @app.exception_handler(OperationalError)
     async def _database_down(request: Request, exc: OperationalError) -> JSONResponse:

@@ -68,15 +68,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     errors.install(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
-    for router in (
-        jobs.router,
-        models.router,
-        act.router,
-        predict.router,
-        calibrations.router,
-        health.router,
-    ):
+    routers = (jobs.router, models.router, act.router, predict.router, calibrations.router, health.router)
+    for router in routers:
         app.include_router(router)
+    # Every operation, for a 405's Allow header (api/errors.py): the app keeps included routers whole.
+    app.state.api_routes = [route for router in routers for route in router.routes]
     if settings.api_key is None:
         _schema_without_the_key(app)
     return app

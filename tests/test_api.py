@@ -146,6 +146,15 @@ def test_a_target_box_the_arm_cannot_reach_is_a_422_naming_the_corner(client):
     assert client.post("/jobs", json=inside).status_code == 202
 
 
+def test_a_405_names_every_method_the_path_serves(client):
+    """Issue "Hardening", D4: OPTIONS /jobs answered allow: POST although GET is served too."""
+    r = client.options("/jobs")
+    assert r.status_code == 405 and r.headers["allow"] == "GET, POST", r.headers
+    r = client.delete("/models/" + "0" * 32)
+    assert r.status_code == 405 and r.headers["allow"] == "GET"
+    assert r.json() == {"detail": "Method Not Allowed"}
+
+
 # -- jobs --------------------------------------------------------------------------------------
 
 
