@@ -40,6 +40,14 @@ handeye worker &
 PIDS+=($!)
 handeye serve --host "$HOST" --port "$PORT" &
 PIDS+=($!)
-echo "API on http://$HOST:$PORT (docs: http://$HOST:$PORT/docs); Ctrl-C stops it"
+# Say where the API is once it answers, not before.
+for _ in $(seq 120); do
+    if [[ "$(curl -s -o /dev/null -w '%{http_code}' "http://127.0.0.1:$PORT/healthz")" != 000 ]]; then
+        echo "API on http://$HOST:$PORT (docs: http://$HOST:$PORT/docs); Ctrl-C stops it"
+        break
+    fi
+    kill -0 "${PIDS[1]}" 2>/dev/null || break
+    sleep 0.5
+done
 # Either process ending (a crash) ends the script, and the trap stops the other.
 wait -n "${PIDS[@]}"
