@@ -104,3 +104,22 @@ def test_every_algorithm_of_the_spec_has_a_learner_and_no_other():
     assert tuple(LEARNERS) == ALGORITHMS
     signatures = {tuple(inspect.signature(learn).parameters) for learn in LEARNERS.values()}
     assert signatures == {("spec", "envs", "on_rollout", "init")}
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "settings"),
+    [
+        ("ppo", {"ppo": {"rollout_steps": 1 << 16}}),  # one rollout is tens of seconds of steps
+        ("sac", {"sb3": {"sac": {"report_every_steps": 1 << 20}}}),  # one report, minutes of steps
+    ],
+)
+def test_the_wall_time_budget_cuts_a_long_rollout_short(algorithm, settings):
+    """Issue "Hardening", D2: budgets were checked between rollouts only, so a 1 s budget with a
+    2^16-step rollout trained 54 s. Now the rollout stops where the budget runs out."""
+    budget = {"max_seconds": 1.0, "max_episodes": 1 << 20, "stop_at_success": None}
+    spec = {"dimension": 1, "sim": "kinematic", "algorithm": algorithm, "eval_episodes": 5, "budget": budget}
+    spec |= settings
+    metrics = train(spec).metrics
+    assert metrics["stopped_by"] == "max_seconds"
+    rollout_steps = (1 << 16) if algorithm == "ppo" else (1 << 20)
+    assert 0 < metrics["env_steps"] < rollout_steps / 4, metrics["env_steps"]

@@ -124,7 +124,7 @@ def learn(
         **_algorithm_kwargs(algorithm, cfg, _width(vec_env.action_space)),
     )
     policy = SB3Policy(model.policy, spec.model_dump(mode="json"), algorithm, asdict(cfg))
-    callback = _Bookkeeping(policy, on_rollout, cfg.report_every_steps)
+    callback = _Bookkeeping(policy, on_rollout, cfg.report_every_steps, spec.budget.max_seconds)
     # log_interval=None: SB3 would otherwise clear its logged losses every few episodes.
     # SB3's learners test log_interval for None, though they annotate it int.
     model.learn(_UNBOUNDED_STEPS, callback=callback, log_interval=None)  # type: ignore[arg-type]
@@ -135,15 +135,18 @@ def learn(
 class _Bookkeeping(BaseCallback):
     """Builds our per-episode records from SB3's step locals and calls ``on_rollout``."""
 
-    def __init__(self, policy: SB3Policy, on_rollout: OnRollout, every_steps: int):
+    def __init__(self, policy: SB3Policy, on_rollout: OnRollout, every_steps: int, max_seconds: float):
         super().__init__()
         self.policy, self.on_rollout, self.every_steps = policy, on_rollout, every_steps
+        self.max_seconds = max_seconds
 
     def _on_training_start(self) -> None:
         n = self.training_env.num_envs
         self.ep_return, self.ep_length = np.zeros(n), np.zeros(n, dtype=int)
         self.episodes: list[Episode] = []
         self.steps_since, self.t0 = 0, time.perf_counter()
+        # The budget's wall time is a limit: checked every step, not only at each report.
+        self.deadline_s = self.t0 + self.max_seconds
 
     def _on_step(self) -> bool:
         rewards, dones, infos = self.locals["rewards"], self.locals["dones"], self.locals["infos"]
@@ -153,7 +156,8 @@ class _Bookkeeping(BaseCallback):
             self.episodes.append(episode_record(self.ep_return[i], self.ep_length[i], infos[i]))
             self.ep_return[i], self.ep_length[i] = 0.0, 0
         self.steps_since += len(dones)
-        if self.steps_since < self.every_steps:
+        out_of_time = time.perf_counter() >= self.deadline_s
+        if self.steps_since < self.every_steps and not out_of_time:
             return True
         losses = {
             k.removeprefix("train/"): float(v)
@@ -164,7 +168,7 @@ class _Bookkeeping(BaseCallback):
         self.episodes, self.steps_since = [], 0
         keep_going = self.on_rollout(rollout, self.policy)
         self.t0 = time.perf_counter()
-        return keep_going
+        return keep_going and not out_of_time
 
 
 def _spaces(n_obs: int, n_act: int) -> tuple[gym.spaces.Box, gym.spaces.Box]:

@@ -128,6 +128,10 @@ def learn(
     b_done = np.zeros((horizon, n_env), np.float32)
     b_val = np.zeros((horizon, n_env), np.float32)
 
+    # The budget's wall time is a limit, not a checkpoint between rollouts: a rollout still
+    # collecting when it runs out is cut there and reported without an update, and train() stops
+    # on max_seconds (a 2^16-step rollout once ran 54 s past a 1 s budget).
+    deadline_s = time.perf_counter() + spec.budget.max_seconds
     env_steps = 0
     while True:
         t0 = time.perf_counter()
@@ -138,6 +142,10 @@ def learn(
             net.log_std.data.fill_(cfg.log_std_init + (cfg.log_std_final - cfg.log_std_init) * frac)
         episodes: list[Episode] = []
         for t in range(horizon):
+            if time.perf_counter() >= deadline_s:
+                log_std = {"log_std": float(net.log_std.detach().mean())}
+                on_rollout(Rollout(episodes, t * n_env, time.perf_counter() - t0, log_std), policy)
+                return policy
             obs_t = torch.as_tensor(obs)
             with torch.no_grad():
                 dist = net.distribution(obs_t)
