@@ -9,7 +9,7 @@ import dataclasses
 import logging
 import types
 import typing
-from collections.abc import Iterable
+from collections.abc import Iterable, Sized
 from typing import Any
 
 import annotated_types
@@ -105,6 +105,20 @@ def validation_response(errors: list[FieldError]) -> JSONResponse:
     )
     body = ValidationErrorOut(message=message, detail=errors)
     return JSONResponse(status_code=422, content=body.model_dump(mode="json"))
+
+
+def check_count(field: str, items: Sized, limit: int, what: str, setting: str) -> None:
+    """A body list longer than a service setting allows: a 422 on the field naming the setting."""
+    if len(items) > limit:
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("body", field),
+                    "type": "too_long",
+                    "msg": f"at most {limit} {what} ({setting}); got {len(items)}",
+                }
+            ]
+        )
 
 
 def _methods_on(request: Request) -> str:

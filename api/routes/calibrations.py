@@ -10,6 +10,7 @@ from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 
 from api.deps import ApiKeyDep, ReadSessionDep, SessionDep, SettingsDep
+from api.errors import check_count
 from api.responses import INVALID, NOT_FOUND, TOO_LARGE, UNAUTHORIZED, UNREADABLE, Responses
 from api.schemas import (
     MAX_OFFSET,
@@ -89,17 +90,13 @@ def create(
     body: CalibrationFromSamplesIn, response: Response, session: SessionDep, settings: SettingsDep
 ) -> CalibrationRecordOut:
     """The OpenAPI description is ``_FIT``: how the samples become ``T_base_cam`` and its sigmas."""
-    if len(body.samples) > settings.calibration_max_samples:
-        raise RequestValidationError(
-            [
-                {
-                    "loc": ("body", "samples"),
-                    "type": "too_long",
-                    "msg": f"at most {settings.calibration_max_samples} samples a calibration "
-                    f"(HANDEYE_CALIBRATION_MAX_SAMPLES); got {len(body.samples)}",
-                }
-            ]
-        )
+    check_count(
+        "samples",
+        body.samples,
+        settings.calibration_max_samples,
+        "samples a calibration",
+        "HANDEYE_CALIBRATION_MAX_SAMPLES",
+    )
     if body.model_id is not None and get_model(session, body.model_id) is None:
         raise RequestValidationError(
             [

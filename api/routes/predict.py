@@ -12,6 +12,7 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
 from api.deps import Models, ModelsDep, ReadSessionDep, SettingsDep
+from api.errors import check_count
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
 from api.schemas import (
     CALIBRATION_ID_DESCRIPTION,
@@ -206,17 +207,13 @@ def predict_batch(
 ) -> PredictBatchOut:
     """Joint goals for several camera-seen targets (one closed-loop episode each, or one movej
     each through the calibration with ``"mode": "transform"``)."""
-    if len(body.targets_cam_m) > settings.predict_max_targets:
-        raise RequestValidationError(
-            [
-                {
-                    "loc": ("body", "targets_cam_m"),
-                    "type": "too_long",
-                    "msg": f"at most {settings.predict_max_targets} targets a request "
-                    f"(HANDEYE_PREDICT_MAX_TARGETS); got {len(body.targets_cam_m)}",
-                }
-            ]
-        )
+    check_count(
+        "targets_cam_m",
+        body.targets_cam_m,
+        settings.predict_max_targets,
+        "targets a request",
+        "HANDEYE_PREDICT_MAX_TARGETS",
+    )
     results = _run(
         session,
         models,
