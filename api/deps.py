@@ -1,11 +1,13 @@
 """Request-scoped dependencies: a database session (read-only for GETs), the settings, the queue,
-the policy cache, the registered models as the routes answer for them (404, 409), and the API-key
-guard on mutating endpoints and downloads."""
+the policy cache, the registered models as the routes answer for them (404, 409, 500 for damaged
+weights), and the API-key guard on mutating endpoints and downloads (and, if the settings say so,
+on ``/predict`` and ``/act``)."""
 
 from __future__ import annotations
 
 import hashlib
 import hmac
+import io
 from collections.abc import Iterator
 from typing import Annotated
 
@@ -14,8 +16,9 @@ from fastapi.security import APIKeyHeader
 from rq import Queue
 from sqlalchemy.orm import Session
 
+from services.learning.policy import POLICY_FORMAT, read_policy_file
 from services.registry.tables import Job, JobStatus, Model
-from services.registry.trained_models import WeightsCorrupt, get_model, load_weights
+from services.registry.trained_models import WeightsCorrupt, WeightsGuard, get_model
 from services.serving.predict import LoadedModel, ModelIncompatible, PolicyCache
 from services.settings import Settings
 
@@ -42,25 +45,44 @@ def get_cache(request: Request) -> PolicyCache:
     return request.app.state.policies
 
 
+def get_weights_guard(request: Request) -> WeightsGuard:
+    return request.app.state.weights_guard
+
+
+def policy_file_problem(weights: bytes) -> str | None:
+    """What is wrong with ``weights`` as a policy file, or None if this service can read it: a
+    torch file (read with ``weights_only``: no code runs) holding the policy header."""
+    try:
+        saved = read_policy_file(io.BytesIO(weights))
+    except Exception as exc:  # any bytes at all: torch raises many kinds of error
+        return f"torch cannot read them: {type(exc).__name__}: {str(exc)[:200]}"
+    if not isinstance(saved, dict) or saved.get("format") != POLICY_FORMAT:
+        return f"a torch file, but without the {POLICY_FORMAT!r} header"
+    if not isinstance(saved.get("algorithm"), str) or not isinstance(saved.get("spec"), dict):
+        return f"a {POLICY_FORMAT!r} file without its algorithm or spec"
+    return None
+
+
 SessionDep = Annotated[Session, Depends(get_session)]
 ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 SettingsDep = Annotated[Settings, Depends(app_settings)]
 QueueDep = Annotated[Queue, Depends(get_queue)]
 CacheDep = Annotated[PolicyCache, Depends(get_cache)]
+WeightsGuardDep = Annotated[WeightsGuard, Depends(get_weights_guard)]
 
 
 class Models:
     """The registered models of this request's read session, with the answers the routes give for
     them: 404 for an unknown id, 409 for the id of a job still training or a spec this version
-    cannot read, 500 for damaged weights.
+    cannot read, 500 for damaged weights (altered after registration, or not a policy file).
 
     A route that checks its own query or body first (``/predict``, ``/act``) looks its model up
     through this, when it is ready to: a dependency that resolved the model itself would run before
     FastAPI validates the body, and answer 404 where those routes answer 422.
     """
 
-    def __init__(self, session: Session, cache: PolicyCache) -> None:
-        self.session, self.cache = session, cache
+    def __init__(self, session: Session, cache: PolicyCache, guard: WeightsGuard) -> None:
+        self.session, self.cache, self.guard = session, cache, guard
 
     def find(self, model_id: str) -> Model:
         """The model, or 404; given the id of a job still training, 409 (its model is not made yet)."""
@@ -79,22 +101,31 @@ class Models:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no model with id {model_id!r}")
 
     def weights(self, model: Model) -> bytes:
-        """The model's weights, checked against their sha256; 500 if they were damaged."""
+        """The model's weights, checked against their sha256 now and as a policy file (once per
+        sha256); 500 if they were damaged."""
         try:
-            return load_weights(self.session, model)
+            return self.guard.load(self.session, model)
         except WeightsCorrupt as exc:
             raise HTTPException(status.HTTP_500_INTERNAL_SERVER_ERROR, str(exc)) from exc
 
     def served(self, model: Model) -> LoadedModel:
-        """The model's policy, loaded (or from the cache); 409 for a spec this version cannot read."""
+        """The model's policy, loaded (or from the cache); 409 for a spec this version cannot read,
+        500 if its stored weights are damaged, even when the policy is already loaded (they are
+        re-checked at most every HANDEYE_WEIGHTS_RECHECK_S, see WeightsGuard)."""
         try:
-            return self.cache.get(model.id, model.weights_sha256, lambda: self.weights(model))
+            read = self.guard.verified(self.session, model)
+        except WeightsCorrupt as exc:
+            raise HTTPException(status.HTTP_500_INTERNAL_SERVER_ERROR, str(exc)) from exc
+        try:
+            return self.cache.get(
+                model.id, model.weights_sha256, lambda: self.weights(model) if read is None else read
+            )
         except ModelIncompatible as exc:
             raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
-def get_models(session: ReadSessionDep, cache: CacheDep) -> Models:
-    return Models(session, cache)
+def get_models(session: ReadSessionDep, cache: CacheDep, guard: WeightsGuardDep) -> Models:
+    return Models(session, cache, guard)
 
 
 ModelsDep = Annotated[Models, Depends(get_models)]

@@ -1,5 +1,7 @@
 """Error bodies. A 422 lists every bad field as its dotted path, the message and, when the field
 has bounds or choices, the allowed range; raw inputs are never echoed (NaN is not even JSON).
+A body that is not JSON text is a 422 too (also JSON that Python's parser refuses: an integer of
+more than 4,300 digits, nesting past the recursion limit), one that is not text at all a 400.
 A database that does not answer is a 503 with Retry-After; anything unforeseen a JSON 500 whose
 traceback is in the log, never in the answer."""
 
@@ -7,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import re
+import sys
 import types
 import typing
 from collections.abc import Iterable, Sized
@@ -121,6 +125,36 @@ def check_count(field: str, items: Sized, limit: int, what: str, setting: str) -
         )
 
 
+def unparseable_body(cause: BaseException | None) -> JSONResponse | None:
+    """The answer to a body ``json.loads`` failed on with something else than a JSONDecodeError,
+    which FastAPI answers with a bare 400 "There was an error parsing the body": bytes that are
+    not text (400, as documented), or JSON text Python will not parse (422 like any invalid JSON,
+    saying what is wrong and what is allowed). None for any other cause."""
+    if isinstance(cause, UnicodeDecodeError):  # before ValueError: it is one
+        body = ErrorOut(
+            detail=f"the request body could not be decoded as text ({cause.encoding}: {cause.reason} "
+            f"at byte {cause.start}); send JSON encoded as UTF-8"
+        )
+        return JSONResponse(body.model_dump(), status_code=400)
+    if isinstance(cause, RecursionError):
+        msg = (
+            "the JSON nests arrays or objects too deeply to be parsed (Python's parser stops near "
+            f"its recursion limit of {sys.getrecursionlimit()} levels); no body of this API nests "
+            "more than a few levels"
+        )
+    elif isinstance(cause, ValueError) and "integer string conversion" in str(cause):
+        limit = sys.get_int_max_str_digits()
+        digits = re.search(r"value has (\d+) digits", str(cause))
+        size = f"{digits[1]} digits" if digits else f"more than {limit} digits"
+        msg = (
+            f"the JSON holds an integer of {size}; integers may have at most {limit} digits "
+            "(Python's limit on converting them), and every integer this API takes is far shorter"
+        )
+    else:
+        return None
+    return validation_response([FieldError(field="body", msg=msg, type="json_invalid", loc=["body"])])
+
+
 def _methods_on(request: Request) -> str:
     methods: set[str] = set()
     for route in request.app.state.api_routes:
@@ -139,6 +173,8 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 400 and (unparsed := unparseable_body(exc.__cause__)) is not None:
+            return unparsed
         if exc.status_code == 405:
             # Starlette names the methods of the first route on the path only (POST /jobs, not
             # GET too): name every route's on this path.

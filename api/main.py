@@ -1,7 +1,9 @@
 """The FastAPI application: ``create_app()`` wires settings, database, queue and routes.
 
 ``handeye serve`` runs it under uvicorn; the schema is migrated at start-up, and a reaper thread
-fails the jobs of dead workers even when no worker is left alive to do it.
+fails the jobs of dead workers even when no worker is left alive to do it. The serving routes
+(``/predict``, ``/act``) get the API key and the per-client limits as router dependencies when the
+settings ask for them, so the OpenAPI declares exactly what each operation checks.
 """
 
 from __future__ import annotations
@@ -11,13 +13,18 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 import torch
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
+from fastapi.params import Depends as Dependency
 
 from api import errors
+from api.deps import ApiKeyDep, policy_file_problem
 from api.limits import BodySizeLimit
+from api.rate_limits import ClientLimits
+from api.responses import RATE_LIMITED, UNAUTHORIZED, Responses
 from api.routes import act, calibrations, health, jobs, models, predict
 from services.registry.db import make_engine, make_sessionmaker, redacted
 from services.registry.migrate import upgrade
+from services.registry.trained_models import WeightsGuard
 from services.serving.predict import PolicyCache
 from services.settings import Settings, get_settings
 from worker.queue import job_queue, redis_connection
@@ -42,11 +49,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.read_sessions = make_sessionmaker(engine, read_only=True)
         app.state.queue = job_queue(settings, redis_connection(settings, settings.redis_timeout_s))
         app.state.policies = PolicyCache(settings.predict_cache_models)
+        app.state.weights_guard = WeightsGuard(settings.weights_recheck_s, policy_file_problem)
         if settings.api_key is None:
             log.warning(
                 "HANDEYE_API_KEY is not set: anyone who reaches the API can submit and cancel jobs "
                 "and download weights and recordings"
             )
+            if settings.predict_requires_key:
+                log.warning(
+                    "HANDEYE_PREDICT_REQUIRES_KEY is set without HANDEYE_API_KEY: /predict and /act stay open"
+                )
         reaper = Reaper(app.state.sessions, app.state.queue, settings)
         reaper.start()
         log.info(
@@ -68,14 +80,33 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     errors.install(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.state.predict_limits = ClientLimits.from_settings(settings)
+    serving, serving_responses = _serving_guards(settings, app.state.predict_limits)
     routers = (jobs.router, models.router, act.router, predict.router, calibrations.router, health.router)
     for router in routers:
-        app.include_router(router)
+        if router in (act.router, predict.router):  # act.router holds POST /models/{id}/act only
+            app.include_router(router, dependencies=serving, responses=serving_responses)
+        else:
+            app.include_router(router)
     # Every operation, for a 405's Allow header (api/errors.py): the app keeps included routers whole.
     app.state.api_routes = [route for router in routers for route in router.routes]
     if settings.api_key is None:
         _schema_without_the_key(app)
     return app
+
+
+def _serving_guards(settings: Settings, limits: ClientLimits | None) -> tuple[list[Dependency], Responses]:
+    """The dependencies of /predict and /act, and the answers they add: the API key (if the
+    service has one and HANDEYE_PREDICT_REQUIRES_KEY), then the per-client limits (if set)."""
+    guards: list[Dependency] = []
+    responses: Responses = {}
+    if settings.api_key is not None and settings.predict_requires_key:
+        guards.append(ApiKeyDep)
+        responses |= UNAUTHORIZED
+    if limits is not None:
+        guards.append(Depends(limits.guard))
+        responses |= RATE_LIMITED
+    return guards, responses
 
 
 def _schema_without_the_key(app: FastAPI) -> None:

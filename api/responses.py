@@ -29,7 +29,16 @@ TOO_LARGE: Responses = {413: _error("the body is larger than HANDEYE_MAX_BODY_BY
 # Bytes that are not text at all (invalid UTF-8) fail before JSON parsing; bad JSON text is a 422.
 UNREADABLE: Responses = {400: _error("the body could not be decoded as text")}
 NOT_FOUND: Responses = {404: _error("no such id")}
-CORRUPT: Responses = {500: _error("the stored weights fail their sha256 check; they are not served")}
+CORRUPT: Responses = {
+    500: _error("the stored weights fail their sha256 check or are not a policy file; they are not served")
+}
+RATE_LIMITED: Responses = {
+    429: _error(
+        "this client is over HANDEYE_PREDICT_RATE_PER_S or has HANDEYE_PREDICT_CONCURRENCY "
+        "requests in flight",
+        RETRY_AFTER,
+    )
+}
 QUEUE_FULL: Responses = {429: _error("HANDEYE_MAX_QUEUED_JOBS jobs are already queued", RETRY_AFTER)}
 REDIS_DOWN: Responses = {503: _error("the queue (Redis) is unreachable; nothing was created", RETRY_AFTER)}
 

@@ -14,7 +14,7 @@ import time
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -33,7 +33,8 @@ class Settings(BaseSettings):
     api_key: str | None = Field(
         None,
         repr=False,
-        description="if set, mutating endpoints and downloads require it in the X-API-Key header",
+        description="if set, mutating endpoints and downloads require it in the X-API-Key header "
+        "(and /predict and /act too with HANDEYE_PREDICT_REQUIRES_KEY)",
     )
     redis_timeout_s: float = Field(
         5.0, gt=0, description="the API gives up on a Redis command after this (then 503)"
@@ -72,6 +73,36 @@ class Settings(BaseSettings):
         100, ge=1, le=10_000, description="touch-test targets checking a model's calibration"
     )
     predict_cache_models: int = Field(8, ge=1, description="policies kept loaded for /predict")
+    # A policy in that cache was loaded from bytes whose sha256 was checked; the stored bytes can
+    # still be altered afterwards. Re-reading and re-hashing them costs 0.4 ms (SQLite) to 2-3 ms
+    # (PostgreSQL) for a 280 kB policy, so it is done at most this often per model, not per request.
+    weights_recheck_s: float = Field(
+        1.0,
+        ge=0,
+        description="a model /predict or /act serves has its stored weights re-read and their "
+        "sha256 re-checked at most this often (0: on every request); weights altered in storage "
+        "are refused (500) at the first request after this window",
+    )
+    predict_requires_key: bool = Field(
+        False,
+        description="with HANDEYE_API_KEY set, GET/POST /predict and POST /models/{id}/act need "
+        "it in X-API-Key too (401 without); by default they stay open like the other reads",
+    )
+    # Per-client limits of /predict and /act (each request runs closed-loop episodes: CPU). A
+    # client is its X-API-Key when that is the service's key, else its IP address. Unset or 0: off.
+    predict_rate_per_s: float | None = Field(
+        None,
+        ge=0,
+        description="requests a second one client may make to /predict and /act (a token bucket "
+        "holding one second's worth, at least 1); beyond it 429 with Retry-After. Unset or 0: no "
+        "limit",
+    )
+    predict_concurrency: int | None = Field(
+        None,
+        ge=0,
+        description="requests one client may have in flight on /predict and /act at once; one "
+        "more is 429 with Retry-After at once (not queued). Unset or 0: no limit",
+    )
     predict_max_targets: int = Field(256, ge=1, description="targets one POST /predict may carry")
     # POST /calibrations: the fit, its bootstrap and the stored record grow with the samples (a
     # body of 10,000 samples is about 1.5 MB, so HANDEYE_MAX_BODY_BYTES may bind first).
@@ -81,6 +112,11 @@ class Settings(BaseSettings):
 
     log_level: str = "INFO"
     sqlite_busy_timeout_s: float = Field(30.0, gt=0)
+
+    @field_validator("predict_rate_per_s", "predict_concurrency", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, value: object) -> object:
+        return None if value == "" else value  # compose passes an unset variable through as ""
 
     @model_validator(mode="after")
     def _defaults(self) -> Settings:

@@ -1,8 +1,14 @@
-"""Reading models and artifacts back, with the weights checked against their sha256 on every load."""
+"""Reading models and artifacts back, with the weights checked against their sha256 on every load,
+and :class:`WeightsGuard`: what a serving process knows about each model's stored weights."""
 
 from __future__ import annotations
 
 import hashlib
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
 
 from pydantic import ValidationError
 from sqlalchemy import func, select
@@ -14,6 +20,11 @@ from services.spec import JobSpec
 
 class WeightsCorrupt(RuntimeError):
     """Stored weights no longer hash to the sha256 recorded when they were registered."""
+
+
+class WeightsNotAPolicy(WeightsCorrupt):
+    """Stored weights hash to their registered sha256 but are not a policy file this service reads
+    (the sha256 was replaced along with them, or the model was registered from a bad file)."""
 
 
 class SpecUnreadable(ValueError):
@@ -61,3 +72,102 @@ def get_artifact(session: Session, job_id: str, name: str) -> Artifact | None:
         .where(Artifact.job_id == job_id, Artifact.name == name)
         .options(undefer(Artifact.data))
     ).one_or_none()
+
+
+# What is wrong with some bytes as a policy file, or None if they are one. The registry knows no
+# learning code: the process that serves policies passes its reader's check in.
+PolicyFileCheck = Callable[[bytes], str | None]
+
+
+@dataclass
+class _Known:
+    verified_at: float | None = None  # monotonic time of the read that last hashed right
+    file_checked: bool = False
+    problem: str | None = None  # the policy-file check's verdict on these bytes, once known
+    rechecking: bool = False  # a request is re-reading them now
+
+
+class WeightsGuard:
+    """Which models' stored weights were lately read back and found intact, per (id, sha256).
+
+    A policy cached for serving was loaded from bytes that hashed right, but the stored bytes can be
+    altered afterwards. :meth:`verified` re-reads and re-hashes them when the last check is older
+    than ``recheck_s`` (0: on every call), so alterations are refused within that window; between
+    checks a request costs a dictionary look-up. While one request re-checks, the others go on
+    with the previous result (one read per window, not a burst of them). A change of the row's
+    sha256 is a new key and is checked at once.
+
+    Bytes that hash right are checked once as a policy file (``check_file``) and the verdict is
+    remembered: bytes with a given sha256 are always the same bytes. Memory is bounded: the least
+    recently used of more than ``capacity`` entries are forgotten (and so checked again when next
+    used). Safe to share between request threads.
+    """
+
+    def __init__(self, recheck_s: float, check_file: PolicyFileCheck, capacity: int = 4096) -> None:
+        self.recheck_s = recheck_s
+        self._check_file = check_file
+        self._capacity = capacity
+        self._known: OrderedDict[tuple[str, str], _Known] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def _entry(self, key: tuple[str, str]) -> _Known:
+        """The entry of ``key``, made if needed and marked most recently used (hold the lock)."""
+        entry = self._known.get(key)
+        if entry is None:
+            entry = self._known[key] = _Known()
+            while len(self._known) > self._capacity:
+                self._known.popitem(last=False)
+        else:
+            self._known.move_to_end(key)
+        return entry
+
+    def verified(self, session: Session, model: Model) -> bytes | None:
+        """Raise :class:`WeightsCorrupt` (or :class:`WeightsNotAPolicy`) if the model's stored
+        weights are not intact, checking them again if the last check is older than ``recheck_s``.
+        Returns the weights when it read them, None when a recent check vouches for them."""
+        key = (model.id, model.weights_sha256)
+        with self._lock:
+            entry = self._entry(key)
+            if entry.problem is not None:
+                raise WeightsNotAPolicy(entry.problem)
+            if entry.verified_at is not None and self.recheck_s > 0:
+                if entry.rechecking or time.monotonic() - entry.verified_at < self.recheck_s:
+                    return None
+                entry.rechecking = True
+        try:
+            return self.load(session, model)
+        finally:
+            with self._lock:
+                entry.rechecking = False
+
+    def load(self, session: Session, model: Model) -> bytes:
+        """The model's weights, hash-checked now and checked as a policy file once per sha256."""
+        key = (model.id, model.weights_sha256)
+        started = time.monotonic()
+        try:
+            weights = load_weights(session, model)
+        except WeightsCorrupt:
+            with self._lock:
+                self._entry(key).verified_at = None  # no request may rely on an older check
+            raise
+        with self._lock:
+            entry = self._entry(key)
+            known, problem = entry.file_checked, entry.problem
+        if not known:
+            problem = self._check_file(weights)
+            if problem is not None:
+                problem = (
+                    f"weights of model {model.id} hash to their registered sha256 "
+                    f"{model.weights_sha256} but are not a policy file this service reads "
+                    f"({problem}): the registered hash was replaced along with them, or the model "
+                    "was registered from a bad file; refusing to load or serve them. Re-train the "
+                    "job or restore the database from a backup."
+                )
+        with self._lock:
+            entry = self._entry(key)
+            entry.file_checked, entry.problem = True, problem
+            if problem is None:
+                entry.verified_at = started
+        if problem is not None:
+            raise WeightsNotAPolicy(problem)
+        return weights
