@@ -29,99 +29,182 @@ STEP_S = 0.1
 BASE_FRAME, FLANGE_FRAME, TIP_FRAME, CAMERA_FRAME = "base", "flange", "tip", "camera"
 TARGET_RADIUS_M, TIP_RADIUS_M = 0.01, 0.006
 
-_VEC3 = {
-    "type": "object",
-    "properties": {k: {"type": "number"} for k in "xyz"},
-}
-_QUAT = {
-    "type": "object",
-    "properties": {k: {"type": "number"} for k in "xyzw"},
-}
+# The two Foxglove schemas below have the structure of Foxglove's published JSON schemas
+# (foxglove-sdk, schemas/jsonschema/FrameTransform.json and SceneUpdate.json) without their
+# descriptions: the same properties, types and bounds, and every field required but a time's sec
+# and nsec. Foxglove reads messages on these schema names by that layout, so each message carries
+# every field, an empty list for a primitive kind it does not draw. tests/test_recording.py holds
+# these schemas and every recorded message to the published files.
+_NUMBER, _BOOLEAN, _STRING = {"type": "number"}, {"type": "boolean"}, {"type": "string"}
+_NSEC = {"type": "integer", "minimum": 0, "maximum": 999_999_999}
+
+
+def _object(title: str, properties: dict[str, Any], description: str | None = None) -> dict[str, Any]:
+    """An object schema of which every property is required."""
+    schema: dict[str, Any] = {"title": title, "type": "object", "properties": properties}
+    if description is not None:
+        schema["description"] = description
+    schema["required"] = list(properties)
+    return schema
+
+
+def _array(items: dict[str, Any]) -> dict[str, Any]:
+    return {"type": "array", "items": items}
+
+
+def _enum(title: str, *names: str) -> dict[str, Any]:
+    return {"title": title, "oneOf": [{"title": name, "const": i} for i, name in enumerate(names)]}
+
+
 _TIME = {
     "type": "object",
-    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}},
+    "title": "time",
+    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": _NSEC},
 }
-_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
+_DURATION = {"type": "object", "title": "duration", "properties": {"sec": {"type": "integer"}, "nsec": _NSEC}}
+_VECTOR3 = _object("foxglove.Vector3", {k: _NUMBER for k in "xyz"})
+_POINT3 = _object("foxglove.Point3", {k: _NUMBER for k in "xyz"})
+_QUATERNION = _object("foxglove.Quaternion", {k: _NUMBER for k in "xyzw"})
+_COLOR = _object("foxglove.Color", {k: _NUMBER for k in "rgba"})
+_POSE = _object("foxglove.Pose", {"position": _VECTOR3, "orientation": _QUATERNION})
+_INDICES = _array({"type": "integer", "minimum": 0})
+# A scene entity's primitives, by the entity's field that lists them.
+_PRIMITIVES = {
+    "arrows": _object(
+        "foxglove.ArrowPrimitive",
+        {
+            "pose": _POSE,
+            "shaft_length": _NUMBER,
+            "shaft_diameter": _NUMBER,
+            "head_length": _NUMBER,
+            "head_diameter": _NUMBER,
+            "color": _COLOR,
+        },
+    ),
+    "cubes": _object("foxglove.CubePrimitive", {"pose": _POSE, "size": _VECTOR3, "color": _COLOR}),
+    "spheres": _object("foxglove.SpherePrimitive", {"pose": _POSE, "size": _VECTOR3, "color": _COLOR}),
+    "cylinders": _object(
+        "foxglove.CylinderPrimitive",
+        {"pose": _POSE, "size": _VECTOR3, "bottom_scale": _NUMBER, "top_scale": _NUMBER, "color": _COLOR},
+    ),
+    "lines": _object(
+        "foxglove.LinePrimitive",
+        {
+            "type": _enum("foxglove.LineType", "LINE_STRIP", "LINE_LOOP", "LINE_LIST"),
+            "pose": _POSE,
+            "thickness": _NUMBER,
+            "scale_invariant": _BOOLEAN,
+            "points": _array(_POINT3),
+            "color": _COLOR,
+            "colors": _array(_COLOR),
+            "indices": _INDICES,
+        },
+    ),
+    "triangles": _object(
+        "foxglove.TriangleListPrimitive",
+        {
+            "pose": _POSE,
+            "points": _array(_POINT3),
+            "color": _COLOR,
+            "colors": _array(_COLOR),
+            "indices": _INDICES,
+        },
+    ),
+    "texts": _object(
+        "foxglove.TextPrimitive",
+        {
+            "pose": _POSE,
+            "billboard": _BOOLEAN,
+            "font_size": _NUMBER,
+            "scale_invariant": _BOOLEAN,
+            "color": _COLOR,
+            "text": _STRING,
+        },
+    ),
+    "models": _object(
+        "foxglove.ModelPrimitive",
+        {
+            "pose": _POSE,
+            "scale": _VECTOR3,
+            "color": _COLOR,
+            "override_color": _BOOLEAN,
+            "url": _STRING,
+            "media_type": _STRING,
+            "data": {"type": "string", "contentEncoding": "base64"},
+        },
+    ),
+}
 _NUMBERS = {"type": "array", "items": {"type": "number"}}
 
 # Foxglove recognises these schema names and reads the fields described here.
-FRAME_TRANSFORM_SCHEMA = {
-    "title": "foxglove.FrameTransform",
-    "description": "A transform between two reference frames in 3D space",
-    "type": "object",
-    "properties": {
+FRAME_TRANSFORM_SCHEMA = _object(
+    "foxglove.FrameTransform",
+    {
         "timestamp": _TIME,
-        "parent_frame_id": {"type": "string"},
-        "child_frame_id": {"type": "string"},
-        "translation": _VEC3,
-        "rotation": _QUAT,
+        "parent_frame_id": _STRING,
+        "child_frame_id": _STRING,
+        "translation": _VECTOR3,
+        "rotation": _QUATERNION,
     },
-}
-SCENE_UPDATE_SCHEMA = {
-    "title": "foxglove.SceneUpdate",
-    "description": "An update to the entities displayed in a 3D scene",
-    "type": "object",
-    "properties": {
-        "deletions": {"type": "array", "items": {"type": "object"}},
-        "entities": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "properties": {
+    "A transform between two reference frames in 3D space",
+)
+SCENE_UPDATE_SCHEMA = _object(
+    "foxglove.SceneUpdate",
+    {
+        "deletions": _array(
+            _object(
+                "foxglove.SceneEntityDeletion",
+                {
                     "timestamp": _TIME,
-                    "frame_id": {"type": "string"},
-                    "id": {"type": "string"},
-                    "lifetime": _TIME,
-                    "frame_locked": {"type": "boolean"},
-                    "metadata": {"type": "array", "items": {"type": "object"}},
-                    "spheres": {
-                        "type": "array",
-                        "items": {
-                            "type": "object",
-                            "properties": {
-                                "pose": {
-                                    "type": "object",
-                                    "properties": {"position": _VEC3, "orientation": _QUAT},
-                                },
-                                "size": _VEC3,
-                                "color": _COLOR,
-                            },
-                        },
-                    },
+                    "type": _enum("foxglove.SceneEntityDeletionType", "MATCHING_ID", "ALL"),
+                    "id": _STRING,
                 },
-            },
-        },
+            )
+        ),
+        "entities": _array(
+            _object(
+                "foxglove.SceneEntity",
+                {
+                    "timestamp": _TIME,
+                    "frame_id": _STRING,
+                    "id": _STRING,
+                    "lifetime": _DURATION,
+                    "frame_locked": _BOOLEAN,
+                    "metadata": _array(_object("foxglove.KeyValuePair", {"key": _STRING, "value": _STRING})),
+                    **{kind: _array(primitive) for kind, primitive in _PRIMITIVES.items()},
+                },
+            )
+        ),
     },
-}
-STEP_SCHEMA = {
-    "title": "handeye.Step",
-    "description": "One environment step of an evaluation episode (base frame, metres, radians)",
-    "type": "object",
-    "properties": {
+    "An update to the entities displayed in a 3D scene",
+)
+STEP_SCHEMA = _object(
+    "handeye.Step",
+    {
         "episode": {"type": "integer"},
         "step": {"type": "integer"},
         "joints_rad": _NUMBERS,
         "action": _NUMBERS,
-        "reward": {"type": "number"},
-        "ttd_m": {"type": "number"},
-        "success": {"type": "boolean"},
+        "reward": _NUMBER,
+        "ttd_m": _NUMBER,
+        "success": _BOOLEAN,
         "tip_base_m": _NUMBERS,
         "target_base_m": _NUMBERS,
     },
-}
-EPISODE_SCHEMA = {
-    "title": "handeye.Episode",
-    "description": "Outcome of one evaluation episode",
-    "type": "object",
-    "properties": {
+    "One environment step of an evaluation episode (base frame, metres, radians)",
+)
+EPISODE_SCHEMA = _object(
+    "handeye.Episode",
+    {
         "episode": {"type": "integer"},
-        "success": {"type": "boolean"},
-        "final_error_m": {"type": "number"},
+        "success": _BOOLEAN,
+        "final_error_m": _NUMBER,
         "steps": {"type": "integer"},
-        "return": {"type": "number"},
+        "return": _NUMBER,
         "target_base_m": _NUMBERS,
     },
-}
+    "Outcome of one evaluation episode",
+)
 TOPICS: dict[str, dict[str, Any]] = {
     "/tf": FRAME_TRANSFORM_SCHEMA,
     "/markers": SCENE_UPDATE_SCHEMA,
@@ -161,6 +244,7 @@ def _sphere(t_ns: int, name: str, p, radius_m: float, rgba) -> dict[str, Any]:
         "lifetime": _time(0),
         "frame_locked": False,
         "metadata": [],
+        **{kind: [] for kind in _PRIMITIVES},  # every kind is a required field, empty but spheres
         "spheres": [
             {
                 "pose": {"position": _xyz(p), "orientation": _xyzw((1.0, 0.0, 0.0, 0.0))},
