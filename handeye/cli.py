@@ -1,4 +1,4 @@
-"""``handeye``: train, evaluate, calibrate and run the service from the command line.
+r"""``handeye``: train, evaluate, calibrate and run the service from the command line.
 
     handeye train --spec job.json --out runs/3d      # same JSON as POST /jobs
     handeye train --dimension 1 --max-episodes 3000 --out runs/1d
@@ -16,19 +16,123 @@
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import sys
+import warnings
+from collections.abc import Callable
+from importlib import metadata
 from pathlib import Path
-from typing import Any, get_args
+from typing import Annotated, Any, get_args
 
-from pydantic import ValidationError
+from pydantic import Field, TypeAdapter, ValidationError
+
+# CLI-only bounds of numbers that are not spec fields (a spec field's flag checks the field's own).
+_COUNT = Annotated[int, Field(ge=1)]
+_AT_LEAST_0 = Annotated[int, Field(ge=0)]
+_POSITIVE = Annotated[float, Field(gt=0)]
+_PORT = Annotated[int, Field(ge=0, le=65535)]
+# What an argparse type says of a bad value, by pydantic's error type (else pydantic's message).
+_BAD_VALUE = {
+    "int_parsing": "must be an integer",
+    "float_parsing": "must be a number",
+    "greater_than_equal": "must be >= {ge}",
+    "greater_than": "must be > {gt}",
+    "less_than_equal": "must be <= {le}",
+    "less_than": "must be < {lt}",
+}
+
+
+class UserError(Exception):
+    """Something the user gave is wrong (a path, a file, a setting): :func:`main` prints the message
+    as one ``handeye: ...`` line and exits 2, with no traceback."""
+
+
+def _checked(annotation: Any) -> Callable[[str], Any]:
+    """An argparse ``type``: the text validated as ``annotation`` (a type with pydantic bounds), so a
+    bad value is argparse's usage and error line (exit 2) before anything runs."""
+    adapter: TypeAdapter[Any] = TypeAdapter(annotation)
+
+    def parse(text: str) -> Any:
+        try:
+            return adapter.validate_strings(text)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            template = _BAD_VALUE.get(err["type"])
+            why = template.format(**err.get("ctx", {})) if template else err["msg"]
+            raise argparse.ArgumentTypeError(f"{why}, got {text}") from None
+
+    return parse
+
+
+def _field(model: Any, name: str) -> Callable[[str], Any]:
+    """The argparse ``type`` of a flag that sets the spec field ``model.name``: its type and bounds."""
+    info = model.model_fields[name]
+    annotation: Any = Annotated[info.annotation, info]
+    return _checked(annotation)
+
+
+def _read_spec_file(name: str) -> dict[str, Any]:
+    """The JSON object in the ``--spec`` file (validated later, with the flags merged in)."""
+    try:
+        raw = json.loads(Path(name).read_bytes())
+    except OSError as exc:
+        raise UserError(f"cannot read --spec {name}: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise UserError(
+            f"--spec {name} is not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
+        ) from None
+    except UnicodeDecodeError:
+        raise UserError(f"--spec {name} is not valid JSON: not UTF-8 text") from None
+    if not isinstance(raw, dict):
+        raise UserError(
+            f"--spec {name} holds a JSON {type(raw).__name__}; a job spec is a JSON object, {{...}}"
+        )
+    return raw
+
+
+def _out_dir(name: str) -> Path:
+    """The ``--out`` directory, made if missing; call it once everything else has been checked."""
+    out = Path(name)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; expected a directory (made if missing)")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _settings():
+    """The HANDEYE_* settings; a bad one is a user error naming its variable."""
+    from services.settings import get_settings
+
+    try:
+        return get_settings()
+    except ValidationError as exc:
+        raise UserError(
+            "; ".join(
+                f"invalid setting HANDEYE_{'_'.join(map(str, e['loc'])).upper()}: {e['msg']}"
+                for e in exc.errors()
+            )
+        ) from None
+
+
+def _store_errors() -> tuple[type[Exception], ...]:
+    """What a wrong database URL or revision, or an unreachable database or Redis, raises."""
+    from alembic.util import CommandError
+    from redis.exceptions import ConnectionError as RedisConnectionError
+    from sqlalchemy.exc import ArgumentError, OperationalError
+
+    return CommandError, RedisConnectionError, ArgumentError, OperationalError
+
+
+def _first_line(exc: Exception) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 def _spec_from_args(args: argparse.Namespace):
     from services.spec import JobSpec
 
-    raw: dict[str, Any] = json.loads(Path(args.spec).read_text()) if args.spec else {}
+    raw = _read_spec_file(args.spec) if args.spec else {}
     for flag, key in (
         ("dimension", "dimension"),
         ("seed", "seed"),
@@ -38,12 +142,14 @@ def _spec_from_args(args: argparse.Namespace):
     ):
         if getattr(args, flag) is not None:
             raw[key] = getattr(args, flag)
-    for flag in ("reward", "action"):
-        if getattr(args, flag) is not None:
-            raw.setdefault("shaping", {})[flag] = getattr(args, flag)
-    for flag in ("max_episodes", "max_seconds", "stop_at_success"):
-        if getattr(args, flag) is not None:
-            raw.setdefault("budget", {})[flag] = getattr(args, flag)
+    for section, flags in (
+        ("shaping", ("reward", "action")),
+        ("budget", ("max_episodes", "max_seconds", "stop_at_success")),
+    ):
+        for flag in flags:
+            # a section that is not an object is left for the spec's check to name
+            if getattr(args, flag) is not None and isinstance(raw.setdefault(section, {}), dict):
+                raw[section][flag] = getattr(args, flag)
     return JobSpec.model_validate(raw)
 
 
@@ -54,8 +160,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     from services.outputs.plots import curve_title, plot_learning_curve
 
     spec = _spec_from_args(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    init = None
+    if args.warm_start:  # checked before anything is made or drawn
+        from services.learning.warm_start import warm_start_problem
+
+        init, init_spec = _load_model(args.warm_start, "--warm-start")
+        problem = warm_start_problem(init_spec, spec)
+        if problem:
+            raise UserError(f"cannot warm-start: {problem}")
+    out = _out_dir(args.out)
     # The bar fills with the wall-time budget; training usually stops earlier, at the success goal.
     bar = tqdm(
         total=round(spec.budget.max_seconds),
@@ -76,7 +189,6 @@ def cmd_train(args: argparse.Namespace) -> int:
             }
         )
 
-    init = _load_model(args.warm_start)[0] if args.warm_start else None
     result = train(spec, progress=progress, init=init)
     bar.close()
     result.policy.save(out / "policy.pt")
@@ -106,6 +218,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from services.learning.experiment import QUICK, Grid, run_grid
+    from services.spec import JobSpec
 
     grid = QUICK if args.quick else Grid()
     overrides = {
@@ -117,19 +230,61 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         if getattr(args, name) is not None:
             overrides[name] = tuple(getattr(args, name))
     if args.spec:
-        overrides["base_spec"] = json.loads(Path(args.spec).read_text())
-    rows = run_grid(replace(grid, **overrides), Path(args.out), args.workers, not args.quiet)
+        overrides["base_spec"] = _read_spec_file(args.spec)
+        JobSpec.model_validate(overrides["base_spec"])  # a valid spec by itself, as Grid.spec needs
+    grid = replace(grid, **overrides)
+    for cell in grid.cells():  # every run's spec is valid before out/ is made or a run starts
+        grid.spec(cell)
+    rows = run_grid(grid, _out_dir(args.out), args.workers, not args.quiet)
     print(f"{len(rows)} runs in {Path(args.out) / 'results.jsonl'}; tables.md and figures/ beside it")
     return 0
 
 
-def _load_model(model: str):
-    from services.learning.policy import load_policy
-    from services.spec import JobSpec
+def _load_model(model: str, flag: str = "--model"):
+    """The policy and its spec from a ``train --out`` directory or a policy file. Anything else is
+    a user error saying what was expected: no torch traceback for a file torch did not write."""
+    from services.learning.policy import POLICY_FORMAT, load_policy, read_policy_file
+    from services.spec import ALGORITHMS, JobSpec
 
     path = Path(model)
-    policy = load_policy(path / "policy.pt" if path.is_dir() else path)
-    return policy, JobSpec.model_validate(policy.spec)
+    expected = "a model directory with policy.pt (a train --out directory) or a policy.pt file"
+    if not path.exists():
+        raise UserError(f"{flag} {path} does not exist: expected {expected}")
+    file = path / "policy.pt" if path.is_dir() else path
+    if not file.is_file():
+        raise UserError(f"{flag} {path} has no policy.pt: expected {expected}")
+    data = file.read_bytes()
+
+    def not_ours(why: str) -> UserError:
+        return UserError(
+            f"{file} is not a handeye-rl policy file: {why}; expected the policy.pt that handeye "
+            f"train writes, a torch file holding a {POLICY_FORMAT!r} dict"
+        )
+
+    try:
+        with warnings.catch_warnings():  # torch warns about a pickle's protocol before refusing it
+            warnings.simplefilter("ignore")
+            saved = read_policy_file(io.BytesIO(data))
+    except Exception:  # torch raises UnpicklingError, RuntimeError, EOFError... for what it did not write
+        raise not_ours("torch cannot read it (corrupt, truncated or another kind of file)") from None
+    if not isinstance(saved, dict):
+        raise not_ours(f"it holds a {type(saved).__name__}")
+    if saved.get("format") != POLICY_FORMAT or saved.get("algorithm") not in ALGORITHMS:
+        raise not_ours(
+            f"it holds a dict of format {saved.get('format')!r}, algorithm {saved.get('algorithm')!r}"
+        )
+    try:
+        policy = load_policy(io.BytesIO(data))
+        spec = JobSpec.model_validate(policy.spec)
+    except ValidationError as exc:
+        fields = ", ".join(".".join(map(str, e["loc"])) for e in exc.errors())
+        raise UserError(
+            f"{file} was trained with a spec this version cannot read ({fields}); "
+            "re-train it with this version"
+        ) from None
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise UserError(f"{file} is a damaged handeye-rl policy file: {type(exc).__name__}: {exc}") from None
+    return policy, spec
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -150,8 +305,7 @@ def cmd_compare_calibration(args: argparse.Namespace) -> int:
     from services.calibration.classical import compare, markdown_table, plot
 
     policy, spec = _load_model(args.model)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_dir(args.out)
     rows = compare(
         policy, spec, tuple(args.noise_mm), args.seeds, args.targets, args.touches, args.plate_radius_m
     )
@@ -207,9 +361,9 @@ def cmd_drive(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from services.settings import configure_logging, get_settings
+    from services.settings import configure_logging
 
-    configure_logging(get_settings())
+    configure_logging(_settings())
     uvicorn.run("api.main:create_app", factory=True, host=args.host, port=args.port, log_config=None)
     return 0
 
@@ -217,17 +371,23 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_worker(args: argparse.Namespace) -> int:
     from worker.__main__ import main as worker_main
 
-    return worker_main(["--burst"] if args.burst else [])
+    _settings()  # a bad HANDEYE_* setting is named here, before the worker starts
+    try:
+        return worker_main(["--burst"] if args.burst else [])
+    except _store_errors() as exc:
+        raise UserError(f"worker: {_first_line(exc)}") from None
 
 
 def cmd_db_upgrade(args: argparse.Namespace) -> int:
     from services.registry.db import make_engine, redacted
     from services.registry.migrate import current_revision, upgrade
-    from services.settings import get_settings
 
-    settings = get_settings()
-    engine = make_engine(settings.database_url, settings.sqlite_busy_timeout_s)
-    upgrade(engine, args.revision)
+    settings = _settings()
+    try:
+        engine = make_engine(settings.database_url, settings.sqlite_busy_timeout_s)
+        upgrade(engine, args.revision)
+    except _store_errors() as exc:
+        raise UserError(f"db upgrade: {_first_line(exc)}") from None
     print(f"{redacted(settings.database_url)} at revision {current_revision(engine)}")
     return 0
 
@@ -245,94 +405,191 @@ _HEADLINE = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from services.spec import ALGORITHMS, JobSpec, ShapingKind
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's default in its help, except where there is none to show (unset, or off)."""
 
-    # The choices and defaults the spec defines, so the CLI cannot drift from POST /jobs.
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def _version() -> str:
+    try:
+        return metadata.version("handeye-rl")
+    except metadata.PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from services.learning.experiment import QUICK, Grid
+    from services.spec import ALGORITHMS, Budget, CameraRange, CameraSpec, JobSpec, ShapingKind
+
+    # The choices, bounds and defaults the spec defines, so the CLI cannot drift from POST /jobs.
     shaping_kinds = get_args(ShapingKind)
     sims = get_args(JobSpec.model_fields["sim"].annotation)
-    eval_seed = JobSpec.model_fields["eval_seed"].default
+    paper = JobSpec()
+    grid = Grid()
+    seed = _field(JobSpec, "seed")
+    noise_mm = _field(CameraSpec, "noise_mm")
 
-    parser = argparse.ArgumentParser(prog="handeye", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    summary, _, examples = (__doc__ or "").partition("\n\n")
+    parser = argparse.ArgumentParser(
+        prog="handeye",
+        description=summary.replace("``", ""),
+        epilog=f"examples:\n{examples}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    t = sub.add_parser("train", help="train a policy for one job spec")
-    t.add_argument("--spec", help="job spec JSON (the body of POST /jobs)")
+    def command(name: str, help: str, **kwargs: Any) -> argparse.ArgumentParser:
+        kwargs.setdefault("description", help)
+        return sub.add_parser(name, help=help, formatter_class=_HelpFormatter, **kwargs)
+
+    def from_spec(value: Any) -> str:
+        return f"(default: --spec's, else {value})"
+
+    def from_grid(name: str) -> str:  # the full grid's setting and the --quick preset's
+        full, quick = (getattr(g, name) for g in (grid, QUICK))
+        shown = (" ".join(map(str, v)) if isinstance(v, tuple) else str(v) for v in (full, quick))
+        return "(default: {}; --quick: {})".format(*shown)
+
+    t = command("train", "train a policy for one job spec")
+    t.add_argument("--spec", help="job spec JSON file (the body of POST /jobs); the flags below override it")
     t.add_argument("--out", required=True, help="directory for policy.pt, metrics.json, curve.png")
-    t.add_argument("--dimension", type=int)
-    t.add_argument("--algorithm")
-    t.add_argument("--seed", type=int)
-    t.add_argument("--sim", choices=sims)
-    t.add_argument("--reward", choices=shaping_kinds)
-    t.add_argument("--action", choices=shaping_kinds)
-    t.add_argument("--tolerance-m", dest="tolerance_m", type=float)
-    t.add_argument("--max-episodes", type=int)
-    t.add_argument("--max-seconds", type=float)
-    t.add_argument("--stop-at-success", type=float)
+    t.add_argument(
+        "--dimension",
+        type=_field(JobSpec, "dimension"),
+        help=f"target-space dimension {from_spec(paper.dimension)}",
+    )
+    t.add_argument("--algorithm", choices=ALGORITHMS, help=f"learner {from_spec(paper.algorithm)}")
+    t.add_argument("--seed", type=seed, help=f"training seed {from_spec(paper.seed)}")
+    t.add_argument("--sim", choices=sims, help=f"simulator {from_spec(paper.sim)}")
+    t.add_argument(
+        "--reward", choices=shaping_kinds, help=f"reward shaping {from_spec(paper.shaping.reward)}"
+    )
+    t.add_argument(
+        "--action", choices=shaping_kinds, help=f"action shaping {from_spec(paper.shaping.action)}"
+    )
+    t.add_argument(
+        "--tolerance-m",
+        dest="tolerance_m",
+        type=_field(JobSpec, "tolerance_m"),
+        help=f"success distance, metres {from_spec(paper.tolerance_m)}",
+    )
+    t.add_argument(
+        "--max-episodes",
+        type=_field(Budget, "max_episodes"),
+        help=f"episode budget {from_spec(paper.budget.max_episodes)}",
+    )
+    t.add_argument(
+        "--max-seconds",
+        type=_field(Budget, "max_seconds"),
+        help=f"wall-time budget {from_spec(paper.budget.max_seconds)}",
+    )
+    t.add_argument(
+        "--stop-at-success",
+        type=_field(Budget, "stop_at_success"),
+        help=f"stop once held-out success reaches this {from_spec(paper.budget.stop_at_success)}",
+    )
     t.add_argument("--warm-start", help="start from this trained model (a train --out directory)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
-    e = sub.add_parser("evaluate", help="evaluate a trained policy on held-out targets")
+    e = command("evaluate", "evaluate a trained policy on held-out targets")
     e.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
-    e.add_argument("--episodes", type=int, default=1000)
-    e.add_argument("--seed", type=int, default=eval_seed)
+    e.add_argument("--episodes", type=_checked(_COUNT), default=1000, help="held-out episodes")
+    e.add_argument("--seed", type=_field(JobSpec, "eval_seed"), default=paper.eval_seed, help="targets' seed")
     e.add_argument(
         "--placements",
-        type=int,
+        type=_checked(_AT_LEAST_0),
         default=0,
-        help="evaluate on this many random camera placements instead (unseen ones)",
+        help="evaluate on this many random camera placements instead (unseen ones); 0: the model's camera",
     )
-    e.add_argument("--targets", type=int, default=20, help="targets per placement")
-    e.add_argument("--range-deg", type=float, default=20.0, help="placements: +- deg per camera axis")
-    e.add_argument("--range-m", type=float, default=0.1, help="placements: +- m per base axis")
+    e.add_argument("--targets", type=_checked(_COUNT), default=20, help="targets per placement")
+    e.add_argument(
+        "--range-deg",
+        type=_field(CameraRange, "rotation_deg"),
+        default=20.0,
+        help="placements: +- deg per camera axis",
+    )
+    e.add_argument(
+        "--range-m",
+        type=_field(CameraRange, "position_m"),
+        default=0.1,
+        help="placements: +- m per base axis",
+    )
     e.set_defaults(func=cmd_evaluate)
 
-    x = sub.add_parser("experiment", help="the paper's comparison: a grid of runs, tables, figures")
+    x = command("experiment", "the paper's comparison: a grid of runs, tables, figures")
     x.add_argument("--out", required=True, help="directory for results.jsonl, tables.md, figures/")
     x.add_argument("--quick", action="store_true", help="small preset: 1 seed, 30 s a run, kinematic")
-    x.add_argument("--algorithms", nargs="+", choices=ALGORITHMS)
-    x.add_argument("--shapings", nargs="+", choices=shaping_kinds)
-    x.add_argument("--dimensions", nargs="+", type=int, choices=[1, 2, 3])
-    x.add_argument("--seeds", nargs="+", type=int)
-    x.add_argument("--max-episodes", type=int, help="episode budget of each run")
-    x.add_argument("--max-seconds", type=float, help="wall-time budget of each run")
-    x.add_argument("--sim", choices=sims)
-    x.add_argument("--eval-episodes", type=int, help="held-out episodes after each run")
-    x.add_argument("--spec", help="job spec JSON with any other settings, shared by every run")
-    x.add_argument("--workers", type=int, default=2, help="parallel runs (at most 2, the cores)")
+    x.add_argument("--algorithms", nargs="+", choices=ALGORITHMS, help="learners (default: all)")
+    x.add_argument("--shapings", nargs="+", choices=shaping_kinds, help="shapings (default: all)")
+    x.add_argument("--dimensions", nargs="+", type=int, choices=[1, 2, 3], help="dimensions (default: all)")
+    x.add_argument("--seeds", nargs="+", type=seed, help=f"training seeds {from_grid('seeds')}")
+    x.add_argument(
+        "--max-episodes",
+        type=_field(Budget, "max_episodes"),
+        help="episode budget of each run (default: the spec's)",
+    )
+    x.add_argument(
+        "--max-seconds",
+        type=_field(Budget, "max_seconds"),
+        help=f"wall-time budget of each run {from_grid('max_seconds')}",
+    )
+    x.add_argument("--sim", choices=sims, help=f"simulator {from_grid('sim')}")
+    x.add_argument(
+        "--eval-episodes",
+        type=_field(JobSpec, "eval_episodes"),
+        help=f"held-out episodes after each run {from_grid('eval_episodes')}",
+    )
+    x.add_argument("--spec", help="job spec JSON file with any other settings, shared by every run")
+    x.add_argument("--workers", type=_checked(_COUNT), default=2, help="parallel runs, at most 2 (the cores)")
     x.add_argument("--quiet", action="store_true", help="no progress bar")
     x.set_defaults(func=cmd_experiment)
 
-    c = sub.add_parser("calibrate", help="fit T_base_cam from a trained policy's episodes (JSON)")
+    c = command("calibrate", "fit T_base_cam from a trained policy's episodes (JSON)")
     c.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
-    c.add_argument("--targets", type=int, default=200, help="episodes, one point pair each")
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--targets", type=_checked(_COUNT), default=200, help="episodes, one point pair each")
+    c.add_argument("--seed", type=seed, default=0, help="seed of the episodes and touches")
     c.add_argument(
-        "--noise-mm", dest="noise_mm", type=float, help="camera noise per axis (default: the model's spec)"
+        "--noise-mm", dest="noise_mm", type=noise_mm, help="camera noise per axis (default: the model's spec)"
     )
-    c.add_argument("--touches", type=int, default=100, help="new targets of the touch test")
+    c.add_argument("--touches", type=_checked(_COUNT), default=100, help="new targets of the touch test")
     c.set_defaults(func=cmd_calibrate)
 
-    cc = sub.add_parser("compare-calibration", help="ours against OpenCV's hand-eye solvers, by noise")
+    cc = command("compare-calibration", "ours against OpenCV's hand-eye solvers, by noise")
     cc.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     cc.add_argument("--out", required=True, help="directory for calibration.md, .png, _rows.json")
-    cc.add_argument("--noise-mm", dest="noise_mm", type=float, nargs="+", default=[0.0, 0.5, 1.0, 2.0])
-    cc.add_argument("--seeds", type=int, default=5, help="runs per noise level (medians reported)")
-    cc.add_argument("--targets", type=int, default=200, help="pairs (ours) or poses (classical) a run")
-    cc.add_argument("--touches", type=int, default=50, help="touch-test targets per run")
+    cc.add_argument(
+        "--noise-mm",
+        dest="noise_mm",
+        type=noise_mm,
+        nargs="+",
+        default=[0.0, 0.5, 1.0, 2.0],
+        help="camera noise levels, std per axis",
+    )
+    cc.add_argument(
+        "--seeds", type=_checked(_COUNT), default=5, help="runs per noise level, medians reported"
+    )
+    cc.add_argument(
+        "--targets", type=_checked(_COUNT), default=200, help="pairs (ours) or poses (classical) a run"
+    )
+    cc.add_argument("--touches", type=_checked(_COUNT), default=50, help="touch-test targets per run")
     cc.add_argument(
         "--plate-radius-m",
         dest="plate_radius_m",
-        type=float,
+        type=_checked(_POSITIVE),
         default=0.1,
-        help="marker plate radius: its rotation noise is noise / radius (rad)",
+        help="marker plate radius, m: its rotation noise is noise / radius, rad",
     )
     cc.set_defaults(func=cmd_compare_calibration)
 
-    dr = sub.add_parser(
+    dr = command(
         "drive",
-        help="drive a simulated cell with a hidden camera over the HTTP API, calibrate it (JSON)",
+        "drive a simulated cell with a hidden camera over the HTTP API, calibrate it (JSON)",
         description="The robot-side reference client: per target, movej home, then see, POST "
         "/models/{id}/act, movej until done or the model's max_steps; then POST /calibrations with "
         "the sightings and a touch test through /predict?mode=transform. The cell is a simulated UR10 "
@@ -340,56 +597,52 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed, never sent to the service; its truth scores every number. The last stdout line is "
         "one JSON object; progress and per-target lines go to stderr.",
     )
-    dr.add_argument(
-        "--api", default="http://127.0.0.1:8000", help="the service's base URL (default: %(default)s)"
-    )
+    dr.add_argument("--api", default="http://127.0.0.1:8000", help="the service's base URL")
     dr.add_argument("--model", required=True, help="model id (GET /models)")
     dr.add_argument(
         "--targets",
         type=int,
         default=50,
-        help="episodes, one target each, uniform in the model's box (default: %(default)s)",
+        help="episodes, one target each, uniform in the model's box",
     )
     dr.add_argument(
         "--camera-offset-deg",
         dest="camera_offset_deg",
         type=float,
         default=0.0,
-        help="hidden camera: uniform +- this turn about each camera axis (default: %(default)s)",
+        help="hidden camera: uniform +- this turn about each camera axis",
     )
     dr.add_argument(
         "--camera-offset-m",
         dest="camera_offset_m",
         type=float,
         default=0.0,
-        help="hidden camera: uniform +- this shift along each base axis (default: %(default)s)",
+        help="hidden camera: uniform +- this shift along each base axis",
     )
     dr.add_argument(
         "--noise-mm",
         dest="noise_mm",
         type=float,
         default=0.0,
-        help="camera noise, std per axis of each seen point; also sent to /act, which "
-        "allows for it in done (default: %(default)s)",
+        help="camera noise, std per axis of each seen point; also sent to /act, which allows for it in done",
     )
     dr.add_argument(
         "--seed",
         type=int,
         default=0,
-        help="seeds the placement, targets, touches and camera noise (default: %(default)s)",
+        help="seeds the placement, targets, touches and camera noise",
     )
     dr.add_argument(
         "--touches",
         type=int,
         default=20,
-        help="new targets of the touch test after calibrating (default: %(default)s)",
+        help="new targets of the touch test after calibrating",
     )
     dr.add_argument(
         "--samples",
         choices=["all", "final"],
         default="all",
-        help="calibration pairs: every settled pose's sighting, or each episode's last "
-        "(default: %(default)s)",
+        help="calibration pairs: every settled pose's sighting, or each episode's last",
     )
     dr.add_argument(
         "--api-key", dest="api_key", help="X-API-Key for POST /calibrations (default: $HANDEYE_API_KEY)"
@@ -404,19 +657,24 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--quiet", action="store_true", help="no progress bar or per-target lines")
     dr.set_defaults(func=cmd_drive)
 
-    s = sub.add_parser("serve", help="run the HTTP API (settings from HANDEYE_* variables)")
-    s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=8000)
+    s = command("serve", "run the HTTP API (settings from HANDEYE_* variables)")
+    s.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    s.add_argument("--port", type=_checked(_PORT), default=8000, help="port to listen on")
     s.set_defaults(func=cmd_serve)
 
-    w = sub.add_parser("worker", help="run one training worker on the Redis queue")
+    w = command("worker", "run one training worker on the Redis queue")
     w.add_argument("--burst", action="store_true", help="exit once the queue is empty")
     w.set_defaults(func=cmd_worker)
 
-    db = sub.add_parser("db", help="database maintenance")
-    db_sub = db.add_subparsers(dest="db_command", required=True)
-    up = db_sub.add_parser("upgrade", help="apply the Alembic migrations")
-    up.add_argument("revision", nargs="?", default="head")
+    db = command("db", "database maintenance")
+    db_sub = db.add_subparsers(dest="db_command", required=True, metavar="COMMAND")
+    up = db_sub.add_parser(
+        "upgrade",
+        help="apply the Alembic migrations",
+        description="apply the Alembic migrations (settings from HANDEYE_* variables)",
+        formatter_class=_HelpFormatter,
+    )
+    up.add_argument("revision", nargs="?", default="head", help="the revision to upgrade to")
     up.set_defaults(func=cmd_db_upgrade)
     return parser
 
@@ -425,10 +683,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValidationError as exc:
+    except UserError as exc:
+        print(f"handeye: {exc}", file=sys.stderr)
+        return 2
+    except ValidationError as exc:  # the job spec: --spec's JSON with the flags merged in
         for err in exc.errors():
             loc = ".".join(str(p) for p in err["loc"])
-            print(f"handeye: invalid spec: {loc}: {err['msg']}", file=sys.stderr)
+            print(
+                f"handeye: invalid spec: {loc}: {err['msg'].removeprefix('Value error, ')}", file=sys.stderr
+            )
         return 2
     except (OSError, json.JSONDecodeError) as exc:
         print(f"handeye: {exc}", file=sys.stderr)
