@@ -45,5 +45,13 @@ def make_sessionmaker(engine: Engine, read_only: bool = False) -> sessionmaker[S
     return sessionmaker(bind, expire_on_commit=False)
 
 
+# Query parameters that carry a secret: libpq and redis-py take ``?password=`` (and the like) too.
+_SECRET_QUERY_WORDS = ("password", "passwd", "pwd", "secret", "token")
+
+
 def redacted(url: str) -> str:
-    return make_url(url).render_as_string(hide_password=True)
+    """The URL as it may be shown: its password, and any query parameter holding one, as ***."""
+    parsed = make_url(url)
+    secret = {k: "***" for k in parsed.query if any(w in k.lower() for w in _SECRET_QUERY_WORDS)}
+    shown = parsed.update_query_dict(secret).render_as_string(hide_password=True)
+    return shown.replace("=%2A%2A%2A", "=***")  # rendering quotes the query's ***
