@@ -21,7 +21,7 @@ from api.deps import ApiKeyDep, policy_file_problem
 from api.limits import BodySizeLimit
 from api.rate_limits import ClientLimits
 from api.responses import RATE_LIMITED, UNAUTHORIZED, Responses
-from api.routes import act, calibrations, health, jobs, models, predict
+from api.routes import act, calibrations, health, jobs, models, predict, recipes
 from services.registry.db import make_engine, make_sessionmaker, redacted
 from services.registry.migrate import upgrade
 from services.registry.trained_models import WeightsGuard
@@ -82,7 +82,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.state.predict_limits = ClientLimits.from_settings(settings)
     serving, serving_responses = _serving_guards(settings, app.state.predict_limits)
-    routers = (jobs.router, models.router, act.router, predict.router, calibrations.router, health.router)
+    routers = (
+        jobs.router,
+        models.router,
+        act.router,
+        predict.router,
+        calibrations.router,
+        recipes.router,
+        health.router,
+    )
     for router in routers:
         if router in (act.router, predict.router):  # act.router holds POST /models/{id}/act only
             app.include_router(router, dependencies=serving, responses=serving_responses)

@@ -1,22 +1,32 @@
-"""Time to success, side by side: 3-D DASS, each algorithm's training wall time and env steps until
-held-out success at 5 mm first reaches 0.95 and 0.99.
+"""Time to success, side by side (issue 12): ours against SB3 PPO, plain and tuned, on 3-D DASS.
 
-    python benchmarks/bench_time_to_success.py --ours-seeds 0 1 2 --peer-seeds 0 --cap-seconds 600
-    python benchmarks/bench_time_to_success.py --peers sb3-ppo --peer-seeds 0 1 2   # the close peer
-    python benchmarks/bench_time_to_success.py --fast ...   # also ours with PPOConfig.fast()
+    nice -n 10 .venv/bin/python benchmarks/bench_time_to_success.py              # seeds 0 1 2, 600 s cap
+    .venv/bin/python benchmarks/bench_time_to_success.py --off-policy             # also SAC and DDPG
+    .venv/bin/python benchmarks/bench_time_to_success.py --seeds 0 --cap-seconds 20 \\
+        --json /tmp/tts.json --txt /tmp/tts.txt                                   # a smoke run
 
-Every run is the default job spec (3-D, DASS reward and action, physics, 5 mm) with the algorithm
-and seed changed. Every ``--check-every`` training episodes (at the first report after it) the live
-policy runs deterministically on ``--check-episodes`` held-out targets; the clock is paused during
-that check, so the times are training time only. A run stops at 0.99 or at the cap; one that never
-gets there is reported as "> cap", and a ratio against it is then a lower bound. When a run reaches
-0.99, a confirmation on 1,000 other held-out targets is reported beside it (the checks reuse one
-target set, so their first pass is an optimistic estimate).
+Two targets: **0.99** (deterministic success >= 0.99 at the spec's 5 mm tolerance) and **rule**
+(the full stop rule a job uses: 0.99 and median final error <= 2 mm). Contestants, every one on
+the default job spec (3-D, DASS, physics, 5 mm) with only the seed (and algorithm) changed:
 
-All runs are in this one invocation, ``--workers`` at a time (spawned processes, one torch thread
-each), interleaved by seed so that machine load falls on every algorithm alike. The peers use SB3's
-own default hyper-parameters (``--peer-config sb3``, the strongest off-the-shelf setting) or
-Table 1's (``--peer-config table1``).
+* ``ours``: ``train(spec)``, the product's path, once per target (``budget.stop_at_median_error_mm``
+  None for 0.99). Time is its ``train_seconds``: wall time including its own validation checks,
+  the time a job takes. Reached only when ``stopped_by == "stop_at_success"``.
+* ``sb3-ppo-tuned``: the same ``train(spec)`` with ``algorithm="sb3-ppo"`` and the spec's default
+  ``sb3.ppo`` (our tuned peer settings), so the very same stop rule and clock.
+* ``sb3-ppo-plain``: ``PPO("MlpPolicy", gym.make("HandEye-v0", dimension=3), seed=s)``, every SB3
+  default, one env. After each of its rollouts (2,048 env steps, i.e. after the update) the clock
+  is paused and its deterministic policy runs on 200 targets of ``eval_seed + 1`` (the seed of our
+  screen); the first check at 0.99, and the first at 0.99 with median <= 2 mm, are its times. Its
+  time EXCLUDES those checks (reported apart), so it is flattered against ours.
+* ``sac``, ``ddpg`` (``--off-policy``): through ``train(spec)`` as ``sb3-ppo-tuned``.
+
+A run stops at its target or at ``--cap-seconds`` (train(spec): ``budget.max_seconds``; plain:
+training seconds); one that never gets there shows "> time", and a ratio against it is a lower
+bound. Held-out success and median are on the spec's final held-out targets (``eval_seed``,
+``eval_episodes``), as train() reports them; the plain peer is confirmed the same way, clock
+paused, at each target it reaches (or at the cap). All runs are in this one invocation,
+``--workers`` spawned processes with one torch thread each, interleaved by seed.
 """
 
 from __future__ import annotations
@@ -28,206 +38,290 @@ import os
 import platform
 import statistics
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
-THRESHOLDS = (0.95, 0.99)
-PEERS = ("sac", "ddpg", "sb3-ppo")
-OURS = ("ppo", "ppo-fast")  # ppo-fast: our PPO with PPOConfig.fast(), the reach-only recipe
+TARGETS = ("0.99", "rule")
+ALGORITHM = {"ours": "ppo", "sb3-ppo-tuned": "sb3-ppo", "sac": "sac", "ddpg": "ddpg"}
+PLAIN = "sb3-ppo-plain"
+PLAIN_CHECK_EPISODES = 200
+RULE_SUCCESS, RULE_MEDIAN_MM = 0.99, 2.0  # the default budget's stop rule (checked in main)
 
 
-def run(algorithm: str, seed: int, args: dict[str, Any]) -> dict[str, Any]:
-    """One training run with periodic held-out checks; returns when each threshold was reached."""
-    import torch
+@dataclass
+class Record:
+    """One contestant, seed and target: when (or whether) it got there, and what it cost."""
 
-    from services.learning.baselines import DDPGConfig, SACConfig, SB3PPOConfig
-    from services.learning.evaluation import evaluate
-    from services.learning.training import learn
+    contestant: str
+    seed: int
+    target: str  # "0.99" or "rule"
+    reached: bool
+    seconds: float  # to the target, or until the run gave up
+    env_steps: int  # training env steps, likewise
+    episodes: int
+    check_env_steps: int  # env steps of the checks (train: its validations), not in env_steps
+    checks: int
+    check_seconds: float | None  # None: inside `seconds` (train(spec) validates on its clock)
+    stopped_by: str
+    held_out_success: float
+    held_out_median_mm: float
+
+
+def _spec(contestant: str, seed: int, target: str, cap_s: float) -> Any:
     from services.spec import JobSpec
 
+    budget: dict[str, Any] = {"max_seconds": cap_s}
+    if target == "0.99":
+        budget["stop_at_median_error_mm"] = None
+    return JobSpec.model_validate(
+        {"algorithm": ALGORITHM.get(contestant, "ppo"), "seed": seed, "budget": budget}
+    )
+
+
+def run_train(contestant: str, seed: int, target: str, cap_s: float) -> list[Record]:
+    """The product's path: ``train(spec)`` and its stop rule, as a job runs it."""
+    import torch
+
+    from services.learning.training import train
+
     torch.set_num_threads(1)
-    from services.learning.ppo import PPOConfig
-
-    raw: dict[str, Any] = {
-        "algorithm": "ppo" if algorithm in OURS else algorithm,
-        "dimension": 3,
-        "seed": seed,
-    }
-    if algorithm == "ppo-fast":
-        raw["ppo"] = asdict(PPOConfig.fast())
-    elif algorithm == "ppo" and args["ours_ppo"]:
-        raw["ppo"] = args["ours_ppo"]
-    if args["peer_config"] == "sb3":
-        raw["sb3"] = {
-            name: asdict(cls.sb3_defaults())
-            for name, cls in (("sac", SACConfig), ("ddpg", DDPGConfig), ("ppo", SB3PPOConfig))
-        }
-    spec = JobSpec.model_validate(raw)
-    state = {
-        "train_s": 0.0,
-        "env_steps": 0,
-        "episodes": 0,
-        "next_check": args["check_every"],
-        "checks": [],
-        "reached": {},
-    }
-    resumed = time.perf_counter()
-
-    def on_rollout(rollout, live) -> bool:
-        nonlocal resumed
-        state["train_s"] += time.perf_counter() - resumed
-        state["env_steps"] += rollout.env_steps
-        state["episodes"] += len(rollout.episodes)
-        if state["episodes"] >= state["next_check"]:
-            state["next_check"] = state["episodes"] + args["check_every"]
-            success = evaluate(live, spec, args["check_episodes"], spec.eval_seed)["success_rate"]
-            state["checks"].append((state["train_s"], state["env_steps"], success))
-            for threshold in THRESHOLDS:
-                if success >= threshold and threshold not in state["reached"]:
-                    state["reached"][threshold] = {
-                        "seconds": state["train_s"],
-                        "env_steps": state["env_steps"],
-                        "episodes": state["episodes"],
-                    }
-            if max(THRESHOLDS) in state["reached"]:
-                state["confirm"] = evaluate(live, spec, 1000, spec.eval_seed + 1)
-                return False
-        resumed = time.perf_counter()
-        return state["train_s"] < args["cap_seconds"]
-
-    learn(spec, on_rollout)
-    return {
-        "algorithm": algorithm,
-        "seed": seed,
-        "reached": state["reached"],
-        "confirm": state.get("confirm"),
-        "checks": state["checks"],
-        "train_s": state["train_s"],
-        "env_steps": state["env_steps"],
-    }
+    m = train(_spec(contestant, seed, target, cap_s)).metrics
+    reached = m["stopped_by"] == "stop_at_success"
+    counts = (m["train_seconds"], m["env_steps"], m["episodes"], m["validation_env_steps"], m["validations"])
+    held = (m["success_rate"], m["median_error_mm"])
+    return [Record(contestant, seed, target, reached, *counts, None, m["stopped_by"], *held)]
 
 
-def _median_time(runs: list[dict[str, Any]], threshold: float, key: str, cap: float) -> tuple[float, bool]:
-    """Median over seeds, a run that never reached counting as the cap; flagged True when it is
-    only a lower bound (so many runs missed that the median falls on one of them)."""
-    values = [r["reached"][threshold][key] if threshold in r["reached"] else None for r in runs]
-    filled = [
-        v if v is not None else (cap if key == "seconds" else r["env_steps"])
-        for v, r in zip(values, runs, strict=True)
-    ]
-    med = statistics.median(filled)
-    censored = sum(v is None for v in values) > (len(values) - 1) // 2
-    return med, censored
+def run_plain(seed: int, cap_s: float) -> list[Record]:
+    """SB3 PPO at every one of its own defaults, one env, checked after each rollout (clock paused)."""
+    import gymnasium as gym
+    import numpy as np
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    import services.task.env  # noqa: F401  (registers HandEye-v0)
+    from services.learning.evaluation import held_out_targets, run_episodes, summarise
+
+    torch.set_num_threads(1)
+    spec = _spec(PLAIN, seed, "rule", cap_s)
+    check_targets = held_out_targets(spec, PLAIN_CHECK_EPISODES, spec.eval_seed + 1)
+    final_targets = held_out_targets(spec, spec.eval_episodes, spec.eval_seed)
+
+    class Deterministic:  # a services.learning.policy.Actor
+        def __init__(self, model: BaseAlgorithm):
+            self.model = model
+
+        def act(self, obs: np.ndarray) -> np.ndarray:
+            return self.model.predict(obs, deterministic=True)[0]
+
+    class Checks(BaseCallback):
+        def __init__(self, started: float):
+            super().__init__()
+            self.resumed, self.train_s, self.check_s = started, 0.0, 0.0
+            self.episodes = self.check_env_steps = self.checks = 0
+            self.done = False
+            self.records: dict[str, Record] = {}
+
+        def _on_step(self) -> bool:
+            self.episodes += int(np.sum(self.locals["dones"]))
+            return not self.done
+
+        def _record(self, target: str, reached: bool, stopped_by: str) -> None:
+            runs = run_episodes(Deterministic(self.model), spec, final_targets, spec.eval_seed)
+            held = summarise(runs)
+            counts = (self.train_s, self.num_timesteps, self.episodes, self.check_env_steps, self.checks)
+            self.records[target] = Record(
+                PLAIN, seed, target, reached, *counts, self.check_s, stopped_by,
+                held["success_rate"], held["median_error_mm"],
+            )  # fmt: skip
+
+        def _on_rollout_start(self) -> None:  # after the update on the previous rollout
+            if self.num_timesteps == 0:
+                return
+            paused = time.perf_counter()
+            self.train_s += paused - self.resumed
+            runs = run_episodes(Deterministic(self.model), spec, check_targets, spec.eval_seed + 1)
+            check = summarise(runs)
+            self.check_env_steps += sum(r["steps"] for r in runs)
+            self.checks += 1
+            self.check_s += time.perf_counter() - paused
+            if check["success_rate"] >= RULE_SUCCESS and "0.99" not in self.records:
+                self._record("0.99", True, "stop_at_success")
+            if check["success_rate"] >= RULE_SUCCESS and check["median_error_mm"] <= RULE_MEDIAN_MM:
+                self._record("rule", True, "stop_at_success")
+            elif self.train_s >= cap_s:
+                for target in TARGETS:
+                    if target not in self.records:
+                        self._record(target, False, "max_seconds")
+            self.done = len(self.records) == len(TARGETS)
+            self.resumed = time.perf_counter()
+
+    started = time.perf_counter()  # the clock includes making the env and the model, as train's
+    model = PPO("MlpPolicy", gym.make("HandEye-v0", dimension=3), seed=seed)
+    checks = Checks(started)
+    model.learn(total_timesteps=1 << 40, callback=checks)
+    return [checks.records[t] for t in TARGETS]
+
+
+def _job(contestant: str, seed: int, target: str, cap_s: float) -> list[Record]:
+    return run_plain(seed, cap_s) if contestant == PLAIN else run_train(contestant, seed, target, cap_s)
+
+
+def _median(runs: list[Record], key: Callable[[Record], float]) -> tuple[float, bool]:
+    """Median over seeds, and whether it is only a lower bound (a run that never got there, whose
+    value is a lower bound, sits at or below the median)."""
+    ranked = sorted(runs, key=key)
+    return statistics.median(key(r) for r in ranked), any(
+        not r.reached for r in ranked[: len(ranked) // 2 + 1]
+    )
+
+
+def _cell(value: float, reached: bool, fmt: str = ",.0f") -> str:
+    return f"{'' if reached else '> '}{value:{fmt}}"
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--ours-seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--peer-seeds", nargs="+", type=int, default=[0])
-    parser.add_argument("--peers", nargs="+", default=list(PEERS), choices=PEERS)
-    parser.add_argument(
-        "--off-policy-seeds",
-        nargs="+",
-        type=int,
-        help="seeds of SAC and DDPG, if not --peer-seeds (they run to the cap)",
-    )
-    parser.add_argument("--cap-seconds", type=float, default=600.0, help="training time cap a run")
-    parser.add_argument("--check-every", type=int, default=500, help="episodes between checks")
-    parser.add_argument("--check-episodes", type=int, default=300, help="held-out targets a check")
-    parser.add_argument("--peer-config", choices=["sb3", "table1"], default="sb3")
-    parser.add_argument("--ours-ppo", type=json.loads, default={}, help="overrides of our PPOConfig, as JSON")
-    parser.add_argument("--fast", action="store_true", help="also run ours with PPOConfig.fast()")
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--cap-seconds", type=float, default=600.0, help="per run (see the docstring)")
+    parser.add_argument("--off-policy", action="store_true", help="also SAC and DDPG through train(spec)")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--json", help="also write every run (with its checks) to this file")
+    parser.add_argument("--json", type=Path, default=Path("benchmarks/results/time_to_success.json"))
+    parser.add_argument("--txt", type=Path, default=Path("benchmarks/results/time_to_success.txt"))
     args = parser.parse_args()
+
+    from services.learning import training
+    from services.spec import JobSpec
+
+    default = JobSpec()
+    rule = (default.budget.stop_at_success, default.budget.stop_at_median_error_mm)
+    assert rule == (RULE_SUCCESS, RULE_MEDIAN_MM), f"the default stop rule moved: {rule}"
+    contestants = ["ours", "sb3-ppo-tuned", PLAIN] + (["sac", "ddpg"] if args.off_policy else [])
+    jobs = [
+        (c, s, t)
+        for s in args.seeds  # interleaved by seed: every contestant's seed s runs before any seed s+1
+        for c in contestants
+        for t in ((TARGETS[0],) if c == PLAIN else TARGETS)  # one plain run gives both targets
+    ]
     settings = {
-        k: getattr(args, k)
-        for k in ("cap_seconds", "check_every", "check_episodes", "peer_config", "ours_ppo")
+        "seeds": args.seeds,
+        "cap_seconds": args.cap_seconds,
+        "workers": args.workers,
+        "stop_rule": {
+            "stop_at_success": default.budget.stop_at_success,
+            "stop_at_median_error_mm": default.budget.stop_at_median_error_mm,
+            "validate_every_env_steps": training.VALIDATE_EVERY_ENV_STEPS,
+            "screen_episodes": training.SCREEN_EPISODES,
+            "validation_episodes": training.VALIDATION_EPISODES,
+        },
+        "plain_check": {"every_env_steps": 2048, "episodes": PLAIN_CHECK_EPISODES, "clock": "paused"},
+        "held_out": {"episodes": default.eval_episodes, "seed": default.eval_seed},
+        "ours_ppo": asdict(default.ppo),
+        "tuned_sb3_ppo": asdict(default.sb3.ppo),
     }
+    args.txt.parent.mkdir(parents=True, exist_ok=True)
+    txt = args.txt.open("w")
 
-    ours = ["ppo", "ppo-fast"] if args.fast else ["ppo"]
-    jobs = [(a, s) for s in args.ours_seeds for a in ours]
-    for a in args.peers:
-        seeds = args.off_policy_seeds if a in ("sac", "ddpg") and args.off_policy_seeds else args.peer_seeds
-        jobs += [(a, s) for s in seeds]
-    jobs.sort(key=lambda job: job[1])  # interleaved by seed
-    print(
-        f"machine: nproc {os.cpu_count()}, processor {platform.processor() or platform.machine()!r}, "
-        f"python {platform.python_version()}; load average at start {os.getloadavg()}"
+    def say(line: str = "") -> None:
+        print(line, flush=True)
+        txt.write(line + "\n")
+
+    machine = (
+        f"nproc {os.cpu_count()}, processor {platform.processor() or platform.machine()!r}, "
+        f"python {platform.python_version()}"
     )
-    print(f"settings: {settings}, workers {args.workers}", flush=True)
+    load_start = os.getloadavg()
+    say(f"machine: {machine}; load average at start {tuple(round(x, 2) for x in load_start)}")
+    say(f"settings: {settings}")
     t0 = time.perf_counter()
-    context = multiprocessing.get_context("spawn")
-    results = []
-    with ProcessPoolExecutor(min(args.workers, 2), mp_context=context) as pool:
-        futures = [pool.submit(run, a, s, settings) for a, s in jobs]
-        for future in as_completed(futures):
-            r = future.result()
-            results.append(r)
-            print(
-                f"done {r['algorithm']} seed {r['seed']}: "
-                + ", ".join(
-                    f"{t}: {r['reached'][t]['seconds']:.1f} s" if t in r["reached"] else f"{t}: > cap"
-                    for t in THRESHOLDS
-                ),
-                flush=True,
-            )
-    print(
-        f"wall time of the benchmark {time.perf_counter() - t0:.0f} s; load average at end "
-        f"{os.getloadavg()}\n"
+    records: list[Record] = []
+    with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_job, c, s, t, args.cap_seconds) for c, s, t in jobs]
+        for future in futures:  # in submission order: the log reads as the schedule
+            for r in future.result():
+                records.append(r)
+                say(
+                    f"done {r.contestant} seed {r.seed} to {r.target}: "
+                    f"{_cell(r.seconds, r.reached, '.1f')} s, {_cell(r.env_steps, r.reached)} env steps, "
+                    f"stopped by {r.stopped_by}"
+                )
+    load_end = os.getloadavg()
+    say(
+        f"benchmark wall time {time.perf_counter() - t0:.0f} s; load average at end "
+        f"{tuple(round(x, 2) for x in load_end)}"
     )
 
-    cap = args.cap_seconds
-    print(
-        "| algorithm | seed | s to 0.95 | steps to 0.95 | s to 0.99 | steps to 0.99 | "
-        "confirm success (1000) | confirm median mm |"
+    say("\nTimes are wall seconds: train(spec)'s train_seconds include its validation checks; the plain")
+    say("peer's exclude its checks (their cost is the check columns). Env steps and episodes are training")
+    say("only; check env steps are the checks' (or validations'). Held-out: success, median mm.\n")
+    say(
+        "| contestant | seed | s to 0.99 | env steps | episodes | s to rule | env steps | episodes | "
+        "check env steps (0.99 / rule) | check s (0.99 / rule) | held-out at 0.99 | held-out at rule |"
     )
-    print("|---|---|---|---|---|---|---|---|")
-    for r in sorted(results, key=lambda r: (r["algorithm"] not in OURS, r["algorithm"], r["seed"])):
-        cells = []
-        for t in THRESHOLDS:
-            hit = r["reached"].get(t)
-            cells += (
-                [f"{hit['seconds']:.1f}", str(hit["env_steps"])]
-                if hit
-                else [f"> {cap:.0f}", f"> {r['env_steps']}"]
+    say("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    by = {(r.contestant, r.seed, r.target): r for r in records}
+    for c in contestants:
+        for s in args.seeds:
+            a, b = by[c, s, "0.99"], by[c, s, "rule"]
+            cells = [f"{c} | {s}"]
+            for r in (a, b):
+                cells += [
+                    _cell(r.seconds, r.reached, ".1f"),
+                    _cell(r.env_steps, r.reached),
+                    f"{r.episodes:,}",
+                ]
+            cells.append(f"{a.check_env_steps:,} / {b.check_env_steps:,}")
+            cells.append(
+                " / ".join("in time" if r.check_seconds is None else f"{r.check_seconds:.1f}" for r in (a, b))
             )
-        c = r["confirm"]
-        cells += [f"{c['success_rate']:.3f}", f"{c['median_error_mm']:.2f}"] if c else ["-", "-"]
-        print(f"| {r['algorithm']} | {r['seed']} | " + " | ".join(cells) + " |")
+            cells += [f"{r.held_out_success:.3f}, {r.held_out_median_mm:.2f}" for r in (a, b)]
+            say("| " + " | ".join(cells) + " |")
 
-    print("\n| algorithm | seeds | median s to 0.95 | median s to 0.99 | median steps to 0.99 |")
-    print("|---|---|---|---|---|")
-    medians: dict[str, dict[float, tuple[float, bool]]] = {}
-    for a in [*ours, *args.peers]:
-        runs = [r for r in results if r["algorithm"] == a]
-        medians[a] = {t: _median_time(runs, t, "seconds", cap) for t in THRESHOLDS}
-        steps, steps_censored = _median_time(runs, 0.99, "env_steps", cap)
-        fmt = lambda m: f"> {m[0]:.1f}" if m[1] else f"{m[0]:.1f}"  # noqa: E731
-        print(
-            f"| {a} | {len(runs)} | {fmt(medians[a][0.95])} | {fmt(medians[a][0.99])} | "
-            f"{'> ' if steps_censored else ''}{steps:.0f} |"
-        )
+    say(
+        "\n| contestant | runs | median s to 0.99 | env steps | median s to rule | env steps | "
+        "check env steps to rule |"
+    )
+    say("|---|---|---|---|---|---|---|")
+    medians: dict[tuple[str, str], tuple[float, bool, float, bool]] = {}
+    for c in contestants:
+        cells = [c, str(len(args.seeds))]
+        for t in TARGETS:
+            runs = [by[c, s, t] for s in args.seeds]
+            sec, sec_lb = _median(runs, lambda r: r.seconds)
+            steps, steps_lb = _median(runs, lambda r: r.env_steps)
+            medians[c, t] = (sec, sec_lb, steps, steps_lb)
+            cells += [_cell(sec, not sec_lb, ".1f"), _cell(steps, not steps_lb)]
+        cells.append(f"{statistics.median(by[c, s, 'rule'].check_env_steps for s in args.seeds):,.0f}")
+        say("| " + " | ".join(cells) + " |")
 
-    print()
-    for name in ours:
-        for t in THRESHOLDS:
-            mine, mine_censored = medians[name][t]
-            best = min(args.peers, key=lambda a: medians[a][t][0])
-            peer, peer_censored = medians[best][t]
-            if mine_censored:
-                print(f"{name} {t}: did not reach it within the cap; no ratio")
+    say()
+    for peer in contestants[1:]:
+        for t in TARGETS:
+            ours, ours_lb, ours_steps, _ = medians["ours", t]
+            sec, sec_lb, steps, steps_lb = medians[peer, t]
+            label = f"to {t}: {peer} / ours"
+            if ours_lb:
+                say(f"{label}: ours did not get there within the cap ({args.cap_seconds:.0f} s); no ratio")
                 continue
-            bound = " (lower bound: the best peer never got there within the cap)" if peer_censored else ""
-            print(
-                f"{name} {t}: best peer {best}; {name} / best peer = {mine:.1f} / {peer:.1f} s = "
-                f"{'< ' if peer_censored else ''}{mine / peer:.3f}; speed-up = "
-                f"{'> ' if peer_censored else ''}{peer / mine:.1f}x{bound}"
+            ratio = f"{'> ' if sec_lb else ''}{sec / ours:.1f}"
+            line = f"{label} = {_cell(sec, not sec_lb, '.1f')} / {ours:.1f} s: ours is {ratio}x faster"
+            line += (
+                f" (env steps {_cell(steps, not steps_lb)} / {ours_steps:,.0f} = {steps / ours_steps:.2f})"
             )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"settings": settings, "runs": results}, f, indent=1)
+            if sec_lb:
+                line += f"; the peer never got there within the cap ({args.cap_seconds / ours:.1f}x our time)"
+            verdict = "met" if sec / ours >= 3 else ("not shown" if sec_lb else "not met")
+            say(f"{line}; issue 12's >= 3x: {verdict}")
+
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    out = {"machine": machine, "load_start": load_start, "load_end": load_end, "settings": settings}
+    args.json.write_text(json.dumps(out | {"runs": [asdict(r) for r in records]}, indent=1))
+    txt.close()
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Training to the floors: wall time and held-out accuracy of `train(spec)` on this machine.
 
     python benchmarks/bench_train.py                  # every run below, seed 0
-    python benchmarks/bench_train.py --runs 3d-dass --seeds 0 1 2
+    python benchmarks/bench_train.py --runs 1d-dass 2d-dass 3d-dass 3d-dass-1mm --seeds 0 1 2
 
 Each run is the default job spec (the paper's DASS shaping, the default camera, physics, 5 mm
 tolerance, 1,000 held-out targets) with only what the run's name says changed. Runs go one after
@@ -12,18 +12,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 from dataclasses import asdict
 from typing import Any
 
-from services.learning.ppo import PPOConfig
+from services.learning.configs import PPOConfig
 from services.learning.training import train
 
 RUNS: dict[str, dict[str, Any]] = {
     "1d-dass": {"dimension": 1},
     "2d-dass": {"dimension": 2},
     "3d-dass": {"dimension": 3},
+    # A precision job: 1 mm, stopped when the deterministic policy is there.
+    "3d-dass-1mm": {"dimension": 3, "tolerance_m": 0.001},
     "3d-static": {
         "dimension": 3,
         "shaping": {"reward": "static", "action": "static"},
@@ -32,6 +35,11 @@ RUNS: dict[str, dict[str, Any]] = {
     # Ablations of our PPO choices, one change each from the default.
     "3d-dass-gamma0.99": {"dimension": 3, "ppo": {"gamma": 0.99}},
     "3d-dass-learned-logstd": {"dimension": 3, "ppo": {"log_std_final": None}},
+    # The exploration schedule before "achieved": std 0.6 -> 0.03 over 300k env steps.
+    "3d-dass-scheduled-std": {
+        "dimension": 3,
+        "ppo": {"exploration": "scheduled", "log_std_final": -3.5, "log_std_decay_steps": 300_000},
+    },
     # Our learner with Table 1's hyper-parameters exactly, for the same five minutes.
     "3d-dass-table1": {
         "dimension": 3,
@@ -46,7 +54,9 @@ COLUMNS = (
     "train_seconds",
     "episodes",
     "env_steps",
+    "validation_env_steps",
     "env_steps_per_second",
+    "train_unsettled_moves",
     "stopped_by",
 )
 
@@ -58,7 +68,10 @@ def main() -> None:
     parser.add_argument("--json", help="also write all metrics to this file")
     args = parser.parse_args()
 
-    print(f"machine: {platform.machine()}, {platform.python_version()}; seeds {args.seeds}")
+    print(
+        f"machine: nproc {os.cpu_count()}, {platform.machine()}, python {platform.python_version()}; "
+        f"load average at start {os.getloadavg()}; seeds {args.seeds}"
+    )
     print("| run | seed | " + " | ".join(COLUMNS) + " |")
     print("|---" * (len(COLUMNS) + 2) + "|")
     results = []
@@ -71,7 +84,9 @@ def main() -> None:
             print(f"| {name} | {seed} | " + " | ".join(_fmt(m[c]) for c in COLUMNS) + " |", flush=True)
         if len(per_seed) > 1:
             med = {c: statistics.median(m[c] for m in per_seed) for c in COLUMNS if c != "stopped_by"}
+            med["stopped_by"] = "/".join(sorted({m["stopped_by"] for m in per_seed}))
             print(f"| {name} | median | " + " | ".join(_fmt(med.get(c, "")) for c in COLUMNS) + " |")
+    print(f"load average at end {os.getloadavg()}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

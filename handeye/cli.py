@@ -130,9 +130,12 @@ def _first_line(exc: Exception) -> str:
 
 
 def _spec_from_args(args: argparse.Namespace):
+    from services.recipes import RECIPES, merged
     from services.spec import JobSpec
 
     raw = _read_spec_file(args.spec) if args.spec else {}
+    if getattr(args, "recipe", None):
+        raw = merged(RECIPES[args.recipe], raw)
     for flag, key in (
         ("dimension", "dimension"),
         ("seed", "seed"),
@@ -423,6 +426,7 @@ def _version() -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     from services.learning.experiment import QUICK, Grid
+    from services.recipes import RECIPES
     from services.spec import ALGORITHMS, Budget, CameraRange, CameraSpec, JobSpec, ShapingKind
 
     # The choices, bounds and defaults the spec defines, so the CLI cannot drift from POST /jobs.
@@ -456,6 +460,11 @@ def build_parser() -> argparse.ArgumentParser:
         return "(default: {}; --quick: {})".format(*shown)
 
     t = command("train", "train a policy for one job spec")
+    t.add_argument(
+        "--recipe",
+        choices=list(RECIPES),
+        help="start from this named spec (GET /recipes); --spec and the flags below override it",
+    )
     t.add_argument("--spec", help="job spec JSON file (the body of POST /jobs); the flags below override it")
     t.add_argument("--out", required=True, help="directory for policy.pt, metrics.json, curve.png")
     t.add_argument(

@@ -38,6 +38,7 @@ ALLOWED: dict[str, set[str]] = {
         "services.spec",
     },
     "services.registry": {"services.registry", "services.spec"},
+    "services.recipes": {"services.spec"},  # named job specs: data, validated by the spec
     # The robot side talks to the service over HTTP only: no registry, serving or learning.
     "services.cell": {"services.cell", "services.calibration.fit", "services.task.camera", "services.robot"},
     "worker": {"worker", "services"},

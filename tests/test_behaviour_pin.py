@@ -5,8 +5,9 @@ means to alter learning (defaults, maths, the environment) re-pins it on purpose
 The figures are this machine's (CPU kernels and library versions may change the last bits), the
 machine CI runs on; ``python tests/test_behaviour_pin.py`` prints the values to pin.
 
-Re-pinned on purpose once: moves caught in a servo limit cycle now settle (services/robot/sim.py,
-SETTLE_FALLBACK_STEPS), and this run had one.
+Re-pinned on purpose twice: moves caught in a servo limit cycle now settle (services/robot/sim.py,
+SETTLE_FALLBACK_STEPS), and this run had one; the PPO defaults changed (rollout 1,024, the std
+set by the deterministic policy's precision, the learning rate decayed over 150k env steps).
 """
 
 from __future__ import annotations
@@ -28,12 +29,12 @@ SPEC = {
     "ppo": {"n_envs": 2, "rollout_steps": 128, "epochs": 2},
 }
 PINNED = {
-    "weights_sha256": "8a7d361be2673ad5909e324afd257529eba4f5f69ed1a0d11bb83b9181961f53",
-    "episodes": 105,
+    "weights_sha256": "0a16b220fc1fe160e11e6e11f7e2e574fcee864c7b4e6ae1532a91471827710c",
+    "episodes": 104,
     "env_steps": 1536,
     "success_rate": 1.0,
-    "median_error_mm": 4.321733291681628,
-    "mean_return": 5.611198538307524,
+    "median_error_mm": 4.503338589784084,
+    "mean_return": 5.72420851572539,
 }
 
 

@@ -1,5 +1,8 @@
 """The environment: frames, episodes, physics against kinematics."""
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -17,6 +20,43 @@ def test_registered_env_passes_gymnasiums_checker():
     check_env(env.unwrapped, skip_render_check=True)
     assert env.action_space.shape == (2,)
     assert env.observation_space.shape == (5,)
+
+
+def test_gym_make_takes_spec_fields_as_keywords_and_limits_episodes_to_16_steps():
+    env = gym.make(ENV_ID, dimension=2, sim="kinematic", tolerance_m=1e-9)  # never reached
+    assert env.spec is not None and env.spec.max_episode_steps == 16
+    inner = env.unwrapped
+    assert isinstance(inner, HandEyeEnv)
+    assert inner.job.dimension == 2 and inner.job.tolerance_m == 1e-9
+    env.reset(seed=0)
+    steps, truncated = 0, False
+    while not truncated:
+        *_, truncated, _ = env.step(env.action_space.sample())
+        steps += 1
+    assert steps == 16
+
+
+def test_keywords_override_a_given_spec():
+    env = HandEyeEnv({"dimension": 3, "sim": "kinematic"}, dimension=1)
+    assert env.job.dimension == 1 and env.action_space.shape == (1,)
+
+
+def test_the_previous_action_part_of_the_observation_is_bounded():
+    space = HandEyeEnv({"dimension": 3, "sim": "kinematic"}).observation_space
+    np.testing.assert_array_equal(space.high[3:], [1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(space.low[3:], [-1.0, -1.0, -1.0])
+    assert np.all(np.isinf(space.high[:3]))
+
+
+def test_the_readme_id_makes_the_env_without_an_import():
+    """gym.make("module:Id") imports the module that registers the id: the README's one-liner."""
+    code = (
+        "import gymnasium as gym; "
+        "env = gym.make('services.task.env:HandEye-v0', dimension=1, sim='kinematic'); "
+        "print(env.action_space.shape)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "(1,)"
 
 
 @pytest.mark.parametrize("dimension", [1, 2, 3])

@@ -133,7 +133,10 @@ def learn(
 
 
 class _Bookkeeping(BaseCallback):
-    """Builds our per-episode records from SB3's step locals and calls ``on_rollout``."""
+    """Builds our per-episode records from SB3's step locals and calls ``on_rollout``.
+
+    Reports are made when SB3 starts collecting again, that is after it has updated on what it
+    collected: the stop rule then judges the policy those steps trained, as it does ours."""
 
     def __init__(self, policy: SB3Policy, on_rollout: OnRollout, every_steps: int, max_seconds: float):
         super().__init__()
@@ -145,8 +148,13 @@ class _Bookkeeping(BaseCallback):
         self.ep_return, self.ep_length = np.zeros(n), np.zeros(n, dtype=int)
         self.episodes: list[Episode] = []
         self.steps_since, self.t0 = 0, time.perf_counter()
+        self.keep_going = True
         # The budget's wall time is a limit: checked every step, not only at each report.
         self.deadline_s = self.t0 + self.max_seconds
+
+    def _on_rollout_start(self) -> None:
+        if self.steps_since >= self.every_steps:
+            self._report()
 
     def _on_step(self) -> bool:
         rewards, dones, infos = self.locals["rewards"], self.locals["dones"], self.locals["infos"]
@@ -156,9 +164,12 @@ class _Bookkeeping(BaseCallback):
             self.episodes.append(episode_record(self.ep_return[i], self.ep_length[i], infos[i]))
             self.ep_return[i], self.ep_length[i] = 0.0, 0
         self.steps_since += len(dones)
-        out_of_time = time.perf_counter() >= self.deadline_s
-        if self.steps_since < self.every_steps and not out_of_time:
-            return True
+        if time.perf_counter() >= self.deadline_s:
+            self._report()
+            return False
+        return self.keep_going  # False: the last report asked to stop
+
+    def _report(self) -> None:
         losses = {
             k.removeprefix("train/"): float(v)
             for k, v in self.model.logger.name_to_value.items()
@@ -166,9 +177,8 @@ class _Bookkeeping(BaseCallback):
         }
         rollout = Rollout(self.episodes, self.steps_since, time.perf_counter() - self.t0, losses)
         self.episodes, self.steps_since = [], 0
-        keep_going = self.on_rollout(rollout, self.policy)
+        self.keep_going = self.on_rollout(rollout, self.policy)
         self.t0 = time.perf_counter()
-        return keep_going and not out_of_time
 
 
 def _spaces(n_obs: int, n_act: int) -> tuple[gym.spaces.Box, gym.spaces.Box]:

@@ -30,22 +30,30 @@ class PPOConfig:
     __pydantic_config__ = ConfigDict(extra="forbid")
 
     n_envs: Annotated[int, Field(ge=1, le=256)] = 16  # environments stepped together
-    rollout_steps: Annotated[int, Field(ge=16, le=1 << 20)] = 4096  # Table 1 "target steps" 2^12, all envs
+    # Table 1 "target steps": 2^12, all envs. A quarter of it updates the policy four times as
+    # often for the same optimiser steps per sample: 0.99 at 5 mm in ~11k env steps, not ~30k.
+    rollout_steps: Annotated[int, Field(ge=16, le=1 << 20)] = 1024
     minibatch_size: Annotated[int, Field(ge=1, le=1 << 16)] = 256  # Table 1: 2^6
     epochs: Annotated[int, Field(ge=1, le=100)] = 8  # Table 1 "repeated times" 2^3
     learning_rate: Annotated[float, Field(gt=0, le=1)] = 1e-3  # Table 1: 2^-14, actor and critic
     # Linear decay to learning_rate_final over this many env steps (0: no decay), then constant:
     # a step count, not wall time, so the same spec and seed still give the same model.
     learning_rate_final: Annotated[float, Field(gt=0, le=1)] = 1e-4
-    learning_rate_decay_steps: Annotated[int, Field(ge=0, le=1 << 30)] = 400_000
+    learning_rate_decay_steps: Annotated[int, Field(ge=0, le=1 << 30)] = 150_000
     gamma: Annotated[float, Field(ge=0, le=1)] = 0.9  # Table 1: 0.99
     clip_ratio: Annotated[float, Field(gt=0, le=1)] = 0.2  # Table 1
     hidden: Annotated[int, Field(ge=1, le=1024)] = 128  # Fig. 5
-    # Wide first (std 0.6: the mean is found in ~25k env steps), narrow last (precision).
+    # The policy's std: a ceiling (the std at first, wide enough to find the mean: 0.6) ...
     log_std_init: Annotated[float, Field(ge=-10, le=2)] = -0.5
-    # None: the log-std is learned. A number: it is not learned but moves linearly from
-    # log_std_init to this over log_std_decay_steps env steps (precision comes from low noise).
-    log_std_final: Annotated[float, Field(ge=-10, le=2)] | None = -3.5
+    # ... and a floor (None: the log-std is a parameter PPO learns, from log_std_init).
+    log_std_final: Annotated[float, Field(ge=-10, le=2)] | None = -4.5
+    # How the std moves between the two. "achieved": every 4,096 env steps the deterministic
+    # policy is probed on 64 episodes of the training seed's own, and the std is set so that the
+    # exploration noise moves the tip by exploration_error_ratio x the probe's median miss:
+    # exploration narrows as fast as the policy gets precise, and no faster (a clock knows
+    # neither). "scheduled": linearly over log_std_decay_steps env steps.
+    exploration: Literal["achieved", "scheduled"] = "achieved"
+    exploration_error_ratio: Annotated[float, Field(gt=0, le=10)] = 1.5
     log_std_decay_steps: Annotated[int, Field(ge=1, le=1 << 30)] = 300_000
     advantage: Literal["mc", "gae"] = "mc"  # "mc" is eq. (11), G - V
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
@@ -54,16 +62,9 @@ class PPOConfig:
     max_grad_norm: Annotated[float, Field(gt=0, le=1000)] = 0.5
 
     @classmethod
-    def fast(cls) -> PPOConfig:
-        """The quickest to 0.99 at the 5 mm tolerance (a quarter of the rollout, so the policy is
-        updated four times as often for the same optimiser steps per sample; std 1 at first), at
-        the cost of precision: its median final error stays near 3 mm, where the default's gets
-        under 2."""
-        return cls(rollout_steps=1024, log_std_init=0.0, log_std_decay_steps=200_000)
-
-    @classmethod
     def table1(cls) -> PPOConfig:
         return cls(
+            rollout_steps=4096,
             minibatch_size=64,
             learning_rate=2**-14,
             learning_rate_decay_steps=0,

@@ -74,6 +74,7 @@ def run_episodes(
                     "success": bool(info["success"]),
                     "final_error_m": float(info["ttd_m"]),
                     "steps": int(info["steps"]),
+                    "unsettled_moves": int(info["unsettled_moves"]),
                     "return": float(record["return"]),
                     "joints_rad": info["joints_rad"].tolist(),
                     "tip_base_m": info["tip_base_m"].tolist(),
@@ -134,6 +135,7 @@ def summarise(results: Sequence[Episode]) -> dict[str, Any]:
         "p95_error_mm": float(np.percentile(errors_mm, 95)),
         "max_error_mm": float(errors_mm.max()),
         "mean_steps_to_success": float(steps[success].mean()) if success.any() else None,
+        "unsettled_moves": int(sum(r["unsettled_moves"] for r in results)),
     }
 
 

@@ -43,7 +43,10 @@ class Policy(Actor, Protocol):
 
 # A finished training episode, as every learner reports it. The functional form because
 # "return" is a Python keyword.
-Episode = TypedDict("Episode", {"return": float, "steps": int, "success": bool, "final_error_m": float})
+Episode = TypedDict(
+    "Episode",
+    {"return": float, "steps": int, "success": bool, "final_error_m": float, "unsettled_moves": int},
+)
 
 
 def episode_record(ep_return: float, steps: int, info: dict[str, Any]) -> Episode:
@@ -53,6 +56,7 @@ def episode_record(ep_return: float, steps: int, info: dict[str, Any]) -> Episod
         "steps": int(steps),
         "success": bool(info["success"]),
         "final_error_m": float(info["ttd_m"]),
+        "unsettled_moves": int(info["unsettled_moves"]),
     }
 
 

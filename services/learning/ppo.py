@@ -9,6 +9,7 @@ one thread: on two cores, several torch threads per process slow everything down
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -18,6 +19,7 @@ from torch import nn
 from torch.distributions import Normal
 
 from services.learning.configs import PPOConfig
+from services.learning.evaluation import held_out_targets, run_episodes
 from services.learning.policy import (
     Episode,
     OnRollout,
@@ -30,6 +32,11 @@ from services.learning.policy import (
 from services.learning.policy import Policy as AnyPolicy  # the interface; Policy here is ours
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv
+
+# "achieved" exploration probes the deterministic policy on this many episodes after every this
+# many env steps of rollouts (~10 % more env steps)
+PROBE_EPISODES = 64
+PROBE_EVERY_ENV_STEPS = 4096
 
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
@@ -115,9 +122,17 @@ def learn(
         net.load_state_dict(init.net.state_dict())
         schedule_steps = max(cfg.learning_rate_decay_steps, cfg.log_std_decay_steps)
     net.log_std.requires_grad_(cfg.log_std_final is None)
+    if cfg.log_std_final is not None and cfg.exploration == "achieved":
+        # from scratch: the ceiling; warm-started: the std the policy ended with, within the bounds
+        net.log_std.data.clamp_(cfg.log_std_final, cfg.log_std_init)
     optimiser = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, eps=1e-5)
     policy = Policy(net, spec.model_dump(mode="json"))
 
+    # The deterministic policy's precision, which "achieved" exploration follows, is probed on
+    # targets of the training seed's own (never the validation or held-out ones).
+    probe_targets_m = held_out_targets(spec, PROBE_EPISODES, seed + 7_919)
+    probe_every = max(1, PROBE_EVERY_ENV_STEPS // (horizon * n_env))  # rollouts
+    rollouts = 0
     obs = np.stack([env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)])
     ep_return = np.zeros(n_env)
     ep_length = np.zeros(n_env, dtype=int)
@@ -137,7 +152,7 @@ def learn(
         t0 = time.perf_counter()
         for group in optimiser.param_groups:
             group["lr"] = _learning_rate(cfg, schedule_steps + env_steps)
-        if cfg.log_std_final is not None:
+        if cfg.log_std_final is not None and cfg.exploration == "scheduled":
             frac = min(1.0, (schedule_steps + env_steps) / cfg.log_std_decay_steps)
             net.log_std.data.fill_(cfg.log_std_init + (cfg.log_std_final - cfg.log_std_init) * frac)
         episodes: list[Episode] = []
@@ -177,10 +192,34 @@ def learn(
             v_next = net.value(torch.as_tensor(obs)).numpy()
         b_ret, b_adv = returns_and_advantages(b_rew, b_done, b_val, v_next, cfg)
         losses = _update(net, optimiser, cfg, b_obs, b_act, b_logp, b_ret, b_adv)
-        env_steps += horizon * n_env
-        rollout = Rollout(episodes, horizon * n_env, time.perf_counter() - t0, losses)
+        probe_steps = 0
+        rollouts += 1
+        if cfg.log_std_final is not None and cfg.exploration == "achieved" and rollouts % probe_every == 0:
+            probe = run_episodes(policy, spec, probe_targets_m, seed + 7_919)
+            probe_steps = sum(r["steps"] for r in probe)
+            error_m = float(np.median([r["final_error_m"] for r in probe]))
+            losses["log_std"] = achieved_log_std(cfg, error_m, envs[0])  # the next rollout's
+            losses["probe_median_error_mm"] = error_m * 1000.0
+            net.log_std.data.fill_(losses["log_std"])
+        env_steps += horizon * n_env + probe_steps
+        rollout = Rollout(episodes, horizon * n_env + probe_steps, time.perf_counter() - t0, losses)
         if not on_rollout(rollout, policy):
             return policy
+
+
+def achieved_log_std(cfg: PPOConfig, error_m: float, env: HandEyeEnv) -> float:
+    """The log-std whose noise moves the tip by ``exploration_error_ratio`` x ``error_m`` (the
+    deterministic policy's median miss; the noise's norm over the action's axes), within
+    [log_std_final, log_std_init].
+
+    Why the deterministic miss: noise much wider than what the mean still misses by drowns the
+    reward's signal about that miss, and noise much narrower makes PPO's clipped steps of the mean
+    small. An action unit moves the tip by the action function's gain at the miss's distance, so
+    the std is in the units of the tier the episodes end in."""
+    assert cfg.log_std_final is not None
+    n_act = env.action_space.shape[0]
+    std = cfg.exploration_error_ratio * error_m / (env.action_fn.scale_m(error_m) * math.sqrt(n_act))
+    return float(np.clip(math.log(max(std, 1e-12)), cfg.log_std_final, cfg.log_std_init))
 
 
 def _learning_rate(cfg: PPOConfig, env_steps: int) -> float:

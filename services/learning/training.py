@@ -3,9 +3,11 @@
 The learning curves are the paper's: success rate per window of 20 episodes (1-D, 2-D) or 50
 (3-D, Figs. 6-9) with a moving-average smoothing, and mean return per window (Fig. 10). Training
 stops at the first of: the episode budget, the wall-time budget, a caller's stop request, or
-held-out success reaching ``budget.stop_at_success`` with the held-out median final error within
-``budget.stop_at_median_error_mm`` (checked on a separate validation seed whenever the rolling
-training success gets there).
+the stop rule: the deterministic policy (the one a job registers, not the noisy training episodes)
+reaching ``budget.stop_at_success`` with a median final error within ``budget.stop_at_median_error_mm``
+on validation targets. Every ``VALIDATE_EVERY_ENV_STEPS`` it is screened on ``SCREEN_EPISODES``
+targets; a passing screen is confirmed on ``VALIDATION_EPISODES`` others. Both target sets come
+from seeds of their own, never the held-out evaluation's.
 """
 
 from __future__ import annotations
@@ -20,15 +22,17 @@ import numpy as np
 
 from services.learning import baselines, ppo
 from services.learning.configs import PPOConfig, SB3Config
-from services.learning.evaluation import evaluate, summarise
+from services.learning.evaluation import evaluate, held_out_targets, run_episodes, summarise
 from services.learning.policy import Episode, OnRollout, Policy, Rollout
 from services.learning.warm_start import WarmStartMismatch, warm_start_problem
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv
 
 SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve
+VALIDATE_EVERY_ENV_STEPS = 4096  # a rollout of ours: the screen costs ~15 % of the env steps
+SCREEN_EPISODES = 100
 VALIDATION_EPISODES = 500
-ROLLING_EPISODES = 500  # rolling training success is over this many latest episodes
+ROLLING_EPISODES = 500  # rolling training success (progress only) is over this many latest episodes
 
 ProgressFn = Callable[[dict[str, Any]], None]
 
@@ -105,8 +109,29 @@ def train(
     budget = spec.budget
     episodes: list[Episode] = []
     rolling: deque[Episode] = deque(maxlen=ROLLING_EPISODES)
-    state: dict[str, Any] = {"env_steps": 0, "stopped_by": "max_episodes", "validation": None}
+    state: dict[str, Any] = {
+        "env_steps": 0,
+        "validation_env_steps": 0,
+        "validations": 0,
+        "next_validation": VALIDATE_EVERY_ENV_STEPS,
+        "stopped_by": "max_episodes",
+        "validation": None,
+    }
     t_start = time.perf_counter()
+
+    def validate(live: Policy, episodes: int, seed: int) -> dict[str, Any]:
+        results = run_episodes(live, spec, held_out_targets(spec, episodes, seed), seed)
+        state["validation_env_steps"] += sum(r["steps"] for r in results)
+        state["validations"] += 1
+        return summarise(results)
+
+    def passes_stop_rule(live: Policy) -> bool:
+        screen = validate(live, SCREEN_EPISODES, spec.eval_seed + 1)
+        state["validation"] = screen
+        if not _good_enough(screen, budget):
+            return False
+        state["validation"] = validate(live, VALIDATION_EPISODES, spec.eval_seed + 2)
+        return _good_enough(state["validation"], budget)
 
     def on_rollout(rollout: Rollout, live: Policy) -> bool:
         episodes.extend(rollout.episodes)
@@ -114,7 +139,7 @@ def train(
         state["env_steps"] += rollout.env_steps
         elapsed = time.perf_counter() - t_start
         if progress is not None:
-            progress(_progress(episodes, rolling, state["env_steps"], elapsed, budget, rollout))
+            progress(_progress(episodes, rolling, state, elapsed, budget, rollout))
         if len(episodes) >= budget.max_episodes:
             state["stopped_by"] = "max_episodes"
             return False
@@ -124,14 +149,9 @@ def train(
         if should_stop is not None and should_stop():
             state["stopped_by"] = "cancelled"
             return False
-        if (
-            budget.stop_at_success is not None
-            and len(rolling) == rolling.maxlen
-            and _good_enough(summarise(list(rolling)), budget)
-        ):
-            check = evaluate(live, spec, VALIDATION_EPISODES, spec.eval_seed + 1)
-            state["validation"] = check
-            if _good_enough(check, budget):
+        if budget.stop_at_success is not None and state["env_steps"] >= state["next_validation"]:
+            state["next_validation"] = state["env_steps"] + VALIDATE_EVERY_ENV_STEPS
+            if passes_stop_rule(live):
                 state["stopped_by"] = "stop_at_success"
                 return False
         return True
@@ -151,11 +171,14 @@ def train(
         "episodes": len(episodes),
         "env_steps": state["env_steps"],
         "env_steps_per_second": state["env_steps"] / train_seconds,
+        "validation_env_steps": state["validation_env_steps"],
+        "validations": state["validations"],
         "stopped_by": state["stopped_by"],
         "validation": state["validation"],
         "mean_return": float(returns.mean()) if len(returns) else 0.0,
         "return_variance": float(returns.var()) if len(returns) else 0.0,
         "train_accuracy": _success_rate(episodes),
+        "train_unsettled_moves": int(sum(e["unsettled_moves"] for e in episodes)),
         "final_rolling_success": _success_rate(rolling),
         "success_window": window,
         "algorithm": spec.algorithm,
@@ -189,7 +212,7 @@ def _good_enough(summary: dict[str, Any], budget) -> bool:
     return limit_mm is None or summary["median_error_mm"] <= limit_mm
 
 
-def _progress(episodes, rolling, env_steps, elapsed, budget, rollout) -> dict[str, Any]:
+def _progress(episodes, rolling, state, elapsed, budget, rollout) -> dict[str, Any]:
     n = len(episodes)
     rate = n / elapsed if elapsed > 0 else 0.0
     eta = budget.max_seconds - elapsed
@@ -197,8 +220,11 @@ def _progress(episodes, rolling, env_steps, elapsed, budget, rollout) -> dict[st
         eta = min(eta, (budget.max_episodes - n) / rate)
     return {
         "episodes": n,
-        "env_steps": env_steps,
+        "env_steps": state["env_steps"],
         "rolling_success": _success_rate(rolling),
+        # the latest stop-rule check of the deterministic policy (None before the first)
+        "validation_success": (state["validation"] or {}).get("success_rate"),
+        "validation_median_error_mm": (state["validation"] or {}).get("median_error_mm"),
         "mean_return": float(np.mean([e["return"] for e in rolling])) if rolling else 0.0,
         "elapsed_s": elapsed,
         "eta_s": max(0.0, eta),

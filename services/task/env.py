@@ -22,7 +22,7 @@ import numpy as np
 
 from services.robot import kinematics, workspace
 from services.robot.geometry import geometry_record
-from services.robot.sim import UR10Sim
+from services.robot.sim import MAX_STEPS, UR10Sim
 from services.spec import CameraRange, JobSpec
 from services.task.camera import CameraPose
 from services.task.shaping import ActionFunction, RewardFunction
@@ -99,13 +99,22 @@ class HandEyeEnv(gym.Env):
     observation_space: gym.spaces.Box
     metadata = {"render_modes": []}
 
-    def __init__(self, spec: JobSpec | dict[str, Any] | None = None):
-        self.job = spec if isinstance(spec, JobSpec) else JobSpec.model_validate(spec or {})
+    def __init__(self, spec: JobSpec | dict[str, Any] | None = None, **fields: Any):
+        """``spec`` is a job spec (or its JSON); ``fields`` are spec fields over it, so that
+        ``gym.make("HandEye-v0", dimension=2, sim="kinematic")`` works as well."""
+        if isinstance(spec, JobSpec) and not fields:
+            self.job = spec
+        else:
+            raw = spec.model_dump(mode="json") if isinstance(spec, JobSpec) else dict(spec or {})
+            self.job = JobSpec.model_validate(raw | fields)
         self.box_lo_m, self.box_hi_m = target_box(self.job)
         self.free_axes = free_axes(self.box_lo_m, self.box_hi_m)
         n_act = len(self.free_axes)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), dtype=np.float32)
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3 + n_act,), dtype=np.float32)
+        # The seen error in action units (unbounded: a far target is many units away), then the
+        # previous action, which is in [-1, 1].
+        bound = np.concatenate([np.full(3, np.inf), np.ones(n_act)]).astype(np.float32)
+        self.observation_space = gym.spaces.Box(-bound, bound, dtype=np.float32)
 
         self.reward_fn = RewardFunction(self.job.shaping, self.job.tolerance_m)
         self.action_fn = ActionFunction(self.job.shaping, self.box_lo_m, self.box_hi_m, self.free_axes)
@@ -139,6 +148,7 @@ class HandEyeEnv(gym.Env):
         self.ttd_m = _distance(self.target_m, self.tip_m)
         self.prev_action = np.zeros(self.action_space.shape, dtype=np.float32)
         self.steps = 0
+        self.unsettled_moves = 0
         return self._observe(), self._info(success=self.ttd_m <= self.job.tolerance_m)
 
     def step(self, action):
@@ -152,6 +162,9 @@ class HandEyeEnv(gym.Env):
             info_extra["ik_error"] = str(exc)
         if self._physics:
             info_extra["substeps"] = self.sim.move_to(q_goal)
+            # a move still under way after MAX_STEPS: counted, never a silent residual error
+            info_extra["settled"] = info_extra["substeps"] < MAX_STEPS
+            self.unsettled_moves += not info_extra["settled"]
         else:
             self.sim.set_joints(q_goal)
         self.tip_m = self.sim.tip_base_m()
@@ -190,6 +203,7 @@ class HandEyeEnv(gym.Env):
             "tip_base_m": self.tip_m.copy(),
             "target_base_m": self.target_m.copy(),
             "steps": self.steps,
+            "unsettled_moves": self.unsettled_moves,  # this episode's, so far
         }
 
 
@@ -205,4 +219,7 @@ def _distance(a_m: np.ndarray, b_m: np.ndarray) -> float:
     return math.sqrt(d @ d)
 
 
-gym.register(ENV_ID, entry_point="services.task.env:HandEyeEnv")
+# gymnasium's TimeLimit at the default spec's episode length (Table 1: 16 steps). The environment
+# truncates at its spec's max_steps itself; a spec with another max_steps passes the same number
+# as gym.make's max_episode_steps.
+gym.register(ENV_ID, entry_point="services.task.env:HandEyeEnv", max_episode_steps=16)

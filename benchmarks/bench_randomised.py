@@ -1,0 +1,69 @@
+"""The randomised-camera recipe, measured: trained by ``train(spec)`` to its stop rule, then judged
+on unseen camera placements in its range (+-20 deg, +-10 cm) x targets, at its own tolerance.
+
+    python benchmarks/bench_randomised.py --seeds 0 1 2              # 200 placements x 20 targets
+
+The placements come from a seed no training or validation uses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+
+import torch
+
+from services.learning.evaluation import evaluate_placements
+from services.learning.training import train
+from services.recipes import recipe_spec
+
+COLUMNS = ("train_seconds", "env_steps", "validation_env_steps", "stopped_by")
+JUDGED = ("success_rate", "median_error_mm", "p95_error_mm", "placement_success_min")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--placements", type=int, default=200)
+    parser.add_argument("--targets", type=int, default=20)
+    parser.add_argument("--placement-seed", type=int, default=2_000_003)
+    parser.add_argument("--json", help="also write every run to this file")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(
+        f"machine: nproc {os.cpu_count()}, {platform.machine()}, python {platform.python_version()}; "
+        f"load average at start {os.getloadavg()}"
+    )
+    print("| seed | " + " | ".join(COLUMNS + JUDGED) + " |\n" + "|---" * (len(COLUMNS + JUDGED) + 1) + "|")
+    runs = []
+    for seed in args.seeds:
+        spec = recipe_spec("randomised-camera", {"seed": seed})
+        assert spec.camera.randomise is not None
+        result = train(spec)
+        judged = evaluate_placements(
+            result.policy, spec, spec.camera.randomise, args.placements, args.targets, args.placement_seed
+        )
+        runs.append({"seed": seed, "metrics": result.metrics, "placements": judged})
+        cells = [result.metrics[c] for c in COLUMNS] + [judged[c] for c in JUDGED]
+        print(f"| {seed} | " + " | ".join(_fmt(v) for v in cells) + " |", flush=True)
+    for key in ("train_seconds", "env_steps"):
+        print(f"median {key}: {_fmt(statistics.median(r['metrics'][key] for r in runs))}")
+    for key in ("success_rate", "median_error_mm"):
+        print(f"median {key} on placements: {_fmt(statistics.median(r['placements'][key] for r in runs))}")
+    print(f"load average at end {os.getloadavg()}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(runs, f, indent=1)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.3f}" if abs(v) < 10 else f"{v:,.0f}"
+    return f"{v:,}" if isinstance(v, int) else str(v)
+
+
+if __name__ == "__main__":
+    main()

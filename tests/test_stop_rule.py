@@ -1,0 +1,74 @@
+"""The stop rule judges the deterministic policy on validation targets; "achieved" exploration
+follows the deterministic policy's precision; moves that do not settle are counted."""
+
+import math
+
+import numpy as np
+import pytest
+
+from services.learning import ppo
+from services.learning.configs import PPOConfig
+from services.learning.training import train
+from services.spec import JobSpec
+from services.task.env import HandEyeEnv
+
+
+@pytest.mark.parametrize("tolerance_m", [0.005, 0.001])
+def test_a_1d_job_stops_by_the_stop_rule_and_holds_on_held_out_targets(tolerance_m):
+    spec = {
+        "dimension": 1,
+        "sim": "kinematic",
+        "tolerance_m": tolerance_m,
+        "eval_episodes": 300,
+        "budget": {"max_seconds": 120},
+    }
+    m = train(spec).metrics
+    assert m["stopped_by"] == "stop_at_success"
+    assert m["validation"]["episodes"] == 500  # the screen passed and was confirmed
+    assert m["validation"]["success_rate"] >= 0.99 and m["validation"]["median_error_mm"] <= 2.0
+    assert m["validations"] >= 1 and m["validation_env_steps"] > 0
+    assert m["success_rate"] >= 0.98  # held-out targets the stop rule never saw
+    assert m["median_error_mm"] <= tolerance_m * 1000
+
+
+def test_without_a_stop_rule_no_validation_runs():
+    spec = {"dimension": 1, "sim": "kinematic", "budget": {"max_episodes": 300, "stop_at_success": None}}
+    m = train(spec).metrics
+    assert m["stopped_by"] == "max_episodes"
+    assert m["validations"] == 0 and m["validation_env_steps"] == 0 and m["validation"] is None
+
+
+def test_achieved_std_is_the_miss_over_the_gain_within_its_bounds():
+    cfg = PPOConfig()
+    env = HandEyeEnv({"dimension": 3, "sim": "kinematic"})
+    gain_m = env.action_fn.scale_m(0.002)  # the nearest DASS tier: 12.5 mm a unit
+    std = cfg.exploration_error_ratio * 0.002 / (gain_m * math.sqrt(3))
+    assert ppo.achieved_log_std(cfg, 0.002, env) == pytest.approx(math.log(std))
+    assert ppo.achieved_log_std(cfg, 0.5, env) == cfg.log_std_init  # far off: the ceiling
+    assert ppo.achieved_log_std(cfg, 1e-7, env) == cfg.log_std_final  # spot on: the floor
+
+
+def test_the_learner_sets_its_std_from_the_deterministic_probe():
+    spec = JobSpec.model_validate({"dimension": 2, "sim": "kinematic"})
+    envs = [HandEyeEnv(spec) for _ in range(spec.ppo.n_envs)]
+    seen: list[dict] = []
+
+    def on_rollout(rollout, live):
+        seen.append(rollout.losses)
+        return len(seen) < 3 * ppo.PROBE_EVERY_ENV_STEPS // spec.ppo.rollout_steps
+
+    ppo.learn(spec, envs, on_rollout)
+    probed = [losses for losses in seen if "probe_median_error_mm" in losses]
+    assert len(probed) == 3  # every PROBE_EVERY_ENV_STEPS
+    for losses in probed:
+        expected = ppo.achieved_log_std(spec.ppo, losses["probe_median_error_mm"] / 1000, envs[0])
+        assert losses["log_std"] == pytest.approx(expected, abs=1e-6)
+
+
+def test_physics_steps_say_whether_the_move_settled_and_episodes_count_the_ones_that_did_not():
+    env = HandEyeEnv({"dimension": 3})
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(3))
+    assert info["settled"] is True and info["unsettled_moves"] == 0
+    m = train({"dimension": 1, "budget": {"max_episodes": 40, "stop_at_success": None}}).metrics
+    assert m["train_unsettled_moves"] == 0 and m["unsettled_moves"] == 0
