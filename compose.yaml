@@ -107,7 +107,7 @@ services:
       retries: 5
     # `docker compose down` (or stop, or a new image) sends SIGTERM, then SIGKILL after this long.
     # On SIGTERM a worker finishes its running job (RQ's warm shutdown) and takes no other; the
-    # process then exits up to 60 s later (RQ's pubsub thread). 12m covers a job of the default
+    # process then exits within seconds. 12m covers a job of the default
     # budget (budget.max_seconds 600 s) with its evaluation, recording and calibration, and that
     # exit. A longer job is killed at 12m: at the next `up` it fails with the reason, or runs again
     # from the start if its spec has "retries": 1. `docker compose down -t 30` stops sooner the

@@ -270,8 +270,8 @@ def test_second_worker_death_fails_a_retried_job_with_the_reason(service):
 def test_sigterm_lets_the_running_job_finish_and_a_second_sigterm_stops_it(service):
     """docs/operations.md: a worker stopped with SIGTERM mid-job finishes that job first (RQ's warm
     shutdown) and takes no other; a second SIGTERM ends it at once, and its job fails saying the
-    worker was shut down. (How long the process then takes to exit is RQ's pubsub thread, up to
-    60 s: the compose section's known limit, not waited for here.)"""
+    worker was shut down. The warm one then exits within seconds (RQ's command listener, which
+    SIGTERM joins, once slept 60 s between wake-ups: worker/__main__.py wakes it every second)."""
     base = service.base_url
     workers = live(service, 2)
     try:
@@ -305,6 +305,7 @@ def test_sigterm_lets_the_running_job_finish_and_a_second_sigterm_stops_it(servi
         assert order == sorted(order), lines[-20:]
         assert get_job(base, waiting)["status"] == "queued"  # neither took it
         assert httpx.post(f"{base}/jobs/{waiting}/cancel", headers=AUTH).status_code == 200
+        assert warm.wait(timeout=30) == 0  # exited on its own, not at the 60 s listener wake-up
     finally:
         kill_all(workers)
 

@@ -30,6 +30,19 @@ from worker.tasks import run_job  # noqa: E402,F401  (torch and MuJoCo load now,
 log = logging.getLogger("handeye.worker")
 
 
+class Worker(SimpleWorker):
+    """RQ's SimpleWorker, its command listener woken every second instead of every 60: on SIGTERM
+    RQ joins that thread, and redis-py's join waits for the thread's next wake-up, so an idle
+    worker took up to 60 s to exit (and a compose grace period had to allow for it)."""
+
+    def subscribe(self) -> None:
+        self.pubsub = self.connection.pubsub()
+        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+        self.pubsub_thread = self.pubsub.run_in_thread(
+            sleep_time=1, daemon=True, exception_handler=self._pubsub_exception_handler
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m worker", description=__doc__.split("\n")[0])
     parser.add_argument("--burst", action="store_true", help="exit once the queue is empty")
@@ -46,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     reaper.start()
     name = f"handeye.{socket.gethostname()}.{os.getpid()}.{uuid.uuid4().hex[:6]}"
     log.info("worker starting", extra={"worker": name, "queue": settings.queue_name})
-    worker = SimpleWorker([queue], connection=connection, name=name)
+    worker = Worker([queue], connection=connection, name=name)
     try:
         worker.work(burst=args.burst, logging_level=settings.log_level.upper(), with_scheduler=False)
     finally:
