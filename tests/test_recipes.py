@@ -45,3 +45,12 @@ def test_cli_train_starts_from_the_recipe_and_the_spec_file_wins(tmp_path):
     assert spec.camera.randomise is not None
     assert spec.camera.randomise.rotation_deg == 5.0 and spec.camera.randomise.position_m == 0.1
     assert spec.budget.max_seconds == RECIPES["randomised-camera"]["budget"]["max_seconds"]
+
+
+def test_a_recipe_as_served_is_a_job_body_the_api_takes(client):
+    spec = client.get("/recipes/randomised-camera").json()
+    spec["budget"]["max_episodes"] = 64  # the test service's ceiling is below the default's 2^20
+    job = client.post("/jobs", json=spec)
+    assert job.status_code == 202, job.text
+    assert client.get(f"/jobs/{job.json()['id']}").json()["spec"]["tolerance_m"] == 0.002
+    assert client.post(f"/jobs/{job.json()['id']}/cancel").status_code == 200
