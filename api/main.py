@@ -9,26 +9,33 @@ settings ask for them, so the OpenAPI declares exactly what each operation check
 from __future__ import annotations
 
 import logging
+import os
 from contextlib import asynccontextmanager
 from typing import Any
 
-import torch
-from fastapi import Depends, FastAPI
-from fastapi.params import Depends as Dependency
+# Before torch starts its thread pool: request threads (and /predict's batcher) each run one small
+# MLP, so every one of them gets one compute thread; set_num_threads() would reach only the
+# thread that calls it.
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from api import errors
-from api.deps import ApiKeyDep, policy_file_problem
-from api.limits import BodySizeLimit
-from api.rate_limits import ClientLimits
-from api.responses import RATE_LIMITED, UNAUTHORIZED, Responses
-from api.routes import act, calibrations, health, jobs, models, predict, recipes
-from services.registry.db import make_engine, make_sessionmaker, redacted
-from services.registry.migrate import upgrade
-from services.registry.trained_models import WeightsGuard
-from services.serving.predict import PolicyCache
-from services.settings import Settings, get_settings
-from worker.queue import job_queue, redis_connection
-from worker.reaper import Reaper
+import torch  # noqa: E402
+from fastapi import Depends, FastAPI  # noqa: E402
+from fastapi.params import Depends as Dependency  # noqa: E402
+
+from api import errors  # noqa: E402
+from api.deps import ApiKeyDep, policy_file_problem  # noqa: E402
+from api.limits import BodySizeLimit  # noqa: E402
+from api.rate_limits import ClientLimits  # noqa: E402
+from api.responses import RATE_LIMITED, UNAUTHORIZED, Responses  # noqa: E402
+from api.routes import act, calibrations, health, jobs, models, predict, recipes  # noqa: E402
+from services.registry.db import make_engine, make_sessionmaker, redacted  # noqa: E402
+from services.registry.migrate import upgrade  # noqa: E402
+from services.registry.trained_models import WeightsGuard  # noqa: E402
+from services.serving.predict import PolicyCache  # noqa: E402
+from services.settings import Settings, get_settings  # noqa: E402
+from worker.queue import job_queue, redis_connection  # noqa: E402
+from worker.reaper import Reaper  # noqa: E402
 
 log = logging.getLogger("handeye.api")
 

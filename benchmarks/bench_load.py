@@ -1,28 +1,39 @@
-"""Load on a whole service: many concurrent ``/predict`` clients, then a burst of jobs through workers.
+"""Load on a whole service: many concurrent ``/predict`` clients, big batches, then a burst of jobs
+through workers.
 
-    python benchmarks/bench_load.py [--clients 50] [--seconds 60] [--jobs 20] [--workers 2]
+    python benchmarks/bench_load.py [--clients 50] [--seconds 60] [--batch 256] [--jobs 20]
+        [--workers 2] [--model 3d|1d] [--api-workers 1]
 
 It starts everything it measures and stops it afterwards: a throwaway redis-server on a free
-port, the API (uvicorn) and the workers as subprocesses, a fresh SQLite registry in a temporary
-directory; nothing listens beyond 127.0.0.1 and no other Redis is touched. Bounded: at most 64
-clients, 300 s of load and 50 jobs.
+port, the API (uvicorn, as ``handeye serve`` runs it; ``--api-workers N`` runs N API processes)
+and the workers as subprocesses, a fresh SQLite registry in a temporary directory; nothing listens
+beyond 127.0.0.1 and no other Redis is touched. Bounded: at most 64 clients, 300 s of load, 50
+batches and 50 jobs.
 
-1. One small job trains the model that ``/predict`` serves (and warms the workers up).
+1. One job trains the model that ``/predict`` serves (and warms the workers up): ``3d`` (the
+   default) a 3-D physics model by ``PPOConfig.fast()``'s recipe to 0.99 held-out success (tens of
+   seconds), ``1d`` the tests' ``SMALL_JOB`` (1-D kinematic). A few requests then warm the model.
 2. ``--clients`` threads call ``GET /predict`` back to back for ``--seconds``, each with targets
    spread over the model's box: every non-200 answer or transport error counts as an error;
    latency percentiles are over the successful ones.
-3. ``--jobs`` small jobs are submitted at once and drained by ``--workers`` workers: each must
-   succeed, exactly once (attempt 1, one "job started" log line, one model).
+3. ``--batch-requests`` ``POST /predict`` of ``--batch`` targets each, one after another (0
+   skips): their latency.
+4. ``--jobs`` small jobs are submitted at once and drained by ``--workers`` workers (0 skips):
+   each must succeed, exactly once (attempt 1, one "job started" log line, one model).
 
+Besides times it reports counts no machine changes: env steps a target (the answers' ``steps``)
+and, from the API's batcher at shutdown (one API process only), requests, rounds and policy calls.
 Prints a human summary and one JSON line; exits non-zero if any promise was broken.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
+import signal
 import socket
 import subprocess
 import sys
@@ -35,17 +46,30 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from services.task.camera import CameraPose
-
 REPO = Path(__file__).resolve().parents[1]
-# Run as a script, only benchmarks/ is on the path; tests/jobs.py is under the repository root.
+# Run as a script, only benchmarks/ is on the path; tests/jobs.py is under the repository root, and
+# the services, the API and the workers are this checkout's (the API subprocess runs this script),
+# not whichever one the environment has installed.
 sys.path.insert(0, str(REPO))
+from services.task.camera import CameraPose  # noqa: E402
+
 # The tests' jobs: the burst is of TINY_JOB (a few seconds: it measures the queue and the workers,
-# not learning); the served model is SMALL_JOB's (trained long enough that most predict episodes
+# not learning); ``--model 1d`` serves SMALL_JOB's (trained long enough that most predict episodes
 # end before max_steps).
 from tests.jobs import SMALL_JOB, TINY_JOB  # noqa: E402
 
-MAX_CLIENTS, MAX_SECONDS, MAX_JOBS = 64, 300.0, 50
+# The default served model: 3-D, physics, the paper's DASS shaping, trained by PPOConfig.fast()'s
+# recipe until 0.99 of 200 held-out targets are reached (median error ~4 mm, ~10 steps a target).
+SERVED_3D_JOB = {
+    "dimension": 3,
+    "sim": "physics",
+    "budget": {"max_seconds": 240, "stop_at_success": 0.99, "stop_at_median_error_mm": None},
+    "eval_episodes": 200,
+    "ppo": {"rollout_steps": 1024, "log_std_init": 0.0, "log_std_decay_steps": 200_000},
+}
+SERVED_JOBS = {"3d": SERVED_3D_JOB, "1d": SMALL_JOB}
+
+MAX_CLIENTS, MAX_SECONDS, MAX_JOBS, MAX_BATCHES = 64, 300.0, 50, 50
 FINAL = {"succeeded", "failed", "cancelled"}
 
 
@@ -78,8 +102,9 @@ def machine() -> dict:
 class Stack:
     """redis-server, the API and the workers, on loopback, in a temporary directory."""
 
-    def __init__(self, workdir: Path, workers: int):
-        self.workdir = workdir
+    def __init__(self, workdir: Path, workers: int, api_workers: int = 1):
+        self.workdir, self.api_workers = workdir, api_workers
+        self.counts_path = workdir / "predict_counts.json"
         redis_port, self.api_port = free_port(), free_port()
         self.base_url = f"http://127.0.0.1:{self.api_port}"
         self.env = {
@@ -106,10 +131,17 @@ class Stack:
                 "no",
             ],
         )
-        self._spawn(
-            "api",
-            [sys.executable, "-m", "handeye", "serve", "--host", "127.0.0.1", "--port", str(self.api_port)],
+        # The schema first: N API processes would otherwise each migrate the fresh database at once.
+        subprocess.run(
+            [sys.executable, "-m", "handeye", "db", "upgrade"],
+            cwd=REPO,
+            env=self.env,
+            check=True,
+            capture_output=True,
         )
+        serve = [str(self.api_port), str(api_workers), str(self.counts_path)]
+        self._spawn("api", [sys.executable, str(Path(__file__).resolve()), "serve-api", *serve])
+        self.api_pid = self.procs[-1].pid
         for i in range(workers):
             self._spawn(f"worker{i}", [sys.executable, "-m", "worker"])
         self._wait_healthy(workers)
@@ -144,6 +176,79 @@ class Stack:
             except subprocess.TimeoutExpired:
                 proc.kill()
 
+    def predict_counts(self, model_id: str) -> dict | None:
+        """What the API's batcher for ``model_id`` has done so far (``Counts``), asked of the API
+        process by SIGUSR1 (None: several API processes, or a version without a batcher)."""
+        if self.api_workers > 1:
+            return None
+        self.counts_path.unlink(missing_ok=True)
+        os.kill(self.api_pid, signal.SIGUSR1)
+        deadline = time.monotonic() + 10
+        while not self.counts_path.exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        counts = json.loads(self.counts_path.read_text()) if self.counts_path.exists() else {}
+        return counts.get(model_id)
+
+
+def cpu_seconds(pid: int) -> float:
+    """CPU time (user + system) a process and its live descendants have used, from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:  # gone, or no /proc
+        return 0.0
+    own = (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return own + sum(cpu_seconds(int(c)) for c in children)
+
+
+def serve_api(port: int, api_workers: int, counts_path: Path) -> None:
+    """The API as ``handeye serve`` runs it; with one process, on SIGUSR1 it writes what each
+    loaded model's batcher has done to ``counts_path``."""
+    import uvicorn
+
+    from api.main import create_app
+    from services.settings import configure_logging, get_settings
+
+    configure_logging(get_settings())
+    if api_workers > 1:
+        uvicorn.run(
+            "api.main:create_app",
+            factory=True,
+            host="127.0.0.1",
+            port=port,
+            workers=api_workers,
+            log_config=None,
+        )
+        return
+    app = create_app()
+    signal.signal(signal.SIGUSR1, lambda *_: write_counts(app, counts_path))
+    uvicorn.run(app, host="127.0.0.1", port=port, log_config=None)
+
+
+def write_counts(app, counts_path: Path) -> None:
+    # getattr: the same script also measures a version from before the batcher, for comparison.
+    loaded = getattr(getattr(app.state, "policies", None), "loaded", list)
+    counts = {m.model_id: dataclasses.asdict(m.batcher.counts) for m in loaded() if hasattr(m, "batcher")}
+    partial = counts_path.with_suffix(".part")
+    partial.write_text(json.dumps(counts))
+    partial.rename(counts_path)  # whole or not at all for the reader
+
+
+def counted(before: dict | None, after: dict | None) -> dict | None:
+    """What the batcher did between two ``predict_counts``, with its ratios."""
+    if before is None or after is None:
+        return None
+    d = {k: after[k] - before[k] for k in after}
+    if not d["requests"]:
+        return d
+    return d | {
+        "requests_per_round": round(d["requests"] / d["rounds"], 2),
+        "policy_calls_per_request": round(d["policy_calls"] / d["requests"], 3),
+        "policy_calls_per_target": round(d["policy_calls"] / d["targets"], 3),
+        "env_steps_per_target": round(d["env_steps"] / d["targets"], 2),
+    }
+
 
 def wait_final(base: str, job_ids: list[str], timeout_s: float) -> list[dict]:
     deadline = time.monotonic() + timeout_s
@@ -155,26 +260,48 @@ def wait_final(base: str, job_ids: list[str], timeout_s: float) -> list[dict]:
             time.sleep(1)
 
 
-def predict_load(base: str, model: dict, clients: int, seconds: float) -> dict:
+def model_targets(model: dict, n: int, seed: int) -> list[list[float]]:
+    """``n`` targets spread over the model's box, as its camera sees them."""
     lo, hi = np.array(model["target_box_base_m"]["lo"]), np.array(model["target_box_base_m"]["hi"])
     camera = CameraPose.from_quaternion(**model["camera_pose_base"])
+    return [camera.to_camera(p).tolist() for p in np.random.default_rng(seed).uniform(lo, hi, (n, 3))]
+
+
+def warm_up(base: str, model: dict, clients: int) -> None:
+    """Load the model and build its environments, as a warm service has them."""
+    with httpx.Client(base_url=base, timeout=60) as http:
+        body = {
+            "model_id": model["id"],
+            "targets_cam_m": model_targets(model, max(clients, 64), seed=1_000_000),
+        }
+        http.post("/predict", json=body).raise_for_status()
+        for target in body["targets_cam_m"][:5]:
+            params = {"model_id": model["id"], "target": ",".join(map(str, target))}
+            http.get("/predict", params=params).raise_for_status()
+
+
+def predict_load(
+    base: str, model: dict, clients: int, seconds: float, api_pid: int, mode: str = "policy"
+) -> dict:
     latencies: list[list[float]] = [[] for _ in range(clients)]
+    steps: list[list[int]] = [[] for _ in range(clients)]
     errors: list[list[str]] = [[] for _ in range(clients)]
     start = threading.Barrier(clients + 1)
     stop_at = [0.0]
 
     def client(i: int) -> None:
-        rng = np.random.default_rng(i)
-        targets = [",".join(f"{c:.6f}" for c in camera.to_camera(p)) for p in rng.uniform(lo, hi, (256, 3))]
+        targets = [",".join(f"{c:.6f}" for c in p) for p in model_targets(model, 256, seed=i)]
         with httpx.Client(base_url=base, timeout=30) as http:
             start.wait()
             n = 0
             while time.perf_counter() < stop_at[0]:
                 t0 = time.perf_counter()
                 try:
-                    r = http.get("/predict", params={"model_id": model["id"], "target": targets[n % 256]})
+                    params = {"model_id": model["id"], "target": targets[n % 256], "mode": mode}
+                    r = http.get("/predict", params=params)
                     if r.status_code == 200:
                         latencies[i].append(time.perf_counter() - t0)
+                        steps[i].append(r.json()["steps"])
                     else:
                         errors[i].append(f"{r.status_code}: {r.text[:200]}")
                 except httpx.HTTPError as exc:
@@ -185,14 +312,16 @@ def predict_load(base: str, model: dict, clients: int, seconds: float) -> dict:
     for t in threads:
         t.start()
     stop_at[0] = time.perf_counter() + seconds
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), cpu_seconds(api_pid)
     start.wait()
     for t in threads:
         t.join()
-    wall_s = time.perf_counter() - t0
+    wall_s, api_cpu_s = time.perf_counter() - t0, cpu_seconds(api_pid) - cpu0
     ok = np.array([x for per in latencies for x in per]) * 1000
     failures = [e for per in errors for e in per]
+    all_steps = [x for per in steps for x in per]
     return {
+        "mode": mode,
         "clients": clients,
         "seconds": round(wall_s, 1),
         "requests": int(ok.size + len(failures)),
@@ -203,6 +332,36 @@ def predict_load(base: str, model: dict, clients: int, seconds: float) -> dict:
         "p90_ms": round(float(np.percentile(ok, 90)), 1) if ok.size else None,
         "p99_ms": round(float(np.percentile(ok, 99)), 1) if ok.size else None,
         "max_ms": round(float(ok.max()), 1) if ok.size else None,
+        "env_steps_per_target": round(float(np.mean(all_steps)), 2) if all_steps else None,
+        # The API's own CPU time a request: what the load costs it, whatever else shares the cores.
+        "api_cpu_ms_per_request": round(1000 * api_cpu_s / ok.size, 2) if ok.size else None,
+        "api_cores_busy": round(api_cpu_s / wall_s, 2),
+    }
+
+
+def predict_batches(base: str, model: dict, batch: int, requests: int) -> dict:
+    """``requests`` POST /predict of ``batch`` fresh targets each, one after another."""
+    latencies, steps, errors = [], [], []
+    with httpx.Client(base_url=base, timeout=120) as http:
+        for i in range(requests):
+            body = {"model_id": model["id"], "targets_cam_m": model_targets(model, batch, seed=10_000 + i)}
+            t0 = time.perf_counter()
+            r = http.post("/predict", json=body)
+            if r.status_code != 200:
+                errors.append(f"{r.status_code}: {r.text[:200]}")
+                continue
+            latencies.append(time.perf_counter() - t0)
+            steps.append(sum(x["steps"] for x in r.json()["results"]))
+    ms = np.array(latencies) * 1000
+    return {
+        "batch": batch,
+        "requests": requests,
+        "errors": len(errors),
+        "first_errors": errors[:5],
+        "p50_ms": round(float(np.percentile(ms, 50)), 1) if ms.size else None,
+        "max_ms": round(float(ms.max()), 1) if ms.size else None,
+        "targets_per_s": round(batch * ms.size / (ms.sum() / 1000), 1) if ms.size else None,
+        "env_steps_per_batch": round(float(np.mean(steps)), 1) if steps else None,
     }
 
 
@@ -256,49 +415,110 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--clients", type=int, default=50)
     parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--jobs", type=int, default=20)
+    parser.add_argument("--batch", type=int, default=256, help="targets a POST /predict of the batch phase")
+    parser.add_argument("--batch-requests", type=int, default=10, help="POST /predict of --batch (0: none)")
+    parser.add_argument(
+        "--floor-seconds",
+        type=float,
+        default=10.0,
+        help="then as long with mode=transform, no episode: what the HTTP side costs (0: none)",
+    )
+    parser.add_argument("--jobs", type=int, default=20, help="jobs of the burst (0: no burst)")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--model", choices=sorted(SERVED_JOBS), default="3d", help="the served model's job")
+    parser.add_argument("--api-workers", type=int, default=1, help="API processes (uvicorn --workers)")
     args = parser.parse_args(argv)
     if not 1 <= args.clients <= MAX_CLIENTS:
         parser.error(f"--clients must be 1..{MAX_CLIENTS}")
-    if not 0 < args.seconds <= MAX_SECONDS:
-        parser.error(f"--seconds must be in (0, {MAX_SECONDS:g}]")
-    if not 1 <= args.jobs <= MAX_JOBS or not 1 <= args.workers <= 8:
-        parser.error(f"--jobs must be 1..{MAX_JOBS} and --workers 1..8")
+    if not 0 < args.seconds <= MAX_SECONDS or not 0 <= args.floor_seconds <= MAX_SECONDS:
+        parser.error(f"--seconds must be in (0, {MAX_SECONDS:g}] and --floor-seconds in [0, {MAX_SECONDS:g}]")
+    if not 0 <= args.jobs <= MAX_JOBS or not 1 <= args.workers <= 8 or not 1 <= args.api_workers <= 4:
+        parser.error(f"--jobs must be 0..{MAX_JOBS}, --workers 1..8 and --api-workers 1..4")
+    if not 0 <= args.batch_requests <= MAX_BATCHES or not 1 <= args.batch <= 256:
+        parser.error(f"--batch-requests must be 0..{MAX_BATCHES} and --batch 1..256")
 
     with tempfile.TemporaryDirectory(prefix="bench-load-") as tmp:
-        stack = Stack(Path(tmp), args.workers)
+        stack = Stack(Path(tmp), args.workers, args.api_workers)
         try:
-            model_job_id = httpx.post(f"{stack.base_url}/jobs", json=SMALL_JOB).json()["id"]
+            model_job_id = httpx.post(f"{stack.base_url}/jobs", json=SERVED_JOBS[args.model]).json()["id"]
             (model_job,) = wait_final(stack.base_url, [model_job_id], timeout_s=300)
             if model_job["status"] != "succeeded":
                 raise SystemExit(f"the model job {model_job['status']}: {model_job['error']}")
             model = httpx.get(f"{stack.base_url}/models/{model_job['model_id']}").json()
-            predict = predict_load(stack.base_url, model, args.clients, args.seconds)
-            burst = job_burst(stack, args.jobs, args.workers)
+            warm_up(stack.base_url, model, args.clients)
+            counts = [stack.predict_counts(model["id"])]
+            predict = predict_load(stack.base_url, model, args.clients, args.seconds, stack.api_pid)
+            counts.append(stack.predict_counts(model["id"]))
+            predict["server"] = counted(*counts[-2:])
+            floor = None
+            if args.floor_seconds and model["calibration"]["status"] == "ok":
+                floor = predict_load(
+                    stack.base_url, model, args.clients, args.floor_seconds, stack.api_pid, mode="transform"
+                )
+            batches = predict_batches(stack.base_url, model, args.batch, args.batch_requests)
+            counts.append(stack.predict_counts(model["id"]))
+            batches["server"] = counted(*counts[-2:])
+            burst = job_burst(stack, args.jobs, args.workers) if args.jobs else None
         finally:
             stack.stop()
 
     result = {
-        "machine": machine(),
+        "machine": machine() | {"load_average": os.getloadavg()},
+        "model": args.model,
         "model_success_rate": model["metrics"]["success_rate"],
+        "api_workers": args.api_workers,
         "predict": predict,
+        "transform_floor": floor,
+        "batches": batches,
         "burst": burst,
     }
-    p, b = predict, burst
+    p, b = predict, batches
     print(
         f"/predict: {p['clients']} clients for {p['seconds']} s: {p['requests']} requests, "
         f"{p['errors']} errors, {p['throughput_rps']} req/s, p50 {p['p50_ms']} ms, p99 {p['p99_ms']} ms, "
-        f"max {p['max_ms']} ms"
+        f"max {p['max_ms']} ms; {p['env_steps_per_target']} env steps a target; API CPU "
+        f"{p['api_cpu_ms_per_request']} ms a request ({p['api_cores_busy']} cores busy)"
     )
-    print(
-        f"jobs: {b['jobs']} at once through {b['workers']} workers: {b['succeeded']} succeeded, "
-        f"{b['lost']} lost, {len(b['run_twice'])} run twice, {b['distinct_models']} models, {b['wall_s']} s"
-    )
+    if floor is not None:
+        print(
+            f"/predict?mode=transform (no episode), {floor['clients']} clients for {floor['seconds']} s: "
+            f"{floor['errors']} errors, {floor['throughput_rps']} req/s, p50 {floor['p50_ms']} ms, "
+            f"p99 {floor['p99_ms']} ms; API CPU {floor['api_cpu_ms_per_request']} ms a request"
+        )
+    if args.batch_requests:
+        print(
+            f"/predict batches: {b['requests']} of {b['batch']} targets: {b['errors']} errors, "
+            f"p50 {b['p50_ms']} ms, max {b['max_ms']} ms, {b['targets_per_s']} targets/s, "
+            f"{b['env_steps_per_batch']} env steps a batch"
+        )
+    for phase, c in (("the clients", p["server"]), ("the batches", b["server"])):
+        if c and c["requests"]:
+            print(
+                f"  batcher during {phase}: {c['requests']} requests in {c['rounds']} rounds "
+                f"({c['requests_per_round']} a round), {c['policy_calls_per_request']} policy calls a "
+                f"request, {c['policy_calls_per_target']} a target, "
+                f"{c['env_steps_per_target']} env steps a target"
+            )
+    broken = bool(p["errors"] or b["errors"] or (floor and floor["errors"]))
+    if burst is not None:
+        print(
+            f"jobs: {burst['jobs']} at once through {burst['workers']} workers: "
+            f"{burst['succeeded']} succeeded, {burst['lost']} lost, {len(burst['run_twice'])} run twice, "
+            f"{burst['distinct_models']} models, {burst['wall_s']} s"
+        )
+        broken = broken or bool(
+            burst["succeeded"] != burst["jobs"]
+            or burst["lost"]
+            or burst["run_twice"]
+            or burst["attempts_over_1"]
+        )
     print(json.dumps(result))
-    broken = p["errors"] or b["succeeded"] != b["jobs"] or b["lost"] or b["run_twice"] or b["attempts_over_1"]
     return 1 if broken else 0
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["serve-api"]:  # the API subprocess Stack starts
+        port, api_workers, counts_path = sys.argv[2:5]
+        serve_api(int(port), int(api_workers), Path(counts_path))
+        raise SystemExit(0)
     raise SystemExit(main())

@@ -11,26 +11,39 @@ joint goals, and one movej in the physics simulator shows where the tip really e
 Loaded policies are cached by (model id, weights sha256), each with a pool of environments (a
 MuJoCo state costs more to build than a kinematic episode takes to run), so a warm predict runs no
 torch.load, no hashing and no model set-up.
+
+Policy-mode episodes are stepped together: all targets of a request, and of every request for the
+same model that is waiting when a round starts, run as one vectorised episode on the model's
+:class:`Batcher` thread, one policy call a step for all of them (as ``run_episodes`` does for
+evaluation). A policy call is padded to a multiple of :data:`POLICY_ROWS` rows: a batched forward
+pass then rounds every row the same way whatever else is in the batch, so a target's answer does
+not depend on which requests it was coalesced with, and a GET, a POST batch and a coalesced request
+give the same answer for it. Against the former one-target-at-a-time episodes (batch-1 forward
+passes, rounded another way), actions differ in float32's last bit and the joint goals by ~1e-8
+rad, steps and reached alike (``tests/test_predict_scaling.py`` holds both to that).
 """
 
 from __future__ import annotations
 
+import copy
 import io
 import queue
 import threading
+import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 from numpy.typing import ArrayLike
 from pydantic import ValidationError
 
 from services.calibration.fit import transform
 from services.calibration.from_policy import movej_from_home
-from services.learning.policy import Policy, load_policy
+from services.learning.policy import Actor, Policy, load_policy
 from services.robot import kinematics
 from services.spec import JobSpec
 from services.task.camera import CameraPose
@@ -46,6 +59,39 @@ class ModelIncompatible(RuntimeError):
     """The model's stored spec does not validate against this version's JobSpec."""
 
 
+# A policy call's rows are padded to a multiple of this. torch's CPU matrix product rounds a row
+# alike in every batch whose row count is a multiple of its kernel's tile (4 rows on the machine
+# measured, torch 2.13 on AMD EPYC; a batch of one takes another kernel altogether): 16 leaves room
+# for wider tiles. tests/test_predict_scaling.py checks it on the machine that runs the tests.
+POLICY_ROWS = 16
+# Environments one round steps at once; a round with more targets starts the rest as these finish.
+MAX_ENVS = 64
+# Targets one round takes: pending requests beyond it wait for the next round (a larger request
+# runs alone), so one big batch delays the one-target requests behind it by one round at most.
+MAX_ROUND_TARGETS = 256
+
+
+def act_padded(policy: Actor, obs: np.ndarray) -> np.ndarray:
+    """``policy.act`` on ``obs`` padded with zero rows to a multiple of POLICY_ROWS: each row's
+    action is then the same bits whatever the other rows are."""
+    n = len(obs)
+    pad = -n % POLICY_ROWS
+    if pad:
+        obs = np.concatenate([obs, np.zeros((pad, obs.shape[1]), obs.dtype)])
+    return policy.act(obs)[:n]
+
+
+@dataclass
+class Counts:
+    """What a model's batcher has done since it was loaded (machine-independent load figures)."""
+
+    requests: int = 0
+    targets: int = 0
+    rounds: int = 0  # vectorised episodes
+    policy_calls: int = 0
+    env_steps: int = 0
+
+
 @dataclass(frozen=True)
 class LoadedModel:
     model_id: str
@@ -58,17 +104,39 @@ class LoadedModel:
     action_fn: ActionFunction
     # Idle environments; a request takes one (or builds one when all are busy) and gives it back.
     _envs: queue.SimpleQueue = field(default_factory=queue.SimpleQueue, repr=False)
+    batcher: Batcher = field(init=False, repr=False)
+    # placement_report for the model's own camera, the usual request's (a rotation fit: ~0.1 ms).
+    _nominal_placement: dict[str, Any] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "batcher", Batcher(self))
+        object.__setattr__(self, "_nominal_placement", placement_report(self, self.camera))
+
+    def placement(self, camera: CameraPose | None) -> dict[str, Any]:
+        """``placement_report`` for ``camera`` (None: the model's own), a copy the caller may keep."""
+        if camera is None:
+            return copy.deepcopy(self._nominal_placement)
+        return placement_report(self, camera)
 
     @contextmanager
     def env(self) -> Iterator[HandEyeEnv]:
-        try:
-            env = self._envs.get_nowait()
-        except queue.Empty:
-            env = HandEyeEnv(self.spec)
-        try:
+        with self.envs(1) as (env,):
             yield env
+
+    @contextmanager
+    def envs(self, n: int) -> Iterator[list[HandEyeEnv]]:
+        """``n`` environments from the pool (built when it has fewer), given back afterwards."""
+        taken: list[HandEyeEnv] = []
+        try:
+            for _ in range(n):
+                try:
+                    taken.append(self._envs.get_nowait())
+                except queue.Empty:
+                    taken.append(HandEyeEnv(self.spec))
+            yield taken
         finally:
-            self._envs.put(env)
+            for env in taken:
+                self._envs.put(env)
 
 
 def load_model(model_id: str, weights_sha256: str, weights: bytes) -> LoadedModel:
@@ -109,6 +177,11 @@ class PolicyCache:
                 self._models.popitem(last=False)
         return loaded
 
+    def loaded(self) -> list[LoadedModel]:
+        """The models loaded now, least recently used first."""
+        with self._lock:
+            return list(self._models.values())
+
 
 def check_reachable(loaded: LoadedModel, target_base_m: np.ndarray) -> None:
     """Refuse targets outside the trained box (by more than the tolerance): the policy's actions
@@ -144,27 +217,161 @@ def placement_report(loaded: LoadedModel, camera: CameraPose) -> dict[str, Any]:
     }
 
 
-def run_episode(loaded: LoadedModel, target_base_m: np.ndarray, camera: CameraPose) -> dict[str, Any]:
-    """The policy closed-loop from the home pose until the tip is within tolerance or time is up."""
-    with loaded.env() as env:
-        # Seeded and given the camera on every reset: a pooled env keeps nothing from its last use.
-        options = {"target_base_m": target_base_m, "camera": camera}
-        obs, info = env.reset(seed=loaded.spec.eval_seed, options=options)
-        done = False
-        while not done:
-            action = loaded.policy.act(obs[None])[0]
-            obs, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
-    return info
+def run_batch(
+    loaded: LoadedModel,
+    targets_base_m: np.ndarray,
+    cameras: Sequence[CameraPose],
+    counts: Counts | None = None,
+) -> list[dict[str, Any]]:
+    """One deterministic episode per target (base frame, with its true camera) from the home pose
+    until the tip is within tolerance or time is up, all stepped together: one padded policy call
+    a step for every running episode, at most MAX_ENVS at a time. Returns each episode's last info."""
+    n = len(targets_base_m)
+    infos: list[dict[str, Any]] = [{} for _ in range(n)]
+    queued = iter(range(n))
+    running: dict[int, tuple[int, np.ndarray]] = {}  # env slot -> (target index, observation)
+    with loaded.envs(min(n, MAX_ENVS)) as envs:
+
+        def start(slot: int) -> None:
+            i = next(queued, None)
+            if i is None:
+                return
+            # Seeded and given the camera on every reset: a pooled env keeps nothing from its last
+            # use, and each episode is the same whichever env and round it runs in.
+            options = {"target_base_m": targets_base_m[i], "camera": cameras[i]}
+            obs, _ = envs[slot].reset(seed=loaded.spec.eval_seed, options=options)
+            running[slot] = (i, obs)
+
+        for slot in range(len(envs)):
+            start(slot)
+        while running:
+            slots = list(running)
+            actions = act_padded(loaded.policy, np.stack([running[s][1] for s in slots]))
+            if counts is not None:
+                counts.policy_calls += 1
+                counts.env_steps += len(slots)
+            for slot, action in zip(slots, actions, strict=True):
+                i = running.pop(slot)[0]
+                obs, _, terminated, truncated, info = envs[slot].step(action)
+                if terminated or truncated:
+                    infos[i] = info
+                    start(slot)
+                else:
+                    running[slot] = (i, obs)
+    return infos
+
+
+@dataclass
+class _Request:
+    targets_base_m: np.ndarray
+    camera: CameraPose
+    done: threading.Event = field(default_factory=threading.Event)
+    infos: list[dict[str, Any]] = field(default_factory=list)
+    error: Exception | None = None
+
+
+class Batcher:
+    """Coalesces one model's concurrent policy-mode requests: a thread runs rounds, each one
+    vectorised episode (:func:`run_batch`) over the targets of every request pending when it
+    starts (up to MAX_ROUND_TARGETS); the requests' threads wait for their own answers. An idle
+    batcher costs nothing: its thread starts with the first request and ends after ``idle_s``
+    without one (so an evicted model's thread ends too).
+
+    ``max_wait_s`` is how long a round waits for more requests after the first; 0 runs at once
+    with whatever is pending: under load requests pile up while a round runs, and the next round
+    takes them all, so a lone request waits for nothing.
+    """
+
+    def __init__(self, loaded: LoadedModel, max_wait_s: float = 0.0, idle_s: float = 5.0):
+        self.loaded, self.max_wait_s, self.idle_s = loaded, max_wait_s, idle_s
+        self.counts = Counts()
+        self._pending: queue.SimpleQueue[_Request] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    def run(self, targets_base_m: np.ndarray, camera: CameraPose) -> list[dict[str, Any]]:
+        """The last info of each target's episode (base frame, ``camera`` the true one), run in
+        the next round."""
+        request = _Request(np.asarray(targets_base_m, float).reshape(-1, 3), camera)
+        if not len(request.targets_base_m):
+            return []
+        with self._lock:
+            self._pending.put(request)
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._serve, name=f"predict-{self.loaded.model_id[:8]}", daemon=True
+                )
+                self._thread.start()
+        request.done.wait()
+        if request.error is not None:
+            raise request.error
+        return request.infos
+
+    def _serve(self) -> None:
+        # torch's thread count (the API sets one) reaches OpenMP only in the thread that sets it: a
+        # new thread's products run on OpenMP's default team, one thread a core, whose hand-offs
+        # cost more than these small products (a one-target round: 9 ms with this line, 30-140 ms
+        # without, on two loaded cores; OMP_NUM_THREADS=1 in the environment does the same).
+        torch.set_num_threads(torch.get_num_threads())
+        carried: _Request | None = None  # taken, but did not fit in the last round
+        while True:
+            if carried is None:
+                try:
+                    carried = self._pending.get(timeout=self.idle_s)
+                except queue.Empty:
+                    with self._lock:  # a request put after the timeout finds no thread: start anew
+                        if self._pending.empty():
+                            self._thread = None
+                            return
+                    continue
+            batch, carried = self._collect(carried)
+            self._round(batch)
+
+    def _collect(self, first: _Request) -> tuple[list[_Request], _Request | None]:
+        """``first`` and the requests pending now (or within max_wait_s) that fit in one round;
+        the one that did not fit, if any."""
+        batch, size = [first], len(first.targets_base_m)
+        deadline = time.monotonic() + self.max_wait_s
+        while size < MAX_ROUND_TARGETS:
+            try:
+                wait_s = deadline - time.monotonic()
+                request = self._pending.get(timeout=wait_s) if wait_s > 0 else self._pending.get_nowait()
+            except queue.Empty:
+                break
+            if size + len(request.targets_base_m) > MAX_ROUND_TARGETS:
+                return batch, request
+            batch.append(request)
+            size += len(request.targets_base_m)
+        return batch, None
+
+    def _round(self, batch: list[_Request]) -> None:
+        targets = np.concatenate([r.targets_base_m for r in batch])
+        cameras = [r.camera for r in batch for _ in r.targets_base_m]
+        self.counts.requests += len(batch)
+        self.counts.targets += len(targets)
+        self.counts.rounds += 1
+        try:
+            infos = run_batch(self.loaded, targets, cameras, self.counts)
+            start = 0
+            for request in batch:
+                request.infos = infos[start : start + len(request.targets_base_m)]
+                start += len(request.targets_base_m)
+        except Exception as exc:  # every waiting request hears of it; the thread serves on
+            for request in batch:
+                request.error = exc
+        finally:
+            for request in batch:
+                request.done.set()
 
 
 def predict(
     loaded: LoadedModel, targets_cam_m: ArrayLike, camera: CameraPose | None = None
 ) -> list[dict[str, Any]]:
-    """One closed-loop episode per camera-frame target; raises TargetOutOfReach naming the first
-    target that is outside the model's box."""
+    """One closed-loop episode per camera-frame target, coalesced with the other requests for the
+    model (:class:`Batcher`); raises TargetOutOfReach naming the first target that is outside the
+    model's box."""
     true_camera = camera or loaded.camera
-    placement = placement_report(loaded, true_camera)
+    placement = loaded.placement(camera)
     targets_cam_m = np.asarray(targets_cam_m, float)
     targets_base_m = np.array([true_camera.to_base(p) for p in targets_cam_m])
     for i, p_base in enumerate(targets_base_m):
@@ -176,8 +383,8 @@ def predict(
             raise TargetOutOfReach(f"targets[{i}]: {exc}") from exc
     tolerance_m = loaded.spec.tolerance_m
     results = []
-    for p_cam, p_base in zip(targets_cam_m, targets_base_m, strict=True):
-        info = run_episode(loaded, p_base, true_camera)
+    infos = loaded.batcher.run(targets_base_m, true_camera)
+    for p_cam, info in zip(targets_cam_m, infos, strict=True):
         result = {
             "model_id": loaded.model_id,
             "mode": "policy",

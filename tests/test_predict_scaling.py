@@ -1,0 +1,223 @@
+"""``/predict``'s policy mode at scale (services/serving/predict.py): every request's targets, and
+concurrent requests coalesced, stepped as one vectorised episode give each target the answer of
+its own one-target episode, whatever it was batched with.
+
+The model is trained here: a tiny 3-D physics job with camera noise (so each episode also draws
+from the environment's seeded generator) whose episodes end at different steps, some at the step
+limit. The reference is the one-target episode ``predict`` ran before it batched, in a fresh
+environment.
+"""
+
+from __future__ import annotations
+
+import io
+import threading
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+import torch
+
+from services.learning.training import train
+from services.serving import predict as predictor
+from services.serving.predict import LoadedModel, act_padded, load_model, predict
+from services.task.camera import CameraPose
+from services.task.env import HandEyeEnv
+
+SPEC = {
+    "dimension": 3,
+    "sim": "physics",
+    "seed": 7,
+    "camera": {"noise_mm": 0.3},
+    "budget": {"max_episodes": 200, "max_seconds": 300, "stop_at_success": None},
+    "eval_episodes": 20,
+    "ppo": {"n_envs": 4, "rollout_steps": 256, "epochs": 4, "log_std_init": 0.0},
+}
+# The documented tolerance against the former batch-1 forward passes (module docstring of
+# services/serving/predict.py): float32 rounding of the policy's output, nothing more.
+JOINTS_TOL_RAD = 1e-6
+TIP_TOL_M = 1e-6
+
+
+def _load(policy) -> LoadedModel:
+    weights = io.BytesIO()
+    policy.save(weights)
+    return load_model("a" * 32, "sha", weights.getvalue())
+
+
+@pytest.fixture(scope="module")
+def loaded() -> LoadedModel:
+    """The trained model with its step limit lowered to its median episode's steps, so that
+    whatever training gives, about half the episodes reach and the rest end at the limit."""
+    torch.set_num_threads(1)
+    policy = train(SPEC).policy
+    steps = sorted(r["steps"] for r in predict(_load(policy), targets_cam(_load(policy), 70, seed=0)))
+    policy.spec = {**policy.spec, "max_steps": steps[len(steps) // 2]}
+    return _load(policy)
+
+
+def targets_cam(loaded: LoadedModel, n: int, seed: int, camera: CameraPose | None = None) -> np.ndarray:
+    """``n`` targets in the model's box as ``camera`` (None: the model's) sees them."""
+    p_base = np.random.default_rng(seed).uniform(loaded.box_lo_m, loaded.box_hi_m, (n, 3))
+    return np.array([(camera or loaded.camera).to_camera(p) for p in p_base])
+
+
+def one_target_episode(
+    loaded: LoadedModel,
+    p_cam: np.ndarray,
+    act: Callable[[np.ndarray], np.ndarray],
+    camera: CameraPose | None = None,
+) -> dict:
+    """The episode ``predict`` ran per target before it batched: a fresh environment, reset with
+    the evaluation seed, one policy call of one row a step."""
+    camera = camera or loaded.camera
+    env = HandEyeEnv(loaded.spec)
+    options = {"target_base_m": camera.to_base(p_cam), "camera": camera}
+    obs, _ = env.reset(seed=loaded.spec.eval_seed, options=options)
+    while True:
+        obs, _, terminated, truncated, info = env.step(act(obs[None])[0])
+        if terminated or truncated:
+            return {
+                "joint_goals_rad": info["joints_rad"].tolist(),
+                "tip_base_m": info["tip_base_m"].tolist(),
+                "steps": int(info["steps"]),
+                "reached": bool(info["success"]),
+                "final_error_m": float(info["ttd_m"]),
+            }
+
+
+def answer(result: dict) -> dict:
+    return {k: result[k] for k in ("joint_goals_rad", "tip_base_m", "steps", "reached", "final_error_m")}
+
+
+def test_padded_policy_rows_do_not_depend_on_the_batch(loaded):
+    """What the batching rests on (POLICY_ROWS): a row's action is the same bits in any padded
+    batch, alone or among others, at any position."""
+    obs = np.random.default_rng(0).normal(size=(300, 6)).astype(np.float32)
+    alone = np.concatenate([act_padded(loaded.policy, obs[i : i + 1]) for i in range(len(obs))])
+    for n in (2, 3, 15, 16, 17, 50, 64, 255, 300):
+        assert np.array_equal(act_padded(loaded.policy, obs[:n]), alone[:n]), n
+    shuffled = np.random.default_rng(1).permutation(len(obs))
+    assert np.array_equal(act_padded(loaded.policy, obs[shuffled]), alone[shuffled])
+
+
+def test_a_batch_gives_each_target_its_own_episode(loaded):
+    targets = targets_cam(loaded, 70, seed=0)  # more than MAX_ENVS: later targets start as slots free
+    results = predict(loaded, targets)
+    steps = [r["steps"] for r in results]
+    assert len(set(steps)) > 1 and max(steps) == loaded.spec.max_steps  # mixed lengths, some truncated
+    assert not all(r["reached"] for r in results) and any(r["reached"] for r in results)
+
+    padded = [one_target_episode(loaded, p, lambda o: act_padded(loaded.policy, o)) for p in targets]
+    assert [answer(r) for r in results] == padded  # bit for bit
+
+    # Against the former batch-1 forward passes: within float32 rounding, the same steps and verdict.
+    former = [one_target_episode(loaded, p, loaded.policy.act) for p in targets]
+    for new, old in zip(results, former, strict=True):
+        assert (new["steps"], new["reached"]) == (old["steps"], old["reached"])
+        assert np.abs(np.subtract(new["joint_goals_rad"], old["joint_goals_rad"])).max() <= JOINTS_TOL_RAD
+        assert np.abs(np.subtract(new["tip_base_m"], old["tip_base_m"])).max() <= TIP_TOL_M
+        assert abs(new["final_error_m"] - old["final_error_m"]) <= TIP_TOL_M
+
+
+def test_the_same_request_gets_the_same_answer_in_any_company(loaded):
+    targets = targets_cam(loaded, 40, seed=1)
+    alone = [predict(loaded, [p])[0] for p in targets[:5]]
+    in_batch = predict(loaded, targets)[:5]
+    in_other_batch = predict(loaded, np.concatenate([targets[:5], targets_cam(loaded, 19, seed=2)]))[:5]
+    reversed_batch = predict(loaded, targets[:5][::-1])[::-1]
+    assert alone == in_batch == in_other_batch == reversed_batch
+    assert predict(loaded, targets) == predict(loaded, targets)
+
+
+def test_concurrent_requests_are_coalesced_and_each_client_gets_its_own_answer(loaded):
+    moved = loaded.camera.moved(np.array([2.0, -1.0, 0.5]), np.array([0.01, 0.0, -0.02]))
+    requests: list[tuple[np.ndarray, CameraPose | None]] = []
+    for i in range(24):
+        n = 1 if i % 4 else 3  # mostly one target, some small batches
+        camera = moved if i % 5 == 0 else None
+        requests.append((targets_cam(loaded, n, seed=100 + i, camera=camera), camera))
+    expected = [
+        [answer(r) | {"target_cam_m": p.tolist()} for r, p in zip(predict(loaded, t, c), t, strict=True)]
+        for t, c in requests
+    ]
+
+    batcher = loaded.batcher
+    before = (batcher.counts.requests, batcher.counts.rounds)
+    batcher.max_wait_s = 0.2  # a round waits for the others: coalescing is certain, not likely
+    got: list[list[dict] | None] = [None] * len(requests)
+    start = threading.Barrier(len(requests))
+
+    def client(i: int) -> None:
+        start.wait()
+        got[i] = [answer(r) | {"target_cam_m": r["target_cam_m"]} for r in predict(loaded, *requests[i])]
+
+    try:
+        threads = [threading.Thread(target=client, args=(i,)) for i in range(len(requests))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+    finally:
+        batcher.max_wait_s = 0.0
+    assert got == expected
+    requests_run = batcher.counts.requests - before[0]
+    rounds_run = batcher.counts.rounds - before[1]
+    assert requests_run == len(requests) and rounds_run <= 3, (requests_run, rounds_run)
+
+
+def test_requests_beyond_a_round_wait_for_the_next_one(loaded):
+    """Pending requests over MAX_ROUND_TARGETS targets are carried to the next round; an empty
+    request answers at once and troubles no round."""
+    big, rest = targets_cam(loaded, 200, seed=5), targets_cam(loaded, 100, seed=6)
+    expected = [predict(loaded, big), predict(loaded, rest)]
+    batcher = loaded.batcher
+    rounds = batcher.counts.rounds
+    batcher.max_wait_s = 0.2
+    got: list[list[dict] | None] = [None, None]
+    start = threading.Barrier(3)
+
+    def client(i: int, targets: np.ndarray) -> None:
+        start.wait()
+        got[i] = predict(loaded, targets)
+
+    try:
+        threads = [threading.Thread(target=client, args=(i, t)) for i, t in enumerate((big, rest))]
+        for t in threads:
+            t.start()
+        start.wait()
+        assert predict(loaded, np.zeros((0, 3))) == []
+        for t in threads:
+            t.join(timeout=120)
+    finally:
+        batcher.max_wait_s = 0.0
+    assert got == expected
+    assert batcher.counts.rounds - rounds == 2  # 200 + 100 > 256: one round each
+
+
+def test_a_round_that_fails_fails_its_requests_and_the_batcher_serves_on(loaded, monkeypatch):
+    target = targets_cam(loaded, 1, seed=3)
+    good = predict(loaded, target)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("policy exploded")
+
+    monkeypatch.setattr(predictor, "act_padded", broken)
+    with pytest.raises(RuntimeError, match="policy exploded"):
+        predict(loaded, target)
+    monkeypatch.undo()
+    assert predict(loaded, target) == good
+
+
+def test_an_idle_batcher_thread_ends_and_the_next_request_starts_one(loaded):
+    batcher = predictor.Batcher(loaded, idle_s=0.05)
+    target = targets_cam(loaded, 1, seed=4)
+    base = np.array([loaded.camera.to_base(p) for p in target])
+    first = batcher.run(base, loaded.camera)
+    thread = batcher._thread
+    assert thread is not None
+    thread.join(timeout=10)
+    assert not thread.is_alive() and batcher._thread is None
+    again = batcher.run(base, loaded.camera)
+    assert np.array_equal(first[0]["joints_rad"], again[0]["joints_rad"])
+    assert batcher.counts.rounds == 2 and batcher.counts.requests == 2
