@@ -11,8 +11,9 @@ beyond 127.0.0.1 and no other Redis is touched. Bounded: at most 64 clients, 300
 batches and 50 jobs.
 
 1. One job trains the model that ``/predict`` serves (and warms the workers up): ``3d`` (the
-   default) a 3-D physics model by ``PPOConfig.fast()``'s recipe to 0.99 held-out success (tens of
-   seconds), ``1d`` the tests' ``SMALL_JOB`` (1-D kinematic). A few requests then warm the model.
+   default) a 3-D physics model by the former ``PPOConfig.fast()`` recipe to 0.99 held-out
+   success (tens of seconds), ``1d`` the tests' ``SMALL_JOB`` (1-D kinematic). A few requests
+   then warm the model.
 2. ``--clients`` threads call ``GET /predict`` back to back for ``--seconds``, each with targets
    spread over the model's box: every non-200 answer or transport error counts as an error;
    latency percentiles are over the successful ones.
@@ -58,14 +59,21 @@ from services.task.camera import CameraPose  # noqa: E402
 # end before max_steps).
 from tests.jobs import SMALL_JOB, TINY_JOB  # noqa: E402
 
-# The default served model: 3-D, physics, the paper's DASS shaping, trained by PPOConfig.fast()'s
-# recipe until 0.99 of 200 held-out targets are reached (median error ~4 mm, ~10 steps a target).
+# The default served model: 3-D, physics, the paper's DASS shaping, trained by the former
+# PPOConfig.fast() recipe (std 1 -> 0.03 over 200k env steps, scheduled) until 0.99 of 200
+# held-out targets are reached (median error ~4 mm, ~10 steps a target).
 SERVED_3D_JOB = {
     "dimension": 3,
     "sim": "physics",
     "budget": {"max_seconds": 240, "stop_at_success": 0.99, "stop_at_median_error_mm": None},
     "eval_episodes": 200,
-    "ppo": {"rollout_steps": 1024, "log_std_init": 0.0, "log_std_decay_steps": 200_000},
+    "ppo": {
+        "rollout_steps": 1024,
+        "log_std_init": 0.0,
+        "log_std_final": -3.5,
+        "exploration": "scheduled",
+        "log_std_decay_steps": 200_000,
+    },
 }
 SERVED_JOBS = {"3d": SERVED_3D_JOB, "1d": SMALL_JOB}
 
