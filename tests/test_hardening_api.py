@@ -29,15 +29,10 @@ from services.registry.migrate import upgrade
 from services.registry.tables import Model
 from services.registry.trained_models import WeightsCorrupt, WeightsGuard, WeightsNotAPolicy, get_model
 from services.task.camera import CameraPose
-from tests.conftest import TINY_JOB, register_untrained_model
+from tests.conftest import register_untrained_model
+from tests.jobs import ACT_BODY, TINY_JOB
 
 KEY = "correct horse battery staple"
-ACT_BODY = {
-    "target_cam_m": [-0.11876, -0.121157, 1.732921],
-    "tip_cam_m": [-7.7e-05, -0.000382, 1.721627],
-    "joints_rad": [-0.0142007, -0.8734833, 1.821274, -2.518587, -1.5707963, -0.0142007],
-    "prev_action": None,
-}
 
 
 def _app(settings, **update):
