@@ -117,8 +117,19 @@ def test_warm_start_begins_from_the_model_at_the_end_of_its_schedules():
         spec.model_copy(update={"budget": spec.budget.model_copy(update={"max_episodes": 1})}), init=source
     )
     assert isinstance(result.policy, ppo.Policy)
-    cfg = spec.ppo
-    assert float(result.policy.net.log_std.mean()) == pytest.approx(cfg.log_std_final)
+    # "achieved" exploration goes on from the std the source ended with (its own, within bounds)
+    assert float(result.policy.net.log_std.mean()) == pytest.approx(float(source.net.log_std.mean()))
+    scheduled = spec.model_copy(
+        update={
+            "ppo": spec.ppo.__class__(**{**vars(spec.ppo), "exploration": "scheduled"}),
+            "budget": spec.budget.model_copy(update={"max_episodes": 1}),
+        }
+    )
+    cfg = scheduled.ppo
+    # a schedule starts at its end: a wide std would throw away the precision the policy has
+    rescheduled = train(scheduled, init=source).policy
+    assert isinstance(rescheduled, ppo.Policy)
+    assert float(rescheduled.net.log_std.mean()) == pytest.approx(cfg.log_std_final)
     # one update at the schedule's final learning rate moves the actor a little, not to scratch
     drift = np.abs(result.policy.act(obs) - source.act(obs)).max()
     assert 0 < drift < 0.05

@@ -18,9 +18,10 @@ import numpy as np
 import pytest
 import torch
 
+from services.learning.policy import act_padded
 from services.learning.training import train
 from services.serving import predict as predictor
-from services.serving.predict import LoadedModel, act_padded, load_model, predict
+from services.serving.predict import LoadedModel, load_model, predict
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv
 

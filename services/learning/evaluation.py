@@ -7,7 +7,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from services.learning.policy import Actor, Episode, Policy
+from services.learning.policy import Actor, Episode, Policy, act_padded
 from services.spec import CameraRange, JobSpec
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv, random_placement, target_box
@@ -62,7 +62,7 @@ def run_episodes(
         start(slot, first=True)
     while running:
         slots = sorted(running)
-        actions = policy.act(np.stack([running[s][1] for s in slots]))
+        actions = act_padded(policy, np.stack([running[s][1] for s in slots]))
         for slot, action in zip(slots, actions, strict=True):
             ep, _, record = running[slot]
             obs, reward, terminated, truncated, info = envs[slot].step(action)

@@ -30,6 +30,24 @@ class Actor(Protocol):
         """Action(s) in [-1, 1] for one observation or a batch of them."""
 
 
+# A policy call's rows are padded to a multiple of this. torch's CPU matrix product rounds a row
+# alike in every batch whose row count is a multiple of its kernel's tile (4 rows on the machine
+# measured, torch 2.13 on AMD EPYC; a batch of one takes another kernel altogether): 16 leaves room
+# for wider tiles. tests/test_predict_scaling.py checks it on the machine that runs the tests.
+POLICY_ROWS = 16
+
+
+def act_padded(policy: Actor, obs: np.ndarray) -> np.ndarray:
+    """``policy.act`` on ``obs`` padded with zero rows to a multiple of POLICY_ROWS: each row's
+    action is then the same bits whatever the other rows are (an episode's result does not depend
+    on which episodes run beside it)."""
+    n = len(obs)
+    pad = -n % POLICY_ROWS
+    if pad:
+        obs = np.concatenate([obs, np.zeros((pad, obs.shape[1]), obs.dtype)])
+    return policy.act(obs)[:n]
+
+
 class Policy(Actor, Protocol):
     """A trained policy: deterministic actions for the environment's observations, and the job
     spec it was trained for (which fixes the observations it understands)."""

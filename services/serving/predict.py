@@ -15,7 +15,7 @@ torch.load, no hashing and no model set-up.
 Policy-mode episodes are stepped together: all targets of a request, and of every request for the
 same model that is waiting when a round starts, run as one vectorised episode on the model's
 :class:`Batcher` thread, one policy call a step for all of them (as ``run_episodes`` does for
-evaluation). A policy call is padded to a multiple of :data:`POLICY_ROWS` rows: a batched forward
+evaluation). A policy call is padded to a multiple of ``policy.POLICY_ROWS`` rows: a batched forward
 pass then rounds every row the same way whatever else is in the batch, so a target's answer does
 not depend on which requests it was coalesced with, and a GET, a POST batch and a coalesced request
 give the same answer for it. Against the former one-target-at-a-time episodes (batch-1 forward
@@ -43,7 +43,7 @@ from pydantic import ValidationError
 
 from services.calibration.fit import transform
 from services.calibration.from_policy import movej_from_home
-from services.learning.policy import Actor, Policy, load_policy
+from services.learning.policy import Policy, act_padded, load_policy
 from services.robot import kinematics
 from services.spec import JobSpec
 from services.task.camera import CameraPose
@@ -59,26 +59,11 @@ class ModelIncompatible(RuntimeError):
     """The model's stored spec does not validate against this version's JobSpec."""
 
 
-# A policy call's rows are padded to a multiple of this. torch's CPU matrix product rounds a row
-# alike in every batch whose row count is a multiple of its kernel's tile (4 rows on the machine
-# measured, torch 2.13 on AMD EPYC; a batch of one takes another kernel altogether): 16 leaves room
-# for wider tiles. tests/test_predict_scaling.py checks it on the machine that runs the tests.
-POLICY_ROWS = 16
 # Environments one round steps at once; a round with more targets starts the rest as these finish.
 MAX_ENVS = 64
 # Targets one round takes: pending requests beyond it wait for the next round (a larger request
 # runs alone), so one big batch delays the one-target requests behind it by one round at most.
 MAX_ROUND_TARGETS = 256
-
-
-def act_padded(policy: Actor, obs: np.ndarray) -> np.ndarray:
-    """``policy.act`` on ``obs`` padded with zero rows to a multiple of POLICY_ROWS: each row's
-    action is then the same bits whatever the other rows are."""
-    n = len(obs)
-    pad = -n % POLICY_ROWS
-    if pad:
-        obs = np.concatenate([obs, np.zeros((pad, obs.shape[1]), obs.dtype)])
-    return policy.act(obs)[:n]
 
 
 @dataclass
