@@ -63,6 +63,10 @@ class Progress(BaseModel):
     mean_return: float = 0.0
     elapsed_s: float = 0.0
     eta_s: float | None = None
+    validation_success: float | None = Field(
+        None, description="the stop rule's latest check of the deterministic policy (None before it)"
+    )
+    validation_median_error_mm: float | None = None
 
 
 class JobOut(_Out):

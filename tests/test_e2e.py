@@ -42,6 +42,8 @@ def test_train_register_predict_record(make_service, database_url):
     job = wait_for_status(base, job_id, {"succeeded", "failed"}, timeout_s=240)
     assert job["status"] == "succeeded", (job["error"], service.logs("worker0"))
     assert job["progress"]["episodes"] > 0 and job["progress"]["env_steps"] > 0
+    # stopped by the rule: its last check of the deterministic policy is in the progress
+    assert job["progress"]["validation_success"] >= 0.95, job  # SMALL_JOB stops at 0.95
     model_id = job["model_id"]
 
     model = httpx.get(f"{base}/models/{model_id}").json()

@@ -192,6 +192,9 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
         "mean_return": metrics["mean_return"],
         "elapsed_s": metrics["train_seconds"],
         "eta_s": 0.0,
+        # the stop rule's last check of the deterministic policy (None without a stop rule)
+        "validation_success": (metrics["validation"] or {}).get("success_rate"),
+        "validation_median_error_mm": (metrics["validation"] or {}).get("median_error_mm"),
     }
     return jobs.Registration(
         algorithm=spec.algorithm,
