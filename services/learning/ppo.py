@@ -104,9 +104,10 @@ def learn(
     returns the policy, carrying the spec's JSON (the signature of every learner, see
     ``services.learning.training.LEARNERS``).
 
-    ``init`` warm-starts from a trained policy of ours (its actor and critic; its log-std only
-    when the config learns it): the run is a fine-tuning, so the learning-rate and log-std
-    schedules start where they end (a wide std would throw away the precision the policy has)."""
+    ``init`` warm-starts from a trained policy of ours (its actor and critic; its log-std when
+    the config learns it or sets it by achievement): the run is a fine-tuning, so the
+    learning-rate and log-std schedules start where they end (a wide std would throw away the
+    precision the policy has)."""
     cfg, seed = spec.ppo, spec.seed
     torch.set_num_threads(1)
     torch.manual_seed(seed)
