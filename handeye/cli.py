@@ -183,14 +183,16 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     def progress(p: dict[str, Any]) -> None:
         bar.n = min(p["elapsed_s"], bar.total)
-        bar.set_postfix(
-            {
-                "episodes": p["episodes"],
-                "steps": p["env_steps"],
-                "success": f"{p['rolling_success']:.3f}",
-                "return": f"{p['mean_return']:.2f}",
-            }
-        )
+        postfix = {
+            # strings: tqdm would print 20000 as 2e+4
+            "episodes": str(p["episodes"]),
+            "steps": str(p["env_steps"]),
+            "success": f"{p['rolling_success']:.3f}",
+            "return": f"{p['mean_return']:.2f}",
+        }
+        if p.get("validation_success") is not None:  # the stop rule's latest check
+            postfix["checked"] = f"{p['validation_success']:.2f}@{p['validation_median_error_mm']:.1f}mm"
+        bar.set_postfix(postfix)
 
     result = train(spec, progress=progress, init=init)
     bar.close()

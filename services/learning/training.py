@@ -138,23 +138,20 @@ def train(
         rolling.extend(rollout.episodes)
         state["env_steps"] += rollout.env_steps
         elapsed = time.perf_counter() - t_start
-        if progress is not None:
-            progress(_progress(episodes, rolling, state, elapsed, budget, rollout))
         if len(episodes) >= budget.max_episodes:
             state["stopped_by"] = "max_episodes"
-            return False
-        if elapsed >= budget.max_seconds:
+        elif elapsed >= budget.max_seconds:
             state["stopped_by"] = "max_seconds"
-            return False
-        if should_stop is not None and should_stop():
+        elif should_stop is not None and should_stop():
             state["stopped_by"] = "cancelled"
-            return False
-        if budget.stop_at_success is not None and state["env_steps"] >= state["next_validation"]:
+        elif budget.stop_at_success is not None and state["env_steps"] >= state["next_validation"]:
             state["next_validation"] = state["env_steps"] + VALIDATE_EVERY_ENV_STEPS
-            if passes_stop_rule(live):
-                state["stopped_by"] = "stop_at_success"
-                return False
-        return True
+            state["stopped_by"] = "stop_at_success" if passes_stop_rule(live) else None
+        else:
+            state["stopped_by"] = None
+        if progress is not None:  # after the check, so that it shows the latest one
+            progress(_progress(episodes, rolling, state, elapsed, budget, rollout))
+        return state["stopped_by"] is None
 
     policy = learn(spec, on_rollout, init)
     train_seconds = time.perf_counter() - t_start
