@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import io
 from collections.abc import Iterator
 from typing import Annotated
 
@@ -16,7 +15,6 @@ from fastapi.security import APIKeyHeader
 from rq import Queue
 from sqlalchemy.orm import Session
 
-from services.learning.policy import POLICY_FORMAT, read_policy_file
 from services.registry.tables import Job, JobStatus, Model
 from services.registry.trained_models import WeightsCorrupt, WeightsGuard, get_model
 from services.serving.predict import LoadedModel, ModelIncompatible, PolicyCache
@@ -47,20 +45,6 @@ def get_cache(request: Request) -> PolicyCache:
 
 def get_weights_guard(request: Request) -> WeightsGuard:
     return request.app.state.weights_guard
-
-
-def policy_file_problem(weights: bytes) -> str | None:
-    """What is wrong with ``weights`` as a policy file, or None if this service can read it: a
-    torch file (read with ``weights_only``: no code runs) holding the policy header."""
-    try:
-        saved = read_policy_file(io.BytesIO(weights))
-    except Exception as exc:  # any bytes at all: torch raises many kinds of error
-        return f"torch cannot read them: {type(exc).__name__}: {str(exc)[:200]}"
-    if not isinstance(saved, dict) or saved.get("format") != POLICY_FORMAT:
-        return f"a torch file, but without the {POLICY_FORMAT!r} header"
-    if not isinstance(saved.get("algorithm"), str) or not isinstance(saved.get("spec"), dict):
-        return f"a {POLICY_FORMAT!r} file without its algorithm or spec"
-    return None
 
 
 SessionDep = Annotated[Session, Depends(get_session)]

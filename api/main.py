@@ -24,11 +24,12 @@ from fastapi import Depends, FastAPI  # noqa: E402
 from fastapi.params import Depends as Dependency  # noqa: E402
 
 from api import errors  # noqa: E402
-from api.deps import ApiKeyDep, policy_file_problem  # noqa: E402
+from api.deps import ApiKeyDep  # noqa: E402
 from api.limits import BodySizeLimit  # noqa: E402
 from api.rate_limits import ClientLimits  # noqa: E402
 from api.responses import RATE_LIMITED, UNAUTHORIZED, Responses  # noqa: E402
 from api.routes import act, calibrations, health, jobs, models, predict, recipes  # noqa: E402
+from services.learning.policy import policy_file_problem  # noqa: E402
 from services.registry.db import make_engine, make_sessionmaker, redacted  # noqa: E402
 from services.registry.migrate import upgrade  # noqa: E402
 from services.registry.trained_models import WeightsGuard  # noqa: E402

@@ -15,6 +15,7 @@ import platform
 import statistics
 
 import torch
+from bench_train import fmt
 
 from services.learning.evaluation import evaluate_placements
 from services.learning.training import train
@@ -48,21 +49,15 @@ def main() -> None:
         )
         runs.append({"seed": seed, "metrics": result.metrics, "placements": judged})
         cells = [result.metrics[c] for c in COLUMNS] + [judged[c] for c in JUDGED]
-        print(f"| {seed} | " + " | ".join(_fmt(v) for v in cells) + " |", flush=True)
+        print(f"| {seed} | " + " | ".join(fmt(v) for v in cells) + " |", flush=True)
     for key in ("train_seconds", "env_steps"):
-        print(f"median {key}: {_fmt(statistics.median(r['metrics'][key] for r in runs))}")
+        print(f"median {key}: {fmt(statistics.median(r['metrics'][key] for r in runs))}")
     for key in ("success_rate", "median_error_mm"):
-        print(f"median {key} on placements: {_fmt(statistics.median(r['placements'][key] for r in runs))}")
+        print(f"median {key} on placements: {fmt(statistics.median(r['placements'][key] for r in runs))}")
     print(f"load average at end {os.getloadavg()}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(runs, f, indent=1)
-
-
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.3f}" if abs(v) < 10 else f"{v:,.0f}"
-    return f"{v:,}" if isinstance(v, int) else str(v)
 
 
 if __name__ == "__main__":

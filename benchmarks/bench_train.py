@@ -81,18 +81,19 @@ def main() -> None:
             m = train({**RUNS[name], "seed": seed}).metrics
             per_seed.append(m)
             results.append({"run": name, "seed": seed, **m})
-            print(f"| {name} | {seed} | " + " | ".join(_fmt(m[c]) for c in COLUMNS) + " |", flush=True)
+            print(f"| {name} | {seed} | " + " | ".join(fmt(m[c]) for c in COLUMNS) + " |", flush=True)
         if len(per_seed) > 1:
             med = {c: statistics.median(m[c] for m in per_seed) for c in COLUMNS if c != "stopped_by"}
             med["stopped_by"] = "/".join(sorted({m["stopped_by"] for m in per_seed}))
-            print(f"| {name} | median | " + " | ".join(_fmt(med.get(c, "")) for c in COLUMNS) + " |")
+            print(f"| {name} | median | " + " | ".join(fmt(med.get(c, "")) for c in COLUMNS) + " |")
     print(f"load average at end {os.getloadavg()}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
 
 
-def _fmt(v) -> str:
+def fmt(v) -> str:
+    """A table cell: floats to 3 decimals below 10, else whole with thousands separators."""
     if isinstance(v, float):
         return f"{v:,.3f}" if abs(v) < 10 else f"{v:,.0f}"
     return f"{v:,}" if isinstance(v, int) else str(v)

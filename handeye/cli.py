@@ -20,7 +20,6 @@ import io
 import json
 import os
 import sys
-import warnings
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
@@ -248,8 +247,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def _load_model(model: str, flag: str = "--model"):
     """The policy and its spec from a ``train --out`` directory or a policy file. Anything else is
     a user error saying what was expected: no torch traceback for a file torch did not write."""
-    from services.learning.policy import POLICY_FORMAT, load_policy, read_policy_file
-    from services.spec import ALGORITHMS, JobSpec
+    from services.learning.policy import POLICY_FORMAT, load_policy, policy_file_problem
+    from services.spec import JobSpec
 
     path = Path(model)
     expected = "a model directory with policy.pt (a train --out directory) or a policy.pt file"
@@ -266,18 +265,9 @@ def _load_model(model: str, flag: str = "--model"):
             f"train writes, a torch file holding a {POLICY_FORMAT!r} dict"
         )
 
-    try:
-        with warnings.catch_warnings():  # torch warns about a pickle's protocol before refusing it
-            warnings.simplefilter("ignore")
-            saved = read_policy_file(io.BytesIO(data))
-    except Exception:  # torch raises UnpicklingError, RuntimeError, EOFError... for what it did not write
-        raise not_ours("torch cannot read it (corrupt, truncated or another kind of file)") from None
-    if not isinstance(saved, dict):
-        raise not_ours(f"it holds a {type(saved).__name__}")
-    if saved.get("format") != POLICY_FORMAT or saved.get("algorithm") not in ALGORITHMS:
-        raise not_ours(
-            f"it holds a dict of format {saved.get('format')!r}, algorithm {saved.get('algorithm')!r}"
-        )
+    problem = policy_file_problem(data)
+    if problem is not None:
+        raise not_ours(problem)
     try:
         policy = load_policy(io.BytesIO(data))
         spec = JobSpec.model_validate(policy.spec)

@@ -22,8 +22,8 @@ import torch
 from fastapi.testclient import TestClient
 from sqlalchemy import select, update
 
-from api.deps import policy_file_problem
 from api.main import create_app
+from services.learning.policy import policy_file_problem
 from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import upgrade
 from services.registry.tables import Model

@@ -10,6 +10,8 @@ that learner's file, so serving our PPO never loads Stable-Baselines3.
 
 from __future__ import annotations
 
+import io
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,6 +104,27 @@ def save_policy_file(path: PolicyFile, algorithm: str, spec: dict[str, Any], pay
 def read_policy_file(file: PolicyFile) -> dict[str, Any]:
     """The dict a policy file holds, read without running any code from it."""
     return torch.load(file, map_location="cpu", weights_only=True)
+
+
+def policy_file_problem(data: bytes) -> str | None:
+    """What keeps ``data`` from being a policy file this version reads, or None if it is one: a
+    torch file (read with ``weights_only``: no code runs) holding a dict with the format header,
+    one of the algorithms and a spec. The CLI and the API refuse foreign files with this reason."""
+    from services.spec import ALGORITHMS
+
+    try:
+        with warnings.catch_warnings():  # torch warns about a pickle's protocol before refusing it
+            warnings.simplefilter("ignore")
+            saved = read_policy_file(io.BytesIO(data))
+    except Exception:  # torch raises UnpicklingError, RuntimeError, EOFError... for what it did not write
+        return "torch cannot read it (corrupt, truncated or another kind of file)"
+    if not isinstance(saved, dict):
+        return f"it holds a {type(saved).__name__}"
+    if saved.get("format") != POLICY_FORMAT or saved.get("algorithm") not in ALGORITHMS:
+        return f"it holds a dict of format {saved.get('format')!r}, algorithm {saved.get('algorithm')!r}"
+    if not isinstance(saved.get("spec"), dict):
+        return f"it holds a {POLICY_FORMAT!r} dict without its spec"
+    return None
 
 
 def load_policy(file: PolicyFile) -> Policy:

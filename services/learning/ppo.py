@@ -131,7 +131,8 @@ def learn(
 
     # The deterministic policy's precision, which "achieved" exploration follows, is probed on
     # targets of the training seed's own (never the validation or held-out ones).
-    probe_targets_m = held_out_targets(spec, PROBE_EPISODES, seed + 7_919)
+    probe_seed = seed + 7_919
+    probe_targets_m = held_out_targets(spec, PROBE_EPISODES, probe_seed)
     probe_every = max(1, PROBE_EVERY_ENV_STEPS // (horizon * n_env))  # rollouts
     rollouts = 0
     obs = np.stack([env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)])
@@ -196,7 +197,7 @@ def learn(
         probe_steps = 0
         rollouts += 1
         if cfg.log_std_final is not None and cfg.exploration == "achieved" and rollouts % probe_every == 0:
-            probe = run_episodes(policy, spec, probe_targets_m, seed + 7_919)
+            probe = run_episodes(policy, spec, probe_targets_m, probe_seed)
             probe_steps = sum(r["steps"] for r in probe)
             error_m = float(np.median([r["final_error_m"] for r in probe]))
             losses["log_std"] = achieved_log_std(cfg, error_m, envs[0])  # the next rollout's

@@ -29,7 +29,7 @@ from services.spec import JobSpec
 from services.task.env import HandEyeEnv
 
 SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve
-VALIDATE_EVERY_ENV_STEPS = 4096  # a rollout of ours: the screen costs ~15 % of the env steps
+VALIDATE_EVERY_ENV_STEPS = 4096  # four rollouts of ours: the screen costs ~15-20 % more env steps
 SCREEN_EPISODES = 100
 VALIDATION_EPISODES = 500
 ROLLING_EPISODES = 500  # rolling training success (progress only) is over this many latest episodes
