@@ -16,7 +16,7 @@ from rq import Queue
 from sqlalchemy.orm import Session
 
 from services.registry.tables import Job, JobStatus, Model
-from services.registry.trained_models import WeightsCorrupt, WeightsGuard, get_model
+from services.registry.trained_models import ModelRows, WeightsCorrupt, WeightsGuard
 from services.serving.predict import LoadedModel, ModelIncompatible, PolicyCache
 from services.settings import Settings
 
@@ -31,19 +31,23 @@ def get_read_session(request: Request) -> Iterator[Session]:
         yield session
 
 
-def app_settings(request: Request) -> Settings:
+# The dependencies that only read app.state are async: FastAPI runs a plain def dependency in its
+# thread pool, a thread hand-off each, and /predict had five of them.
+
+
+async def app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_queue(request: Request) -> Queue:
+async def get_queue(request: Request) -> Queue:
     return request.app.state.queue
 
 
-def get_cache(request: Request) -> PolicyCache:
+async def get_cache(request: Request) -> PolicyCache:
     return request.app.state.policies
 
 
-def get_weights_guard(request: Request) -> WeightsGuard:
+async def get_weights_guard(request: Request) -> WeightsGuard:
     return request.app.state.weights_guard
 
 
@@ -65,12 +69,12 @@ class Models:
     FastAPI validates the body, and answer 404 where those routes answer 422.
     """
 
-    def __init__(self, session: Session, cache: PolicyCache, guard: WeightsGuard) -> None:
-        self.session, self.cache, self.guard = session, cache, guard
+    def __init__(self, session: Session, cache: PolicyCache, guard: WeightsGuard, rows: ModelRows) -> None:
+        self.session, self.cache, self.guard, self.rows = session, cache, guard, rows
 
     def find(self, model_id: str) -> Model:
         """The model, or 404; given the id of a job still training, 409 (its model is not made yet)."""
-        model = get_model(self.session, model_id)
+        model = self.rows.get(self.session, model_id)
         if model is not None:
             return model
         job = self.session.get(Job, model_id)
@@ -108,8 +112,10 @@ class Models:
             raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
-def get_models(session: ReadSessionDep, cache: CacheDep, guard: WeightsGuardDep) -> Models:
-    return Models(session, cache, guard)
+async def get_models(
+    request: Request, session: ReadSessionDep, cache: CacheDep, guard: WeightsGuardDep
+) -> Models:
+    return Models(session, cache, guard, request.app.state.model_rows)
 
 
 ModelsDep = Annotated[Models, Depends(get_models)]

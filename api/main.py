@@ -32,7 +32,7 @@ from api.routes import act, calibrations, health, jobs, models, predict, recipes
 from services.learning.policy import policy_file_problem  # noqa: E402
 from services.registry.db import make_engine, make_sessionmaker, redacted  # noqa: E402
 from services.registry.migrate import upgrade  # noqa: E402
-from services.registry.trained_models import WeightsGuard  # noqa: E402
+from services.registry.trained_models import ModelRows, WeightsGuard  # noqa: E402
 from services.serving.predict import PolicyCache  # noqa: E402
 from services.settings import Settings, get_settings  # noqa: E402
 from worker.queue import job_queue, redis_connection  # noqa: E402
@@ -58,6 +58,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.queue = job_queue(settings, redis_connection(settings, settings.redis_timeout_s))
         app.state.policies = PolicyCache(settings.predict_cache_models)
         app.state.weights_guard = WeightsGuard(settings.weights_recheck_s, policy_file_problem)
+        app.state.model_rows = ModelRows(settings.weights_recheck_s)
         if settings.api_key is None:
             log.warning(
                 "HANDEYE_API_KEY is not set: anyone who reaches the API can submit and cancel jobs "

@@ -274,6 +274,14 @@ MODE_DESCRIPTION = (
     "camera while the fit is still the trained camera's, so the error shows how far a moved camera "
     "puts the tip off."
 )
+PredictSim = Literal["kinematic", "physics"]
+SIM_DESCRIPTION = (
+    "mode=policy: how the simulated arm follows the policy's joint goals. kinematic (the default): "
+    "it is at them after each step, as a position-controlled UR10 is once it has stopped; every "
+    "target of the request is one row of one array episode (~0.1 ms a target). physics: the MuJoCo "
+    "servo simulator the model was trained in drives it there (~1.5 ms a target; it settles within "
+    "0.05 mm of the same joints). mode=transform always runs its one movej in physics."
+)
 CALIBRATION_ID_DESCRIPTION = (
     "mode=transform only: map the targets through this stored calibration (POST /calibrations, "
     "fitted from a client's own samples) instead of the model's, and solve IK for its tool offset. "
@@ -289,6 +297,7 @@ class PredictBatchIn(BaseModel):
     targets_cam_m: list[Vec3] = Field(min_length=1, description="targets as the camera sees them")
     camera: CameraPlacement | None = None
     mode: PredictMode = Field("policy", description=MODE_DESCRIPTION)
+    sim: PredictSim = Field("kinematic", description=SIM_DESCRIPTION)
     calibration_id: str | None = Field(None, max_length=64, description=CALIBRATION_ID_DESCRIPTION)
 
 
@@ -311,6 +320,7 @@ class Placement(BaseModel):
 class PredictOut(BaseModel):
     model_id: str
     mode: PredictMode
+    sim: PredictSim = Field(description="how the simulated arm moved (transform mode: physics)")
     target_cam_m: Vec3
     target_base_m: Vec3 = Field(description="the target in the base frame, via the true camera pose")
     goal_base_m: Vec3 | None = Field(

@@ -2,7 +2,7 @@
 through workers.
 
     python benchmarks/bench_load.py [--clients 50] [--seconds 60] [--batch 256] [--jobs 20]
-        [--workers 2] [--model 3d|1d] [--api-workers 1]
+        [--workers 2] [--model 3d|1d] [--api-workers 1] [--sim kinematic|physics]
 
 It starts everything it measures and stops it afterwards: a throwaway redis-server on a free
 port, the API (uvicorn, as ``handeye serve`` runs it; ``--api-workers N`` runs N API processes)
@@ -11,12 +11,12 @@ beyond 127.0.0.1 and no other Redis is touched. Bounded: at most 64 clients, 300
 batches and 50 jobs.
 
 1. One job trains the model that ``/predict`` serves (and warms the workers up): ``3d`` (the
-   default) a 3-D physics model by the former ``PPOConfig.fast()`` recipe to 0.99 held-out
-   success (tens of seconds), ``1d`` the tests' ``SMALL_JOB`` (1-D kinematic). A few requests
-   then warm the model.
-2. ``--clients`` threads call ``GET /predict`` back to back for ``--seconds``, each with targets
-   spread over the model's box: every non-200 answer or transport error counts as an error;
-   latency percentiles are over the successful ones.
+   default) the default job's 3-D physics model, to its stop rule (seconds), ``1d`` the tests'
+   ``SMALL_JOB`` (1-D kinematic). A few requests then warm the model.
+2. ``--clients`` threads (spread over ``--client-processes``) call ``GET /predict`` back to back
+   for ``--seconds``, each with targets spread over the model's box: every non-200 answer or
+   transport error counts as an error; latency percentiles are over the successful ones.
+   ``--sim`` is the answers' (``/predict``'s own default, kinematic, or physics).
 3. ``--batch-requests`` ``POST /predict`` of ``--batch`` targets each, one after another (0
    skips): their latency.
 4. ``--jobs`` small jobs are submitted at once and drained by ``--workers`` workers (0 skips):
@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import multiprocessing
 import os
 import platform
 import signal
@@ -41,6 +42,7 @@ import sys
 import tempfile
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime
 from pathlib import Path
 
@@ -59,22 +61,9 @@ from services.task.camera import CameraPose  # noqa: E402
 # end before max_steps).
 from tests.jobs import SMALL_JOB, TINY_JOB  # noqa: E402
 
-# The default served model: 3-D, physics, the paper's DASS shaping, trained by the former
-# PPOConfig.fast() recipe (std 1 -> 0.03 over 200k env steps, scheduled) until 0.99 of 200
-# held-out targets are reached (median error ~4 mm, ~10 steps a target).
-SERVED_3D_JOB = {
-    "dimension": 3,
-    "sim": "physics",
-    "budget": {"max_seconds": 240, "stop_at_success": 0.99, "stop_at_median_error_mm": None},
-    "eval_episodes": 200,
-    "ppo": {
-        "rollout_steps": 1024,
-        "log_std_init": 0.0,
-        "log_std_final": -3.5,
-        "exploration": "scheduled",
-        "log_std_decay_steps": 200_000,
-    },
-}
+# The default served model: the default job (3-D, physics, the paper's DASS shaping, 2 mm, the
+# stop rule 0.99 with a 2 mm median), its final evaluation on 200 held-out targets.
+SERVED_3D_JOB = {"budget": {"max_seconds": 240}, "eval_episodes": 200}
 SERVED_JOBS = {"3d": SERVED_3D_JOB, "1d": SMALL_JOB}
 
 MAX_CLIENTS, MAX_SECONDS, MAX_JOBS, MAX_BATCHES = 64, 300.0, 50, 50
@@ -288,49 +277,76 @@ def warm_up(base: str, model: dict, clients: int) -> None:
             http.get("/predict", params=params).raise_for_status()
 
 
-def predict_load(
-    base: str, model: dict, clients: int, seconds: float, api_pid: int, mode: str = "policy"
-) -> dict:
-    latencies: list[list[float]] = [[] for _ in range(clients)]
-    steps: list[list[int]] = [[] for _ in range(clients)]
-    errors: list[list[str]] = [[] for _ in range(clients)]
-    start = threading.Barrier(clients + 1)
-    stop_at = [0.0]
+def client_threads(
+    base: str, model: dict, ids: list[int], start_at: float, stop_at: float, mode: str, sim: str
+) -> tuple[list[float], list[int], list[str]]:
+    """Clients ``ids`` as threads of this process, calling GET /predict back to back from wall
+    time ``start_at`` to ``stop_at``: their latencies (s), the answers' steps and the errors."""
+    latencies: list[float] = []
+    steps: list[int] = []
+    errors: list[str] = []
 
     def client(i: int) -> None:
         targets = [",".join(f"{c:.6f}" for c in p) for p in model_targets(model, 256, seed=i)]
         with httpx.Client(base_url=base, timeout=30) as http:
-            start.wait()
+            time.sleep(max(0.0, start_at - time.time()))
             n = 0
-            while time.perf_counter() < stop_at[0]:
+            while time.time() < stop_at:
                 t0 = time.perf_counter()
                 try:
-                    params = {"model_id": model["id"], "target": targets[n % 256], "mode": mode}
+                    params = {"model_id": model["id"], "target": targets[n % 256], "mode": mode, "sim": sim}
                     r = http.get("/predict", params=params)
                     if r.status_code == 200:
-                        latencies[i].append(time.perf_counter() - t0)
-                        steps[i].append(r.json()["steps"])
+                        latencies.append(time.perf_counter() - t0)
+                        steps.append(r.json()["steps"])
                     else:
-                        errors[i].append(f"{r.status_code}: {r.text[:200]}")
+                        errors.append(f"{r.status_code}: {r.text[:200]}")
                 except httpx.HTTPError as exc:
-                    errors[i].append(f"{type(exc).__name__}: {exc}")
+                    errors.append(f"{type(exc).__name__}: {exc}")
                 n += 1
 
-    threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
+    threads = [threading.Thread(target=client, args=(i,)) for i in ids]
     for t in threads:
         t.start()
-    stop_at[0] = time.perf_counter() + seconds
-    t0, cpu0 = time.perf_counter(), cpu_seconds(api_pid)
-    start.wait()
     for t in threads:
         t.join()
+    return latencies, steps, errors
+
+
+def predict_load(
+    base: str,
+    model: dict,
+    clients: int,
+    seconds: float,
+    api_pid: int,
+    mode: str = "policy",
+    sim: str = "kinematic",
+    client_processes: int = 1,
+) -> dict:
+    """``clients`` clients for ``seconds``, spread over ``client_processes`` processes: one Python
+    process of 50 client threads is itself GIL-bound at a few hundred requests a second, and its
+    threads' waits for the GIL would count as the service's latency."""
+    spawn = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(client_processes, mp_context=spawn) as pool:
+        list(pool.map(time.sleep, [0.0] * client_processes))  # started before the clock
+        start_at = time.time() + 1.0
+        stop_at = start_at + seconds
+        shares = [list(range(clients))[k::client_processes] for k in range(client_processes)]
+        futures = [
+            pool.submit(client_threads, base, model, ids, start_at, stop_at, mode, sim) for ids in shares
+        ]
+        time.sleep(max(0.0, start_at - time.time()))
+        t0, cpu0 = time.perf_counter(), cpu_seconds(api_pid)
+        results = [f.result() for f in futures]
     wall_s, api_cpu_s = time.perf_counter() - t0, cpu_seconds(api_pid) - cpu0
-    ok = np.array([x for per in latencies for x in per]) * 1000
-    failures = [e for per in errors for e in per]
-    all_steps = [x for per in steps for x in per]
+    ok = np.array([x for r in results for x in r[0]]) * 1000
+    all_steps = [x for r in results for x in r[1]]
+    failures = [e for r in results for e in r[2]]
     return {
         "mode": mode,
+        "sim": sim if mode == "policy" else "physics",
         "clients": clients,
+        "client_processes": client_processes,
         "seconds": round(wall_s, 1),
         "requests": int(ok.size + len(failures)),
         "errors": len(failures),
@@ -347,12 +363,13 @@ def predict_load(
     }
 
 
-def predict_batches(base: str, model: dict, batch: int, requests: int) -> dict:
+def predict_batches(base: str, model: dict, batch: int, requests: int, sim: str) -> dict:
     """``requests`` POST /predict of ``batch`` fresh targets each, one after another."""
     latencies, steps, errors = [], [], []
     with httpx.Client(base_url=base, timeout=120) as http:
         for i in range(requests):
-            body = {"model_id": model["id"], "targets_cam_m": model_targets(model, batch, seed=10_000 + i)}
+            targets = model_targets(model, batch, seed=10_000 + i)
+            body = {"model_id": model["id"], "targets_cam_m": targets, "sim": sim}
             t0 = time.perf_counter()
             r = http.post("/predict", json=body)
             if r.status_code != 200:
@@ -362,6 +379,7 @@ def predict_batches(base: str, model: dict, batch: int, requests: int) -> dict:
             steps.append(sum(x["steps"] for x in r.json()["results"]))
     ms = np.array(latencies) * 1000
     return {
+        "sim": sim,
         "batch": batch,
         "requests": requests,
         "errors": len(errors),
@@ -435,6 +453,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--model", choices=sorted(SERVED_JOBS), default="3d", help="the served model's job")
     parser.add_argument("--api-workers", type=int, default=1, help="API processes (uvicorn --workers)")
+    parser.add_argument(
+        "--sim", choices=("kinematic", "physics"), default="kinematic", help="/predict's sim (its default)"
+    )
+    parser.add_argument(
+        "--client-processes", type=int, default=2, help="processes the clients' threads are spread over"
+    )
     args = parser.parse_args(argv)
     if not 1 <= args.clients <= MAX_CLIENTS:
         parser.error(f"--clients must be 1..{MAX_CLIENTS}")
@@ -455,15 +479,29 @@ def main(argv: list[str] | None = None) -> int:
             model = httpx.get(f"{stack.base_url}/models/{model_job['model_id']}").json()
             warm_up(stack.base_url, model, args.clients)
             counts = [stack.predict_counts(model["id"])]
-            predict = predict_load(stack.base_url, model, args.clients, args.seconds, stack.api_pid)
+            predict = predict_load(
+                stack.base_url,
+                model,
+                args.clients,
+                args.seconds,
+                stack.api_pid,
+                sim=args.sim,
+                client_processes=args.client_processes,
+            )
             counts.append(stack.predict_counts(model["id"]))
             predict["server"] = counted(*counts[-2:])
             floor = None
             if args.floor_seconds and model["calibration"]["status"] == "ok":
                 floor = predict_load(
-                    stack.base_url, model, args.clients, args.floor_seconds, stack.api_pid, mode="transform"
+                    stack.base_url,
+                    model,
+                    args.clients,
+                    args.floor_seconds,
+                    stack.api_pid,
+                    mode="transform",
+                    client_processes=args.client_processes,
                 )
-            batches = predict_batches(stack.base_url, model, args.batch, args.batch_requests)
+            batches = predict_batches(stack.base_url, model, args.batch, args.batch_requests, args.sim)
             counts.append(stack.predict_counts(model["id"]))
             batches["server"] = counted(*counts[-2:])
             burst = job_burst(stack, args.jobs, args.workers) if args.jobs else None
@@ -475,6 +513,7 @@ def main(argv: list[str] | None = None) -> int:
         "model": args.model,
         "model_success_rate": model["metrics"]["success_rate"],
         "api_workers": args.api_workers,
+        "sim": args.sim,
         "predict": predict,
         "transform_floor": floor,
         "batches": batches,
@@ -482,7 +521,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     p, b = predict, batches
     print(
-        f"/predict: {p['clients']} clients for {p['seconds']} s: {p['requests']} requests, "
+        f"/predict (sim={p['sim']}): {p['clients']} clients in {p['client_processes']} processes for "
+        f"{p['seconds']} s: {p['requests']} requests, "
         f"{p['errors']} errors, {p['throughput_rps']} req/s, p50 {p['p50_ms']} ms, p99 {p['p99_ms']} ms, "
         f"max {p['max_ms']} ms; {p['env_steps_per_target']} env steps a target; API CPU "
         f"{p['api_cpu_ms_per_request']} ms a request ({p['api_cores_busy']} cores busy)"

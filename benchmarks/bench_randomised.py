@@ -15,6 +15,7 @@ import platform
 import statistics
 
 import torch
+import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at import, as a warm worker has)
 from bench_train import fmt
 
 from services.learning.evaluation import evaluate_placements

@@ -5,33 +5,37 @@
     .venv/bin/python benchmarks/bench_time_to_success.py --seeds 0 --cap-seconds 20 \\
         --json /tmp/tts.json --txt /tmp/tts.txt                                   # a smoke run
 
-Two targets: **0.99** (deterministic success >= 0.99 at the spec's 5 mm tolerance) and **rule**
-(the full stop rule a job uses: 0.99 and median final error <= 2 mm). Contestants, every one on
-the default job spec (3-D, DASS, physics, 5 mm) with only the seed (and algorithm) changed:
+Two targets, two tasks: **0.99**, the paper's task (deterministic success >= 0.99 at its 5 mm
+tolerance, no median rule), and **rule**, the default job (the full stop rule a job uses, 0.99 and
+median final error <= 2 mm, at the default 2 mm tolerance). Contestants, every one on the default
+job spec (3-D, DASS, physics) with only the target's task, the seed (and algorithm) changed:
 
-* ``ours``: ``train(spec)``, the product's path, once per target (``budget.stop_at_median_error_mm``
-  None for 0.99). Time is its ``train_seconds``: wall time including its own validation checks,
-  the time a job takes. Reached only when ``stopped_by == "stop_at_success"``.
+* ``ours``: ``train(spec)``, the product's path, once per target. Time is its ``train_seconds``:
+  wall time including its own validation checks, the time a job takes. Reached only when
+  ``stopped_by == "stop_at_success"``.
 * ``sb3-ppo-tuned``: the same ``train(spec)`` with ``algorithm="sb3-ppo"`` and the spec's default
   ``sb3.ppo`` (our tuned peer settings), so the very same stop rule and clock.
-* ``sb3-ppo-plain``: ``PPO("MlpPolicy", gym.make("HandEye-v0", dimension=3), seed=s)``, every SB3
-  default, one env. After each of its rollouts (2,048 env steps, i.e. after the update) the clock
-  is paused and its deterministic policy runs on 200 targets of ``eval_seed + 1`` (the seed of our
-  screen); the first check at 0.99, and the first at 0.99 with median <= 2 mm, are its times. Its
-  time EXCLUDES those checks (reported apart), so it is flattered against ours.
+* ``sb3-ppo-plain``: ``PPO("MlpPolicy", gym.make("HandEye-v0", spec=spec), seed=s)``, every SB3
+  default, one env, once per target. After each of its rollouts (2,048 env steps, i.e. after the
+  update) the clock is paused and its deterministic policy runs on 200 targets of ``eval_seed + 1``
+  (the seed of our screen); the first check that meets the target is its time. Its time EXCLUDES
+  those checks (reported apart), so it is flattered against ours.
 * ``sac``, ``ddpg`` (``--off-policy``): through ``train(spec)`` as ``sb3-ppo-tuned``.
 
 A run stops at its target or at ``--cap-seconds`` (train(spec): ``budget.max_seconds``; plain:
 training seconds); one that never gets there shows "> time", and a ratio against it is a lower
 bound. Held-out success and median are on the spec's final held-out targets (``eval_seed``,
 ``eval_episodes``), as train() reports them; the plain peer is confirmed the same way, clock
-paused, at each target it reaches (or at the cap). All runs are in this one invocation,
-``--workers`` spawned processes with one torch thread each, interleaved by seed.
+paused, when it gets there (or at the cap). All runs are in this one invocation, ``--workers``
+spawned processes with one torch thread each, interleaved by seed. Each process imports torch's
+compiler before any clock starts (Adam's first construction does, ~1.7 s, once per process, as in
+a warm worker), for every contestant alike.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import multiprocessing
 import os
@@ -71,14 +75,14 @@ class Record:
 
 
 def _spec(contestant: str, seed: int, target: str, cap_s: float) -> Any:
-    from services.spec import JobSpec
+    from services.spec import PAPER_TOLERANCE_M, JobSpec
 
-    budget: dict[str, Any] = {"max_seconds": cap_s}
-    if target == "0.99":
-        budget["stop_at_median_error_mm"] = None
-    return JobSpec.model_validate(
-        {"algorithm": ALGORITHM.get(contestant, "ppo"), "seed": seed, "budget": budget}
-    )
+    raw: dict[str, Any] = {"algorithm": ALGORITHM.get(contestant, "ppo"), "seed": seed}
+    raw["budget"] = {"max_seconds": cap_s}
+    if target == "0.99":  # the paper's task
+        raw["tolerance_m"] = PAPER_TOLERANCE_M
+        raw["budget"]["stop_at_median_error_mm"] = None
+    return JobSpec.model_validate(raw)
 
 
 def run_train(contestant: str, seed: int, target: str, cap_s: float) -> list[Record]:
@@ -95,7 +99,7 @@ def run_train(contestant: str, seed: int, target: str, cap_s: float) -> list[Rec
     return [Record(contestant, seed, target, reached, *counts, None, m["stopped_by"], *held)]
 
 
-def run_plain(seed: int, cap_s: float) -> list[Record]:
+def run_plain(seed: int, target: str, cap_s: float) -> list[Record]:
     """SB3 PPO at every one of its own defaults, one env, checked after each rollout (clock paused)."""
     import gymnasium as gym
     import numpy as np
@@ -108,7 +112,8 @@ def run_plain(seed: int, cap_s: float) -> list[Record]:
     from services.learning.evaluation import held_out_targets, run_episodes, summarise
 
     torch.set_num_threads(1)
-    spec = _spec(PLAIN, seed, "rule", cap_s)
+    spec = _spec(PLAIN, seed, target, cap_s)
+    median_mm = spec.budget.stop_at_median_error_mm
     check_targets = held_out_targets(spec, PLAIN_CHECK_EPISODES, spec.eval_seed + 1)
     final_targets = held_out_targets(spec, spec.eval_episodes, spec.eval_seed)
 
@@ -125,17 +130,17 @@ def run_plain(seed: int, cap_s: float) -> list[Record]:
             self.resumed, self.train_s, self.check_s = started, 0.0, 0.0
             self.episodes = self.check_env_steps = self.checks = 0
             self.done = False
-            self.records: dict[str, Record] = {}
+            self.record: Record | None = None
 
         def _on_step(self) -> bool:
             self.episodes += int(np.sum(self.locals["dones"]))
             return not self.done
 
-        def _record(self, target: str, reached: bool, stopped_by: str) -> None:
+        def _record(self, reached: bool, stopped_by: str) -> None:
             runs = run_episodes(Deterministic(self.model), spec, final_targets, spec.eval_seed)
             held = summarise(runs)
             counts = (self.train_s, self.num_timesteps, self.episodes, self.check_env_steps, self.checks)
-            self.records[target] = Record(
+            self.record = Record(
                 PLAIN, seed, target, reached, *counts, self.check_s, stopped_by,
                 held["success_rate"], held["median_error_mm"],
             )  # fmt: skip
@@ -150,26 +155,32 @@ def run_plain(seed: int, cap_s: float) -> list[Record]:
             self.check_env_steps += sum(r["steps"] for r in runs)
             self.checks += 1
             self.check_s += time.perf_counter() - paused
-            if check["success_rate"] >= RULE_SUCCESS and "0.99" not in self.records:
-                self._record("0.99", True, "stop_at_success")
-            if check["success_rate"] >= RULE_SUCCESS and check["median_error_mm"] <= RULE_MEDIAN_MM:
-                self._record("rule", True, "stop_at_success")
+            if check["success_rate"] >= RULE_SUCCESS and (
+                median_mm is None or check["median_error_mm"] <= median_mm
+            ):
+                self._record(True, "stop_at_success")
             elif self.train_s >= cap_s:
-                for target in TARGETS:
-                    if target not in self.records:
-                        self._record(target, False, "max_seconds")
-            self.done = len(self.records) == len(TARGETS)
+                self._record(False, "max_seconds")
+            self.done = self.record is not None
             self.resumed = time.perf_counter()
 
     started = time.perf_counter()  # the clock includes making the env and the model, as train's
-    model = PPO("MlpPolicy", gym.make("HandEye-v0", dimension=3), seed=seed)
+    model = PPO("MlpPolicy", gym.make("HandEye-v0", spec=spec), seed=seed)
     checks = Checks(started)
     model.learn(total_timesteps=1 << 40, callback=checks)
-    return [checks.records[t] for t in TARGETS]
+    assert checks.record is not None  # learn() returns only once the callback has one
+    return [checks.record]
 
 
 def _job(contestant: str, seed: int, target: str, cap_s: float) -> list[Record]:
-    return run_plain(seed, cap_s) if contestant == PLAIN else run_train(contestant, seed, target, cap_s)
+    run = run_plain if contestant == PLAIN else functools.partial(run_train, contestant)
+    return run(seed, target, cap_s)
+
+
+def _warm() -> None:
+    """Each pool process, before any clock: torch's compiler, which Adam's first construction
+    imports (~1.7 s), as a warm worker has it."""
+    import torch._dynamo  # noqa: F401
 
 
 def _median(runs: list[Record], key: Callable[[Record], float]) -> tuple[float, bool]:
@@ -206,7 +217,7 @@ def main() -> None:
         (c, s, t)
         for s in args.seeds  # interleaved by seed: every contestant's seed s runs before any seed s+1
         for c in contestants
-        for t in ((TARGETS[0],) if c == PLAIN else TARGETS)  # one plain run gives both targets
+        for t in TARGETS
     ]
     settings = {
         "seeds": args.seeds,
@@ -240,7 +251,8 @@ def main() -> None:
     say(f"settings: {settings}")
     t0 = time.perf_counter()
     records: list[Record] = []
-    with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    spawn = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(args.workers, mp_context=spawn, initializer=_warm) as pool:
         futures = [pool.submit(_job, c, s, t, args.cap_seconds) for c, s, t in jobs]
         for future in futures:  # in submission order: the log reads as the schedule
             for r in future.result():

@@ -3,7 +3,7 @@
     python benchmarks/bench_train.py                  # every run below, seed 0
     python benchmarks/bench_train.py --runs 1d-dass 2d-dass 3d-dass 3d-dass-1mm --seeds 0 1 2
 
-Each run is the default job spec (the paper's DASS shaping, the default camera, physics, 5 mm
+Each run is the default job spec (the paper's DASS shaping, the default camera, physics, 2 mm
 tolerance, 1,000 held-out targets) with only what the run's name says changed. Runs go one after
 another in this process, so they are measured side by side on the same machine state.
 """
@@ -17,6 +17,8 @@ import platform
 import statistics
 from dataclasses import asdict
 from typing import Any
+
+import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at import, as a warm worker has)
 
 from services.learning.configs import PPOConfig
 from services.learning.training import train

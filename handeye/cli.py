@@ -424,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     # The choices, bounds and defaults the spec defines, so the CLI cannot drift from POST /jobs.
     shaping_kinds = get_args(ShapingKind)
     sims = get_args(JobSpec.model_fields["sim"].annotation)
-    paper = JobSpec()
+    defaults = JobSpec()
     grid = Grid()
     seed = _field(JobSpec, "seed")
     noise_mm = _field(CameraSpec, "noise_mm")
@@ -462,37 +462,37 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--dimension",
         type=_field(JobSpec, "dimension"),
-        help=f"target-space dimension {from_spec(paper.dimension)}",
+        help=f"target-space dimension {from_spec(defaults.dimension)}",
     )
-    t.add_argument("--algorithm", choices=ALGORITHMS, help=f"learner {from_spec(paper.algorithm)}")
-    t.add_argument("--seed", type=seed, help=f"training seed {from_spec(paper.seed)}")
-    t.add_argument("--sim", choices=sims, help=f"simulator {from_spec(paper.sim)}")
+    t.add_argument("--algorithm", choices=ALGORITHMS, help=f"learner {from_spec(defaults.algorithm)}")
+    t.add_argument("--seed", type=seed, help=f"training seed {from_spec(defaults.seed)}")
+    t.add_argument("--sim", choices=sims, help=f"simulator {from_spec(defaults.sim)}")
     t.add_argument(
-        "--reward", choices=shaping_kinds, help=f"reward shaping {from_spec(paper.shaping.reward)}"
+        "--reward", choices=shaping_kinds, help=f"reward shaping {from_spec(defaults.shaping.reward)}"
     )
     t.add_argument(
-        "--action", choices=shaping_kinds, help=f"action shaping {from_spec(paper.shaping.action)}"
+        "--action", choices=shaping_kinds, help=f"action shaping {from_spec(defaults.shaping.action)}"
     )
     t.add_argument(
         "--tolerance-m",
         dest="tolerance_m",
         type=_field(JobSpec, "tolerance_m"),
-        help=f"success distance, metres {from_spec(paper.tolerance_m)}",
+        help=f"success distance, metres {from_spec(defaults.tolerance_m)}",
     )
     t.add_argument(
         "--max-episodes",
         type=_field(Budget, "max_episodes"),
-        help=f"episode budget {from_spec(paper.budget.max_episodes)}",
+        help=f"episode budget {from_spec(defaults.budget.max_episodes)}",
     )
     t.add_argument(
         "--max-seconds",
         type=_field(Budget, "max_seconds"),
-        help=f"wall-time budget {from_spec(paper.budget.max_seconds)}",
+        help=f"wall-time budget {from_spec(defaults.budget.max_seconds)}",
     )
     t.add_argument(
         "--stop-at-success",
         type=_field(Budget, "stop_at_success"),
-        help=f"stop once held-out success reaches this {from_spec(paper.budget.stop_at_success)}",
+        help=f"stop once held-out success reaches this {from_spec(defaults.budget.stop_at_success)}",
     )
     t.add_argument("--warm-start", help="start from this trained model (a train --out directory)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -501,7 +501,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = command("evaluate", "evaluate a trained policy on held-out targets")
     e.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     e.add_argument("--episodes", type=_checked(_COUNT), default=1000, help="held-out episodes")
-    e.add_argument("--seed", type=_field(JobSpec, "eval_seed"), default=paper.eval_seed, help="targets' seed")
+    e.add_argument(
+        "--seed", type=_field(JobSpec, "eval_seed"), default=defaults.eval_seed, help="targets' seed"
+    )
     e.add_argument(
         "--placements",
         type=_checked(_AT_LEAST_0),

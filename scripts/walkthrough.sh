@@ -22,9 +22,7 @@ say() { printf '\n\033[1m$ %s\033[0m\n' "$*"; }
 say curl -s "$BASE/healthz"
 curl -sS "$BASE/healthz"; echo
 
-JOB='{"dimension": 2, "sim": "kinematic", "seed": 0,
-      "budget": {"max_episodes": 100000, "max_seconds": 150, "stop_at_success": 0.95},
-      "eval_episodes": 200, "ppo": {"rollout_steps": 1024}}'
+JOB='{"dimension": 2, "sim": "kinematic", "seed": 0, "budget": {"max_seconds": 150}, "eval_episodes": 200}'
 KEY="walkthrough-$(date +%s)-$$"
 say curl -s -X POST "$BASE/jobs" -H "'Content-Type: application/json'" -H "'Idempotency-Key: $KEY'" -d "'$JOB'"
 curl -sS -D "$OUT/headers" -X POST "$BASE/jobs" "${AUTH[@]}" -H 'Content-Type: application/json' \

@@ -18,14 +18,16 @@ RECIPES: dict[str, dict[str, Any]] = {
     # within +-20 deg about each camera axis and +-10 cm along each base axis of the nominal pose
     # (the spec's camera), so that POST /models/{id}/act can drive a robot whose camera pose is
     # unknown. The stop rule judges it on validation episodes with random placements.
-    # 2 mm, not 5: the policy cannot tell the placement from one sighting, so it closes in over
-    # several steps; episodes that end at 5 mm stop it wherever it first gets within 5 mm (median
-    # ~3.5 mm, and no budget we tried got it under 2), while at 2 mm it learns to finish the
-    # approach: 0.99 at 2 mm, so median <= 2 mm, in ~15k env steps (BENCHMARKS.md).
+    # The default 2 mm tolerance matters most here: the policy cannot tell the placement from one
+    # sighting, so it closes in over several steps; episodes that end at 5 mm stop it wherever it
+    # first gets within 5 mm (median ~3.5 mm, no budget we tried got it under 2), while at 2 mm it
+    # learns to finish the approach: 0.99 at 2 mm, so median <= 2 mm (BENCHMARKS.md).
+    # Stop at 0.995, not 0.99: each validation episode has a placement of its own, so a corner of
+    # the range the policy has not learned is a few failures among 300; at 0.99 one seed of three
+    # stopped with a placement at 0.40 (0.988 on 200 unseen placements), at 0.995 its worst was 0.75.
     "randomised-camera": {
         "camera": {"randomise": {"rotation_deg": 20.0, "position_m": 0.1}},
-        "tolerance_m": 0.002,
-        "budget": {"max_seconds": 300.0},
+        "budget": {"max_seconds": 300.0, "stop_at_success": 0.995},
     },
 }
 

@@ -79,9 +79,9 @@ class Settings(BaseSettings):
     weights_recheck_s: float = Field(
         1.0,
         ge=0,
-        description="a model /predict or /act serves has its stored weights re-read and their "
-        "sha256 re-checked at most this often (0: on every request); weights altered in storage "
-        "are refused (500) at the first request after this window",
+        description="a model /predict or /act serves has its registry row and stored weights "
+        "re-read, and their sha256 re-checked, at most this often (0: on every request); weights "
+        "altered in storage are refused (500) at the first request after this window",
     )
     predict_requires_key: bool = Field(
         False,

@@ -1,8 +1,9 @@
 """The job spec: one pydantic model read by the CLI (``--spec FILE``), the API and the worker.
 
-Every field is optional and defaults to the paper's setting, so ``{}`` reproduces the paper's 3-D
-DASS experiment on the default camera. All poses and points are in the robot base frame (the UR
-controller's DH base frame); lengths are metres unless a name says otherwise.
+Every field is optional; ``{}`` is the paper's 3-D DASS experiment on the default camera, with our
+learner's settings (services/learning/configs.py) and a 2 mm tolerance where the paper's is 5 mm.
+All poses and points are in the robot base frame (the UR controller's DH base frame); lengths are
+metres unless a name says otherwise.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from services.task.camera import CameraPose
 Algorithm = Literal["ppo", "sac", "ddpg", "sb3-ppo"]
 ALGORITHMS: tuple[str, ...] = get_args(Algorithm)
 ShapingKind = Literal["static", "adaptive", "dass"]
+PAPER_TOLERANCE_M = 0.005  # the paper's d (§V): Tables 2-4 and the peer comparison use it
 
 # A camera on a stand across the cell, 1.7 m from the centre of the 3-D box, looking down at it
 # and rolled 7 degrees on its bracket: rotated with respect to the base on all three axes, as a
@@ -181,7 +183,11 @@ class JobSpec(_Strict):
     algorithm: Algorithm = "ppo"
     shaping: Shaping = Shaping()
     camera: CameraSpec = CameraSpec()
-    tolerance_m: float = Field(0.005, gt=0, le=0.1, description="success when TTD <= this")
+    # 2 mm, not the paper's 5 (PAPER_TOLERANCE_M): an episode ends the moment the tip is within the
+    # tolerance, so a 5 mm model stops wherever it first gets inside 5 mm (median ~3.5 mm) and the
+    # stop rule's 2 mm median never fires; at 2 mm the same learner stops in 10-20k env steps with
+    # a median of ~1.5 mm (docs/reproduction.md, "What changed").
+    tolerance_m: float = Field(0.002, gt=0, le=0.1, description="success when TTD <= this (paper: 0.005)")
     seed: int = Field(0, ge=0, lt=2**31)
     budget: Budget = Budget()
     sim: Literal["physics", "kinematic"] = Field(

@@ -20,7 +20,7 @@ from services.serving.closed_loop import DONE_CONFIDENCE, done_threshold_m
 from services.task.env import HandEyeEnv
 from tests.conftest import register_untrained_model
 
-SPEC_3D = {"dimension": 3, "sim": "physics", "eval_episodes": 10}
+SPEC_3D = {"dimension": 3, "sim": "physics", "eval_episodes": 10, "tolerance_m": 0.005}
 
 
 @pytest.fixture

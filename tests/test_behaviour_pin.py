@@ -5,9 +5,10 @@ means to alter learning (defaults, maths, the environment) re-pins it on purpose
 The figures are this machine's (CPU kernels and library versions may change the last bits), the
 machine CI runs on; ``python tests/test_behaviour_pin.py`` prints the values to pin.
 
-Re-pinned on purpose twice: moves caught in a servo limit cycle now settle (services/robot/sim.py,
+Re-pinned on purpose three times: moves caught in a servo limit cycle now settle (services/robot/sim.py,
 SETTLE_FALLBACK_STEPS), and this run had one; the PPO defaults changed (rollout 1,024, the std
-set by the deterministic policy's precision, the learning rate decayed over 150k env steps).
+set by the deterministic policy's precision, the learning rate decayed over 150k env steps); the
+default tolerance became 2 mm (episodes end nearer the target).
 """
 
 from __future__ import annotations
@@ -29,12 +30,12 @@ SPEC = {
     "ppo": {"n_envs": 2, "rollout_steps": 128, "epochs": 2},
 }
 PINNED = {
-    "weights_sha256": "0a16b220fc1fe160e11e6e11f7e2e574fcee864c7b4e6ae1532a91471827710c",
-    "episodes": 104,
+    "weights_sha256": "68f98eb03da08efb5d89a6b7d1751125ca66bd446aa8650e9806893fb8283c81",
+    "episodes": 97,
     "env_steps": 1536,
-    "success_rate": 1.0,
-    "median_error_mm": 4.503338589784084,
-    "mean_return": 5.72420851572539,
+    "success_rate": 0.45,
+    "median_error_mm": 2.788429970408771,
+    "mean_return": 5.442367670458551,
 }
 
 

@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 from scipy.spatial.transform import Rotation
 
 from services.robot import kinematics
-from services.spec import JobSpec
+from services.spec import PAPER_TOLERANCE_M, JobSpec
 from services.task.camera import CameraPose
 from services.task.env import ENV_ID, HandEyeEnv
 
@@ -132,9 +132,10 @@ def test_physics_settles_where_kinematics_puts_the_tip():
         assert np.linalg.norm(p_fk - ip["tip_base_m"]) < 1e-9
 
 
-def test_spec_defaults_are_the_papers():
+def test_spec_defaults_are_the_papers_but_the_tolerance():
     spec = JobSpec()
-    assert spec.dimension == 3 and spec.tolerance_m == 0.005 and spec.max_steps == 16
+    assert spec.dimension == 3 and spec.max_steps == 16
+    assert spec.tolerance_m == 0.002 and PAPER_TOLERANCE_M == 0.005  # why: the field's comment
     assert spec.shaping.thresholds_m == (0.173, 0.0866, 0.0433)
     assert spec.shaping.reward_gains == (10, 20, 40, 80)
     assert spec.shaping.action_gains_m == (0.1, 0.05, 0.025, 0.0125)

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 from fastapi.testclient import TestClient
-from sqlalchemy import select, update
+from sqlalchemy import event, select, update
 
 from api.main import create_app
 from services.learning.policy import policy_file_problem
@@ -189,6 +189,29 @@ def test_with_a_recheck_window_alterations_are_refused_within_it(settings):
             assert c.get("/predict", params=params).status_code == 500
 
 
+def test_a_warm_model_is_served_without_reading_the_database_within_the_window(settings):
+    """The model's row is read once per window too (ModelRows), so warm answers read nothing; an
+    id that is not registered is looked up every time, so a model registered after a 404 is
+    found at once."""
+    with _app(settings, weights_recheck_s=60.0) as c:
+        unknown = "f" * 32
+        assert c.get("/predict", params={"model_id": unknown, "target": "0,0,1"}).status_code == 404
+        model_id = register_untrained_model(c.app.state.sessions, TINY_JOB)
+        params = {"model_id": model_id, "target": target_in_box(c, model_id)}
+        first = c.get("/predict", params=params)
+        assert first.status_code == 200
+        statements: list[str] = []
+        engine = c.app.state.engine
+        listener = lambda conn, cursor, statement, *rest: statements.append(statement)  # noqa: E731
+        event.listen(engine, "before_cursor_execute", listener)
+        try:
+            answers = [c.get("/predict", params=params) for _ in range(20)]
+        finally:
+            event.remove(engine, "before_cursor_execute", listener)
+        assert all(r.status_code == 200 and r.json() == first.json() for r in answers)
+        assert statements == [], statements
+
+
 def test_the_default_window_is_one_second(settings):
     assert settings.weights_recheck_s == 1.0
 
@@ -200,7 +223,8 @@ def test_the_default_window_is_one_second(settings):
 )
 def test_weights_that_hash_right_but_are_no_policy_file_are_refused(client, junk):
     """Was: weights replaced together with a matching weights_sha256 gave /predict a bare 500
-    (UnpicklingError, or IndexError) and GET /weights served them with 200."""
+    (UnpicklingError, or IndexError) and GET /weights served them with 200. The serving routes
+    see the new row within HANDEYE_WEIGHTS_RECHECK_S (the client fixture's: 1 s)."""
     if junk == "torch-file-without-header":
         buffer = io.BytesIO()
         torch.save({"weights": torch.zeros(3)}, buffer)
@@ -210,6 +234,10 @@ def test_weights_that_hash_right_but_are_no_policy_file_are_refused(client, junk
     target = target_in_box(client, model_id)
     assert client.get("/predict", params={"model_id": model_id, "target": target}).status_code == 200
     _store(client, model_id, junk, with_matching_sha=True)
+    altered = time.monotonic()
+    while client.get("/predict", params={"model_id": model_id, "target": target}).status_code == 200:
+        assert time.monotonic() - altered < client.app.state.settings.weights_recheck_s + 5
+        time.sleep(0.05)
     answers = [*_serving_answers(client, model_id, target), client.get(f"/models/{model_id}/weights")]
     for r in answers:
         assert r.status_code == 500, (r.request.url, r.text)

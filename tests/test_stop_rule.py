@@ -8,7 +8,7 @@ import pytest
 
 from services.learning import ppo
 from services.learning.configs import PPOConfig
-from services.learning.training import train
+from services.learning.training import SCREEN_EPISODES, VALIDATION_EPISODES, train
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv
 
@@ -24,7 +24,8 @@ def test_a_1d_job_stops_by_the_stop_rule_and_holds_on_held_out_targets(tolerance
     }
     m = train(spec).metrics
     assert m["stopped_by"] == "stop_at_success"
-    assert m["validation"]["episodes"] == 500  # the screen passed and was confirmed
+    # the screen passed and was confirmed: the rule judged the screen's episodes and the others'
+    assert m["validation"]["episodes"] == VALIDATION_EPISODES > SCREEN_EPISODES
     assert m["validation"]["success_rate"] >= 0.99 and m["validation"]["median_error_mm"] <= 2.0
     assert m["validations"] >= 1 and m["validation_env_steps"] > 0
     assert m["success_rate"] >= 0.98  # held-out targets the stop rule never saw

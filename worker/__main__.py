@@ -18,6 +18,8 @@ import uuid
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+# torch's compiler, which the first Adam optimiser imports: 1.7 s of the first job's clock otherwise
+import torch._dynamo  # noqa: E402,F401
 from rq import SimpleWorker  # noqa: E402
 
 from services.registry.db import make_engine, make_sessionmaker  # noqa: E402

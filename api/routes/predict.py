@@ -7,9 +7,9 @@ import math
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from api.deps import Models, ModelsDep, ReadSessionDep, SettingsDep
 from api.errors import check_count
@@ -17,11 +17,13 @@ from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, co
 from api.schemas import (
     CALIBRATION_ID_DESCRIPTION,
     MODE_DESCRIPTION,
+    SIM_DESCRIPTION,
     CameraPlacement,
     PredictBatchIn,
     PredictBatchOut,
     PredictMode,
     PredictOut,
+    PredictSim,
 )
 from services.registry.client_calibrations import T_base_cam_of, get_calibration
 from services.registry.model_calibration import CalibrationUnavailable, fitted_T_base_cam
@@ -131,6 +133,7 @@ def _run(
     camera: CameraPose | None,
     loc,
     mode: PredictMode,
+    sim: PredictSim,
     calibration_id: str | None = None,
     calibration_loc=None,
 ) -> list[dict]:
@@ -152,7 +155,7 @@ def _run(
     targets_cam_m = np.asarray(targets_cam_m, float)
     try:
         if T_base_cam is None:
-            return predictor.predict(loaded, targets_cam_m, camera)
+            return predictor.predict(loaded, targets_cam_m, camera, sim)
         if calibration is not None:
             return predictor.predict_transform(
                 loaded,
@@ -180,10 +183,11 @@ def predict_one(
         str | None, Query(description="w,x,y,z: a moved camera's orientation R_base_cam")
     ] = None,
     mode: Annotated[PredictMode, Query(description=MODE_DESCRIPTION)] = "policy",
+    sim: Annotated[PredictSim, Query(description=SIM_DESCRIPTION)] = "kinematic",
     calibration_id: Annotated[
         str | None, Query(max_length=64, description=CALIBRATION_ID_DESCRIPTION)
     ] = None,
-) -> PredictOut:
+) -> Response:
     """Six joint goals that bring the needle tip to one camera-seen target."""
     target_cam_m = _csv("target", target, 3)
     camera = _placement(camera_position_m, camera_quaternion_wxyz)
@@ -195,16 +199,17 @@ def predict_one(
         camera,
         ("query", "target"),
         mode,
+        sim,
         calibration_id,
         ("query", "calibration_id"),
     )
-    return PredictOut(**result)
+    return _json(PredictOut(**result))
 
 
 @router.post("", response_model=PredictBatchOut, responses={**_ERRORS, **UNREADABLE, **TOO_LARGE})
 def predict_batch(
     body: PredictBatchIn, session: ReadSessionDep, models: ModelsDep, settings: SettingsDep
-) -> PredictBatchOut:
+) -> Response:
     """Joint goals for several camera-seen targets (one closed-loop episode each, or one movej
     each through the calibration with ``"mode": "transform"``)."""
     check_count(
@@ -222,7 +227,15 @@ def predict_batch(
         _pose(body.camera),
         ("body", "targets_cam_m"),
         body.mode,
+        body.sim,
         body.calibration_id,
         ("body", "calibration_id"),
     )
-    return PredictBatchOut(model_id=body.model_id, results=[PredictOut(**r) for r in results])
+    return _json(PredictBatchOut(model_id=body.model_id, results=[PredictOut(**r) for r in results]))
+
+
+def _json(answer: BaseModel) -> Response:
+    """The answer, serialised by pydantic: FastAPI would validate the model built here against
+    the response model once more and encode it in Python (the OpenAPI still comes from the
+    route's response_model)."""
+    return Response(answer.model_dump_json(), media_type="application/json")

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from services.spec import ALGORITHMS, JobSpec
+from services.spec import ALGORITHMS, PAPER_TOLERANCE_M, JobSpec
 
 SHAPINGS = ("static", "adaptive", "dass")
 DIMENSIONS = (1, 2, 3)
@@ -62,6 +62,7 @@ class Grid:
     def spec(self, cell: dict[str, Any]) -> JobSpec:
         """The job spec of one cell: the base spec, the cell's settings and the grid's budget."""
         raw = json.loads(json.dumps(self.base_spec))
+        raw.setdefault("tolerance_m", PAPER_TOLERANCE_M)  # the paper's Tables 2-4 are at 5 mm
         raw |= {
             "algorithm": cell["algorithm"],
             "dimension": cell["dimension"],

@@ -6,8 +6,8 @@ stops at the first of: the episode budget, the wall-time budget, a caller's stop
 the stop rule: the deterministic policy (the one a job registers, not the noisy training episodes)
 reaching ``budget.stop_at_success`` with a median final error within ``budget.stop_at_median_error_mm``
 on validation targets. Every ``VALIDATE_EVERY_ENV_STEPS`` it is screened on ``SCREEN_EPISODES``
-targets; a passing screen is confirmed on ``VALIDATION_EPISODES`` others. Both target sets come
-from seeds of their own, never the held-out evaluation's.
+targets; a passing screen is confirmed on enough others to make ``VALIDATION_EPISODES`` in all,
+judged together. Both target sets come from seeds of their own, never the held-out evaluation's.
 """
 
 from __future__ import annotations
@@ -22,16 +22,24 @@ import numpy as np
 
 from services.learning import baselines, ppo
 from services.learning.configs import PPOConfig, SB3Config
-from services.learning.evaluation import evaluate, held_out_targets, run_episodes, summarise
+from services.learning.evaluation import (
+    EvaluatedEpisode,
+    evaluate,
+    held_out_targets,
+    run_episodes,
+    summarise,
+)
 from services.learning.policy import Episode, OnRollout, Policy, Rollout
 from services.learning.warm_start import WarmStartMismatch, warm_start_problem
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv
 
 SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve
-VALIDATE_EVERY_ENV_STEPS = 4096  # four rollouts of ours: the screen costs ~15-20 % more env steps
-SCREEN_EPISODES = 100
-VALIDATION_EPISODES = 500
+# Every eight rollouts of ours. A cadence of 2048 with a 32-episode screen stopped no sooner: the
+# screens that fail cost what the earlier stops save.
+VALIDATE_EVERY_ENV_STEPS = 4096
+SCREEN_EPISODES = 64  # passes a 0.99 policy half the time, a 0.95 one 4 % of the time
+VALIDATION_EPISODES = 300  # with the screen's: a 0.98 policy passes both ~8 % of the time
 ROLLING_EPISODES = 500  # rolling training success (progress only) is over this many latest episodes
 
 ProgressFn = Callable[[dict[str, Any]], None]
@@ -119,18 +127,20 @@ def train(
     }
     t_start = time.perf_counter()
 
-    def validate(live: Policy, episodes: int, seed: int) -> dict[str, Any]:
+    def validate(live: Policy, episodes: int, seed: int) -> list[EvaluatedEpisode]:
         results = run_episodes(live, spec, held_out_targets(spec, episodes, seed), seed)
         state["validation_env_steps"] += sum(r["steps"] for r in results)
         state["validations"] += 1
-        return summarise(results)
+        return results
 
     def passes_stop_rule(live: Policy) -> bool:
         screen = validate(live, SCREEN_EPISODES, spec.eval_seed + 1)
-        state["validation"] = screen
-        if not _good_enough(screen, budget):
+        state["validation"] = summarise(screen)
+        if not _good_enough(state["validation"], budget):
             return False
-        state["validation"] = validate(live, VALIDATION_EPISODES, spec.eval_seed + 2)
+        # the screen's episodes count towards the confirmation: the rule is judged on all of them
+        more = validate(live, VALIDATION_EPISODES - SCREEN_EPISODES, spec.eval_seed + 2)
+        state["validation"] = summarise(screen + more)
         return _good_enough(state["validation"], budget)
 
     def on_rollout(rollout: Rollout, live: Policy) -> bool:

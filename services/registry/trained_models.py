@@ -36,6 +36,36 @@ def get_model(session: Session, model_id: str) -> Model | None:
     return session.get(Model, model_id)
 
 
+class ModelRows:
+    """Registered model rows by id for the serving routes, each read again at most every
+    ``fresh_s`` seconds (0: on every call), as :class:`WeightsGuard` re-reads the weights: a model's
+    row is written once, at registration, and reading it was a third of a warm ``/predict``'s CPU.
+    Rows are detached from the session that read them (their deferred columns, the weights and
+    the curve, are read by queries of their own); ids with no row are never cached, so a model
+    registered a moment ago is found at once. Safe to share between request threads."""
+
+    def __init__(self, fresh_s: float, capacity: int = 1024) -> None:
+        self.fresh_s, self._capacity = fresh_s, capacity
+        self._rows: OrderedDict[str, tuple[float, Model]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, session: Session, model_id: str) -> Model | None:
+        with self._lock:
+            hit = self._rows.get(model_id)
+            if hit is not None and time.monotonic() - hit[0] < self.fresh_s:
+                self._rows.move_to_end(model_id)
+                return hit[1]
+        row = get_model(session, model_id)
+        if row is not None:
+            session.expunge(row)
+            with self._lock:
+                self._rows[model_id] = (time.monotonic(), row)
+                self._rows.move_to_end(model_id)
+                while len(self._rows) > self._capacity:
+                    self._rows.popitem(last=False)
+        return row
+
+
 def list_models(session: Session, limit: int, offset: int) -> tuple[list[Model], int]:
     total = session.scalar(select(func.count()).select_from(Model)) or 0
     rows = session.scalars(

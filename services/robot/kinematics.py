@@ -212,3 +212,94 @@ def ik(
             f"{np.round(np.asarray(p_tip_base_m, float), 4).tolist()} m puts a joint outside its limit"
         )
     return np.array(best)
+
+
+# -- many at once ------------------------------------------------------------------------------
+# The same maths over arrays of N goals, for the episodes /predict steps together: one numpy pass
+# for all rows instead of a Python loop each. Where the scalar functions raise, these mark the row.
+
+
+def fk_batch(q_rad: np.ndarray, tool_offset_m: ArrayLike = TOOL_OFFSET_M) -> np.ndarray:
+    """Tool tips (N, 3), base frame, of joint vectors ``q_rad`` (N, 6): ``fk``'s positions."""
+    q_rad = np.asarray(q_rad, float)
+    T = np.broadcast_to(np.eye(4), (len(q_rad), 4, 4))
+    for i in range(6):
+        ct, st = np.cos(q_rad[:, i]), np.sin(q_rad[:, i])
+        ca, sa = math.cos(DH_ALPHA_RAD[i]), math.sin(DH_ALPHA_RAD[i])
+        dh = np.zeros((len(q_rad), 4, 4))
+        dh[:, 0] = np.stack([ct, -st * ca, st * sa, DH_A_M[i] * ct], axis=-1)
+        dh[:, 1] = np.stack([st, ct * ca, -ct * sa, DH_A_M[i] * st], axis=-1)
+        dh[:, 2, 1:] = sa, ca, DH_D_M[i]
+        dh[:, 3, 3] = 1.0
+        T = T @ dh
+    return T[:, :3, 3] + T[:, :3, :3] @ np.asarray(tool_offset_m, float)
+
+
+def ik_batch(
+    p_tip_base_m: np.ndarray, q_near_rad: np.ndarray, tool_offset_m: ArrayLike = TOOL_OFFSET_M
+) -> tuple[np.ndarray, np.ndarray]:
+    """``ik`` with the needle vertical for N tip goals (N, 3) at once, each nearest its own
+    ``q_near_rad`` row (N, 6): (joint vectors (N, 6), reachable (N,) bool). An unreachable row's
+    joints are its ``q_near_rad``, where the scalar ``ik`` raises."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_BASE_TOOL_DOWN.tolist()
+    p = np.asarray(p_tip_base_m, float)
+    q_near = np.asarray(q_near_rad, float)
+    ox, oy, oz = np.asarray(tool_offset_m, float).tolist()
+    oz += D6_M
+    wx = p[:, 0] - (r00 * ox + r01 * oy + r02 * oz)
+    wy = p[:, 1] - (r10 * ox + r11 * oy + r12 * oz)
+    wz = p[:, 2] - (r20 * ox + r21 * oy + r22 * oz)
+    r_wrist_m = np.hypot(wx, wy)
+    ok_shoulder = r_wrist_m > D4_M * (1.0 + 1e-9)
+    with np.errstate(invalid="ignore", divide="ignore"):  # rows that fail are masked out below
+        phi = np.arccos(np.where(ok_shoulder, D4_M / r_wrist_m, 1.0))
+        psi = np.arctan2(wy, wx)
+        # Branches in the scalar function's order, theta1 x s5 x s3: axes (N, 2, 2, 2) below.
+        theta1 = (psi + math.pi / 2)[:, None] + np.stack([phi, -phi], axis=1)  # (N, 2)
+        c1, s1 = np.cos(theta1), np.sin(theta1)
+        r16_02, r16_12 = c1 * r02 + s1 * r12, r22
+        r16_20, r16_21 = s1 * r00 - c1 * r10, s1 * r01 - c1 * r11
+        c5 = np.clip(s1 * r02 - c1 * r12, -1.0, 1.0)
+        s5_abs = np.sqrt(1.0 - c5 * c5)
+        ok_wrist = s5_abs >= _SINGULAR_SIN  # (N, 2)
+        s5 = np.stack([s5_abs, -s5_abs], axis=2)  # (N, 2, 2)
+        c1_, s1_, c5_ = c1[..., None], s1[..., None], c5[..., None]
+        theta5 = np.arctan2(s5, c5_)
+        theta6 = np.arctan2(-r16_21[..., None] / s5, r16_20[..., None] / s5)
+        theta234 = np.arctan2(-r16_12 / s5, -r16_02[..., None] / s5)
+        x = c1_ * wx[:, None, None] + s1_ * wy[:, None, None] - D5_M * np.sin(theta234)
+        y = wz[:, None, None] - D1_M + D5_M * np.cos(theta234)
+        c3 = (x * x + y * y - A2_M * A2_M - A3_M * A3_M) / (2.0 * A2_M * A3_M)
+        s3_abs = np.sqrt(np.maximum(0.0, 1.0 - c3 * c3))
+        ok_elbow = (np.abs(c3) <= 1.0) & (s3_abs >= _SINGULAR_SIN)  # (N, 2, 2)
+        s3 = np.stack([s3_abs, -s3_abs], axis=3)  # (N, 2, 2, 2)
+        c3_, x_, y_ = c3[..., None], x[..., None], y[..., None]
+        theta3 = np.arctan2(s3, c3_)
+        theta2 = np.arctan2(y_, x_) - np.arctan2(A3_M * s3, A2_M + A3_M * c3_)
+        theta4 = theta234[..., None] - theta2 - theta3
+    shape = theta3.shape
+    solutions = np.stack(
+        [
+            np.broadcast_to(theta1[:, :, None, None], shape),
+            theta2,
+            theta3,
+            theta4,
+            np.broadcast_to(theta5[..., None], shape),
+            np.broadcast_to(theta6[..., None], shape),
+        ],
+        axis=-1,
+    ).reshape(len(p), 8, 6)
+    valid = ok_shoulder[:, None, None, None] & ok_wrist[:, :, None, None] & ok_elbow[..., None]
+    valid = np.broadcast_to(valid, shape).reshape(len(p), 8)
+    # Each joint wrapped by 2 pi to the representative nearest q_near, inside the limits (ik's rule).
+    near = q_near[:, None, :]
+    d = solutions - near
+    theta = near + (d - _TWO_PI * np.rint(d / _TWO_PI))
+    theta = np.where(theta > Q_LIMIT_RAD, theta - _TWO_PI, theta)
+    theta = np.where(theta < -Q_LIMIT_RAD, theta + _TWO_PI, theta)
+    valid &= np.all(np.abs(theta) <= Q_LIMIT_RAD, axis=-1)
+    cost = np.where(valid, np.sum((theta - near) ** 2, axis=-1), np.inf)
+    best = np.argmin(cost, axis=1)  # the first of equal costs, as ik keeps the first
+    reachable = np.asarray(valid.any(axis=1))
+    q = theta[np.arange(len(p)), best]
+    return np.where(reachable[:, None], q, q_near), reachable

@@ -8,19 +8,22 @@ Each target is one deterministic episode from the home pose; the joints it ends 
 In transform mode the fitted ``T_base_cam`` maps the target to a base-frame goal, IK gives the
 joint goals, and one movej in the physics simulator shows where the tip really ends.
 
-Loaded policies are cached by (model id, weights sha256), each with a pool of environments (a
-MuJoCo state costs more to build than a kinematic episode takes to run), so a warm predict runs no
-torch.load, no hashing and no model set-up.
+Loaded policies are cached by (model id, weights sha256), so a warm predict runs no torch.load,
+no hashing and no model set-up.
 
 Policy-mode episodes are stepped together: all targets of a request, and of every request for the
 same model that is waiting when a round starts, run as one vectorised episode on the model's
-:class:`Batcher` thread, one policy call a step for all of them (as ``run_episodes`` does for
-evaluation). A policy call is padded to a multiple of ``policy.POLICY_ROWS`` rows: a batched forward
-pass then rounds every row the same way whatever else is in the batch, so a target's answer does
-not depend on which requests it was coalesced with, and a GET, a POST batch and a coalesced request
-give the same answer for it. Against the former one-target-at-a-time episodes (batch-1 forward
-passes, rounded another way), actions differ in float32's last bit and the joint goals by ~1e-8
-rad, steps and reached alike (``tests/test_predict_scaling.py`` holds both to that).
+:class:`Batcher` thread, one policy call a step for all of them. ``sim="kinematic"`` (the default)
+runs them as arrays (services/serving/kinematic.py): the arm is at its joint goals after each step,
+as a position-controlled UR10 is once it has stopped. ``sim="physics"`` runs each in the MuJoCo
+servo simulator, from a pool of environments per model (a MuJoCo state costs more to build than
+an episode takes), as ``run_episodes`` does for evaluation; a servo settles within 0.05 mm of its
+goal, so the two answers agree but for the rare target whose episode ends a step apart.
+
+A policy call is padded to a multiple of ``policy.POLICY_ROWS`` rows: a batched forward pass then
+rounds every row the same way whatever else is in the batch, so a target's answer does not depend
+on which requests it was coalesced with, and a GET, a POST batch and a coalesced request give the
+same answer for it (``tests/test_predict_scaling.py``).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from services.calibration.fit import transform
 from services.calibration.from_policy import movej_from_home
 from services.learning.policy import Policy, act_padded, load_policy
 from services.robot import kinematics
+from services.serving.kinematic import run_kinematic
 from services.spec import JobSpec
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv, free_axes, target_box
@@ -246,10 +250,16 @@ def run_batch(
     return infos
 
 
+# How a policy-mode answer runs its episodes: "kinematic" (the default) as arrays, the arm at its
+# joint goals (services/serving/kinematic.py); "physics" in the MuJoCo servo simulator (run_batch).
+SIMS = ("kinematic", "physics")
+
+
 @dataclass
 class _Request:
     targets_base_m: np.ndarray
     camera: CameraPose
+    sim: str
     done: threading.Event = field(default_factory=threading.Event)
     infos: list[dict[str, Any]] = field(default_factory=list)
     error: Exception | None = None
@@ -274,10 +284,12 @@ class Batcher:
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
 
-    def run(self, targets_base_m: np.ndarray, camera: CameraPose) -> list[dict[str, Any]]:
-        """The last info of each target's episode (base frame, ``camera`` the true one), run in
-        the next round."""
-        request = _Request(np.asarray(targets_base_m, float).reshape(-1, 3), camera)
+    def run(
+        self, targets_base_m: np.ndarray, camera: CameraPose, sim: str = "kinematic"
+    ) -> list[dict[str, Any]]:
+        """The last info of each target's episode (base frame, ``camera`` the true one, ``sim`` one
+        of SIMS), run in the next round."""
+        request = _Request(np.asarray(targets_base_m, float).reshape(-1, 3), camera, sim)
         if not len(request.targets_base_m):
             return []
         with self._lock:
@@ -330,13 +342,26 @@ class Batcher:
         return batch, None
 
     def _round(self, batch: list[_Request]) -> None:
+        self.counts.rounds += 1
+        for sim in SIMS:  # one vectorised episode per kind the batch holds
+            if requests := [r for r in batch if r.sim == sim]:
+                self._episodes(requests, sim)
+
+    def _episodes(self, batch: list[_Request], sim: str) -> None:
         targets = np.concatenate([r.targets_base_m for r in batch])
         cameras = [r.camera for r in batch for _ in r.targets_base_m]
         self.counts.requests += len(batch)
         self.counts.targets += len(targets)
-        self.counts.rounds += 1
         try:
-            infos = run_batch(self.loaded, targets, cameras, self.counts)
+            if sim == "physics":
+                infos = run_batch(self.loaded, targets, cameras, self.counts)
+            else:
+                loaded = self.loaded
+                infos, calls = run_kinematic(
+                    loaded.policy, loaded.spec, loaded.action_fn, targets, cameras, loaded.spec.eval_seed
+                )
+                self.counts.policy_calls += calls
+                self.counts.env_steps += sum(info["steps"] for info in infos)
             start = 0
             for request in batch:
                 request.infos = infos[start : start + len(request.targets_base_m)]
@@ -350,11 +375,11 @@ class Batcher:
 
 
 def predict(
-    loaded: LoadedModel, targets_cam_m: ArrayLike, camera: CameraPose | None = None
+    loaded: LoadedModel, targets_cam_m: ArrayLike, camera: CameraPose | None = None, sim: str = "kinematic"
 ) -> list[dict[str, Any]]:
-    """One closed-loop episode per camera-frame target, coalesced with the other requests for the
-    model (:class:`Batcher`); raises TargetOutOfReach naming the first target that is outside the
-    model's box."""
+    """One closed-loop episode per camera-frame target (``sim`` one of SIMS), coalesced with the
+    other requests for the model (:class:`Batcher`); raises TargetOutOfReach naming the first
+    target that is outside the model's box."""
     true_camera = camera or loaded.camera
     placement = loaded.placement(camera)
     targets_cam_m = np.asarray(targets_cam_m, float)
@@ -368,11 +393,12 @@ def predict(
             raise TargetOutOfReach(f"targets[{i}]: {exc}") from exc
     tolerance_m = loaded.spec.tolerance_m
     results = []
-    infos = loaded.batcher.run(targets_base_m, true_camera)
+    infos = loaded.batcher.run(targets_base_m, true_camera, sim)
     for p_cam, info in zip(targets_cam_m, infos, strict=True):
         result = {
             "model_id": loaded.model_id,
             "mode": "policy",
+            "sim": sim,
             "target_cam_m": p_cam.tolist(),
             "target_base_m": info["target_base_m"].tolist(),
             "goal_base_m": None,
@@ -446,6 +472,7 @@ def predict_transform(
             result = {
                 "model_id": loaded.model_id,
                 "mode": "transform",
+                "sim": "physics",  # the one movej
                 "target_cam_m": p_cam.tolist(),
                 "goal_base_m": goal_base_m.tolist(),
                 "joint_goals_rad": q_goal_rad.tolist(),

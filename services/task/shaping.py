@@ -97,20 +97,44 @@ class ActionFunction:
             return s.lambda_m
         return s.action_gains_m[tier(ttd_m, s.thresholds_m)]
 
+    def scale_batch_m(self, ttd_m: np.ndarray) -> np.ndarray:
+        """``scale_m`` for an array of TTDs."""
+        s = self.shaping
+        if s.action != "dass":
+            return np.full(len(ttd_m), self.scale_m(0.0))
+        a, b, c = s.thresholds_m
+        tiers = (ttd_m <= a).astype(int) + (ttd_m <= b) + (ttd_m <= c)  # tier() for every row
+        return np.asarray(s.action_gains_m)[tiers]
+
+    def exploration_noise(self, rng: np.random.Generator | None) -> np.ndarray:
+        """Eq. (4)'s noise for one static action: |N(0,1) * omega| clipped to 0.1, in action units."""
+        if rng is None:
+            raise ValueError("static action shaping (eq. 4) draws exploration noise: it needs an rng")
+        return np.clip(rng.standard_normal(len(self.free_axes)) * self.shaping.static_noise, -0.1, 0.1)
+
     def goal(
         self, a: np.ndarray, p_tip_base_m: np.ndarray, ttd_m: float, rng: np.random.Generator | None
     ) -> np.ndarray:
         """Tip goal for action ``a``: eq. (4) (absolute, with exploration noise), (13) or (15)."""
-        s = self.shaping
         a = _unit_clip(np.asarray(a, dtype=float))
-        if s.action == "static":
-            if rng is None:
-                raise ValueError("static action shaping (eq. 4) draws exploration noise: it needs an rng")
-            # |N(0,1) * omega| is clipped to 0.1 as the paper states, in action units.
-            noise = np.clip(rng.standard_normal(a.shape) * s.static_noise, -0.1, 0.1)
+        if self.shaping.action == "static":
+            noise = self.exploration_noise(rng)
             p_goal = self._centre_m + (self._to_base @ _unit_clip(a + noise)) * self._half_extent_m
         else:
             p_goal = p_tip_base_m + (self._to_base @ a) * self.scale_m(ttd_m)
+        return np.minimum(np.maximum(p_goal, self.box_lo_m), self.box_hi_m)
+
+    def goal_batch(
+        self, a: np.ndarray, p_tip_base_m: np.ndarray, ttd_m: np.ndarray, noise: np.ndarray | None
+    ) -> np.ndarray:
+        """``goal`` for N actions (N, D) at once; static shaping takes each row's
+        ``exploration_noise`` in ``noise`` (N, D)."""
+        a = _unit_clip(np.asarray(a, dtype=float))
+        if self.shaping.action == "static":
+            assert noise is not None, "static action shaping (eq. 4) needs its exploration noise"
+            p_goal = self._centre_m + (_unit_clip(a + noise) @ self._to_base.T) * self._half_extent_m
+        else:
+            p_goal = p_tip_base_m + (a @ self._to_base.T) * self.scale_batch_m(ttd_m)[:, None]
         return np.minimum(np.maximum(p_goal, self.box_lo_m), self.box_hi_m)
 
 

@@ -1,0 +1,84 @@
+"""A model's kinematic episodes for many targets at once, as arrays: ``/predict``'s default path.
+
+The episode is ``HandEyeEnv``'s with ``sim="kinematic"``, step for step (the same observation,
+noise draws, action function, inverse kinematics and termination; tests hold the two together),
+but every target's arm is a row of one array: a step is one padded policy call, one numpy inverse
+kinematics and one forward kinematics for all of them, where the environment runs a Python IK and
+a MuJoCo update per target. The arm is where its joint goals put it, as on a position-controlled
+UR10; the physics servo episode (``sim=physics``) settles within 0.05 mm of the same joints.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+
+from services.learning.policy import Actor, act_padded
+from services.robot import kinematics
+from services.spec import JobSpec
+from services.task.camera import CameraPose
+from services.task.env import clip_action, home_joints_rad
+from services.task.shaping import ActionFunction
+
+
+def run_kinematic(
+    policy: Actor,
+    spec: JobSpec,
+    action_fn: ActionFunction,
+    targets_base_m: np.ndarray,
+    cameras: Sequence[CameraPose],
+    seed: int,
+) -> tuple[list[dict[str, Any]], int]:
+    """One deterministic kinematic episode per target (base frame, with its true camera) from the
+    home pose, every one reset with ``seed`` as ``run_batch``'s are. Returns each episode's last
+    info (the environment's keys) and the policy calls made."""
+    n = len(targets_base_m)
+    targets_base_m = np.asarray(targets_base_m, float).reshape(n, 3)
+    R_cam_base = np.stack([c.R_base_cam.T for c in cameras])  # (N, 3, 3): base -> camera
+    q_rad = np.tile(home_joints_rad(spec), (n, 1))
+    tip_base_m = kinematics.fk_batch(q_rad)
+    prev_action = np.zeros((n, len(action_fn.free_axes)), np.float32)
+    steps = np.zeros(n, int)
+    ttd_m = np.linalg.norm(targets_base_m - tip_base_m, axis=1)
+    noise_m = spec.camera.noise_mm / 1000.0
+    static = spec.shaping.action == "static"
+    # Each episode's own generator, seeded as HandEyeEnv.reset(seed=seed) seeds its np_random.
+    rngs = [seeding.np_random(seed)[0] for _ in range(n)] if noise_m > 0 or static else []
+    running = np.arange(n)
+    calls = 0
+    while len(running):
+        e_cam_m = np.einsum("nij,nj->ni", R_cam_base[running], targets_base_m[running] - tip_base_m[running])
+        if noise_m > 0:  # the seen target's noise minus the seen tip's, as HandEyeEnv._observe
+            draws = np.stack([rngs[i].normal(0.0, noise_m, (2, 3)) for i in running])
+            e_cam_m += draws[:, 0] - draws[:, 1]
+        ttd_seen_m = np.sqrt(np.einsum("ni,ni->n", e_cam_m, e_cam_m))
+        scale_m = action_fn.scale_batch_m(ttd_seen_m)
+        obs = np.concatenate([e_cam_m / scale_m[:, None], prev_action[running]], axis=1).astype(np.float32)
+        action = clip_action(act_padded(policy, obs))
+        calls += 1
+        noise = np.stack([action_fn.exploration_noise(rngs[i]) for i in running]) if static else None
+        p_goal_m = action_fn.goal_batch(action, tip_base_m[running], ttd_seen_m, noise)
+        # An unreachable goal leaves the arm where it is, as in the environment.
+        q_rad[running] = kinematics.ik_batch(p_goal_m, q_rad[running])[0]
+        tip_base_m[running] = kinematics.fk_batch(q_rad[running])
+        ttd_m[running] = np.linalg.norm(targets_base_m[running] - tip_base_m[running], axis=1)
+        prev_action[running] = action
+        steps[running] += 1
+        done = (ttd_m[running] <= spec.tolerance_m) | (steps[running] >= spec.max_steps)
+        running = running[~done]
+    infos = [
+        {
+            "ttd_m": float(ttd_m[i]),
+            "success": bool(ttd_m[i] <= spec.tolerance_m),
+            "joints_rad": q_rad[i].copy(),
+            "tip_base_m": tip_base_m[i].copy(),
+            "target_base_m": targets_base_m[i].copy(),
+            "steps": int(steps[i]),
+            "unsettled_moves": 0,  # no servo: the arm is at its goal
+        }
+        for i in range(n)
+    ]
+    return infos, calls

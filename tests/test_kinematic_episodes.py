@@ -1,0 +1,98 @@
+"""The array episode of ``/predict`` (services/serving/kinematic.py) is the environment's kinematic
+episode, step for step, for every shaping and dimension: the same joints, tip, steps and verdict
+as ``HandEyeEnv`` with ``sim="kinematic"`` reset with the same seed, to float64's last bits."""
+
+from __future__ import annotations
+
+from typing import get_args
+
+import numpy as np
+import pytest
+
+from api.schemas import PredictSim
+from services.learning.evaluation import held_out_targets
+from services.learning.policy import act_padded
+from services.robot import kinematics
+from services.serving.kinematic import run_kinematic
+from services.serving.predict import SIMS
+from services.spec import JobSpec
+from services.task.env import HandEyeEnv, free_axes, target_box
+from services.task.shaping import ActionFunction
+
+SPECS = {
+    "3d-dass": {"dimension": 3},
+    "2d-static-noisy": {
+        "dimension": 2,
+        "shaping": {"reward": "static", "action": "static"},
+        "camera": {"noise_mm": 0.5},
+    },
+    "1d-adaptive": {"dimension": 1, "shaping": {"reward": "adaptive", "action": "adaptive"}},
+    "3d-dass-short": {"dimension": 3, "max_steps": 4, "tolerance_m": 0.01},
+}
+
+
+class Steering:
+    """An actor that moves 70 % of the seen error each step (the camera's rotation known): its
+    episodes end at different steps, where an untrained network's all run to the limit."""
+
+    def __init__(self, spec: JobSpec):
+        lo, hi = target_box(spec)
+        self.cam_to_action = 0.7 * spec.camera.pose().R_base_cam[list(free_axes(lo, hi)), :]
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.clip(obs[:, :3] @ self.cam_to_action.T, -1.0, 1.0).astype(np.float32)
+
+
+def _env_episode(policy: Steering, spec: JobSpec, target_base_m: np.ndarray, seed: int) -> dict:
+    env = HandEyeEnv(spec.model_copy(update={"sim": "kinematic"}))
+    obs, _ = env.reset(seed=seed, options={"target_base_m": target_base_m, "camera": spec.camera.pose()})
+    while True:
+        obs, _, terminated, truncated, info = env.step(act_padded(policy, obs[None])[0])
+        if terminated or truncated:
+            return info
+
+
+@pytest.mark.parametrize("name", SPECS)
+def test_the_array_episode_is_the_environments(name):
+    spec = JobSpec.model_validate(SPECS[name])
+    policy = Steering(spec)
+    targets = held_out_targets(spec, 40, seed=5)
+    lo, hi = target_box(spec)
+    action_fn = ActionFunction(spec.shaping, lo, hi, free_axes(lo, hi))
+    infos, calls = run_kinematic(
+        policy, spec, action_fn, targets, [spec.camera.pose()] * len(targets), seed=11
+    )
+    assert calls == max(info["steps"] for info in infos)
+    for target, got in zip(targets, infos, strict=True):
+        want = _env_episode(policy, spec, target, seed=11)
+        assert (got["steps"], got["success"]) == (want["steps"], want["success"])
+        np.testing.assert_allclose(got["joints_rad"], want["joints_rad"], atol=1e-9)
+        np.testing.assert_allclose(got["tip_base_m"], want["tip_base_m"], atol=1e-9)
+        assert got["ttd_m"] == pytest.approx(want["ttd_m"], abs=1e-9)
+    if spec.shaping.action != "static":  # eq. (4)'s goals are absolute: this actor never arrives
+        steps = {info["steps"] for info in infos}
+        assert len(steps) > 1 and any(info["success"] for info in infos), steps
+
+
+def test_the_array_kinematics_are_the_scalar_ones():
+    rng = np.random.default_rng(0)
+    spec = JobSpec()
+    lo, hi = target_box(spec)
+    goals = rng.uniform(lo - 0.05, hi + 0.05, (500, 3))
+    goals[:10] = rng.uniform(-3, 3, (10, 3))  # most out of reach
+    q_near = HandEyeEnv(spec).q_home_rad + rng.normal(0, 0.3, (500, 6))
+    q, reachable = kinematics.ik_batch(goals, q_near)
+    for goal, near, q_row, ok in zip(goals, q_near, q, reachable, strict=True):
+        try:
+            expected = kinematics.ik(goal, near)
+        except kinematics.Unreachable:
+            assert not ok and np.array_equal(q_row, near)
+            continue
+        assert ok
+        np.testing.assert_allclose(q_row, expected, atol=1e-12)
+        np.testing.assert_allclose(kinematics.fk_batch(q_row[None])[0], kinematics.fk(q_row)[0], atol=1e-12)
+    assert 0 < (~reachable).sum() < 20
+
+
+def test_the_api_offers_the_sims_the_batcher_runs():
+    assert get_args(PredictSim) == SIMS
