@@ -278,9 +278,10 @@ PredictSim = Literal["kinematic", "physics"]
 SIM_DESCRIPTION = (
     "mode=policy: how the simulated arm follows the policy's joint goals. kinematic (the default): "
     "it is at them after each step, as a position-controlled UR10 is once it has stopped; every "
-    "target of the request is one row of one array episode (~0.1 ms a target). physics: the MuJoCo "
-    "servo simulator the model was trained in drives it there (~1.5 ms a target; it settles within "
-    "0.05 mm of the same joints). mode=transform always runs its one movej in physics."
+    "target of the request is one row of one array episode (a 256-target batch: 41 ms). physics: "
+    "the MuJoCo servo simulator, the one the default jobs train in, drives it there (640 ms for "
+    "256; it settles within 0.05 mm of the same joints). mode=transform always runs its one movej "
+    "in physics."
 )
 CALIBRATION_ID_DESCRIPTION = (
     "mode=transform only: map the targets through this stored calibration (POST /calibrations, "
@@ -396,17 +397,17 @@ class ActOut(BaseModel):
         json_schema_extra={
             "examples": [
                 {
-                    "model_id": "342ccd0ecf36e79f37a4df2b35fff402",
-                    "joint_goals_rad": [0.044774, -0.794044, 1.795796, -2.572548, -1.570796, 0.044774],
-                    "tip_goal_base_m": [-0.84487, -0.201959, -0.16054],
+                    "model_id": "a660eadd8b213ccc9c34d46705064623",
+                    "joint_goals_rad": [0.023169, -0.799425, 1.80493, -2.576302, -1.570796, 0.023169],
+                    "tip_goal_base_m": [-0.84487, -0.183564, -0.159392],
                     "tip_base_m": [-0.84487, -0.151959, -0.11054],
-                    "action": [-1.0, -1.0],
+                    "action": [-0.632092, -0.977043],
                     "seen_distance_m": 0.169705,
-                    "tolerance_m": 0.005,
-                    "done_threshold_m": 0.004342,
+                    "tolerance_m": 0.002,
+                    "done_threshold_m": 0.001342,
                     "camera_noise_mm": 0.2,
                     "done": False,
-                    "step_m": 0.070711,
+                    "step_m": 0.058184,
                     "tool_offset_m": [0.0, 0.0, 0.15],
                 }
             ]

@@ -39,8 +39,11 @@ from services.serving.predict import load_model
 
 # The randomised-camera recipe a real cell uses: +-20 deg about each camera axis, +-10 cm along
 # each base axis, trained with the camera noise it will see.
+# At 5 mm, the tolerance its documented figures were made with (the default is now 2 mm; at 0.5 mm
+# of noise /act's done threshold would then be 0.36 mm).
 DRIVE_JOB = {
     "camera": {"randomise": {"rotation_deg": 20.0, "position_m": 0.1}, "noise_mm": 0.5},
+    "tolerance_m": 0.005,
     "budget": {"max_seconds": 480},
 }
 

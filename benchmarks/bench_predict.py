@@ -90,13 +90,14 @@ class Former:
 
 
 class Batched:
-    """``predict`` as the service runs it, with its batcher's counts."""
+    """``predict`` as the service runs it, with its batcher's counts (``sim``: the service's default
+    ``kinematic``, or ``physics``, the path the former one-episode-per-target answers ran)."""
 
-    def __init__(self, loaded: LoadedModel):
-        self.loaded = loaded
+    def __init__(self, loaded: LoadedModel, sim: str = "physics"):
+        self.loaded, self.sim = loaded, sim
 
     def __call__(self, targets_cam_m: np.ndarray) -> list[dict]:
-        return predict(self.loaded, targets_cam_m)
+        return predict(self.loaded, targets_cam_m, sim=self.sim)
 
     @property
     def policy_calls(self) -> int:

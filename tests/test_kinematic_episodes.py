@@ -4,6 +4,7 @@ as ``HandEyeEnv`` with ``sim="kinematic"`` reset with the same seed, to float64'
 
 from __future__ import annotations
 
+import io
 from typing import get_args
 
 import numpy as np
@@ -12,9 +13,10 @@ import pytest
 from api.schemas import PredictSim
 from services.learning.evaluation import held_out_targets
 from services.learning.policy import act_padded
+from services.learning.ppo import ActorCritic, Policy
 from services.robot import kinematics
 from services.serving.kinematic import run_kinematic
-from services.serving.predict import SIMS
+from services.serving.predict import SIMS, LoadedModel, load_model, predict
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv, free_axes, target_box
 from services.task.shaping import ActionFunction
@@ -96,3 +98,30 @@ def test_the_array_kinematics_are_the_scalar_ones():
 
 def test_the_api_offers_the_sims_the_batcher_runs():
     assert get_args(PredictSim) == SIMS
+
+
+def _loaded(spec_json: dict) -> LoadedModel:
+    """A model loaded for serving: an untrained policy of ours for this spec."""
+    spec = JobSpec.model_validate(spec_json)
+    env = HandEyeEnv(spec)
+    policy = Policy(
+        ActorCritic(env.observation_space.shape[0], env.action_space.shape[0]), spec.model_dump(mode="json")
+    )
+    weights = io.BytesIO()
+    policy.save(weights)
+    return load_model("b" * 32, "sha", weights.getvalue())
+
+
+def test_physics_answers_run_the_servo_simulator_whatever_sim_the_model_trained_in():
+    loaded = _loaded({"dimension": 2, "sim": "kinematic"})
+    with loaded.envs(1) as (env,):
+        assert env.job.sim == "physics"
+    target_cam_m = loaded.camera.to_camera((loaded.box_lo_m + loaded.box_hi_m) / 2 + [0, 0.01, 0.01])
+    (answer,) = predict(loaded, [target_cam_m], sim="physics")
+    assert answer["sim"] == "physics"
+
+
+def test_a_sim_the_batcher_does_not_know_is_refused_not_left_waiting():
+    loaded = _loaded({"dimension": 1, "sim": "kinematic"})
+    with pytest.raises(ValueError, match="sim 'warp' is none of"):
+        loaded.batcher.run(np.zeros((1, 3)), loaded.camera, sim="warp")

@@ -7,7 +7,8 @@ forward kinematics (base frame). N episodes give N such pairs; a rigid fit of th
 (``p_base = R_base_cam p_cam + t_base_cam``), with outlier rejection.
 
 Why the camera-seen *tip*, not the target: the policy stops as soon as the tip is within the
-tolerance (5 mm), so the tip is not on the target; it ends anywhere in a 5 mm ball around it.
+tolerance (2 mm by default), so the tip is not on the target; it ends anywhere in a ball of that
+radius around it.
 Pairing the camera-seen target with the tip's base-frame position would put that miss (a few mm,
 direction unknown) into every pair, and the fit could never beat it. The camera sees the tip
 itself where it stopped, so pairing (camera-seen tip, fk tip) leaves only the camera's noise and

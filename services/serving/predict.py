@@ -76,7 +76,7 @@ class Counts:
 
     requests: int = 0
     targets: int = 0
-    rounds: int = 0  # vectorised episodes
+    rounds: int = 0  # rounds: one vectorised episode for each sim their requests asked for
     policy_calls: int = 0
     env_steps: int = 0
 
@@ -96,6 +96,12 @@ class LoadedModel:
     batcher: Batcher = field(init=False, repr=False)
     # placement_report for the model's own camera, the usual request's (a rotation fit: ~0.1 ms).
     _nominal_placement: dict[str, Any] = field(init=False, repr=False)
+
+    @property
+    def _physics_spec(self) -> JobSpec:
+        """The spec with the MuJoCo servo simulator, whatever sim the model was trained in:
+        ``sim=physics`` answers, and transform mode's movej, run in it."""
+        return self.spec.model_copy(update={"sim": "physics"})
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "batcher", Batcher(self))
@@ -121,7 +127,7 @@ class LoadedModel:
                 try:
                     taken.append(self._envs.get_nowait())
                 except queue.Empty:
-                    taken.append(HandEyeEnv(self.spec))
+                    taken.append(HandEyeEnv(self._physics_spec))
             yield taken
         finally:
             for env in taken:
@@ -267,8 +273,9 @@ class _Request:
 
 class Batcher:
     """Coalesces one model's concurrent policy-mode requests: a thread runs rounds, each one
-    vectorised episode (:func:`run_batch`) over the targets of every request pending when it
-    starts (up to MAX_ROUND_TARGETS); the requests' threads wait for their own answers. An idle
+    vectorised episode per sim (:func:`run_kinematic`, :func:`run_batch`) over the targets of
+    every request pending when it starts (up to MAX_ROUND_TARGETS); the requests' threads wait
+    for their own answers. An idle
     batcher costs nothing: its thread starts with the first request and ends after ``idle_s``
     without one (so an evicted model's thread ends too).
 
@@ -289,6 +296,8 @@ class Batcher:
     ) -> list[dict[str, Any]]:
         """The last info of each target's episode (base frame, ``camera`` the true one, ``sim`` one
         of SIMS), run in the next round."""
+        if sim not in SIMS:
+            raise ValueError(f"sim {sim!r} is none of {SIMS}")
         request = _Request(np.asarray(targets_base_m, float).reshape(-1, 3), camera, sim)
         if not len(request.targets_base_m):
             return []
