@@ -19,7 +19,7 @@ from services.serving.kinematic import run_kinematic
 from services.serving.predict import SIMS, LoadedModel, load_model, predict
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv, free_axes, target_box
-from services.task.shaping import ActionFunction
+from services.task.shaping import ActionFunction, tier, tiers
 
 SPECS = {
     "3d-dass": {"dimension": 3},
@@ -125,3 +125,9 @@ def test_a_sim_the_batcher_does_not_know_is_refused_not_left_waiting():
     loaded = _loaded({"dimension": 1, "sim": "kinematic"})
     with pytest.raises(ValueError, match="sim 'warp' is none of"):
         loaded.batcher.run(np.zeros((1, 3)), loaded.camera, sim="warp")
+
+
+def test_the_array_tiers_are_the_scalar_ones_at_every_threshold():
+    thresholds_m = JobSpec().shaping.thresholds_m
+    ttd_m = np.array([0.0, *thresholds_m, *(np.array(thresholds_m) + 1e-9), 0.5])
+    assert tiers(ttd_m, thresholds_m).tolist() == [tier(float(t), thresholds_m) for t in ttd_m]

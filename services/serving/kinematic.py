@@ -20,7 +20,7 @@ from services.learning.policy import Actor, act_padded
 from services.robot import kinematics
 from services.spec import JobSpec
 from services.task.camera import CameraPose
-from services.task.env import clip_action, home_joints_rad
+from services.task.env import clip_action, home_joints_rad, observation_batch
 from services.task.shaping import ActionFunction
 
 
@@ -42,7 +42,7 @@ def run_kinematic(
     tip_base_m = kinematics.fk_batch(q_rad)
     prev_action = np.zeros((n, len(action_fn.free_axes)), np.float32)
     steps = np.zeros(n, int)
-    ttd_m = np.linalg.norm(targets_base_m - tip_base_m, axis=1)
+    ttd_m = np.empty(n)  # every episode takes at least one step, which sets it
     noise_m = spec.camera.noise_mm / 1000.0
     static = spec.shaping.action == "static"
     # Each episode's own generator, seeded as HandEyeEnv.reset(seed=seed) seeds its np_random.
@@ -54,9 +54,7 @@ def run_kinematic(
         if noise_m > 0:  # the seen target's noise minus the seen tip's, as HandEyeEnv._observe
             draws = np.stack([rngs[i].normal(0.0, noise_m, (2, 3)) for i in running])
             e_cam_m += draws[:, 0] - draws[:, 1]
-        ttd_seen_m = np.sqrt(np.einsum("ni,ni->n", e_cam_m, e_cam_m))
-        scale_m = action_fn.scale_batch_m(ttd_seen_m)
-        obs = np.concatenate([e_cam_m / scale_m[:, None], prev_action[running]], axis=1).astype(np.float32)
+        obs, ttd_seen_m = observation_batch(e_cam_m, prev_action[running], action_fn)
         action = clip_action(act_padded(policy, obs))
         calls += 1
         noise = np.stack([action_fn.exploration_noise(rngs[i]) for i in running]) if static else None

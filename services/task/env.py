@@ -94,6 +94,17 @@ def observation(
     return np.concatenate([e_cam_m / scale_m, prev_action]).astype(np.float32), ttd_seen_m
 
 
+def observation_batch(
+    e_cam_m: np.ndarray, prev_action: np.ndarray, action_fn: ActionFunction
+) -> tuple[np.ndarray, np.ndarray]:
+    """``observation`` for N rows at once (errors (N, 3), previous actions (N, D)): the
+    observations (N, 3 + D) and the seen distances (N,), for /predict's array episodes."""
+    ttd_seen_m = np.sqrt(np.einsum("ni,ni->n", e_cam_m, e_cam_m))
+    scale_m = action_fn.scale_batch_m(ttd_seen_m)
+    obs = np.concatenate([e_cam_m / scale_m[:, None], prev_action], axis=1).astype(np.float32)
+    return obs, ttd_seen_m
+
+
 class HandEyeEnv(gym.Env):
     action_space: gym.spaces.Box
     observation_space: gym.spaces.Box

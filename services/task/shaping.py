@@ -30,6 +30,12 @@ def tier(ttd_m: float, thresholds_m: tuple[float, float, float]) -> int:
     return 3
 
 
+def tiers(ttd_m: np.ndarray, thresholds_m: tuple[float, float, float]) -> np.ndarray:
+    """``tier`` for an array of TTDs: the number of thresholds each is within."""
+    a, b, c = thresholds_m
+    return (ttd_m <= a).astype(int) + (ttd_m <= b) + (ttd_m <= c)
+
+
 def static_reward(ttd_m: float, tolerance_m: float, m: float, n: float) -> float:
     """Eq. (3): ``m`` while the tip is farther than the tolerance ``d``, ``n`` once within it."""
     return n if ttd_m <= tolerance_m else m
@@ -102,9 +108,7 @@ class ActionFunction:
         s = self.shaping
         if s.action != "dass":
             return np.full(len(ttd_m), self.scale_m(0.0))
-        a, b, c = s.thresholds_m
-        tiers = (ttd_m <= a).astype(int) + (ttd_m <= b) + (ttd_m <= c)  # tier() for every row
-        return np.asarray(s.action_gains_m)[tiers]
+        return np.asarray(s.action_gains_m)[tiers(ttd_m, s.thresholds_m)]
 
     def exploration_noise(self, rng: np.random.Generator | None) -> np.ndarray:
         """Eq. (4)'s noise for one static action: |N(0,1) * omega| clipped to 0.1, in action units."""
