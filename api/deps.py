@@ -8,12 +8,14 @@ from __future__ import annotations
 import hashlib
 import hmac
 from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyHeader
 from rq import Queue
 from sqlalchemy.orm import Session
+from starlette.datastructures import State
 
 from services.registry.tables import Job, JobStatus, Model
 from services.registry.trained_models import ModelRows, WeightsCorrupt, WeightsGuard
@@ -121,6 +123,37 @@ async def get_models(
 ModelsDep = Annotated[Models, Depends(get_models)]
 
 
+class Serving:
+    """The serving state /predict answers from, with no session of its own: the async route asks
+    :meth:`warm` on the event loop, and only when that says no does it open :meth:`models` (a read
+    session) in a worker thread, for the SQL, the loading and the physics a cold answer needs."""
+
+    def __init__(self, state: State) -> None:
+        self._state = state
+
+    def warm(self, model_id: str) -> LoadedModel | None:
+        """The model's loaded policy when everything that vouches for it is fresh in memory (its
+        row, its weights' last check, the loaded policy): what ``Models.served(Models.find(id))``
+        would answer without a query or a load. None otherwise."""
+        model = self._state.model_rows.fresh(model_id)
+        if model is None or not self._state.weights_guard.fresh(model):
+            return None
+        return self._state.policies.peek(model.id, model.weights_sha256)
+
+    @contextmanager
+    def models(self) -> Iterator[Models]:
+        with self._state.read_sessions() as session:
+            state = self._state
+            yield Models(session, state.policies, state.weights_guard, state.model_rows)
+
+
+async def get_serving(request: Request) -> Serving:
+    return Serving(request.app.state)
+
+
+ServingDep = Annotated[Serving, Depends(get_serving)]
+
+
 def path_model(model_id: str, models: ModelsDep) -> Model:
     """The model the path's ``{model_id}`` names (404, 409), for routes that check nothing first."""
     return models.find(model_id)
@@ -139,7 +172,7 @@ def _digest(key: str) -> bytes:
     return hashlib.sha256(key.encode()).digest()
 
 
-def require_api_key(
+async def require_api_key(
     settings: SettingsDep, x_api_key: Annotated[str | None, Depends(_api_key_header)] = None
 ) -> None:
     if settings.api_key is None:

@@ -8,6 +8,7 @@ settings ask for them, so the OpenAPI declares exactly what each operation check
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 from contextlib import asynccontextmanager
@@ -70,6 +71,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 )
         reaper = Reaper(app.state.sessions, app.state.queue, settings)
         reaper.start()
+        # Everything made so far (modules, torch, the app) lives as long as the process: out of the
+        # collector's sight, a full collection walks only what requests make. Unfrozen, each one
+        # walked it all, ~200 ms with the GIL held every few seconds under load, and that was
+        # /predict's p99 (296 ms against a p90 of 96 ms; frozen, p99 96 ms). Garbage first, so
+        # that none is kept for good.
+        gc.collect()
+        gc.freeze()
         log.info(
             "api ready",
             extra={"database": redacted(settings.database_url), "queue": settings.queue_name},
@@ -77,6 +85,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            gc.unfreeze()  # what the app made is collectable again (tests start many apps)
             reaper.stop()
             engine.dispose()
 

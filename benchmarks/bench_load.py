@@ -279,9 +279,10 @@ def warm_up(base: str, model: dict, clients: int) -> None:
 
 def client_threads(
     base: str, model: dict, ids: list[int], start_at: float, stop_at: float, mode: str, sim: str
-) -> tuple[list[float], list[int], list[str]]:
+) -> tuple[list[float], list[int], list[str], float]:
     """Clients ``ids`` as threads of this process, calling GET /predict back to back from wall
-    time ``start_at`` to ``stop_at``: their latencies (s), the answers' steps and the errors."""
+    time ``start_at`` to ``stop_at``: their latencies (s), the answers' steps, the errors and the
+    CPU time the process took (s)."""
     latencies: list[float] = []
     steps: list[int] = []
     errors: list[str] = []
@@ -305,12 +306,13 @@ def client_threads(
                     errors.append(f"{type(exc).__name__}: {exc}")
                 n += 1
 
+    cpu0 = time.process_time()
     threads = [threading.Thread(target=client, args=(i,)) for i in ids]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    return latencies, steps, errors
+    return latencies, steps, errors, time.process_time() - cpu0
 
 
 def predict_load(
@@ -360,6 +362,8 @@ def predict_load(
         # The API's own CPU time a request: what the load costs it, whatever else shares the cores.
         "api_cpu_ms_per_request": round(1000 * api_cpu_s / ok.size, 2) if ok.size else None,
         "api_cores_busy": round(api_cpu_s / wall_s, 2),
+        # The load generator's own, on the same cores: what it leaves the service.
+        "client_cpu_ms_per_request": round(1000 * sum(r[3] for r in results) / max(ok.size, 1), 2),
     }
 
 
@@ -525,7 +529,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{p['seconds']} s: {p['requests']} requests, "
         f"{p['errors']} errors, {p['throughput_rps']} req/s, p50 {p['p50_ms']} ms, p99 {p['p99_ms']} ms, "
         f"max {p['max_ms']} ms; {p['env_steps_per_target']} env steps a target; API CPU "
-        f"{p['api_cpu_ms_per_request']} ms a request ({p['api_cores_busy']} cores busy)"
+        f"{p['api_cpu_ms_per_request']} ms a request ({p['api_cores_busy']} cores busy); the clients' "
+        f"{p['client_cpu_ms_per_request']} ms a request"
     )
     if floor is not None:
         print(

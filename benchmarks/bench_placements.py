@@ -7,12 +7,12 @@ unseen placements, and warm start against training from scratch for a moved came
 1. Trains the default 3-D DASS model (fixed camera) and one with ``camera.randomise`` (+-20 deg
    about each camera axis, +-10 cm along each base axis), both seed 0, both to the default stop
    rule (held-out success 0.99 with median <= 2 mm) or the budget.
-2. Evaluates both on the same 200 random unseen placements x 20 targets (5 mm), in the trained
-   range and in two wider ones (+-30 and +-45 deg).
+2. Evaluates both on the same 200 random unseen placements x 20 targets (at the spec's tolerance,
+   2 mm by default), in the trained range and in two wider ones (+-30 and +-45 deg).
 3. Moves the camera ``--move-deg`` (15) about its x axis and 10 cm along base x, and trains for it from
    scratch and warm-started from the fixed model, on the same seeds: the training episodes until
-   held-out success first reaches 0.99 at 5 mm, and until the default stop rule (0.99 with a
-   median <= 2 mm), and their ratios.
+   held-out success first reaches 0.99 at the tolerance, and until the default stop rule (0.99
+   with a median <= 2 mm), and their ratios.
 
 Models are kept in ``--out`` (policy.pt, metrics.json), and a finished model is not trained again,
 so a run can be resumed; it is reused whatever the flags say, so use a new ``--out`` after
@@ -34,7 +34,7 @@ import torch
 
 from services.learning.evaluation import evaluate, evaluate_placements
 from services.learning.policy import load_policy
-from services.learning.training import train
+from services.learning.training import VALIDATION_EPISODES, train
 from services.spec import CameraRange, JobSpec
 from services.task.camera import quaternion_from_R
 
@@ -139,8 +139,9 @@ def main() -> None:
             rows.append((name, metrics, span, unseen))
             results[name][f"unseen_{span.rotation_deg:g}deg_{span.position_m:g}m"] = unseen
     print(
-        f"\n{args.placements} unseen placements x {args.targets} targets, 3-D, 5 mm (the randomised "
-        f"model trained on +-{SPAN.rotation_deg:g} deg, +-{SPAN.position_m:g} m):\n"
+        f"\n{args.placements} unseen placements x {args.targets} targets, 3-D, "
+        f"{fixed_spec.tolerance_m * 1000:g} mm (the randomised model trained on +-{SPAN.rotation_deg:g} "
+        f"deg, +-{SPAN.position_m:g} m):\n"
     )
     print(
         "| model | training episodes | training s | placements | success | median mm | p95 mm | "
@@ -175,9 +176,10 @@ def main() -> None:
         results["warm_start"] = runs
         print(
             f"\nCamera turned {args.move_deg:g} deg about its x axis and moved {MOVE_M} m. 'to 0.99': "
-            "training episodes until held-out success first reaches 0.99 at 5 mm (300 targets, checked "
-            "before training and every 250 episodes); 'stop rule': until the default stop rule (0.99 and "
-            "median <= 2 mm on 500 targets):\n"
+            f"training episodes until held-out success first reaches 0.99 at "
+            f"{fixed_spec.tolerance_m * 1000:g} mm (300 targets, checked before training and every 250 "
+            "episodes); 'stop rule': until the default stop rule (0.99 and median <= 2 mm on the "
+            f"validation's {VALIDATION_EPISODES} targets):\n"
         )
         print(
             "| seed | fixed model before (success, median mm) | scratch to 0.99 | warm to 0.99 | "

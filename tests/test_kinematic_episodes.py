@@ -76,24 +76,31 @@ def test_the_array_episode_is_the_environments(name):
         assert len(steps) > 1 and any(info["success"] for info in infos), steps
 
 
-def test_the_array_kinematics_are_the_scalar_ones():
+@pytest.mark.parametrize("tool_offset_m", [kinematics.TOOL_OFFSET_M, np.array([0.03, -0.02, 0.1])])
+def test_the_array_kinematics_are_the_scalar_ones(tool_offset_m):
+    """ik_batch and fk_batch are written out for the vertical needle (no 4x4 products, no Euler
+    decomposition): the same joints and tips as the scalar ik and fk, for the needle and for an
+    off-axis tool, reachable or not."""
     rng = np.random.default_rng(0)
     spec = JobSpec()
     lo, hi = target_box(spec)
     goals = rng.uniform(lo - 0.05, hi + 0.05, (500, 3))
     goals[:10] = rng.uniform(-3, 3, (10, 3))  # most out of reach
     q_near = HandEyeEnv(spec).q_home_rad + rng.normal(0, 0.3, (500, 6))
-    q, reachable = kinematics.ik_batch(goals, q_near)
+    q, reachable = kinematics.ik_batch(goals, q_near, tool_offset_m)
     for goal, near, q_row, ok in zip(goals, q_near, q, reachable, strict=True):
         try:
-            expected = kinematics.ik(goal, near)
+            expected = kinematics.ik(goal, near, tool_offset_m=tool_offset_m)
         except kinematics.Unreachable:
             assert not ok and np.array_equal(q_row, near)
             continue
         assert ok
         np.testing.assert_allclose(q_row, expected, atol=1e-12)
-        np.testing.assert_allclose(kinematics.fk_batch(q_row[None])[0], kinematics.fk(q_row)[0], atol=1e-12)
     assert 0 < (~reachable).sum() < 20
+    anywhere = rng.uniform(-2 * np.pi, 2 * np.pi, (500, 6))
+    for q_row in (q, anywhere):
+        tips = np.array([kinematics.fk(row, tool_offset_m)[0] for row in q_row])
+        np.testing.assert_allclose(kinematics.fk_batch(q_row, tool_offset_m), tips, atol=1e-12)
 
 
 def test_the_api_offers_the_sims_the_batcher_runs():

@@ -261,3 +261,21 @@ def test_an_idle_batcher_thread_ends_and_the_next_request_starts_one(loaded):
     again = batcher.run(base, loaded.camera)
     assert np.array_equal(first[0]["joints_rad"], again[0]["joints_rad"])
     assert batcher.counts.rounds == 2 and batcher.counts.requests == 2
+
+
+def test_a_request_given_up_on_is_dropped_and_the_batcher_serves_on(loaded):
+    """An async route's cancelled await cancels its request's Future: the round drops it (was: its
+    answer raised in the batcher thread, which died, and every later request for the model waited
+    for ever)."""
+    batcher = predictor.Batcher(loaded)
+    base = np.array([loaded.camera.to_base(p) for p in targets_cam(loaded, 200, seed=8)])
+    busy = batcher.submit(base, loaded.camera, sim="physics")  # a round long enough to queue behind
+    while batcher.counts.rounds == 0:
+        threading.Event().wait(0.001)
+    given_up = batcher.submit(base[:1], loaded.camera)
+    assert given_up.cancel()
+    after = batcher.submit(base[1:2], loaded.camera)
+    assert len(busy.result(timeout=120)) == 200
+    (info,) = after.result(timeout=120)
+    assert np.array_equal(info["target_base_m"], base[1])
+    assert batcher.counts.requests == 2  # the busy round's and the one after; not the dropped one

@@ -3,15 +3,19 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Annotated
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
+from starlette.concurrency import run_in_threadpool
 
-from api.deps import Models, ModelsDep, ReadSessionDep, SettingsDep
+from api.deps import Models, Serving, ServingDep, SettingsDep
 from api.errors import check_count
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
 from api.schemas import (
@@ -125,24 +129,74 @@ def _client_calibration(session, calibration_id: str | None, mode: PredictMode, 
     return calibration
 
 
-def _run(
-    session,
-    models: Models,
-    model_id: str,
-    targets_cam_m,
-    camera: CameraPose | None,
-    loc,
-    mode: PredictMode,
-    sim: PredictSim,
-    calibration_id: str | None = None,
-    calibration_loc=None,
-) -> list[dict]:
-    calibration = _client_calibration(session, calibration_id, mode, calibration_loc)
-    model = models.find(model_id)
+# Answers for more targets than this are formatted and serialised in a worker thread: 256 of them
+# take ~10 ms, which every other request would wait out on the event loop.
+LOOP_TARGETS = 16
+
+
+@dataclass(frozen=True, eq=False)
+class _Ask:
+    """One /predict request's fields, checked as far as they go on their own."""
+
+    model_id: str
+    targets_cam_m: np.ndarray
+    camera: CameraPose | None
+    mode: PredictMode
+    sim: PredictSim
+    calibration_id: str | None
+    targets_loc: tuple[str, str]  # where a 422 about the targets points: query or body
+    calibration_loc: tuple[str, str]
+
+
+async def _answers(serving: Serving, ask: _Ask, render: Callable[[list[dict]], Response]) -> Response:
+    """``render`` of the answers to ``ask``. A warm policy-mode request is prepared on the event
+    loop and awaits its batcher round there, holding no thread; everything else (SQL, a model load,
+    a calibration, transform mode's physics) runs in a worker thread with a read session of its
+    own. Policy mode gives a Prediction whose episodes are still to run, transform mode answers."""
+    loaded = serving.warm(ask.model_id) if ask.mode == "policy" and ask.calibration_id is None else None
+    answer = _policy(loaded, ask) if loaded is not None else await run_in_threadpool(_cold, serving, ask)
+    infos = None
+    if isinstance(answer, predictor.Prediction):
+        infos = await asyncio.wrap_future(answer.pending)
+    if len(ask.targets_cam_m) > LOOP_TARGETS:
+        return await run_in_threadpool(_render, render, answer, infos)
+    return _render(render, answer, infos)
+
+
+def _render(
+    render: Callable[[list[dict]], Response],
+    answer: list[dict] | predictor.Prediction,
+    infos: list[dict] | None,
+) -> Response:
+    if isinstance(answer, predictor.Prediction):
+        assert infos is not None
+        return render(answer.results(infos))
+    return render(answer)
+
+
+def _cold(serving: Serving, ask: _Ask) -> list[dict] | predictor.Prediction:
+    with serving.models() as models:
+        return _run(models, ask)
+
+
+def _policy(loaded: predictor.LoadedModel, ask: _Ask) -> predictor.Prediction:
+    try:
+        return predictor.Prediction(loaded, ask.targets_cam_m, ask.camera, ask.sim)
+    except predictor.TargetOutOfReach as exc:
+        raise _out_of_reach(ask, exc) from exc
+
+
+def _out_of_reach(ask: _Ask, exc: predictor.TargetOutOfReach) -> RequestValidationError:
+    return RequestValidationError([{"loc": ask.targets_loc, "type": "out_of_reach", "msg": str(exc)}])
+
+
+def _run(models: Models, ask: _Ask) -> list[dict] | predictor.Prediction:
+    calibration = _client_calibration(models.session, ask.calibration_id, ask.mode, ask.calibration_loc)
+    model = models.find(ask.model_id)
     T_base_cam = None
     if calibration is not None:
         T_base_cam = T_base_cam_of(calibration)
-    elif mode == "transform":
+    elif ask.mode == "transform":
         try:
             T_base_cam = fitted_T_base_cam(model)
         except CalibrationUnavailable as exc:
@@ -152,28 +206,26 @@ def _run(
                 "for this model",
             ) from exc
     loaded = models.served(model)
-    targets_cam_m = np.asarray(targets_cam_m, float)
+    if T_base_cam is None:
+        return _policy(loaded, ask)
     try:
-        if T_base_cam is None:
-            return predictor.predict(loaded, targets_cam_m, camera, sim)
         if calibration is not None:
             return predictor.predict_transform(
                 loaded,
-                targets_cam_m,
+                ask.targets_cam_m,
                 T_base_cam,
-                camera,
+                ask.camera,
                 calibration_id=calibration.id,
                 tool_offset_m=np.asarray(calibration.tool_offset_m, float),
             )
-        return predictor.predict_transform(loaded, targets_cam_m, T_base_cam, camera)
+        return predictor.predict_transform(loaded, ask.targets_cam_m, T_base_cam, ask.camera)
     except predictor.TargetOutOfReach as exc:
-        raise RequestValidationError([{"loc": loc, "type": "out_of_reach", "msg": str(exc)}]) from exc
+        raise _out_of_reach(ask, exc) from exc
 
 
 @router.get("", response_model=PredictOut, responses=_ERRORS)
-def predict_one(
-    session: ReadSessionDep,
-    models: ModelsDep,
+async def predict_one(
+    serving: ServingDep,
     model_id: Annotated[str, Query(description="a model id from GET /models")],
     target: Annotated[str, Query(description="x,y,z: the target as the camera sees it (camera frame, m)")],
     camera_position_m: Annotated[
@@ -190,26 +242,21 @@ def predict_one(
 ) -> Response:
     """Six joint goals that bring the needle tip to one camera-seen target."""
     target_cam_m = _csv("target", target, 3)
-    camera = _placement(camera_position_m, camera_quaternion_wxyz)
-    (result,) = _run(
-        session,
-        models,
+    ask = _Ask(
         model_id,
-        [target_cam_m],
-        camera,
-        ("query", "target"),
+        np.array([target_cam_m]),
+        _placement(camera_position_m, camera_quaternion_wxyz),
         mode,
         sim,
         calibration_id,
+        ("query", "target"),
         ("query", "calibration_id"),
     )
-    return _json(PredictOut(**result))
+    return await _answers(serving, ask, lambda results: _json(PredictOut(**results[0])))
 
 
 @router.post("", response_model=PredictBatchOut, responses={**_ERRORS, **UNREADABLE, **TOO_LARGE})
-def predict_batch(
-    body: PredictBatchIn, session: ReadSessionDep, models: ModelsDep, settings: SettingsDep
-) -> Response:
+async def predict_batch(body: PredictBatchIn, serving: ServingDep, settings: SettingsDep) -> Response:
     """Joint goals for several camera-seen targets (one closed-loop episode each, or one movej
     each through the calibration with ``"mode": "transform"``)."""
     check_count(
@@ -219,19 +266,23 @@ def predict_batch(
         "targets a request",
         "HANDEYE_PREDICT_MAX_TARGETS",
     )
-    results = _run(
-        session,
-        models,
+    ask = _Ask(
         body.model_id,
-        body.targets_cam_m,
+        np.asarray(body.targets_cam_m, float),
         _pose(body.camera),
-        ("body", "targets_cam_m"),
         body.mode,
         body.sim,
         body.calibration_id,
+        ("body", "targets_cam_m"),
         ("body", "calibration_id"),
     )
-    return _json(PredictBatchOut(model_id=body.model_id, results=[PredictOut(**r) for r in results]))
+    return await _answers(
+        serving,
+        ask,
+        lambda results: _json(
+            PredictBatchOut(model_id=body.model_id, results=[PredictOut(**r) for r in results])
+        ),
+    )
 
 
 def _json(answer: BaseModel) -> Response:

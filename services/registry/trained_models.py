@@ -36,33 +36,67 @@ def get_model(session: Session, model_id: str) -> Model | None:
     return session.get(Model, model_id)
 
 
+@dataclass
+class _Row:
+    read_at: float  # monotonic time of the read
+    model: Model
+    rereading: bool = False  # a request is reading it again now
+
+
 class ModelRows:
     """Registered model rows by id for the serving routes, each read again at most every
     ``fresh_s`` seconds (0: on every call), as :class:`WeightsGuard` re-reads the weights: a model's
     row is written once, at registration, and reading it was a third of a warm ``/predict``'s CPU.
-    Rows are detached from the session that read them (their deferred columns, the weights and
-    the curve, are read by queries of their own); ids with no row are never cached, so a model
-    registered a moment ago is found at once. Safe to share between request threads."""
+    While one request reads a row again the others go on with the one they have (one read per
+    window, not one per request that arrives during it). Rows are detached from the session that
+    read them (their deferred columns, the weights and the curve, are read by queries of their own);
+    ids with no row are never cached, so a model registered a moment ago is found at once. Safe to
+    share between request threads."""
 
     def __init__(self, fresh_s: float, capacity: int = 1024) -> None:
         self.fresh_s, self._capacity = fresh_s, capacity
-        self._rows: OrderedDict[str, tuple[float, Model]] = OrderedDict()
+        self._rows: OrderedDict[str, _Row] = OrderedDict()
         self._lock = threading.Lock()
+
+    def fresh(self, model_id: str) -> Model | None:
+        """The row if it was read less than ``fresh_s`` ago (or is being read again), else None
+        (no SQL)."""
+        with self._lock:
+            hit = self._rows.get(model_id)
+            if hit is None or not self._current(hit):
+                return None
+            self._rows.move_to_end(model_id)
+            return hit.model
+
+    def _current(self, hit: _Row) -> bool:
+        if self.fresh_s <= 0:
+            return False
+        return hit.rereading or time.monotonic() - hit.read_at < self.fresh_s
 
     def get(self, session: Session, model_id: str) -> Model | None:
         with self._lock:
             hit = self._rows.get(model_id)
-            if hit is not None and time.monotonic() - hit[0] < self.fresh_s:
+            if hit is not None:
                 self._rows.move_to_end(model_id)
-                return hit[1]
-        row = get_model(session, model_id)
-        if row is not None:
-            session.expunge(row)
+                if self._current(hit):
+                    return hit.model
+                hit.rereading = True
+        try:
+            row = get_model(session, model_id)
+        except BaseException:
             with self._lock:
-                self._rows[model_id] = (time.monotonic(), row)
-                self._rows.move_to_end(model_id)
-                while len(self._rows) > self._capacity:
-                    self._rows.popitem(last=False)
+                if hit is not None:  # the next request tries again
+                    hit.rereading = False
+            raise
+        with self._lock:
+            if row is None:
+                self._rows.pop(model_id, None)
+                return None
+            session.expunge(row)
+            self._rows[model_id] = _Row(time.monotonic(), row)
+            self._rows.move_to_end(model_id)
+            while len(self._rows) > self._capacity:
+                self._rows.popitem(last=False)
         return row
 
 
@@ -160,15 +194,31 @@ class WeightsGuard:
             entry = self._entry(key)
             if entry.problem is not None:
                 raise WeightsNotAPolicy(entry.problem)
+            if self._vouched(entry):
+                return None
             if entry.verified_at is not None and self.recheck_s > 0:
-                if entry.rechecking or time.monotonic() - entry.verified_at < self.recheck_s:
-                    return None
                 entry.rechecking = True
         try:
             return self.load(session, model)
         finally:
             with self._lock:
                 entry.rechecking = False
+
+    def fresh(self, model: Model) -> bool:
+        """Whether a recent check vouches for the model's weights: :meth:`verified` would read
+        nothing and return None."""
+        key = (model.id, model.weights_sha256)
+        with self._lock:
+            entry = self._known.get(key)
+            if entry is None or entry.problem is not None or not self._vouched(entry):
+                return False
+            self._known.move_to_end(key)
+            return True
+
+    def _vouched(self, entry: _Known) -> bool:
+        if entry.verified_at is None or self.recheck_s <= 0:
+            return False
+        return entry.rechecking or time.monotonic() - entry.verified_at < self.recheck_s
 
     def load(self, session: Session, model: Model) -> bytes:
         """The model's weights, hash-checked now and checked as a policy file once per sha256."""

@@ -220,19 +220,30 @@ def ik(
 
 
 def fk_batch(q_rad: np.ndarray, tool_offset_m: ArrayLike = TOOL_OFFSET_M) -> np.ndarray:
-    """Tool tips (N, 3), base frame, of joint vectors ``q_rad`` (N, 6): ``fk``'s positions."""
-    q_rad = np.asarray(q_rad, float)
-    T = np.broadcast_to(np.eye(4), (len(q_rad), 4, 4))
-    for i in range(6):
-        ct, st = np.cos(q_rad[:, i]), np.sin(q_rad[:, i])
-        ca, sa = math.cos(DH_ALPHA_RAD[i]), math.sin(DH_ALPHA_RAD[i])
-        dh = np.zeros((len(q_rad), 4, 4))
-        dh[:, 0] = np.stack([ct, -st * ca, st * sa, DH_A_M[i] * ct], axis=-1)
-        dh[:, 1] = np.stack([st, ct * ca, -ct * sa, DH_A_M[i] * st], axis=-1)
-        dh[:, 2, 1:] = sa, ca, DH_D_M[i]
-        dh[:, 3, 3] = 1.0
-        T = T @ dh
-    return T[:, :3, 3] + T[:, :3, :3] @ np.asarray(tool_offset_m, float)
+    """Tool tips (N, 3), base frame, of joint vectors ``q_rad`` (N, 6): ``fk``'s positions.
+
+    The DH product written out, as ``ik_solutions`` reads it backwards: joints 2-4 are parallel,
+    so in frame 1 (Rz(q1) Tz(d1) Rx(pi/2)) the arm is a planar chain with angle sums q23 and q234,
+    and the wrist adds d5 along z4, then d6 and the tool along the flange axes. Element-wise over
+    the rows, a few dozen numpy operations in all: the 4x4 products cost several times more for
+    the few dozen rows a /predict round steps."""
+    q = np.asarray(q_rad, float)
+    ox, oy, oz = np.asarray(tool_offset_m, float).tolist()
+    q23 = q[:, 1] + q[:, 2]
+    q234 = q23 + q[:, 3]
+    c1, s1, c2, s2 = np.cos(q[:, 0]), np.sin(q[:, 0]), np.cos(q[:, 1]), np.sin(q[:, 1])
+    c23, s23, c234, s234 = np.cos(q23), np.sin(q23), np.cos(q234), np.sin(q234)
+    c5, s5, c6, s6 = np.cos(q[:, 4]), np.sin(q[:, 4]), np.cos(q[:, 5]), np.sin(q[:, 5])
+    # Frame-1 axes of the flange: z6 = z5 = (-s5 c234, -s5 s234, c5); x5 = (c5 c234, c5 s234, s5) and
+    # y5 = (-s234, c234, 0), turned by q6 about z5 into x6 = c6 x5 + s6 y5, y6 = c6 y5 - s6 x5.
+    dz = D6_M + oz
+    kx, ky = ox * c6 - oy * s6, ox * s6 + oy * c6  # the tool's offset along x5 and y5
+    w5 = kx * c5 - dz * s5  # along (c234, s234, 0) in the arm plane, from z5 and x5
+    u = A2_M * c2 + A3_M * c23 + D5_M * s234 + w5 * c234 - ky * s234
+    v = A2_M * s2 + A3_M * s23 - D5_M * c234 + w5 * s234 + ky * c234
+    w = D4_M + dz * c5 + kx * s5
+    # Frame 1 to base: x1 = (c1, s1, 0), y1 = (0, 0, 1), z1 = (s1, -c1, 0), origin d1 up.
+    return np.stack([c1 * u + s1 * w, s1 * u - c1 * w, v + D1_M], axis=1)
 
 
 def ik_batch(
@@ -240,10 +251,18 @@ def ik_batch(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``ik`` with the needle vertical for N tip goals (N, 3) at once, each nearest its own
     ``q_near_rad`` row (N, 6): (joint vectors (N, 6), reachable (N,) bool). An unreachable row's
-    joints are its ``q_near_rad``, where the scalar ``ik`` raises."""
+    joints are its ``q_near_rad``, where the scalar ``ik`` raises.
+
+    The vertical needle (R_BASE_TOOL_DOWN) takes the Euler decomposition out of ``ik_solutions``:
+    wrist_2 is +-pi/2 (never singular), q2 + q3 + q4 is the same +-pi/2, and wrist_3 turns with the
+    shoulder (q1 + pi, or q1 on the other wrist branch), so only the shoulder and the planar elbow
+    are solved here. Each angle equals ``ik_solutions``' modulo 2 pi, and is wrapped by ``ik``'s
+    rule, so the joints are ``ik``'s. (Those consequences are R_BASE_TOOL_DOWN's; the rotation
+    enters below only through the wrist centre's offset from the tip.)"""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_BASE_TOOL_DOWN.tolist()
     p = np.asarray(p_tip_base_m, float)
     q_near = np.asarray(q_near_rad, float)
+    n = len(p)
     ox, oy, oz = np.asarray(tool_offset_m, float).tolist()
     oz += D6_M
     wx = p[:, 0] - (r00 * ox + r01 * oy + r02 * oz)
@@ -251,46 +270,30 @@ def ik_batch(
     wz = p[:, 2] - (r20 * ox + r21 * oy + r22 * oz)
     r_wrist_m = np.hypot(wx, wy)
     ok_shoulder = r_wrist_m > D4_M * (1.0 + 1e-9)
+    # Branches in ik_solutions' order, theta1 x s5 x s3: axes (N, 2, 2, 2) below.
+    s5 = np.array([[1.0], [-1.0]])  # (2, 1): sin(wrist_2), the wrist branch, on axis 2
     with np.errstate(invalid="ignore", divide="ignore"):  # rows that fail are masked out below
         phi = np.arccos(np.where(ok_shoulder, D4_M / r_wrist_m, 1.0))
-        psi = np.arctan2(wy, wx)
-        # Branches in the scalar function's order, theta1 x s5 x s3: axes (N, 2, 2, 2) below.
-        theta1 = (psi + math.pi / 2)[:, None] + np.stack([phi, -phi], axis=1)  # (N, 2)
-        c1, s1 = np.cos(theta1), np.sin(theta1)
-        r16_02, r16_12 = c1 * r02 + s1 * r12, r22
-        r16_20, r16_21 = s1 * r00 - c1 * r10, s1 * r01 - c1 * r11
-        c5 = np.clip(s1 * r02 - c1 * r12, -1.0, 1.0)
-        s5_abs = np.sqrt(1.0 - c5 * c5)
-        ok_wrist = s5_abs >= _SINGULAR_SIN  # (N, 2)
-        s5 = np.stack([s5_abs, -s5_abs], axis=2)  # (N, 2, 2)
-        c1_, s1_, c5_ = c1[..., None], s1[..., None], c5[..., None]
-        theta5 = np.arctan2(s5, c5_)
-        theta6 = np.arctan2(-r16_21[..., None] / s5, r16_20[..., None] / s5)
-        theta234 = np.arctan2(-r16_12 / s5, -r16_02[..., None] / s5)
-        x = c1_ * wx[:, None, None] + s1_ * wy[:, None, None] - D5_M * np.sin(theta234)
-        y = wz[:, None, None] - D1_M + D5_M * np.cos(theta234)
+        theta1 = (np.arctan2(wy, wx) + math.pi / 2)[:, None] + np.stack([phi, -phi], axis=1)  # (N, 2)
+        # The wrist centre in the arm plane, joint 4 d5 behind it along z4 = (sin q234, -cos q234).
+        reach_m = np.cos(theta1) * wx[:, None] + np.sin(theta1) * wy[:, None]
+        x = reach_m[:, :, None] - D5_M * s5[:, 0]  # (N, 2, 2)
+        y = (wz - D1_M)[:, None, None]
         c3 = (x * x + y * y - A2_M * A2_M - A3_M * A3_M) / (2.0 * A2_M * A3_M)
         s3_abs = np.sqrt(np.maximum(0.0, 1.0 - c3 * c3))
         ok_elbow = (np.abs(c3) <= 1.0) & (s3_abs >= _SINGULAR_SIN)  # (N, 2, 2)
         s3 = np.stack([s3_abs, -s3_abs], axis=3)  # (N, 2, 2, 2)
-        c3_, x_, y_ = c3[..., None], x[..., None], y[..., None]
-        theta3 = np.arctan2(s3, c3_)
-        theta2 = np.arctan2(y_, x_) - np.arctan2(A3_M * s3, A2_M + A3_M * c3_)
-        theta4 = theta234[..., None] - theta2 - theta3
-    shape = theta3.shape
-    solutions = np.stack(
-        [
-            np.broadcast_to(theta1[:, :, None, None], shape),
-            theta2,
-            theta3,
-            theta4,
-            np.broadcast_to(theta5[..., None], shape),
-            np.broadcast_to(theta6[..., None], shape),
-        ],
-        axis=-1,
-    ).reshape(len(p), 8, 6)
-    valid = ok_shoulder[:, None, None, None] & ok_wrist[:, :, None, None] & ok_elbow[..., None]
-    valid = np.broadcast_to(valid, shape).reshape(len(p), 8)
+        theta3 = np.arctan2(s3, c3[..., None])
+        theta2 = np.arctan2(y, x)[..., None] - np.arctan2(A3_M * s3, A2_M + A3_M * c3[..., None])
+    branches = np.empty((n, 2, 2, 2, 6))
+    branches[..., 0] = theta1[:, :, None, None]
+    branches[..., 1] = theta2
+    branches[..., 2] = theta3
+    branches[..., 3] = s5 * (math.pi / 2) - theta2 - theta3
+    branches[..., 4] = s5 * (math.pi / 2)
+    branches[..., 5] = theta1[:, :, None, None] + (s5 > 0) * math.pi
+    solutions = branches.reshape(n, 8, 6)
+    valid = (ok_shoulder[:, None, None, None] & ok_elbow[..., None]).repeat(2, axis=3).reshape(n, 8)
     # Each joint wrapped by 2 pi to the representative nearest q_near, inside the limits (ik's rule).
     near = q_near[:, None, :]
     d = solutions - near
@@ -301,5 +304,5 @@ def ik_batch(
     cost = np.where(valid, np.sum((theta - near) ** 2, axis=-1), np.inf)
     best = np.argmin(cost, axis=1)  # the first of equal costs, as ik keeps the first
     reachable = np.asarray(valid.any(axis=1))
-    q = theta[np.arange(len(p)), best]
+    q = theta[np.arange(n), best]
     return np.where(reachable[:, None], q, q_near), reachable

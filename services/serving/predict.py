@@ -35,6 +35,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -158,13 +159,21 @@ class PolicyCache:
         self._models: OrderedDict[tuple[str, str], LoadedModel] = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, model_id: str, weights_sha256: str, weights: Callable[[], bytes]) -> LoadedModel:
-        """The loaded model; on a miss ``weights()`` fetches (and checks) the bytes to load."""
+    def peek(self, model_id: str, weights_sha256: str) -> LoadedModel | None:
+        """The loaded model if it is cached, else None (no load)."""
         key = (model_id, weights_sha256)
         with self._lock:
-            if key in self._models:
+            loaded = self._models.get(key)
+            if loaded is not None:
                 self._models.move_to_end(key)
-                return self._models[key]
+            return loaded
+
+    def get(self, model_id: str, weights_sha256: str, weights: Callable[[], bytes]) -> LoadedModel:
+        """The loaded model; on a miss ``weights()`` fetches (and checks) the bytes to load."""
+        cached = self.peek(model_id, weights_sha256)
+        if cached is not None:
+            return cached
+        key = (model_id, weights_sha256)
         loaded = load_model(model_id, weights_sha256, weights())
         with self._lock:
             self._models[key] = loaded
@@ -266,18 +275,16 @@ class _Request:
     targets_base_m: np.ndarray
     camera: CameraPose
     sim: str
-    done: threading.Event = field(default_factory=threading.Event)
-    infos: list[dict[str, Any]] = field(default_factory=list)
-    error: Exception | None = None
+    answer: Future[list[dict[str, Any]]] = field(default_factory=Future)
 
 
 class Batcher:
     """Coalesces one model's concurrent policy-mode requests: a thread runs rounds, each one
     vectorised episode per sim (:func:`run_kinematic`, :func:`run_batch`) over the targets of
-    every request pending when it starts (up to MAX_ROUND_TARGETS); the requests' threads wait
-    for their own answers. An idle
-    batcher costs nothing: its thread starts with the first request and ends after ``idle_s``
-    without one (so an evicted model's thread ends too).
+    every request pending when it starts (up to MAX_ROUND_TARGETS). Each request is a Future the
+    round completes: :meth:`run` waits for it, the async route awaits it. An idle batcher costs
+    nothing: its thread starts with the first request and ends after ``idle_s`` without one (so an
+    evicted model's thread ends too).
 
     ``max_wait_s`` is how long a round waits for more requests after the first; 0 runs at once
     with whatever is pending: under load requests pile up while a round runs, and the next round
@@ -296,11 +303,19 @@ class Batcher:
     ) -> list[dict[str, Any]]:
         """The last info of each target's episode (base frame, ``camera`` the true one, ``sim`` one
         of SIMS), run in the next round."""
+        return self.submit(targets_base_m, camera, sim).result()
+
+    def submit(
+        self, targets_base_m: np.ndarray, camera: CameraPose, sim: str = "kinematic"
+    ) -> Future[list[dict[str, Any]]]:
+        """:meth:`run`'s answer to come: an async caller awaits it (``asyncio.wrap_future``) instead
+        of holding a thread while the round runs."""
         if sim not in SIMS:
             raise ValueError(f"sim {sim!r} is none of {SIMS}")
         request = _Request(np.asarray(targets_base_m, float).reshape(-1, 3), camera, sim)
         if not len(request.targets_base_m):
-            return []
+            request.answer.set_result([])
+            return request.answer
         with self._lock:
             self._pending.put(request)
             if self._thread is None:
@@ -308,10 +323,7 @@ class Batcher:
                     target=self._serve, name=f"predict-{self.loaded.model_id[:8]}", daemon=True
                 )
                 self._thread.start()
-        request.done.wait()
-        if request.error is not None:
-            raise request.error
-        return request.infos
+        return request.answer
 
     def _serve(self) -> None:
         # torch's thread count (the API sets one) reaches OpenMP only in the thread that sets it: a
@@ -320,18 +332,23 @@ class Batcher:
         # without, on two loaded cores; OMP_NUM_THREADS=1 in the environment does the same).
         torch.set_num_threads(torch.get_num_threads())
         carried: _Request | None = None  # taken, but did not fit in the last round
-        while True:
-            if carried is None:
-                try:
-                    carried = self._pending.get(timeout=self.idle_s)
-                except queue.Empty:
-                    with self._lock:  # a request put after the timeout finds no thread: start anew
-                        if self._pending.empty():
-                            self._thread = None
-                            return
-                    continue
-            batch, carried = self._collect(carried)
-            self._round(batch)
+        try:
+            while True:
+                if carried is None:
+                    try:
+                        carried = self._pending.get(timeout=self.idle_s)
+                    except queue.Empty:
+                        with self._lock:  # a request put after the timeout finds no thread: start anew
+                            if self._pending.empty():
+                                self._thread = None
+                                return
+                        continue
+                batch, carried = self._collect(carried)
+                self._round(batch)
+        except BaseException:
+            with self._lock:  # never a dead thread on record: the next request starts a new one
+                self._thread = None
+            raise
 
     def _collect(self, first: _Request) -> tuple[list[_Request], _Request | None]:
         """``first`` and the requests pending now (or within max_wait_s) that fit in one round;
@@ -351,6 +368,11 @@ class Batcher:
         return batch, None
 
     def _round(self, batch: list[_Request]) -> None:
+        # A request its caller gave up on (an async route's cancelled await cancels the Future) is
+        # dropped; the others can no longer be cancelled, so answering them cannot fail.
+        batch = [r for r in batch if r.answer.set_running_or_notify_cancel()]
+        if not batch:
+            return
         self.counts.rounds += 1
         for sim in SIMS:  # one vectorised episode per kind the batch holds
             if requests := [r for r in batch if r.sim == sim]:
@@ -371,16 +393,69 @@ class Batcher:
                 )
                 self.counts.policy_calls += calls
                 self.counts.env_steps += sum(info["steps"] for info in infos)
-            start = 0
-            for request in batch:
-                request.infos = infos[start : start + len(request.targets_base_m)]
-                start += len(request.targets_base_m)
         except Exception as exc:  # every waiting request hears of it; the thread serves on
             for request in batch:
-                request.error = exc
-        finally:
-            for request in batch:
-                request.done.set()
+                request.answer.set_exception(exc)
+            return
+        start = 0
+        for request in batch:
+            request.answer.set_result(infos[start : start + len(request.targets_base_m)])
+            start += len(request.targets_base_m)
+
+
+class Prediction:
+    """One policy-mode request on its way: its targets checked and submitted to the model's
+    :class:`Batcher` (``pending``), and :meth:`results`, the answers from its episodes' infos.
+    :func:`predict` waits for it on the calling thread; an async route awaits ``pending``."""
+
+    def __init__(
+        self, loaded: LoadedModel, targets_cam_m: ArrayLike, camera: CameraPose | None, sim: str
+    ) -> None:
+        """Raises TargetOutOfReach naming the first target outside the model's box."""
+        true_camera = camera or loaded.camera
+        self.loaded, self.sim = loaded, sim
+        self.placement = loaded.placement(camera)
+        self.targets_cam_m = np.asarray(targets_cam_m, float)
+        targets_base_m = np.array([true_camera.to_base(p) for p in self.targets_cam_m])
+        for i, p_base in enumerate(targets_base_m):
+            try:
+                check_reachable(loaded, p_base)
+            except TargetOutOfReach as exc:
+                if len(targets_base_m) == 1:
+                    raise
+                raise TargetOutOfReach(f"targets[{i}]: {exc}") from exc
+        self.pending = loaded.batcher.submit(targets_base_m, true_camera, sim)
+
+    def results(self, infos: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        loaded, placement = self.loaded, self.placement
+        tolerance_m = loaded.spec.tolerance_m
+        results = []
+        for p_cam, info in zip(self.targets_cam_m, infos, strict=True):
+            result = {
+                "model_id": loaded.model_id,
+                "mode": "policy",
+                "sim": self.sim,
+                "target_cam_m": p_cam.tolist(),
+                "target_base_m": info["target_base_m"].tolist(),
+                "goal_base_m": None,
+                "joint_goals_rad": info["joints_rad"].tolist(),
+                "tip_base_m": info["tip_base_m"].tolist(),
+                "steps": int(info["steps"]),
+                "reached": bool(info["success"]),
+                "final_error_m": float(info["ttd_m"]),
+                "placement": placement,
+                "detail": None,
+            }
+            if not result["reached"]:
+                result["detail"] = (
+                    f"the policy ended {result['final_error_m'] * 1000:.2f} mm from the target after "
+                    f"{result['steps']} steps, outside the model's tolerance of "
+                    f"{tolerance_m * 1000:g} mm (the model's held-out success is in its metrics)"
+                )
+                if not placement["inside_trained_range"]:
+                    result["detail"] += "; the camera placement is outside the range the model was trained on"
+            results.append(result)
+        return results
 
 
 def predict(
@@ -389,46 +464,8 @@ def predict(
     """One closed-loop episode per camera-frame target (``sim`` one of SIMS), coalesced with the
     other requests for the model (:class:`Batcher`); raises TargetOutOfReach naming the first
     target that is outside the model's box."""
-    true_camera = camera or loaded.camera
-    placement = loaded.placement(camera)
-    targets_cam_m = np.asarray(targets_cam_m, float)
-    targets_base_m = np.array([true_camera.to_base(p) for p in targets_cam_m])
-    for i, p_base in enumerate(targets_base_m):
-        try:
-            check_reachable(loaded, p_base)
-        except TargetOutOfReach as exc:
-            if len(targets_base_m) == 1:
-                raise
-            raise TargetOutOfReach(f"targets[{i}]: {exc}") from exc
-    tolerance_m = loaded.spec.tolerance_m
-    results = []
-    infos = loaded.batcher.run(targets_base_m, true_camera, sim)
-    for p_cam, info in zip(targets_cam_m, infos, strict=True):
-        result = {
-            "model_id": loaded.model_id,
-            "mode": "policy",
-            "sim": sim,
-            "target_cam_m": p_cam.tolist(),
-            "target_base_m": info["target_base_m"].tolist(),
-            "goal_base_m": None,
-            "joint_goals_rad": info["joints_rad"].tolist(),
-            "tip_base_m": info["tip_base_m"].tolist(),
-            "steps": int(info["steps"]),
-            "reached": bool(info["success"]),
-            "final_error_m": float(info["ttd_m"]),
-            "placement": placement,
-            "detail": None,
-        }
-        if not result["reached"]:
-            result["detail"] = (
-                f"the policy ended {result['final_error_m'] * 1000:.2f} mm from the target after "
-                f"{result['steps']} steps, outside the model's tolerance of "
-                f"{tolerance_m * 1000:g} mm (the model's held-out success is in its metrics)"
-            )
-            if not placement["inside_trained_range"]:
-                result["detail"] += "; the camera placement is outside the range the model was trained on"
-        results.append(result)
-    return results
+    prediction = Prediction(loaded, targets_cam_m, camera, sim)
+    return prediction.results(prediction.pending.result())
 
 
 def predict_transform(
