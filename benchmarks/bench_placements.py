@@ -4,9 +4,10 @@ unseen placements, and warm start against training from scratch for a moved came
     python benchmarks/bench_placements.py --out runs/placements            # everything
     python benchmarks/bench_placements.py --out runs/placements --skip-warm-start
 
-1. Trains the default 3-D DASS model (fixed camera) and one with ``camera.randomise`` (+-20 deg
-   about each camera axis, +-10 cm along each base axis), both seed 0, both to the default stop
-   rule (held-out success 0.99 with median <= 2 mm) or the budget.
+1. Trains the default 3-D DASS model (fixed camera) and the ``randomised-camera`` recipe's
+   (``camera.randomise`` +-20 deg about each camera axis, +-10 cm along each base axis), both seed
+   0, each to its stop rule (validation success 0.99, the recipe's 0.995, with a median <= 2 mm)
+   or the budget.
 2. Evaluates both on the same 200 random unseen placements x 20 targets (at the spec's tolerance,
    2 mm by default), in the trained range and in two wider ones (+-30 and +-45 deg).
 3. Moves the camera ``--move-deg`` (15) about its x axis and 10 cm along base x, and trains for it from
@@ -35,6 +36,7 @@ import torch
 from services.learning.evaluation import evaluate, evaluate_placements
 from services.learning.policy import load_policy
 from services.learning.training import VALIDATION_EPISODES, train
+from services.recipes import recipe_spec
 from services.spec import CameraRange, JobSpec
 from services.task.camera import quaternion_from_R
 
@@ -125,7 +127,8 @@ def main() -> None:
     )
     budget = {"max_seconds": args.max_seconds}
     fixed_spec = JobSpec.model_validate({"budget": budget})
-    randomised_spec = JobSpec.model_validate({"budget": budget, "camera": {"randomise": SPAN.model_dump()}})
+    randomised_spec = recipe_spec("randomised-camera", {"budget": budget})  # the product's recipe
+    assert randomised_spec.camera.randomise == SPAN
     results: dict[str, Any] = {"settings": vars(args) | {"out": str(args.out)}}
 
     rows = []
