@@ -45,20 +45,10 @@ async def get_queue(request: Request) -> Queue:
     return request.app.state.queue
 
 
-async def get_cache(request: Request) -> PolicyCache:
-    return request.app.state.policies
-
-
-async def get_weights_guard(request: Request) -> WeightsGuard:
-    return request.app.state.weights_guard
-
-
 SessionDep = Annotated[Session, Depends(get_session)]
 ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 SettingsDep = Annotated[Settings, Depends(app_settings)]
 QueueDep = Annotated[Queue, Depends(get_queue)]
-CacheDep = Annotated[PolicyCache, Depends(get_cache)]
-WeightsGuardDep = Annotated[WeightsGuard, Depends(get_weights_guard)]
 
 
 class Models:
@@ -73,6 +63,11 @@ class Models:
 
     def __init__(self, session: Session, cache: PolicyCache, guard: WeightsGuard, rows: ModelRows) -> None:
         self.session, self.cache, self.guard, self.rows = session, cache, guard, rows
+
+    @classmethod
+    def of(cls, session: Session, state: State) -> Models:
+        """The app's serving state (``create_app``'s lifespan) seen through ``session``."""
+        return cls(session, state.policies, state.weights_guard, state.model_rows)
 
     def find(self, model_id: str) -> Model:
         """The model, or 404; given the id of a job still training, 409 (its model is not made yet)."""
@@ -114,10 +109,8 @@ class Models:
             raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
 
 
-async def get_models(
-    request: Request, session: ReadSessionDep, cache: CacheDep, guard: WeightsGuardDep
-) -> Models:
-    return Models(session, cache, guard, request.app.state.model_rows)
+async def get_models(request: Request, session: ReadSessionDep) -> Models:
+    return Models.of(session, request.app.state)
 
 
 ModelsDep = Annotated[Models, Depends(get_models)]
@@ -143,8 +136,7 @@ class Serving:
     @contextmanager
     def models(self) -> Iterator[Models]:
         with self._state.read_sessions() as session:
-            state = self._state
-            yield Models(session, state.policies, state.weights_guard, state.model_rows)
+            yield Models.of(session, self._state)
 
 
 async def get_serving(request: Request) -> Serving:

@@ -131,7 +131,7 @@ def test_physics_answers_run_the_servo_simulator_whatever_sim_the_model_trained_
 def test_a_sim_the_batcher_does_not_know_is_refused_not_left_waiting():
     loaded = _loaded({"dimension": 1, "sim": "kinematic"})
     with pytest.raises(ValueError, match="sim 'warp' is none of"):
-        loaded.batcher.run(np.zeros((1, 3)), loaded.camera, sim="warp")
+        loaded.batcher.submit(np.zeros((1, 3)), loaded.camera, sim="warp")
 
 
 def test_the_array_tiers_are_the_scalar_ones_at_every_threshold():

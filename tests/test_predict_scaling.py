@@ -253,12 +253,12 @@ def test_an_idle_batcher_thread_ends_and_the_next_request_starts_one(loaded):
     batcher = predictor.Batcher(loaded, idle_s=0.05)
     target = targets_cam(loaded, 1, seed=4)
     base = np.array([loaded.camera.to_base(p) for p in target])
-    first = batcher.run(base, loaded.camera)
+    first = batcher.submit(base, loaded.camera).result()
     thread = batcher._thread
     assert thread is not None
     thread.join(timeout=10)
     assert not thread.is_alive() and batcher._thread is None
-    again = batcher.run(base, loaded.camera)
+    again = batcher.submit(base, loaded.camera).result()
     assert np.array_equal(first[0]["joints_rad"], again[0]["joints_rad"])
     assert batcher.counts.rounds == 2 and batcher.counts.requests == 2
 

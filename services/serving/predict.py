@@ -282,7 +282,7 @@ class Batcher:
     """Coalesces one model's concurrent policy-mode requests: a thread runs rounds, each one
     vectorised episode per sim (:func:`run_kinematic`, :func:`run_batch`) over the targets of
     every request pending when it starts (up to MAX_ROUND_TARGETS). Each request is a Future the
-    round completes: :meth:`run` waits for it, the async route awaits it. An idle batcher costs
+    round completes: :func:`predict` waits for it, the async route awaits it. An idle batcher costs
     nothing: its thread starts with the first request and ends after ``idle_s`` without one (so an
     evicted model's thread ends too).
 
@@ -298,18 +298,12 @@ class Batcher:
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
 
-    def run(
-        self, targets_base_m: np.ndarray, camera: CameraPose, sim: str = "kinematic"
-    ) -> list[dict[str, Any]]:
-        """The last info of each target's episode (base frame, ``camera`` the true one, ``sim`` one
-        of SIMS), run in the next round."""
-        return self.submit(targets_base_m, camera, sim).result()
-
     def submit(
         self, targets_base_m: np.ndarray, camera: CameraPose, sim: str = "kinematic"
     ) -> Future[list[dict[str, Any]]]:
-        """:meth:`run`'s answer to come: an async caller awaits it (``asyncio.wrap_future``) instead
-        of holding a thread while the round runs."""
+        """The last info of each target's episode (base frame, ``camera`` the true one, ``sim`` one
+        of SIMS), to come from the next round: a thread waits for it (``.result()``), an async
+        caller awaits it (``asyncio.wrap_future``) and holds no thread while the round runs."""
         if sim not in SIMS:
             raise ValueError(f"sim {sim!r} is none of {SIMS}")
         request = _Request(np.asarray(targets_base_m, float).reshape(-1, 3), camera, sim)
