@@ -34,6 +34,7 @@ from services.learning.policy import policy_file_problem  # noqa: E402
 from services.registry.db import make_engine, make_sessionmaker, redacted  # noqa: E402
 from services.registry.migrate import upgrade  # noqa: E402
 from services.registry.trained_models import ModelRows, WeightsGuard  # noqa: E402
+from services.runtime import freeze_start_up_heap  # noqa: E402
 from services.serving.predict import PolicyCache  # noqa: E402
 from services.settings import Settings, get_settings  # noqa: E402
 from worker.queue import job_queue, redis_connection  # noqa: E402
@@ -71,13 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 )
         reaper = Reaper(app.state.sessions, app.state.queue, settings)
         reaper.start()
-        # Everything made so far (modules, torch, the app) lives as long as the process: out of the
-        # collector's sight, a full collection walks only what requests make. Unfrozen, each one
-        # walked it all, ~200 ms with the GIL held every few seconds under load, and that was
-        # /predict's p99 (296 ms against a p90 of 96 ms; frozen, p99 96 ms). Garbage first, so
-        # that none is kept for good.
-        gc.collect()
-        gc.freeze()
+        freeze_start_up_heap()
         log.info(
             "api ready",
             extra={"database": redacted(settings.database_url), "queue": settings.queue_name},

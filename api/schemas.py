@@ -67,6 +67,11 @@ class Progress(BaseModel):
         None, description="the stop rule's latest check of the deterministic policy (None before it)"
     )
     validation_median_error_mm: float | None = None
+    validation_sim: str | None = Field(
+        None,
+        description="where that check ran: 'kinematic' (the screen, every 1,024 env steps) or the "
+        "job's own sim (the confirmation of a passing screen, which the stop rule judges)",
+    )
 
 
 class JobOut(_Out):

@@ -21,6 +21,7 @@ from bench_train import fmt
 from services.learning.evaluation import evaluate_placements
 from services.learning.training import train
 from services.recipes import recipe_spec
+from services.runtime import freeze_start_up_heap
 
 COLUMNS = ("train_seconds", "env_steps", "validation_env_steps", "stopped_by")
 JUDGED = ("success_rate", "median_error_mm", "p95_error_mm", "placement_success_min")
@@ -34,6 +35,7 @@ def main() -> None:
     parser.add_argument("--placement-seed", type=int, default=2_000_003)
     parser.add_argument("--json", help="also write every run to this file")
     args = parser.parse_args()
+    freeze_start_up_heap()  # as a worker does before its first job
     torch.set_num_threads(1)
     print(
         f"machine: nproc {os.cpu_count()}, {platform.machine()}, python {platform.python_version()}; "

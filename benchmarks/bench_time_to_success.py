@@ -28,8 +28,9 @@ bound. Held-out success and median are on the spec's final held-out targets (``e
 ``eval_episodes``), as train() reports them; the plain peer is confirmed the same way, clock
 paused, when it gets there (or at the cap). All runs are in this one invocation, ``--workers``
 spawned processes with one torch thread each, interleaved by seed. Each process imports torch's
-compiler before any clock starts (Adam's first construction does, ~1.7 s, once per process, as in
-a warm worker), for every contestant alike.
+compiler and freezes its start-up heap before any clock starts (Adam's first construction imports
+the compiler, ~1.7 s, once per process; a worker freezes what it loaded before its first job), for
+every contestant alike.
 """
 
 from __future__ import annotations
@@ -178,9 +179,15 @@ def _job(contestant: str, seed: int, target: str, cap_s: float) -> list[Record]:
 
 
 def _warm() -> None:
-    """Each pool process, before any clock: torch's compiler, which Adam's first construction
-    imports (~1.7 s), as a warm worker has it."""
+    """Each pool process, before any clock, is a warm worker: torch's compiler imported (Adam's
+    first construction imports it, ~1.7 s), then its start-up heap frozen (worker/__main__.py)."""
+    import stable_baselines3  # noqa: F401  (the peers' libraries, frozen with ours)
     import torch._dynamo  # noqa: F401
+
+    import services.learning.training  # noqa: F401
+    from services.runtime import freeze_start_up_heap
+
+    freeze_start_up_heap()
 
 
 def _median(runs: list[Record], key: Callable[[Record], float]) -> tuple[float, bool]:
@@ -226,8 +233,8 @@ def main() -> None:
         "stop_rule": {
             "stop_at_success": default.budget.stop_at_success,
             "stop_at_median_error_mm": default.budget.stop_at_median_error_mm,
-            "validate_every_env_steps": training.VALIDATE_EVERY_ENV_STEPS,
-            "screen_episodes": training.SCREEN_EPISODES,
+            "screen_every_env_steps": training.SCREEN_EVERY_ENV_STEPS,
+            "screen": "kinematic, on the validation targets",
             "validation_episodes": training.VALIDATION_EPISODES,
         },
         "plain_check": {"every_env_steps": 2048, "episodes": PLAIN_CHECK_EPISODES, "clock": "paused"},

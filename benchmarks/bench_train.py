@@ -22,6 +22,7 @@ import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at i
 
 from services.learning.configs import PPOConfig
 from services.learning.training import train
+from services.runtime import freeze_start_up_heap
 
 RUNS: dict[str, dict[str, Any]] = {
     "1d-dass": {"dimension": 1},
@@ -69,6 +70,7 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--json", help="also write all metrics to this file")
     args = parser.parse_args()
+    freeze_start_up_heap()  # as a worker does before its first job
 
     print(
         f"machine: nproc {os.cpu_count()}, {platform.machine()}, python {platform.python_version()}; "

@@ -160,6 +160,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from services.learning.training import train
     from services.outputs.plots import curve_title, plot_learning_curve
+    from services.runtime import freeze_start_up_heap
 
     spec = _spec_from_args(args)
     init = None
@@ -193,6 +194,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             postfix["checked"] = f"{p['validation_success']:.2f}@{p['validation_median_error_mm']:.1f}mm"
         bar.set_postfix(postfix)
 
+    freeze_start_up_heap()
     result = train(spec, progress=progress, init=init)
     bar.close()
     result.policy.save(out / "policy.pt")

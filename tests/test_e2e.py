@@ -44,6 +44,7 @@ def test_train_register_predict_record(make_service, database_url):
     assert job["progress"]["episodes"] > 0 and job["progress"]["env_steps"] > 0
     # stopped by the rule: its last check of the deterministic policy is in the progress
     assert job["progress"]["validation_success"] >= 0.95, job  # SMALL_JOB stops at 0.95
+    assert job["progress"]["validation_sim"] == SMALL_JOB["sim"]  # judged in the job's own sim
     model_id = job["model_id"]
 
     model = httpx.get(f"{base}/models/{model_id}").json()

@@ -200,6 +200,10 @@ def test_with_a_recheck_window_alterations_are_refused_within_it(settings):
             assert c.get("/predict", params=params).status_code == 500
 
 
+# The app's reaper thread sweeps for dead workers' jobs on its own clock: its queries are no request's.
+REAPER_THREAD = "handeye-reaper"
+
+
 def test_a_warm_model_is_served_without_reading_the_database_within_the_window(settings):
     """The model's row is read once per window too (ModelRows), so warm answers read nothing; an
     id that is not registered is looked up every time, so a model registered after a 404 is
@@ -213,7 +217,11 @@ def test_a_warm_model_is_served_without_reading_the_database_within_the_window(s
         assert first.status_code == 200
         statements: list[str] = []
         engine = c.app.state.engine
-        listener = lambda conn, cursor, statement, *rest: statements.append(statement)  # noqa: E731
+
+        def listener(conn, cursor, statement, *rest) -> None:
+            if threading.current_thread().name != REAPER_THREAD:
+                statements.append(statement)
+
         event.listen(engine, "before_cursor_execute", listener)
         try:
             answers = [c.get("/predict", params=params) for _ in range(20)]
@@ -238,6 +246,8 @@ def test_a_stale_row_is_read_again_by_one_request_while_the_others_go_on(setting
         reading, release, readers = threading.Event(), threading.Event(), set()
 
         def hold(*_: Any) -> None:
+            if threading.current_thread().name == REAPER_THREAD:
+                return
             readers.add(threading.get_ident())
             reading.set()
             release.wait(30)

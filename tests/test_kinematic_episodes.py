@@ -1,4 +1,4 @@
-"""The array episode of ``/predict`` (services/serving/kinematic.py) is the environment's kinematic
+"""The array episode of ``/predict`` (services/learning/kinematic_episodes.py) is the environment's kinematic
 episode, step for step, for every shaping and dimension: the same joints, tip, steps and verdict
 as ``HandEyeEnv`` with ``sim="kinematic"`` reset with the same seed, to float64's last bits."""
 
@@ -12,10 +12,10 @@ import pytest
 
 from api.schemas import PredictSim
 from services.learning.evaluation import held_out_targets
+from services.learning.kinematic_episodes import run_kinematic
 from services.learning.policy import act_padded
 from services.learning.ppo import ActorCritic, Policy
 from services.robot import kinematics
-from services.serving.kinematic import run_kinematic
 from services.serving.predict import SIMS, LoadedModel, load_model, predict
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv, free_axes, target_box

@@ -1,7 +1,7 @@
 """``/predict``'s policy mode at scale (services/serving/predict.py): every request's targets, and
 concurrent requests coalesced, stepped as one vectorised episode give each target the answer of
 its own one-target episode, whatever it was batched with, in either ``sim``: the physics servo
-environments stepped together, or the kinematic episode as arrays (services/serving/kinematic.py).
+environments stepped together, or the kinematic episode as arrays (services/learning/kinematic_episodes.py).
 
 The model is trained here: a tiny 3-D physics job with camera noise (so each episode also draws
 from the environment's seeded generator) whose episodes end at different steps, some at the step
@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import torch
 
+from services.learning import kinematic_episodes
 from services.learning.policy import act_padded
 from services.learning.training import train
-from services.serving import kinematic
 from services.serving import predict as predictor
 from services.serving.predict import SIMS, LoadedModel, load_model, predict
 from services.task.camera import CameraPose
@@ -242,7 +242,7 @@ def test_a_round_that_fails_fails_its_requests_and_the_batcher_serves_on(loaded,
         raise RuntimeError("policy exploded")
 
     monkeypatch.setattr(predictor, "act_padded", broken)
-    monkeypatch.setattr(kinematic, "act_padded", broken)
+    monkeypatch.setattr(kinematic_episodes, "act_padded", broken)
     with pytest.raises(RuntimeError, match="policy exploded"):
         predict(loaded, target, sim=sim)
     monkeypatch.undo()

@@ -8,35 +8,57 @@ import pytest
 
 from services.learning import ppo
 from services.learning.configs import PPOConfig
-from services.learning.training import SCREEN_EPISODES, VALIDATION_EPISODES, train
+from services.learning.training import VALIDATION_EPISODES, train, validation_set
+from services.recipes import recipe_spec
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv
 
 
-@pytest.mark.parametrize("tolerance_m", [0.005, 0.001])
-def test_a_1d_job_stops_by_the_stop_rule_and_holds_on_held_out_targets(tolerance_m):
+@pytest.mark.parametrize(
+    ("sim", "tolerance_m"), [("kinematic", 0.005), ("kinematic", 0.001), ("physics", 0.002)]
+)
+def test_a_1d_job_stops_by_the_stop_rule_and_holds_on_held_out_targets(sim, tolerance_m):
     spec = {
         "dimension": 1,
-        "sim": "kinematic",
+        "sim": sim,
         "tolerance_m": tolerance_m,
         "eval_episodes": 300,
         "budget": {"max_seconds": 120},
     }
     m = train(spec).metrics
     assert m["stopped_by"] == "stop_at_success"
-    # the screen passed and was confirmed: the rule judged the screen's episodes and the others'
-    assert m["validation"]["episodes"] == VALIDATION_EPISODES > SCREEN_EPISODES
+    # the kinematic screen passed and the job's own simulator confirmed it on all the targets
+    assert m["validation"]["episodes"] == VALIDATION_EPISODES and m["validation"]["sim"] == sim
     assert m["validation"]["success_rate"] >= 0.99 and m["validation"]["median_error_mm"] <= 2.0
-    assert m["validations"] >= 1 and m["validation_env_steps"] > 0
+    assert m["screens"] >= m["validations"] >= 1 and m["validation_env_steps"] > 0
+    assert m["screen_env_steps"] >= m["screens"] * VALIDATION_EPISODES  # every target, every screen
     assert m["success_rate"] >= 0.98  # held-out targets the stop rule never saw
     assert m["median_error_mm"] <= tolerance_m * 1000
+
+
+def test_the_screen_and_the_confirmation_share_targets_and_each_has_its_placement():
+    fixed = JobSpec()
+    seed, targets_m, cameras = validation_set(fixed)
+    assert seed not in (fixed.eval_seed, fixed.seed)  # never the held-out evaluation's targets
+    assert targets_m.shape == (VALIDATION_EPISODES, 3) and len(cameras) == VALIDATION_EPISODES
+    pose = fixed.camera.pose()
+    assert all(np.array_equal(c.T_base_cam, pose.T_base_cam) for c in cameras)
+    randomised = recipe_spec("randomised-camera")
+    _, _, placements = validation_set(randomised)
+    span = randomised.camera.randomise
+    assert span is not None and len({c.position_m.tobytes() for c in placements}) == VALIDATION_EPISODES
+    nominal = randomised.camera.pose()
+    for camera in placements:
+        rotation_deg, offset_m = camera.offset_from(nominal)
+        assert np.all(np.abs(rotation_deg) <= span.rotation_deg + 1e-9)
+        assert np.all(np.abs(offset_m) <= span.position_m + 1e-12)
 
 
 def test_without_a_stop_rule_no_validation_runs():
     spec = {"dimension": 1, "sim": "kinematic", "budget": {"max_episodes": 300, "stop_at_success": None}}
     m = train(spec).metrics
     assert m["stopped_by"] == "max_episodes"
-    assert m["validations"] == 0 and m["validation_env_steps"] == 0 and m["validation"] is None
+    assert m["validations"] == m["screens"] == m["validation_env_steps"] == 0 and m["validation"] is None
 
 
 def test_achieved_std_is_the_miss_over_the_gain_within_its_bounds():

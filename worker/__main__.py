@@ -24,6 +24,7 @@ from rq import SimpleWorker  # noqa: E402
 
 from services.registry.db import make_engine, make_sessionmaker  # noqa: E402
 from services.registry.migrate import upgrade  # noqa: E402
+from services.runtime import freeze_start_up_heap  # noqa: E402
 from services.settings import configure_logging, get_settings  # noqa: E402
 from worker.queue import job_queue, redis_connection  # noqa: E402
 from worker.reaper import Reaper  # noqa: E402
@@ -63,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     name = f"handeye.{socket.gethostname()}.{os.getpid()}.{uuid.uuid4().hex[:6]}"
     log.info("worker starting", extra={"worker": name, "queue": settings.queue_name})
     worker = Worker([queue], connection=connection, name=name)
+    freeze_start_up_heap()  # jobs run in this process: their collections skip its start-up
     try:
         worker.work(burst=args.burst, logging_level=settings.log_level.upper(), with_scheduler=False)
     finally:

@@ -195,6 +195,7 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
         # the stop rule's last check of the deterministic policy (None without a stop rule)
         "validation_success": (metrics["validation"] or {}).get("success_rate"),
         "validation_median_error_mm": (metrics["validation"] or {}).get("median_error_mm"),
+        "validation_sim": (metrics["validation"] or {}).get("sim"),
     }
     return jobs.Registration(
         algorithm=spec.algorithm,

@@ -5,9 +5,15 @@ The learning curves are the paper's: success rate per window of 20 episodes (1-D
 stops at the first of: the episode budget, the wall-time budget, a caller's stop request, or
 the stop rule: the deterministic policy (the one a job registers, not the noisy training episodes)
 reaching ``budget.stop_at_success`` with a median final error within ``budget.stop_at_median_error_mm``
-on validation targets. Every ``VALIDATE_EVERY_ENV_STEPS`` it is screened on ``SCREEN_EPISODES``
-targets; a passing screen is confirmed on enough others to make ``VALIDATION_EPISODES`` in all,
-judged together. Both target sets come from seeds of their own, never the held-out evaluation's.
+on ``VALIDATION_EPISODES`` validation targets (a seed of their own, never the held-out evaluation's;
+with ``camera.randomise``, each with a placement of its own).
+
+Every ``SCREEN_EVERY_ENV_STEPS`` the policy is screened on all of them at once in the kinematic
+model (services/learning/kinematic_episodes.py: the arm at its joint goals, a few dozen ms for the
+300), and a passing screen is confirmed on the same targets in the job's own simulator: the rule
+is judged there. A physics episode settles within 0.05 mm of the kinematic one's joints, so the
+screen almost never passes a policy the confirmation then fails; and the screen is cheap enough to
+run every other rollout, where a physics check costs about a second.
 """
 
 from __future__ import annotations
@@ -23,23 +29,25 @@ import numpy as np
 from services.learning import baselines, ppo
 from services.learning.configs import PPOConfig, SB3Config
 from services.learning.evaluation import (
-    EvaluatedEpisode,
     evaluate,
     held_out_targets,
+    random_placements,
     run_episodes,
     summarise,
 )
-from services.learning.policy import Episode, OnRollout, Policy, Rollout
+from services.learning.kinematic_episodes import run_kinematic
+from services.learning.policy import Episode, OnRollout, Policy, Rollout, episode_record
 from services.learning.warm_start import WarmStartMismatch, warm_start_problem
 from services.spec import JobSpec
-from services.task.env import HandEyeEnv
+from services.task.camera import CameraPose
+from services.task.env import HandEyeEnv, action_function
 
 SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve
-# Every eight rollouts of ours. A cadence of 2048 with a 32-episode screen stopped no sooner: the
-# screens that fail cost what the earlier stops save.
-VALIDATE_EVERY_ENV_STEPS = 4096
-SCREEN_EPISODES = 64  # passes a 0.99 policy half the time, a 0.95 one 4 % of the time
-VALIDATION_EPISODES = 300  # with the screen's: a 0.98 policy passes both ~8 % of the time
+# Every other rollout of ours (the SB3 peers' rollouts are longer: after each of theirs). A
+# screen costs about what 60 env steps of training do, so screening every rollout would cost
+# more than the half rollout it saves on average.
+SCREEN_EVERY_ENV_STEPS = 1024
+VALIDATION_EPISODES = 300  # a 0.98 policy meets 0.99 on 300 ~ 15 % of the time, a 0.97 one 0.4 %
 ROLLING_EPISODES = 500  # rolling training success (progress only) is over this many latest episodes
 
 ProgressFn = Callable[[dict[str, Any]], None]
@@ -121,27 +129,29 @@ def train(
         "env_steps": 0,
         "validation_env_steps": 0,
         "validations": 0,
-        "next_validation": VALIDATE_EVERY_ENV_STEPS,
+        "screen_env_steps": 0,
+        "screens": 0,
+        "next_screen": SCREEN_EVERY_ENV_STEPS,
         "stopped_by": "max_episodes",
         "validation": None,
     }
     t_start = time.perf_counter()
-
-    def validate(live: Policy, episodes: int, seed: int) -> list[EvaluatedEpisode]:
-        results = run_episodes(live, spec, held_out_targets(spec, episodes, seed), seed)
-        state["validation_env_steps"] += sum(r["steps"] for r in results)
-        state["validations"] += 1
-        return results
+    seed, targets_base_m, cameras = validation_set(spec)
+    action_fn = action_function(spec)
 
     def passes_stop_rule(live: Policy) -> bool:
-        screen = validate(live, SCREEN_EPISODES, spec.eval_seed + 1)
-        state["validation"] = summarise(screen)
-        if not _good_enough(state["validation"], budget):
+        screen, _ = run_kinematic(live, spec, action_fn, targets_base_m, cameras, seed)
+        state["screen_env_steps"] += sum(r["steps"] for r in screen)
+        state["screens"] += 1
+        state["validation"] = kinematic_summary(screen) | {"sim": "kinematic"}
+        if not meets_stop_rule(state["validation"], budget):
             return False
-        # the screen's episodes count towards the confirmation: the rule is judged on all of them
-        more = validate(live, VALIDATION_EPISODES - SCREEN_EPISODES, spec.eval_seed + 2)
-        state["validation"] = summarise(screen + more)
-        return _good_enough(state["validation"], budget)
+        camera = cameras if spec.camera.randomise is not None else None
+        confirmed = run_episodes(live, spec, targets_base_m, seed, camera)
+        state["validation_env_steps"] += sum(r["steps"] for r in confirmed)
+        state["validations"] += 1
+        state["validation"] = summarise(confirmed) | {"sim": spec.sim}
+        return meets_stop_rule(state["validation"], budget)
 
     def on_rollout(rollout: Rollout, live: Policy) -> bool:
         episodes.extend(rollout.episodes)
@@ -154,8 +164,8 @@ def train(
             state["stopped_by"] = "max_seconds"
         elif should_stop is not None and should_stop():
             state["stopped_by"] = "cancelled"
-        elif budget.stop_at_success is not None and state["env_steps"] >= state["next_validation"]:
-            state["next_validation"] = state["env_steps"] + VALIDATE_EVERY_ENV_STEPS
+        elif budget.stop_at_success is not None and state["env_steps"] >= state["next_screen"]:
+            state["next_screen"] = state["env_steps"] + SCREEN_EVERY_ENV_STEPS
             state["stopped_by"] = "stop_at_success" if passes_stop_rule(live) else None
         else:
             state["stopped_by"] = None
@@ -180,6 +190,8 @@ def train(
         "env_steps_per_second": state["env_steps"] / train_seconds,
         "validation_env_steps": state["validation_env_steps"],
         "validations": state["validations"],
+        "screen_env_steps": state["screen_env_steps"],
+        "screens": state["screens"],
         "stopped_by": state["stopped_by"],
         "validation": state["validation"],
         "mean_return": float(returns.mean()) if len(returns) else 0.0,
@@ -207,11 +219,30 @@ def learn(spec: JobSpec, on_rollout: OnRollout, init: Policy | None = None) -> P
     return LEARNERS[spec.algorithm](spec, envs, on_rollout, init)
 
 
+def validation_set(spec: JobSpec) -> tuple[int, np.ndarray, list[CameraPose]]:
+    """The stop rule's seed, targets and each target's true camera: the spec's, or with
+    ``camera.randomise`` a placement of its own drawn from the range."""
+    seed = spec.eval_seed + 1
+    targets_base_m = held_out_targets(spec, VALIDATION_EPISODES, seed)
+    span = spec.camera.randomise
+    cameras = (
+        [spec.camera.pose()] * VALIDATION_EPISODES
+        if span is None
+        else random_placements(spec, VALIDATION_EPISODES, span, seed)
+    )
+    return seed, targets_base_m, cameras
+
+
+def kinematic_summary(infos: list[dict[str, Any]]) -> dict[str, Any]:
+    """``summarise`` of array episodes' last infos (which keep no return: the summary has none)."""
+    return summarise([episode_record(0.0, i["steps"], i) for i in infos])
+
+
 def _success_rate(episodes) -> float:
     return float(np.mean([e["success"] for e in episodes])) if episodes else 0.0
 
 
-def _good_enough(summary: dict[str, Any], budget) -> bool:
+def meets_stop_rule(summary: dict[str, Any], budget) -> bool:
     """Do these episodes meet the budget's stop rule (success rate, and median error if set)?"""
     if summary["success_rate"] < budget.stop_at_success:
         return False
@@ -232,6 +263,7 @@ def _progress(episodes, rolling, state, elapsed, budget, rollout) -> dict[str, A
         # the latest stop-rule check of the deterministic policy (None before the first)
         "validation_success": (state["validation"] or {}).get("success_rate"),
         "validation_median_error_mm": (state["validation"] or {}).get("median_error_mm"),
+        "validation_sim": (state["validation"] or {}).get("sim"),
         "mean_return": float(np.mean([e["return"] for e in rolling])) if rolling else 0.0,
         "elapsed_s": elapsed,
         "eta_s": max(0.0, eta),

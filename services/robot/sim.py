@@ -51,6 +51,14 @@ def _settling_model() -> mujoco.MjModel:
     return model
 
 
+def _at_rest(q_rad: list[float], q_goal_rad: list[float], qvel_rad_s: list[float]) -> bool:
+    """Settled (see SETTLE_ANGLE_RAD). Plain floats: for six joints, a third of the time of numpy's
+    reductions, and the settle check runs a few times every env step. A NaN is never at rest."""
+    return all([abs(q - g) < SETTLE_ANGLE_RAD for q, g in zip(q_rad, q_goal_rad, strict=True)]) and all(
+        [abs(v) < SETTLE_SPEED_RAD_S for v in qvel_rad_s]
+    )
+
+
 class UR10Sim:
     """One UR10 state (MjData) on the shared model. All positions are in the base frame."""
 
@@ -73,11 +81,11 @@ class UR10Sim:
         """
         m, d = self.model, self.data
         d.ctrl[:] = q_goal_rad
-        goal = d.ctrl
+        goal = d.ctrl.tolist()
         mujoco.mj_step(m, d, nstep=MIN_STEPS)
         steps, substeps = MIN_STEPS, 1
         while steps < MAX_STEPS:
-            if np.abs(d.qpos - goal).max() < SETTLE_ANGLE_RAD and np.abs(d.qvel).max() < SETTLE_SPEED_RAD_S:
+            if _at_rest(d.qpos.tolist(), goal, d.qvel.tolist()):
                 break
             if steps >= SETTLE_FALLBACK_STEPS and substeps == 1:
                 m, substeps = _settling_model(), SETTLING_SUBSTEPS

@@ -14,7 +14,7 @@ no hashing and no model set-up.
 Policy-mode episodes are stepped together: all targets of a request, and of every request for the
 same model that is waiting when a round starts, run as one vectorised episode on the model's
 :class:`Batcher` thread, one policy call a step for all of them. ``sim="kinematic"`` (the default)
-runs them as arrays (services/serving/kinematic.py): the arm is at its joint goals after each step,
+runs them as arrays (services/learning/kinematic_episodes.py): the arm is at its joint goals after each step,
 as a position-controlled UR10 is once it has stopped. ``sim="physics"`` runs each in the MuJoCo
 servo simulator, from a pool of environments per model (a MuJoCo state costs more to build than
 an episode takes), as ``run_episodes`` does for evaluation; a servo settles within 0.05 mm of its
@@ -47,12 +47,12 @@ from pydantic import ValidationError
 
 from services.calibration.fit import transform
 from services.calibration.from_policy import movej_from_home
+from services.learning.kinematic_episodes import run_kinematic
 from services.learning.policy import Policy, act_padded, load_policy
 from services.robot import kinematics
-from services.serving.kinematic import run_kinematic
 from services.spec import JobSpec
 from services.task.camera import CameraPose
-from services.task.env import HandEyeEnv, free_axes, target_box
+from services.task.env import HandEyeEnv, action_function, target_box
 from services.task.shaping import ActionFunction
 
 
@@ -147,8 +147,7 @@ def load_model(model_id: str, weights_sha256: str, weights: bytes) -> LoadedMode
         ) from exc
     lo, hi = target_box(spec)
     camera = spec.camera.pose()
-    action_fn = ActionFunction(spec.shaping, lo, hi, free_axes(lo, hi))
-    return LoadedModel(model_id, weights_sha256, policy, spec, lo, hi, camera, action_fn)
+    return LoadedModel(model_id, weights_sha256, policy, spec, lo, hi, camera, action_function(spec))
 
 
 class PolicyCache:
@@ -266,7 +265,7 @@ def run_batch(
 
 
 # How a policy-mode answer runs its episodes: "kinematic" (the default) as arrays, the arm at its
-# joint goals (services/serving/kinematic.py); "physics" in the MuJoCo servo simulator (run_batch).
+# joint goals (services/learning/kinematic_episodes.py); "physics" in the MuJoCo servo simulator (run_batch).
 SIMS = ("kinematic", "physics")
 
 

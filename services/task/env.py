@@ -43,6 +43,12 @@ def free_axes(box_lo_m: np.ndarray, box_hi_m: np.ndarray) -> tuple[int, ...]:
     return tuple(int(i) for i in np.flatnonzero(box_hi_m > box_lo_m))
 
 
+def action_function(spec: JobSpec) -> ActionFunction:
+    """The spec's action function over its target box's free axes."""
+    lo_m, hi_m = target_box(spec)
+    return ActionFunction(spec.shaping, lo_m, hi_m, free_axes(lo_m, hi_m))
+
+
 def home_joints_rad(spec: JobSpec) -> np.ndarray:
     """Where every episode starts: the needle vertical at the centre of the spec's box, on the
     IK branch the workspace was laid out for."""
@@ -128,7 +134,7 @@ class HandEyeEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-bound, bound, dtype=np.float32)
 
         self.reward_fn = RewardFunction(self.job.shaping, self.job.tolerance_m)
-        self.action_fn = ActionFunction(self.job.shaping, self.box_lo_m, self.box_hi_m, self.free_axes)
+        self.action_fn = action_function(self.job)
         self.nominal_camera = self.job.camera.pose()
         self.camera = self.nominal_camera
         self._camera_pinned = False

@@ -1,4 +1,5 @@
-"""A model's kinematic episodes for many targets at once, as arrays: ``/predict``'s default path.
+"""A model's kinematic episodes for many targets at once, as arrays: ``/predict``'s default path,
+and the stop rule's screen while a job trains (services/learning/training.py).
 
 The episode is ``HandEyeEnv``'s with ``sim="kinematic"``, step for step (the same observation,
 noise draws, action function, inverse kinematics and termination; tests hold the two together),
