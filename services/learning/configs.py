@@ -32,10 +32,14 @@ class PPOConfig:
     n_envs: Annotated[int, Field(ge=1, le=256)] = 16  # environments stepped together
     # Table 1 "target steps": 2^12, all envs. An eighth of it updates the policy eight times as
     # often for the same optimiser steps per sample: 0.99 at 5 mm in ~4.8k env steps, where 2^10
-    # took ~9.8k and 2^12 ~30k (2^8 was no better than 2^9, and 16 epochs worse than 8).
+    # took ~9.8k and 2^12 ~30k (2^8 was no better than 2^9).
     rollout_steps: Annotated[int, Field(ge=16, le=1 << 20)] = 512
     minibatch_size: Annotated[int, Field(ge=1, le=1 << 16)] = 256  # Table 1: 2^6
-    epochs: Annotated[int, Field(ge=1, le=100)] = 8  # Table 1 "repeated times" 2^3
+    # Table 1 "repeated times": 2^3. Half as many passes over each rollout halved the env steps to
+    # the default job's stop rule (median 4.7k against 9.8k over 24 seeds, every policy >= 0.995
+    # held-out): a smaller step of the policy per rollout lets the std, set by what the policy
+    # achieves, follow it. 2 epochs scattered more (to 38k, one stop at 0.985), 3, 5, 6 and 16 did worse.
+    epochs: Annotated[int, Field(ge=1, le=100)] = 4
     learning_rate: Annotated[float, Field(gt=0, le=1)] = 1e-3  # Table 1: 2^-14, actor and critic
     # Linear decay to learning_rate_final over this many env steps (0: no decay), then constant:
     # a step count, not wall time, so the same spec and seed still give the same model.

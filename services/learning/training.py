@@ -44,10 +44,10 @@ from services.task.env import HandEyeEnv, action_function
 
 SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve
 # Every other rollout of ours (the SB3 peers' rollouts are longer: after each of theirs). A
-# screen costs about what 60 env steps of training do, so screening every rollout would cost
-# more than the half rollout it saves on average.
+# screen costs about what 50 env steps of training do: screening every rollout would add ten
+# screens to a 10k-step job (~0.25 s) to stop it half a rollout (~0.1 s) sooner on average.
 SCREEN_EVERY_ENV_STEPS = 1024
-VALIDATION_EPISODES = 300  # a 0.98 policy meets 0.99 on 300 ~ 15 % of the time, a 0.97 one 0.4 %
+VALIDATION_EPISODES = 300  # 0.99 on 300 passes a true 0.99 policy 65 % of the time, 0.98 15 %, 0.97 2 %
 ROLLING_EPISODES = 500  # rolling training success (progress only) is over this many latest episodes
 
 ProgressFn = Callable[[dict[str, Any]], None]
