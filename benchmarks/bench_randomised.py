@@ -11,17 +11,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 
 import torch
 import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at import, as a warm worker has)
-from bench_train import fmt
+from bench_train import as_a_warm_worker, fmt
 
 from services.learning.evaluation import evaluate_placements
 from services.learning.training import train
 from services.recipes import recipe_spec
-from services.runtime import freeze_start_up_heap
 
 COLUMNS = ("train_seconds", "env_steps", "validation_env_steps", "stopped_by")
 JUDGED = ("success_rate", "median_error_mm", "p95_error_mm", "placement_success_min")
@@ -35,12 +33,7 @@ def main() -> None:
     parser.add_argument("--placement-seed", type=int, default=2_000_003)
     parser.add_argument("--json", help="also write every run to this file")
     args = parser.parse_args()
-    freeze_start_up_heap()  # as a worker does before its first job
-    torch.set_num_threads(1)
-    print(
-        f"machine: nproc {os.cpu_count()}, {platform.machine()}, python {platform.python_version()}; "
-        f"load average at start {os.getloadavg()}"
-    )
+    as_a_warm_worker()
     print("| seed | " + " | ".join(COLUMNS + JUDGED) + " |\n" + "|---" * (len(COLUMNS + JUDGED) + 1) + "|")
     runs = []
     for seed in args.seeds:

@@ -22,12 +22,12 @@ from typing import Any
 
 import torch
 import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at import, as a warm worker has)
+from bench_train import as_a_warm_worker
 
 from services.learning.evaluation import run_episodes, summarise
 from services.learning.kinematic_episodes import run_kinematic
 from services.learning.training import kinematic_summary, learn, meets_stop_rule, validation_set
 from services.recipes import recipe_spec
-from services.runtime import freeze_start_up_heap
 from services.task.env import action_function
 
 
@@ -79,12 +79,7 @@ def main() -> None:
     parser.add_argument("--max-env-steps", type=int, default=26_000)
     parser.add_argument("--json", help="also write every check to this file")
     args = parser.parse_args()
-    freeze_start_up_heap()  # as a worker does before its first job
-    torch.set_num_threads(1)
-    print(
-        f"machine: nproc {os.cpu_count()}, {platform.machine()}, python {platform.python_version()}; "
-        f"load average at start {os.getloadavg()}"
-    )
+    as_a_warm_worker()
     runs = []
     for seed in args.seeds:
         spec = recipe_spec(args.recipe, json.loads(args.spec) | {"seed": seed})
@@ -94,7 +89,9 @@ def main() -> None:
     agree = sum(c["screen_passes"] == c["physics_passes"] for c in checks)
     d_success = max(abs(c["screen"]["success_rate"] - c["physics"]["success_rate"]) for c in checks)
     near = [c for c in checks if c["physics"]["median_error_mm"] < 50]  # past the first rollouts
-    d_median = max(abs(c["screen"]["median_error_mm"] - c["physics"]["median_error_mm"]) for c in near)
+    d_median = max(
+        (abs(c["screen"]["median_error_mm"] - c["physics"]["median_error_mm"]) for c in near), default=0.0
+    )
     ms = sorted(c["screen_ms"] for c in checks)[len(checks) // 2]
     s = sorted(c["physics_s"] for c in checks)[len(checks) // 2]
     print(

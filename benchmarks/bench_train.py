@@ -18,6 +18,7 @@ import statistics
 from dataclasses import asdict
 from typing import Any
 
+import torch
 import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at import, as a warm worker has)
 
 from services.learning.configs import PPOConfig
@@ -70,12 +71,8 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--json", help="also write all metrics to this file")
     args = parser.parse_args()
-    freeze_start_up_heap()  # as a worker does before its first job
-
-    print(
-        f"machine: nproc {os.cpu_count()}, {platform.machine()}, python {platform.python_version()}; "
-        f"load average at start {os.getloadavg()}; seeds {args.seeds}"
-    )
+    as_a_warm_worker()
+    print(f"seeds {args.seeds}")
     print("| run | seed | " + " | ".join(COLUMNS) + " |")
     print("|---" * (len(COLUMNS) + 2) + "|")
     results = []
@@ -94,6 +91,17 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
+
+
+def as_a_warm_worker() -> None:
+    """This process as a worker is before its first job: torch on one thread and its start-up
+    heap frozen (worker/__main__.py); then the machine line a result file starts with."""
+    torch.set_num_threads(1)
+    freeze_start_up_heap()
+    print(
+        f"machine: nproc {os.cpu_count()}, {platform.machine()}, python {platform.python_version()}; "
+        f"load average at start {os.getloadavg()}"
+    )
 
 
 def fmt(v) -> str:
