@@ -13,7 +13,6 @@ import json
 import os
 import statistics
 
-import torch
 import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at import, as a warm worker has)
 from bench_train import as_a_warm_worker, fmt
 

@@ -20,7 +20,6 @@ import platform
 import time
 from typing import Any
 
-import torch
 import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at import, as a warm worker has)
 from bench_train import as_a_warm_worker
 
@@ -33,7 +32,6 @@ from services.task.env import action_function
 
 def run(spec: Any, max_env_steps: int) -> dict[str, Any]:
     seed, targets_base_m, cameras = validation_set(spec)
-    camera = cameras if spec.camera.randomise is not None else None
     action_fn = action_function(spec)
     rows: list[dict[str, Any]] = []
     env_steps = 0
@@ -42,9 +40,11 @@ def run(spec: Any, max_env_steps: int) -> dict[str, Any]:
         nonlocal env_steps
         env_steps += rollout.env_steps
         t0 = time.perf_counter()
-        screen = kinematic_summary(run_kinematic(live, spec, action_fn, targets_base_m, cameras, seed)[0])
+        screen = kinematic_summary(
+            run_kinematic(live, spec, action_fn, targets_base_m, cameras, range(seed, seed + len(cameras)))[0]
+        )
         t1 = time.perf_counter()
-        physics = summarise(run_episodes(live, spec, targets_base_m, seed, camera))
+        physics = summarise(run_episodes(live, spec, targets_base_m, seed, cameras))
         t2 = time.perf_counter()
         row = {
             "env_steps": env_steps,

@@ -16,6 +16,7 @@ r"""``handeye``: train, evaluate, calibrate and run the service from the command
 from __future__ import annotations
 
 import argparse
+import gc
 import io
 import json
 import os
@@ -195,7 +196,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         bar.set_postfix(postfix)
 
     freeze_start_up_heap()
-    result = train(spec, progress=progress, init=init)
+    try:
+        result = train(spec, progress=progress, init=init)
+    finally:
+        gc.unfreeze()  # collectable again: the command may run inside a longer process (the tests)
     bar.close()
     result.policy.save(out / "policy.pt")
     (out / "spec.json").write_text(spec.model_dump_json(indent=2))

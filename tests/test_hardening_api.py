@@ -42,6 +42,7 @@ from services.registry.trained_models import (
 from services.task.camera import CameraPose
 from tests.conftest import register_untrained_model
 from tests.jobs import ACT_BODY, TINY_JOB
+from worker.reaper import Reaper
 
 KEY = "correct horse battery staple"
 
@@ -201,7 +202,7 @@ def test_with_a_recheck_window_alterations_are_refused_within_it(settings):
 
 
 # The app's reaper thread sweeps for dead workers' jobs on its own clock: its queries are no request's.
-REAPER_THREAD = "handeye-reaper"
+REAPER_THREAD = Reaper.THREAD_NAME
 
 
 def test_a_warm_model_is_served_without_reading_the_database_within_the_window(settings):

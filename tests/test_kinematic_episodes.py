@@ -54,19 +54,28 @@ def _env_episode(policy: Steering, spec: JobSpec, target_base_m: np.ndarray, see
             return info
 
 
+@pytest.mark.parametrize("per_episode_seeds", [False, True])
 @pytest.mark.parametrize("name", SPECS)
-def test_the_array_episode_is_the_environments(name):
+def test_the_array_episode_is_the_environments(name, per_episode_seeds):
+    """With one seed for all (/predict) or one per episode (the stop rule's screen, which then
+    draws each episode's own camera noise and static exploration, as the environments do)."""
     spec = JobSpec.model_validate(SPECS[name])
     policy = Steering(spec)
     targets = held_out_targets(spec, 40, seed=5)
     lo, hi = target_box(spec)
     action_fn = ActionFunction(spec.shaping, lo, hi, free_axes(lo, hi))
+    seeds = range(11, 11 + len(targets)) if per_episode_seeds else [11] * len(targets)
     infos, calls = run_kinematic(
-        policy, spec, action_fn, targets, [spec.camera.pose()] * len(targets), seed=11
+        policy,
+        spec,
+        action_fn,
+        targets,
+        [spec.camera.pose()] * len(targets),
+        seeds if per_episode_seeds else 11,
     )
     assert calls == max(info["steps"] for info in infos)
-    for target, got in zip(targets, infos, strict=True):
-        want = _env_episode(policy, spec, target, seed=11)
+    for target, got, seed in zip(targets, infos, seeds, strict=True):
+        want = _env_episode(policy, spec, target, seed=seed)
         assert (got["steps"], got["success"]) == (want["steps"], want["success"])
         np.testing.assert_allclose(got["joints_rad"], want["joints_rad"], atol=1e-9)
         np.testing.assert_allclose(got["tip_base_m"], want["tip_base_m"], atol=1e-9)

@@ -45,8 +45,10 @@ def reap_once(sessions: sessionmaker[Session], queue: Queue, settings: Settings)
 
 
 class Reaper(threading.Thread):
+    THREAD_NAME = "handeye-reaper"
+
     def __init__(self, sessions: sessionmaker[Session], queue: Queue, settings: Settings):
-        super().__init__(name="handeye-reaper", daemon=True)
+        super().__init__(name=self.THREAD_NAME, daemon=True)
         self.sessions, self.queue, self.settings = sessions, queue, settings
         self._stop = threading.Event()
 

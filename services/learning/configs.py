@@ -32,7 +32,7 @@ class PPOConfig:
     n_envs: Annotated[int, Field(ge=1, le=256)] = 16  # environments stepped together
     # Table 1 "target steps": 2^12, all envs. An eighth of it updates the policy eight times as
     # often for the same optimiser steps per sample: 0.99 at 5 mm in ~4.8k env steps, where 2^10
-    # took ~9.8k and 2^12 ~30k (2^8 was no better than 2^9).
+    # took ~9.8k and 2^12 ~30k (2^8 was no better than 2^9; measured with 8 epochs).
     rollout_steps: Annotated[int, Field(ge=16, le=1 << 20)] = 512
     minibatch_size: Annotated[int, Field(ge=1, le=1 << 16)] = 256  # Table 1: 2^6
     # Table 1 "repeated times": 2^3. Half as many passes over each rollout halved the env steps to
@@ -71,6 +71,7 @@ class PPOConfig:
         return cls(
             rollout_steps=4096,
             minibatch_size=64,
+            epochs=8,
             learning_rate=2**-14,
             learning_rate_decay_steps=0,
             gamma=0.99,
@@ -104,8 +105,8 @@ class _OffPolicyUpdates:
     train_freq: _Pos = 1  # env steps between updates (SB3's default)
     gradient_steps: _Pos = 1  # updates each time (SB3's default)
     # Budgets, early stopping and cancellation are checked at each report. An update a step makes
-    # these peers ~10x slower per step than our PPO, which reports every 2^12 steps; 2^9 keeps the
-    # checks about as far apart in wall time, so a wall-time budget is not overrun by a minute.
+    # these peers ~10x slower per step than our PPO; 2^9 keeps their checks a few seconds apart in
+    # wall time, so a wall-time budget is not overrun by a minute.
     report_every_steps: Annotated[int, Field(ge=1, le=1 << 20)] = 512
     hidden: Annotated[int, Field(ge=1, le=1024)] = 128  # Fig. 5, as ours
     layers: Annotated[int, Field(ge=1, le=8)] = 3  # Fig. 5, as ours
@@ -155,7 +156,7 @@ class SB3PPOConfig:
     gamma: _Unit = 0.99  # Table 1
     clip_range: Annotated[float, Field(gt=0, le=1)] = 0.2  # Table 1
     gae_lambda: _Unit = 1.0  # SB3: 0.95
-    report_every_steps: Annotated[int, Field(ge=1, le=1 << 20)] = 4096  # a rollout, as ours
+    report_every_steps: Annotated[int, Field(ge=1, le=1 << 20)] = 4096  # Table 1's rollout
     hidden: Annotated[int, Field(ge=1, le=1024)] = 128
     layers: Annotated[int, Field(ge=1, le=8)] = 3
 

@@ -31,11 +31,12 @@ def run_kinematic(
     action_fn: ActionFunction,
     targets_base_m: np.ndarray,
     cameras: Sequence[CameraPose],
-    seed: int,
+    seed: int | Sequence[int],
 ) -> tuple[list[dict[str, Any]], int]:
     """One deterministic kinematic episode per target (base frame, with its true camera) from the
-    home pose, every one reset with ``seed`` as ``run_batch``'s are. Returns each episode's last
-    info (the environment's keys) and the policy calls made."""
+    home pose, reset with ``seed``: one for every episode (as ``/predict``'s physics episodes are,
+    so that an answer is the same in any company), or one per episode (the stop rule's screen).
+    Returns each episode's last info (the environment's keys) and the policy calls made."""
     n = len(targets_base_m)
     targets_base_m = np.asarray(targets_base_m, float).reshape(n, 3)
     R_cam_base = np.stack([c.R_base_cam.T for c in cameras])  # (N, 3, 3): base -> camera
@@ -47,7 +48,8 @@ def run_kinematic(
     noise_m = spec.camera.noise_mm / 1000.0
     static = spec.shaping.action == "static"
     # Each episode's own generator, seeded as HandEyeEnv.reset(seed=seed) seeds its np_random.
-    rngs = [seeding.np_random(seed)[0] for _ in range(n)] if noise_m > 0 or static else []
+    seeds = [int(seed)] * n if isinstance(seed, int) else [int(s) for s in seed]
+    rngs = [seeding.np_random(s)[0] for s in seeds] if noise_m > 0 or static else []
     running = np.arange(n)
     calls = 0
     while len(running):

@@ -11,9 +11,9 @@ with ``camera.randomise``, each with a placement of its own).
 Every ``SCREEN_EVERY_ENV_STEPS`` the policy is screened on all of them at once in the kinematic
 model (services/learning/kinematic_episodes.py: the arm at its joint goals, a few dozen ms for the
 300), and a passing screen is confirmed on the same targets in the job's own simulator: the rule
-is judged there. A physics episode settles within 0.05 mm of the kinematic one's joints, so the
-screen almost never passes a policy the confirmation then fails; and the screen is cheap enough to
-run every other rollout, where a physics check costs about a second.
+is judged there. A physics episode settles within 0.05 mm of the kinematic one's joints: over 264
+checks (benchmarks/bench_screen.py, no camera noise) the two decided alike every time. The screen
+is cheap enough to run every other rollout, where a physics check costs about a second.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv, action_function
 
 SMOOTHING_WINDOWS = 10  # the moving average over this many windows draws the smoothed curve
-# Every other rollout of ours (the SB3 peers' rollouts are longer: after each of theirs). A
+# Every other rollout of ours (the SB3 peers report less often: at their first report past it). A
 # screen costs about what 50 env steps of training do: screening every rollout would add ten
 # screens to a 10k-step job (~0.25 s) to stop it half a rollout (~0.1 s) sooner on average.
 SCREEN_EVERY_ENV_STEPS = 1024
@@ -138,16 +138,17 @@ def train(
     t_start = time.perf_counter()
     seed, targets_base_m, cameras = validation_set(spec)
     action_fn = action_function(spec)
+    # each screen episode its own noise (camera noise, static shaping), as the confirmation's have
+    screen_seeds = range(seed, seed + len(cameras))
 
     def passes_stop_rule(live: Policy) -> bool:
-        screen, _ = run_kinematic(live, spec, action_fn, targets_base_m, cameras, seed)
+        screen, _ = run_kinematic(live, spec, action_fn, targets_base_m, cameras, screen_seeds)
         state["screen_env_steps"] += sum(r["steps"] for r in screen)
         state["screens"] += 1
         state["validation"] = kinematic_summary(screen) | {"sim": "kinematic"}
         if not meets_stop_rule(state["validation"], budget):
             return False
-        camera = cameras if spec.camera.randomise is not None else None
-        confirmed = run_episodes(live, spec, targets_base_m, seed, camera)
+        confirmed = run_episodes(live, spec, targets_base_m, seed, cameras)
         state["validation_env_steps"] += sum(r["steps"] for r in confirmed)
         state["validations"] += 1
         state["validation"] = summarise(confirmed) | {"sim": spec.sim}
