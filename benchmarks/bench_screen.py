@@ -23,16 +23,12 @@ from typing import Any
 import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at import, as a warm worker has)
 from bench_train import as_a_warm_worker
 
-from services.learning.evaluation import run_episodes, summarise
-from services.learning.kinematic_episodes import run_kinematic
-from services.learning.training import kinematic_summary, learn, meets_stop_rule, validation_set
+from services.learning.training import ValidationSet, learn, meets_stop_rule
 from services.recipes import recipe_spec
-from services.task.env import action_function
 
 
 def run(spec: Any, max_env_steps: int) -> dict[str, Any]:
-    seed, targets_base_m, cameras = validation_set(spec)
-    action_fn = action_function(spec)
+    validation = ValidationSet.of(spec)
     rows: list[dict[str, Any]] = []
     env_steps = 0
 
@@ -40,11 +36,9 @@ def run(spec: Any, max_env_steps: int) -> dict[str, Any]:
         nonlocal env_steps
         env_steps += rollout.env_steps
         t0 = time.perf_counter()
-        screen = kinematic_summary(
-            run_kinematic(live, spec, action_fn, targets_base_m, cameras, range(seed, seed + len(cameras)))[0]
-        )
+        screen, _ = validation.screen(live)
         t1 = time.perf_counter()
-        physics = summarise(run_episodes(live, spec, targets_base_m, seed, cameras))
+        physics, _ = validation.confirm(live)
         t2 = time.perf_counter()
         row = {
             "env_steps": env_steps,

@@ -8,7 +8,7 @@ import pytest
 
 from services.learning import ppo
 from services.learning.configs import PPOConfig
-from services.learning.training import VALIDATION_EPISODES, train, validation_set
+from services.learning.training import VALIDATION_EPISODES, ValidationSet, train
 from services.recipes import recipe_spec
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv
@@ -38,13 +38,14 @@ def test_a_1d_job_stops_by_the_stop_rule_and_holds_on_held_out_targets(sim, tole
 
 def test_the_screen_and_the_confirmation_share_targets_and_each_has_its_placement():
     fixed = JobSpec()
-    seed, targets_m, cameras = validation_set(fixed)
-    assert seed not in (fixed.eval_seed, fixed.seed)  # never the held-out evaluation's targets
-    assert targets_m.shape == (VALIDATION_EPISODES, 3) and len(cameras) == VALIDATION_EPISODES
+    validation = ValidationSet.of(fixed)
+    assert validation.seed not in (fixed.eval_seed, fixed.seed)  # never the held-out evaluation's targets
+    assert validation.targets_base_m.shape == (VALIDATION_EPISODES, 3)
+    assert len(validation.cameras) == VALIDATION_EPISODES
     pose = fixed.camera.pose()
-    assert all(np.array_equal(c.T_base_cam, pose.T_base_cam) for c in cameras)
+    assert all(np.array_equal(c.T_base_cam, pose.T_base_cam) for c in validation.cameras)
     randomised = recipe_spec("randomised-camera")
-    _, _, placements = validation_set(randomised)
+    placements = ValidationSet.of(randomised).cameras
     span = randomised.camera.randomise
     assert span is not None and len({c.position_m.tobytes() for c in placements}) == VALIDATION_EPISODES
     nominal = randomised.camera.pose()

@@ -36,7 +36,7 @@ from services.learning.evaluation import (
     summarise,
 )
 from services.learning.kinematic_episodes import run_kinematic
-from services.learning.policy import Episode, OnRollout, Policy, Rollout, episode_record
+from services.learning.policy import Actor, Episode, OnRollout, Policy, Rollout, episode_record
 from services.learning.warm_start import WarmStartMismatch, warm_start_problem
 from services.spec import JobSpec
 from services.task.camera import CameraPose
@@ -136,22 +136,17 @@ def train(
         "validation": None,
     }
     t_start = time.perf_counter()
-    seed, targets_base_m, cameras = validation_set(spec)
-    action_fn = action_function(spec)
-    # each screen episode its own noise (camera noise, static shaping), as the confirmation's have
-    screen_seeds = range(seed, seed + len(cameras))
+    validation = ValidationSet.of(spec)
 
     def passes_stop_rule(live: Policy) -> bool:
-        screen, _ = run_kinematic(live, spec, action_fn, targets_base_m, cameras, screen_seeds)
-        state["screen_env_steps"] += sum(r["steps"] for r in screen)
+        state["validation"], env_steps = validation.screen(live)
+        state["screen_env_steps"] += env_steps
         state["screens"] += 1
-        state["validation"] = kinematic_summary(screen) | {"sim": "kinematic"}
         if not meets_stop_rule(state["validation"], budget):
             return False
-        confirmed = run_episodes(live, spec, targets_base_m, seed, cameras)
-        state["validation_env_steps"] += sum(r["steps"] for r in confirmed)
+        state["validation"], env_steps = validation.confirm(live)
+        state["validation_env_steps"] += env_steps
         state["validations"] += 1
-        state["validation"] = summarise(confirmed) | {"sim": spec.sim}
         return meets_stop_rule(state["validation"], budget)
 
     def on_rollout(rollout: Rollout, live: Policy) -> bool:
@@ -220,23 +215,44 @@ def learn(spec: JobSpec, on_rollout: OnRollout, init: Policy | None = None) -> P
     return LEARNERS[spec.algorithm](spec, envs, on_rollout, init)
 
 
-def validation_set(spec: JobSpec) -> tuple[int, np.ndarray, list[CameraPose]]:
-    """The stop rule's seed, targets and each target's true camera: the spec's, or with
-    ``camera.randomise`` a placement of its own drawn from the range."""
-    seed = spec.eval_seed + 1
-    targets_base_m = held_out_targets(spec, VALIDATION_EPISODES, seed)
-    span = spec.camera.randomise
-    cameras = (
-        [spec.camera.pose()] * VALIDATION_EPISODES
-        if span is None
-        else random_placements(spec, VALIDATION_EPISODES, span, seed)
-    )
-    return seed, targets_base_m, cameras
+@dataclass(frozen=True)
+class ValidationSet:
+    """The stop rule's targets (a seed of their own) and each target's true camera: the spec's, or
+    with ``camera.randomise`` a placement of its own drawn from the range; the screen and the
+    confirmation both run on them. Each returns its summary (with the ``sim`` it ran in) and the
+    env steps its episodes took."""
 
+    spec: JobSpec
+    seed: int
+    targets_base_m: np.ndarray
+    cameras: list[CameraPose]
 
-def kinematic_summary(infos: list[dict[str, Any]]) -> dict[str, Any]:
-    """``summarise`` of array episodes' last infos (which keep no return: the summary has none)."""
-    return summarise([episode_record(0.0, i["steps"], i) for i in infos])
+    @classmethod
+    def of(cls, spec: JobSpec) -> ValidationSet:
+        seed = spec.eval_seed + 1
+        span = spec.camera.randomise
+        cameras = (
+            [spec.camera.pose()] * VALIDATION_EPISODES
+            if span is None
+            else random_placements(spec, VALIDATION_EPISODES, span, seed)
+        )
+        return cls(spec, seed, held_out_targets(spec, VALIDATION_EPISODES, seed), cameras)
+
+    def screen(self, policy: Actor) -> tuple[dict[str, Any], int]:
+        """All targets at once in the kinematic model, each episode its own noise (camera noise,
+        static shaping), as the confirmation's environments draw it."""
+        seeds = range(self.seed, self.seed + len(self.cameras))
+        infos, _ = run_kinematic(
+            policy, self.spec, action_function(self.spec), self.targets_base_m, self.cameras, seeds
+        )
+        # array episodes keep no return: the summary has none
+        summary = summarise([episode_record(0.0, i["steps"], i) for i in infos])
+        return summary | {"sim": "kinematic"}, sum(i["steps"] for i in infos)
+
+    def confirm(self, policy: Actor) -> tuple[dict[str, Any], int]:
+        """The same targets and cameras in the job's own simulator: what the stop rule judges."""
+        episodes = run_episodes(policy, self.spec, self.targets_base_m, self.seed, self.cameras)
+        return summarise(episodes) | {"sim": self.spec.sim}, sum(e["steps"] for e in episodes)
 
 
 def _success_rate(episodes) -> float:
