@@ -7,13 +7,20 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, TypeAdapter, ValidationError, field_validator
 from pydantic.json_schema import JsonValue
 
-from services.calibration.fit import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS
+from services.calibration.fit import (
+    BOOTSTRAP_RESAMPLES,
+    MIN_BOOTSTRAP_INLIERS,
+    PoseSigma,
+    covariance_pose_sigma,
+)
 from services.registry.model_calibration import record_of
 from services.registry.tables import JobStatus
 from services.robot import kinematics
+from services.serving.closed_loop import NOISE_WARNING_FACTOR, NOISE_WARNING_MIN_EXCESS_MM
 from services.spec import CameraSpec, JobSpec
 from services.task.env import home_joints_rad
 
@@ -351,6 +358,62 @@ class PredictBatchOut(BaseModel):
     results: list[PredictOut]
 
 
+# -- covariances of seen points (/act, /calibrations) -------------------------------------------
+
+Cov3 = tuple[Vec3, Vec3, Vec3]
+# No variance beyond (50 mm)^2, camera_noise_mm's bound; no entry of a covariance exceeds its
+# largest eigenvalue, so entries beyond it are refused before the eigenvalues are computed.
+MAX_VARIANCE_MM2 = 50.0**2
+# A client's covariance from its own maths is symmetric and PSD only to rounding (~1e-16 of its
+# size); this much (relative to its largest entry, at least (1 um)^2) is let through as rounding.
+_COVARIANCE_ROUNDING = 1e-6
+COVARIANCE_DESCRIPTION = (
+    "3x3, row by row, camera frame (OpenCV axes: x right, y down, z forward), mm^2: symmetric, "
+    "positive semi-definite, eigenvalues (variances) at most (50 mm)^2 = 2500 mm^2. A camera whose "
+    "depth is noisier than its image (one camera and markers, e.g. 0.7 mm along the optical axis "
+    "and 0.02 mm across at 1.7 m) sends [[0.0004, 0, 0], [0, 0.0004, 0], [0, 0, 0.49]]"
+)
+
+
+def covariance_problem(cov: Cov3) -> str | None:
+    """Why ``cov`` is not a covariance of one seen point this API takes, or None."""
+    C = np.array(cov, float)
+    largest_mm2 = float(np.abs(C).max())
+    if largest_mm2 > MAX_VARIANCE_MM2:
+        return (
+            f"an entry of {largest_mm2:.4g} mm^2 is beyond the largest variance allowed, (50 mm)^2 = "
+            f"{MAX_VARIANCE_MM2:g} mm^2 (no entry of a covariance exceeds its largest eigenvalue): "
+            "a covariance is in mm^2, e.g. 0.49 on the diagonal for 0.7 mm of noise"
+        )
+    rounding_mm2 = _COVARIANCE_ROUNDING * max(1.0, largest_mm2)
+    asymmetry = np.abs(C - C.T)
+    if asymmetry.max() > rounding_mm2:
+        i, j = np.unravel_index(int(asymmetry.argmax()), C.shape)
+        return (
+            f"not symmetric: entries [{i}][{j}] and [{j}][{i}] differ by {asymmetry.max():.3g} mm^2 "
+            f"(at most {rounding_mm2:.3g} mm^2 of rounding is allowed)"
+        )
+    eigenvalues_mm2 = np.linalg.eigvalsh((C + C.T) / 2)
+    if eigenvalues_mm2[0] < -rounding_mm2:
+        return (
+            f"not positive semi-definite: its smallest eigenvalue is {eigenvalues_mm2[0]:.4g} mm^2, and "
+            f"a covariance's eigenvalues are variances, >= 0 (down to -{rounding_mm2:.3g} for rounding)"
+        )
+    if eigenvalues_mm2[-1] > MAX_VARIANCE_MM2:
+        return (
+            f"its largest eigenvalue is {eigenvalues_mm2[-1]:.4g} mm^2 ({math.sqrt(eigenvalues_mm2[-1]):.3g} "
+            f"mm of noise): at most (50 mm)^2 = {MAX_VARIANCE_MM2:g} mm^2 is allowed"
+        )
+    return None
+
+
+def _a_covariance(cov: Cov3 | None) -> Cov3 | None:
+    problem = None if cov is None else covariance_problem(cov)
+    if problem:
+        raise ValueError(problem)
+    return cov
+
+
 # -- closed loop ------------------------------------------------------------------------------
 
 
@@ -389,15 +452,29 @@ class ActIn(BaseModel):
         ge=0,
         le=50,
         description="the camera's noise per axis on one seen point (mm), which done allows for; "
-        "default: the noise the model was trained with",
+        "default: the noise the model was trained with. With a covariance for one point only, the "
+        "other point's noise",
     )
+    target_cov_cam_mm2: Cov3 | None = Field(
+        None,
+        description="the covariance of target_cam_m's noise, for a camera whose noise differs "
+        f"between axes: {COVARIANCE_DESCRIPTION}. Default: camera_noise_mm on each axis",
+    )
+    tip_cov_cam_mm2: Cov3 | None = Field(
+        None,
+        description=f"the covariance of tip_cam_m's noise: {COVARIANCE_DESCRIPTION}. Default: "
+        "camera_noise_mm on each axis",
+    )
+
+    _covariances = field_validator("target_cov_cam_mm2", "tip_cov_cam_mm2")(_a_covariance)
 
 
 class ActOut(BaseModel):
     """The next move. Send ``joint_goals_rad`` with movej, wait until the arm settles, look again
     and post the next measurement with this answer's ``action`` as ``prev_action``."""
 
-    # A real answer (the README walkthrough's 2-D model at its home pose).
+    # A real answer (the README walkthrough's 2-D model at its home pose; the noise fields added
+    # since, computed for it: it was trained with a noiseless camera).
     model_config = ConfigDict(
         json_schema_extra={
             "examples": [
@@ -410,7 +487,15 @@ class ActOut(BaseModel):
                     "seen_distance_m": 0.169705,
                     "tolerance_m": 0.002,
                     "done_threshold_m": 0.001342,
+                    "noise_along_error_mm": 0.282843,
+                    "done_margin_mm": 0.657991,
                     "camera_noise_mm": 0.2,
+                    "training_noise_mm": 0.0,
+                    "noise_warning": "the camera noise sent, 0.2 mm per axis on each seen point, is beyond "
+                    "the noiseless camera (camera.noise_mm 0) this model was trained with: its policy never "
+                    "saw sightings this noisy and may wander or stop short of the target (done still allows "
+                    "for the noise sent); average more frames per sighting, or train a model at the measured "
+                    "noise: POST /jobs with camera.noise_mm 0.2",
                     "done": False,
                     "step_m": 0.058184,
                     "tool_offset_m": [0.0, 0.0, 0.15],
@@ -431,10 +516,42 @@ class ActOut(BaseModel):
     seen_distance_m: float = Field(description="|target_cam_m - tip_cam_m|: the distance the camera sees")
     tolerance_m: float = Field(description="the model's tolerance")
     done_threshold_m: float = Field(
-        description="done when the seen distance is at or below this: the tolerance less the "
-        "camera noise's 99 % one-sided margin (docs/robot.md)"
+        description="done when the seen distance is at or below this: the tolerance less "
+        "done_margin_mm, the camera noise's 99 % one-sided margin (docs/robot.md). With "
+        "camera_noise_mm alone the same in every direction; with covariances it depends on the "
+        "seen error's direction"
     )
-    camera_noise_mm: float = Field(description="the camera noise done allowed for")
+    noise_along_error_mm: float = Field(
+        description="the seen error's noise (1 sigma, mm) along its own direction u: sqrt(u^T S u), "
+        "S the sum of the two points' covariances (camera_noise_mm^2 I for a point without one), so "
+        "sqrt(2) camera_noise_mm without covariances; along the noisiest axis when the seen error is 0"
+    )
+    done_margin_mm: float = Field(
+        description="tolerance_m less done_threshold_m, in mm: z noise_along_error_mm (z = 2.326, "
+        "99 % one-sided) without covariances. With covariances, how far the 99 % noise ellipsoid "
+        "around the seen error reaches beyond it (done when the whole ellipsoid lies within the "
+        "tolerance): z noise_along_error_mm when the error is along the noisiest axis, more when it "
+        "is not, since noise along that axis can also turn the seen error"
+    )
+    camera_noise_mm: float | None = Field(
+        description="the scalar noise per axis (mm) done allowed for on each point sent without a "
+        "covariance: camera_noise_mm, or training_noise_mm when it was left out; null when both "
+        "points came with a covariance"
+    )
+    training_noise_mm: float = Field(
+        description="the camera noise per axis on each seen point the model was trained with (mm): "
+        "its spec's camera.noise_mm"
+    )
+    noise_warning: str | None = Field(
+        description="null, or a sentence when the noise sent is beyond what the model was trained "
+        f"for: more than {NOISE_WARNING_FACTOR:g}x training_noise_mm and more than "
+        f"{NOISE_WARNING_MIN_EXCESS_MM:g} mm above it. The noise sent is camera_noise_mm or, with "
+        "covariances, the RMS over the axes of both points' noise, sqrt(trace(S) / 6): the "
+        "isotropic noise whose seen error has the same total variance. done stays safe (it allows for "
+        "the noise sent), but the policy never saw such sightings; the sentence says what was sent, "
+        "what the model was trained at and what to do: average more frames per sighting, or train a "
+        "model at the measured noise (a job with camera.noise_mm set to it)"
+    )
     done: bool = Field(description="the tip is within the tolerance (allowing for the noise): stop")
     step_m: float = Field(description="how far the tip goal is from the tip now")
     tool_offset_m: Vec3
@@ -510,10 +627,17 @@ _EXAMPLE_SAMPLES: list[JsonValue] = [
 
 SIGMA_DESCRIPTION = (
     f"by bootstrap: the inlier samples resampled with replacement ({BOOTSTRAP_RESAMPLES} times, fixed "
-    "seed, so the same samples give the same sigmas) and each resample fitted by Kabsch; the sigma is "
-    "the RMS over resamples of the 3-D difference from the full fit (the total rotation angle, not "
-    f"per axis; the camera position's distance). Null below {MIN_BOOTSTRAP_INLIERS} inliers, where a "
-    "bootstrap says little"
+    "seed, so the same samples give the same sigmas) and each resample fitted as the samples were "
+    "(Kabsch; with covariances the weighted fit); the sigma is the RMS over resamples of the 3-D "
+    "difference from the full fit (the total rotation angle, not per axis; the camera position's "
+    f"distance). Null below {MIN_BOOTSTRAP_INLIERS} inliers, where a bootstrap says little"
+)
+MODEL_SIGMA_DESCRIPTION = (
+    "from the weighted fit's own covariance (the inverse of its Gauss-Newton normal matrix over the "
+    "inliers), with the bootstrap's definitions (RMS total rotation angle; RMS camera-position "
+    "distance): as right as the samples' tip_cov_cam_mm2 are, where the bootstrap sees the samples' "
+    "actual scatter. Null without covariances, and in GET /calibrations lists (derived from the "
+    "samples, which lists leave out)"
 )
 
 
@@ -537,6 +661,17 @@ class CalibrationSample(BaseModel):
         max_length=6,
         description="the controller's actual joints at that moment, UR convention (as getActualQ)",
     )
+    # Left out when absent: a sample without one is stored and answered as it was posted.
+    tip_cov_cam_mm2: Cov3 | None = Field(
+        None,
+        exclude_if=lambda cov: cov is None,
+        description=f"the covariance of tip_cam_m's noise: {COVARIANCE_DESCRIPTION}. With it on every "
+        "sample the fit weighs each sample by its covariance (with depth noise 35x the noise across "
+        "the image, 5 to 13x closer to the truth than the unweighted fit in simulation: docs/robot.md); "
+        "on some samples only: refused. Left out of the stored sample when not sent",
+    )
+
+    _covariance = field_validator("tip_cov_cam_mm2")(_a_covariance)
 
     @field_validator("joints_rad")
     @classmethod
@@ -579,6 +714,14 @@ class CalibrationFromSamplesIn(BaseModel):
                 f"a rigid fit needs at least 3 samples not on one line (each gives 3 equations for "
                 f"the 6 unknowns of the camera pose, and 2 leave the rotation about their line "
                 f"free); got {len(v)}"
+            )
+        without = [i for i, sample in enumerate(v) if sample.tip_cov_cam_mm2 is None]
+        if 0 < len(without) < len(v):
+            raise ValueError(
+                f"{len(v) - len(without)} of {len(v)} samples carry tip_cov_cam_mm2 and {len(without)} do "
+                f"not (the first without: sample {without[0]}): send a covariance with every sample, for "
+                "the fit weighted by them, or with none, for the unweighted fit; a fit cannot weigh "
+                "a sample whose noise it does not know against those whose noise it does"
             )
         return v
 
@@ -634,6 +777,8 @@ class CalibrationRecordOut(BaseModel):
                     "translation_sigma_mm": 1.001614,
                     "sigma_method": "bootstrap",
                     "bootstrap_resamples": 200,
+                    "rotation_sigma_model_deg": None,
+                    "translation_sigma_model_mm": None,
                     "sigma_detail": None,
                     "tool_offset_m": [0.0, 0.0, 0.15],
                     "samples": _EXAMPLE_SAMPLES,
@@ -657,7 +802,11 @@ class CalibrationRecordOut(BaseModel):
     residual_max_mm: float = Field(description="the largest inlier residual")
     residuals_mm: list[float] = Field(description="every sample's residual, in the posted order")
     n_samples: int
-    n_inliers: int = Field(description="samples the fit kept (outliers beyond the 99.9 % noise quantile)")
+    n_inliers: int = Field(
+        description="samples the fit kept (outliers beyond the 99.9 % noise quantile; with "
+        "covariances, of the residual in each sample's own noise, so a kept sample may have a "
+        "larger residual_mm than a rejected one)"
+    )
     inlier_mask: list[bool] = Field(description="per sample, in the posted order: kept by the fit")
     rotation_sigma_deg: float | None = Field(
         description="uncertainty of R_base_cam, deg, " + SIGMA_DESCRIPTION
@@ -665,8 +814,18 @@ class CalibrationRecordOut(BaseModel):
     translation_sigma_mm: float | None = Field(
         description="uncertainty of the camera position, mm, " + SIGMA_DESCRIPTION
     )
-    sigma_method: Literal["bootstrap"]
+    sigma_method: Literal["bootstrap"] = Field(
+        description="what rotation_sigma_deg and translation_sigma_mm are: the bootstrap, with or "
+        "without covariances (over synthetic cells it covers the true error as often as the "
+        "covariance sigmas do when the covariances are right, and still does when they are not)"
+    )
     bootstrap_resamples: int | None = Field(description="resamples behind the sigmas")
+    rotation_sigma_model_deg: float | None = Field(
+        description="uncertainty of R_base_cam, deg, " + MODEL_SIGMA_DESCRIPTION
+    )
+    translation_sigma_model_mm: float | None = Field(
+        description="uncertainty of the camera position, mm, " + MODEL_SIGMA_DESCRIPTION
+    )
     sigma_detail: str | None = Field(description="why the sigmas are null, if they are")
     tool_offset_m: Vec3 = Field(description="the tip in the flange frame the fit used")
     samples: list[CalibrationSample] | None = Field(
@@ -682,6 +841,7 @@ class CalibrationRecordOut(BaseModel):
             else f"{row.n_inliers} inliers are too few for a bootstrap (at least {MIN_BOOTSTRAP_INLIERS}): "
             "its resamples would repeat the same few samples; collect more samples for an uncertainty"
         )
+        model_sigma = _covariance_sigma(row) if with_samples else None
         return cls(
             id=row.id,
             model_id=row.model_id,
@@ -698,11 +858,28 @@ class CalibrationRecordOut(BaseModel):
             translation_sigma_mm=row.translation_sigma_mm,
             sigma_method=row.sigma_method,
             bootstrap_resamples=row.bootstrap_resamples,
+            rotation_sigma_model_deg=model_sigma.rotation_sigma_deg if model_sigma else None,
+            translation_sigma_model_mm=model_sigma.translation_sigma_mm if model_sigma else None,
             sigma_detail=no_sigma,
             tool_offset_m=row.tool_offset_m,
             samples=row.samples if with_samples else None,
             created_at=row.created_at,
         )
+
+
+def _covariance_sigma(row) -> PoseSigma | None:
+    """The weighted fit's covariance sigmas of a stored calibration whose samples carried
+    ``tip_cov_cam_mm2``, None for one whose samples did not. Not columns: they follow from what is
+    stored (the fit, its inliers, the samples' sightings and covariances), so the POST answer and
+    GET derive them alike; the row's samples must be loaded."""
+    inliers = [s for s, kept in zip(row.samples, row.inlier_mask, strict=True) if kept]
+    if not inliers or inliers[0].get("tip_cov_cam_mm2") is None:  # all samples have one or none
+        return None
+    return covariance_pose_sigma(
+        np.array([s["tip_cam_m"] for s in inliers], float),
+        np.array([s["tip_cov_cam_mm2"] for s in inliers], float) * 1e-6,
+        np.asarray(row.T_base_cam, float),
+    )
 
 
 class CalibrationRecordList(BaseModel):

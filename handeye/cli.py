@@ -8,6 +8,9 @@ r"""``handeye``: train, evaluate, calibrate and run the service from the command
     handeye compare-calibration --model runs/3d --out runs/cal   # ours beside OpenCV's solvers
     handeye drive --api http://127.0.0.1:8000 --model ID --targets 50 --camera-offset-deg 20 \
         --camera-offset-m 0.1 --noise-mm 0.5 --seed 0        # a hidden-camera cell over HTTP
+    handeye drive --model ID --camera rendered --targets 20 --camera-offset-deg 15 \
+        --camera-offset-m 0.08 --seed 0                     # the same, seen through markers
+    handeye vision intrinsics --images calib/ --board squares=7x5,square=0.04,marker=0.03 --out cam.yaml
     handeye serve --host 0.0.0.0 --port 8000                 # the HTTP API
     handeye worker                                           # one training worker
     handeye db upgrade                                       # apply the database migrations
@@ -331,13 +334,17 @@ def cmd_compare_calibration(args: argparse.Namespace) -> int:
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
+    from handeye.vision_commands import vision_options
     from services.cell.client import ServiceError
     from services.cell.drive import drive
     from services.cell.simulated import CellError
+    from services.vision.frames import FrameError
+    from services.vision.sighting import NotSeen
 
     try:
         # The key is read here, not as the option's default, so --help never prints it.
         api_key = args.api_key or os.environ.get("HANDEYE_API_KEY") or None
+        vision = vision_options(args, args.tip_offset)
         report = drive(
             args.api,
             args.model,
@@ -351,8 +358,12 @@ def cmd_drive(args: argparse.Namespace) -> int:
             api_key,
             args.dry_run,
             progress=not args.quiet,
+            camera=args.camera,
+            robot=args.robot,
+            vision=vision,
+            record=args.record,
         )
-    except (ServiceError, CellError, ValueError) as exc:
+    except (ServiceError, CellError, ValueError, NotSeen, FrameError, RuntimeError, ImportError) as exc:
         print(f"handeye drive: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(report))
@@ -423,6 +434,7 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from handeye.vision_commands import add_camera_arguments, add_vision_command
     from services.learning.experiment import QUICK, Grid
     from services.recipes import RECIPES
     from services.spec import ALGORITHMS, Budget, CameraRange, CameraSpec, JobSpec, ShapingKind
@@ -664,7 +676,20 @@ def build_parser() -> argparse.ArgumentParser:
         "the arm stays home, so calibration and touch test are skipped",
     )
     dr.add_argument("--quiet", action="store_true", help="no progress bar or per-target lines")
+    add_camera_arguments(dr)
+    dr.add_argument(
+        "--tip-offset",
+        dest="tip_offset",
+        type=Path,
+        help="the needle tip on the tool's markers (handeye vision tip-offset); without it, a marker "
+        "camera's session starts with a pivot calibration",
+    )
+    dr.add_argument(
+        "--record", type=Path, help="write every sighting (annotated frame, joints, points) as MCAP"
+    )
     dr.set_defaults(func=cmd_drive)
+
+    add_vision_command(command)
 
     s = command("serve", "run the HTTP API (settings from HANDEYE_* variables)")
     s.add_argument("--host", default="127.0.0.1", help="address to listen on")

@@ -27,6 +27,9 @@ from sqlalchemy import create_engine, text
 from services.settings import Settings
 from tests.jobs import SMALL_JOB, TINY_JOB  # noqa: F401  (the tests import them from here)
 
+# The rendered camera's tests render offscreen on the CPU (Mesa's EGL): set before MuJoCo loads.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 REPO = Path(__file__).resolve().parents[1]
 REDIS_URL = f"redis://127.0.0.1:6379/{os.environ.get('HANDEYE_TEST_REDIS_DB', '13')}"
 PG_ADMIN_URL = os.environ.get("HANDEYE_TEST_PG_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/postgres")

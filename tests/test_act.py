@@ -95,6 +95,18 @@ def test_done_allows_for_the_camera_noise(client, model_3d):
     assert DONE_CONFIDENCE == 0.99
 
 
+def test_the_answer_says_the_noise_and_the_margin_done_allowed_for(client, model_3d):
+    env, _, _ = _home_env(client, model_3d, SPEC_3D, near_home_m=[0.004, 0.0, 0.0])
+    noisy = client.post(f"/models/{model_3d}/act", json=_body(env, None, camera_noise_mm=0.5)).json()
+    assert noisy["noise_along_error_mm"] == pytest.approx(math.sqrt(2) * 0.5)
+    assert noisy["done_margin_mm"] == pytest.approx((0.005 - noisy["done_threshold_m"]) * 1000, abs=1e-9)
+    assert noisy["camera_noise_mm"] == 0.5 and noisy["training_noise_mm"] == 0.0
+    # The model was trained with a noiseless camera: 0.5 mm is beyond it, and the answer says so.
+    assert "noiseless camera" in noisy["noise_warning"] and "camera.noise_mm 0.5" in noisy["noise_warning"]
+    quiet = client.post(f"/models/{model_3d}/act", json=_body(env, None, camera_noise_mm=0.0)).json()
+    assert quiet["noise_warning"] is None and quiet["done_margin_mm"] == 0.0
+
+
 @pytest.mark.parametrize("sigma_mm", [0.2, 0.5, 1.0])
 def test_a_tip_truly_at_the_tolerance_is_seen_done_at_most_1_percent_of_checks(sigma_mm):
     """The rule's promise, on 200,000 noisy sightings of a tip exactly at the tolerance (5 mm) in

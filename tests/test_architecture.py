@@ -40,7 +40,16 @@ ALLOWED: dict[str, set[str]] = {
     "services.registry": {"services.registry", "services.spec"},
     "services.recipes": {"services.spec"},  # named job specs: data, validated by the spec
     # The robot side talks to the service over HTTP only: no registry, serving or learning.
-    "services.cell": {"services.cell", "services.calibration.fit", "services.task.camera", "services.robot"},
+    # Images in, points out: OpenCV and numpy only, nothing of the robot or the service.
+    "services.vision": {"services.vision"},
+    "services.cell": {
+        "services.cell",
+        "services.vision",
+        "services.outputs.recording",
+        "services.calibration.fit",
+        "services.task.camera",
+        "services.robot",
+    },
     "worker": {"worker", "services"},
     "api": {"api", "services", "worker.queue", "worker.reaper"},
     "handeye": {"handeye", "services", "api", "worker"},

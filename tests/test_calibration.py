@@ -11,7 +11,14 @@ from scipy.spatial.transform import Rotation
 
 from handeye.cli import main
 from services.calibration.classical import MIN_ROTATION_DEG, classical_estimates, plate_mount, sample_poses
-from services.calibration.fit import DegeneratePoints, fit_rigid, kabsch, pose_errors, transform
+from services.calibration.fit import (
+    DegeneratePoints,
+    fit_rigid,
+    fit_rigid_weighted,
+    kabsch,
+    pose_errors,
+    transform,
+)
 from services.calibration.from_policy import calibrate
 from services.learning.training import train
 from services.robot.kinematics import flange_pose
@@ -202,3 +209,33 @@ def test_cli_compare_calibration_writes_table_and_plot(tiny_model, tmp_path, cap
     assert (out / "calibration.png").stat().st_size > 10_000
     rows = json.loads((out / "calibration_rows.json").read_text())
     assert len(rows) == 2 * 10  # two noise levels, ten methods, one seed
+
+
+def test_the_weighted_fit_is_exact_without_noise_and_judges_outliers_in_their_own_noise():
+    """Pairs seen with 0.7 mm of noise along the line of sight and 0.02 mm across, six of them
+    moved 1.5 mm across it. The Euclidean rule, one scale for every direction, rejects clean pairs
+    for their depth noise along with the six; the Mahalanobis rule rejects exactly the six (30 sigma
+    in their own noise), and the weighted fit lands far closer."""
+    rng = np.random.default_rng(4)
+    T_base_cam = random_transform(rng)
+    p_cam_m = rng.uniform(-0.3, 0.3, (100, 3)) + [0.0, 0.0, 1.7]
+    ray = p_cam_m / np.linalg.norm(p_cam_m, axis=1, keepdims=True)
+    cov_cam_m2 = (0.7e-3**2 - 0.02e-3**2) * np.einsum("ni,nj->nij", ray, ray) + 0.02e-3**2 * np.eye(3)
+    exact = fit_rigid_weighted(p_cam_m, transform(T_base_cam, p_cam_m), cov_cam_m2)
+    assert np.allclose(exact.T_base_cam, T_base_cam, atol=1e-9) and exact.inliers.all()
+
+    seen_m = p_cam_m + np.array([rng.multivariate_normal(np.zeros(3), c) for c in cov_cam_m2])
+    wrong = rng.choice(100, 6, replace=False)
+    across = np.cross(ray[wrong], rng.normal(size=(6, 3)))
+    seen_m[wrong] += 1.5e-3 * across / np.linalg.norm(across, axis=1, keepdims=True)
+    p_base_m = transform(T_base_cam, p_cam_m)
+    unweighted, weighted = fit_rigid(seen_m, p_base_m), fit_rigid_weighted(seen_m, p_base_m, cov_cam_m2)
+    assert not unweighted.inliers[wrong].any() and (~unweighted.inliers).sum() > 6 + 2
+    assert set(np.flatnonzero(~weighted.inliers)) == set(wrong)
+    assert np.all(weighted.mahalanobis[wrong] > 20)
+    for unweighted_error, weighted_error in zip(
+        pose_errors(unweighted.T_base_cam, T_base_cam),
+        pose_errors(weighted.T_base_cam, T_base_cam),
+        strict=True,
+    ):
+        assert weighted_error < unweighted_error / 5

@@ -188,6 +188,15 @@ def test_the_tool_offset_is_the_tip_the_fit_uses(client):
     assert abs(pose_errors(T_of(wrong), camera.T_base_cam)[1] - shift_mm) < 3.0
 
 
+def test_without_covariances_there_are_no_model_sigmas_and_samples_keep_their_shape(client):
+    """The weighted fit's own sigmas need the samples' covariances (tests/test_anisotropic_noise.py
+    has them); without, they are null and the stored samples are the posted ones, no null key."""
+    samples = cell_samples(true_camera(), seed=15, n=12)
+    record = post(client, samples).json()
+    assert record["rotation_sigma_model_deg"] is None and record["translation_sigma_model_mm"] is None
+    assert record["samples"] == samples and record["rotation_sigma_deg"] > 0
+
+
 def test_too_few_inliers_for_a_bootstrap_give_null_sigmas_saying_why(client):
     record = post(client, cell_samples(true_camera(), seed=5, n=5)).json()
     assert record["n_samples"] == 5

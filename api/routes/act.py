@@ -48,6 +48,8 @@ def act(model_id: str, body: ActIn, models: ModelsDep) -> ActOut:
         prev_action=None if body.prev_action is None else np.array(body.prev_action),
         tool_offset_m=None if body.tool_offset_m is None else np.array(body.tool_offset_m),
         camera_noise_mm=body.camera_noise_mm,
+        target_cov_cam_mm2=None if body.target_cov_cam_mm2 is None else np.array(body.target_cov_cam_mm2),
+        tip_cov_cam_mm2=None if body.tip_cov_cam_mm2 is None else np.array(body.tip_cov_cam_mm2),
     )
     try:
         move = closed_loop.next_move(loaded, seen)

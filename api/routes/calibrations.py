@@ -20,7 +20,13 @@ from api.schemas import (
     CalibrationRecordOut,
 )
 from services.calibration import export
-from services.calibration.fit import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS, DegeneratePoints, fit_samples
+from services.calibration.fit import (
+    ARM_SIGMA_MM,
+    BOOTSTRAP_RESAMPLES,
+    MIN_BOOTSTRAP_INLIERS,
+    DegeneratePoints,
+    fit_samples,
+)
 from services.registry.client_calibrations import create_calibration, get_calibration, list_calibrations
 from services.registry.tables import Calibration
 from services.registry.trained_models import get_model
@@ -34,10 +40,20 @@ _FIT = (
     "pairs with outlier rejection (least median of squares, then refits on the inliers; "
     "`inlier_mask` says which were kept), and gives its uncertainty **by bootstrap**: the inlier "
     f"samples are resampled with replacement {BOOTSTRAP_RESAMPLES} times (fixed seed: the same samples "
-    "give the same answer), each resample is fitted by Kabsch, and `rotation_sigma_deg` / "
+    "give the same answer), each resample is fitted as the samples were, and `rotation_sigma_deg` / "
     "`translation_sigma_mm` are the RMS over resamples of the rotation angle and of the camera-position "
     "distance between the resample's fit and the full fit (3-D totals, not per axis; null below "
-    f"{MIN_BOOTSTRAP_INLIERS} inliers). "
+    f"{MIN_BOOTSTRAP_INLIERS} inliers).\n\n"
+    "**With `tip_cov_cam_mm2` on every sample** (the covariance of its sighting; on some samples "
+    "only: 422), the fit weighs each sample by its noise: it minimises sum r_i^T W_i r_i, r_i the "
+    "sample's residual in the base frame and W_i = (R Sigma_i R^T + sigma_arm^2 I)^-1, sigma_arm = "
+    f"{ARM_SIGMA_MM:g} mm an allowance for the joints and the arm's repeatability, by Gauss-Newton "
+    "from the robust Kabsch fit; outliers are judged by the residual in each sample's own noise "
+    "(Mahalanobis, the 99.9 % chi-square quantile with 3 degrees of freedom), and the bootstrap refits "
+    "every resample the same way. A camera whose depth is much noisier than its image (one camera "
+    "and markers) then calibrates several times closer to the truth than Kabsch, which weighs every "
+    "direction alike. `rotation_sigma_model_deg` / `translation_sigma_model_mm` are the weighted "
+    "fit's own sigmas, from its normal matrix: as right as the covariances sent. "
     "There is no ground truth: the camera is the client's."
 )
 _FORMATS: Responses = {
@@ -108,12 +124,14 @@ def create(
                 }
             ]
         )
-    samples = [s.model_dump() for s in body.samples]
+    samples = [s.model_dump(mode="json") for s in body.samples]
+    weighted = body.samples[0].tip_cov_cam_mm2 is not None  # the body's validator: all or none
     try:
         fit = fit_samples(
             np.array([s["tip_cam_m"] for s in samples]),
             np.array([s["joints_rad"] for s in samples]),
             np.asarray(body.tool_offset_m, float),
+            tip_cov_cam_mm2=np.array([s["tip_cov_cam_mm2"] for s in samples]) if weighted else None,
         )
     except DegeneratePoints as exc:
         error = {"loc": ("body", "samples"), "type": "degenerate", "msg": str(exc)}

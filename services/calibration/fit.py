@@ -12,6 +12,14 @@ spread s: rotation error ~ sigma / (s sqrt(N)), and the camera *position* error 
 error times the camera's distance from the points (1.7 m for the default camera), so it is the
 number that is hardest to get small.
 
+A camera whose noise differs between axes (one camera and markers: 0.7 mm in depth, 0.02 mm
+across the image) is fitted better with each pair weighted by its covariance:
+``fit_rigid_weighted`` (Gauss-Newton on the Mahalanobis objective from the Kabsch fit, outliers by
+their Mahalanobis residual) and ``covariance_pose_sigma`` (the fit's own sigmas from its normal
+matrix). Kabsch weighs every direction alike, so the depth noise sets its error; the weighted fit
+takes each pair's depth from the others' image positions: 13x closer for that camera
+(docs/robot.md).
+
 Frames: ``p_cam_m`` camera frame (OpenCV axes), ``p_base_m`` the UR base frame, metres.
 """
 
@@ -22,7 +30,7 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi
+from scipy.stats import chi, chi2
 
 from services.robot import kinematics
 from services.task.camera import quaternion_from_R
@@ -67,16 +75,9 @@ def kabsch(p_cam_m: np.ndarray, p_base_m: np.ndarray) -> np.ndarray:
     """
     p_cam_m = np.asarray(p_cam_m, float)
     p_base_m = np.asarray(p_base_m, float)
-    if len(p_cam_m) < 3:
-        raise DegeneratePoints(f"a rigid fit needs at least 3 point pairs, got {len(p_cam_m)}")
+    _check_fixes_a_rigid_transform(p_cam_m)
     c_cam, c_base = p_cam_m.mean(axis=0), p_base_m.mean(axis=0)
     q_cam, q_base = p_cam_m - c_cam, p_base_m - c_base
-    spread = np.linalg.svd(q_cam, compute_uv=False)
-    if spread[1] <= 1e-9 * max(spread[0], 1e-12):
-        raise DegeneratePoints(
-            "the points lie on one line: the rotation about it is not observable "
-            "(a 1-D target box cannot calibrate a camera; use a 2-D or 3-D model)"
-        )
     U, _, Vt = np.linalg.svd(q_cam.T @ q_base)
     d = np.sign(np.linalg.det(Vt.T @ U.T))
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
@@ -84,6 +85,18 @@ def kabsch(p_cam_m: np.ndarray, p_base_m: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = c_base - R @ c_cam
     return T
+
+
+def _check_fixes_a_rigid_transform(p_cam_m: np.ndarray) -> None:
+    """Raise DegeneratePoints for fewer than 3 points or points on one line."""
+    if len(p_cam_m) < 3:
+        raise DegeneratePoints(f"a rigid fit needs at least 3 point pairs, got {len(p_cam_m)}")
+    spread = np.linalg.svd(p_cam_m - p_cam_m.mean(axis=0), compute_uv=False)
+    if spread[1] <= 1e-9 * max(spread[0], 1e-12):
+        raise DegeneratePoints(
+            "the points lie on one line: the rotation about it is not observable "
+            "(a 1-D target box cannot calibrate a camera; use a 2-D or 3-D model)"
+        )
 
 
 def transform(T: np.ndarray, p_m: np.ndarray) -> np.ndarray:
@@ -133,6 +146,129 @@ def fit_rigid(p_cam_m: np.ndarray, p_base_m: np.ndarray, seed: int = 0) -> Rigid
     return RigidFit(T, inliers, r)
 
 
+# The base-frame side of every pair is not exact either: the joint readings and the arm's
+# repeatability (a UR10e repeats to +-0.05 mm, a CB3 UR10 to +-0.1 mm) put a small isotropic error
+# on the tip from the joints, which no camera covariance says. It also keeps every weight finite
+# when a client's covariance is singular (a camera that claims to be exact across its image). An
+# arm noisier than this makes the covariance sigmas too small, not the bootstrap's.
+ARM_SIGMA_MM = 0.05
+# The squared Mahalanobis residual of a clean pair is chi-square with 3 dof: as in fit_rigid, 1
+# clean pair in 1000 lies beyond the 99.9 % quantile (at the covariances' scale, or the residuals'
+# when they scatter more).
+_INLIER_CHI2_QUANTILE = float(chi2.ppf(0.999, 3))
+_CHI2_3_MEDIAN = float(chi2.median(3))
+# Gauss-Newton from Kabsch converges in 4 steps (60 samples, 0.7 / 0.02 mm); it stops when a step
+# turns the camera by less than this (rad) and moves it by less than this (m): far below any sigma.
+_GN_STEP_TOLERANCE = 1e-12
+_GN_MAX_STEPS = 50
+
+
+@dataclass(frozen=True)
+class WeightedRigidFit(RigidFit):
+    """A :class:`RigidFit` weighted by each pair's covariance; ``mahalanobis`` is every pair's
+    residual in its own noise, sqrt(r^T W r) (dimensionless), which decided the inliers."""
+
+    mahalanobis: np.ndarray
+
+
+def pair_weights(R_base_cam: np.ndarray, cov_cam_m2: np.ndarray) -> np.ndarray:
+    """``W_i = (R Sigma_i R^T + sigma_arm^2 I)^-1`` (N, 3, 3), 1/m^2: the inverse covariance of pair i's
+    residual in the base frame, its camera covariance turned into the base frame plus the arm's."""
+    cov_cam_m2 = np.asarray(cov_cam_m2, float)
+    cov_cam_m2 = (cov_cam_m2 + cov_cam_m2.transpose(0, 2, 1)) / 2  # a client's rounding asymmetry
+    cov_base_m2 = R_base_cam @ cov_cam_m2 @ R_base_cam.T
+    return np.linalg.inv(cov_base_m2 + (ARM_SIGMA_MM * 1e-3) ** 2 * np.eye(3))
+
+
+def _normal_matrix(q_base_m: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """``sum J_i^T W_i J_i`` (6x6) for residuals r_i = R p_i + t - b_i under R <- exp([w]) R,
+    t <- t + tau, whose Jacobian is J_i = [-[q_i]x, I] with q_i = R p_i."""
+    J = np.zeros((len(q_base_m), 3, 6))
+    J[:, :, :3] = -_skew(q_base_m)
+    J[:, :, 3:] = np.eye(3)
+    return np.einsum("nji,njk,nkl->il", J, W, J)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """[v]x for each row of v (N, 3) -> (N, 3, 3): [v]x u = v x u."""
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    zero = np.zeros_like(x)
+    return np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=1).reshape(-1, 3, 3)
+
+
+def weighted_refine(
+    p_cam_m: np.ndarray, p_base_m: np.ndarray, cov_cam_m2: np.ndarray, T_start: np.ndarray
+) -> np.ndarray:
+    """``T_base_cam`` minimising sum r_i^T W_i r_i, by Gauss-Newton from ``T_start``.
+
+    Each step solves the normal equations for a rotation increment w (so3, applied on the left:
+    R <- exp([w]) R) and a translation increment, then recomputes W with the new R: the camera's
+    covariances turn with the camera. (The objective is the Gaussian likelihood of the pairs: its
+    log-determinant term does not depend on R, since a rotation keeps the eigenvalues.)"""
+    R, t = T_start[:3, :3].copy(), T_start[:3, 3].copy()
+    for _ in range(_GN_MAX_STEPS):
+        W = pair_weights(R, cov_cam_m2)
+        q_base_m = p_cam_m @ R.T
+        r = q_base_m + t - p_base_m
+        H = _normal_matrix(q_base_m, W)
+        Wr = np.einsum("nij,nj->ni", W, r)
+        g = np.concatenate([np.sum(np.cross(q_base_m, Wr), axis=0), np.sum(Wr, axis=0)])
+        step = -np.linalg.solve(H, g)
+        R = Rotation.from_rotvec(step[:3]).as_matrix() @ R
+        t = t + step[3:]
+        if np.abs(step).max() < _GN_STEP_TOLERANCE:
+            break
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def mahalanobis(
+    T: np.ndarray, p_cam_m: np.ndarray, p_base_m: np.ndarray, cov_cam_m2: np.ndarray
+) -> np.ndarray:
+    """Every pair's residual in its own noise, sqrt(r_i^T W_i r_i), at ``T``."""
+    r = transform(T, p_cam_m) - p_base_m
+    W = pair_weights(T[:3, :3], cov_cam_m2)
+    return np.sqrt(np.einsum("ni,nij,nj->n", r, W, r))
+
+
+def fit_rigid_weighted(
+    p_cam_m: np.ndarray, p_base_m: np.ndarray, cov_cam_m2: np.ndarray, seed: int = 0
+) -> WeightedRigidFit:
+    """``T_base_cam`` weighted by each pair's covariance (m^2, camera frame), with outlier rejection.
+
+    Starts from :func:`fit_rigid` (the robust Kabsch fit), then alternates: the Mahalanobis residual
+    d_i of every pair at the current fit; inliers d^2 <= s^2 x the 99.9 % quantile of a chi-square
+    with 3 dof; the weighted fit on them (:func:`weighted_refine`), until the inlier set stops
+    changing. The scale s^2 is 1 (the covariances as sent) unless the residuals show more scatter
+    than they claim (the median of d^2 over a chi-square's at the start, the inliers' mean d^2 / 3
+    after), then that: covariances that are too small would otherwise reject clean pairs, and
+    too large ones (or the ARM_SIGMA_MM allowance on an exact arm) must not tighten the threshold
+    beyond what was sent, where the shape of d^2 is no longer a chi-square's. A pair within a
+    micrometre (Euclidean) of the fit is always kept, as in :func:`fit_rigid`.
+    """
+    p_cam_m = np.asarray(p_cam_m, float)
+    p_base_m = np.asarray(p_base_m, float)
+    cov_cam_m2 = np.asarray(cov_cam_m2, float)
+    T = fit_rigid(p_cam_m, p_base_m, seed).T_base_cam
+    # Weights are at most 1 / sigma_arm^2, so a residual of _MIN_THRESHOLD_M has d^2 below this.
+    min_d2 = (_MIN_THRESHOLD_M / (ARM_SIGMA_MM * 1e-3)) ** 2
+    d = mahalanobis(T, p_cam_m, p_base_m, cov_cam_m2)
+    scale2 = max(1.0, float(np.median(d**2)) / _CHI2_3_MEDIAN)
+    inliers = d**2 <= max(_INLIER_CHI2_QUANTILE * scale2, min_d2)
+    for _ in range(_MAX_REFITS):
+        _check_fixes_a_rigid_transform(p_cam_m[inliers])  # else the normal matrix is singular
+        T = weighted_refine(p_cam_m[inliers], p_base_m[inliers], cov_cam_m2[inliers], T)
+        d = mahalanobis(T, p_cam_m, p_base_m, cov_cam_m2)
+        scale2 = max(1.0, float(np.mean(d[inliers] ** 2) / 3.0))
+        new = d**2 <= max(_INLIER_CHI2_QUANTILE * scale2, min_d2)
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+    residuals_m = np.linalg.norm(transform(T, p_cam_m) - p_base_m, axis=1)
+    return WeightedRigidFit(T, inliers, residuals_m, d)
+
+
 def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     """(rotation error in degrees: the angle of R_est R_true^T; translation error in mm)."""
     dR = Rotation.from_matrix(T_est[:3, :3] @ T_true[:3, :3].T)
@@ -167,14 +303,17 @@ def bootstrap_pose_sigma(
     T_base_cam: np.ndarray,
     resamples: int = BOOTSTRAP_RESAMPLES,
     seed: int = 0,
+    cov_cam_m2: np.ndarray | None = None,
 ) -> PoseSigma:
     """How far ``T_base_cam`` would move with other samples of the same cell: a pairs bootstrap.
 
     ``p_cam_m``, ``p_base_m`` are the fit's inlier pairs and ``T_base_cam`` the Kabsch fit of all
-    of them. Each resample draws as many pairs as there are, with replacement (seeded: the same
-    pairs give the same sigmas), and is fitted by Kabsch; draws whose pairs lie on one line are
-    drawn again. With ``dR_k`` the rotation from the full fit's ``R_base_cam`` to resample k's and
-    ``dt_k`` the distance between their camera positions (``t_base_cam``):
+    of them (with ``cov_cam_m2``, the pairs' covariances: the weighted fit). Each resample draws as
+    many pairs as there are, with replacement (seeded: the same pairs give the same sigmas), and is
+    fitted the same way (Kabsch; with covariances Kabsch refined by :func:`weighted_refine`); draws
+    whose pairs lie on one line are drawn again. With ``dR_k`` the rotation from the full fit's
+    ``R_base_cam`` to resample k's and ``dt_k`` the distance between their camera positions
+    (``t_base_cam``):
 
     * ``rotation_sigma_deg = sqrt(mean_k angle(dR_k)^2)`` in degrees, the RMS of the *total*
       rotation angle (not per axis: for an isotropic error it is sqrt(3) times the per-axis sigma);
@@ -202,6 +341,8 @@ def bootstrap_pose_sigma(
             T = kabsch(p_cam_m[idx], p_base_m[idx])
         except DegeneratePoints:
             continue
+        if cov_cam_m2 is not None:
+            T = weighted_refine(p_cam_m[idx], p_base_m[idx], cov_cam_m2[idx], T)
         angles_rad.append(Rotation.from_matrix(T[:3, :3] @ R_full.T).magnitude())
         shifts_m.append(np.linalg.norm(T[:3, 3] - t_full))
     if not angles_rad:
@@ -210,6 +351,27 @@ def bootstrap_pose_sigma(
         rotation_sigma_deg=float(np.degrees(np.sqrt(np.mean(np.square(angles_rad))))),
         translation_sigma_mm=float(np.sqrt(np.mean(np.square(shifts_m))) * 1e3),
         resamples=len(angles_rad),
+    )
+
+
+def covariance_pose_sigma(p_cam_m: np.ndarray, cov_cam_m2: np.ndarray, T_base_cam: np.ndarray) -> PoseSigma:
+    """The weighted fit's own uncertainty, from its covariances rather than their scatter.
+
+    The Gauss-Newton normal matrix H = sum J_i^T W_i J_i at ``T_base_cam`` (the fit's inlier pairs,
+    their camera-frame covariances in m^2) is the inverse covariance of the fit's rotation
+    increment w (R_est = exp([w]) R_true) and camera position, to first order. The sigmas follow
+    :func:`bootstrap_pose_sigma`'s definitions: the RMS of the total rotation angle |w| is
+    sqrt(trace of H^-1's rotation block), the RMS camera-position distance sqrt(trace of its
+    translation block). They are as right as the client's covariances (and ARM_SIGMA_MM) are: unlike
+    the bootstrap, they do not look at the residuals. ``resamples`` is 0.
+    """
+    p_cam_m = np.asarray(p_cam_m, float)
+    R = T_base_cam[:3, :3]
+    C = np.linalg.inv(_normal_matrix(p_cam_m @ R.T, pair_weights(R, cov_cam_m2)))
+    return PoseSigma(
+        rotation_sigma_deg=float(np.degrees(np.sqrt(np.trace(C[:3, :3])))),
+        translation_sigma_mm=float(np.sqrt(np.trace(C[3:, 3:])) * 1e3),
+        resamples=0,
     )
 
 
@@ -238,24 +400,33 @@ def fit_samples(
     joints_rad: np.ndarray,
     tool_offset_m: np.ndarray = kinematics.TOOL_OFFSET_M,
     seed: int = 0,
+    tip_cov_cam_mm2: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """``T_base_cam`` from a client's samples: each the camera's sighting of the tip (camera
-    frame) and the controller's joints at the same settled pose.
+    frame) and the controller's joints at the same settled pose, and optionally the sighting's
+    covariance (``tip_cov_cam_mm2``, (N, 3, 3), camera frame, mm^2: every sample's or none).
 
     The tip in the base frame comes from the joints through the UR10's published DH parameters and
     ``tool_offset_m`` (the tip in the flange frame); :func:`fit_rigid` fits the pairs with outlier
-    rejection, and :func:`bootstrap_pose_sigma` gives the uncertainty from the inliers (``None``
-    sigmas below MIN_BOOTSTRAP_INLIERS inliers). There is no truth to compare with: the camera is
-    the client's. Seeded, so the same samples always give the same record. Raises DegeneratePoints
-    for samples that cannot fix a rigid transform.
+    rejection (with covariances :func:`fit_rigid_weighted`: each pair weighted by its covariance,
+    outliers by their Mahalanobis residual), and :func:`bootstrap_pose_sigma` gives the uncertainty
+    from the inliers (``None`` sigmas below MIN_BOOTSTRAP_INLIERS inliers). With covariances the
+    record also has :func:`covariance_pose_sigma`'s sigmas (``*_sigma_model_*``; ``None`` without).
+    There is no truth to compare with: the camera is the client's. Seeded, so the same samples
+    always give the same record. Raises DegeneratePoints for samples that cannot fix a rigid
+    transform.
     """
     p_cam_m = np.asarray(tip_cam_m, float)
     p_base_m = np.array([kinematics.fk(q, tool_offset_m)[0] for q in np.asarray(joints_rad, float)])
+    cov_cam_m2 = None if tip_cov_cam_mm2 is None else np.asarray(tip_cov_cam_mm2, float) * 1e-6
     if len(p_cam_m) < 3:
         raise DegeneratePoints(f"a rigid fit needs at least 3 samples, got {len(p_cam_m)}")
     check_samples_spread(p_base_m, p_cam_m)
     try:
-        fit = fit_rigid(p_cam_m, p_base_m, seed)
+        if cov_cam_m2 is None:
+            fit = fit_rigid(p_cam_m, p_base_m, seed)
+        else:
+            fit = fit_rigid_weighted(p_cam_m, p_base_m, cov_cam_m2, seed)
     except DegeneratePoints as exc:
         raise DegeneratePoints(
             f"the samples disagree with each other: after outlier rejection fewer than 3 off one "
@@ -270,10 +441,14 @@ def fit_samples(
             f"{exc} (after {int((~fit.inliers).sum())} of {len(p_cam_m)} samples were rejected as outliers)"
         ) from exc
     n_inliers = int(fit.inliers.sum())
+    inlier_cov_m2 = None if cov_cam_m2 is None else cov_cam_m2[fit.inliers]
     sigma = None
     if n_inliers >= MIN_BOOTSTRAP_INLIERS:
-        sigma = bootstrap_pose_sigma(p_cam_m[fit.inliers], p_base_m[fit.inliers], fit.T_base_cam, seed=seed)
+        sigma = bootstrap_pose_sigma(
+            p_cam_m[fit.inliers], p_base_m[fit.inliers], fit.T_base_cam, seed=seed, cov_cam_m2=inlier_cov_m2
+        )
     T = fit.T_base_cam
+    model = None if inlier_cov_m2 is None else covariance_pose_sigma(p_cam_m[fit.inliers], inlier_cov_m2, T)
     return {
         "T_base_cam": T.tolist(),
         "position_m": T[:3, 3].tolist(),
@@ -288,4 +463,6 @@ def fit_samples(
         "translation_sigma_mm": sigma.translation_sigma_mm if sigma else None,
         "sigma_method": "bootstrap",
         "bootstrap_resamples": sigma.resamples if sigma else None,
+        "rotation_sigma_model_deg": model.rotation_sigma_deg if model else None,
+        "translation_sigma_model_mm": model.translation_sigma_mm if model else None,
     }

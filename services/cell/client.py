@@ -74,12 +74,18 @@ class Sample:
 
     tip_cam_m: np.ndarray
     joints_rad: np.ndarray
+    # The sighting's covariance (3x3, camera frame, mm^2); the service weighs the fit by them when
+    # every sample has one, and refuses a calibration where only some do.
+    tip_cov_cam_mm2: np.ndarray | None = None
 
-    def to_json(self) -> dict[str, list[float]]:
-        return {
+    def to_json(self) -> dict[str, Any]:
+        body: dict[str, Any] = {
             "tip_cam_m": _vector("tip_cam_m", self.tip_cam_m, 3),
             "joints_rad": _vector("joints_rad", self.joints_rad, 6),
         }
+        if self.tip_cov_cam_mm2 is not None:
+            body["tip_cov_cam_mm2"] = _matrix3("tip_cov_cam_mm2", self.tip_cov_cam_mm2)
+        return body
 
 
 class HandEyeClient:
@@ -128,13 +134,17 @@ class HandEyeClient:
         prev_action: ArrayLike | None = None,
         tool_offset_m: ArrayLike | None = None,
         camera_noise_mm: float | None = None,
+        target_cov_cam_mm2: ArrayLike | None = None,
+        tip_cov_cam_mm2: ArrayLike | None = None,
     ) -> dict[str, Any]:
         """``POST /models/{id}/act``: the next move for what the cell measured at rest now.
 
         ``prev_action`` is the previous answer's ``action`` in this episode (None at its first
         step); ``camera_noise_mm`` the camera's noise per axis, which the service allows for when
-        it decides ``done``. The answer holds ``joint_goals_rad`` (for movej), ``action``, ``done``,
-        ``seen_distance_m``, ``tip_goal_base_m``, ``step_m``, ...
+        it decides ``done``; ``target_cov_cam_mm2`` / ``tip_cov_cam_mm2`` a point's noise as a 3x3
+        covariance (camera frame, mm^2) instead, for a camera whose depth is noisier than its image.
+        The answer holds ``joint_goals_rad`` (for movej), ``action``, ``done``, ``seen_distance_m``,
+        ``tip_goal_base_m``, ``step_m``, ``noise_warning``, ...
         """
         body: dict[str, Any] = {
             "target_cam_m": _vector("target_cam_m", target_cam_m, 3),
@@ -146,6 +156,10 @@ class HandEyeClient:
             body["tool_offset_m"] = _vector("tool_offset_m", tool_offset_m, 3)
         if camera_noise_mm is not None:
             body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
+        if target_cov_cam_mm2 is not None:
+            body["target_cov_cam_mm2"] = _matrix3("target_cov_cam_mm2", target_cov_cam_mm2)
+        if tip_cov_cam_mm2 is not None:
+            body["tip_cov_cam_mm2"] = _matrix3("tip_cov_cam_mm2", tip_cov_cam_mm2)
         return self._request("POST", f"/models/{_path(model_id)}/act", json=body)
 
     def calibrate(
@@ -236,6 +250,14 @@ def _vector(name: str, values: ArrayLike, n: int | None = None) -> list[float]:
     if not all(math.isfinite(x) for x in v):
         raise ValueError(f"{name} must be finite, got {v}")
     return v
+
+
+def _matrix3(name: str, values: ArrayLike) -> list[list[float]]:
+    """A 3x3 matrix as rows; the service checks that it is a covariance (symmetric, PSD)."""
+    shape = np.shape(values)
+    if shape != (3, 3):
+        raise ValueError(f"{name} must be a 3x3 matrix, got shape {shape}")
+    return [_vector(f"{name}[{i}]", row, 3) for i, row in enumerate(np.asarray(values, dtype=float))]
 
 
 def _number(name: str, value: float) -> float:

@@ -3,23 +3,21 @@ from what its camera saw on the way.
 
 This is the reference loop for integrators: everything it sends the service is what a real cell
 measures (camera sightings in the camera frame, the controller's joints), and the service answers
-joint goals. Per target::
-
-    movej(home_joints_rad)                                   # where every training episode began
-    up to spec.max_steps times:
-        target_cam_m, tip_cam_m = camera.see()               # the arm is at rest
-        sample (tip_cam_m, joints_rad)                       # a calibration pair, this pose
-        answer = POST /models/{id}/act (..., prev_action)    # prev_action: the last answer's action
-        stop if answer.done, else movej(answer.joint_goals_rad)
-
-After the last allowed move the settled pose is seen and sampled once more (not acted on). Then
+joint goals. Per target, one episode (:func:`services.cell.episode.run_episode`); then
 ``POST /calibrations`` fits ``T_base_cam`` to the samples, and a touch test sends new camera-seen
 targets to ``/predict?mode=transform&calibration_id=`` and moves there from home.
 
-The cell here is :class:`~services.cell.simulated.SimulatedCell`: its camera stands where the
-client put it (the model's nominal camera moved by a random turn and shift drawn from ``seed``),
-which the service never learns. The cell's truth scores each target (reached: true tip-target
-distance within the model's tolerance), the calibration (against the true camera) and the touches.
+The cell (:mod:`services.cell.cells`) is the simulated UR10 with its 3-D point camera, the same
+arm seen through markers by a rendered camera, or a real UR and camera. A simulated camera stands
+where the client put it (the model's nominal camera moved by a random turn and shift drawn from
+``seed``), which the service never learns; the cell's truth scores each target (reached: true
+tip-target distance within the model's tolerance), the calibration (against the true camera), the
+touches and a pivot calibration's tip offsets. A real cell has no truth: those figures are null,
+and the seen distances stand in for them.
+
+A marker camera needs the needle tip's offset on the tool's markers: from ``--tip-offset``, or
+found first by a pivot calibration the arm makes at the box's centre (its moves counted in
+``moves``, every robot move the session made).
 
 Random streams, all from ``seed``: ``[seed, 0]`` the camera placement, ``[seed, 1]`` the targets,
 ``[seed, 2]`` the touch targets, ``[seed, 3]`` the camera noise (in the cell's process).
@@ -29,34 +27,28 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal, TextIO
 
 import numpy as np
-from numpy.typing import ArrayLike
 
 from services.calibration.fit import pose_errors
-from services.cell.client import HandEyeClient, Sample, ServiceError
+from services.cell.cameras import MarkerCamera
+from services.cell.cells import DriveCell, VisionOptions, check_kinds, open_real, open_simulated
+from services.cell.client import HandEyeClient, ServiceError
+from services.cell.drive_recording import DriveRecorder
 from services.cell.dry_run import DryRunRobot
-from services.cell.protocol import Camera, Robot
-from services.cell.simulated import SimulatedCell
+from services.cell.episode import Episode, run_episode
+from services.cell.protocol import NotSeen, Robot, SightingCamera
+from services.cell.tip_offset import calibrate_tip_offsets
+from services.robot import kinematics
 from services.task.camera import CameraPose
+from services.vision.pivot_bundle import load_tip_offsets
 
 SampleMode = Literal["all", "final"]
 SAMPLE_MODES: tuple[SampleMode, ...] = ("all", "final")
-
-
-@dataclass
-class Episode:
-    """One target's episode as the cell lived it: a sample per settled pose (in order), the
-    moves made, whether the service said ``done``, every ``/act`` round trip's latency, and the
-    service's message if it refused a step part-way."""
-
-    samples: list[Sample] = field(default_factory=list)
-    moves: int = 0
-    done: bool = False
-    act_latency_ms: list[float] = field(default_factory=list)
-    refused: str | None = None
 
 
 @dataclass(frozen=True)
@@ -90,55 +82,28 @@ class ModelGeometry:
             camera_randomise=(model["spec"].get("camera") or {}).get("randomise"),
         )
 
+    @property
+    def box_centre_m(self) -> np.ndarray:
+        return (self.box_lo_m + self.box_hi_m) / 2
+
     def draw_targets(self, n: int, seed: list[int]) -> np.ndarray:
         """``n`` targets (n, 3), base frame, uniform in the model's box, from their own stream."""
         return np.random.default_rng(seed).uniform(self.box_lo_m, self.box_hi_m, (n, 3))
 
 
-def run_episode(
-    client: HandEyeClient,
-    model_id: str,
-    robot: Robot,
-    camera: Camera,
-    home_joints_rad: ArrayLike,
-    max_steps: int,
-    tool_offset_m: ArrayLike | None = None,
-    camera_noise_mm: float | None = None,
-) -> Episode:
-    """One episode from home towards the target the camera sees, over ``/act`` only.
+class CountingRobot:
+    """A robot that counts its moves: on a real cell they, not the CPU, set how long a session takes."""
 
-    Uses nothing but the Robot and Camera protocols, so it is the loop a real cell runs. A step
-    the service refuses (422) at the home pose is raised: the cell's setup is wrong for this model
-    (units, tool, a target outside the trained box), and every episode would fail the same way. A
-    refusal later in the episode ends it, with the service's message in ``refused``.
-    """
-    episode = Episode()
-    robot.movej(np.asarray(home_joints_rad, float))
-    prev_action: list[float] | None = None
-    while True:
-        joints_rad = np.asarray(robot.joints_rad(), float)
-        target_cam_m, tip_cam_m = camera.see()
-        episode.samples.append(Sample(np.asarray(tip_cam_m, float), joints_rad))
-        if episode.moves >= max_steps:  # the last pose is sampled for the calibration, not acted on
-            return episode
-        start = time.perf_counter()
-        try:
-            answer = client.act(
-                model_id, target_cam_m, tip_cam_m, joints_rad, prev_action, tool_offset_m, camera_noise_mm
-            )
-        except ServiceError as exc:
-            if exc.status != 422 or episode.moves == 0:
-                raise
-            episode.refused = str(exc)
-            return episode
-        finally:
-            episode.act_latency_ms.append((time.perf_counter() - start) * 1e3)
-        if answer["done"]:
-            episode.done = True
-            return episode
-        robot.movej(np.asarray(answer["joint_goals_rad"], float))
-        prev_action = answer["action"]
-        episode.moves += 1
+    def __init__(self, robot: Robot):
+        self._robot = robot
+        self.moves = 0
+
+    def joints_rad(self) -> np.ndarray:
+        return self._robot.joints_rad()
+
+    def movej(self, q_rad: np.ndarray, *, long_move: bool = False) -> None:
+        self.moves += 1
+        self._robot.movej(q_rad, long_move=long_move)
 
 
 def draw_placement(
@@ -168,17 +133,27 @@ def drive(
     progress: bool = True,
     out: TextIO | None = None,
     client: HandEyeClient | None = None,
+    camera: str = "sim",
+    robot: str = "sim",
+    vision: VisionOptions | None = None,
+    record: Path | None = None,
+    ask: Callable[[str], str] = input,
 ) -> dict[str, Any]:
-    """Drive a simulated cell through ``targets`` episodes, calibrate from them, touch-test the
+    """Drive a cell through ``targets`` episodes, calibrate from them, touch-test the
     calibration; returns the report (the JSON ``handeye drive`` prints last).
 
-    ``client`` replaces the HTTP client built from ``api_url``/``api_key`` (e.g. one over FastAPI's
-    TestClient for an in-process run). Progress bar and per-target lines go to ``out`` (stderr).
-    Raises ValueError (bad arguments), ServiceError (the service refused or could not be reached)
-    or CellError (the simulated cell failed). ``dry_run``: the arm never moves; goals are printed,
-    and the calibration and the touch test are skipped (nothing moved, nothing to fit).
+    ``camera`` and ``robot`` pick the cell (:mod:`services.cell.cells`); ``vision`` says how a
+    marker camera sees; ``record`` writes its sightings as MCAP. ``client`` replaces the HTTP
+    client built from ``api_url``/``api_key`` (e.g. one over FastAPI's TestClient for an
+    in-process run). Progress bar and per-target lines go to ``out`` (stderr); ``ask`` prompts a
+    person on a real cell. Raises ValueError (bad arguments), ServiceError (the service refused or
+    could not be reached), CellError (the simulated cell failed), NotSeen (the pivot calibration's
+    first pose, or a touch target, not seen) or the real robot's and camera's errors. ``dry_run``:
+    the arm never moves; goals are printed, and the calibration and the touch test are skipped.
     """
     _check_args(targets, camera_offset_deg, camera_offset_m, noise_mm, touches, samples)
+    check_kinds(camera, robot)
+    vision = vision or VisionOptions()
     out = out or sys.stderr
     owned = client is None
     client = client or HandEyeClient(api_url, api_key)
@@ -187,55 +162,141 @@ def drive(
         geometry = ModelGeometry.from_record(client.model(model_id))
         if not dry_run:  # a missing key would otherwise show only after the whole session
             client.check_calibration_access()
-        camera, rotation_deg, shift_m = draw_placement(
+        hidden, rotation_deg, shift_m = draw_placement(
             geometry.nominal_camera, camera_offset_deg, camera_offset_m, seed
         )
-        targets_base_m = geometry.draw_targets(targets, [seed, 1])
         report: dict[str, Any] = {
             "api": client.base_url,
             "model_id": model_id,
             "targets": targets,
+            "camera": camera,
+            "robot": robot,
             "camera_offset_deg": camera_offset_deg,
             "camera_offset_m": camera_offset_m,
             "noise_mm": noise_mm,
             "seed": seed,
             "samples": samples,
             "dry_run": dry_run,
-            "camera_rotation_deg": rotation_deg.tolist(),
-            "camera_shift_m": shift_m.tolist(),
             "tolerance_m": geometry.tolerance_m,
             "max_steps": geometry.max_steps,
-            "trained_camera_randomise": geometry.camera_randomise,
-            "placement_inside_trained_range": _inside(rotation_deg, shift_m, geometry.camera_randomise),
         }
-        with SimulatedCell(camera, noise_mm, seed=[seed, 3], q_start_rad=geometry.home_joints_rad) as cell:
-            robot: Robot = DryRunRobot(cell, out) if dry_run else cell
-            if dry_run:
-                print(
-                    "dry run: the arm reports its joints but never moves; each goal is printed "
-                    "instead, and the calibration and touch test are skipped",
-                    file=out,
-                )
-            episodes, rows = _drive_targets(
-                client, model_id, cell, robot, geometry, targets_base_m, noise_mm, progress, out
-            )
-            report |= _episode_summary(episodes, rows)
-            if dry_run:
-                report |= _no_calibration("dry run: nothing moved") | _no_touches(touches)
-            else:
-                report |= _calibrate(client, model_id, cell, episodes, samples)
-                if report["calibration_id"] is None:
-                    report |= _no_touches(touches)
-                else:
-                    report |= _touch_test(
-                        client, model_id, cell, geometry, report["calibration_id"], touches, seed
-                    )
+        if robot == "sim":
+            report |= {
+                "camera_rotation_deg": rotation_deg.tolist(),
+                "camera_shift_m": shift_m.tolist(),
+                "trained_camera_randomise": geometry.camera_randomise,
+                "placement_inside_trained_range": _inside(rotation_deg, shift_m, geometry.camera_randomise),
+            }
+            cell = open_simulated(
+                camera, hidden, geometry.nominal_camera, geometry.box_centre_m, noise_mm, [seed, 3],
+                geometry.home_joints_rad, vision,
+            )  # fmt: skip
+        else:
+            cell = open_real(camera, robot, vision, ask)
+        try:
+            report |= _session(client, model_id, cell, geometry, targets, seed, noise_mm, touches, samples,
+                               dry_run, progress, out, vision, record)  # fmt: skip
+        finally:
+            cell.close()
         report["wall_s"] = round(time.monotonic() - started, 3)
-        report["episodes"] = rows
         return report
     finally:
         if owned:
             client.close()
+
+
+def _session(
+    client: HandEyeClient,
+    model_id: str,
+    cell: DriveCell,
+    geometry: ModelGeometry,
+    targets: int,
+    seed: int,
+    noise_mm: float,
+    touches: int,
+    samples: SampleMode,
+    dry_run: bool,
+    progress: bool,
+    out: TextIO,
+    vision: VisionOptions,
+    record: Path | None,
+) -> dict[str, Any]:
+    """Tip offsets (a marker camera), the episodes, the calibration and the touches on one cell."""
+    assert cell.robot is not None, "drive's cells all have a robot"
+    counting = CountingRobot(cell.robot)
+    robot: Robot = DryRunRobot(counting, out) if dry_run else counting
+    if dry_run:
+        print(
+            "dry run: the arm reports its joints but never moves; each goal is printed "
+            "instead, and the calibration and touch test are skipped",
+            file=out,
+        )
+    report: dict[str, Any] = {}
+    recorder = None
+    if isinstance(cell.camera, MarkerCamera):
+        report |= _tip_offsets(cell, robot, geometry, vision, dry_run)
+        if record is not None:
+            recorder = DriveRecorder(
+                record, cell.camera.setup, cell.camera.intrinsics, {"model_id": model_id}
+            )
+    try:
+        drawn = geometry.draw_targets(targets, [seed, 1]) if cell.simulated else [None] * targets
+        episodes, rows = _drive_targets(
+            client, model_id, cell, robot, geometry, drawn, noise_mm, progress, out, recorder
+        )
+    finally:
+        if recorder is not None:
+            recorder.close()
+    report |= _episode_summary(episodes, rows, geometry)
+    if recorder is not None:
+        report |= {"recording": str(recorder.path), "recorded_sightings": recorder.sightings}
+    if dry_run:
+        report |= _no_calibration("dry run: nothing moved") | _no_touches(touches)
+    else:
+        report |= _calibrate(client, model_id, cell, episodes, samples)
+        if report["calibration_id"] is None:
+            report |= _no_touches(touches)
+        else:
+            report |= _touch_test(
+                client, model_id, cell, robot, geometry, report["calibration_id"], touches, seed
+            )
+    report["moves"] = counting.moves
+    report["episodes"] = rows
+    return report
+
+
+def _tip_offsets(
+    cell: DriveCell, robot: Robot, geometry: ModelGeometry, vision: VisionOptions, dry_run: bool
+) -> dict[str, Any]:
+    """The needle tip on the tool's markers: from the file, or by a pivot at the box's centre."""
+    assert isinstance(cell.camera, MarkerCamera)
+    camera = cell.camera
+    if vision.tip_offset is not None:
+        offsets = load_tip_offsets(vision.tip_offset)
+        camera.setup = camera.setup.with_tip_offsets(offsets)
+        source, pivot_moves, sigma = str(vision.tip_offset), 0, None
+    elif dry_run:
+        raise ValueError("a dry run cannot find the tip offset (the arm must pivot): give --tip-offset")
+    else:
+        before = getattr(robot, "moves", 0)
+        result = calibrate_tip_offsets(robot, camera, geometry.box_centre_m, geometry.home_joints_rad)
+        offsets = result.fit.tip_offsets_marker_m
+        camera.setup = camera.setup.with_tip_offsets(offsets)
+        source, pivot_moves = "pivot", getattr(robot, "moves", 0) - before
+        sigma = {str(i): s.round(4).tolist() for i, s in result.fit.tip_offset_sigma_mm.items()}
+    truth = cell.true_tip_offsets()
+    errors = (
+        None
+        if truth is None
+        else {str(i): float(np.linalg.norm(o - truth[i]) * 1e3) for i, o in offsets.items()}
+    )
+    return {
+        "tip_offset_source": source,
+        "tip_offset_moves": pivot_moves,
+        "tip_offset_sigma_mm": sigma,
+        "tip_offset_error_mm": errors,
+        "frames_per_sighting": camera.settings.frames,
+    }
 
 
 def _inside(rotation_deg: np.ndarray, shift_m: np.ndarray, randomise: dict[str, float] | None) -> bool:
@@ -264,110 +325,143 @@ def _check_args(
 
 
 def _drive_targets(
-    client,
-    model_id,
-    cell: SimulatedCell,
+    client: HandEyeClient,
+    model_id: str,
+    cell: DriveCell,
     robot: Robot,
     geometry: ModelGeometry,
-    targets_base_m: np.ndarray,
+    targets_base_m: Any,
     noise_mm: float,
     progress: bool,
     out: TextIO,
-):
+    recorder: DriveRecorder | None,
+) -> tuple[list[Episode], list[dict[str, Any]]]:
     from tqdm import tqdm
 
     episodes: list[Episode] = []
     rows: list[dict[str, Any]] = []
-    errors_mm: list[float] = []
-    bar = tqdm(total=len(targets_base_m), unit="target", file=out, disable=not progress, dynamic_ncols=True)
+    n = len(targets_base_m)
+    # A camera with covariances sends them; the point camera its noise, as camera_noise_mm.
+    camera_noise_mm = None if isinstance(cell.camera, SightingCamera) else noise_mm
+    bar = tqdm(total=n, unit="target", file=out, disable=not progress, dynamic_ncols=True)
     try:
         for i, target_base_m in enumerate(targets_base_m):
-            cell.place_target(target_base_m)
+            cell.place(f"target {i + 1} of {n}", target_base_m)
             episode = run_episode(
-                client,
-                model_id,
-                robot,
-                cell,
-                geometry.home_joints_rad,
-                geometry.max_steps,
-                SimulatedCell.tool_offset_m,
-                noise_mm,
-            )
-            true_target_m, true_tip_m = cell.truth()
-            error_mm = float(np.linalg.norm(true_tip_m - true_target_m) * 1e3)
-            row = {
-                "target_base_m": target_base_m.tolist(),
-                "reached": error_mm <= geometry.tolerance_m * 1e3,
-                "error_mm": error_mm,
-                "steps": episode.moves,
-                "done": episode.done,
-                "refused": episode.refused,
-            }
+                client, model_id, robot, cell.camera, geometry.home_joints_rad, geometry.max_steps,
+                kinematics.TOOL_OFFSET_M, camera_noise_mm, recorder, i,
+            )  # fmt: skip
+            row = _row(cell, geometry, target_base_m, episode)
             episodes.append(episode)
             rows.append(row)
-            errors_mm.append(error_mm)
-            reached = sum(r["reached"] for r in rows)
             if progress:
-                bar.write(_target_line(i, len(targets_base_m), row), file=out)
-            bar.set_postfix(
-                reached=f"{reached}/{i + 1}", median_mm=f"{np.median(errors_mm):.2f}", refresh=False
-            )
+                bar.write(_target_line(i, n, row), file=out)
+            reached = [r["reached"] for r in rows if r["reached"] is not None]
+            bar.set_postfix(reached=f"{sum(reached)}/{len(reached)}", refresh=False)
             bar.update()
     finally:
         bar.close()
     return episodes, rows
 
 
+def _row(cell: DriveCell, geometry: ModelGeometry, target_base_m: Any, episode: Episode) -> dict[str, Any]:
+    """One target's line of the report: by the cell's truth where it has one."""
+    truth = cell.truth()
+    error_mm = None if truth is None else float(np.linalg.norm(truth[1] - truth[0]) * 1e3)
+    noise = np.array(episode.noise_mm) if episode.noise_mm else None
+    return {
+        "target_base_m": None if target_base_m is None else np.asarray(target_base_m).tolist(),
+        "reached": None if error_mm is None else error_mm <= geometry.tolerance_m * 1e3,
+        "error_mm": error_mm,
+        "steps": episode.moves,
+        "done": episode.done,
+        "refused": episode.refused,
+        "unseen": episode.unseen,
+        "noise_warning": episode.noise_warning,
+        # median over the episode's sightings: target along, across; tip along, across (mm)
+        "sigma_mm": None if noise is None else np.round(np.median(noise, axis=0), 4).tolist(),
+    }
+
+
 def _target_line(i: int, n: int, row: dict[str, Any]) -> str:
-    line = (
-        f"target {i + 1}/{n}: {'reached' if row['reached'] else 'MISSED '} {row['error_mm']:8.3f} mm "
-        f"in {row['steps']:2d} steps"
-    )
-    if row["done"]:
-        line += ", done"
+    if row["reached"] is None:
+        line = f"target {i + 1}/{n}: {'done' if row['done'] else 'not done'} in {row['steps']:2d} steps"
+    else:
+        line = (
+            f"target {i + 1}/{n}: {'reached' if row['reached'] else 'MISSED '} {row['error_mm']:8.3f} mm "
+            f"in {row['steps']:2d} steps"
+        )
+        if row["done"]:
+            line += ", done"
     if row["refused"]:
         line += f", refused: {row['refused']}"
+    if row["unseen"]:
+        line += f", ended unseen: {row['unseen']}"
     return line
 
 
-def _episode_summary(episodes: list[Episode], rows: list[dict[str, Any]]) -> dict[str, Any]:
-    errors_mm = np.array([r["error_mm"] for r in rows])
+def _episode_summary(
+    episodes: list[Episode], rows: list[dict[str, Any]], geometry: ModelGeometry
+) -> dict[str, Any]:
+    scored = [r for r in rows if r["error_mm"] is not None]
+    errors_mm = np.array([r["error_mm"] for r in scored])
     steps = np.array([r["steps"] for r in rows])
     latency_ms = np.array([t for e in episodes for t in e.act_latency_ms])
-    return {
-        "reached_fraction": float(np.mean([r["reached"] for r in rows])),
-        "median_error_mm": float(np.median(errors_mm)),
-        "p95_error_mm": float(np.percentile(errors_mm, 95)),
-        "max_error_mm": float(errors_mm.max()),
+    sigmas = np.array([r["sigma_mm"] for r in rows if r["sigma_mm"] is not None])
+    warnings = [r["noise_warning"] for r in rows if r["noise_warning"]]
+    summary = {
+        "reached_fraction": float(np.mean([r["reached"] for r in scored])) if scored else None,
+        "median_error_mm": float(np.median(errors_mm)) if scored else None,
+        "p95_error_mm": float(np.percentile(errors_mm, 95)) if scored else None,
+        "max_error_mm": float(errors_mm.max()) if scored else None,
         "mean_steps": float(steps.mean()),
         "max_steps_taken": int(steps.max()),
         "done_fraction": float(np.mean([r["done"] for r in rows])),
         # The service's promise: done means within the tolerance by the truth. Counted, not assumed.
-        "done_but_missed": int(sum(r["done"] and not r["reached"] for r in rows)),
+        "done_but_missed": int(sum(r["done"] and r["reached"] is False for r in rows)) if scored else None,
         "refused_episodes": int(sum(r["refused"] is not None for r in rows)),
+        "unseen_episodes": int(sum(r["unseen"] is not None for r in rows)),
         "act_calls": int(len(latency_ms)),
         "act_latency_ms_p50": float(np.median(latency_ms)) if len(latency_ms) else None,
         "act_latency_ms_p95": float(np.percentile(latency_ms, 95)) if len(latency_ms) else None,
+        "noise_warning": warnings[0] if warnings else None,
     }
+    if len(sigmas):
+        median = np.median(sigmas, axis=0)
+        summary["vision_sigma_mm"] = {
+            "target_along": float(median[0]),
+            "target_across": float(median[1]),
+            "tip_along": float(median[2]),
+            "tip_across": float(median[3]),
+        }
+    return summary
 
 
 def _calibrate(
-    client: HandEyeClient, model_id: str, cell: SimulatedCell, episodes: list[Episode], mode: SampleMode
+    client: HandEyeClient, model_id: str, cell: DriveCell, episodes: list[Episode], mode: SampleMode
 ) -> dict[str, Any]:
-    """POST the samples, score the answer against the cell's true camera. A 422 (e.g. a 1-D model,
-    whose tips lie on a line) is reported in ``calibration_error``; other failures are raised."""
-    chosen = [s for e in episodes for s in e.samples] if mode == "all" else [e.samples[-1] for e in episodes]
+    """POST the samples, score the answer against the cell's true camera (a simulation). A 422
+    (e.g. a 1-D model, whose tips lie on a line) is reported in ``calibration_error``; other
+    failures are raised."""
+    chosen = (
+        [s for e in episodes for s in e.samples]
+        if mode == "all"
+        else [e.samples[-1] for e in episodes if e.samples]
+    )
     try:
-        answer = client.calibrate(chosen, model_id=model_id, tool_offset_m=SimulatedCell.tool_offset_m)
+        answer = client.calibrate(chosen, model_id=model_id, tool_offset_m=kinematics.TOOL_OFFSET_M)
     except ServiceError as exc:
         if exc.status != 422:
             raise
         return _no_calibration(str(exc)) | {"samples_sent": len(chosen)}
-    rotation_error_deg, translation_error_mm = pose_errors(
-        np.asarray(answer["T_base_cam"], float), cell.camera_pose().T_base_cam
-    )
     rotation_sigma_deg = answer.get("rotation_sigma_deg")
     translation_sigma_mm = answer.get("translation_sigma_mm")
+    true_camera = cell.true_camera()
+    rotation_error_deg = translation_error_mm = None
+    if true_camera is not None:
+        rotation_error_deg, translation_error_mm = pose_errors(
+            np.asarray(answer["T_base_cam"], float), true_camera.T_base_cam
+        )
     return {
         "calibration_id": answer["id"],
         "calibration_error": None,
@@ -375,6 +469,7 @@ def _calibrate(
         "n_samples": answer.get("n_samples"),
         "n_inliers": answer.get("n_inliers"),
         "residual_rms_mm": answer.get("residual_rms_mm"),
+        "calibration_weighted": all(s.tip_cov_cam_mm2 is not None for s in chosen),
         "rotation_error_deg": rotation_error_deg,
         "translation_error_mm": translation_error_mm,
         "rotation_sigma_deg": rotation_sigma_deg,
@@ -385,8 +480,8 @@ def _calibrate(
     }
 
 
-def _within(error: float, sigma: float | None, k: float = 3.0) -> bool | None:
-    return None if sigma is None else bool(error <= k * sigma)
+def _within(error: float | None, sigma: float | None, k: float = 3.0) -> bool | None:
+    return None if sigma is None or error is None else bool(error <= k * sigma)
 
 
 def _no_calibration(reason: str) -> dict[str, Any]:
@@ -396,6 +491,7 @@ def _no_calibration(reason: str) -> dict[str, Any]:
         "n_samples",
         "n_inliers",
         "residual_rms_mm",
+        "calibration_weighted",
         "rotation_error_deg",
         "translation_error_mm",
         "rotation_sigma_deg",
@@ -409,39 +505,56 @@ def _no_calibration(reason: str) -> dict[str, Any]:
 def _touch_test(
     client: HandEyeClient,
     model_id: str,
-    cell: SimulatedCell,
+    cell: DriveCell,
+    robot: Robot,
     geometry: ModelGeometry,
     calibration_id: str,
     touches: int,
     seed: int,
 ) -> dict[str, Any]:
     """New targets, each seen by the camera from home, mapped through the stored calibration by
-    ``/predict?mode=transform`` and moved to in one movej; the error is the cell's truth. A target
-    the service refuses (422 on ``target``: outside the box or out of reach through this
-    calibration) counts as unreachable."""
-    targets_base_m = geometry.draw_targets(touches, [seed, 2])
+    ``/predict?mode=transform`` and moved to in one movej; the error is the cell's truth, and the
+    seen distance after the move what the camera says of it. A target the service refuses (422 on
+    ``target``: outside the box or out of reach through this calibration) counts as unreachable;
+    one the camera cannot see is skipped and counted."""
+    drawn = geometry.draw_targets(touches, [seed, 2]) if cell.simulated else [None] * touches
     errors_mm: list[float] = []
-    for target_base_m in targets_base_m:
-        cell.place_target(target_base_m)
-        cell.movej(geometry.home_joints_rad)
-        target_cam_m, _ = cell.see()
+    seen_mm: list[float] = []
+    unreachable = unseen = 0
+    for i, target_base_m in enumerate(drawn):
+        cell.place(f"touch target {i + 1} of {touches}", target_base_m)
+        robot.movej(geometry.home_joints_rad, long_move=True)
+        try:
+            target_cam_m, _ = cell.camera.see()
+        except NotSeen:
+            unseen += 1
+            continue
         try:
             answer = client.predict_transform(model_id, target_cam_m, calibration_id)
         except ServiceError as exc:
             # Only a refused target is a miss of the calibration; any other 422 is a bad request.
             if exc.status != 422 or {f for f, _ in exc.fields} != {"target"}:
                 raise
+            unreachable += 1
             continue
-        cell.movej(np.asarray(answer["joint_goals_rad"], float))
-        true_target_m, true_tip_m = cell.truth()
-        errors_mm.append(float(np.linalg.norm(true_tip_m - true_target_m) * 1e3))
+        robot.movej(np.asarray(answer["joint_goals_rad"], float), long_move=True)
+        truth = cell.truth()
+        if truth is not None:
+            errors_mm.append(float(np.linalg.norm(truth[1] - truth[0]) * 1e3))
+        try:
+            after_target_m, after_tip_m = cell.camera.see()
+            seen_mm.append(float(np.linalg.norm(after_target_m - after_tip_m) * 1e3))
+        except NotSeen:  # the tool on the target may hide it: the truth (if any) still scores the touch
+            pass
     errors = np.array(errors_mm)
     return {
         "touches": touches,
-        "touches_unreachable": touches - len(errors),
+        "touches_unreachable": unreachable,
+        "touches_unseen": unseen,
         "touch_median_error_mm": float(np.median(errors)) if len(errors) else None,
         "touch_p95_error_mm": float(np.percentile(errors, 95)) if len(errors) else None,
         "touch_max_error_mm": float(errors.max()) if len(errors) else None,
+        "touch_seen_median_mm": float(np.median(seen_mm)) if seen_mm else None,
     }
 
 
@@ -449,7 +562,9 @@ def _no_touches(touches: int) -> dict[str, Any]:
     return {
         "touches": touches,
         "touches_unreachable": None,
+        "touches_unseen": None,
         "touch_median_error_mm": None,
         "touch_p95_error_mm": None,
         "touch_max_error_mm": None,
+        "touch_seen_median_mm": None,
     }

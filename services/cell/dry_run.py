@@ -28,7 +28,7 @@ class DryRunRobot:
     def joints_rad(self) -> np.ndarray:
         return self._robot.joints_rad()
 
-    def movej(self, q_rad: np.ndarray) -> None:
+    def movej(self, q_rad: np.ndarray, *, long_move: bool = False) -> None:
         q = np.asarray(q_rad, dtype=float)
         self.goals_rad.append(q.copy())
         now = np.asarray(self._robot.joints_rad(), dtype=float)

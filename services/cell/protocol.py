@@ -17,6 +17,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from services.vision.sighting import NotSeen, Sighting
+
+__all__ = ["Camera", "NotSeen", "Robot", "SightingCamera"]
+
 
 @runtime_checkable
 class Robot(Protocol):
@@ -31,13 +35,16 @@ class Robot(Protocol):
       motion finished and the joints at rest), so the next sighting and joint reading describe one
       pose at rest. It must refuse (raise) rather than move somewhere other than asked, and it
       must enforce the cell's own speed limits: the service's goals are positions, not speeds.
+      ``long_move`` marks a move the client planned beyond one policy step (back home, a touch
+      through a calibration): a robot that refuses large single steps
+      (:class:`services.cell.ur_rtde.URRTDERobot`'s 0.5 rad rule) lets those through.
     """
 
     def joints_rad(self) -> np.ndarray:
         """The actual joint angles (6,), radians, UR controller convention."""
         ...
 
-    def movej(self, q_rad: np.ndarray) -> None:
+    def movej(self, q_rad: np.ndarray, *, long_move: bool = False) -> None:
         """Move to joint goals ``q_rad`` (6,), radians, and block until the arm is at rest there."""
         ...
 
@@ -48,10 +55,22 @@ class Camera(Protocol):
 
     A real implementation must guarantee that ``see`` reports both points from one image (or one
     synchronised measurement) taken after the arm has settled, in metres, in the camera frame with
-    OpenCV's axes. It must raise when it cannot see one of them (occluded, out of view) instead of
-    reporting a stale point: the policy treats what it is given as the truth of this instant.
+    OpenCV's axes. It must raise :class:`NotSeen` when it cannot see one of them (occluded, out of
+    view) instead of reporting a stale point: the policy treats what it is given as the truth of
+    this instant.
     """
 
     def see(self) -> tuple[np.ndarray, np.ndarray]:
         """``(target_cam_m (3,), tip_cam_m (3,))``: the target and the needle tip as seen now."""
+        ...
+
+
+@runtime_checkable
+class SightingCamera(Camera, Protocol):
+    """A camera that also says how well it saw: each point with its covariance, from frames it
+    took for this sighting (:class:`services.cell.cameras.MarkerCamera` is one). ``handeye drive``
+    sends those covariances with every step and calibration sample."""
+
+    def sight(self) -> Sighting:
+        """Both points, their covariances and the frames they came from; raises NotSeen."""
         ...

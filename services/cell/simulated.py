@@ -12,6 +12,14 @@ Three sim-only calls stand for what the real world does by hand or cannot do at 
 ``place_target`` (someone puts the target down), ``truth`` (the true target and tip, for scoring)
 and ``camera_pose`` (the true camera, for scoring a calibration only).
 
+With ``render`` the cell also has a camera that takes pictures: the arm carries marker plates and
+the target sits among its own (:mod:`services.cell.scene`), ``grab_image`` renders what the
+hidden camera sees (MuJoCo offscreen, ``MUJOCO_GL=egl`` where there is no display), and
+:class:`RenderedSource` hands those frames to the vision code as any camera's would be: pixels
+are all that cross. The rig's secrets (where the plates sit on the flange, so the needle tip's
+offset on them) stay in the child with the camera pose; ``tip_offsets`` returns them for scoring a
+pivot calibration only.
+
 Why a separate process: the truth is out of the client's reach by construction (a bug cannot leak
 it into a request), and the client pays the same serialisation and waiting a real controller costs.
 The child is started with ``spawn``, so it shares no MuJoCo or torch state with the parent.
@@ -33,9 +41,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from services.cell.scene import (
+    CameraRenderer,
+    MarkerRig,
+    RenderSettings,
+    mujoco_camera_quaternion,
+    rendered_model,
+)
 from services.robot import kinematics, workspace
 from services.robot.sim import MAX_STEPS, UR10Sim
 from services.task.camera import CameraPose
+from services.vision.intrinsics import Intrinsics
+from services.vision.setup import MarkerSetup
 
 # One move_to gives up after 4 s of simulated time; a movej keeps the goal and calls it again, up
 # to this many times (64 s), before it reports the arm did not settle (a goal the servos cannot
@@ -49,7 +66,20 @@ _CALL_TIMEOUT_S = 120.0
 _POLL_S = 0.2
 
 # The calls the child answers; anything else is refused there.
-_METHODS = frozenset({"joints_rad", "movej", "see", "place_target", "truth", "camera_pose", "pid"})
+_METHODS = frozenset(
+    {
+        "joints_rad",
+        "movej",
+        "see",
+        "place_target",
+        "truth",
+        "camera_pose",
+        "pid",
+        "grab_image",
+        "marker_setup",
+        "tip_offsets",
+    }
+)
 
 
 class CellError(RuntimeError):
@@ -69,6 +99,8 @@ class CellConfig:
     noise_mm: float
     seed: int | Sequence[int]
     q_start_rad: np.ndarray
+    rig: MarkerRig | None = None
+    render: RenderSettings | None = None
 
 
 class _Cell:
@@ -82,7 +114,19 @@ class _Cell:
         # The camera's own random stream: the same seed gives the same noise on every run.
         self._rng = np.random.default_rng(config.seed)
         self._target_base_m: np.ndarray | None = None
-        self._sim = UR10Sim()
+        self._rig = config.rig
+        self._renderer: CameraRenderer | None = None
+        if config.render is not None and config.rig is not None:
+            model = rendered_model(config.rig, config.render)
+            self._sim = UR10Sim(model)
+            self._renderer = CameraRenderer(model, config.render)
+            self._sim.set_camera_pose(config.camera.position_m, mujoco_camera_quaternion(config.camera))
+        else:
+            self._sim = UR10Sim()
+        self._image_noise = 0.0 if config.render is None else config.render.image_noise
+        # The last render, kept until the arm or the target moves: frames of a still scene differ
+        # by the sensor's noise only.
+        self._image: np.ndarray | None = None
         self._sim.reset(_joint_vector(config.q_start_rad, "q_start_rad"))
 
     def pid(self) -> int:
@@ -95,6 +139,7 @@ class _Cell:
         """Drive the servos to ``q_rad`` and return once they have settled (every joint within
         1.2e-5 rad of its goal and at rest, which keeps the tip within 0.05 mm of fk(q))."""
         q_goal = _joint_vector(q_rad, "q_rad")
+        self._image = None
         for _ in range(_MAX_MOVE_CALLS):
             # move_to returns MAX_STEPS or more only when it gave up before the arm settled.
             if self._sim.move_to(q_goal) < MAX_STEPS:
@@ -122,7 +167,34 @@ class _Cell:
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValueError(f"p_base_m must be 3 finite numbers (base frame, m), got {p.tolist()}")
         self._target_base_m = p.copy()
-        self._sim.set_target_marker(p)
+        self._image = None
+        if self._rig is None:
+            self._sim.set_target_marker(p)
+        else:
+            self._sim.set_target_marker(*self._rig.target_pose(p))
+
+    def grab_image(self) -> np.ndarray:
+        """One frame of the hidden camera: the scene as it is now, with fresh sensor noise."""
+        if self._renderer is None:
+            raise RuntimeError("this cell has no rendered camera (start it with render=RenderSettings(...))")
+        if self._image is None:
+            self._image = self._renderer.render(self._sim.data)
+        if self._image_noise <= 0:
+            return self._image.copy()
+        noisy = self._image + self._rng.normal(0.0, self._image_noise, self._image.shape)
+        return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+    def marker_setup(self) -> MarkerSetup:
+        """What a user knows of the markers: ids, sizes, the target point on its markers."""
+        if self._rig is None:
+            raise RuntimeError("this cell has no marker rig")
+        return self._rig.setup
+
+    def tip_offsets(self) -> dict[int, np.ndarray]:
+        """The needle tip in each tool marker's frame, by id: for scoring a pivot calibration."""
+        if self._rig is None:
+            raise RuntimeError("this cell has no marker rig")
+        return self._rig.tip_offsets_marker_m
 
     def truth(self) -> tuple[np.ndarray, np.ndarray]:
         """``(target_base_m, tip_base_m)``: where they really are, for scoring only."""
@@ -194,9 +266,17 @@ class SimulatedCell:
         noise_mm: float = 0.0,
         seed: int | Sequence[int] = 0,
         q_start_rad: ArrayLike | None = None,
+        rig: MarkerRig | None = None,
+        render: RenderSettings | None = None,
     ):
         q_start = workspace.HOME_BRANCH_SEED_RAD if q_start_rad is None else q_start_rad
-        config = CellConfig(camera, float(noise_mm), seed, np.asarray(q_start, dtype=float))
+        if (rig is None) != (render is None):
+            raise ValueError("a rendered camera needs both a marker rig and render settings")
+        if render is not None:
+            # Offscreen rendering on the CPU when there is no display; the child inherits it.
+            os.environ.setdefault("MUJOCO_GL", "egl")
+        self.render = render
+        config = CellConfig(camera, float(noise_mm), seed, np.asarray(q_start, dtype=float), rig, render)
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
         self._process = ctx.Process(
@@ -217,7 +297,8 @@ class SimulatedCell:
     def joints_rad(self) -> np.ndarray:
         return self._call("joints_rad")
 
-    def movej(self, q_rad: ArrayLike) -> None:
+    def movej(self, q_rad: ArrayLike, *, long_move: bool = False) -> None:
+        """The servos take any goal within the limits: a long move is a move like any other."""
         self._call("movej", np.asarray(q_rad, dtype=float))
 
     # -- Camera -----------------------------------------------------------------------------------
@@ -238,6 +319,20 @@ class SimulatedCell:
     def camera_pose(self) -> CameraPose:
         """The true camera pose: for scoring a calibration only."""
         return self._call("camera_pose")
+
+    # -- the rendered camera ----------------------------------------------------------------------
+
+    def grab_image(self) -> np.ndarray:
+        """One BGR frame of the hidden camera (a cell started with ``render``)."""
+        return self._call("grab_image")
+
+    def marker_setup(self) -> MarkerSetup:
+        """The markers as a user knows them: ids, sizes, the target point's offsets."""
+        return self._call("marker_setup")
+
+    def tip_offsets(self) -> dict[int, np.ndarray]:
+        """The needle tip in each tool marker's frame: for scoring a pivot calibration only."""
+        return self._call("tip_offsets")
 
     @property
     def pid(self) -> int:
@@ -311,3 +406,25 @@ class SimulatedCell:
             f"the simulated cell's process (pid {self._process.pid}) exited with code "
             f"{self._process.exitcode} during {what}{hint}"
         )
+
+
+class RenderedSource:
+    """The rendered cell's camera as a :class:`~services.vision.frames.FrameSource`: frames from
+    the cell's process, and the renderer's exact intrinsics (an intrinsics calibration from its
+    ChArUco images estimates the same, see ``benchmarks/bench_vision.py``)."""
+
+    def __init__(self, cell: SimulatedCell):
+        if cell.render is None:
+            raise ValueError("the simulated cell has no rendered camera: start it with rig and render")
+        self._cell = cell
+        self._intrinsics = cell.render.intrinsics
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._intrinsics
+
+    def grab(self) -> np.ndarray:
+        return self._cell.grab_image()
+
+    def close(self) -> None:
+        """The frames belong to the cell, which closes on its own."""

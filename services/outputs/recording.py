@@ -14,10 +14,11 @@ after another with a gap of one step.
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Any
+from typing import Any, BinaryIO
 
 from mcap.writer import Writer
 
@@ -178,6 +179,16 @@ SCENE_UPDATE_SCHEMA = _object(
     },
     "An update to the entities displayed in a 3D scene",
 )
+COMPRESSED_IMAGE_SCHEMA = _object(
+    "foxglove.CompressedImage",
+    {
+        "timestamp": _TIME,
+        "frame_id": _STRING,
+        "data": {"type": "string", "contentEncoding": "base64"},
+        "format": _STRING,
+    },
+    "A compressed image",
+)
 STEP_SCHEMA = _object(
     "handeye.Step",
     {
@@ -226,7 +237,8 @@ def _xyzw(quaternion_wxyz) -> dict[str, float]:
     return {"x": x, "y": y, "z": z, "w": w}
 
 
-def _transform(t_ns: int, parent: str, child: str, p, quaternion_wxyz) -> dict[str, Any]:
+def frame_transform(t_ns: int, parent: str, child: str, p, quaternion_wxyz) -> dict[str, Any]:
+    """A ``foxglove.FrameTransform`` message: ``child`` in ``parent`` at time ``t_ns``."""
     return {
         "timestamp": _time(t_ns),
         "parent_frame_id": parent,
@@ -259,7 +271,7 @@ def _state_messages(t_ns: int, joints_rad, tip_base_m, target_base_m) -> Iterabl
     T_base_flange = flange_pose(joints_rad)
     yield (
         "/tf",
-        _transform(
+        frame_transform(
             t_ns, BASE_FRAME, FLANGE_FRAME, T_base_flange[:3, 3], quaternion_from_R(T_base_flange[:3, :3])
         ),
     )
@@ -277,11 +289,13 @@ def _state_messages(t_ns: int, joints_rad, tip_base_m, target_base_m) -> Iterabl
 
 def _episode_messages(index: int, episode: Mapping[str, Any], camera: CameraPose, t0_ns: int, step_ns: int):
     identity = (1.0, 0.0, 0.0, 0.0)
-    yield t0_ns, "/tf", _transform(t0_ns, FLANGE_FRAME, TIP_FRAME, TOOL_OFFSET_M, identity)
+    yield t0_ns, "/tf", frame_transform(t0_ns, FLANGE_FRAME, TIP_FRAME, TOOL_OFFSET_M, identity)
     yield (
         t0_ns,
         "/tf",
-        _transform(t0_ns, BASE_FRAME, CAMERA_FRAME, camera.position_m, quaternion_from_R(camera.R_base_cam)),
+        frame_transform(
+            t0_ns, BASE_FRAME, CAMERA_FRAME, camera.position_m, quaternion_from_R(camera.R_base_cam)
+        ),
     )
     start = episode["start"]
     for topic, msg in _state_messages(
@@ -324,35 +338,60 @@ def _episode_messages(index: int, episode: Mapping[str, Any], camera: CameraPose
     )
 
 
+def compressed_image(t_ns: int, frame_id: str, data: bytes, format: str) -> dict[str, Any]:
+    """A ``foxglove.CompressedImage`` message (the JSON encoding carries the bytes in base64)."""
+    return {
+        "timestamp": _time(t_ns),
+        "frame_id": frame_id,
+        "data": base64.b64encode(data).decode(),
+        "format": format,
+    }
+
+
+class McapLog:
+    """An MCAP file written as it goes: one JSON channel per topic, each with its JSON schema."""
+
+    def __init__(self, stream: BinaryIO, topics: Mapping[str, dict[str, Any]], metadata: Mapping[str, Any]):
+        self._writer = Writer(stream)
+        self._writer.start(profile="", library="handeye-rl")
+        self._channels = {}
+        for topic, schema in topics.items():
+            schema_id = self._writer.register_schema(
+                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+            )
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=schema_id
+            )
+        self._writer.add_metadata("handeye", {k: str(v) for k, v in metadata.items()})
+        self._sequence = 0
+
+    def add(self, topic: str, t_ns: int, message: Mapping[str, Any]) -> None:
+        self._writer.add_message(
+            channel_id=self._channels[topic],
+            log_time=t_ns,
+            publish_time=t_ns,
+            data=json.dumps(message, default=json_default).encode(),
+            sequence=self._sequence,
+        )
+        self._sequence += 1
+
+    def finish(self) -> None:
+        self._writer.finish()
+
+
 def write_recording(
     episodes: Sequence[Mapping[str, Any]], camera: CameraPose, metadata: dict[str, str]
 ) -> bytes:
     """MCAP bytes for episodes from :func:`services.learning.evaluation.run_episodes` with a ``trace``."""
     buffer = io.BytesIO()
-    writer = Writer(buffer)
-    writer.start(profile="", library="handeye-rl")
-    channels = {}
-    for topic, schema in TOPICS.items():
-        schema_id = writer.register_schema(
-            name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-        )
-        channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
-    writer.add_metadata("handeye", {k: str(v) for k, v in metadata.items()})
+    log = McapLog(buffer, TOPICS, metadata)
     step_ns = int(STEP_S * 1e9)
     t0_ns = 0
-    sequence = 0
     for index, episode in enumerate(episodes):
         if episode.get("trace") is None:
             raise ValueError(f"episode {index} has no trace: run_episodes(..., keep_steps=N) keeps it")
         for t_ns, topic, msg in _episode_messages(index, episode, camera, t0_ns, step_ns):
-            writer.add_message(
-                channel_id=channels[topic],
-                log_time=t_ns,
-                publish_time=t_ns,
-                data=json.dumps(msg, default=json_default).encode(),
-                sequence=sequence,
-            )
-            sequence += 1
+            log.add(topic, t_ns, msg)
         t0_ns += (len(episode["trace"]) + 2) * step_ns
-    writer.finish()
+    log.finish()
     return buffer.getvalue()

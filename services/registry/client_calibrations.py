@@ -12,6 +12,10 @@ from sqlalchemy.orm import Session, undefer
 
 from services.registry.tables import Calibration
 
+# The fit record's keys that follow from the stored samples and fit: derived when a record is read
+# (api.schemas.CalibrationRecordOut.from_row), not stored.
+_DERIVED = ("rotation_sigma_model_deg", "translation_sigma_model_mm")
+
 
 def create_calibration(
     session: Session,
@@ -20,8 +24,12 @@ def create_calibration(
     tool_offset_m: list[float],
     model_id: str | None,
 ) -> Calibration:
-    """A new row from :func:`services.calibration.fit.fit_samples`'s record and the samples it fitted."""
-    calibration = Calibration(model_id=model_id, tool_offset_m=list(tool_offset_m), samples=samples, **fit)
+    """A new row from :func:`services.calibration.fit.fit_samples`'s record and the samples it fitted
+    (but the record's covariance sigmas, which follow from them)."""
+    columns = {k: v for k, v in fit.items() if k not in _DERIVED}
+    calibration = Calibration(
+        model_id=model_id, tool_offset_m=list(tool_offset_m), samples=samples, **columns
+    )
     session.add(calibration)
     session.flush()
     return calibration

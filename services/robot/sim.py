@@ -1,5 +1,6 @@
 """MuJoCo simulation of the UR10 with its needle, in the UR DH base frame (the model's world)."""
 
+import copy
 import functools
 from collections.abc import Callable
 from pathlib import Path
@@ -42,13 +43,17 @@ def compiled_model() -> mujoco.MjModel:
 SETTLING_SUBSTEPS = 2
 
 
+def settling_model(model: mujoco.MjModel) -> mujoco.MjModel:
+    """The same model at a finer time step, for moves caught in a limit cycle; the same sizes,
+    so it steps any MjData of ``model``."""
+    fine = copy.deepcopy(model)
+    fine.opt.timestep /= SETTLING_SUBSTEPS
+    return fine
+
+
 @functools.cache
 def _settling_model() -> mujoco.MjModel:
-    """The same model at a finer time step, for moves caught in a limit cycle; the same sizes,
-    so it steps any UR10Sim's MjData."""
-    model = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
-    model.opt.timestep /= SETTLING_SUBSTEPS
-    return model
+    return settling_model(compiled_model())
 
 
 def _at_rest(q_rad: list[float], q_goal_rad: list[float], qvel_rad_s: list[float]) -> bool:
@@ -60,10 +65,15 @@ def _at_rest(q_rad: list[float], q_goal_rad: list[float], qvel_rad_s: list[float
 
 
 class UR10Sim:
-    """One UR10 state (MjData) on the shared model. All positions are in the base frame."""
+    """One UR10 state (MjData) on the shared model. All positions are in the base frame.
 
-    def __init__(self) -> None:
-        self.model = compiled_model()
+    ``model`` replaces the shared one with a model of the same arm that carries more to look at
+    (the rendered cell's marker plates: visual geoms on bodies with explicit inertials, so the
+    dynamics are the same); it needs its own settling twin (:func:`settling_model`)."""
+
+    def __init__(self, model: mujoco.MjModel | None = None) -> None:
+        self.model = compiled_model() if model is None else model
+        self._settling = _settling_model() if model is None else settling_model(model)
         self.data = mujoco.MjData(self.model)
         self._tip_site = self.model.site("tip").id
         self._target_mocap = self.model.body("target").mocapid[0]
@@ -88,7 +98,7 @@ class UR10Sim:
             if _at_rest(d.qpos.tolist(), goal, d.qvel.tolist()):
                 break
             if steps >= SETTLE_FALLBACK_STEPS and substeps == 1:
-                m, substeps = _settling_model(), SETTLING_SUBSTEPS
+                m, substeps = self._settling, SETTLING_SUBSTEPS
             mujoco.mj_step(m, d, nstep=STEPS_PER_CHECK * substeps)
             steps += STEPS_PER_CHECK
         # mj_step leaves site positions one step behind qpos: bring them up to date.
@@ -117,8 +127,12 @@ class UR10Sim:
     def joints_rad(self) -> np.ndarray:
         return self.data.qpos.copy()
 
-    def set_target_marker(self, p_base_m: ArrayLike) -> None:
+    def set_target_marker(self, p_base_m: ArrayLike, quaternion_wxyz: ArrayLike | None = None) -> None:
+        """The target body at ``p_base_m``, turned by ``quaternion_wxyz`` (a rendered cell's target
+        marker faces its camera; the default target is a sphere, whose turn nobody sees)."""
         self.data.mocap_pos[self._target_mocap] = p_base_m
+        if quaternion_wxyz is not None:
+            self.data.mocap_quat[self._target_mocap] = quaternion_wxyz
         # Mocap poses reach the body and site frames (and a renderer) only through kinematics.
         mujoco.mj_kinematics(self.model, self.data)
 

@@ -9,15 +9,42 @@ them (:func:`services.task.env.observation`, the spec's action function, the IK 
 current joints), so a policy behaves identically in the simulator and on the robot; the endpoint
 is stateless and the client carries ``prev_action`` from one answer to the next.
 
-When to stop (``done``). The camera measures both points with noise, so the seen distance is the
-true one plus noise. The step is done when the seen distance is within the tolerance less a
-margin, ``z * sqrt(2) * sigma``: ``sigma`` is the camera's noise per axis on one seen point, the
-error is the difference of two seen points (hence ``sqrt(2)``), and ``z`` is the one-sided normal
-quantile of ``DONE_CONFIDENCE``. Near the tolerance the seen distance differs from the true one
-mostly by the noise along the error's direction, a normal variable of std ``sqrt(2) * sigma``
-(the noise across it only lengthens the seen distance). So one check of a tip whose true distance
-is at the tolerance says done with probability at most ``1 - DONE_CONFIDENCE``, and less the
-farther out it is; a tip that lingers just outside for several steps gets that chance at each.
+When to stop (``done``). The camera sees each point with Gaussian noise, of covariance
+``Sigma`` (camera frame, mm^2): ``target_cov_cam_mm2`` / ``tip_cov_cam_mm2`` when the cell sends
+them, else ``sigma^2 I`` with ``sigma`` the scalar ``camera_noise_mm`` (or the model's training
+noise). The seen error ``e = target - tip`` is then the true error plus a noise ``n`` of covariance
+``S = Sigma_target + Sigma_tip`` (two independent sightings). ``done`` must be wrong (the true
+distance beyond the tolerance) in at most ``1 - DONE_CONFIDENCE`` of the checks, whatever the true
+error is; ``z`` is the one-sided normal quantile of ``DONE_CONFIDENCE``.
+
+Take a true error at distance ``r >= tolerance`` in direction ``a``. Its seen length along ``a``,
+``a.e = r + a.n``, is normal with std ``sigma_a = sqrt(a^T S a)``, and the noise across ``a`` only
+lengthens the seen distance (``|e| >= a.e``). So a rule that says done only when
+``a.e <= tolerance - z sigma_a`` is wrong with probability ``P(a.n <= tolerance - r - z sigma_a) <=
+1 - DONE_CONFIDENCE``: near the tolerance it is the noise along the error that matters. The true
+direction is unknown, so this must hold for every ``a`` at once: done when ``max_a (a.e + z
+sigma_a) <= tolerance``. That maximum is the farthest point from the origin of the ellipsoid
+``e + {v : v^T S^-1 v <= z^2}`` (``a.e + z sigma_a`` is the ellipsoid's support function), so
+
+    done  <=>  the z-ellipsoid of S around the seen error lies inside the tolerance ball
+          <=>  |e| <= done_threshold = tolerance - margin(e),   margin = farthest(e) - |e|.
+
+With isotropic noise (``S = 2 sigma^2 I``, the scalar form) the ellipsoid is a ball and the margin is
+``z sqrt(2) sigma`` in every direction: the rule is exactly ``|e| <= tolerance - z sqrt(2) sigma``.
+With a covariance the margin is at least ``z sigma_u``, ``sigma_u = sqrt(u^T S u)`` the noise along
+the seen error ``u = e / |e|`` (the farthest point lies at least ``z sigma_u`` beyond ``e`` along
+``u``), exactly that when ``u`` is the noisiest axis, and more elsewhere: noise that is large along
+one axis also turns the seen error. With 0.7 mm along the optical axis and 0.02 mm across on each
+point and a 5 mm tolerance, a margin of ``z sigma_u`` alone says done for 10.6 % of the sightings of
+a tip at the tolerance whose error points 15 to 20 deg out of the image plane (the depth noise that
+cancels the error's depth leaves a seen error across the axis, where ``sigma_u`` is 0.03 mm); the
+ellipsoid keeps every direction at 1 % (``tests/test_anisotropic_noise.py``). The smallest margin
+of any seen error is ``z sqrt(lambda_max(S))`` (at e = 0, where the ellipsoid is centred): when it
+is the whole tolerance no sighting with that noise can be done: refused when the scalar
+``camera_noise_mm`` carries it (the camera's declared noise: every sighting would be the same),
+answered not done, with the reason in ``noise_warning``, when a sighting's covariance does (the next
+sighting, from nearer or seeing more of the markers, may be precise enough). A tip that lingers
+just outside the tolerance for several steps gets the 1 % chance at each check.
 
 Frames: ``_cam`` camera frame (OpenCV axes), ``_base`` the UR base frame; metres and radians.
 """
@@ -37,6 +64,16 @@ from services.task.env import clip_action, observation
 # One check of a tip truly at the tolerance says done with probability 1 - DONE_CONFIDENCE at most.
 DONE_CONFIDENCE = 0.99
 _DONE_Z = float(norm.ppf(DONE_CONFIDENCE))
+# Eigenvalues of S this close to the largest count as equal to it (the isotropic case is exact).
+_SAME_EIGENVALUE = 1e-9
+# Newton on the secular equation converges in at most 8 steps from its lower bound (measured on
+# random covariances over 8 orders of magnitude); it stops when a step changes nothing.
+_MAX_NEWTON_STEPS = 50
+# The answer warns when the noise sent is this many times the training noise, and this much more
+# (mm): a policy reacts to the whole seen error, and noise well beyond what it saw in training
+# makes its moves erratic even though done stays safe (it allows for the noise sent).
+NOISE_WARNING_FACTOR = 1.5
+NOISE_WARNING_MIN_EXCESS_MM = 0.1
 # The tip may stand this far outside the trained box: the policy's goals are clipped to the box
 # and the arm settles within 0.05 mm of them, so a tip farther out is a robot that is not where
 # this model's episodes run (another tool, another model, or an arm moved by hand).
@@ -71,12 +108,61 @@ class Measurement:
     prev_action: np.ndarray | None  # the previous answer's action; None at an episode's start
     tool_offset_m: np.ndarray | None = None  # None: the model's needle
     camera_noise_mm: float | None = None  # None: the noise the model was trained with
+    # 3x3 covariances of each seen point (camera frame, mm^2, validated symmetric PSD by the API);
+    # None: camera_noise_mm (or the training noise) on each axis of that point.
+    target_cov_cam_mm2: np.ndarray | None = None
+    tip_cov_cam_mm2: np.ndarray | None = None
 
 
 def done_threshold_m(tolerance_m: float, camera_noise_mm: float) -> float:
     """The seen distance at or below which the tip is within ``tolerance_m`` by the truth with
-    probability ``DONE_CONFIDENCE`` (module docstring)."""
+    probability ``DONE_CONFIDENCE``, for ``camera_noise_mm`` on each axis of both points: the
+    same in every direction (module docstring; with covariances see farthest_seen_distance_mm)."""
     return tolerance_m - _DONE_Z * math.sqrt(2.0) * camera_noise_mm / 1000.0
+
+
+def farthest_seen_distance_mm(e_mm: np.ndarray, S_mm2: np.ndarray, z: float = _DONE_Z) -> np.ndarray:
+    """``max |e + v|`` over the ellipsoid ``v^T S^-1 v <= z^2``, for each row of ``e_mm`` (N, 3), or
+    for one error (3,) as a 0-d array (module docstring: done when it is within the tolerance).
+
+    In the eigenbasis of ``z^2 S`` (eigenvalues ``l_k``, the error's components ``c_k``), the
+    farthest point is ``x_k = c_k mu / (mu - l_k)`` with ``mu = l_top + s`` and ``s > 0`` the root of
+    ``w2(s) = sum_k l_k c_k^2 / (s + l_top - l_k)^2 = 1`` (the trust-region secular equation). Newton
+    on ``1 / sqrt(w2) - 1``, concave and increasing in ``s``, climbs to the root monotonically from
+    the lower bound ``sqrt(c_top^2 l_top)``. When the error has no component along the noisiest axes
+    and ``w2(0) <= 1`` (the "hard case", e.g. e = 0) there is no root: the farthest point is then
+    ``x_k = c_k l_top / (l_top - l_k)`` off those axes plus ``sqrt(l_top (1 - w2(0)))`` along them."""
+    e = np.asarray(e_mm, float)
+    lam, Q = np.linalg.eigh(np.asarray(S_mm2, float) * z * z)
+    lam = np.clip(lam, 0.0, None)  # rounding of a PSD matrix: its variances are >= 0
+    top = lam[-1]
+    if top <= 0:
+        return np.linalg.norm(e, axis=-1)
+    c = np.atleast_2d(e) @ Q
+    at_top = lam >= top * (1.0 - _SAME_EIGENVALUE)
+    gap = np.where(at_top, 0.0, top - lam)
+    a2 = lam * c**2
+    w2_at_0 = np.sum(np.divide(a2, gap**2, out=np.zeros_like(a2), where=~at_top), axis=1)
+    c_top2 = np.sum(np.where(at_top, c**2, 0.0), axis=1)
+    hard = (c_top2 == 0) & (w2_at_0 <= 1.0)
+    s = np.where(hard, 0.0, np.sqrt(c_top2 * top))
+    for _ in range(_MAX_NEWTON_STEPS):
+        d = s[:, None] + gap
+        live = ~hard[:, None] & (a2 > 0)  # d > 0 wherever a2 > 0 off the hard case
+        w2 = np.sum(np.divide(a2, d**2, out=np.zeros_like(a2), where=live), axis=1)
+        dw2_ds = -2.0 * np.sum(np.divide(a2, d**3, out=np.zeros_like(a2), where=live), axis=1)
+        # phi = w2^-1/2 - 1, phi' = -dw2_ds / (2 w2^3/2): the step -phi / phi'.
+        step = np.divide(2.0 * w2 * (1.0 - np.sqrt(w2)), dw2_ds, out=np.zeros_like(s), where=w2 > 0)
+        s = s + step
+        if np.all(np.abs(step) <= 1e-15 * s):
+            break
+    mu = top + s
+    d = s[:, None] + gap
+    x = np.divide(c * mu[:, None], d, out=np.zeros_like(c), where=d > 0)
+    x_hard = np.divide(c * top, gap, out=np.zeros_like(c), where=~at_top)
+    x2 = np.where(hard, np.sum(x_hard**2, axis=1) + top * (1.0 - w2_at_0), np.sum(x**2, axis=1))
+    out = np.sqrt(x2)
+    return out if e.ndim > 1 else out[0]
 
 
 def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
@@ -93,26 +179,25 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
     n_act = len(loaded.action_fn.free_axes)
     tool_offset_m = _tool_offset(seen.tool_offset_m)
     noise_mm = spec.camera.noise_mm if seen.camera_noise_mm is None else seen.camera_noise_mm
-    threshold_m = done_threshold_m(spec.tolerance_m, noise_mm)
-    if threshold_m <= 0:
-        raise StepRefused(
-            "camera_noise_mm",
-            f"with {noise_mm:g} mm of noise per axis the camera cannot tell that the tip is within "
-            f"the model's tolerance of {spec.tolerance_m * 1000:g} mm ({DONE_CONFIDENCE:.0%} "
-            f"confidence needs noise below {spec.tolerance_m * 1000 / (_DONE_Z * math.sqrt(2)):.3g} mm); "
-            "average several sightings per point to lower it, or use a model with a larger tolerance",
-        )
+    noise = _SeenNoise.of(seen, noise_mm)
+    uncertifiable = noise.check_can_be_done(spec.tolerance_m)
     joints_rad = _joints(seen.joints_rad)
     prev_action = _prev_action(seen.prev_action, n_act)
     tip_base_m = _tip_base_m(loaded, joints_rad, tool_offset_m)
     e_cam_m = _seen_error_cam_m(loaded, seen.target_cam_m, seen.tip_cam_m, tip_base_m)
 
     obs, seen_distance_m = observation(e_cam_m, prev_action, loaded.action_fn)
+    threshold_m, sigma_along_mm, margin_mm = noise.done_threshold(spec.tolerance_m, e_cam_m)
     move = {
         "seen_distance_m": seen_distance_m,
         "tolerance_m": spec.tolerance_m,
         "done_threshold_m": threshold_m,
-        "camera_noise_mm": noise_mm,
+        "noise_along_error_mm": sigma_along_mm,
+        "done_margin_mm": margin_mm,
+        "camera_noise_mm": noise.scalar_mm,
+        "training_noise_mm": spec.camera.noise_mm,
+        "noise_warning": "; ".join(w for w in (uncertifiable, noise.warning(spec.camera.noise_mm)) if w)
+        or None,
         "tip_base_m": tip_base_m.tolist(),
         "tool_offset_m": tool_offset_m.tolist(),
     }
@@ -148,6 +233,130 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
         "action": action.tolist(),
         "step_m": float(np.linalg.norm(tip_goal_base_m - tip_base_m)),
     }
+
+
+@dataclass(frozen=True)
+class _SeenNoise:
+    """The noise of one step's seen error e = target - tip: each point's covariance (camera frame,
+    mm^2) when the cell sent one, else the scalar ``noise_mm`` on each axis of that point."""
+
+    noise_mm: float  # camera_noise_mm, or the model's training noise
+    target_cov_mm2: np.ndarray | None
+    tip_cov_mm2: np.ndarray | None
+
+    @classmethod
+    def of(cls, seen: Measurement, noise_mm: float) -> _SeenNoise:
+        def symmetric(cov: np.ndarray | None) -> np.ndarray | None:  # the API allowed rounding asymmetry
+            return None if cov is None else (np.asarray(cov, float) + np.asarray(cov, float).T) / 2
+
+        return cls(noise_mm, symmetric(seen.target_cov_cam_mm2), symmetric(seen.tip_cov_cam_mm2))
+
+    @property
+    def anisotropic(self) -> bool:
+        return self.target_cov_mm2 is not None or self.tip_cov_mm2 is not None
+
+    @property
+    def scalar_mm(self) -> float | None:
+        """The scalar noise when some point uses it; None when both points sent a covariance."""
+        return None if self.target_cov_mm2 is not None and self.tip_cov_mm2 is not None else self.noise_mm
+
+    def _point_mm2(self, cov_mm2: np.ndarray | None) -> np.ndarray:
+        return self.noise_mm**2 * np.eye(3) if cov_mm2 is None else cov_mm2
+
+    @property
+    def S_mm2(self) -> np.ndarray:
+        """The seen error's covariance: the two sightings' noises are independent."""
+        return self._point_mm2(self.target_cov_mm2) + self._point_mm2(self.tip_cov_mm2)
+
+    def check_can_be_done(self, tolerance_m: float) -> str | None:
+        """When no seen error could ever be done (the margin is the whole tolerance): refuse
+        (StepRefused) if the scalar ``camera_noise_mm`` carries most of that noise, a property
+        of the camera the cell declared; if a sighting's covariance does, return why this
+        sighting cannot certify done (the next one, nearer or seeing more markers, may), and the
+        step is answered, not done. With covariances the smallest margin is the one at e = 0,
+        z sqrt(lambda_max(S)), along the noisiest direction."""
+        if not self.anisotropic:
+            if done_threshold_m(tolerance_m, self.noise_mm) <= 0:
+                raise StepRefused(
+                    "camera_noise_mm",
+                    f"with {self.noise_mm:g} mm of noise per axis the camera cannot tell that the tip is "
+                    f"within the model's tolerance of {tolerance_m * 1000:g} mm ({DONE_CONFIDENCE:.0%} "
+                    f"confidence needs noise below {tolerance_m * 1000 / (_DONE_Z * math.sqrt(2)):.3g} mm); "
+                    "average several sightings per point to lower it, or use a model with a larger tolerance",
+                )
+            return None
+        lam, Q = np.linalg.eigh(self.S_mm2)
+        sigma_mm = math.sqrt(max(float(lam[-1]), 0.0))
+        margin_mm = _DONE_Z * sigma_mm
+        tolerance_mm = tolerance_m * 1000
+        if tolerance_mm - margin_mm > 0:
+            return None
+        u = Q[:, -1]
+        named = ((self.target_cov_mm2, "target_cov_cam_mm2"), (self.tip_cov_mm2, "tip_cov_cam_mm2"))
+        shares_mm2 = [float(u @ self._point_mm2(cov) @ u) for cov, _ in named]
+        fields = ["camera_noise_mm" if cov is None else name for cov, name in named]
+        field = fields[int(np.argmax(shares_mm2))]
+        why = (
+            f"the seen error's noise is {sigma_mm:.3g} mm (1 sigma) along its noisiest direction, "
+            f"{np.round(u, 3).tolist()} in the camera frame ({shares_mm2[0]:.3g} mm^2 of its variance "
+            f"from the target, {shares_mm2[1]:.3g} mm^2 from the tip): done needs a "
+            f"{DONE_CONFIDENCE:.0%} margin of {_DONE_Z:.3f} x {sigma_mm:.3g} = {margin_mm:.3g} mm "
+            f"along it, at least the model's tolerance of {tolerance_mm:g} mm"
+        )
+        remedy = (
+            f"average more frames per sighting (a covariance falls with their number; below "
+            f"{tolerance_mm / _DONE_Z:.3g} mm along that direction is needed), or use a model with a "
+            f"tolerance above {margin_mm:.3g} mm"
+        )
+        if field == "camera_noise_mm":
+            raise StepRefused(field, f"{why}, so no sighting could ever be done; {remedy}")
+        return f"this sighting cannot certify done: {why} ({field}); the step is answered, not done; {remedy}"
+
+    def done_threshold(self, tolerance_m: float, e_cam_m: np.ndarray) -> tuple[float, float, float]:
+        """(done_threshold_m, the noise along the seen error in mm, the margin in mm) for this
+        seen error (module docstring). Without covariances: today's ``z sqrt(2) sigma`` exactly."""
+        if not self.anisotropic:
+            threshold_m = done_threshold_m(tolerance_m, self.noise_mm)
+            return threshold_m, math.sqrt(2.0) * self.noise_mm, _DONE_Z * math.sqrt(2.0) * self.noise_mm
+        S_mm2 = self.S_mm2
+        e_mm = np.asarray(e_cam_m, float) * 1000
+        distance_mm = float(np.linalg.norm(e_mm))
+        margin_mm = float(farthest_seen_distance_mm(e_mm, S_mm2)) - distance_mm
+        if distance_mm > 0:
+            u = e_mm / distance_mm
+            sigma_along_mm = math.sqrt(max(float(u @ S_mm2 @ u), 0.0))
+        else:  # no direction: the noisiest one, the one the margin at e = 0 is taken along
+            sigma_along_mm = math.sqrt(max(float(np.linalg.eigvalsh(S_mm2)[-1]), 0.0))
+        return tolerance_m - margin_mm / 1000, sigma_along_mm, margin_mm
+
+    @property
+    def sent_mm(self) -> float:
+        """The noise the step was sent, as one number per axis and point: the scalar, or with
+        covariances the RMS over both points' axes, sqrt(trace(S) / 6), the isotropic noise whose
+        seen error has the same total variance (what a policy reacting to all of e feels)."""
+        return math.sqrt(float(np.trace(self.S_mm2)) / 6.0) if self.anisotropic else self.noise_mm
+
+    def warning(self, training_noise_mm: float) -> str | None:
+        """A sentence when the noise sent is well beyond the training noise, else None."""
+        sent_mm = self.sent_mm
+        if sent_mm <= NOISE_WARNING_FACTOR * training_noise_mm or (
+            sent_mm - training_noise_mm <= NOISE_WARNING_MIN_EXCESS_MM
+        ):
+            return None
+        what = f"{sent_mm:.3g} mm per axis on each seen point" + (
+            " (the RMS over the axes of both points' noise, from the covariances)" if self.anisotropic else ""
+        )
+        trained = (
+            "beyond the noiseless camera (camera.noise_mm 0)"
+            if training_noise_mm == 0
+            else f"{sent_mm / training_noise_mm:.1f}x the {training_noise_mm:g} mm (camera.noise_mm)"
+        )
+        return (
+            f"the camera noise sent, {what}, is {trained} this model was trained with: its policy "
+            "never saw sightings this noisy and may wander or stop short of the target (done still "
+            "allows for the noise sent); average more frames per sighting, or train a model at the "
+            f"measured noise: POST /jobs with camera.noise_mm {sent_mm:.2g}"
+        )
 
 
 def _tool_offset(tool_offset_m: np.ndarray | None) -> np.ndarray:

@@ -1,0 +1,312 @@
+"""``handeye vision ...`` and the camera flags of ``handeye drive``: the camera side of a real cell.
+
+    handeye vision intrinsics --images calib/ --board squares=7x5,square=0.04,marker=0.03 --out cam.yaml
+    handeye vision tip-offset --camera opencv:0 --robot ur-rtde:10.0.0.2 --markers markers.yaml \\
+        --intrinsics cam.yaml --out tip.yaml
+    handeye vision check --camera opencv:0 --markers markers.yaml --intrinsics cam.yaml --out check.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def add_camera_arguments(parser: argparse.ArgumentParser, robot: bool = True) -> None:
+    """The flags that pick and configure a cell's camera (and robot), shared by drive and vision."""
+    from services.cell.cells import CAMERA_FORMS, ROBOT_FORMS
+    from services.cell.scene import RENDERED_CAMERA as rendered
+
+    parser.add_argument("--camera", default="sim", help="the camera: " + "; ".join(CAMERA_FORMS))
+    if robot:
+        parser.add_argument("--robot", default="sim", help="the robot: " + "; ".join(ROBOT_FORMS))
+    parser.add_argument(
+        "--markers", type=Path, help="marker setup YAML (ids, sizes, the target point's offsets)"
+    )
+    parser.add_argument(
+        "--intrinsics", type=Path, help="camera intrinsics, OpenCV FileStorage or ROS camera_info YAML"
+    )
+    parser.add_argument("--frames", type=int, default=4, help="frames averaged into one sighting")
+    parser.add_argument(
+        "--image-size",
+        default="1280x960",
+        help="rendered camera: WIDTHxHEIGHT in pixels (the test suite uses small ones)",
+    )
+    parser.add_argument(
+        "--fov-deg", type=float, default=rendered.fovy_deg, help="rendered camera: vertical field of view"
+    )
+    parser.add_argument(
+        "--lens",
+        default="-0.08,0.02,0,0,0",
+        help="rendered camera: OpenCV distortion k1,k2,p1,p2,k3 applied to its images",
+    )
+    parser.add_argument(
+        "--image-noise", type=float, default=2.0, help="rendered camera: per-pixel noise, grey levels"
+    )
+
+
+def vision_options(args: argparse.Namespace, tip_offset: Path | None = None) -> Any:
+    """The VisionOptions the camera flags describe (a bad value raises ValueError naming its flag)."""
+    from services.cell.cells import VisionOptions
+    from services.cell.scene import RenderSettings
+
+    try:
+        width, height = (int(v) for v in args.image_size.lower().split("x"))
+    except ValueError:
+        raise ValueError(
+            f"--image-size must be WIDTHxHEIGHT, e.g. 1280x960, got {args.image_size!r}"
+        ) from None
+    try:
+        lens = tuple(float(v) for v in args.lens.split(","))
+    except ValueError:
+        raise ValueError(
+            f"--lens must be comma-separated numbers k1,k2,p1,p2,k3, got {args.lens!r}"
+        ) from None
+    for flag, path in (
+        ("--markers", args.markers),
+        ("--intrinsics", args.intrinsics),
+        ("--tip-offset", tip_offset),
+    ):
+        if path is not None and not path.is_file():
+            raise ValueError(f"{flag} {path}: no such file")
+    if not 1 <= args.frames <= 1000:
+        raise ValueError(f"--frames must be 1-1000, got {args.frames}")
+    render = RenderSettings(width, height, args.fov_deg, lens, args.image_noise)
+    return VisionOptions(args.markers, args.intrinsics, tip_offset, args.frames, render)
+
+
+def add_vision_command(command: Callable[..., argparse.ArgumentParser]) -> None:
+    v = command("vision", "the camera side of a cell: intrinsics, the tip offset, a look at one sighting")
+    sub = v.add_subparsers(dest="vision_command", required=True, metavar="COMMAND")
+    formatter = type(v).__dict__.get("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+
+    def subcommand(name: str, help: str) -> argparse.ArgumentParser:
+        return sub.add_parser(
+            name, help=help, description=help, formatter_class=v.formatter_class or formatter
+        )
+
+    i = subcommand("intrinsics", "intrinsics from images of a ChArUco board: writes the YAML, prints the RMS")
+    i.add_argument("--images", type=Path, required=True, help="a folder of board images (png, jpg, ...)")
+    i.add_argument(
+        "--board", required=True, help="the board: squares=7x5,square=0.04,marker=0.03[,dict=DICT_5X5_100]"
+    )
+    i.add_argument("--out", type=Path, required=True, help="the intrinsics file to write")
+    i.add_argument(
+        "--format", choices=["opencv", "ros"], default="opencv", help="OpenCV FileStorage or ROS camera_info"
+    )
+    i.set_defaults(func=cmd_intrinsics)
+
+    t = subcommand(
+        "tip-offset", "the needle tip on the tool's markers, by a pivot calibration: writes the YAML"
+    )
+    add_camera_arguments(t)
+    t.add_argument(
+        "--out", type=Path, required=True, help="the tip offset file to write (drive's --tip-offset)"
+    )
+    t.set_defaults(func=cmd_tip_offset)
+
+    c = subcommand("check", "one sighting from the camera: the frame annotated, the points as JSON")
+    add_camera_arguments(c, robot=False)
+    c.add_argument(
+        "--tip-offset", type=Path, help="the tip offset file (without it the tip is the tool plate's origin)"
+    )
+    c.add_argument("--out", type=Path, required=True, help="the annotated frame to write (PNG or JPEG)")
+    c.set_defaults(func=cmd_check)
+
+
+def _user_errors(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """What a camera, a robot or a cell raises becomes one ``handeye: ...`` line and exit 2."""
+
+    def run(args: argparse.Namespace) -> int:
+        from services.cell.simulated import CellError
+        from services.cell.ur_rtde import RobotError
+        from services.vision.frames import FrameError
+        from services.vision.sighting import NotSeen
+
+        try:
+            return command(args)
+        except (NotSeen, FrameError, RobotError, CellError, ImportError) as exc:
+            print(f"handeye vision: {exc}", file=sys.stderr)
+            return 2
+
+    return run
+
+
+@_user_errors
+def cmd_intrinsics(args: argparse.Namespace) -> int:
+    from services.vision.charuco import CharucoBoardSpec, calibrate_intrinsics
+
+    board = CharucoBoardSpec.parse(args.board)
+    if not args.images.is_dir():
+        raise ValueError(f"--images {args.images}: not a folder")
+    images = sorted(p for p in args.images.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
+    if not images:
+        raise ValueError(f"--images {args.images}: no {', '.join(_IMAGE_SUFFIXES)} files")
+    fit = calibrate_intrinsics(images, board)
+    fit.intrinsics.save(args.out, args.format)
+    for rejected in fit.views_rejected:
+        print(f"left out {rejected.name}: {rejected.reason}", file=sys.stderr)
+    K = fit.intrinsics.camera_matrix
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "rms_px": fit.rms_px,
+                "views_used": len(fit.views_used),
+                "views_rejected": len(fit.views_rejected),
+                "fx": K[0, 0],
+                "fy": K[1, 1],
+                "cx": K[0, 2],
+                "cy": K[1, 2],
+                "distortion": fit.intrinsics.distortion.tolist(),
+            }
+        )
+    )
+    return 0
+
+
+@_user_errors
+def cmd_tip_offset(args: argparse.Namespace) -> int:
+    from services.cell.tip_offset import calibrate_tip_offsets, tip_offsets_from_frames
+    from services.robot import kinematics, workspace
+    from services.vision.pivot_bundle import save_tip_offsets
+
+    vision = vision_options(args)
+    if args.camera.startswith("files:"):  # a recording of a pivot made by hand: every image one pose
+        args.robot = "none"
+    with _opened_cell(args, vision) as (cell, camera):
+        if cell.robot is None:
+            result = tip_offsets_from_frames(camera)
+        elif cell.sim is not None:
+            pivot = workspace.home_tip_base_m(3)
+            q_near = workspace.home_joints_rad(3)
+        else:  # a real arm pivots where its tip is now (jog it to a free point first)
+            q_near = cell.robot.joints_rad()
+            pivot = kinematics.fk(q_near)[0]
+        if cell.robot is not None:
+            result = calibrate_tip_offsets(cell.robot, camera, pivot, q_near)
+        truth = cell.true_tip_offsets()
+    save_tip_offsets(args.out, result.fit)
+    fit = result.fit
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "moves": result.moves,
+                "reprojection_rms_px": fit.reprojection_rms_px,
+                "tip_offsets_marker_m": {str(i): o.tolist() for i, o in fit.tip_offsets_marker_m.items()},
+                "tip_offset_sigma_mm": {str(i): s.tolist() for i, s in fit.tip_offset_sigma_mm.items()},
+                "tip_offset_error_mm": None
+                if truth is None
+                else {
+                    str(i): float(np.linalg.norm(o - truth[i]) * 1e3)
+                    for i, o in fit.tip_offsets_marker_m.items()
+                },
+            }
+        )
+    )
+    return 0
+
+
+@_user_errors
+def cmd_check(args: argparse.Namespace) -> int:
+    import cv2
+
+    from services.vision.annotate import annotate
+    from services.vision.pivot_bundle import load_tip_offsets
+
+    vision = vision_options(args, args.tip_offset)
+    args.robot = "sim" if args.camera in ("sim", "rendered") else "none"
+    with _opened_cell(args, vision) as (cell, camera):
+        if args.tip_offset is not None:
+            camera.setup = camera.setup.with_tip_offsets(load_tip_offsets(args.tip_offset))
+        sighting = camera.sight()
+    image = annotate(sighting, camera.setup, camera.intrinsics)
+    if not cv2.imwrite(str(args.out), image):
+        raise ValueError(
+            f"--out {args.out}: OpenCV cannot write it (a .png or .jpg path in a folder that exists)"
+        )
+    point = {}
+    for name, p in (("target", sighting.target), ("tip", sighting.tip)):
+        point[name] = {
+            "p_cam_m": p.p_cam_m.tolist(),
+            "cov_cam_mm2": (p.cov_cam_m2 * 1e6).tolist(),
+            "sigma_along_mm": p.sigma_along_axis_mm,
+            "sigma_across_mm": p.sigma_across_axis_mm,
+            "spread_cam_mm": (p.spread_cam_m * 1e3).tolist(),
+            "markers": list(p.marker_ids),
+            "frames": p.frames,
+            "frames_rejected": p.frames_rejected,
+        }
+    markers = {
+        str(i): {"reprojection_rms_px": o.reprojection_rms_px, "corner_sigma_px": o.corner_sigma_px}
+        for i, o in sighting.observations.items()
+    }
+    seen_mm = float(np.linalg.norm(sighting.seen_error_cam_m) * 1e3)
+    print(json.dumps({"out": str(args.out), "seen_distance_mm": seen_mm, **point, "markers": markers}))
+    return 0
+
+
+class _opened_cell:
+    """A cell for a vision command: the rendered simulated cell (the default camera, the 3-D box,
+    the arm at home, a target beside the tip), or a real camera (with a UR for the tip offset)."""
+
+    def __init__(self, args: argparse.Namespace, vision: Any):
+        self._args, self._vision = args, vision
+        self._cell: Any = None
+
+    def __enter__(self) -> tuple[Any, Any]:
+        from services.cell.cameras import MarkerCamera, open_camera
+        from services.cell.cells import DriveCell, open_real, open_simulated
+        from services.robot import workspace
+        from services.spec import JobSpec
+        from services.vision.intrinsics import Intrinsics
+        from services.vision.setup import MarkerSetup
+
+        args = self._args
+        if args.camera == "rendered":
+            camera_pose = JobSpec().camera.pose()
+            lo, hi = workspace.target_box_base_m(3)
+            centre = (lo + hi) / 2
+            self._cell = open_simulated(
+                "rendered",
+                camera_pose,
+                camera_pose,
+                centre,
+                0.0,
+                [0, 3],
+                workspace.home_joints_rad(3),
+                self._vision,
+            )
+            self._cell.place("the target", centre + np.array([0.03, 0.02, -0.04]))
+        elif args.camera == "sim":
+            raise ValueError(
+                "--camera sim sees 3-D points, not images: use --camera rendered or a real camera"
+            )
+        elif args.robot.startswith("ur-rtde:"):
+            self._cell = open_real(args.camera, args.robot, self._vision, input)
+        elif args.robot == "none":  # a camera alone: a check, or a recorded pivot
+            if args.markers is None:
+                raise ValueError("a real camera needs --markers")
+            setup = MarkerSetup.load(args.markers)
+            intrinsics = Intrinsics.load(args.intrinsics) if args.intrinsics else None
+            camera = open_camera(args.camera, setup, intrinsics, self._vision.sighting)
+            self._cell = DriveCell(robot=None, camera=camera, place=lambda *_: None, close=camera.close)
+        else:
+            raise ValueError(f"--camera {args.camera} needs a real robot for the pivot: --robot ur-rtde:HOST")
+        camera = self._cell.camera
+        if not isinstance(camera, MarkerCamera):
+            raise ValueError(f"--camera {args.camera} does not see markers")
+        return self._cell, camera
+
+    def __exit__(self, *exc_info: object) -> None:
+        if self._cell is not None:
+            self._cell.close()

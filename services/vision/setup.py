@@ -1,0 +1,134 @@
+"""Which markers a cell uses and what each one locates: the ``--markers`` file.
+
+    dictionary: DICT_4X4_50            # any cv2.aruco DICT_* (ArUco, or AprilTag as DICT_APRILTAG_*)
+    target:                            # one marker or a list: the target point from each
+      - {id: 0, side_m: 0.06, offset_m: [0.1, 0.2, 0.0]}
+      - {id: 2, side_m: 0.06, offset_m: [-0.1, 0.2, 0.0]}
+    tool:                              # one marker or a list: the needle tip from each
+      - {id: 1, side_m: 0.06, offset_m: [0.09, -0.07, -0.1]}
+
+Several markers for one point keep it in sight when the arm hides one of them; each visible
+one gives the point, and they are fused by their covariances (:mod:`services.vision.sighting`).
+``side_m`` is the black square's side (what a ruler measures on the print, not the white margin).
+``offset_m`` is the located point in that marker's frame (OpenCV's: origin at the square's
+centre, x right, y up on the print, z out of its face): for the target marker where the target
+point is (its centre by default), for the tool marker where the needle tip is (from a pivot
+calibration, ``handeye vision tip-offset``, which writes a file ``--tip-offset`` reads).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from services.vision.markers import MarkerError, dictionary
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """One marker: its id in the dictionary, the black square's side (m), the point it locates in
+    its own frame (m)."""
+
+    id: int
+    side_m: float
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.id, int) and self.id >= 0):
+            raise MarkerError(f"a marker id is an integer >= 0, got {self.id!r}")
+        if not (np.isfinite(self.side_m) and 0.005 <= self.side_m <= 1.0):
+            raise MarkerError(f"side_m is the black square's side in metres, 0.005-1, got {self.side_m!r}")
+        offset = tuple(float(v) for v in self.offset_m)
+        if len(offset) != 3 or not np.all(np.isfinite(offset)) or np.linalg.norm(offset) > 1.0:
+            raise MarkerError(
+                f"offset_m is a point (3 numbers, m, within 1 m of the marker), got {self.offset_m!r}"
+            )
+        object.__setattr__(self, "offset_m", offset)
+
+    @property
+    def offset(self) -> np.ndarray:
+        return np.array(self.offset_m)
+
+
+@dataclass(frozen=True)
+class MarkerSetup:
+    """The target's markers, the tool's markers and their dictionary."""
+
+    target: tuple[MarkerSpec, ...]
+    tool: tuple[MarkerSpec, ...]
+    dictionary: str = "DICT_4X4_50"
+    sides_m: dict[int, float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        dictionary(self.dictionary)  # an unknown name raises, listing the known ones
+        target, tool = tuple(self.target), tuple(self.tool)
+        if not target or not tool:
+            raise MarkerError("a marker setup needs at least one target marker and one tool marker")
+        ids = [m.id for m in target + tool]
+        duplicates = sorted({i for i in ids if ids.count(i) > 1})
+        if duplicates:
+            raise MarkerError(f"every marker needs its own id; {duplicates} appear more than once")
+        object.__setattr__(self, "target", target)
+        object.__setattr__(self, "tool", tool)
+        object.__setattr__(self, "sides_m", {m.id: m.side_m for m in target + tool})
+
+    def with_tip_offsets(self, tip_offsets_marker_m: dict[int, np.ndarray]) -> MarkerSetup:
+        """The same setup with the needle tip's offset in each tool marker's frame (by id)."""
+        missing = sorted({m.id for m in self.tool} - set(tip_offsets_marker_m))
+        if missing:
+            raise MarkerError(
+                f"no tip offset for tool marker(s) {missing}: calibrate them (handeye vision tip-offset)"
+            )
+        tool = tuple(
+            replace(m, offset_m=tuple(np.asarray(tip_offsets_marker_m[m.id], float))) for m in self.tool
+        )
+        return replace(self, tool=tool)
+
+    def to_dict(self) -> dict[str, Any]:
+        def marker(m: MarkerSpec) -> dict[str, Any]:
+            return asdict(m) | {"offset_m": list(m.offset_m)}
+
+        return {
+            "dictionary": self.dictionary,
+            "target": [marker(m) for m in self.target],
+            "tool": [marker(m) for m in self.tool],
+        }
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+    @classmethod
+    def from_dict(cls, document: Any) -> MarkerSetup:
+        if not isinstance(document, dict) or not {"target", "tool"} <= set(document):
+            raise MarkerError(
+                "a marker setup has a dictionary, and target and tool: each one marker "
+                "{id, side_m, offset_m} or a list of them"
+            )
+
+        def markers(role: str) -> tuple[MarkerSpec, ...]:
+            value = document[role]
+            entries = value if isinstance(value, list) else [value]
+            try:
+                return tuple(MarkerSpec(**entry) for entry in entries)
+            except TypeError as exc:  # a missing or unknown key, or not a mapping
+                raise MarkerError(f"{role}: a marker is {{id, side_m, offset_m}}: {exc}") from exc
+
+        return cls(markers("target"), markers("tool"), document.get("dictionary", "DICT_4X4_50"))
+
+    @classmethod
+    def load(cls, path: str | Path) -> MarkerSetup:
+        """YAML or JSON. Raises MarkerError naming the file."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+            document = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+            return cls.from_dict(document)
+        except OSError as exc:
+            raise MarkerError(f"cannot read the marker setup {path}: {exc.strerror or exc}") from exc
+        except (ValueError, yaml.YAMLError) as exc:
+            raise MarkerError(f"{path}: {exc}") from exc
