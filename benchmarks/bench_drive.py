@@ -30,7 +30,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from bench_load import Stack, machine
+from bench_load import Stack, write_result
 
 from services.cell.drive import drive
 from services.robot import kinematics
@@ -198,16 +198,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{3 * r['translation_sigma_mm']:.3f} | {r['touch_median_error_mm']:.2f} |"
         )
     print("\n" + json.dumps(summary))
-    result = {
-        "command": "python " + " ".join(sys.argv),
-        "machine": machine(),
-        "args": vars(args),
-        "model_id": model_id,
-        "summary": summary,
-        "placements": rows,
-    }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
+    write_result(args.out, args, model_id=model_id, summary=summary, placements=rows)
     return 0
 
 

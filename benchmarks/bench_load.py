@@ -45,6 +45,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -74,6 +75,14 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def write_result(out: str, args: Any, **fields: Any) -> None:
+    """A benchmark's JSON result at ``out``: the command that made it, the machine, its arguments
+    and ``fields``."""
+    result = {"command": "python " + " ".join(sys.argv), "machine": machine(), "args": vars(args), **fields}
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(result, indent=1))
 
 
 def machine() -> dict:

@@ -29,17 +29,20 @@ import time
 from pathlib import Path
 
 from bench_drive import train_model
-from bench_load import Stack, machine
+from bench_load import Stack, write_result
 
 from services.cell.cells import VisionOptions
 from services.cell.drive import drive
 
 # The cell's placements are drawn within +-15 deg / +-8 cm; the model trains on that range, at 5 mm
 # and with 0.5 mm of camera noise per axis (the vision's depth noise, measured, is of that order).
+# 900 s: at 5 mm the stop rule's 2 mm median never holds, so the budget ends it; 480 s (the robot
+# in the loop's) was 0.58M env steps on a loaded machine, and one placement of ten then reached 0.85
+# even with a noiseless point camera: the policy, not the vision.
 PIXELS_JOB: dict = {
     "camera": {"randomise": {"rotation_deg": 15.0, "position_m": 0.08}, "noise_mm": 0.5},
     "tolerance_m": 0.005,
-    "budget": {"max_seconds": 480},
+    "budget": {"max_seconds": 900},
 }
 
 
@@ -144,16 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     print("\n" + json.dumps(summary))
     for r in rows:
         r.pop("episodes")
-    result = {
-        "command": "python " + " ".join(sys.argv),
-        "machine": machine(),
-        "args": vars(args),
-        "model_id": model_id,
-        "summary": summary,
-        "placements": rows,
-    }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
+    write_result(args.out, args, model_id=model_id, summary=summary, placements=rows)
     return 0
 
 

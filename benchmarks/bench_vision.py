@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import mujoco
 import numpy as np
-from bench_load import machine
+from bench_load import write_result
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
@@ -286,15 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": round(time.perf_counter() - started, 1),
     }
     print("\n" + json.dumps(summary))
-    result = {
-        "command": "python " + " ".join(sys.argv),
-        "machine": machine(),
-        "args": vars(args),
-        "summary": summary,
-        "pivots": pivot_rows,
-    }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
+    write_result(args.out, args, summary=summary, pivots=pivot_rows)
     return 0
 
 

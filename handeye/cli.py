@@ -448,8 +448,10 @@ def build_parser() -> argparse.ArgumentParser:
     noise_mm = _field(CameraSpec, "noise_mm")
 
     summary, _, examples = (__doc__ or "").partition("\n\n")
+    # No abbreviated flags: `drive --mode calibrate` must not be read as `--model calibrate`.
     parser = argparse.ArgumentParser(
         prog="handeye",
+        allow_abbrev=False,
         description=summary.replace("``", ""),
         epilog=f"examples:\n{examples}",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -459,7 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def command(name: str, help: str, **kwargs: Any) -> argparse.ArgumentParser:
         kwargs.setdefault("description", help)
-        return sub.add_parser(name, help=help, formatter_class=_HelpFormatter, **kwargs)
+        return sub.add_parser(name, help=help, formatter_class=_HelpFormatter, allow_abbrev=False, **kwargs)
 
     def from_spec(value: Any) -> str:
         return f"(default: --spec's, else {value})"
@@ -704,6 +706,7 @@ def build_parser() -> argparse.ArgumentParser:
     db_sub = db.add_subparsers(dest="db_command", required=True, metavar="COMMAND")
     up = db_sub.add_parser(
         "upgrade",
+        allow_abbrev=False,
         help="apply the Alembic migrations",
         description="apply the Alembic migrations (settings from HANDEYE_* variables)",
         formatter_class=_HelpFormatter,

@@ -36,6 +36,9 @@ def add_camera_arguments(parser: argparse.ArgumentParser, robot: bool = True) ->
     )
     parser.add_argument("--frames", type=int, default=4, help="frames averaged into one sighting")
     parser.add_argument(
+        "--depth", action="store_true", help="realsense: read its aligned depth at each marker too (a check)"
+    )
+    parser.add_argument(
         "--image-size",
         default="1280x960",
         help="rendered camera: WIDTHxHEIGHT in pixels (the test suite uses small ones)",
@@ -80,17 +83,16 @@ def vision_options(args: argparse.Namespace, tip_offset: Path | None = None) -> 
     if not 1 <= args.frames <= 1000:
         raise ValueError(f"--frames must be 1-1000, got {args.frames}")
     render = RenderSettings(width, height, args.fov_deg, lens, args.image_noise)
-    return VisionOptions(args.markers, args.intrinsics, tip_offset, args.frames, render)
+    return VisionOptions(args.markers, args.intrinsics, tip_offset, args.frames, render, args.depth)
 
 
 def add_vision_command(command: Callable[..., argparse.ArgumentParser]) -> None:
     v = command("vision", "the camera side of a cell: intrinsics, the tip offset, a look at one sighting")
     sub = v.add_subparsers(dest="vision_command", required=True, metavar="COMMAND")
-    formatter = type(v).__dict__.get("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
 
     def subcommand(name: str, help: str) -> argparse.ArgumentParser:
         return sub.add_parser(
-            name, help=help, description=help, formatter_class=v.formatter_class or formatter
+            name, help=help, description=help, formatter_class=v.formatter_class, allow_abbrev=False
         )
 
     i = subcommand("intrinsics", "intrinsics from images of a ChArUco board: writes the YAML, prints the RMS")
@@ -227,7 +229,8 @@ def cmd_check(args: argparse.Namespace) -> int:
     args.robot = "sim" if args.camera in ("sim", "rendered") else "none"
     with _opened_cell(args, vision) as (cell, camera):
         if args.tip_offset is not None:
-            camera.setup = camera.setup.with_tip_offsets(load_tip_offsets(args.tip_offset))
+            loaded = load_tip_offsets(args.tip_offset)
+            camera.setup = camera.setup.with_tip_offsets(loaded.offsets_marker_m, loaded.sigmas_marker_m)
         sighting = camera.sight()
     image = annotate(sighting, camera.setup, camera.intrinsics)
     if not cv2.imwrite(str(args.out), image):
@@ -250,6 +253,11 @@ def cmd_check(args: argparse.Namespace) -> int:
         str(i): {"reprojection_rms_px": o.reprojection_rms_px, "corner_sigma_px": o.corner_sigma_px}
         for i, o in sighting.observations.items()
     }
+    for marker_id, depth_m in sighting.depth_at_markers_m.items():
+        markers[str(marker_id)]["depth_sensor_m"] = depth_m
+        markers[str(marker_id)]["depth_from_pose_m"] = float(
+            sighting.observations[marker_id].t_cam_marker_m[2]
+        )
     seen_mm = float(np.linalg.norm(sighting.seen_error_cam_m) * 1e3)
     print(json.dumps({"out": str(args.out), "seen_distance_mm": seen_mm, **point, "markers": markers}))
     return 0
@@ -298,7 +306,7 @@ class _opened_cell:
                 raise ValueError("a real camera needs --markers")
             setup = MarkerSetup.load(args.markers)
             intrinsics = Intrinsics.load(args.intrinsics) if args.intrinsics else None
-            camera = open_camera(args.camera, setup, intrinsics, self._vision.sighting)
+            camera = open_camera(args.camera, setup, intrinsics, self._vision.sighting, self._vision.depth)
             self._cell = DriveCell(robot=None, camera=camera, place=lambda *_: None, close=camera.close)
         else:
             raise ValueError(f"--camera {args.camera} needs a real robot for the pivot: --robot ur-rtde:HOST")

@@ -401,3 +401,11 @@ def test_version_is_the_installed_distributions(capsys):
         main(["--version"])
     assert exit_.value.code == 0
     assert capsys.readouterr().out.strip() == f"handeye {metadata.version('handeye-rl')}"
+
+
+def test_abbreviated_flags_are_not_read_as_others(capsys):
+    """argparse would read `--mod x` as `--model x`; a flag is its whole name or refused."""
+    with pytest.raises(SystemExit) as exited:
+        main(["drive", "--api", "http://127.0.0.1:9", "--mod", "m", "--quiet"])
+    assert exited.value.code == 2
+    assert "the following arguments are required: --model" in capsys.readouterr().err

@@ -106,3 +106,44 @@ def test_the_camera_flags_name_what_is_wrong(capsys):
         assert main(["drive", "--api", "http://127.0.0.1:9", "--model", "m", "--quiet", *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert complaint in err and len(err.splitlines()) == 1, err
+
+
+def test_recorded_frames_replay_offline_for_a_check_and_a_hand_pivot(tmp_path, capsys):
+    """The real-camera path without a camera: frames a rendered cell took, written as files, read
+    back by `--camera files:GLOB` with the markers and intrinsics files a user would write. The
+    pivot's frames were taken with the tool turned about its tip, as by hand in a divot."""
+    from services.cell.tip_offset import pivot_orientations
+    from services.robot import kinematics
+
+    spec = JobSpec.model_validate({"dimension": 3})
+    camera_pose = spec.camera.pose()
+    lo, hi = target_box(spec)
+    centre = (lo + hi) / 2
+    rig = MarkerRig.facing(camera_pose, centre)
+    q = home_joints_rad(spec)
+    frames = tmp_path / "pivot"
+    frames.mkdir()
+    with SimulatedCell(camera_pose, q_start_rad=q, rig=rig, render=RENDER) as cell:
+        cell.place_target(centre + np.array([0.03, 0.02, -0.04]))
+        for i, R_base_tool in enumerate(pivot_orientations()):
+            q = kinematics.ik(centre, q, R_base_tool=R_base_tool)
+            cell.movej(q)
+            cv2.imwrite(str(frames / f"pose_{i:02d}.png"), cell.grab_image())
+        truth = cell.tip_offsets()
+    markers, intrinsics, tip = tmp_path / "markers.yaml", tmp_path / "camera.yaml", tmp_path / "tip.yaml"
+    rig.setup.save(markers)
+    RENDER.intrinsics.save(intrinsics, "ros")
+    common = ["--markers", str(markers), "--intrinsics", str(intrinsics), "--frames", "1"]
+    assert (
+        main(["vision", "tip-offset", "--camera", f"files:{frames}/pose_*.png", *common, "--out", str(tip)])
+        == 0
+    )
+    answer = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert answer["moves"] == 0 and answer["tip_offset_error_mm"] is None  # no robot, no truth
+    for marker_id, offset in answer["tip_offsets_marker_m"].items():
+        assert np.linalg.norm(np.array(offset) - truth[int(marker_id)]) < 1e-3
+    out = tmp_path / "check.png"
+    argv = ["vision", "check", "--camera", f"files:{frames}/pose_00.png", *common, "--tip-offset", str(tip)]
+    assert main([*argv, "--out", str(out)]) == 0
+    check = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert check["tip"]["markers"] == [2, 3] and cv2.imread(str(out)) is not None

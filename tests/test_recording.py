@@ -87,6 +87,7 @@ def test_frame_transforms_follow_the_kinematics():
 FOXGLOVE_SCHEMAS = Path(__file__).parent / "data" / "foxglove_schemas"
 # git blob ids of the vendored files, as upstream has them: an edit (or a formatter) shows here
 VENDORED_BLOBS = {
+    "CompressedImage.json": "9a2f620632fe781420f735cb6755ab60d024d7c3",
     "FrameTransform.json": "2d9930a9406392c76d162bffa41a243f2b8c38d4",
     "SceneUpdate.json": "4a3bd8092b2fde8f6b889eb6f6c5f6bab6275a41",
 }

@@ -12,6 +12,8 @@ import yaml
 
 from services.vision.intrinsics import Intrinsics, IntrinsicsError
 from services.vision.markers import MarkerError
+from services.vision.pivot import PivotError
+from services.vision.pivot_bundle import load_tip_offsets
 from services.vision.setup import MarkerSetup, MarkerSpec
 
 CAMERA = Intrinsics.pinhole(1159.1, 1158.7, 641.3, 478.9, 1280, 960, [-0.1, 0.05, 0.001, -0.0005, 0.01])
@@ -86,8 +88,11 @@ def test_a_marker_setup_round_trips_and_takes_one_marker_or_a_list(tmp_path: Pat
     )
     single = MarkerSetup.load(path)
     assert single.sides_m == {3: 0.08, 4: 0.08} and single.dictionary == "DICT_APRILTAG_36h11"
-    with_tip = single.with_tip_offsets({4: np.array([0.0, -0.1, -0.12])})
+    with_tip = single.with_tip_offsets({4: np.array([0.0, -0.1, -0.12])}, {4: np.array([2e-4, 1e-4, 5e-5])})
     assert with_tip.tool[0].offset_m == (0.0, -0.1, -0.12)
+    assert with_tip.tool[0].offset_sigma_m == (2e-4, 1e-4, 5e-5)
+    with_tip.save(path)
+    assert MarkerSetup.load(path) == with_tip
     with pytest.raises(MarkerError, match=r"no tip offset for tool marker\(s\) \[4\]"):
         single.with_tip_offsets({9: np.zeros(3)})
 
@@ -114,3 +119,21 @@ def test_a_bad_marker_setup_is_named_with_what_is_wrong(tmp_path: Path, text: st
     with pytest.raises(MarkerError, match=complaint) as raised:
         MarkerSetup.load(path)
     assert str(path) in str(raised.value)
+
+
+def test_a_tip_offset_file_gives_each_markers_offset_and_its_standard_error(tmp_path: Path):
+    path = tmp_path / "tip.yaml"
+    path.write_text(
+        "tool_markers:\n"
+        "  2: {tip_offset_marker_m: [0.07, -0.05, -0.1], tip_offset_sigma_mm: [0.2, 0.1, 0.05]}\n"
+        "  3: {tip_offset_marker_m: [-0.07, -0.05, -0.1]}\n"
+    )
+    loaded = load_tip_offsets(path)
+    np.testing.assert_allclose(loaded.offsets_marker_m[2], [0.07, -0.05, -0.1])
+    np.testing.assert_allclose(loaded.sigmas_marker_m[2], [2e-4, 1e-4, 5e-5])
+    np.testing.assert_allclose(loaded.sigmas_marker_m[3], [0.0, 0.0, 0.0])  # an older file: none given
+    path.write_text(
+        "tool_markers:\n  2: {tip_offset_marker_m: [0.07, -0.05, -0.1], tip_offset_sigma_mm: [-1, 0, 0]}\n"
+    )
+    with pytest.raises(PivotError, match="tip_offset_sigma_mm must be >= 0"):
+        load_tip_offsets(path)

@@ -125,6 +125,23 @@ def test_a_sighting_gives_both_points_and_their_difference_to_a_millimetre(scene
     assert np.median(seen_errors_mm) < 1.0, seen_errors_mm
 
 
+def test_the_tips_covariance_carries_the_tip_offsets_own_error(scene):
+    """A pivot's error is the same in every sighting: K frames cannot average it away."""
+    rng = np.random.default_rng(6)
+    target, tip = near_target_states(1, seed=7)[0]
+    scene.pose(target, tip)
+    frames = [scene.frame(rng) for _ in range(3)]
+    sigma_m = np.array([3e-4, 2e-4, 1e-4])
+    sigmas = {m.id: sigma_m for m in scene.setup.tool}
+    setup = scene.setup.with_tip_offsets(scene.rig.tip_offsets_marker_m, sigmas)
+    exact, uncertain = sight(frames, scene.setup, scene.intrinsics), sight(frames, setup, scene.intrinsics)
+    np.testing.assert_allclose(uncertain.tip.p_cam_m, exact.tip.p_cam_m)
+    np.testing.assert_allclose(uncertain.target.cov_cam_m2, exact.target.cov_cam_m2)
+    added_m2 = uncertain.tip.cov_cam_m2 - exact.tip.cov_cam_m2
+    # The offset's covariance turned into the camera frame: the same eigenvalues.
+    np.testing.assert_allclose(np.sort(np.linalg.eigvalsh(added_m2)), np.sort(sigma_m**2), rtol=1e-3)
+
+
 def test_a_frame_that_disagrees_with_the_others_is_dropped(scene):
     rng = np.random.default_rng(4)
     target, tip = near_target_states(1, seed=5)[0]
@@ -166,3 +183,56 @@ def test_intrinsics_of_another_size_are_refused(scene):
     small = scene.frame(rng)[:300, :400]
     with pytest.raises(ValueError, match="the image is 400 x 300 px but the intrinsics are for 800 x 600"):
         detect(small, scene.setup.dictionary, scene.intrinsics, scene.setup.sides_m)
+
+
+class FakeRGBD:
+    """A DepthSource over the scene: its frames, and a depth image (a RealSense's, aligned to
+    colour) that reads 1.5 m everywhere but a hole of no readings in the top-left corner."""
+
+    def __init__(self, scene: Scene, rng: np.random.Generator):
+        self.scene, self.rng = scene, rng
+
+    @property
+    def intrinsics(self):
+        return self.scene.intrinsics
+
+    def grab(self) -> np.ndarray:
+        return self.scene.frame(self.rng)
+
+    def grab_with_depth(self) -> tuple[np.ndarray, np.ndarray]:
+        depth_m = np.full((SETTINGS.height, SETTINGS.width), 1.5)
+        depth_m[:100, :100] = 0.0
+        return self.grab(), depth_m
+
+    def close(self) -> None:
+        pass
+
+
+class ColourOnly:
+    """A FrameSource without depth."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+
+    @property
+    def intrinsics(self):
+        return self.scene.intrinsics
+
+    def grab(self) -> np.ndarray:
+        return self.scene.frame(np.random.default_rng(0))
+
+    def close(self) -> None:
+        pass
+
+
+def test_an_rgbd_camera_reports_its_depth_at_each_marker(scene):
+    from services.cell.cameras import MarkerCamera, depth_at
+
+    target, tip = near_target_states(1, seed=11)[0]
+    scene.pose(target, tip)
+    camera = MarkerCamera(FakeRGBD(scene, np.random.default_rng(12)), scene.setup, use_depth=True)
+    s = camera.sight()
+    assert s.depth_at_markers_m == dict.fromkeys(s.observations, 1.5)
+    assert np.isnan(depth_at(np.zeros((10, 10)), np.array([5.0, 5.0])))
+    with pytest.raises(ValueError, match="this camera has no depth stream"):
+        MarkerCamera(ColourOnly(scene), scene.setup, use_depth=True)

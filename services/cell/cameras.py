@@ -7,10 +7,12 @@ cell) with the vision code behind it, as one :class:`~services.cell.protocol.Sig
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from services.cell.sources import open_source
-from services.vision.frames import FrameSource
+from services.vision.frames import DepthSource, FrameSource
 from services.vision.intrinsics import Intrinsics
 from services.vision.setup import MarkerSetup
 from services.vision.sighting import DEFAULT_SIGHTING, Sighting, SightingSettings, sight
@@ -20,7 +22,10 @@ class MarkerCamera:
     """The target and the needle tip from ``setup``'s markers in ``source``'s frames.
 
     ``intrinsics`` default to the source's own (a RealSense's factory calibration, the renderer's);
-    a source without them needs a file. ``last`` is the latest sighting (for its image and noise)."""
+    a source without them needs a file. ``use_depth``: an RGB-D source's depth at each marker's
+    centre is read with the last frame, into ``depth_at_markers_m``; a marker's depth from its
+    pose is the more precise (at 1.7 m a RealSense's depth error is ~2 %, 30 mm, against under a
+    millimetre), so it is reported beside it, not fused. ``last`` is the latest sighting."""
 
     def __init__(
         self,
@@ -28,7 +33,12 @@ class MarkerCamera:
         setup: MarkerSetup,
         intrinsics: Intrinsics | None = None,
         settings: SightingSettings = DEFAULT_SIGHTING,
+        use_depth: bool = False,
     ):
+        if use_depth and not isinstance(source, DepthSource):
+            raise ValueError(
+                "this camera has no depth stream (use_depth needs an RGB-D source, e.g. a RealSense)"
+            )
         intrinsics = intrinsics or source.intrinsics
         if intrinsics is None:
             raise ValueError(
@@ -39,11 +49,20 @@ class MarkerCamera:
         self.setup = setup
         self.intrinsics = intrinsics
         self.settings = settings
+        self.use_depth = use_depth
         self.last: Sighting | None = None
 
     def sight(self) -> Sighting:
-        frames = [self.source.grab() for _ in range(self.settings.frames)]
-        self.last = sight(frames, self.setup, self.intrinsics, self.settings)
+        if not self.use_depth:
+            frames = [self.source.grab() for _ in range(self.settings.frames)]
+            self.last = sight(frames, self.setup, self.intrinsics, self.settings)
+            return self.last
+        assert isinstance(self.source, DepthSource)
+        frames = [self.source.grab() for _ in range(self.settings.frames - 1)]
+        image, depth_m = self.source.grab_with_depth()
+        seen = sight([*frames, image], self.setup, self.intrinsics, self.settings)
+        depths = {i: depth_at(depth_m, o.corners_px.mean(axis=0)) for i, o in seen.observations.items()}
+        self.last = replace(seen, depth_at_markers_m=depths)
         return self.last
 
     def see(self) -> tuple[np.ndarray, np.ndarray]:
@@ -60,18 +79,28 @@ class MarkerCamera:
         self.close()
 
 
+def depth_at(depth_m: np.ndarray, uv_px: np.ndarray, half_px: int = 2) -> float:
+    """The median of the valid depth readings (finite, > 0) within +-``half_px`` of ``uv_px``; NaN
+    if there are none."""
+    u, v = (int(round(c)) for c in uv_px)
+    window = depth_m[max(v - half_px, 0) : v + half_px + 1, max(u - half_px, 0) : u + half_px + 1]
+    valid = window[np.isfinite(window) & (window > 0)]
+    return float(np.median(valid)) if valid.size else float("nan")
+
+
 def open_camera(
     spec: str,
     setup: MarkerSetup,
     intrinsics: Intrinsics | None = None,
     settings: SightingSettings = DEFAULT_SIGHTING,
+    use_depth: bool = False,
 ) -> MarkerCamera:
     """A marker camera on ``opencv:DEV``, ``files:GLOB`` or ``realsense[:SERIAL]``
-    (:func:`services.cell.sources.open_source`); the rendered camera comes with its cell
-    (``MarkerCamera(RenderedSource(cell), ...)``)."""
-    source = open_source(spec, intrinsics)
+    (:func:`services.cell.sources.open_source`; ``use_depth`` opens a RealSense's depth stream too);
+    the rendered camera comes with its cell (``MarkerCamera(RenderedSource(cell), ...)``)."""
+    source = open_source(spec, intrinsics, depth=use_depth)
     try:
-        return MarkerCamera(source, setup, intrinsics, settings)
+        return MarkerCamera(source, setup, intrinsics, settings, use_depth)
     except BaseException:
         source.close()
         raise

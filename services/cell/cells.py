@@ -50,6 +50,7 @@ class VisionOptions:
     tip_offset: Path | None = None
     frames: int = 4
     render: RenderSettings = RENDERED_CAMERA
+    depth: bool = False  # an RGB-D camera's depth at each marker, reported beside the markers'
 
     @property
     def sighting(self) -> SightingSettings:
@@ -147,7 +148,7 @@ def open_real(
         )
     setup = MarkerSetup.load(vision.markers)
     intrinsics = Intrinsics.load(vision.intrinsics) if vision.intrinsics else None
-    camera = open_camera(camera_spec, setup, intrinsics, vision.sighting)
+    camera = open_camera(camera_spec, setup, intrinsics, vision.sighting, vision.depth)
     try:
         robot = URRTDERobot(robot_spec.removeprefix("ur-rtde:"))
     except BaseException:

@@ -39,6 +39,14 @@ from services.cell.cameras import MarkerCamera
 from services.cell.cells import DriveCell, VisionOptions, check_kinds, open_real, open_simulated
 from services.cell.client import HandEyeClient, ServiceError
 from services.cell.drive_recording import DriveRecorder
+from services.cell.drive_report import (
+    episode_row,
+    episode_summary,
+    no_calibration,
+    no_touches,
+    target_line,
+    within,
+)
 from services.cell.dry_run import DryRunRobot
 from services.cell.episode import Episode, run_episode
 from services.cell.protocol import NotSeen, Robot, SightingCamera
@@ -247,15 +255,15 @@ def _session(
     finally:
         if recorder is not None:
             recorder.close()
-    report |= _episode_summary(episodes, rows, geometry)
+    report |= episode_summary(episodes, rows)
     if recorder is not None:
         report |= {"recording": str(recorder.path), "recorded_sightings": recorder.sightings}
     if dry_run:
-        report |= _no_calibration("dry run: nothing moved") | _no_touches(touches)
+        report |= no_calibration("dry run: nothing moved") | no_touches(touches)
     else:
         report |= _calibrate(client, model_id, cell, episodes, samples)
         if report["calibration_id"] is None:
-            report |= _no_touches(touches)
+            report |= no_touches(touches)
         else:
             report |= _touch_test(
                 client, model_id, cell, robot, geometry, report["calibration_id"], touches, seed
@@ -272,18 +280,20 @@ def _tip_offsets(
     assert isinstance(cell.camera, MarkerCamera)
     camera = cell.camera
     if vision.tip_offset is not None:
-        offsets = load_tip_offsets(vision.tip_offset)
-        camera.setup = camera.setup.with_tip_offsets(offsets)
-        source, pivot_moves, sigma = str(vision.tip_offset), 0, None
+        loaded = load_tip_offsets(vision.tip_offset)
+        offsets, sigmas_m = loaded.offsets_marker_m, loaded.sigmas_marker_m
+        source, pivot_moves = str(vision.tip_offset), 0
     elif dry_run:
         raise ValueError("a dry run cannot find the tip offset (the arm must pivot): give --tip-offset")
     else:
         before = getattr(robot, "moves", 0)
         result = calibrate_tip_offsets(robot, camera, geometry.box_centre_m, geometry.home_joints_rad)
         offsets = result.fit.tip_offsets_marker_m
-        camera.setup = camera.setup.with_tip_offsets(offsets)
+        sigmas_m = {i: s / 1000.0 for i, s in result.fit.tip_offset_sigma_mm.items()}
         source, pivot_moves = "pivot", getattr(robot, "moves", 0) - before
-        sigma = {str(i): s.round(4).tolist() for i, s in result.fit.tip_offset_sigma_mm.items()}
+    # The offset's error is the same in every sighting: the tip's covariance carries it.
+    camera.setup = camera.setup.with_tip_offsets(offsets, sigmas_m)
+    sigma = {str(i): (1000.0 * s).round(4).tolist() for i, s in sigmas_m.items()}
     truth = cell.true_tip_offsets()
     errors = (
         None
@@ -351,90 +361,17 @@ def _drive_targets(
                 client, model_id, robot, cell.camera, geometry.home_joints_rad, geometry.max_steps,
                 kinematics.TOOL_OFFSET_M, camera_noise_mm, recorder, i,
             )  # fmt: skip
-            row = _row(cell, geometry, target_base_m, episode)
+            row = episode_row(cell, geometry.tolerance_m, target_base_m, episode)
             episodes.append(episode)
             rows.append(row)
             if progress:
-                bar.write(_target_line(i, n, row), file=out)
+                bar.write(target_line(i, n, row), file=out)
             reached = [r["reached"] for r in rows if r["reached"] is not None]
             bar.set_postfix(reached=f"{sum(reached)}/{len(reached)}", refresh=False)
             bar.update()
     finally:
         bar.close()
     return episodes, rows
-
-
-def _row(cell: DriveCell, geometry: ModelGeometry, target_base_m: Any, episode: Episode) -> dict[str, Any]:
-    """One target's line of the report: by the cell's truth where it has one."""
-    truth = cell.truth()
-    error_mm = None if truth is None else float(np.linalg.norm(truth[1] - truth[0]) * 1e3)
-    noise = np.array(episode.noise_mm) if episode.noise_mm else None
-    return {
-        "target_base_m": None if target_base_m is None else np.asarray(target_base_m).tolist(),
-        "reached": None if error_mm is None else error_mm <= geometry.tolerance_m * 1e3,
-        "error_mm": error_mm,
-        "steps": episode.moves,
-        "done": episode.done,
-        "refused": episode.refused,
-        "unseen": episode.unseen,
-        "noise_warning": episode.noise_warning,
-        # median over the episode's sightings: target along, across; tip along, across (mm)
-        "sigma_mm": None if noise is None else np.round(np.median(noise, axis=0), 4).tolist(),
-    }
-
-
-def _target_line(i: int, n: int, row: dict[str, Any]) -> str:
-    if row["reached"] is None:
-        line = f"target {i + 1}/{n}: {'done' if row['done'] else 'not done'} in {row['steps']:2d} steps"
-    else:
-        line = (
-            f"target {i + 1}/{n}: {'reached' if row['reached'] else 'MISSED '} {row['error_mm']:8.3f} mm "
-            f"in {row['steps']:2d} steps"
-        )
-        if row["done"]:
-            line += ", done"
-    if row["refused"]:
-        line += f", refused: {row['refused']}"
-    if row["unseen"]:
-        line += f", ended unseen: {row['unseen']}"
-    return line
-
-
-def _episode_summary(
-    episodes: list[Episode], rows: list[dict[str, Any]], geometry: ModelGeometry
-) -> dict[str, Any]:
-    scored = [r for r in rows if r["error_mm"] is not None]
-    errors_mm = np.array([r["error_mm"] for r in scored])
-    steps = np.array([r["steps"] for r in rows])
-    latency_ms = np.array([t for e in episodes for t in e.act_latency_ms])
-    sigmas = np.array([r["sigma_mm"] for r in rows if r["sigma_mm"] is not None])
-    warnings = [r["noise_warning"] for r in rows if r["noise_warning"]]
-    summary = {
-        "reached_fraction": float(np.mean([r["reached"] for r in scored])) if scored else None,
-        "median_error_mm": float(np.median(errors_mm)) if scored else None,
-        "p95_error_mm": float(np.percentile(errors_mm, 95)) if scored else None,
-        "max_error_mm": float(errors_mm.max()) if scored else None,
-        "mean_steps": float(steps.mean()),
-        "max_steps_taken": int(steps.max()),
-        "done_fraction": float(np.mean([r["done"] for r in rows])),
-        # The service's promise: done means within the tolerance by the truth. Counted, not assumed.
-        "done_but_missed": int(sum(r["done"] and r["reached"] is False for r in rows)) if scored else None,
-        "refused_episodes": int(sum(r["refused"] is not None for r in rows)),
-        "unseen_episodes": int(sum(r["unseen"] is not None for r in rows)),
-        "act_calls": int(len(latency_ms)),
-        "act_latency_ms_p50": float(np.median(latency_ms)) if len(latency_ms) else None,
-        "act_latency_ms_p95": float(np.percentile(latency_ms, 95)) if len(latency_ms) else None,
-        "noise_warning": warnings[0] if warnings else None,
-    }
-    if len(sigmas):
-        median = np.median(sigmas, axis=0)
-        summary["vision_sigma_mm"] = {
-            "target_along": float(median[0]),
-            "target_across": float(median[1]),
-            "tip_along": float(median[2]),
-            "tip_across": float(median[3]),
-        }
-    return summary
 
 
 def _calibrate(
@@ -453,7 +390,7 @@ def _calibrate(
     except ServiceError as exc:
         if exc.status != 422:
             raise
-        return _no_calibration(str(exc)) | {"samples_sent": len(chosen)}
+        return no_calibration(str(exc)) | {"samples_sent": len(chosen)}
     rotation_sigma_deg = answer.get("rotation_sigma_deg")
     translation_sigma_mm = answer.get("translation_sigma_mm")
     true_camera = cell.true_camera()
@@ -475,31 +412,9 @@ def _calibrate(
         "rotation_sigma_deg": rotation_sigma_deg,
         "translation_sigma_mm": translation_sigma_mm,
         # Whether the service's uncertainty covers the error it made (3 sigma), by the truth.
-        "rotation_within_3_sigma": _within(rotation_error_deg, rotation_sigma_deg),
-        "translation_within_3_sigma": _within(translation_error_mm, translation_sigma_mm),
+        "rotation_within_3_sigma": within(rotation_error_deg, rotation_sigma_deg),
+        "translation_within_3_sigma": within(translation_error_mm, translation_sigma_mm),
     }
-
-
-def _within(error: float | None, sigma: float | None, k: float = 3.0) -> bool | None:
-    return None if sigma is None or error is None else bool(error <= k * sigma)
-
-
-def _no_calibration(reason: str) -> dict[str, Any]:
-    keys = (
-        "calibration_id",
-        "samples_sent",
-        "n_samples",
-        "n_inliers",
-        "residual_rms_mm",
-        "calibration_weighted",
-        "rotation_error_deg",
-        "translation_error_mm",
-        "rotation_sigma_deg",
-        "translation_sigma_mm",
-        "rotation_within_3_sigma",
-        "translation_within_3_sigma",
-    )
-    return dict.fromkeys(keys) | {"calibration_error": reason}
 
 
 def _touch_test(
@@ -555,16 +470,4 @@ def _touch_test(
         "touch_p95_error_mm": float(np.percentile(errors, 95)) if len(errors) else None,
         "touch_max_error_mm": float(errors.max()) if len(errors) else None,
         "touch_seen_median_mm": float(np.median(seen_mm)) if seen_mm else None,
-    }
-
-
-def _no_touches(touches: int) -> dict[str, Any]:
-    return {
-        "touches": touches,
-        "touches_unreachable": None,
-        "touches_unseen": None,
-        "touch_median_error_mm": None,
-        "touch_p95_error_mm": None,
-        "touch_max_error_mm": None,
-        "touch_seen_median_mm": None,
     }

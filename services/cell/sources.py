@@ -53,10 +53,11 @@ SPEC_FORMS = (
 )
 
 
-def open_source(spec: str, intrinsics: Intrinsics | None) -> FrameSource:
+def open_source(spec: str, intrinsics: Intrinsics | None, depth: bool = False) -> FrameSource:
     """The source ``spec`` names (one of :data:`SPEC_FORMS`), with ``intrinsics`` when given.
 
-    A RealSense given intrinsics streams at their size and uses them instead of its factory ones.
+    A RealSense given intrinsics streams at their size and uses them instead of its factory ones;
+    ``depth`` opens its depth stream too (refused for a source without one).
     ``rendered`` raises ValueError too: rendered cameras are built by the simulated cell."""
     kind, _, arg = spec.partition(":")
     if kind == "rendered":
@@ -64,14 +65,18 @@ def open_source(spec: str, intrinsics: Intrinsics | None) -> FrameSource:
             f"{spec!r}: rendered cameras are built by the simulated cell (services.cell.simulated), "
             "not opened from a spec"
         )
+    if depth and kind != "realsense":
+        raise ValueError(f"{spec!r} has no depth stream: depth needs an RGB-D camera (realsense[:SERIAL])")
     if kind == "opencv" and arg:
         return OpenCVSource(int(arg) if arg.isdigit() else arg, intrinsics)
     if kind == "files" and arg:
         return FilesSource(arg, intrinsics)
     if spec == "realsense" or (kind == "realsense" and arg):
         if intrinsics is None:
-            return RealSenseSource(arg or None)
-        return RealSenseSource(arg or None, intrinsics.width, intrinsics.height, intrinsics=intrinsics)
+            return RealSenseSource(arg or None, depth=depth)
+        return RealSenseSource(
+            arg or None, intrinsics.width, intrinsics.height, depth=depth, intrinsics=intrinsics
+        )
     raise ValueError(f"unknown camera {spec!r}; the forms are: {'; '.join(SPEC_FORMS)}")
 
 

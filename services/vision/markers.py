@@ -45,8 +45,18 @@ _PROFILE_STEP_PX = 0.2
 # The gradient's centroid is taken within this distance of its peak: the edge's own blur, not the
 # marker's inner bits or the next edge.
 _CENTROID_HALF_PX = 1.2
+# An edge sample whose gradient peak is below this share of its edge's median is no edge of the
+# marker's (something covers the white margin there) and is dropped.
+_MIN_EDGE_CONTRAST = 0.6
 # Edge samples farther than this many robust sigmas from the line (an occluder, a glint) are dropped.
 _OUTLIER_SIGMAS = 4.0
+# A marker is left out (as if not seen) when its edges are not straight lines or its corners not a
+# square in perspective: a marker partly hidden (by the arm, the other plate), smeared or glared.
+# Whole markers on the rendered cell: edge RMS 0.03 px, reprojection under 0.05 px; one whose
+# border the arm cut had 0.30 px and 1.9 px, and its plate put the target 19 mm off in depth.
+MAX_EDGE_RMS_PX = 0.25
+MAX_REPROJECTION_PX = 0.25
+MAX_REPROJECTION_SIGMAS = 5.0
 
 
 class MarkerError(ValueError):
@@ -126,7 +136,8 @@ def detect(
 ) -> dict[int, MarkerObservation]:
     """The markers of ``sides_m`` (id -> side of the black square, m) seen in ``image`` (BGR or
     grey uint8), with refined corners and poses. Other ids are ignored; a marker whose edges or
-    pose cannot be fitted is left out (as if not seen), never reported with a guessed pose."""
+    pose cannot be fitted, or whose fit says it is not whole (MAX_EDGE_RMS_PX,
+    MAX_REPROJECTION_PX), is left out (as if not seen), never reported with a guessed pose."""
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     if (gray.shape[1], gray.shape[0]) != intrinsics.size:
         raise ValueError(
@@ -170,6 +181,15 @@ def _observe(
     pose_cov = _pose_covariance(rvec, tvec, side_m, corner_sigma_n)
     if pose_cov is None:
         return None
+    edge_rms_px, reprojection_rms_px, corner_sigma_px = (
+        edge_rms_n * f,
+        reprojection_rms_n * f,
+        corner_sigma_n * f,
+    )
+    if edge_rms_px > MAX_EDGE_RMS_PX or reprojection_rms_px > max(
+        MAX_REPROJECTION_PX, MAX_REPROJECTION_SIGMAS * corner_sigma_px
+    ):
+        return None
     R, _ = cv2.Rodrigues(rvec)
     corners_px_refined = intrinsics.project(np.column_stack([corners_n, np.ones(4)]))
     return MarkerObservation(
@@ -178,9 +198,9 @@ def _observe(
         corners_n=corners_n,
         R_cam_marker=R,
         t_cam_marker_m=tvec.ravel(),
-        reprojection_rms_px=float(reprojection_rms_n * f),
-        edge_rms_px=float(edge_rms_n * f),
-        corner_sigma_px=float(corner_sigma_n * f),
+        reprojection_rms_px=float(reprojection_rms_px),
+        edge_rms_px=float(edge_rms_px),
+        corner_sigma_px=float(corner_sigma_px),
         corner_sigma_n=corner_sigma_n,
         pose_cov=pose_cov,
         candidates=candidates,
@@ -247,11 +267,15 @@ def _edge_lines(
 
 def _gradient_centroids(gradient: np.ndarray, s: np.ndarray, usable: np.ndarray) -> np.ndarray:
     """Per profile, the centroid of the positive gradient within _CENTROID_HALF_PX of its peak;
-    NaN for a profile that leaves the image or shows no edge (a peak at the window's end)."""
+    NaN for a profile that leaves the image, shows no edge (a peak at the window's end) or a weak
+    one (below _MIN_EDGE_CONTRAST of the edge's median): where something dark covers the white
+    margin, the black border has no edge of its own, and the gradient there is the occluder's."""
     peak = np.argmax(gradient, axis=1)
+    height = gradient[np.arange(len(gradient)), peak]
+    strong = height >= _MIN_EDGE_CONTRAST * np.median(height[usable]) if usable.any() else usable
     out = np.full(len(gradient), np.nan)
     for i, j in enumerate(peak.tolist()):
-        if not usable[i] or j == 0 or j == len(s) - 1 or gradient[i, j] <= 0:
+        if not (usable[i] and strong[i]) or j == 0 or j == len(s) - 1 or gradient[i, j] <= 0:
             continue
         near = np.abs(s - s[j]) <= _CENTROID_HALF_PX
         w = np.clip(gradient[i, near], 0.0, None)

@@ -162,9 +162,18 @@ def save_tip_offsets(path: str | Path, fit: BundlePivotFit) -> None:
     Path(path).write_text(yaml.safe_dump(document, sort_keys=False))
 
 
-def load_tip_offsets(path: str | Path) -> dict[int, np.ndarray]:
-    """Each tool marker's tip offset (3,), marker frame, metres, by marker id, from a file
-    :func:`save_tip_offsets` wrote. Raises PivotError naming the file and what is wrong with it."""
+@dataclass(frozen=True)
+class TipOffsets:
+    """What a ``--tip-offset`` file holds, by tool marker id: the tip in that marker's frame (3,),
+    m, and its standard error per axis (3,), m (zeros when the file gives none)."""
+
+    offsets_marker_m: dict[int, np.ndarray]
+    sigmas_marker_m: dict[int, np.ndarray]
+
+
+def load_tip_offsets(path: str | Path) -> TipOffsets:
+    """The tip offsets of a file :func:`save_tip_offsets` wrote. Raises PivotError naming the file
+    and what is wrong with it."""
     path = Path(path)
     try:
         document = yaml.safe_load(path.read_text())
@@ -178,19 +187,29 @@ def load_tip_offsets(path: str | Path) -> dict[int, np.ndarray]:
             f"tip offset file {path} has no tool_markers (per tool marker id, tip_offset_marker_m: "
             "the needle tip in that marker's frame, [x, y, z] metres)"
         )
-    offsets = {}
+    offsets, sigmas = {}, {}
     for marker_id, entry in markers.items():
-        value = entry.get("tip_offset_marker_m") if isinstance(entry, dict) else None
-        try:
-            offset = np.asarray(value, float)
-        except (TypeError, ValueError) as exc:
-            raise PivotError(
-                f"tip offset file {path}: marker {marker_id}: tip_offset_marker_m must be 3 numbers ({exc})"
-            ) from exc
-        if offset.shape != (3,) or not np.all(np.isfinite(offset)):
-            raise PivotError(
-                f"tip offset file {path}: marker {marker_id}: tip_offset_marker_m must be 3 finite numbers "
-                f"[x, y, z] in metres, got {value!r}"
-            )
-        offsets[int(marker_id)] = offset
-    return offsets
+        entry = entry if isinstance(entry, dict) else {}
+        offsets[int(marker_id)] = _vector(path, marker_id, entry, "tip_offset_marker_m", "metres")
+        sigma_mm = _vector(path, marker_id, entry, "tip_offset_sigma_mm", "mm")
+        if np.any(sigma_mm < 0):
+            raise PivotError(f"tip offset file {path}: marker {marker_id}: tip_offset_sigma_mm must be >= 0")
+        sigmas[int(marker_id)] = sigma_mm / 1000.0
+    return TipOffsets(offsets, sigmas)
+
+
+def _vector(path: Path, marker_id: object, entry: dict, key: str, unit: str) -> np.ndarray:
+    """``entry[key]`` as 3 finite numbers; a missing ``tip_offset_sigma_mm`` is zeros."""
+    value = entry.get(key, [0.0, 0.0, 0.0] if key == "tip_offset_sigma_mm" else None)
+    try:
+        vector = np.asarray(value, float)
+    except (TypeError, ValueError) as exc:
+        raise PivotError(
+            f"tip offset file {path}: marker {marker_id}: {key} must be 3 numbers ({exc})"
+        ) from exc
+    if vector.shape != (3,) or not np.all(np.isfinite(vector)):
+        raise PivotError(
+            f"tip offset file {path}: marker {marker_id}: {key} must be 3 finite numbers "
+            f"[x, y, z] in {unit}, got {value!r}"
+        )
+    return vector

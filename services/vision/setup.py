@@ -13,7 +13,9 @@ one gives the point, and they are fused by their covariances (:mod:`services.vis
 ``offset_m`` is the located point in that marker's frame (OpenCV's: origin at the square's
 centre, x right, y up on the print, z out of its face): for the target marker where the target
 point is (its centre by default), for the tool marker where the needle tip is (from a pivot
-calibration, ``handeye vision tip-offset``, which writes a file ``--tip-offset`` reads).
+calibration, ``handeye vision tip-offset``, which writes a file ``--tip-offset`` reads, with the
+offset's standard error per axis, ``offset_sigma_m``: an error of the offset is the same in every
+sighting, so no averaging removes it, and the tip's covariance carries it).
 """
 
 from __future__ import annotations
@@ -32,11 +34,12 @@ from services.vision.markers import MarkerError, dictionary
 @dataclass(frozen=True)
 class MarkerSpec:
     """One marker: its id in the dictionary, the black square's side (m), the point it locates in
-    its own frame (m)."""
+    its own frame (m) and that offset's standard error per axis (m, marker frame)."""
 
     id: int
     side_m: float
     offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    offset_sigma_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.id, int) and self.id >= 0):
@@ -49,10 +52,22 @@ class MarkerSpec:
                 f"offset_m is a point (3 numbers, m, within 1 m of the marker), got {self.offset_m!r}"
             )
         object.__setattr__(self, "offset_m", offset)
+        sigma = tuple(float(v) for v in self.offset_sigma_m)
+        if len(sigma) != 3 or not all(0.0 <= v <= 0.1 for v in sigma):  # also refuses NaN
+            raise MarkerError(
+                f"offset_sigma_m is the offset's standard error per axis (3 numbers, 0-0.1 m), "
+                f"got {self.offset_sigma_m!r}"
+            )
+        object.__setattr__(self, "offset_sigma_m", sigma)
 
     @property
     def offset(self) -> np.ndarray:
         return np.array(self.offset_m)
+
+    @property
+    def offset_cov_m2(self) -> np.ndarray:
+        """The offset's covariance (3, 3), m², in the marker's frame."""
+        return np.diag(np.square(self.offset_sigma_m))
 
 
 @dataclass(frozen=True)
@@ -77,21 +92,32 @@ class MarkerSetup:
         object.__setattr__(self, "tool", tool)
         object.__setattr__(self, "sides_m", {m.id: m.side_m for m in target + tool})
 
-    def with_tip_offsets(self, tip_offsets_marker_m: dict[int, np.ndarray]) -> MarkerSetup:
-        """The same setup with the needle tip's offset in each tool marker's frame (by id)."""
+    def with_tip_offsets(
+        self,
+        tip_offsets_marker_m: dict[int, np.ndarray],
+        tip_offset_sigmas_m: dict[int, np.ndarray] | None = None,
+    ) -> MarkerSetup:
+        """The same setup with the needle tip's offset in each tool marker's frame (by id), and
+        its standard error per axis when known (a pivot calibration's)."""
         missing = sorted({m.id for m in self.tool} - set(tip_offsets_marker_m))
         if missing:
             raise MarkerError(
                 f"no tip offset for tool marker(s) {missing}: calibrate them (handeye vision tip-offset)"
             )
+        sigmas = tip_offset_sigmas_m or {}
         tool = tuple(
-            replace(m, offset_m=tuple(np.asarray(tip_offsets_marker_m[m.id], float))) for m in self.tool
+            replace(
+                m,
+                offset_m=tuple(np.asarray(tip_offsets_marker_m[m.id], float)),
+                offset_sigma_m=tuple(np.asarray(sigmas.get(m.id, (0.0, 0.0, 0.0)), float)),
+            )
+            for m in self.tool
         )
         return replace(self, tool=tool)
 
     def to_dict(self) -> dict[str, Any]:
         def marker(m: MarkerSpec) -> dict[str, Any]:
-            return asdict(m) | {"offset_m": list(m.offset_m)}
+            return asdict(m) | {"offset_m": list(m.offset_m), "offset_sigma_m": list(m.offset_sigma_m)}
 
         return {
             "dictionary": self.dictionary,
@@ -107,7 +133,7 @@ class MarkerSetup:
         if not isinstance(document, dict) or not {"target", "tool"} <= set(document):
             raise MarkerError(
                 "a marker setup has a dictionary, and target and tool: each one marker "
-                "{id, side_m, offset_m} or a list of them"
+                "{id, side_m, offset_m, offset_sigma_m (optional)} or a list of them"
             )
 
         def markers(role: str) -> tuple[MarkerSpec, ...]:
@@ -116,7 +142,9 @@ class MarkerSetup:
             try:
                 return tuple(MarkerSpec(**entry) for entry in entries)
             except TypeError as exc:  # a missing or unknown key, or not a mapping
-                raise MarkerError(f"{role}: a marker is {{id, side_m, offset_m}}: {exc}") from exc
+                raise MarkerError(
+                    f"{role}: a marker is {{id, side_m, offset_m, offset_sigma_m (optional)}}: {exc}"
+                ) from exc
 
         return cls(markers("target"), markers("tool"), document.get("dictionary", "DICT_4X4_50"))
 

@@ -14,9 +14,16 @@ The covariance of a point is two parts that add:
   when the frames scatter more than it predicts (their chi-square against it);
 - a floor that averaging cannot remove, from ``corner_floor_px`` per corner: what stays the same
   from frame to frame at one pose (the lens model's error, the print's, the texture filtering of a
-  render) and so shows in no spread. Its default, 0.02 px, is twice the median corner error
-  measured on rendered markers (``benchmarks/bench_vision.py``); raise it for a real lens whose
-  reprojection RMS from the intrinsics calibration is larger.
+  render) and so shows in no spread; and the located point's offset's own error
+  (``MarkerSpec.offset_sigma_m``, a pivot calibration's for the tip), the same in every sighting.
+
+``corner_floor_px`` defaults to 0.05 px, the smallest that covers the tails on the rendered cell
+seen from hidden placements (+-15 degrees / +-8 cm, 4 frames, 60 tips within 10 mm of the target,
+markers of ~30 px): no seen error outside its 99 % ellipsoid (largest chi-square 8.8 of 11.3),
+where 0.03 px left 7 % outside and 0.01 px 20 % (chi-square up to 97, errors of 2 mm along the
+line of sight where the covariance said 0.3). It is wide on average (chi-square per degree of
+freedom 0.33): what ``done`` needs is the tail, not the mean. Raise it for a real lens whose
+intrinsics calibration leaves a larger reprojection RMS.
 
 A single camera sees depth far worse than across the image (a marker's distance comes from its
 apparent size): the covariances are long along the line of sight, which is why they are sent
@@ -36,7 +43,7 @@ from services.vision.markers import MarkerObservation, detect
 from services.vision.plate import fit_plate
 from services.vision.setup import MarkerSetup, MarkerSpec
 
-CORNER_FLOOR_PX = 0.02
+CORNER_FLOOR_PX = 0.05
 # A frame whose point lies this many standard deviations from the frames' median is dropped.
 _OUTLIER_SIGMAS = 5.0
 
@@ -113,6 +120,9 @@ class Sighting:
     frames_taken: int
     image: np.ndarray = field(repr=False)
     observations: dict[int, MarkerObservation] = field(repr=False)
+    # An RGB-D camera's depth at each marker's centre in the last frame, m (NaN: no reading there),
+    # beside the depth its pose gives (``observations[id].t_cam_marker_m[2]``): a check on both.
+    depth_at_markers_m: dict[int, float] = field(default_factory=dict)
 
     @property
     def seen_error_cam_m(self) -> np.ndarray:
@@ -173,10 +183,14 @@ def _frame_point(
     plate = fit_plate([o for o, _ in seen], [spec for _, spec in seen]) if seen else None
     if plate is None:
         return None
+    # The offsets' own error (a pivot's, for the tip): the plate's axes are the markers', so it
+    # turns into the camera frame with the plate.
+    offset_cov = np.mean([spec.offset_cov_m2 for _, spec in seen], axis=0)
     return _FramePoint(
         plate.t_cam_plate_m,
         plate.point_cov_cam_m2(),
-        plate.point_cov_cam_m2(corner_floor_px / focal_px),
+        plate.point_cov_cam_m2(corner_floor_px / focal_px)
+        + plate.R_cam_plate @ offset_cov @ plate.R_cam_plate.T,
         plate.marker_ids,
     )
 
