@@ -337,6 +337,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
     from handeye.vision_commands import vision_options
     from services.cell.client import ServiceError
     from services.cell.drive import drive
+    from services.cell.planned import CalibrationGoal
     from services.cell.simulated import CellError
     from services.vision.frames import FrameError
     from services.vision.sighting import NotSeen
@@ -362,6 +363,18 @@ def cmd_drive(args: argparse.Namespace) -> int:
             robot=args.robot,
             vision=vision,
             record=args.record,
+            mode=args.mode,
+            goal=CalibrationGoal(
+                **{
+                    name: value
+                    for name, value in (
+                        ("sigma_deg", args.sigma_deg),
+                        ("sigma_mm", args.sigma_mm),
+                        ("max_moves", args.max_moves),
+                    )
+                    if value is not None
+                }
+            ),  # fmt: skip
         )
     except (ServiceError, CellError, ValueError, NotSeen, FrameError, RuntimeError, ImportError) as exc:
         print(f"handeye drive: {exc}", file=sys.stderr)
@@ -677,6 +690,26 @@ def build_parser() -> argparse.ArgumentParser:
         help="print each joint goal instead of moving (what to run first on a real cell); "
         "the arm stays home, so calibration and touch test are skipped",
     )
+    dr.add_argument(
+        "--mode",
+        choices=["episodes", "calibrate"],
+        default="episodes",
+        help="episodes: the targets' episodes, the calibration from their sightings, the touches; "
+        "calibrate: the poses POST /calibrations/plan chooses until --sigma-deg and --sigma-mm, then "
+        "the touches",
+    )
+    dr.add_argument(
+        "--sigma-deg", dest="sigma_deg", type=float, default=None,
+        help="--mode calibrate: the rotation sigma to reach (RMS, degrees; default 0.06)",
+    )  # fmt: skip
+    dr.add_argument(
+        "--sigma-mm", dest="sigma_mm", type=float, default=None,
+        help="--mode calibrate: the camera-position sigma to reach (RMS, mm; default 0.6)",
+    )  # fmt: skip
+    dr.add_argument(
+        "--max-moves", dest="max_moves", type=int, default=None,
+        help="--mode calibrate: stop planning after this many moves, the goal met or not (default 60)",
+    )  # fmt: skip
     dr.add_argument("--quiet", action="store_true", help="no progress bar or per-target lines")
     add_camera_arguments(dr)
     dr.add_argument(

@@ -18,8 +18,16 @@ from api.schemas import (
     CalibrationFromSamplesIn,
     CalibrationRecordList,
     CalibrationRecordOut,
+    ModelOut,
+)
+from api.schemas_calibration import (
+    CalibrationCheckIn,
+    CalibrationCheckOut,
+    CalibrationPlanIn,
+    CalibrationPlanOut,
 )
 from services.calibration import export
+from services.calibration.check import check_camera
 from services.calibration.fit import (
     ARM_SIGMA_MM,
     BOOTSTRAP_RESAMPLES,
@@ -27,9 +35,11 @@ from services.calibration.fit import (
     DegeneratePoints,
     fit_samples,
 )
+from services.calibration.plan import PlanError, SigmaGoal, plan_from_samples
 from services.registry.client_calibrations import create_calibration, get_calibration, list_calibrations
 from services.registry.tables import Calibration
 from services.registry.trained_models import get_model
+from services.robot import kinematics
 
 router = APIRouter(prefix="/calibrations", tags=["calibrations"], responses=INVALID)
 
@@ -142,6 +152,73 @@ def create(
     return CalibrationRecordOut.from_row(calibration)
 
 
+_PLAN = (
+    "Where the arm should go next so that `T_base_cam` is known to `goal` in the fewest moves; "
+    "stateless: send every sample so far (none at first), move to `next.joints_rad`, sight the tip, "
+    "append the sample and ask again, until `goal_met`; then POST the samples to /calibrations. "
+    "The first 4 poses spread over the box (the camera is unknown: each the grid point farthest "
+    "from the tips so far); from then on, the grid point whose sample leaves the smallest "
+    "max(rotation sigma / goal, translation sigma / goal), the sigmas from the weighted fit's normal "
+    "matrix (as POST /calibrations' `*_sigma_model_*`: as right as the noise sent). The poses stay "
+    "in the box: the model's trained box, which its camera placements were trained to see, or "
+    "`box_base_m`, a box the client vouches its camera sees. Needle vertical, joints on the branch "
+    'of `home_joints_rad`; each answer is one long movej (docs/robot.md, "Calibration in 30 moves").'
+)
+
+
+@router.post(
+    "/plan",
+    response_model=CalibrationPlanOut,
+    dependencies=[ApiKeyDep],
+    responses={**UNAUTHORIZED, **UNREADABLE, **TOO_LARGE, **NOT_FOUND},
+    summary="The next pose of a planned calibration, and whether its sigma goal is met",
+    description=_PLAN,
+)
+def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep) -> CalibrationPlanOut:
+    check_count(
+        "samples",
+        body.samples,
+        settings.calibration_max_samples,
+        "samples a calibration",
+        "HANDEYE_CALIBRATION_MAX_SAMPLES",
+    )
+    box, home = body.box_base_m, body.home_joints_rad
+    if body.model_id is not None:
+        model = get_model(session, body.model_id)
+        if model is None:
+            error = {
+                "loc": ("body", "model_id"),
+                "type": "not_found",
+                "msg": f"no model with id {body.model_id!r} is registered (GET /models lists them)",
+            }
+            raise RequestValidationError([error])
+        out = ModelOut.from_row(model)
+        lo, hi = (box.lo, box.hi) if box is not None else (out.target_box_base_m.lo, out.target_box_base_m.hi)
+        home = home if home is not None else out.home_joints_rad
+    else:
+        assert box is not None
+        lo, hi = box.lo, box.hi
+    weighted = bool(body.samples) and body.samples[0].tip_cov_cam_mm2 is not None
+    try:
+        step, candidates = plan_from_samples(
+            np.array([s.tip_cam_m for s in body.samples], float).reshape(-1, 3),
+            np.array([s.joints_rad for s in body.samples], float).reshape(-1, 6),
+            np.array([s.tip_cov_cam_mm2 for s in body.samples], float) if weighted else None,
+            body.camera_noise_mm,
+            np.asarray(lo, float),
+            np.asarray(hi, float),
+            np.asarray(home, float),
+            np.asarray(body.tool_offset_m, float),
+            SigmaGoal(body.goal.rotation_sigma_deg, body.goal.translation_sigma_mm),
+        )
+    except PlanError as exc:
+        field = "box_base_m" if body.box_base_m is not None else "model_id"
+        raise RequestValidationError(
+            [{"loc": ("body", field), "type": "value_error", "msg": str(exc)}]
+        ) from exc
+    return CalibrationPlanOut.from_step(step, {"lo": list(lo), "hi": list(hi)}, candidates)
+
+
 @router.get("", response_model=CalibrationRecordList)
 def list_all(
     session: ReadSessionDep,
@@ -217,3 +294,47 @@ def get_one(
         media_type="application/yaml",
         headers={"Content-Disposition": f'attachment; filename="{name}.calib"'},
     )
+
+
+@router.post(
+    "/{calibration_id}/check",
+    response_model=CalibrationCheckOut,
+    dependencies=[ApiKeyDep],
+    responses={**UNAUTHORIZED, **UNREADABLE, **TOO_LARGE, **NOT_FOUND},
+    summary="Has the camera moved? New samples against a stored calibration",
+)
+def check(
+    calibration_id: str, body: CalibrationCheckIn, session: ReadSessionDep, settings: SettingsDep
+) -> CalibrationCheckOut:
+    """Each new sample's residual through the stored `T_base_cam`, in its noise (the sighting's,
+    the arm's and the stored fit's own, common to all of them): their chi-square against its
+    quantile at `1 - false_alarm`. An unmoved camera is called moved in `false_alarm` of the
+    checks (0.8 % of 1,000 at the default 1 %, measured); a camera turned 1 degree or shifted 5 mm is
+    found from one sample at 0.5 mm of noise (BENCHMARKS.md). With 3 or more samples the answer says
+    how far it moved, from their own fit."""
+    check_count("samples", body.samples, settings.calibration_max_samples, "samples a check",
+                "HANDEYE_CALIBRATION_MAX_SAMPLES")  # fmt: skip
+    calibration = _find(session, calibration_id, with_samples=True)
+    keep = np.asarray(calibration.inlier_mask, bool)
+    stored = [s for s, k in zip(calibration.samples, keep, strict=True) if k]
+    if all("tip_cov_cam_mm2" in s for s in stored):
+        stored_cov = np.array([s["tip_cov_cam_mm2"] for s in stored], float) * 1e-6
+    else:  # an unweighted calibration: its own residuals say its noise (RMS of 3-D residuals)
+        sigma_m = calibration.residual_rms_mm / np.sqrt(3) * 1e-3
+        stored_cov = np.broadcast_to(np.eye(3) * sigma_m**2, (len(stored), 3, 3))
+    tool_offset_m = np.asarray(calibration.tool_offset_m, float)
+    if body.samples[0].tip_cov_cam_mm2 is not None:
+        new_cov = np.array([s.tip_cov_cam_mm2 for s in body.samples], float) * 1e-6
+    else:
+        assert body.camera_noise_mm is not None
+        new_cov = np.broadcast_to(np.eye(3) * (body.camera_noise_mm * 1e-3) ** 2, (len(body.samples), 3, 3))
+    result = check_camera(
+        np.asarray(calibration.T_base_cam, float),
+        np.array([s["tip_cam_m"] for s in stored], float),
+        stored_cov,
+        np.array([s.tip_cam_m for s in body.samples], float),
+        np.array([kinematics.fk(s.joints_rad, tool_offset_m)[0] for s in body.samples]),
+        new_cov,
+        body.false_alarm,
+    )
+    return CalibrationCheckOut(calibration_id=calibration.id, **vars(result))

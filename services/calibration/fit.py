@@ -180,16 +180,16 @@ def pair_weights(R_base_cam: np.ndarray, cov_cam_m2: np.ndarray) -> np.ndarray:
     return np.linalg.inv(cov_base_m2 + (ARM_SIGMA_MM * 1e-3) ** 2 * np.eye(3))
 
 
-def _normal_matrix(q_base_m: np.ndarray, W: np.ndarray) -> np.ndarray:
+def normal_matrix(q_base_m: np.ndarray, W: np.ndarray) -> np.ndarray:
     """``sum J_i^T W_i J_i`` (6x6) for residuals r_i = R p_i + t - b_i under R <- exp([w]) R,
     t <- t + tau, whose Jacobian is J_i = [-[q_i]x, I] with q_i = R p_i."""
     J = np.zeros((len(q_base_m), 3, 6))
-    J[:, :, :3] = -_skew(q_base_m)
+    J[:, :, :3] = -skew(q_base_m)
     J[:, :, 3:] = np.eye(3)
     return np.einsum("nji,njk,nkl->il", J, W, J)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
+def skew(v: np.ndarray) -> np.ndarray:
     """[v]x for each row of v (N, 3) -> (N, 3, 3): [v]x u = v x u."""
     x, y, z = v[:, 0], v[:, 1], v[:, 2]
     zero = np.zeros_like(x)
@@ -210,7 +210,7 @@ def weighted_refine(
         W = pair_weights(R, cov_cam_m2)
         q_base_m = p_cam_m @ R.T
         r = q_base_m + t - p_base_m
-        H = _normal_matrix(q_base_m, W)
+        H = normal_matrix(q_base_m, W)
         Wr = np.einsum("nij,nj->ni", W, r)
         g = np.concatenate([np.sum(np.cross(q_base_m, Wr), axis=0), np.sum(Wr, axis=0)])
         step = -np.linalg.solve(H, g)
@@ -367,12 +367,16 @@ def covariance_pose_sigma(p_cam_m: np.ndarray, cov_cam_m2: np.ndarray, T_base_ca
     """
     p_cam_m = np.asarray(p_cam_m, float)
     R = T_base_cam[:3, :3]
-    C = np.linalg.inv(_normal_matrix(p_cam_m @ R.T, pair_weights(R, cov_cam_m2)))
-    return PoseSigma(
-        rotation_sigma_deg=float(np.degrees(np.sqrt(np.trace(C[:3, :3])))),
-        translation_sigma_mm=float(np.sqrt(np.trace(C[3:, 3:])) * 1e3),
-        resamples=0,
+    rotation_deg, translation_mm = pose_sigmas(
+        np.linalg.inv(normal_matrix(p_cam_m @ R.T, pair_weights(R, cov_cam_m2)))
     )
+    return PoseSigma(rotation_sigma_deg=rotation_deg, translation_sigma_mm=translation_mm, resamples=0)
+
+
+def pose_sigmas(C: np.ndarray) -> tuple[float, float]:
+    """(RMS rotation angle in degrees, RMS camera-position distance in mm) of a pose covariance
+    ``C`` (6, 6: rotation increment in rad, camera position in m), the inverse normal matrix."""
+    return float(np.degrees(np.sqrt(np.trace(C[:3, :3])))), float(np.sqrt(np.trace(C[3:, 3:])) * 1e3)
 
 
 def off_line_spread_m(p_m: np.ndarray) -> float:

@@ -177,6 +177,26 @@ class HandEyeClient:
             body["tool_offset_m"] = _vector("tool_offset_m", tool_offset_m, 3)
         return self._request("POST", "/calibrations", json=body)
 
+    def plan(
+        self,
+        model_id: str,
+        samples: Sequence[Sample],
+        camera_noise_mm: float | None,
+        sigma_deg: float,
+        sigma_mm: float,
+    ) -> dict[str, Any]:
+        """``POST /calibrations/plan``: the next pose (``next.joints_rad``), ``phase``,
+        ``goal_met`` and the sigmas now and after it, for the samples so far."""
+        body: dict[str, Any] = {
+            "model_id": model_id,
+            "samples": [s.to_json() for s in samples],
+            "goal": {"rotation_sigma_deg": _number("sigma_deg", sigma_deg),
+                     "translation_sigma_mm": _number("sigma_mm", sigma_mm)},
+        }  # fmt: skip
+        if camera_noise_mm is not None:
+            body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
+        return self._request("POST", "/calibrations/plan", json=body)
+
     def check_calibration_access(self) -> None:
         """Fail now, not after a whole session, if ``POST /calibrations`` would refuse this client.
 

@@ -49,6 +49,7 @@ from services.cell.drive_report import (
 )
 from services.cell.dry_run import DryRunRobot
 from services.cell.episode import Episode, run_episode
+from services.cell.planned import CalibrationGoal, calibrate_planned
 from services.cell.protocol import NotSeen, Robot, SightingCamera
 from services.cell.tip_offset import calibrate_tip_offsets
 from services.robot import kinematics
@@ -57,6 +58,8 @@ from services.vision.pivot_bundle import load_tip_offsets
 
 SampleMode = Literal["all", "final"]
 SAMPLE_MODES: tuple[SampleMode, ...] = ("all", "final")
+DriveMode = Literal["episodes", "calibrate"]
+DRIVE_MODES: tuple[DriveMode, ...] = ("episodes", "calibrate")
 
 
 @dataclass(frozen=True)
@@ -146,6 +149,8 @@ def drive(
     vision: VisionOptions | None = None,
     record: Path | None = None,
     ask: Callable[[str], str] = input,
+    mode: DriveMode = "episodes",
+    goal: CalibrationGoal | None = None,
 ) -> dict[str, Any]:
     """Drive a cell through ``targets`` episodes, calibrate from them, touch-test the
     calibration; returns the report (the JSON ``handeye drive`` prints last).
@@ -158,8 +163,16 @@ def drive(
     could not be reached), CellError (the simulated cell failed), NotSeen (the pivot calibration's
     first pose, or a touch target, not seen) or the real robot's and camera's errors. ``dry_run``:
     the arm never moves; goals are printed, and the calibration and the touch test are skipped.
+
+    ``mode``: "episodes" (the above), or "calibrate": no episodes, the poses
+    ``POST /calibrations/plan`` chooses until ``goal`` (:mod:`services.cell.planned`), then the
+    touch test.
     """
     _check_args(targets, camera_offset_deg, camera_offset_m, noise_mm, touches, samples)
+    if mode not in DRIVE_MODES:
+        raise ValueError(f"mode must be one of {', '.join(DRIVE_MODES)}, got {mode!r}")
+    if mode == "calibrate" and dry_run:
+        raise ValueError("a dry run cannot calibrate (the arm stays home, so every sample is one pose)")
     check_kinds(camera, robot)
     vision = vision or VisionOptions()
     out = out or sys.stderr
@@ -184,6 +197,7 @@ def drive(
             "noise_mm": noise_mm,
             "seed": seed,
             "samples": samples,
+            "mode": mode,
             "dry_run": dry_run,
             "tolerance_m": geometry.tolerance_m,
             "max_steps": geometry.max_steps,
@@ -203,7 +217,8 @@ def drive(
             cell = open_real(camera, robot, vision, ask)
         try:
             report |= _session(client, model_id, cell, geometry, targets, seed, noise_mm, touches, samples,
-                               dry_run, progress, out, vision, record)  # fmt: skip
+                               dry_run, progress, out, vision, record, mode,
+                               goal or CalibrationGoal())  # fmt: skip
         finally:
             cell.close()
         report["wall_s"] = round(time.monotonic() - started, 3)
@@ -228,8 +243,11 @@ def _session(
     out: TextIO,
     vision: VisionOptions,
     record: Path | None,
+    mode: DriveMode,
+    goal: CalibrationGoal,
 ) -> dict[str, Any]:
-    """Tip offsets (a marker camera), the episodes, the calibration and the touches on one cell."""
+    """Tip offsets (a marker camera), the episodes and the calibration from them (or the planned
+    calibration), and the touches on one cell."""
     assert cell.robot is not None, "drive's cells all have a robot"
     counting = CountingRobot(cell.robot)
     robot: Robot = DryRunRobot(counting, out) if dry_run else counting
@@ -243,6 +261,16 @@ def _session(
     recorder = None
     if isinstance(cell.camera, MarkerCamera):
         report |= _tip_offsets(cell, robot, geometry, vision, dry_run)
+    if mode == "calibrate":
+        # The camera sees the target with the tip (a marker camera needs both in view).
+        cell.place("the calibration's target", geometry.box_centre_m if cell.simulated else None)
+        report |= calibrate_planned(client, model_id, cell, robot, noise_mm, goal, out, progress)
+        report |= _touch_test(
+            client, model_id, cell, robot, geometry, report["calibration_id"], touches, seed
+        )
+        report["moves"] = counting.moves
+        return report
+    if isinstance(cell.camera, MarkerCamera):
         if record is not None:
             recorder = DriveRecorder(
                 record, cell.camera.setup, cell.camera.intrinsics, {"model_id": model_id}

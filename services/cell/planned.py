@@ -1,0 +1,113 @@
+"""``handeye drive --mode calibrate``: the cell calibrated by the moves ``POST /calibrations/plan``
+chooses, then ``POST /calibrations`` with those samples.
+
+Each round: ask the plan with every sample so far, stop if its sigma goal is met, else one long
+movej to its pose, one sighting of the tip, one more sample. The samples carry their covariances
+(a marker camera's, or the point camera's noise per axis), so the stored calibration's model
+sigmas are the ones the plan aimed at. Nothing here knows the camera: the cell's truth, when it
+has one, only scores the result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+import numpy as np
+
+from services.calibration.fit import pose_errors
+from services.cell.cells import DriveCell
+from services.cell.client import HandEyeClient, Sample
+from services.cell.drive_report import within
+from services.cell.protocol import Robot, SightingCamera
+from services.robot import kinematics
+
+# The plan's goal unless told otherwise: at 0.5 mm of camera noise over the 3-D box, ~25 moves,
+# and 0.1 degree / 1 mm of the truth on every one of 20 hidden placements (BENCHMARKS.md).
+DEFAULT_SIGMA_DEG = 0.06
+DEFAULT_SIGMA_MM = 0.6
+DEFAULT_MAX_MOVES = 60
+
+
+@dataclass(frozen=True)
+class CalibrationGoal:
+    """Stop when both sigmas are within these, or after ``max_moves`` moves."""
+
+    sigma_deg: float = DEFAULT_SIGMA_DEG
+    sigma_mm: float = DEFAULT_SIGMA_MM
+    max_moves: int = DEFAULT_MAX_MOVES
+
+    def __post_init__(self) -> None:
+        for name, value in (("sigma_deg", self.sigma_deg), ("sigma_mm", self.sigma_mm)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        if not 4 <= self.max_moves <= 1000:
+            raise ValueError(f"max_moves must be 4-1000 (4 poses fix a first camera), got {self.max_moves}")
+
+
+def calibrate_planned(
+    client: HandEyeClient,
+    model_id: str,
+    cell: DriveCell,
+    robot: Robot,
+    noise_mm: float,
+    goal: CalibrationGoal,
+    out: TextIO,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Plan, move, sight until the goal is met; post the calibration; score it by the cell's truth
+    when there is one. Returns the report's calibration keys."""
+    samples: list[Sample] = []
+    point_cov_mm2 = None if isinstance(cell.camera, SightingCamera) else np.eye(3) * max(noise_mm, 1e-3) ** 2
+    noise = None if point_cov_mm2 is None else max(noise_mm, 1e-3)
+    moves = 0
+    while True:
+        plan = client.plan(model_id, samples, noise, goal.sigma_deg, goal.sigma_mm)
+        if plan["goal_met"] or moves >= goal.max_moves:
+            break
+        robot.movej(np.asarray(plan["next"]["joints_rad"], float), long_move=True)
+        moves += 1
+        joints_rad = np.asarray(robot.joints_rad(), float)
+        if isinstance(cell.camera, SightingCamera):
+            tip = cell.camera.sight().tip
+            samples.append(Sample(tip.p_cam_m, joints_rad, tip.cov_cam_m2 * 1e6))
+        else:
+            _, tip_cam_m = cell.camera.see()
+            samples.append(Sample(np.asarray(tip_cam_m, float), joints_rad, point_cov_mm2))
+        if progress:
+            sigma = plan["translation_sigma_mm"]
+            shown = (
+                "no fit yet"
+                if sigma is None
+                else f"sigma {plan['rotation_sigma_deg']:.4f} deg / {sigma:.3f} mm"
+            )
+            print(f"calibration move {moves}: {plan['phase']}, {shown}", file=out)
+    answer = client.calibrate(samples, model_id=model_id, tool_offset_m=kinematics.TOOL_OFFSET_M)
+    report: dict[str, Any] = {
+        "calibration_id": answer["id"],
+        "calibration_moves": moves,
+        "goal_met": bool(plan["goal_met"]),
+        "sigma_goal_deg": goal.sigma_deg,
+        "sigma_goal_mm": goal.sigma_mm,
+        "n_samples": answer["n_samples"],
+        "n_inliers": answer["n_inliers"],
+        "residual_rms_mm": answer["residual_rms_mm"],
+        "rotation_sigma_deg": answer["rotation_sigma_model_deg"],
+        "translation_sigma_mm": answer["translation_sigma_model_mm"],
+        "rotation_sigma_bootstrap_deg": answer["rotation_sigma_deg"],
+        "translation_sigma_bootstrap_mm": answer["translation_sigma_mm"],
+        "rotation_error_deg": None,
+        "translation_error_mm": None,
+    }
+    true_camera = cell.true_camera()
+    if true_camera is not None:
+        rotation_error_deg, translation_error_mm = pose_errors(
+            np.asarray(answer["T_base_cam"], float), true_camera.T_base_cam
+        )
+        report |= {
+            "rotation_error_deg": rotation_error_deg,
+            "translation_error_mm": translation_error_mm,
+            "rotation_within_3_sigma": within(rotation_error_deg, report["rotation_sigma_deg"]),
+            "translation_within_3_sigma": within(translation_error_mm, report["translation_sigma_mm"]),
+        }
+    return report
