@@ -364,6 +364,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
             vision=vision,
             record=args.record,
             mode=args.mode,
+            calibration_id=args.calibration_id,
             goal=CalibrationGoal(
                 **{
                     name: value
@@ -692,11 +693,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     dr.add_argument(
         "--mode",
-        choices=["episodes", "calibrate"],
+        choices=["episodes", "calibrate", "reach"],
         default="episodes",
         help="episodes: the targets' episodes, the calibration from their sightings, the touches; "
         "calibrate: the poses POST /calibrations/plan chooses until --sigma-deg and --sigma-mm, then "
-        "the touches",
+        "the touches; reach: a calibration (--calibration-id if a check finds the camera unmoved, "
+        "else a planned one), then each target through it in one move, the closed loop only where "
+        "that misses",
+    )
+    dr.add_argument(
+        "--calibration-id",
+        dest="calibration_id",
+        help="--mode reach: a stored calibration to check (3 moves) and reach through if the camera "
+        "has not moved",
     )
     dr.add_argument(
         "--sigma-deg", dest="sigma_deg", type=float, default=None,

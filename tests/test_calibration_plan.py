@@ -223,3 +223,31 @@ def test_a_bad_check_names_what_is_wrong(client):
     )
     r = client.post(f"/calibrations/{'0' * 32}/check", json={"samples": unweighted, "camera_noise_mm": 0.5})
     assert r.status_code == 404 and "no calibration with id" in r.text
+
+
+def test_drive_reach_goes_through_the_calibration_and_checks_a_stored_one(client):
+    """``--mode reach``: a planned calibration, then each target in one move through it (the
+    verifying sighting done); a second session on the same cell checks that calibration (3
+    moves, unmoved) and reaches through it with no calibration moves; a bumped camera is found
+    and calibrated anew."""
+    # A 5 mm model: its done allows for 0.5 mm of noise (a 2 mm one's threshold would be 0.35 mm).
+    model_id = register_untrained_model(
+        client.app.state.sessions, {"dimension": 3, "sim": "kinematic", "tolerance_m": 0.005}
+    )
+    common = dict(camera_offset_deg=15.0, camera_offset_m=0.08, noise_mm=NOISE_MM, progress=False,
+                  client=HandEyeClient(http=client), mode="reach", targets=6)  # fmt: skip
+    first = drive("", model_id, seed=4, **common)
+    assert first["calibration_moves"] >= 10 and first["through_calibration"] == 6
+    # An untrained policy cannot close a loop: every target here was reached in the one move.
+    assert first["reached_fraction"] == 1.0 and first["reach_moves_per_target"] == 1.0, first["episodes"]
+    assert first["done_fraction"] == 1.0 and first["done_but_missed"] == 0
+    assert first["moves"] == first["calibration_moves"] + 6
+    again = drive("", model_id, seed=4, calibration_id=first["calibration_id"], **common)
+    assert again["check"]["moved"] is False and again["check"]["check_moves"] == 3
+    assert again["calibration_id"] == first["calibration_id"] and again["calibration_moves"] == 0
+    assert again["moves"] == 3 + 6 and again["reached_fraction"] == 1.0
+    bumped = drive(
+        "", model_id, seed=5, calibration_id=first["calibration_id"], **common
+    )  # another placement
+    assert bumped["check"]["moved"] is True and bumped["check"]["rotation_deg"] > 0.5, bumped["check"]
+    assert bumped["calibration_id"] != first["calibration_id"] and bumped["reached_fraction"] == 1.0

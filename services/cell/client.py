@@ -197,6 +197,16 @@ class HandEyeClient:
             body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
         return self._request("POST", "/calibrations/plan", json=body)
 
+    def check(
+        self, calibration_id: str, samples: Sequence[Sample], camera_noise_mm: float | None = None
+    ) -> dict[str, Any]:
+        """``POST /calibrations/{id}/check``: whether the camera moved since (``moved``, the
+        statistic, and by how much)."""
+        body: dict[str, Any] = {"samples": [s.to_json() for s in samples]}
+        if camera_noise_mm is not None:
+            body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
+        return self._request("POST", f"/calibrations/{_path(calibration_id)}/check", json=body)
+
     def check_calibration_access(self) -> None:
         """Fail now, not after a whole session, if ``POST /calibrations`` would refuse this client.
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TextIO
 
@@ -49,8 +48,10 @@ from services.cell.drive_report import (
 )
 from services.cell.dry_run import DryRunRobot
 from services.cell.episode import Episode, run_episode
-from services.cell.planned import CalibrationGoal, calibrate_planned
+from services.cell.model_geometry import ModelGeometry
+from services.cell.planned import CalibrationGoal, calibration_to_use
 from services.cell.protocol import NotSeen, Robot, SightingCamera
+from services.cell.reach import reach_session
 from services.cell.tip_offset import calibrate_tip_offsets
 from services.robot import kinematics
 from services.task.camera import CameraPose
@@ -58,48 +59,8 @@ from services.vision.pivot_bundle import load_tip_offsets
 
 SampleMode = Literal["all", "final"]
 SAMPLE_MODES: tuple[SampleMode, ...] = ("all", "final")
-DriveMode = Literal["episodes", "calibrate"]
-DRIVE_MODES: tuple[DriveMode, ...] = ("episodes", "calibrate")
-
-
-@dataclass(frozen=True)
-class ModelGeometry:
-    """What the loop needs from ``GET /models/{id}``."""
-
-    home_joints_rad: np.ndarray
-    box_lo_m: np.ndarray
-    box_hi_m: np.ndarray
-    max_steps: int
-    tolerance_m: float
-    nominal_camera: CameraPose
-    # The spec's camera.randomise ({rotation_deg, position_m}) or None: the placements it trained on.
-    camera_randomise: dict[str, float] | None
-
-    @classmethod
-    def from_record(cls, model: dict[str, Any]) -> ModelGeometry:
-        if model.get("home_joints_rad") is None:
-            raise ServiceError(
-                f"model {model.get('id')} has no home_joints_rad: this service version cannot "
-                "step it (it needs GET /models/{id} with home_joints_rad and POST /models/{id}/act)"
-            )
-        box = model["target_box_base_m"]
-        return cls(
-            home_joints_rad=np.asarray(model["home_joints_rad"], float),
-            box_lo_m=np.asarray(box["lo"], float),
-            box_hi_m=np.asarray(box["hi"], float),
-            max_steps=int(model["spec"]["max_steps"]),
-            tolerance_m=float(model["spec"]["tolerance_m"]),
-            nominal_camera=CameraPose.from_quaternion(**model["camera_pose_base"]),
-            camera_randomise=(model["spec"].get("camera") or {}).get("randomise"),
-        )
-
-    @property
-    def box_centre_m(self) -> np.ndarray:
-        return (self.box_lo_m + self.box_hi_m) / 2
-
-    def draw_targets(self, n: int, seed: list[int]) -> np.ndarray:
-        """``n`` targets (n, 3), base frame, uniform in the model's box, from their own stream."""
-        return np.random.default_rng(seed).uniform(self.box_lo_m, self.box_hi_m, (n, 3))
+DriveMode = Literal["episodes", "calibrate", "reach"]
+DRIVE_MODES: tuple[DriveMode, ...] = ("episodes", "calibrate", "reach")
 
 
 class CountingRobot:
@@ -151,6 +112,7 @@ def drive(
     ask: Callable[[str], str] = input,
     mode: DriveMode = "episodes",
     goal: CalibrationGoal | None = None,
+    calibration_id: str | None = None,
 ) -> dict[str, Any]:
     """Drive a cell through ``targets`` episodes, calibrate from them, touch-test the
     calibration; returns the report (the JSON ``handeye drive`` prints last).
@@ -164,15 +126,18 @@ def drive(
     first pose, or a touch target, not seen) or the real robot's and camera's errors. ``dry_run``:
     the arm never moves; goals are printed, and the calibration and the touch test are skipped.
 
-    ``mode``: "episodes" (the above), or "calibrate": no episodes, the poses
-    ``POST /calibrations/plan`` chooses until ``goal`` (:mod:`services.cell.planned`), then the
-    touch test.
+    ``mode``: "episodes" (the above); "calibrate": no episodes, the poses ``POST
+    /calibrations/plan`` chooses until ``goal`` (:mod:`services.cell.planned`), then the touch
+    test; "reach": the targets through a calibration first (:mod:`services.cell.reach`), the
+    stored ``calibration_id`` if a check finds the camera unmoved, else a planned one.
     """
     _check_args(targets, camera_offset_deg, camera_offset_m, noise_mm, touches, samples)
     if mode not in DRIVE_MODES:
         raise ValueError(f"mode must be one of {', '.join(DRIVE_MODES)}, got {mode!r}")
-    if mode == "calibrate" and dry_run:
-        raise ValueError("a dry run cannot calibrate (the arm stays home, so every sample is one pose)")
+    if mode != "episodes" and dry_run:
+        raise ValueError(f"a dry run cannot {mode} (the arm stays home, so every sample is one pose)")
+    if calibration_id is not None and mode != "reach":
+        raise ValueError("calibration_id is for --mode reach (the calibration it reaches through)")
     check_kinds(camera, robot)
     vision = vision or VisionOptions()
     out = out or sys.stderr
@@ -218,7 +183,7 @@ def drive(
         try:
             report |= _session(client, model_id, cell, geometry, targets, seed, noise_mm, touches, samples,
                                dry_run, progress, out, vision, record, mode,
-                               goal or CalibrationGoal())  # fmt: skip
+                               goal or CalibrationGoal(), calibration_id)  # fmt: skip
         finally:
             cell.close()
         report["wall_s"] = round(time.monotonic() - started, 3)
@@ -245,6 +210,7 @@ def _session(
     record: Path | None,
     mode: DriveMode,
     goal: CalibrationGoal,
+    calibration_id: str | None,
 ) -> dict[str, Any]:
     """Tip offsets (a marker camera), the episodes and the calibration from them (or the planned
     calibration), and the touches on one cell."""
@@ -261,13 +227,17 @@ def _session(
     recorder = None
     if isinstance(cell.camera, MarkerCamera):
         report |= _tip_offsets(cell, robot, geometry, vision, dry_run)
-    if mode == "calibrate":
-        # The camera sees the target with the tip (a marker camera needs both in view).
-        cell.place("the calibration's target", geometry.box_centre_m if cell.simulated else None)
-        report |= calibrate_planned(client, model_id, cell, robot, noise_mm, goal, out, progress)
-        report |= _touch_test(
-            client, model_id, cell, robot, geometry, report["calibration_id"], touches, seed
-        )
+    if mode != "episodes":
+        known = calibration_id if mode == "reach" else None
+        report |= calibration_to_use(client, model_id, cell, robot, geometry.box_centre_m, noise_mm, goal,
+                                     known, out, progress)  # fmt: skip
+        if mode == "calibrate":
+            report |= _touch_test(client, model_id, cell, robot, geometry, report["calibration_id"], touches,
+                                  seed)  # fmt: skip
+        else:
+            calibration = report["calibration_id"]
+            report |= reach_session(client, model_id, calibration, cell, robot, geometry, targets, seed,
+                                    noise_mm, out, progress) | no_touches(touches)  # fmt: skip
         report["moves"] = counting.moves
         return report
     if isinstance(cell.camera, MarkerCamera):

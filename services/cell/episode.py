@@ -69,6 +69,7 @@ def run_episode(
     camera_noise_mm: float | None = None,
     recorder: SightingRecorder | None = None,
     index: int = 0,
+    go_home: bool = True,
 ) -> Episode:
     """One episode from home towards the target the camera sees (module docstring).
 
@@ -78,9 +79,11 @@ def run_episode(
     refusal later in the episode ends it, with the service's message in ``refused``; a point the
     camera cannot see ends it with the camera's message in ``unseen``. ``camera_noise_mm`` is sent
     for a camera without covariances; ``recorder`` gets each sighting, ``index`` the episode's.
+    ``go_home=False`` starts where the arm is (after a move through a calibration).
     """
     episode = Episode()
-    robot.movej(np.asarray(home_joints_rad, float), long_move=True)
+    if go_home:
+        robot.movej(np.asarray(home_joints_rad, float), long_move=True)
     prev_action: list[float] | None = None
     while True:
         joints_rad = np.asarray(robot.joints_rad(), float)

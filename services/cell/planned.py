@@ -27,6 +27,8 @@ from services.robot import kinematics
 DEFAULT_SIGMA_DEG = 0.06
 DEFAULT_SIGMA_MM = 0.6
 DEFAULT_MAX_MOVES = 60
+# A noiseless simulated camera is told this much (mm per axis): the plan and the fit need a noise.
+_MIN_NOISE_MM = 1e-3
 
 
 @dataclass(frozen=True)
@@ -58,22 +60,13 @@ def calibrate_planned(
     """Plan, move, sight until the goal is met; post the calibration; score it by the cell's truth
     when there is one. Returns the report's calibration keys."""
     samples: list[Sample] = []
-    point_cov_mm2 = None if isinstance(cell.camera, SightingCamera) else np.eye(3) * max(noise_mm, 1e-3) ** 2
-    noise = None if point_cov_mm2 is None else max(noise_mm, 1e-3)
     moves = 0
     while True:
-        plan = client.plan(model_id, samples, noise, goal.sigma_deg, goal.sigma_mm)
+        plan = client.plan(model_id, samples, _sent_noise_mm(cell, noise_mm), goal.sigma_deg, goal.sigma_mm)
         if plan["goal_met"] or moves >= goal.max_moves:
             break
-        robot.movej(np.asarray(plan["next"]["joints_rad"], float), long_move=True)
+        samples.append(_sample_at(cell, robot, plan["next"]["joints_rad"], noise_mm))
         moves += 1
-        joints_rad = np.asarray(robot.joints_rad(), float)
-        if isinstance(cell.camera, SightingCamera):
-            tip = cell.camera.sight().tip
-            samples.append(Sample(tip.p_cam_m, joints_rad, tip.cov_cam_m2 * 1e6))
-        else:
-            _, tip_cam_m = cell.camera.see()
-            samples.append(Sample(np.asarray(tip_cam_m, float), joints_rad, point_cov_mm2))
         if progress:
             sigma = plan["translation_sigma_mm"]
             shown = (
@@ -111,3 +104,62 @@ def calibrate_planned(
             "translation_within_3_sigma": within(translation_error_mm, report["translation_sigma_mm"]),
         }
     return report
+
+
+def calibration_to_use(
+    client: HandEyeClient,
+    model_id: str,
+    cell: DriveCell,
+    robot: Robot,
+    target_base_m: np.ndarray,
+    noise_mm: float,
+    goal: CalibrationGoal,
+    calibration_id: str | None,
+    out: TextIO,
+    progress: bool,
+) -> dict[str, Any]:
+    """A calibration to go on with: ``calibration_id`` if a check finds the camera where it was,
+    else a planned calibration (reported with the check that asked for it). ``target_base_m``:
+    where a simulated cell puts its target (the camera sees it with the tip)."""
+    cell.place("the calibration's target", target_base_m if cell.simulated else None)
+    checked: dict[str, Any] = {}
+    if calibration_id is not None:
+        answer = check_stored(client, model_id, calibration_id, cell, robot, noise_mm)
+        keys = ("moved", "statistic", "threshold", "p_value", "rotation_deg", "translation_mm", "check_moves")
+        checked = {"check": {k: answer[k] for k in keys}}
+        if progress:
+            verdict = "moved: calibrating anew" if answer["moved"] else "unmoved: reaching through it"
+            print(f"calibration {calibration_id}: {verdict} (chi-square {answer['statistic']:.1f})", file=out)
+        if not answer["moved"]:
+            return checked | {"calibration_id": calibration_id, "calibration_moves": 0}
+    return checked | calibrate_planned(client, model_id, cell, robot, noise_mm, goal, out, progress)
+
+
+def check_stored(
+    client: HandEyeClient, model_id: str, calibration_id: str, cell: DriveCell, robot: Robot, noise_mm: float,
+    samples: int = 3,
+) -> dict[str, Any]:  # fmt: skip
+    """``POST /calibrations/{id}/check`` with ``samples`` new samples at the plan's first (spread)
+    poses: the answer, with ``check_moves``."""
+    taken: list[Sample] = []
+    for _ in range(samples):
+        plan = client.plan(model_id, taken, _sent_noise_mm(cell, noise_mm), 1.0, 10.0)
+        taken.append(_sample_at(cell, robot, plan["next"]["joints_rad"], noise_mm))
+    return client.check(calibration_id, taken, _sent_noise_mm(cell, noise_mm)) | {"check_moves": samples}
+
+
+def _sent_noise_mm(cell: DriveCell, noise_mm: float) -> float | None:
+    """What the service is told of the noise: nothing for a camera whose sightings carry their
+    covariances, else the point camera's noise per axis (a floor keeps a noiseless one valid)."""
+    return None if isinstance(cell.camera, SightingCamera) else max(noise_mm, _MIN_NOISE_MM)
+
+
+def _sample_at(cell: DriveCell, robot: Robot, joints_rad: Any, noise_mm: float) -> Sample:
+    """One long movej, then the tip's sighting there with its covariance."""
+    robot.movej(np.asarray(joints_rad, float), long_move=True)
+    q_rad = np.asarray(robot.joints_rad(), float)
+    if isinstance(cell.camera, SightingCamera):
+        tip = cell.camera.sight().tip
+        return Sample(tip.p_cam_m, q_rad, tip.cov_cam_m2 * 1e6)
+    _, tip_cam_m = cell.camera.see()
+    return Sample(np.asarray(tip_cam_m, float), q_rad, np.eye(3) * max(noise_mm, _MIN_NOISE_MM) ** 2)
