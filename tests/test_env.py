@@ -22,18 +22,32 @@ def test_registered_env_passes_gymnasiums_checker():
     assert env.observation_space.shape == (5,)
 
 
-def test_gym_make_takes_spec_fields_as_keywords_and_limits_episodes_to_16_steps():
-    env = gym.make(ENV_ID, dimension=2, sim="kinematic", tolerance_m=1e-9)  # never reached
-    assert env.spec is not None and env.spec.max_episode_steps == 16
+@pytest.mark.parametrize(("fields", "steps"), [({}, 16), ({"max_steps": 30}, 30)])
+def test_gym_make_takes_spec_fields_as_keywords_and_max_steps_ends_the_episodes(fields, steps):
+    env = gym.make(ENV_ID, dimension=2, sim="kinematic", tolerance_m=1e-9, **fields)  # never reached
     inner = env.unwrapped
     assert isinstance(inner, HandEyeEnv)
     assert inner.job.dimension == 2 and inner.job.tolerance_m == 1e-9
     env.reset(seed=0)
-    steps, truncated = 0, False
+    taken, truncated = 0, False
     while not truncated:
         *_, truncated, _ = env.step(env.action_space.sample())
-        steps += 1
-    assert steps == 16
+        taken += 1
+    assert taken == steps
+
+
+def test_gymnasium_and_sb3_makers_build_it():
+    """gym.make with gymnasium's render_mode (None), and SB3's make_vec_env from the module id."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    assert gym.make(ENV_ID, render_mode=None, dimension=1, sim="kinematic").unwrapped.render_mode is None
+    with pytest.raises(ValueError, match=r"renders \['rgb_array'\] or nothing"):
+        HandEyeEnv({"dimension": 1, "sim": "kinematic"}, render_mode="ansi")
+    venv = make_vec_env(
+        "services.task.env:HandEye-v0", n_envs=2, env_kwargs={"dimension": 1, "sim": "kinematic"}
+    )
+    assert venv.reset().shape == (2, 4)
+    venv.close()
 
 
 def test_keywords_override_a_given_spec():

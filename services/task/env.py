@@ -18,13 +18,14 @@ import math
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 from services.robot import kinematics, workspace
 from services.robot.geometry import geometry_record
 from services.robot.sim import MAX_STEPS, UR10Sim
 from services.spec import CameraRange, JobSpec
-from services.task.camera import CameraPose
+from services.task.camera import CameraPose, R_mujoco_from_opencv, quaternion_from_R
 from services.task.shaping import ActionFunction, RewardFunction
 
 ENV_ID = "HandEye-v0"
@@ -114,11 +115,22 @@ def observation_batch(
 class HandEyeEnv(gym.Env):
     action_space: gym.spaces.Box
     observation_space: gym.spaces.Box
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
-    def __init__(self, spec: JobSpec | dict[str, Any] | None = None, **fields: Any):
+    def __init__(
+        self, spec: JobSpec | dict[str, Any] | None = None, render_mode: str | None = None, **fields: Any
+    ):
         """``spec`` is a job spec (or its JSON); ``fields`` are spec fields over it, so that
-        ``gym.make("HandEye-v0", dimension=2, sim="kinematic")`` works as well."""
+        ``gym.make("HandEye-v0", dimension=2, sim="kinematic")`` works as well. ``render_mode``
+        is gymnasium's: None, or "rgb_array" (what SB3's ``make_vec_env`` asks for): :meth:`render`
+        then draws the arm and the target as the episode's camera sees them."""
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(
+                f"HandEye-v0 renders {self.metadata['render_modes']} or nothing (None), "
+                f"got render_mode={render_mode!r}"
+            )
+        self.render_mode = render_mode
+        self._renderer: mujoco.Renderer | None = None
         if isinstance(spec, JobSpec) and not fields:
             self.job = spec
         else:
@@ -203,6 +215,26 @@ class HandEyeEnv(gym.Env):
             p_cam = p_cam + self.np_random.normal(0.0, self.noise_m, 3)
         return p_cam
 
+    def render(self) -> np.ndarray | None:
+        """The cell through the episode's camera (H x W x 3 uint8, 480 x 640) for "rgb_array"; None
+        otherwise. Offscreen: set MUJOCO_GL=egl on a machine without a display."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.sim.model, 480, 640)
+        camera = self.camera
+        self.sim.set_camera_pose(
+            camera.position_m, quaternion_from_R(R_mujoco_from_opencv(camera.R_base_cam))
+        )
+        self._renderer.update_scene(self.sim.data, camera="camera")
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close()
+
     def _observe(self) -> np.ndarray:
         # The camera's translation cancels in a difference of two seen points; the noise does not.
         e_cam_m = self.camera.R_base_cam.T @ (self.target_m - self.tip_m)
@@ -236,7 +268,6 @@ def _distance(a_m: np.ndarray, b_m: np.ndarray) -> float:
     return math.sqrt(d @ d)
 
 
-# gymnasium's TimeLimit at the default spec's episode length (Table 1: 16 steps). The environment
-# truncates at its spec's max_steps itself; a spec with another max_steps passes the same number
-# as gym.make's max_episode_steps.
-gym.register(ENV_ID, entry_point="services.task.env:HandEyeEnv", max_episode_steps=16)
+# No TimeLimit wrapper: the environment truncates at its own spec's max_steps (Table 1: 16), which
+# gym.make(..., max_steps=N) sets; a registered limit would cut every other spec at 16.
+gym.register(ENV_ID, entry_point="services.task.env:HandEyeEnv")
