@@ -4,6 +4,8 @@ the goal of the truth; the first poses spread, the goal is met, and every refusa
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -234,8 +236,9 @@ def test_drive_reach_goes_through_the_calibration_and_checks_a_stored_one(client
     model_id = register_untrained_model(
         client.app.state.sessions, {"dimension": 3, "sim": "kinematic", "tolerance_m": 0.005}
     )
-    common = dict(camera_offset_deg=15.0, camera_offset_m=0.08, noise_mm=NOISE_MM, progress=False,
-                  client=HandEyeClient(http=client), mode="reach", targets=6)  # fmt: skip
+    common: dict[str, Any] = dict(camera_offset_deg=15.0, camera_offset_m=0.08, noise_mm=NOISE_MM,
+                                  progress=False, client=HandEyeClient(http=client), mode="reach",
+                                  targets=6)  # fmt: skip
     first = drive("", model_id, seed=4, **common)
     assert first["calibration_moves"] >= 10 and first["through_calibration"] == 6
     # An untrained policy cannot close a loop: every target here was reached in the one move.

@@ -46,7 +46,7 @@ def test_gymnasium_and_sb3_makers_build_it():
     venv = make_vec_env(
         "services.task.env:HandEye-v0", n_envs=2, env_kwargs={"dimension": 1, "sim": "kinematic"}
     )
-    assert venv.reset().shape == (2, 4)
+    assert np.shape(venv.reset()) == (2, 4)
     venv.close()
 
 
