@@ -46,7 +46,8 @@ def test_gymnasium_and_sb3_makers_build_it():
     venv = make_vec_env(
         "services.task.env:HandEye-v0", n_envs=2, env_kwargs={"dimension": 1, "sim": "kinematic"}
     )
-    assert np.shape(venv.reset()) == (2, 4)
+    observations = venv.reset()
+    assert isinstance(observations, np.ndarray) and observations.shape == (2, 4)
     venv.close()
 
 
