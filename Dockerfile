@@ -21,9 +21,9 @@ RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb')); p
     && pip install -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 
-# The code last. Editable, so migrations/ stays beside the code that finds it
-# (services/registry/migrate.py); --no-deps and --no-build-isolation: all it needs is installed
-# above, so this step downloads nothing and takes seconds.
+# The code last (editable: the image's code is the tree it was built from; the migrations are
+# package data, services/registry/migrations); --no-deps and --no-build-isolation: all it needs
+# is installed above, so this step downloads nothing and takes seconds.
 COPY . .
 RUN pip install --no-deps --no-build-isolation -e . \
     && useradd --create-home --uid 1000 handeye \

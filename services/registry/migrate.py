@@ -1,4 +1,6 @@
-"""Apply the Alembic migrations (``migrations/``): the only way the schema is made.
+"""Apply the Alembic migrations (``services/registry/migrations/``, package data, so an installed
+wheel carries them; the repository's top-level ``migrations`` links there): the only way the
+schema is made.
 
 The API and every worker call :func:`upgrade` at start-up, so ``docker compose up --scale
 worker=4`` starts five processes racing to migrate; a lock (a PostgreSQL advisory lock, or a file
@@ -10,6 +12,7 @@ from __future__ import annotations
 import fcntl
 from collections.abc import Iterator
 from contextlib import contextmanager
+from importlib import resources
 from pathlib import Path
 
 from alembic import command
@@ -20,7 +23,7 @@ from sqlalchemy import Connection, Engine, make_url, text
 
 from services.registry.db import is_sqlite
 
-MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
+MIGRATIONS_DIR = Path(str(resources.files("services.registry") / "migrations"))
 _PG_LOCK_KEY = 0x68616E64  # any constant shared by every process migrating this database
 
 
