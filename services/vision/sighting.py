@@ -17,6 +17,12 @@ The covariance of a point is two parts that add:
   render) and so shows in no spread; and the located point's offset's own error
   (``MarkerSpec.offset_sigma_m``, a pivot calibration's for the tip), the same in every sighting.
 
+A frame's covariance is widened, too, when its plate fit's residual is larger than its corners'
+noise and floor predict (the fit's chi-square per degree of freedom, at least 1): a marker cut in
+part by the arm keeps straight edges of its own while its corners disagree with the plate's other
+marker, the same in every frame (one wrong ``done`` of 103 on the rendered cell without it, at a
+true 6.2 mm for the 5 mm tolerance; none with it on that placement's 20 episodes).
+
 ``corner_floor_px`` defaults to 0.05 px, the smallest that covers the tails on the rendered cell
 seen from hidden placements (+-15 degrees / +-8 cm, 4 frames, 60 tips within 10 mm of the target,
 markers of ~30 px): no seen error outside its 99 % ellipsoid (largest chi-square 8.8 of 11.3),
@@ -186,13 +192,24 @@ def _frame_point(
     # The offsets' own error (a pivot's, for the tip): the plate's axes are the markers', so it
     # turns into the camera frame with the plate.
     offset_cov = np.mean([spec.offset_cov_m2 for _, spec in seen], axis=0)
+    widen = _misfit(plate.reprojection_rms_n, plate.corner_sigma_n, corner_floor_px / focal_px, len(seen))
     return _FramePoint(
         plate.t_cam_plate_m,
-        plate.point_cov_cam_m2(),
-        plate.point_cov_cam_m2(corner_floor_px / focal_px)
+        widen * plate.point_cov_cam_m2(),
+        widen * plate.point_cov_cam_m2(corner_floor_px / focal_px)
         + plate.R_cam_plate @ offset_cov @ plate.R_cam_plate.T,
         plate.marker_ids,
     )
+
+
+def _misfit(rms_n: float, sigma_n: float, floor_n: float, markers: int) -> float:
+    """How much wider than its corners' noise the plate fit's residual says the pose is: its
+    reprojection chi-square per degree of freedom (8 coordinates a marker, 6 fitted) against the
+    corners' noise and floor, at least 1. A marker the arm cuts in part, or one plate bent against
+    another, keeps its corners' own noise small while its corners disagree with the plate's other
+    marker: its frames agree with each other, so only this shows it."""
+    coordinates = 8 * markers
+    return max(1.0, rms_n**2 * coordinates / (coordinates - 6) / (sigma_n**2 + floor_n**2))
 
 
 def _average(points: list[_FramePoint]) -> PointSighting:
