@@ -142,6 +142,31 @@ def test_the_tips_covariance_carries_the_tip_offsets_own_error(scene):
     np.testing.assert_allclose(np.sort(np.linalg.eigvalsh(added_m2)), np.sort(sigma_m**2), rtol=1e-3)
 
 
+def test_a_marker_that_disagrees_with_its_plate_widens_the_points_covariance(scene):
+    """A marker cut in part keeps straight edges of its own but disagrees with the plate's other
+    marker, in every frame alike: the plate fit's misfit widens the point's covariance."""
+    from dataclasses import replace
+
+    from services.vision.sighting import CORNER_FLOOR_PX, _frame_point
+
+    rng = np.random.default_rng(8)
+    target, tip = near_target_states(1, seed=9)[0]
+    scene.pose(target, tip)
+    found = detect(scene.frame(rng), scene.setup.dictionary, scene.intrinsics, scene.setup.sides_m)
+    focal_px = scene.intrinsics.fx
+    whole = _frame_point(found, scene.setup.target, CORNER_FLOOR_PX, focal_px)
+    first = scene.setup.target[0].id
+    # One corner of one marker pulled 0.5 px inwards, as an occluder's edge would pull it.
+    corners_n = found[first].corners_n.copy()
+    inwards = corners_n.mean(axis=0) - corners_n[0]
+    corners_n[0] += 0.5 / focal_px * inwards / np.linalg.norm(inwards)
+    cut = _frame_point(found | {first: replace(found[first], corners_n=corners_n)}, scene.setup.target,
+                       CORNER_FLOOR_PX, focal_px)  # fmt: skip
+    assert whole is not None and cut is not None
+    assert np.trace(cut.cov_floor_m2) > 4 * np.trace(whole.cov_floor_m2)
+    assert np.trace(cut.cov_stat_m2) > 4 * np.trace(whole.cov_stat_m2)
+
+
 def test_a_frame_that_disagrees_with_the_others_is_dropped(scene):
     rng = np.random.default_rng(4)
     target, tip = near_target_states(1, seed=5)[0]
