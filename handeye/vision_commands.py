@@ -259,7 +259,15 @@ def cmd_check(args: argparse.Namespace) -> int:
             sighting.observations[marker_id].t_cam_marker_m[2]
         )
     seen_mm = float(np.linalg.norm(sighting.seen_error_cam_m) * 1e3)
-    print(json.dumps({"out": str(args.out), "seen_distance_mm": seen_mm, **point, "markers": markers}))
+    report = {"out": str(args.out), "seen_distance_mm": seen_mm, **point, "markers": markers}
+    if args.tip_offset is None and len(camera.setup.tool) > 1:
+        # Each tool marker then locates its own centre: the plate's markers cannot agree on one
+        # point, and the tip's covariance (widened by that misfit) says so.
+        report["tip_warning"] = (
+            "no --tip-offset: the tip is each tool marker's own centre, so the tool's markers disagree "
+            "and the tip's sigma is meaningless; find the tip first (handeye vision tip-offset)"
+        )
+    print(json.dumps(report))
     return 0
 
 

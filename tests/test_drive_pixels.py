@@ -93,6 +93,8 @@ def test_vision_check_writes_the_annotated_frame_and_the_points(tmp_path, capsys
     assert written is not None and written.shape == (600, 800, 3)
     assert answer["target"]["markers"] == [0, 1] and answer["tip"]["markers"] == [2, 3]
     assert answer["target"]["sigma_along_mm"] > answer["target"]["sigma_across_mm"]
+    # Without a tip offset the tool's two markers cannot agree on one tip, and the answer says so.
+    assert "no --tip-offset" in answer["tip_warning"] and answer["tip"]["sigma_along_mm"] > 100
 
 
 def test_the_camera_flags_name_what_is_wrong(capsys):
