@@ -38,6 +38,9 @@ ALLOWED: dict[str, set[str]] = {
         "services.spec",
     },
     "services.registry": {"services.registry", "services.spec"},
+    # Alembic's environment is an entry point of its own (the `alembic` command): it reads the URL
+    # from the settings, as the command line does.
+    "services.registry.migrations": {"services.registry", "services.spec", "services.settings"},
     "services.recipes": {"services.spec"},  # named job specs: data, validated by the spec
     # The robot side talks to the service over HTTP only: no registry, serving or learning.
     # Images in, points out: OpenCV and numpy only, nothing of the robot or the service.
