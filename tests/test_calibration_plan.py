@@ -254,3 +254,5 @@ def test_drive_reach_goes_through_the_calibration_and_checks_a_stored_one(client
     )  # another placement
     assert bumped["check"]["moved"] is True and bumped["check"]["rotation_deg"] > 0.5, bumped["check"]
     assert bumped["calibration_id"] != first["calibration_id"] and bumped["reached_fraction"] == 1.0
+    # The check's 3 samples are of the moved camera: the new calibration starts from them.
+    assert bumped["n_samples"] == bumped["calibration_moves"] + 3

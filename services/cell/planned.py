@@ -56,10 +56,13 @@ def calibrate_planned(
     goal: CalibrationGoal,
     out: TextIO,
     progress: bool = True,
+    taken: list[Sample] | None = None,
 ) -> dict[str, Any]:
     """Plan, move, sight until the goal is met; post the calibration; score it by the cell's truth
-    when there is one. Returns the report's calibration keys."""
-    samples: list[Sample] = []
+    when there is one. ``taken``: samples of this camera already in hand (a check's), which the
+    plan starts from. Returns the report's calibration keys (``calibration_moves`` the moves made
+    here)."""
+    samples: list[Sample] = list(taken or [])
     moves = 0
     while True:
         plan = client.plan(model_id, samples, _sent_noise_mm(cell, noise_mm), goal.sigma_deg, goal.sigma_mm)
@@ -132,6 +135,10 @@ def calibration_to_use(
             print(f"calibration {calibration_id}: {verdict} (chi-square {answer['statistic']:.1f})", file=out)
         if not answer["moved"]:
             return checked | {"calibration_id": calibration_id, "calibration_moves": 0}
+        # The check's samples are of the camera as it stands now: the new calibration starts there.
+        return checked | calibrate_planned(
+            client, model_id, cell, robot, noise_mm, goal, out, progress, answer["samples"]
+        )
     return checked | calibrate_planned(client, model_id, cell, robot, noise_mm, goal, out, progress)
 
 
@@ -140,12 +147,13 @@ def check_stored(
     samples: int = 3,
 ) -> dict[str, Any]:  # fmt: skip
     """``POST /calibrations/{id}/check`` with ``samples`` new samples at the plan's first (spread)
-    poses: the answer, with ``check_moves``."""
+    poses: the answer, with ``check_moves`` and the ``samples`` themselves."""
     taken: list[Sample] = []
     for _ in range(samples):
         plan = client.plan(model_id, taken, _sent_noise_mm(cell, noise_mm), 1.0, 10.0)
         taken.append(_sample_at(cell, robot, plan["next"]["joints_rad"], noise_mm))
-    return client.check(calibration_id, taken, _sent_noise_mm(cell, noise_mm)) | {"check_moves": samples}
+    answer = client.check(calibration_id, taken, _sent_noise_mm(cell, noise_mm))
+    return answer | {"check_moves": samples, "samples": taken}
 
 
 def _sent_noise_mm(cell: DriveCell, noise_mm: float) -> float | None:
