@@ -9,6 +9,7 @@ the repository stays out of ``sys.path``). Every command runs from a directory o
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -21,12 +22,16 @@ import pytest
 from tests.conftest import REPO, free_port, service_env, wait_for_status
 
 pytestmark = pytest.mark.slow
+_NOT_SHIPPED = (".venv", ".git", "build", "*.egg-info", "__pycache__", ".*_cache", "data", "runs")
 
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> Path:
     """The fresh venv's python, with the wheel installed."""
     root = tmp_path_factory.mktemp("wheel")
+    # Built from a copy: setuptools writes build/ and egg-info beside the sources it builds.
+    source = root / "source"
+    shutil.copytree(REPO, source, symlinks=True, ignore=shutil.ignore_patterns(*_NOT_SHIPPED))
     subprocess.run(
         [
             sys.executable,
@@ -38,7 +43,7 @@ def installed(tmp_path_factory) -> Path:
             "-q",
             "-w",
             str(root),
-            str(REPO),
+            str(source),
         ],
         check=True,
         capture_output=True,
