@@ -5,7 +5,9 @@ episode saving) is measured by benchmarks/bench_placements.py; these check the b
 
 from __future__ import annotations
 
+import hashlib
 import json
+import pickle
 
 import numpy as np
 import pytest
@@ -185,6 +187,21 @@ def test_warm_start_from_a_model_whose_weights_are_corrupt_is_422(client):
         session.commit()
     job = {**TINY_JOB, "dimension": 2, "warm_start": {"model_id": model_2d}}
     assert_422(client.post("/jobs", json=job), "warm_start.model_id", "cannot warm-start", "sha256")
+    assert client.app.state.queue.count == 0
+
+
+def test_warm_start_from_stored_bytes_that_are_no_policy_is_422_even_with_their_hash(client):
+    """Issue 24, 4: bytes whose sha256 was updated with them were accepted and failed in the worker."""
+    model_2d = register_untrained_model(client.app.state.sessions, {**TINY_JOB, "dimension": 2})
+    job = {**TINY_JOB, "dimension": 2, "warm_start": {"model_id": model_2d}}
+    for junk in (b"not the weights", pickle.dumps({"format": "something else"})):
+        with client.app.state.sessions() as session:
+            digest = hashlib.sha256(junk).hexdigest()
+            session.execute(
+                update(Model).where(Model.id == model_2d).values(weights=junk, weights_sha256=digest)
+            )
+            session.commit()
+        assert_422(client.post("/jobs", json=job), "warm_start.model_id", "not a policy file")
     assert client.app.state.queue.count == 0
 
 

@@ -21,6 +21,7 @@ from api.responses import (
     conflict,
 )
 from api.schemas import MAX_OFFSET, JobCreated, JobList, JobOut
+from services.learning.policy import policy_file_problem
 from services.learning.warm_start import warm_start_problem
 from services.registry import admission, jobs
 from services.registry.db import redacted
@@ -113,9 +114,16 @@ def _warm_start_problem(session: Session, model: Model | None, model_id: str, sp
     if problem:
         return f"model {model_id}: {problem}"
     try:  # the worker would load them; corrupt weights fail the job there, so refuse them here
-        load_weights(session, model)
+        weights = load_weights(session, model)
     except WeightsCorrupt as exc:
         return f"cannot warm-start from it: {exc}"
+    # A hash that matches proves only that the bytes are the ones stored: not that they are a policy.
+    not_a_policy = policy_file_problem(weights)
+    if not_a_policy:
+        return (
+            f"cannot warm-start from model {model_id}: its stored weights are not a policy file "
+            f"({not_a_policy})"
+        )
     return None
 
 
