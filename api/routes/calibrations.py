@@ -27,7 +27,7 @@ from api.schemas_calibration import (
     CalibrationPlanOut,
 )
 from services.calibration import export
-from services.calibration.check import check_camera
+from services.calibration.check import check_samples
 from services.calibration.fit import (
     ARM_SIGMA_MM,
     BOOTSTRAP_RESAMPLES,
@@ -39,7 +39,6 @@ from services.calibration.plan import PlanError, SigmaGoal, plan_from_samples
 from services.registry.client_calibrations import create_calibration, get_calibration, list_calibrations
 from services.registry.tables import Calibration
 from services.registry.trained_models import get_model
-from services.robot import kinematics
 
 router = APIRouter(prefix="/calibrations", tags=["calibrations"], responses=INVALID)
 
@@ -315,26 +314,19 @@ def check(
     check_count("samples", body.samples, settings.calibration_max_samples, "samples a check",
                 "HANDEYE_CALIBRATION_MAX_SAMPLES")  # fmt: skip
     calibration = _find(session, calibration_id, with_samples=True)
-    keep = np.asarray(calibration.inlier_mask, bool)
-    stored = [s for s, k in zip(calibration.samples, keep, strict=True) if k]
-    if all("tip_cov_cam_mm2" in s for s in stored):
-        stored_cov = np.array([s["tip_cov_cam_mm2"] for s in stored], float) * 1e-6
-    else:  # an unweighted calibration: its own residuals say its noise (RMS of 3-D residuals)
-        sigma_m = calibration.residual_rms_mm / np.sqrt(3) * 1e-3
-        stored_cov = np.broadcast_to(np.eye(3) * sigma_m**2, (len(stored), 3, 3))
-    tool_offset_m = np.asarray(calibration.tool_offset_m, float)
-    if body.samples[0].tip_cov_cam_mm2 is not None:
-        new_cov = np.array([s.tip_cov_cam_mm2 for s in body.samples], float) * 1e-6
-    else:
-        assert body.camera_noise_mm is not None
-        new_cov = np.broadcast_to(np.eye(3) * (body.camera_noise_mm * 1e-3) ** 2, (len(body.samples), 3, 3))
-    result = check_camera(
+    stored = [s for s, kept in zip(calibration.samples, calibration.inlier_mask, strict=True) if kept]
+    weighted = all("tip_cov_cam_mm2" in s for s in stored)
+    new_weighted = body.samples[0].tip_cov_cam_mm2 is not None  # the body's validator: all or none
+    result = check_samples(
         np.asarray(calibration.T_base_cam, float),
         np.array([s["tip_cam_m"] for s in stored], float),
-        stored_cov,
+        np.array([s["tip_cov_cam_mm2"] for s in stored], float) if weighted else None,
+        calibration.residual_rms_mm,
+        np.asarray(calibration.tool_offset_m, float),
         np.array([s.tip_cam_m for s in body.samples], float),
-        np.array([kinematics.fk(s.joints_rad, tool_offset_m)[0] for s in body.samples]),
-        new_cov,
+        np.array([s.joints_rad for s in body.samples], float),
+        np.array([s.tip_cov_cam_mm2 for s in body.samples], float) if new_weighted else None,
+        body.camera_noise_mm,
         body.false_alarm,
     )
     return CalibrationCheckOut(calibration_id=calibration.id, **vars(result))

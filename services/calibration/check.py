@@ -17,15 +17,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import block_diag
 from scipy.stats import chi2
 
 from services.calibration.fit import (
     DegeneratePoints,
     fit_rigid_weighted,
     normal_matrix,
+    pair_jacobians,
     pair_weights,
     pose_errors,
-    skew,
+    sample_covariances_m2,
+    tips_base_m,
     transform,
 )
 
@@ -72,14 +75,9 @@ def check_camera(
     n = len(new_cam_m)
     q = new_cam_m @ R.T
     r = (q + t - new_base_m).reshape(-1)
-    J_samples = np.zeros((n, 3, 6))
-    J_samples[:, :, :3] = -skew(q)
-    J_samples[:, :, 3:] = np.eye(3)
-    J = J_samples.reshape(3 * n, 6)
+    J = pair_jacobians(q).reshape(3 * n, 6)
     noise = np.linalg.inv(pair_weights(R, new_cov_cam_m2))  # (n, 3, 3): sighting and arm
-    S = J @ C @ J.T
-    for i in range(n):
-        S[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += noise[i]
+    S = J @ C @ J.T + block_diag(*noise)
     statistic = float(r @ np.linalg.solve(S, r))
     dof = 3 * n
     threshold = float(chi2.ppf(1.0 - false_alarm, dof))
@@ -103,4 +101,37 @@ def check_camera(
         translation_mm=translation_mm,
         shift_mm=float(np.linalg.norm((transform(T, new_cam_m) - new_base_m).mean(axis=0)) * 1e3),
         mahalanobis=own,
+    )
+
+
+def check_samples(
+    T_base_cam: np.ndarray,
+    stored_tip_cam_m: np.ndarray,
+    stored_tip_cov_cam_mm2: np.ndarray | None,
+    stored_residual_rms_mm: float,
+    tool_offset_m: np.ndarray,
+    tip_cam_m: np.ndarray,
+    joints_rad: np.ndarray,
+    tip_cov_cam_mm2: np.ndarray | None,
+    camera_noise_mm: float | None,
+    false_alarm: float = DEFAULT_FALSE_ALARM,
+) -> CheckResult:
+    """:func:`check_camera` for a stored calibration (its inlier samples' sightings and
+    covariances; without covariances its residual RMS says their noise) and a client's new samples
+    (``POST /calibrations/{id}/check``): the tips from the joints with the calibration's tool."""
+    stored_tip_cam_m = np.asarray(stored_tip_cam_m, float).reshape(-1, 3)
+    if stored_tip_cov_cam_mm2 is None:  # an unweighted calibration: RMS of 3-D residuals, per axis
+        stored_noise_mm = stored_residual_rms_mm / np.sqrt(3)
+        stored_cov = sample_covariances_m2(len(stored_tip_cam_m), camera_noise_mm=stored_noise_mm)
+    else:
+        stored_cov = sample_covariances_m2(len(stored_tip_cam_m), stored_tip_cov_cam_mm2)
+    tip_cam_m = np.asarray(tip_cam_m, float).reshape(-1, 3)
+    return check_camera(
+        T_base_cam,
+        stored_tip_cam_m,
+        stored_cov,
+        tip_cam_m,
+        tips_base_m(joints_rad, tool_offset_m),
+        sample_covariances_m2(len(tip_cam_m), tip_cov_cam_mm2, camera_noise_mm),
+        false_alarm,
     )

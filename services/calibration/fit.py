@@ -180,12 +180,18 @@ def pair_weights(R_base_cam: np.ndarray, cov_cam_m2: np.ndarray) -> np.ndarray:
     return np.linalg.inv(cov_base_m2 + (ARM_SIGMA_MM * 1e-3) ** 2 * np.eye(3))
 
 
-def normal_matrix(q_base_m: np.ndarray, W: np.ndarray) -> np.ndarray:
-    """``sum J_i^T W_i J_i`` (6x6) for residuals r_i = R p_i + t - b_i under R <- exp([w]) R,
-    t <- t + tau, whose Jacobian is J_i = [-[q_i]x, I] with q_i = R p_i."""
+def pair_jacobians(q_base_m: np.ndarray) -> np.ndarray:
+    """``J_i = [-[q_i]x, I]`` (N, 3, 6): the residual r_i = R p_i + t - b_i's derivative under
+    R <- exp([w]) R, t <- t + tau, with q_i = R p_i."""
     J = np.zeros((len(q_base_m), 3, 6))
     J[:, :, :3] = -skew(q_base_m)
     J[:, :, 3:] = np.eye(3)
+    return J
+
+
+def normal_matrix(q_base_m: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """``sum J_i^T W_i J_i`` (6x6), J_i of :func:`pair_jacobians`."""
+    J = pair_jacobians(q_base_m)
     return np.einsum("nji,njk,nkl->il", J, W, J)
 
 
@@ -379,6 +385,24 @@ def pose_sigmas(C: np.ndarray) -> tuple[float, float]:
     return float(np.degrees(np.sqrt(np.trace(C[:3, :3])))), float(np.sqrt(np.trace(C[3:, 3:])) * 1e3)
 
 
+def tips_base_m(joints_rad: np.ndarray, tool_offset_m: np.ndarray = kinematics.TOOL_OFFSET_M) -> np.ndarray:
+    """The tip (N, 3), base frame, of each joint vector of ``joints_rad`` (N, 6), by the UR10's DH."""
+    joints_rad = np.asarray(joints_rad, float).reshape(-1, 6)
+    return np.array([kinematics.fk(q, tool_offset_m)[0] for q in joints_rad]).reshape(-1, 3)
+
+
+def sample_covariances_m2(
+    n: int, tip_cov_cam_mm2: np.ndarray | None = None, camera_noise_mm: float | None = None
+) -> np.ndarray:
+    """``n`` samples' covariances (n, 3, 3), camera frame, m²: as sent (mm²), or ``camera_noise_mm``
+    per axis for every one."""
+    if tip_cov_cam_mm2 is not None:
+        return np.asarray(tip_cov_cam_mm2, float).reshape(n, 3, 3) * 1e-6
+    if camera_noise_mm is None:
+        raise ValueError("a sample's noise is its covariance or camera_noise_mm; neither was given")
+    return np.broadcast_to(np.eye(3) * (camera_noise_mm * 1e-3) ** 2, (n, 3, 3))
+
+
 def off_line_spread_m(p_m: np.ndarray) -> float:
     """RMS distance (m) of the points from their best-fit straight line: 0 when collinear."""
     q = np.asarray(p_m, float) - np.mean(p_m, axis=0)
@@ -421,8 +445,8 @@ def fit_samples(
     transform.
     """
     p_cam_m = np.asarray(tip_cam_m, float)
-    p_base_m = np.array([kinematics.fk(q, tool_offset_m)[0] for q in np.asarray(joints_rad, float)])
-    cov_cam_m2 = None if tip_cov_cam_mm2 is None else np.asarray(tip_cov_cam_mm2, float) * 1e-6
+    p_base_m = tips_base_m(joints_rad, tool_offset_m)
+    cov_cam_m2 = None if tip_cov_cam_mm2 is None else sample_covariances_m2(len(p_cam_m), tip_cov_cam_mm2)
     if len(p_cam_m) < 3:
         raise DegeneratePoints(f"a rigid fit needs at least 3 samples, got {len(p_cam_m)}")
     check_samples_spread(p_base_m, p_cam_m)

@@ -35,6 +35,8 @@ from services.calibration.fit import (
     normal_matrix,
     pair_weights,
     pose_sigmas,
+    sample_covariances_m2,
+    tips_base_m,
 )
 from services.robot import kinematics
 
@@ -197,13 +199,8 @@ def plan_from_samples(
             for v in (box_lo_m, box_hi_m, home_joints_rad, tool_offset_m)
         )
     )
-    joints_rad = np.asarray(joints_rad, float).reshape(-1, 6)
-    tip_base_m = np.array([kinematics.fk(q, tool_offset_m)[0] for q in joints_rad]).reshape(-1, 3)
-    if tip_cov_cam_mm2 is not None:
-        cov_cam_m2 = np.asarray(tip_cov_cam_mm2, float).reshape(-1, 3, 3) * 1e-6
-    else:
-        assert camera_noise_mm is not None
-        cov_cam_m2 = np.broadcast_to(np.eye(3) * (camera_noise_mm * 1e-3) ** 2, (len(joints_rad), 3, 3))
+    tip_base_m = tips_base_m(joints_rad, tool_offset_m)
+    cov_cam_m2 = sample_covariances_m2(len(tip_base_m), tip_cov_cam_mm2, camera_noise_mm)
     next_cov = (
         np.eye(3) * (camera_noise_mm * 1e-3) ** 2 if camera_noise_mm is not None else cov_cam_m2.mean(axis=0)
     )
