@@ -682,6 +682,19 @@ class CalibrationSample(BaseModel):
         return v
 
 
+def check_covariances_all_or_none(samples: list[CalibrationSample]) -> None:
+    """Samples carry ``tip_cov_cam_mm2`` on every one or on none: raises ValueError otherwise."""
+    without = [i for i, sample in enumerate(samples) if sample.tip_cov_cam_mm2 is None]
+    n = len(samples)
+    if 0 < len(without) < n:
+        raise ValueError(
+            f"{n - len(without)} of {n} samples carry tip_cov_cam_mm2 and {len(without)} "
+            f"do not (the first without: sample {without[0]}): send a covariance with every sample, for "
+            "the fit weighted by them, or with none, for the unweighted fit; a fit cannot weigh "
+            "a sample whose noise it does not know against those whose noise it does"
+        )
+
+
 class CalibrationFromSamplesIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
@@ -715,14 +728,7 @@ class CalibrationFromSamplesIn(BaseModel):
                 f"the 6 unknowns of the camera pose, and 2 leave the rotation about their line "
                 f"free); got {len(v)}"
             )
-        without = [i for i, sample in enumerate(v) if sample.tip_cov_cam_mm2 is None]
-        if 0 < len(without) < len(v):
-            raise ValueError(
-                f"{len(v) - len(without)} of {len(v)} samples carry tip_cov_cam_mm2 and {len(without)} do "
-                f"not (the first without: sample {without[0]}): send a covariance with every sample, for "
-                "the fit weighted by them, or with none, for the unweighted fit; a fit cannot weigh "
-                "a sample whose noise it does not know against those whose noise it does"
-            )
+        check_covariances_all_or_none(v)
         return v
 
     @field_validator("tool_offset_m")

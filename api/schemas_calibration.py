@@ -7,7 +7,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator, model_validator
 
-from api.schemas import CalibrationSample, Vec3
+from api.schemas import CalibrationSample, Vec3, check_covariances_all_or_none
 from services.calibration.plan import PlanStep
 from services.robot import kinematics
 from services.spec import Box
@@ -83,13 +83,10 @@ class CalibrationPlanIn(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> CalibrationPlanIn:
-        with_cov = [s.tip_cov_cam_mm2 is not None for s in self.samples]
-        if any(with_cov) and not all(with_cov):
-            raise ValueError(
-                f"{sum(with_cov)} of {len(with_cov)} samples carry tip_cov_cam_mm2: send a covariance "
-                "with every sample or with none"
-            )
-        if self.camera_noise_mm is None and not (self.samples and all(with_cov)):
+        check_covariances_all_or_none(self.samples)
+        if self.camera_noise_mm is None and not (
+            self.samples and self.samples[0].tip_cov_cam_mm2 is not None
+        ):
             raise ValueError(
                 "camera_noise_mm is needed (one sighting's noise per axis, mm) unless every sample "
                 "carries tip_cov_cam_mm2: the plan weighs the next sample by it"
@@ -162,13 +159,8 @@ class CalibrationCheckIn(BaseModel):
     def _consistent(self) -> CalibrationCheckIn:
         if not self.samples:
             raise ValueError("a check needs at least 1 sample (3-5 say by how much the camera moved)")
-        with_cov = [s.tip_cov_cam_mm2 is not None for s in self.samples]
-        if any(with_cov) and not all(with_cov):
-            raise ValueError(
-                f"{sum(with_cov)} of {len(with_cov)} samples carry tip_cov_cam_mm2: send a covariance "
-                "with every sample or with none"
-            )
-        if not all(with_cov) and self.camera_noise_mm is None:
+        check_covariances_all_or_none(self.samples)
+        if self.samples[0].tip_cov_cam_mm2 is None and self.camera_noise_mm is None:
             raise ValueError("camera_noise_mm is needed for samples without tip_cov_cam_mm2")
         return self
 
