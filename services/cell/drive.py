@@ -51,7 +51,7 @@ from services.cell.episode import Episode, run_episode
 from services.cell.model_geometry import ModelGeometry
 from services.cell.planned import CalibrationGoal, calibration_to_use
 from services.cell.protocol import NotSeen, Robot, SightingCamera
-from services.cell.reach import reach_session
+from services.cell.reach import reach_session, transform_goal
 from services.cell.tip_offset import calibrate_tip_offsets
 from services.robot import kinematics
 from services.task.camera import CameraPose
@@ -442,15 +442,11 @@ def _touch_test(
         except NotSeen:
             unseen += 1
             continue
-        try:
-            answer = client.predict_transform(model_id, target_cam_m, calibration_id)
-        except ServiceError as exc:
-            # Only a refused target is a miss of the calibration; any other 422 is a bad request.
-            if exc.status != 422 or {f for f, _ in exc.fields} != {"target"}:
-                raise
+        goal_rad = transform_goal(client, model_id, target_cam_m, calibration_id)
+        if goal_rad is None:  # a refused target is a miss of the calibration
             unreachable += 1
             continue
-        robot.movej(np.asarray(answer["joint_goals_rad"], float), long_move=True)
+        robot.movej(goal_rad, long_move=True)
         truth = cell.truth()
         if truth is not None:
             errors_mm.append(float(np.linalg.norm(truth[1] - truth[0]) * 1e3))

@@ -97,11 +97,23 @@ def _through_calibration(
         target_cam_m, _ = cell.camera.see()
     except NotSeen:
         return False
+    goal_rad = transform_goal(client, model_id, target_cam_m, calibration_id)
+    if goal_rad is None:
+        return False
+    robot.movej(goal_rad, long_move=True)
+    return True
+
+
+def transform_goal(
+    client: HandEyeClient, model_id: str, target_cam_m: np.ndarray, calibration_id: str
+) -> np.ndarray | None:
+    """The joint goals for a camera-seen target through the calibration, or None when the service
+    refuses the target (outside the box or out of reach through it); any other 422 is a bad
+    request, and raised."""
     try:
         answer = client.predict_transform(model_id, target_cam_m, calibration_id)
     except ServiceError as exc:
         if exc.status != 422 or {f for f, _ in exc.fields} != {"target"}:
             raise
-        return False
-    robot.movej(np.asarray(answer["joint_goals_rad"], float), long_move=True)
-    return True
+        return None
+    return np.asarray(answer["joint_goals_rad"], float)

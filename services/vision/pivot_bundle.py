@@ -191,16 +191,18 @@ def load_tip_offsets(path: str | Path) -> TipOffsets:
     for marker_id, entry in markers.items():
         entry = entry if isinstance(entry, dict) else {}
         offsets[int(marker_id)] = _vector(path, marker_id, entry, "tip_offset_marker_m", "metres")
-        sigma_mm = _vector(path, marker_id, entry, "tip_offset_sigma_mm", "mm")
+        sigma_mm = _vector(path, marker_id, entry, "tip_offset_sigma_mm", "mm", default=(0.0, 0.0, 0.0))
         if np.any(sigma_mm < 0):
             raise PivotError(f"tip offset file {path}: marker {marker_id}: tip_offset_sigma_mm must be >= 0")
         sigmas[int(marker_id)] = sigma_mm / 1000.0
     return TipOffsets(offsets, sigmas)
 
 
-def _vector(path: Path, marker_id: object, entry: dict, key: str, unit: str) -> np.ndarray:
-    """``entry[key]`` as 3 finite numbers; a missing ``tip_offset_sigma_mm`` is zeros."""
-    value = entry.get(key, [0.0, 0.0, 0.0] if key == "tip_offset_sigma_mm" else None)
+def _vector(
+    path: Path, marker_id: object, entry: dict, key: str, unit: str, default: tuple | None = None
+) -> np.ndarray:
+    """``entry[key]`` as 3 finite numbers (``default`` when the file gives none)."""
+    value = entry.get(key, default)
     try:
         vector = np.asarray(value, float)
     except (TypeError, ValueError) as exc:
