@@ -308,9 +308,9 @@ def check(
     """Each new sample's residual through the stored `T_base_cam`, in its noise (the sighting's,
     the arm's and the stored fit's own, common to all of them): their chi-square against its
     quantile at `1 - false_alarm`. An unmoved camera is called moved in `false_alarm` of the
-    checks (0.8 % of 1,000 at the default 1 %, measured); a camera turned 1 degree or shifted 5 mm is
-    found from one sample at 0.5 mm of noise (BENCHMARKS.md). With 3 or more samples the answer says
-    how far it moved, from their own fit."""
+    checks (6 of 1,000 at the default 1 % and 0.5 mm of noise, `benchmarks/bench_calibrate.py`); a
+    camera turned 1 degree or shifted 5 mm is found from one sample (BENCHMARKS.md). With 3 or more
+    samples the answer says how far it moved, from their own fit."""
     check_count("samples", body.samples, settings.calibration_max_samples, "samples a check",
                 "HANDEYE_CALIBRATION_MAX_SAMPLES")  # fmt: skip
     calibration = _find(session, calibration_id, with_samples=True)
