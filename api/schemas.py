@@ -21,7 +21,7 @@ from services.registry.model_calibration import record_of
 from services.registry.tables import JobStatus
 from services.robot import kinematics
 from services.serving.closed_loop import NOISE_WARNING_FACTOR, NOISE_WARNING_MIN_EXCESS_MM
-from services.spec import CameraSpec, JobSpec
+from services.spec import ArmKinematics, CameraSpec, JobSpec, Robot
 from services.task.env import home_joints_rad
 
 # Strict numbers: FastAPI validates the parsed JSON, where lax floats would take true as 1.0.
@@ -216,7 +216,11 @@ class ModelOut(BaseModel):
     target_box_base_m: BoxOut
     tool_offset_m: Vec3 = Field(description="needle tip in the flange frame")
     base_pose_world: PoseOut
-    dh: DH = Field(description="UR10 DH parameters, for a client's own forward kinematics")
+    robot: str = Field("ur10", description="the arm the model was trained for (its spec's robot)")
+    kinematics: str = Field(
+        "nominal DH", description="'nominal DH', or the source of the arm's own kinematics the spec gave"
+    )
+    dh: DH = Field(description="the arm's nominal DH parameters, for a client's own forward kinematics")
     joint_limits_rad: list[float]
     home_joints_rad: list[float] | None = Field(
         description="the joints every training episode starts from: where a robot starts an "
@@ -466,6 +470,14 @@ class ActIn(BaseModel):
         "camera_noise_mm on each axis",
     )
 
+    robot: Robot | None = Field(
+        None, description="the arm these joints are of; default (and only): the model's"
+    )
+    kinematics: ArmKinematics | None = Field(
+        None,
+        description="the arm's own calibrated kinematics (handeye kinematics FILE); default: the model's",
+    )
+
     _covariances = field_validator("target_cov_cam_mm2", "tip_cov_cam_mm2")(_a_covariance)
 
 
@@ -499,6 +511,8 @@ class ActOut(BaseModel):
                     "done": False,
                     "step_m": 0.058184,
                     "tool_offset_m": [0.0, 0.0, 0.15],
+                    "robot": "ur10",
+                    "kinematics": "nominal DH",
                 }
             ]
         }
@@ -512,6 +526,8 @@ class ActOut(BaseModel):
         description="where the goals put the tip (base frame, m), inside the trained box"
     )
     tip_base_m: Vec3 = Field(description="the tip now, from the joints and the tool offset (base frame, m)")
+    robot: str = Field(description="the arm whose kinematics gave tip_base_m and the joint goals")
+    kinematics: str = Field(description="'nominal DH', or the source of the calibrated kinematics used")
     action: list[float] = Field(description="the policy's action, in [-1, 1]: the next prev_action")
     seen_distance_m: float = Field(description="|target_cam_m - tip_cam_m|: the distance the camera sees")
     tolerance_m: float = Field(description="the model's tolerance")
@@ -678,7 +694,7 @@ class CalibrationSample(BaseModel):
     def _within_limits(cls, v: list[float]) -> list[float]:
         violation = kinematics.limit_violation(v)
         if violation:
-            raise ValueError(f"{violation}: not a reading of a UR10's joints")
+            raise ValueError(f"{violation}: not a reading of a UR's joints")
         return v
 
 
@@ -693,6 +709,17 @@ def check_covariances_all_or_none(samples: list[CalibrationSample]) -> None:
             "the fit weighted by them, or with none, for the unweighted fit; a fit cannot weigh "
             "a sample whose noise it does not know against those whose noise it does"
         )
+
+
+ROBOT_FIELD_DESCRIPTION = (
+    "the arm the joints are of (default: the model's, or the paper's ur10 without a model; another "
+    "arm than the model's is refused)"
+)
+KINEMATICS_FIELD_DESCRIPTION = (
+    "the arm's own calibrated kinematics (its calibration.conf deltas or ur_calibration's YAML, as "
+    "`handeye kinematics FILE` prints them); default: the model's, else the nominal DH, and the "
+    "reported sigmas then allow for an uncalibrated arm (HANDEYE_ARM_*_UNCERTAINTY_*)"
+)
 
 
 class CalibrationFromSamplesIn(BaseModel):
@@ -718,6 +745,8 @@ class CalibrationFromSamplesIn(BaseModel):
         max_length=64,
         description="the model the samples were collected with (GET /models), to link them",
     )
+    robot: Robot | None = Field(None, description=ROBOT_FIELD_DESCRIPTION)
+    kinematics: ArmKinematics | None = Field(None, description=KINEMATICS_FIELD_DESCRIPTION)
 
     @field_validator("samples")
     @classmethod
@@ -779,9 +808,13 @@ class CalibrationRecordOut(BaseModel):
                     "n_samples": 12,
                     "n_inliers": 12,
                     "inlier_mask": [True] * 12,
-                    "rotation_sigma_deg": 0.049623,
-                    "translation_sigma_mm": 1.001614,
-                    "sigma_method": "bootstrap",
+                    "rotation_sigma_deg": 0.123365,
+                    "translation_sigma_mm": 5.862137,
+                    "sigma_method": "bootstrap+arm",
+                    "robot": "ur10",
+                    "kinematics": None,
+                    "kinematic_rotation_sigma_deg": 0.112944,
+                    "kinematic_translation_sigma_mm": 5.775934,
                     "bootstrap_resamples": 200,
                     "rotation_sigma_model_deg": None,
                     "translation_sigma_model_mm": None,
@@ -820,11 +853,21 @@ class CalibrationRecordOut(BaseModel):
     translation_sigma_mm: float | None = Field(
         description="uncertainty of the camera position, mm, " + SIGMA_DESCRIPTION
     )
-    sigma_method: Literal["bootstrap"] = Field(
+    sigma_method: Literal["bootstrap", "bootstrap+arm"] = Field(
         description="what rotation_sigma_deg and translation_sigma_mm are: the bootstrap, with or "
         "without covariances (over synthetic cells it covers the true error as often as the "
-        "covariance sigmas do when the covariances are right, and still does when they are not)"
+        "covariance sigmas do when the covariances are right, and still does when they are not); "
+        "+arm: with the kinematic sigmas added in quadrature (a fit without the arm's kinematics)"
     )
+    robot: str = Field(description="the arm whose kinematics turned the joints into tips")
+    kinematics: ArmKinematics | None = Field(
+        description="the arm's own kinematics the fit used; null: its nominal DH"
+    )
+    kinematic_rotation_sigma_deg: float = Field(
+        description="the part of rotation_sigma_deg an arm off its nominal DH by the "
+        "HANDEYE_ARM_*_UNCERTAINTY_* bounds causes (the fit cannot see it); 0 with kinematics"
+    )
+    kinematic_translation_sigma_mm: float = Field(description="the same for translation_sigma_mm (mm)")
     bootstrap_resamples: int | None = Field(description="resamples behind the sigmas")
     rotation_sigma_model_deg: float | None = Field(
         description="uncertainty of R_base_cam, deg, " + MODEL_SIGMA_DESCRIPTION
@@ -848,6 +891,7 @@ class CalibrationRecordOut(BaseModel):
             "its resamples would repeat the same few samples; collect more samples for an uncertainty"
         )
         model_sigma = _covariance_sigma(row) if with_samples else None
+        kinematic = (row.kinematic_rotation_sigma_deg, row.kinematic_translation_sigma_mm)
         return cls(
             id=row.id,
             model_id=row.model_id,
@@ -864,9 +908,17 @@ class CalibrationRecordOut(BaseModel):
             translation_sigma_mm=row.translation_sigma_mm,
             sigma_method=row.sigma_method,
             bootstrap_resamples=row.bootstrap_resamples,
-            rotation_sigma_model_deg=model_sigma.rotation_sigma_deg if model_sigma else None,
-            translation_sigma_model_mm=model_sigma.translation_sigma_mm if model_sigma else None,
+            rotation_sigma_model_deg=math.hypot(model_sigma.rotation_sigma_deg, kinematic[0])
+            if model_sigma
+            else None,
+            translation_sigma_model_mm=math.hypot(model_sigma.translation_sigma_mm, kinematic[1])
+            if model_sigma
+            else None,
             sigma_detail=no_sigma,
+            robot=row.robot,
+            kinematics=row.kinematics,
+            kinematic_rotation_sigma_deg=kinematic[0],
+            kinematic_translation_sigma_mm=kinematic[1],
             tool_offset_m=row.tool_offset_m,
             samples=row.samples if with_samples else None,
             created_at=row.created_at,

@@ -7,10 +7,16 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator, model_validator
 
-from api.schemas import CalibrationSample, Vec3, check_covariances_all_or_none
+from api.schemas import (
+    KINEMATICS_FIELD_DESCRIPTION,
+    ROBOT_FIELD_DESCRIPTION,
+    CalibrationSample,
+    Vec3,
+    check_covariances_all_or_none,
+)
 from services.calibration.plan import PlanStep
 from services.robot import kinematics
-from services.spec import Box
+from services.spec import ArmKinematics, Box, Robot
 
 DEFAULT_GOAL_DEG = 0.05
 DEFAULT_GOAL_MM = 0.5
@@ -72,13 +78,15 @@ class CalibrationPlanIn(BaseModel):
         "one's; with covariances on the samples the next sample is taken to be as noisy as their mean",
     )
     goal: SigmaGoalIn = Field(default_factory=SigmaGoalIn)
+    robot: Robot | None = Field(None, description=ROBOT_FIELD_DESCRIPTION)
+    kinematics: ArmKinematics | None = Field(None, description=KINEMATICS_FIELD_DESCRIPTION)
 
     @field_validator("home_joints_rad")
     @classmethod
     def _within_limits(cls, v: list[float] | None) -> list[float] | None:
         violation = None if v is None else kinematics.limit_violation(v)
         if violation:
-            raise ValueError(f"{violation}: not a UR10 joint vector")
+            raise ValueError(f"{violation}: not a UR joint vector")
         return v
 
     @model_validator(mode="after")
@@ -153,6 +161,9 @@ class CalibrationCheckIn(BaseModel):
     )
     false_alarm: StrictFloat = Field(
         0.01, ge=1e-6, le=0.2, description="the share of checks of an unmoved camera that say moved"
+    )
+    kinematics: ArmKinematics | None = Field(
+        None, description="the arm's own kinematics; default: those the calibration was fitted with"
     )
 
     @model_validator(mode="after")

@@ -17,12 +17,12 @@ import time
 import mujoco
 import numpy as np
 
-from services.robot.sim import UR10Sim
+from services.robot.sim import ArmSim
 from services.task.env import HandEyeEnv
 
 
 def raw_mj_step_per_s(n: int) -> float:
-    sim = UR10Sim()
+    sim = ArmSim()
     t = time.perf_counter()
     mujoco.mj_step(sim.model, sim.data, nstep=n)
     return n / (time.perf_counter() - t)

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 
 from services.robot.kinematics import fk, ik
-from services.robot.sim import UR10Sim
+from services.robot.sim import ArmSim
 from services.robot.workspace import home_joints_rad, target_box_base_m
 
 REPEATS = 5
@@ -81,7 +81,7 @@ def bench_move_to(sim, rng, move_m, moves=300):
 
 def main():
     rng = np.random.default_rng(0)
-    sim = UR10Sim()
+    sim = ArmSim()
     print(
         f"mj_step            {bench_mj_step(sim):7.2f} us/step "
         f"(timestep {sim.model.opt.timestep * 1e3:.0f} ms)"

@@ -4,11 +4,14 @@
     .venv/bin/python benchmarks/bench_time_to_success.py --off-policy             # also SAC and DDPG
     .venv/bin/python benchmarks/bench_time_to_success.py --seeds 0 --cap-seconds 20 \\
         --json /tmp/tts.json --txt /tmp/tts.txt                                   # a smoke run
+    .venv/bin/python benchmarks/bench_time_to_success.py --robot ur10e --seeds 0 1 2 3 4 5 6 7 8 9 10 11 \\
+        --contestants ours sb3-ppo-plain --targets rule                           # every seed, another arm
 
 Two targets, two tasks: **0.99**, the paper's task (deterministic success >= 0.99 at its 5 mm
 tolerance, no median rule), and **rule**, the default job (the full stop rule a job uses, 0.99 and
 median final error <= 2 mm, at the default 2 mm tolerance). Contestants, every one on the default
-job spec (3-D, DASS, physics) with only the target's task, the seed (and algorithm) changed:
+job spec (3-D, DASS, physics; ``--robot``'s arm, the UR10 by default) with only the target's task,
+the seed (and algorithm) changed:
 
 * ``ours``: ``train(spec)``, the product's path, once per target. Time is its ``train_seconds``:
   wall time including its own validation checks, the time a job takes. Reached only when
@@ -75,10 +78,10 @@ class Record:
     held_out_median_mm: float
 
 
-def _spec(contestant: str, seed: int, target: str, cap_s: float) -> Any:
+def _spec(contestant: str, seed: int, target: str, cap_s: float, robot: str) -> Any:
     from services.spec import PAPER_TOLERANCE_M, JobSpec
 
-    raw: dict[str, Any] = {"algorithm": ALGORITHM.get(contestant, "ppo"), "seed": seed}
+    raw: dict[str, Any] = {"algorithm": ALGORITHM.get(contestant, "ppo"), "seed": seed, "robot": robot}
     raw["budget"] = {"max_seconds": cap_s}
     if target == "0.99":  # the paper's task
         raw["tolerance_m"] = PAPER_TOLERANCE_M
@@ -86,21 +89,21 @@ def _spec(contestant: str, seed: int, target: str, cap_s: float) -> Any:
     return JobSpec.model_validate(raw)
 
 
-def run_train(contestant: str, seed: int, target: str, cap_s: float) -> list[Record]:
+def run_train(contestant: str, seed: int, target: str, cap_s: float, robot: str) -> list[Record]:
     """The product's path: ``train(spec)`` and its stop rule, as a job runs it."""
     import torch
 
     from services.learning.training import train
 
     torch.set_num_threads(1)
-    m = train(_spec(contestant, seed, target, cap_s)).metrics
+    m = train(_spec(contestant, seed, target, cap_s, robot)).metrics
     reached = m["stopped_by"] == "stop_at_success"
     counts = (m["train_seconds"], m["env_steps"], m["episodes"], m["validation_env_steps"], m["validations"])
     held = (m["success_rate"], m["median_error_mm"])
     return [Record(contestant, seed, target, reached, *counts, None, m["stopped_by"], *held)]
 
 
-def run_plain(seed: int, target: str, cap_s: float) -> list[Record]:
+def run_plain(seed: int, target: str, cap_s: float, robot: str) -> list[Record]:
     """SB3 PPO at every one of its own defaults, one env, checked after each rollout (clock paused)."""
     import gymnasium as gym
     import numpy as np
@@ -113,7 +116,7 @@ def run_plain(seed: int, target: str, cap_s: float) -> list[Record]:
     from services.learning.evaluation import held_out_targets, run_episodes, summarise
 
     torch.set_num_threads(1)
-    spec = _spec(PLAIN, seed, target, cap_s)
+    spec = _spec(PLAIN, seed, target, cap_s, robot)
     median_mm = spec.budget.stop_at_median_error_mm
     check_targets = held_out_targets(spec, PLAIN_CHECK_EPISODES, spec.eval_seed + 1)
     final_targets = held_out_targets(spec, spec.eval_episodes, spec.eval_seed)
@@ -173,9 +176,9 @@ def run_plain(seed: int, target: str, cap_s: float) -> list[Record]:
     return [checks.record]
 
 
-def _job(contestant: str, seed: int, target: str, cap_s: float) -> list[Record]:
+def _job(contestant: str, seed: int, target: str, cap_s: float, robot: str) -> list[Record]:
     run = run_plain if contestant == PLAIN else functools.partial(run_train, contestant)
-    return run(seed, target, cap_s)
+    return run(seed, target, cap_s, robot)
 
 
 def _warm() -> None:
@@ -209,6 +212,11 @@ def main() -> None:
     parser.add_argument("--cap-seconds", type=float, default=600.0, help="per run (see the docstring)")
     parser.add_argument("--off-policy", action="store_true", help="also SAC and DDPG through train(spec)")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--robot", default="ur10", help="the arm of every run (services/robot/arms.py)")
+    parser.add_argument(
+        "--contestants", nargs="+", help="a subset of ours, sb3-ppo-tuned, sb3-ppo-plain, sac, ddpg"
+    )
+    parser.add_argument("--targets", nargs="+", choices=TARGETS, default=list(TARGETS))
     parser.add_argument("--json", type=Path, default=Path("benchmarks/results/time_to_success.json"))
     parser.add_argument("--txt", type=Path, default=Path("benchmarks/results/time_to_success.txt"))
     args = parser.parse_args()
@@ -219,14 +227,18 @@ def main() -> None:
     default = JobSpec()
     rule = (default.budget.stop_at_success, default.budget.stop_at_median_error_mm)
     assert rule == (RULE_SUCCESS, RULE_MEDIAN_MM), f"the default stop rule moved: {rule}"
-    contestants = ["ours", "sb3-ppo-tuned", PLAIN] + (["sac", "ddpg"] if args.off_policy else [])
+    contestants = args.contestants or ["ours", "sb3-ppo-tuned", PLAIN] + (
+        ["sac", "ddpg"] if args.off_policy else []
+    )
+    targets = tuple(args.targets)
     jobs = [
         (c, s, t)
         for s in args.seeds  # interleaved by seed: every contestant's seed s runs before any seed s+1
         for c in contestants
-        for t in TARGETS
+        for t in targets
     ]
     settings = {
+        "robot": args.robot,
         "seeds": args.seeds,
         "cap_seconds": args.cap_seconds,
         "workers": args.workers,
@@ -260,7 +272,7 @@ def main() -> None:
     records: list[Record] = []
     spawn = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(args.workers, mp_context=spawn, initializer=_warm) as pool:
-        futures = [pool.submit(_job, c, s, t, args.cap_seconds) for c, s, t in jobs]
+        futures = [pool.submit(_job, c, s, t, args.cap_seconds, args.robot) for c, s, t in jobs]
         for future in futures:  # in submission order: the log reads as the schedule
             for r in future.result():
                 records.append(r)
@@ -278,49 +290,49 @@ def main() -> None:
     say("\nTimes are wall seconds: train(spec)'s train_seconds include its validation checks; the plain")
     say("peer's exclude its checks (their cost is the check columns). Env steps and episodes are training")
     say("only; check env steps are the checks' (or validations'). Held-out: success, median mm.\n")
-    say(
-        "| contestant | seed | s to 0.99 | env steps | episodes | s to rule | env steps | episodes | "
-        "check env steps (0.99 / rule) | check s (0.99 / rule) | held-out at 0.99 | held-out at rule |"
-    )
-    say("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    head = " | ".join(f"s to {t} | env steps | episodes" for t in targets)
+    say(f"| contestant | seed | {head} | check env steps | check s | held-out (success, median mm) |")
+    say("|---|---|" + "---|---|---|" * len(targets) + "---|---|---|")
     by = {(r.contestant, r.seed, r.target): r for r in records}
     for c in contestants:
         for s in args.seeds:
-            a, b = by[c, s, "0.99"], by[c, s, "rule"]
+            runs = [by[c, s, t] for t in targets]
             cells = [f"{c} | {s}"]
-            for r in (a, b):
+            for r in runs:
                 cells += [
                     _cell(r.seconds, r.reached, ".1f"),
                     _cell(r.env_steps, r.reached),
                     f"{r.episodes:,}",
                 ]
-            cells.append(f"{a.check_env_steps:,} / {b.check_env_steps:,}")
+            cells.append(" / ".join(f"{r.check_env_steps:,}" for r in runs))
             cells.append(
-                " / ".join("in time" if r.check_seconds is None else f"{r.check_seconds:.1f}" for r in (a, b))
+                " / ".join("in time" if r.check_seconds is None else f"{r.check_seconds:.1f}" for r in runs)
             )
-            cells += [f"{r.held_out_success:.3f}, {r.held_out_median_mm:.2f}" for r in (a, b)]
+            cells.append(" / ".join(f"{r.held_out_success:.3f}, {r.held_out_median_mm:.2f}" for r in runs))
             say("| " + " | ".join(cells) + " |")
 
-    say(
-        "\n| contestant | runs | median s to 0.99 | env steps | median s to rule | env steps | "
-        "check env steps to rule |"
-    )
-    say("|---|---|---|---|---|---|---|")
+    head = " | ".join(f"median s to {t} | env steps | worst env steps" for t in targets)
+    say(f"\n| contestant | runs | {head} |")
+    say("|---|---|" + "---|---|---|" * len(targets))
     medians: dict[tuple[str, str], tuple[float, bool, float, bool]] = {}
     for c in contestants:
         cells = [c, str(len(args.seeds))]
-        for t in TARGETS:
+        for t in targets:
             runs = [by[c, s, t] for s in args.seeds]
             sec, sec_lb = _median(runs, lambda r: r.seconds)
             steps, steps_lb = _median(runs, lambda r: r.env_steps)
+            worst = max(runs, key=lambda r: (not r.reached, r.env_steps))
             medians[c, t] = (sec, sec_lb, steps, steps_lb)
-            cells += [_cell(sec, not sec_lb, ".1f"), _cell(steps, not steps_lb)]
-        cells.append(f"{statistics.median(by[c, s, 'rule'].check_env_steps for s in args.seeds):,.0f}")
+            cells += [
+                _cell(sec, not sec_lb, ".1f"),
+                _cell(steps, not steps_lb),
+                _cell(worst.env_steps, worst.reached),
+            ]
         say("| " + " | ".join(cells) + " |")
 
     say()
     for peer in contestants[1:]:
-        for t in TARGETS:
+        for t in targets:
             ours, ours_lb, ours_steps, _ = medians["ours", t]
             sec, sec_lb, steps, steps_lb = medians[peer, t]
             label = f"to {t}: {peer} / ours"

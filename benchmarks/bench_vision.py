@@ -48,7 +48,7 @@ from services.cell.scene import (
 from services.cell.simulated import RenderedSource, SimulatedCell
 from services.cell.tip_offset import calibrate_tip_offsets
 from services.robot import kinematics
-from services.robot.sim import UR10Sim
+from services.robot.sim import ArmSim
 from services.spec import JobSpec
 from services.task.env import home_joints_rad, target_box
 from services.vision.charuco import CharucoBoardSpec, calibrate_intrinsics
@@ -78,7 +78,7 @@ def along_across_mm(error_m: np.ndarray, p_cam_m: np.ndarray) -> tuple[float, fl
 def points(n: int, frames: int, seed: int) -> tuple[dict, dict]:
     rig = MarkerRig.facing(CAMERA, (LO_M + HI_M) / 2)
     model = rendered_model(rig, SETTINGS)
-    sim = UR10Sim(model)
+    sim = ArmSim(model)
     sim.set_camera_pose(CAMERA.position_m, mujoco_camera_quaternion(CAMERA))
     renderer = CameraRenderer(model, SETTINGS)
     intrinsics = SETTINGS.intrinsics

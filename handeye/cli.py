@@ -365,6 +365,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
             record=args.record,
             mode=args.mode,
             calibration_id=args.calibration_id,
+            kinematics=_read_kinematics(args.kinematics),
+            sim_arm_error=args.sim_arm_error,
             goal=CalibrationGoal(
                 **{
                     name: value
@@ -381,6 +383,43 @@ def cmd_drive(args: argparse.Namespace) -> int:
         print(f"handeye drive: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(report))
+    return 0
+
+
+def _read_kinematics(path: Path | None) -> dict | None:
+    from services.robot.arm_calibration import read_kinematics_file
+
+    if path is None:
+        return None
+    try:
+        return read_kinematics_file(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"--kinematics {path}: {exc}") from None
+
+
+def cmd_kinematics(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from services.robot.arm_calibration import departure_m
+    from services.robot.arms import ROBOT_NAMES, arm
+    from services.spec import ArmKinematics
+
+    if args.robot not in ROBOT_NAMES:
+        raise UserError(f"--robot must be one of {', '.join(ROBOT_NAMES)}, got {args.robot!r}")
+    document = _read_kinematics(args.file)
+    try:
+        calibrated = ArmKinematics.model_validate({**(document or {}), "source": args.file.name}).arm(
+            args.robot
+        )
+    except (ValidationError, ValueError) as exc:
+        raise UserError(f"{args.file}: {exc}") from None
+    assert calibrated.calibration is not None
+    moved_mm = departure_m(arm(args.robot), calibrated.calibration) * 1e3
+    print(
+        f"{args.file}: the {calibrated.label}'s flange within {moved_mm:.2f} mm of its nominal DH's",
+        file=sys.stderr,
+    )
+    print(json.dumps({**(document or {}), "source": args.file.name}))
     return 0
 
 
@@ -731,7 +770,26 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument(
         "--record", type=Path, help="write every sighting (annotated frame, joints, points) as MCAP"
     )
+    dr.add_argument(
+        "--kinematics",
+        type=Path,
+        help="the arm's own kinematics, sent with every request: its controller's calibration.conf "
+        "or ur_calibration's kinematics YAML (handeye kinematics FILE shows what is read)",
+    )
+    dr.add_argument(
+        "--sim-arm-error",
+        dest="sim_arm_error",
+        type=int,
+        help="--robot sim: the simulated arm off its nominal DH by this seed's made-up factory "
+        "calibration (each a and d by up to 2 mm, each joint zero by up to 0.05 deg), hidden from "
+        "the service",
+    )
     dr.set_defaults(func=cmd_drive)
+
+    k = command("kinematics", "read a UR's calibration.conf or kinematics YAML; print the JSON the API takes")
+    k.add_argument("file", type=Path, help="calibration.conf (the controller's) or ur_calibration's YAML")
+    k.add_argument("--robot", default="ur10", help="the arm, to check the file against its nominal DH")
+    k.set_defaults(func=cmd_kinematics)
 
     add_vision_command(command)
 

@@ -109,6 +109,15 @@ class Settings(BaseSettings):
     calibration_max_samples: int = Field(
         10_000, ge=3, description="samples one POST /calibrations may carry (422 beyond)"
     )
+    # A calibration fitted without the arm's own kinematics allows for an arm this far from its
+    # nominal DH (services/calibration/arm_allowance.py): an uncalibrated UR's factory deltas are
+    # millimetres on a and d and hundredths of a degree on the joint zeros. 0 and 0: no allowance.
+    arm_length_uncertainty_mm: float = Field(
+        2.0, ge=0, le=50, description="each DH a and d of an arm without its kinematics, +- mm"
+    )
+    arm_zero_uncertainty_deg: float = Field(
+        0.05, ge=0, le=5, description="each joint zero of an arm without its kinematics, +- degrees"
+    )
 
     log_level: str = "INFO"
     sqlite_busy_timeout_s: float = Field(30.0, gt=0)

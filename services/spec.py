@@ -14,6 +14,7 @@ from typing import Literal, get_args
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from services.learning.configs import BaselineConfigs, PPOConfig
+from services.robot import arm_calibration, arms
 from services.task.camera import CameraPose
 
 # ppo: ours, the paper's. The rest are Stable-Baselines3's, on the same env (services/learning/baselines.py);
@@ -32,6 +33,93 @@ DEFAULT_CAMERA_QUATERNION_WXYZ = (0.213582, 0.477468, 0.732373, 0.435932)
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+# The arms of services/robot/arms.py: CB3 and e-Series.
+Robot = Literal["ur3", "ur5", "ur10", "ur3e", "ur5e", "ur10e", "ur16e"]
+assert get_args(Robot) == arms.ROBOT_NAMES, "the spec's robots and the arm table must agree"
+Six = tuple[float, float, float, float, float, float]
+
+
+class DHDeltas(_Strict):
+    """The controller's calibration.conf, ``[mounting]``: what its factory calibration adds to the
+    nominal DH (radians, metres). The parallel joints' d deltas can be hundreds of metres (the fit
+    slides joint 2-4 axes along themselves); the chain they make is what is checked."""
+
+    delta_theta: Six
+    delta_a: Six
+    delta_d: Six
+    delta_alpha: Six
+
+    @field_validator("delta_theta", "delta_a", "delta_d", "delta_alpha")
+    @classmethod
+    def _sane(cls, v: Six) -> Six:
+        if max(abs(x) for x in v) > 1000:
+            raise ValueError("each delta must be within 1000 (metres or radians)")
+        return v
+
+
+class YamlJoint(_Strict):
+    """One joint origin of the kinematics YAML (metres, radians)."""
+
+    x: float = Field(ge=-10, le=10)
+    y: float = Field(ge=-10, le=10)
+    z: float = Field(ge=-10, le=10)
+    roll: float = Field(ge=-7, le=7)
+    pitch: float = Field(ge=-7, le=7)
+    yaw: float = Field(ge=-7, le=7)
+
+
+class KinematicsYaml(_Strict):
+    """The ``kinematics:`` mapping of ur_calibration's YAML (ur_description's kinematics file)."""
+
+    shoulder: YamlJoint
+    upper_arm: YamlJoint
+    forearm: YamlJoint
+    wrist_1: YamlJoint
+    wrist_2: YamlJoint
+    wrist_3: YamlJoint
+    hash: str | None = Field(None, max_length=100)
+
+
+class ArmKinematics(_Strict):
+    """A real arm's own kinematics, in one of its two formats (services/robot/arm_calibration.py):
+    the controller's DH ``deltas`` or ur_calibration's ``kinematics`` YAML (with the order its
+    roll/pitch/yaw were written in). ``handeye kinematics FILE`` prints this from either file."""
+
+    deltas: DHDeltas | None = None
+    kinematics: KinematicsYaml | None = None
+    rpy_order: Literal["ur_calibration", "urdf"] = Field(
+        "ur_calibration", description="ur_calibration: R = Rx Ry Rz as it writes them; urdf: Rz Ry Rx"
+    )
+    source: str = Field("", max_length=200, description="where these came from (a file name), for the record")
+
+    @model_validator(mode="after")
+    def _one_format(self) -> ArmKinematics:
+        if (self.deltas is None) == (self.kinematics is None):
+            raise ValueError("give exactly one of 'deltas' (calibration.conf) or 'kinematics' (the YAML)")
+        return self
+
+    def arm(self, robot: str) -> arms.Arm:
+        """The named arm with this chain; ValueError when the chain is not that arm's."""
+        nominal = arms.arm(robot)
+        if self.deltas is not None:
+            source = self.source or "calibration.conf deltas"
+            chain = arm_calibration.chain_from_deltas(nominal, self.deltas.model_dump(), source)
+        else:
+            assert self.kinematics is not None
+            source = self.source or "kinematics YAML"
+            joints = self.kinematics.model_dump(exclude={"hash"})
+            chain = arm_calibration.chain_from_yaml_joints(joints, self.rpy_order, source)
+        off_m = arm_calibration.departure_m(nominal, chain)
+        if off_m > arm_calibration.MAX_DEPARTURE_M:
+            raise ValueError(
+                f"these kinematics move the flange up to {off_m * 1e3:.0f} mm from the nominal "
+                f"{nominal.label}'s (a calibration moves it a few mm; at most "
+                f"{arm_calibration.MAX_DEPARTURE_M * 1e3:.0f} is accepted): they are another arm's, "
+                "or in other units"
+            )
+        return nominal.calibrated(chain)
 
 
 class StaticReward(_Strict):
@@ -179,6 +267,12 @@ class WarmStart(_Strict):
 
 
 class JobSpec(_Strict):
+    robot: Robot = Field(
+        "ur10", description="the arm: CB3 ur3/ur5/ur10 (the paper's) or e-Series ur3e/ur5e/ur10e/ur16e"
+    )
+    kinematics: ArmKinematics | None = Field(
+        None, description="the arm's own calibrated kinematics (None: its nominal DH); the model keeps them"
+    )
     dimension: int = Field(3, ge=1, le=3, description="target-space dimension (paper's boxes)")
     algorithm: Algorithm = "ppo"
     shaping: Shaping = Shaping()
@@ -203,6 +297,16 @@ class JobSpec(_Strict):
     )
     warm_start: WarmStart | None = Field(None, description="service only: fine-tune a registered model")
     retries: int = Field(0, ge=0, le=1, description="service only: run again once if the worker dies mid-job")
+
+    @model_validator(mode="after")
+    def _kinematics_fit_the_robot(self) -> JobSpec:
+        if self.kinematics is not None:
+            self.kinematics.arm(self.robot)  # raises with the reason
+        return self
+
+    def arm(self) -> arms.Arm:
+        """The arm this job trains on: ``robot``, with its ``kinematics`` if given."""
+        return arms.arm(self.robot) if self.kinematics is None else self.kinematics.arm(self.robot)
 
     @model_validator(mode="after")
     def _warm_start_is_ours(self) -> JobSpec:

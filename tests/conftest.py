@@ -65,6 +65,12 @@ def settings(tmp_path: Path, queue_name: str) -> Settings:
     return Settings(**values)
 
 
+def exact_arm(settings: Settings) -> Settings:
+    """``settings`` with no allowance for an arm off its nominal DH: for tests whose simulated
+    cells' arms are the nominal UR10 exactly (the allowance has its own tests, test_calibrations)."""
+    return settings.model_copy(update={"arm_length_uncertainty_mm": 0.0, "arm_zero_uncertainty_deg": 0.0})
+
+
 @pytest.fixture
 def client(settings: Settings):
     from fastapi.testclient import TestClient

@@ -15,6 +15,8 @@ import pytest
 
 from services.learning.policy import load_policy
 from services.robot import kinematics
+from services.robot.arm_calibration import chain_from_deltas, random_deltas
+from services.robot.arms import UR10
 from services.serving import closed_loop
 from services.serving.closed_loop import DONE_CONFIDENCE, done_threshold_m
 from services.task.env import HandEyeEnv
@@ -188,6 +190,27 @@ def test_a_longer_tool_moves_the_tip_and_the_goals(client, model_3d):
     # The goals put the longer tool's tip on its own goal.
     tip_m, _ = kinematics.fk(longer["joint_goals_rad"], tool)
     np.testing.assert_allclose(tip_m, longer["tip_goal_base_m"], atol=1e-9)
+
+
+def test_a_request_for_another_arm_is_refused_naming_both(client, model_3d):
+    env, _, _ = _home_env(client, model_3d, SPEC_3D)
+    r = client.post(f"/models/{model_3d}/act", json=_body(env, None, robot="ur10e"))
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "robot", r.text
+    assert "trained for the UR10 " in r.text and "is for the UR10e " in r.text
+
+
+def test_the_arms_own_kinematics_move_the_tip_and_the_goals(client, model_3d):
+    env, _, _ = _home_env(client, model_3d, SPEC_3D)
+    deltas = random_deltas(5)
+    own = client.post(f"/models/{model_3d}/act", json=_body(env, None, kinematics={"deltas": deltas})).json()
+    nominal = client.post(f"/models/{model_3d}/act", json=_body(env, None)).json()
+    assert own["kinematics"] == "calibration.conf deltas" and nominal["kinematics"] == "nominal DH"
+    arm = UR10.calibrated(chain_from_deltas(UR10, deltas))
+    np.testing.assert_allclose(own["tip_base_m"], kinematics.fk(env.sim.joints_rad(), arm=arm)[0], atol=1e-12)
+    assert 1e-4 < np.linalg.norm(np.subtract(own["tip_base_m"], nominal["tip_base_m"])) < 0.01
+    # Its goals put the calibrated arm's tip on its goal, to a micrometre.
+    tip_m, _ = kinematics.fk(own["joint_goals_rad"], arm=arm)
+    np.testing.assert_allclose(tip_m, own["tip_goal_base_m"], atol=1e-6)
 
 
 def test_unknown_model_is_404_and_static_action_shaping_is_409(client):

@@ -25,7 +25,13 @@ from services.serving.closed_loop import (
 from services.spec import CameraSpec, JobSpec
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv, target_box
-from tests.conftest import register_untrained_model
+from tests.conftest import exact_arm, register_untrained_model
+
+
+@pytest.fixture
+def settings(settings):
+    return exact_arm(settings)  # these cells' arms are the nominal UR10
+
 
 ALONG_MM, ACROSS_MM = 0.7, 0.02  # one seen point's noise, 1 sigma, along the optical axis / across
 COV_CAM_MM2 = np.diag([ACROSS_MM**2, ACROSS_MM**2, ALONG_MM**2])  # camera frame: z is the optical axis

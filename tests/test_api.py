@@ -19,6 +19,7 @@ from services.registry.migrate import head_revision
 from services.registry.tables import Model
 from services.spec import JobSpec
 from services.task.env import model_geometry, target_box
+from tests.conftest import register_untrained_model
 
 GOOD = {"dimension": 1, "sim": "kinematic", "budget": {"max_episodes": 1000, "max_seconds": 60}}
 
@@ -144,6 +145,26 @@ def test_a_target_box_the_arm_cannot_reach_is_a_422_naming_the_corner(client):
     assert client.app.state.queue.count == 0
     inside = {**GOOD, "target_box_m": {"lo": lo.tolist(), "hi": hi.tolist()}}
     assert client.post("/jobs", json=inside).status_code == 202
+
+
+def test_a_paper_box_the_arm_cannot_work_is_a_422_naming_the_arm_and_the_corner(client):
+    error = assert_422(
+        client.post("/jobs", json={**GOOD, "robot": "ur3", "dimension": 3}), "robot", "UR3 cannot"
+    )
+    assert (
+        "the paper's 3-D box" in error["msg"]
+        and "its corner" in error["msg"]
+        and "0.5 m reach" in error["msg"]
+    )
+    assert client.post("/jobs", json={**GOOD, "robot": "ur3", "dimension": 2}).status_code == 202
+    assert_422(client.post("/jobs", json={**GOOD, "robot": "ur11"}), "robot", "ur10e")
+
+
+def test_a_model_records_its_arm(client):
+    model_id = register_untrained_model(client.app.state.sessions, {"robot": "ur10e", "eval_episodes": 10})
+    model = client.get(f"/models/{model_id}").json()
+    assert model["spec"]["robot"] == "ur10e" and model["robot"] == "ur10e"
+    assert model["dh"]["d_m"][0] == 0.1807 and model["kinematics"] == "nominal DH"
 
 
 def test_a_405_names_every_method_the_path_serves(client):

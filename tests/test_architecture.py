@@ -17,7 +17,7 @@ ALLOWED: dict[str, set[str]] = {
     "services.robot": {"services.robot"},
     "services.task.camera": set(),
     "services.learning.configs": set(),
-    "services.spec": {"services.task.camera", "services.learning.configs"},
+    "services.spec": {"services.task.camera", "services.learning.configs", "services.robot"},
     "services.settings": set(),
     "services.task": {"services.task", "services.robot", "services.spec"},
     "services.learning": {"services.learning", "services.task", "services.robot", "services.spec"},

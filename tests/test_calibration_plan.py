@@ -16,7 +16,13 @@ from services.cell.planned import CalibrationGoal
 from services.robot import kinematics, workspace
 from services.spec import CameraSpec, JobSpec
 from services.task.env import target_box
-from tests.conftest import register_untrained_model
+from tests.conftest import exact_arm, register_untrained_model
+
+
+@pytest.fixture
+def settings(settings):
+    return exact_arm(settings)  # these cells' arms are the nominal UR10: the plan's goal is the whole sigma
+
 
 NOISE_MM = 0.5
 BOX_LO_M, BOX_HI_M = target_box(JobSpec())

@@ -26,6 +26,8 @@ from services.registry.db import make_engine, make_sessionmaker
 from services.registry.migrate import alembic_config, current_revision, head_revision, upgrade
 from services.registry.trained_models import get_model, load_weights
 from services.robot import kinematics, workspace
+from services.robot.arm_calibration import perturbed_arm, random_deltas
+from services.robot.arms import UR10, Arm
 from services.spec import CameraSpec, JobSpec
 from services.task.camera import CameraPose, quaternion_from_R
 from services.task.env import target_box
@@ -48,14 +50,15 @@ def cell_samples(
     n: int = 60,
     noise_m: float = NOISE_M,
     tool_offset_m=kinematics.TOOL_OFFSET_M,
+    arm: Arm = UR10,
 ) -> list[dict]:
     """What a client records: joints from IK of random points of the 3-D box, and the camera's
-    sighting of the tip there with Gaussian noise (per axis)."""
+    sighting of the tip there with Gaussian noise (per axis); ``arm`` is the cell's true arm."""
     rng = np.random.default_rng(seed)
     samples = []
     for p_base_m in rng.uniform(BOX_LO_M, BOX_HI_M, (n, 3)):
-        q_rad = kinematics.ik(p_base_m, Q_HOME_RAD, tool_offset_m=tool_offset_m)
-        tip_base_m = kinematics.fk(q_rad, tool_offset_m)[0]
+        q_rad = kinematics.ik(p_base_m, Q_HOME_RAD, tool_offset_m=tool_offset_m, arm=arm)
+        tip_base_m = kinematics.fk(q_rad, tool_offset_m, arm)[0]
         tip_cam_m = camera.to_camera(tip_base_m) + rng.normal(0.0, noise_m, 3)
         samples.append({"tip_cam_m": tip_cam_m.tolist(), "joints_rad": q_rad.tolist()})
     return samples
@@ -77,10 +80,15 @@ def field_errors(r) -> dict[str, str]:
 # -- the fit and its uncertainty ---------------------------------------------------------------
 
 
+# The simulated arm is exactly the nominal UR10: saying so (zero deltas) leaves the sigmas to the
+# sightings alone; without it the fit allows for a real arm's kinematic error (tested below).
+NOMINAL_ARM = {"deltas": {k: [0.0] * 6 for k in ("delta_theta", "delta_a", "delta_d", "delta_alpha")}}
+
+
 def test_a_cell_is_fitted_within_its_sigmas_and_stored(client):
     camera = true_camera()
     samples = cell_samples(camera, seed=1)
-    r = post(client, samples)
+    r = post(client, samples, kinematics=NOMINAL_ARM)
     assert r.status_code == 201, r.text
     record = r.json()
     assert r.headers["location"] == f"/calibrations/{record['id']}"
@@ -98,15 +106,65 @@ def test_a_cell_is_fitted_within_its_sigmas_and_stored(client):
     assert translation_error_mm <= 3 * record["translation_sigma_mm"]
     assert record["model_id"] is None and record["tool_offset_m"] == [0.0, 0.0, 0.15]
     assert record["samples"] == samples  # kept, to repeat the fit
+    assert record["robot"] == "ur10" and record["kinematics"]["deltas"] == NOMINAL_ARM["deltas"]
+    assert record["kinematic_rotation_sigma_deg"] == 0 and record["kinematic_translation_sigma_mm"] == 0
 
     # Stored as answered; the same samples fit again to the same numbers (seeded).
     stored = client.get(f"/calibrations/{record['id']}").json()
     assert stored == record
-    again = post(client, samples).json()
+    again = post(client, samples, kinematics=NOMINAL_ARM).json()
     assert again["id"] != record["id"]
     assert {k: again[k] for k in ("T_base_cam", "rotation_sigma_deg", "translation_sigma_mm")} == {
         k: record[k] for k in ("T_base_cam", "rotation_sigma_deg", "translation_sigma_mm")
     }
+
+
+def test_without_the_arms_kinematics_the_sigmas_allow_for_its_error(client):
+    samples = cell_samples(true_camera(), seed=1)
+    known = post(client, samples, kinematics=NOMINAL_ARM).json()
+    record = post(client, samples).json()
+    np.testing.assert_allclose(record["T_base_cam"], known["T_base_cam"], atol=1e-9)  # the same tips
+    assert record["sigma_method"] == "bootstrap+arm" and record["kinematics"] is None
+    # The allowance for an arm off its DH by up to 2 mm / 0.05 deg, in quadrature with the bootstrap.
+    rotation_deg, translation_mm = (
+        record["kinematic_rotation_sigma_deg"],
+        record["kinematic_translation_sigma_mm"],
+    )
+    assert 0.01 < rotation_deg < 0.5 and 0.5 < translation_mm < 10
+    assert np.isclose(record["rotation_sigma_deg"], np.hypot(known["rotation_sigma_deg"], rotation_deg))
+    assert np.isclose(record["translation_sigma_mm"], np.hypot(known["translation_sigma_mm"], translation_mm))
+
+
+def test_an_arm_off_its_dh_is_covered_by_the_allowance_and_fitted_with_its_kinematics(client):
+    """10 cells whose arms are off their nominal DH (each a and d up to 2 mm, each joint zero up
+    to 0.05 deg) and cameras within 10 deg / 10 cm of the default, 120 samples each at 0.5 mm:
+    without the kinematics 3 sigma covers the true error in at least 9 (the allowance); with them
+    the fit is within 0.1 deg of the truth and 1 mm at the median (the camera 2 m away turns the
+    sightings' noise into about that; benchmarks/bench_arms.py measures the floor's cells)."""
+    covered, without, known = 0, [], []
+    for seed in range(10):
+        rng = np.random.default_rng([seed, 77])
+        camera = true_camera(rng.uniform(-10, 10, 3), rng.uniform(-0.1, 0.1, 3))
+        samples = cell_samples(camera, seed=200 + seed, n=120, arm=perturbed_arm(UR10, 300 + seed))
+        record = post(client, samples).json()
+        errors = pose_errors(T_of(record), camera.T_base_cam)
+        without.append(errors)
+        covered += (
+            errors[0] <= 3 * record["rotation_sigma_deg"] and errors[1] <= 3 * record["translation_sigma_mm"]
+        )
+        fitted = post(client, samples, kinematics={"deltas": random_deltas(300 + seed)}).json()
+        known.append(pose_errors(T_of(fitted), camera.T_base_cam))
+    assert covered >= 9, (covered, without)
+    assert max(r for r, _ in known) < 0.1 and np.median([t for _, t in known]) < 1.0, known
+    # Without them the error is the arm's, several times the sightings' (docs/robot.md).
+    assert np.median([t for _, t in without]) > 3 * np.median([t for _, t in known])
+
+
+def test_without_a_model_the_arm_is_the_requests_and_bad_kinematics_are_named(client):
+    r = post(client, cell_samples(true_camera(), seed=1), robot="ur10e")
+    assert r.status_code == 201 and r.json()["robot"] == "ur10e"
+    errors = field_errors(post(client, cell_samples(true_camera(), seed=1), kinematics={"x": 1}))
+    assert list(errors) == ["kinematics.x"]
 
 
 def test_outliers_are_left_out_of_the_fit(client):
@@ -156,7 +214,7 @@ def test_sigmas_cover_the_true_error_over_20_cells(client):
     for seed in range(20):
         rng = np.random.default_rng([seed, 99])
         camera = true_camera(rng.uniform(-10, 10, 3), rng.uniform(-0.1, 0.1, 3))
-        record = post(client, cell_samples(camera, seed=100 + seed)).json()
+        record = post(client, cell_samples(camera, seed=100 + seed), kinematics=NOMINAL_ARM).json()
         rotation_error_deg, translation_error_mm = pose_errors(T_of(record), camera.T_base_cam)
         rotation_sigma_deg, translation_sigma_mm = (
             record["rotation_sigma_deg"],
@@ -505,7 +563,7 @@ def test_a_database_at_0002_upgrades_with_its_models_and_calibrations_link_to_th
     assert "calibrations" not in inspect(engine).get_table_names()
 
     upgrade(engine)
-    assert current_revision(engine) == head_revision() == "0003"
+    assert current_revision(engine) == head_revision() == "0004"
     sessions = make_sessionmaker(engine)
     fit = {
         "T_base_cam": np.eye(4).tolist(),

@@ -409,3 +409,27 @@ def test_abbreviated_flags_are_not_read_as_others(capsys):
         main(["drive", "--api", "http://127.0.0.1:9", "--mod", "m", "--quiet"])
     assert exited.value.code == 2
     assert "the following arguments are required: --model" in capsys.readouterr().err
+
+
+def test_kinematics_reads_a_calibration_conf_and_refuses_another_arms(tmp_path):
+    conf = tmp_path / "calibration.conf"
+    # A real UR10's [mounting] section, as quoted on UR's forum ("Calibrated kinamatics info").
+    conf.write_text(
+        "[mounting]\n"
+        "delta_theta = [ -8.2064240661e-05, -0.103609197138685979, 0.673631891251821102, "
+        "-0.57016974724960845, -4.59636351675856217e-05, 9.74999561134540574e-07]\n"
+        "delta_a = [ -0.000161187342296687116, 0.00304003843792177708, 0.0916468555721788314, "
+        "-9.62964975953143595e-05, -2.97595340762196176e-05, 0]\n"
+        "delta_d = [ 0.000505390894843998906, 11.1984514757821039, -92.5270326908668181, "
+        "81.3282683520703529, -0.000212852818740727479, -0.000126145560998547346]\n"
+        "delta_alpha = [ -0.00032142399895862539, -0.00565024518540147101, -0.00378922621833689211, "
+        "-0.00106533274011644252, 0.000999586303470856308, 0]\n"
+        "calibration_status = 2 # 0 == notInitialized / 1 == notLinearised / 2 == Linearised\n"
+    )
+    proc = run_cli(["kinematics", str(conf), "--robot", "ur10"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    printed = json.loads(proc.stdout)
+    assert printed["source"] == "calibration.conf" and printed["deltas"]["delta_d"][1] == 11.1984514757821039
+    assert "the UR10's flange within 5.06 mm of its nominal DH's" in proc.stderr
+    proc = run_cli(["kinematics", str(conf), "--robot", "ur5"], tmp_path)
+    assert proc.returncode == 2 and "from the nominal UR5's" in proc.stderr and "Traceback" not in proc.stderr

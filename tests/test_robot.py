@@ -6,13 +6,8 @@ import numpy as np
 import pytest
 
 from services.robot import kinematics as K
+from services.robot.arms import UR10
 from services.robot.kinematics import (
-    A2_M,
-    A3_M,
-    D1_M,
-    D4_M,
-    D5_M,
-    D6_M,
     Q_LIMIT_RAD,
     R_BASE_TOOL_DOWN,
     TOOL_LENGTH_M,
@@ -21,11 +16,11 @@ from services.robot.kinematics import (
     ik,
     ik_solutions,
 )
-from services.robot.sim import MAX_STEPS, SETTLE_ANGLE_RAD, UR10Sim
+from services.robot.sim import MAX_STEPS, SETTLE_ANGLE_RAD, ArmSim
 from services.robot.workspace import (
-    BASE_POSE_WORLD,
-    T_WORLD_BASE,
     TARGET_BOX_WORLD_M,
+    T_world_base,
+    base_pose_world,
     home_joints_rad,
     home_tip_base_m,
     target_box_base_m,
@@ -33,6 +28,8 @@ from services.robot.workspace import (
 )
 
 DIMENSIONS = (1, 2, 3)
+D1_M, _, _, D4_M, D5_M, D6_M = UR10.d_m
+_, A2_M, A3_M, _, _, _ = UR10.a_m
 
 
 def box_grid(dimension, n):
@@ -71,7 +68,7 @@ def test_joint_directions_follow_right_hand_rule():
 
 
 def test_mjcf_tip_site_matches_fk():
-    sim = UR10Sim()
+    sim = ArmSim()
     site = sim.model.site("tip").id
     rng = np.random.default_rng(0)
     for _ in range(100):
@@ -83,7 +80,7 @@ def test_mjcf_tip_site_matches_fk():
 
 
 def test_mjcf_joint_names_and_limits():
-    model = UR10Sim().model
+    model = ArmSim().model
     names = tuple(model.joint(i).name for i in range(model.njnt))
     assert names == K.JOINT_NAMES
     np.testing.assert_allclose(model.jnt_range[:, 1], Q_LIMIT_RAD, atol=1e-5)
@@ -163,22 +160,22 @@ def test_boxes_and_base_pose():
         extent_world = [hi_w - lo_w for lo_w, hi_w in TARGET_BOX_WORLD_M[dimension]]
         # The yaw is a quarter turn: world x runs along base y, world y along base -x.
         np.testing.assert_allclose(hi - lo, [extent_world[1], extent_world[0], extent_world[2]])
-    # T_WORLD_BASE and BASE_POSE_WORLD describe the same pose.
-    position, quat_wxyz = BASE_POSE_WORLD
+    # T_world_base and base_pose_world describe the same pose.
+    position, quat_wxyz = base_pose_world(3)
     R = np.zeros(9)
     mujoco.mju_quat2Mat(R, quat_wxyz)
-    np.testing.assert_allclose(R.reshape(3, 3), T_WORLD_BASE[:3, :3], atol=1e-12)
-    np.testing.assert_allclose(position, T_WORLD_BASE[:3, 3])
+    np.testing.assert_allclose(R.reshape(3, 3), T_world_base(3)[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(position, T_world_base(3)[:3, 3])
     # The paper's 3-D box corner (x lo, y lo, z lo) in the world maps into the base-frame box.
     corner_world = [-0.752399, 0.09452, 0.98948]
-    p = world_to_base(corner_world)
+    p = world_to_base(corner_world, 3)
     lo, hi = target_box_base_m(3)
     assert np.all(p >= lo - 1e-12) and np.all(p <= hi + 1e-12)
 
 
 @pytest.mark.parametrize("move_m", [0.17, 0.003])
 def test_move_to_settles_at_goal(move_m):
-    sim = UR10Sim()
+    sim = ArmSim()
     home = home_joints_rad(3)
     sim.reset(home)
     p_goal = home_tip_base_m(3) + move_m * np.array([0.6, -0.48, 0.64])
@@ -211,7 +208,7 @@ def test_every_move_settles_even_a_servo_limit_cycle():
             p1 = rng.uniform(lo, hi) if i % 2 else np.clip(p0 + step, lo, hi)
             q0 = ik(p0, home)
             moves.append((q0, ik(p1, q0)))
-    sim = UR10Sim()
+    sim = ArmSim()
     unsettled = 0
     for q0, q1 in moves:
         sim.reset(q0)
@@ -221,7 +218,7 @@ def test_every_move_settles_even_a_servo_limit_cycle():
 
 
 def test_kinematic_mode_and_markers():
-    sim = UR10Sim()
+    sim = ArmSim()
     q = home_joints_rad(2)
     sim.set_joints(q)
     np.testing.assert_allclose(sim.joints_rad(), q)
@@ -231,4 +228,4 @@ def test_kinematic_mode_and_markers():
     sim.set_camera_pose([1.0, 0.0, 0.5], [0.0, 1.0, 0.0, 0.0])
     np.testing.assert_allclose(sim.data.cam_xpos[sim.model.camera("camera").id], [1.0, 0.0, 0.5])
     # Instances share one compiled model.
-    assert UR10Sim().model is sim.model
+    assert ArmSim().model is sim.model

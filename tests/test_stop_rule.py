@@ -84,9 +84,14 @@ def test_the_learner_sets_its_std_from_the_deterministic_probe():
     ppo.learn(spec, envs, on_rollout)
     probed = [losses for losses in seen if "probe_median_error_mm" in losses]
     assert len(probed) == 3  # every PROBE_EVERY_ENV_STEPS
+    log_std = spec.ppo.log_std_init
     for losses in probed:
-        expected = ppo.achieved_log_std(spec.ppo, losses["probe_median_error_mm"] / 1000, envs[0])
+        achieved = ppo.achieved_log_std(spec.ppo, losses["probe_median_error_mm"] / 1000, envs[0])
+        # Widening at once; narrowing by at most MAX_LOG_STD_NARROWING a probe.
+        expected = max(achieved, log_std - ppo.MAX_LOG_STD_NARROWING)
         assert losses["log_std"] == pytest.approx(expected, abs=1e-6)
+        log_std = losses["log_std"]
+    assert any(losses["log_std"] < spec.ppo.log_std_init for losses in probed)
 
 
 def test_physics_steps_say_whether_the_move_settled_and_episodes_count_the_ones_that_did_not():

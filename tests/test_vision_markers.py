@@ -16,7 +16,7 @@ from services.cell.scene import (
     rendered_model,
 )
 from services.robot import kinematics
-from services.robot.sim import UR10Sim
+from services.robot.sim import ArmSim
 from services.spec import JobSpec
 from services.task.env import home_joints_rad, target_box
 from services.vision.markers import detect, object_corners_m
@@ -35,7 +35,7 @@ class Scene:
     def __init__(self) -> None:
         self.rig = MarkerRig.facing(CAMERA, (LO_M + HI_M) / 2)
         self.model = rendered_model(self.rig, SETTINGS)
-        self.sim = UR10Sim(self.model)
+        self.sim = ArmSim(self.model)
         self.sim.set_camera_pose(CAMERA.position_m, mujoco_camera_quaternion(CAMERA))
         self.renderer = CameraRenderer(self.model, SETTINGS)
         self.intrinsics = SETTINGS.intrinsics

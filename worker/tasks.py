@@ -175,7 +175,9 @@ def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Set
     episodes = run_episodes(
         result.policy, spec, held_out_targets(spec, n, spec.eval_seed), spec.eval_seed, camera, keep_steps=n
     )  # on the camera the recording names: a randomised spec would otherwise draw one per episode
-    recording = write_recording(episodes, camera, {"job_id": job_id, "spec": spec.model_dump_json()})
+    recording = write_recording(
+        episodes, camera, {"job_id": job_id, "spec": spec.model_dump_json()}, spec.arm()
+    )
     weights = io.BytesIO()
     result.policy.save(weights)
     with tempfile.TemporaryDirectory() as tmp:

@@ -14,6 +14,7 @@ from api.deps import ModelsDep
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
 from api.schemas import ActIn, ActOut
 from services.serving import closed_loop
+from services.serving.arm_choice import ArmRefused, request_arm
 
 router = APIRouter(prefix="/models", tags=["robot"])
 
@@ -41,6 +42,12 @@ def act(model_id: str, body: ActIn, models: ModelsDep) -> ActOut:
     ``action``; stop when ``done``, else movej to ``joint_goals_rad`` and wait until the arm
     settles. At most the model's ``spec.max_steps`` steps an episode (docs/robot.md)."""
     loaded = models.served(models.find(model_id))  # not a dependency: a bad body's 422 comes first
+    try:
+        arm = request_arm(loaded.spec, body.robot, body.kinematics)
+    except ArmRefused as exc:
+        raise RequestValidationError(
+            [{"loc": ("body", exc.field), "type": "refused", "msg": str(exc)}]
+        ) from exc
     seen = closed_loop.Measurement(
         target_cam_m=np.array(body.target_cam_m),
         tip_cam_m=np.array(body.tip_cam_m),
@@ -50,6 +57,7 @@ def act(model_id: str, body: ActIn, models: ModelsDep) -> ActOut:
         camera_noise_mm=body.camera_noise_mm,
         target_cov_cam_mm2=None if body.target_cov_cam_mm2 is None else np.array(body.target_cov_cam_mm2),
         tip_cov_cam_mm2=None if body.tip_cov_cam_mm2 is None else np.array(body.tip_cov_cam_mm2),
+        arm=arm,
     )
     try:
         move = closed_loop.next_move(loaded, seen)

@@ -27,6 +27,7 @@ from api.schemas_calibration import (
     CalibrationPlanOut,
 )
 from services.calibration import export
+from services.calibration.arm_allowance import ArmUncertainty, allow_for_arm
 from services.calibration.check import check_samples
 from services.calibration.fit import (
     ARM_SIGMA_MM,
@@ -38,14 +39,19 @@ from services.calibration.fit import (
 from services.calibration.plan import PlanError, SigmaGoal, plan_from_samples
 from services.registry.client_calibrations import create_calibration, get_calibration, list_calibrations
 from services.registry.tables import Calibration
-from services.registry.trained_models import get_model
+from services.registry.trained_models import get_model, model_spec
+from services.robot.arms import Arm
+from services.serving.arm_choice import ArmRefused, request_arm
+from services.settings import Settings
+from services.spec import ArmKinematics
 
 router = APIRouter(prefix="/calibrations", tags=["calibrations"], responses=INVALID)
 
 _FIT = (
     "Each sample is one settled pose: the needle tip as the client's camera saw it (camera frame, "
     "OpenCV axes) and the controller's joints. The service computes the tip in the base frame from "
-    "the joints (the UR10's published DH parameters and `tool_offset_m`), fits `T_base_cam` to the "
+    "the joints (the arm's kinematics: `kinematics` when sent, else the model's, else the published "
+    "DH parameters of `robot`; and `tool_offset_m`), fits `T_base_cam` to the "
     "pairs with outlier rejection (least median of squares, then refits on the inliers; "
     "`inlier_mask` says which were kept), and gives its uncertainty **by bootstrap**: the inlier "
     f"samples are resampled with replacement {BOOTSTRAP_RESAMPLES} times (fixed seed: the same samples "
@@ -63,7 +69,14 @@ _FIT = (
     "and markers) then calibrates several times closer to the truth than Kabsch, which weighs every "
     "direction alike. `rotation_sigma_model_deg` / `translation_sigma_model_mm` are the weighted "
     "fit's own sigmas, from its normal matrix: as right as the covariances sent. "
-    "There is no ground truth: the camera is the client's."
+    "There is no ground truth: the camera is the client's.\n\n"
+    "**Without the arm's kinematics** the tips come from the nominal DH, which no real UR matches: "
+    "every sample carries the same joint-dependent error, the residuals do not show it and neither "
+    "does the bootstrap. The reported sigmas then add, in quadrature, the spread of the fits of the "
+    "same samples on 64 arms drawn within HANDEYE_ARM_LENGTH_UNCERTAINTY_MM (each a and d, default "
+    "2) and HANDEYE_ARM_ZERO_UNCERTAINTY_DEG (each joint zero, default 0.05): "
+    "`kinematic_rotation_sigma_deg` / `kinematic_translation_sigma_mm` (0 with kinematics; "
+    'docs/robot.md, "Any UR arm")'
 )
 _FORMATS: Responses = {
     200: {
@@ -122,7 +135,8 @@ def create(
         "samples a calibration",
         "HANDEYE_CALIBRATION_MAX_SAMPLES",
     )
-    if body.model_id is not None and get_model(session, body.model_id) is None:
+    model = None if body.model_id is None else get_model(session, body.model_id)
+    if body.model_id is not None and model is None:
         raise RequestValidationError(
             [
                 {
@@ -133,22 +147,44 @@ def create(
                 }
             ]
         )
+    arm, kinematics = _arm(None if model is None else model_spec(model), body.robot, body.kinematics)
     samples = [s.model_dump(mode="json") for s in body.samples]
     weighted = body.samples[0].tip_cov_cam_mm2 is not None  # the body's validator: all or none
+    tip_cam_m = np.array([s["tip_cam_m"] for s in samples])
+    joints_rad = np.array([s["joints_rad"] for s in samples])
+    tool_offset_m = np.asarray(body.tool_offset_m, float)
     try:
         fit = fit_samples(
-            np.array([s["tip_cam_m"] for s in samples]),
-            np.array([s["joints_rad"] for s in samples]),
-            np.asarray(body.tool_offset_m, float),
+            tip_cam_m,
+            joints_rad,
+            tool_offset_m,
             tip_cov_cam_mm2=np.array([s["tip_cov_cam_mm2"] for s in samples]) if weighted else None,
+            arm=arm,
         )
     except DegeneratePoints as exc:
         error = {"loc": ("body", "samples"), "type": "degenerate", "msg": str(exc)}
         raise RequestValidationError([error]) from exc
-    calibration = create_calibration(session, fit, samples, body.tool_offset_m, body.model_id)
+    fit = allow_for_arm(fit, arm, joints_rad, tool_offset_m, tip_cam_m, arm_uncertainty(settings))
+    calibration = create_calibration(session, fit, samples, body.tool_offset_m, body.model_id, kinematics)
     session.commit()
     response.headers["Location"] = f"/calibrations/{calibration.id}"
     return CalibrationRecordOut.from_row(calibration)
+
+
+def arm_uncertainty(settings: Settings) -> ArmUncertainty:
+    return ArmUncertainty(settings.arm_length_uncertainty_mm, settings.arm_zero_uncertainty_deg)
+
+
+def _arm(trained, robot: str | None, kinematics: ArmKinematics | None) -> tuple[Arm, dict | None]:
+    """The request's arm (services/serving/arm_choice.py) and the kinematics to record with it."""
+    try:
+        arm = request_arm(trained, robot, kinematics)
+    except ArmRefused as exc:
+        raise RequestValidationError(
+            [{"loc": ("body", exc.field), "type": "refused", "msg": str(exc)}]
+        ) from exc
+    used = kinematics if kinematics is not None else None if trained is None else trained.kinematics
+    return arm, None if used is None else used.model_dump(mode="json")
 
 
 _PLAN = (
@@ -182,6 +218,7 @@ def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep
         "HANDEYE_CALIBRATION_MAX_SAMPLES",
     )
     box, home = body.box_base_m, body.home_joints_rad
+    trained = None
     if body.model_id is not None:
         model = get_model(session, body.model_id)
         if model is None:
@@ -192,11 +229,13 @@ def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep
             }
             raise RequestValidationError([error])
         out = ModelOut.from_row(model)
+        trained = model_spec(model)
         lo, hi = (box.lo, box.hi) if box is not None else (out.target_box_base_m.lo, out.target_box_base_m.hi)
         home = home if home is not None else out.home_joints_rad
     else:
         assert box is not None
         lo, hi = box.lo, box.hi
+    arm, _ = _arm(trained, body.robot, body.kinematics)
     weighted = bool(body.samples) and body.samples[0].tip_cov_cam_mm2 is not None
     try:
         step, candidates = plan_from_samples(
@@ -209,6 +248,7 @@ def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep
             np.asarray(home, float),
             np.asarray(body.tool_offset_m, float),
             SigmaGoal(body.goal.rotation_sigma_deg, body.goal.translation_sigma_mm),
+            arm,
         )
     except PlanError as exc:
         field = "box_base_m" if body.box_base_m is not None else "model_id"
@@ -216,6 +256,13 @@ def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep
             [{"loc": ("body", field), "type": "value_error", "msg": str(exc)}]
         ) from exc
     return CalibrationPlanOut.from_step(step, {"lo": list(lo), "hi": list(hi)}, candidates)
+
+
+def _stored_arm(calibration: Calibration, kinematics: ArmKinematics | None) -> Arm:
+    """The arm a stored calibration was fitted on, or the same arm with the request's kinematics."""
+    stored = None if calibration.kinematics is None else ArmKinematics.model_validate(calibration.kinematics)
+    arm, _ = _arm(None, calibration.robot, kinematics or stored)
+    return arm
 
 
 @router.get("", response_model=CalibrationRecordList)
@@ -328,5 +375,6 @@ def check(
         np.array([s.tip_cov_cam_mm2 for s in body.samples], float) if new_weighted else None,
         body.camera_noise_mm,
         body.false_alarm,
+        _stored_arm(calibration, body.kinematics),
     )
     return CalibrationCheckOut(calibration_id=calibration.id, **vars(result))

@@ -67,22 +67,33 @@ def _check_limits(spec: JobSpec, settings: Settings) -> None:
 
 
 def _check_reachable(spec: JobSpec) -> None:
-    """A target box the arm cannot reach fails here with the corner and the reason, not in the worker."""
-    if spec.target_box_m is None:
-        return  # the paper's boxes: the base was placed so that all of them are reachable
+    """A target box the arm cannot reach fails here with the arm, the corner and the reason, not in
+    the worker: the spec's own box, or the paper's box on the arm's placement for it (every UR10 and
+    UR10e box; services/robot/workspace.py says which the smaller arms reach)."""
+    if spec.target_box_m is None and spec.robot == "ur10" and spec.kinematics is None:
+        return  # the paper's arm on the paper's boxes: the base was placed for all of them
     problem = box_out_of_reach(spec)
-    if problem:
-        raise RequestValidationError(
-            [
-                {
-                    "loc": ("body", "target_box_m"),
-                    "type": "value_error",
-                    "msg": f"the UR10 cannot reach this target box with the needle vertical: {problem} "
-                    "(base frame; the paper's boxes lie 0.59-1.09 m in front of the base, "
-                    "GET /models shows their target_box_base_m)",
-                }
-            ]
+    if not problem:
+        return
+    arm = spec.arm()
+    if spec.target_box_m is not None:
+        field, msg = (
+            "target_box_m",
+            (
+                f"the {arm.label} cannot reach this target box with the needle vertical: {problem} "
+                "(base frame)"
+            ),
         )
+    else:
+        field, msg = (
+            "robot",
+            (
+                f"the {arm.label} cannot work the paper's {spec.dimension}-D box with the needle vertical: "
+                f"{problem} (base frame, on its placement for that box); give target_box_m, a box "
+                f"within its {arm.reach_m:g} m reach, or another dimension"
+            ),
+        )
+    raise RequestValidationError([{"loc": ("body", field), "type": "value_error", "msg": msg}])
 
 
 def _check_warm_start(session: Session, spec: JobSpec) -> None:

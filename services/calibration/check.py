@@ -31,6 +31,7 @@ from services.calibration.fit import (
     tips_base_m,
     transform,
 )
+from services.robot.arms import UR10, Arm
 
 DEFAULT_FALSE_ALARM = 0.01
 
@@ -115,6 +116,7 @@ def check_samples(
     tip_cov_cam_mm2: np.ndarray | None,
     camera_noise_mm: float | None,
     false_alarm: float = DEFAULT_FALSE_ALARM,
+    arm: Arm = UR10,
 ) -> CheckResult:
     """:func:`check_camera` for a stored calibration (its inlier samples' sightings and
     covariances; without covariances its residual RMS says their noise) and a client's new samples
@@ -131,7 +133,7 @@ def check_samples(
         stored_tip_cam_m,
         stored_cov,
         tip_cam_m,
-        tips_base_m(joints_rad, tool_offset_m),
+        tips_base_m(joints_rad, tool_offset_m, arm),
         sample_covariances_m2(len(tip_cam_m), tip_cov_cam_mm2, camera_noise_mm),
         false_alarm,
     )

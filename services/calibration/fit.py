@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi, chi2
 
 from services.robot import kinematics
+from services.robot.arms import UR10, Arm
 from services.task.camera import quaternion_from_R
 
 # A pair is an outlier when its residual is beyond the 99.9 % quantile of the residual norm of
@@ -385,10 +386,13 @@ def pose_sigmas(C: np.ndarray) -> tuple[float, float]:
     return float(np.degrees(np.sqrt(np.trace(C[:3, :3])))), float(np.sqrt(np.trace(C[3:, 3:])) * 1e3)
 
 
-def tips_base_m(joints_rad: np.ndarray, tool_offset_m: np.ndarray = kinematics.TOOL_OFFSET_M) -> np.ndarray:
-    """The tip (N, 3), base frame, of each joint vector of ``joints_rad`` (N, 6), by the UR10's DH."""
+def tips_base_m(
+    joints_rad: np.ndarray, tool_offset_m: np.ndarray = kinematics.TOOL_OFFSET_M, arm: Arm = UR10
+) -> np.ndarray:
+    """The tip (N, 3), base frame, of each joint vector of ``joints_rad`` (N, 6), by the arm's
+    kinematics (its calibrated chain, or the nominal DH)."""
     joints_rad = np.asarray(joints_rad, float).reshape(-1, 6)
-    return np.array([kinematics.fk(q, tool_offset_m)[0] for q in joints_rad]).reshape(-1, 3)
+    return np.array([kinematics.fk(q, tool_offset_m, arm)[0] for q in joints_rad]).reshape(-1, 3)
 
 
 def sample_covariances_m2(
@@ -429,15 +433,17 @@ def fit_samples(
     tool_offset_m: np.ndarray = kinematics.TOOL_OFFSET_M,
     seed: int = 0,
     tip_cov_cam_mm2: np.ndarray | None = None,
+    arm: Arm = UR10,
 ) -> dict[str, Any]:
     """``T_base_cam`` from a client's samples: each the camera's sighting of the tip (camera
     frame) and the controller's joints at the same settled pose, and optionally the sighting's
     covariance (``tip_cov_cam_mm2``, (N, 3, 3), camera frame, mm^2: every sample's or none).
 
-    The tip in the base frame comes from the joints through the UR10's published DH parameters and
-    ``tool_offset_m`` (the tip in the flange frame); :func:`fit_rigid` fits the pairs with outlier
-    rejection (with covariances :func:`fit_rigid_weighted`: each pair weighted by its covariance,
-    outliers by their Mahalanobis residual), and :func:`bootstrap_pose_sigma` gives the uncertainty
+    The tip in the base frame comes from the joints through the arm's kinematics (its calibrated
+    chain, or its published DH parameters) and ``tool_offset_m`` (the tip in the flange frame);
+    :func:`fit_rigid` fits the pairs with outlier rejection (with covariances
+    :func:`fit_rigid_weighted`: each pair weighted by its covariance, outliers by their Mahalanobis
+    residual), and :func:`bootstrap_pose_sigma` gives the uncertainty
     from the inliers (``None`` sigmas below MIN_BOOTSTRAP_INLIERS inliers). With covariances the
     record also has :func:`covariance_pose_sigma`'s sigmas (``*_sigma_model_*``; ``None`` without).
     There is no truth to compare with: the camera is the client's. Seeded, so the same samples
@@ -445,7 +451,7 @@ def fit_samples(
     transform.
     """
     p_cam_m = np.asarray(tip_cam_m, float)
-    p_base_m = tips_base_m(joints_rad, tool_offset_m)
+    p_base_m = tips_base_m(joints_rad, tool_offset_m, arm)
     cov_cam_m2 = None if tip_cov_cam_mm2 is None else sample_covariances_m2(len(p_cam_m), tip_cov_cam_mm2)
     if len(p_cam_m) < 3:
         raise DegeneratePoints(f"a rigid fit needs at least 3 samples, got {len(p_cam_m)}")

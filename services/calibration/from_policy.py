@@ -37,7 +37,7 @@ from services.calibration.fit import DegeneratePoints, fit_rigid, pose_errors, t
 from services.learning.evaluation import EvaluatedEpisode, run_episodes
 from services.learning.policy import Actor
 from services.robot import kinematics
-from services.robot.sim import MAX_STEPS, UR10Sim
+from services.robot.sim import MAX_STEPS, ArmSim
 from services.spec import JobSpec
 from services.task.camera import CameraPose, quaternion_from_R
 from services.task.env import HandEyeEnv, target_box
@@ -121,7 +121,7 @@ def touch_test(
     return errors_m
 
 
-def movej_from_home(sim: UR10Sim, q_home_rad: np.ndarray, q_goal_rad: np.ndarray) -> np.ndarray:
+def movej_from_home(sim: ArmSim, q_home_rad: np.ndarray, q_goal_rad: np.ndarray) -> np.ndarray:
     """The arm at rest at home, then one ``movej`` to ``q_goal_rad``; returns the settled tip
     (base frame, m). Each move starts from home, so no move depends on the one before it."""
     sim.reset(q_home_rad)
@@ -129,7 +129,7 @@ def movej_from_home(sim: UR10Sim, q_home_rad: np.ndarray, q_goal_rad: np.ndarray
     return sim.tip_base_m()
 
 
-def _movej(sim: UR10Sim, q_goal_rad: np.ndarray, max_calls: int = 8) -> None:
+def _movej(sim: ArmSim, q_goal_rad: np.ndarray, max_calls: int = 8) -> None:
     """Drive the servos to ``q_goal_rad`` until they settle, as a controller's ``movej`` does.
 
     One ``move_to`` gives up after 4 s of simulated time, enough for the policy's short steps but

@@ -39,6 +39,7 @@ from services.calibration.fit import (
     tips_base_m,
 )
 from services.robot import kinematics
+from services.robot.arms import UR10, Arm
 
 # Tips on a grid of this many points an axis of the box: corners, edges and inside. Finer grids
 # pick the same corners and edges (the information of a sample grows with its lever).
@@ -91,6 +92,7 @@ def candidates(
     home_joints_rad: np.ndarray,
     tool_offset_m: np.ndarray = kinematics.TOOL_OFFSET_M,
     per_axis: int = GRID_PER_AXIS,
+    arm: Arm = UR10,
 ) -> list[Candidate]:
     """The reachable grid points of the box, needle vertical, joints from the home pose's branch.
     Raises PlanError for a box whose tips lie on one line (the rotation about it is not
@@ -108,7 +110,7 @@ def candidates(
     found = []
     for tip in grid:
         try:
-            q = kinematics.ik(tip, home_joints_rad, tool_offset_m=tool_offset_m)
+            q = kinematics.ik(tip, home_joints_rad, tool_offset_m=tool_offset_m, arm=arm)
         except kinematics.Unreachable:
             continue
         found.append(Candidate(tip, q))
@@ -188,6 +190,7 @@ def plan_from_samples(
     home_joints_rad: np.ndarray,
     tool_offset_m: np.ndarray,
     goal: SigmaGoal,
+    arm: Arm = UR10,
 ) -> tuple[PlanStep, int]:
     """:func:`plan_next` for a client's samples (``POST /calibrations/plan``): the tips in the base
     frame from the joints, each sample's covariance as sent or ``camera_noise_mm`` per axis, the
@@ -197,9 +200,10 @@ def plan_from_samples(
         *(
             tuple(np.asarray(v, float).round(9).tolist())
             for v in (box_lo_m, box_hi_m, home_joints_rad, tool_offset_m)
-        )
+        ),
+        arm,
     )
-    tip_base_m = tips_base_m(joints_rad, tool_offset_m)
+    tip_base_m = tips_base_m(joints_rad, tool_offset_m, arm)
     cov_cam_m2 = sample_covariances_m2(len(tip_base_m), tip_cov_cam_mm2, camera_noise_mm)
     next_cov = (
         np.eye(3) * (camera_noise_mm * 1e-3) ** 2 if camera_noise_mm is not None else cov_cam_m2.mean(axis=0)
@@ -208,8 +212,10 @@ def plan_from_samples(
 
 
 @functools.lru_cache(maxsize=32)
-def _pool(box_lo_m: tuple, box_hi_m: tuple, home_joints_rad: tuple, tool_offset_m: tuple) -> list[Candidate]:
+def _pool(
+    box_lo_m: tuple, box_hi_m: tuple, home_joints_rad: tuple, tool_offset_m: tuple, arm: Arm
+) -> list[Candidate]:
     """The candidates of one box and arm set-up, computed once (their IK is most of a plan's time)."""
     return candidates(
-        np.array(box_lo_m), np.array(box_hi_m), np.array(home_joints_rad), np.array(tool_offset_m)
+        np.array(box_lo_m), np.array(box_hi_m), np.array(home_joints_rad), np.array(tool_offset_m), arm=arm
     )

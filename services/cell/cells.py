@@ -25,6 +25,7 @@ from services.cell.protocol import Camera, Robot
 from services.cell.scene import RENDERED_CAMERA, MarkerRig, RenderSettings
 from services.cell.simulated import RenderedSource, SimulatedCell
 from services.cell.ur_rtde import URRTDERobot
+from services.robot.arms import UR10, Arm
 from services.task.camera import CameraPose
 from services.vision.intrinsics import Intrinsics
 from services.vision.setup import MarkerSetup
@@ -111,13 +112,17 @@ def open_simulated(
     seed: list[int],
     home_joints_rad: np.ndarray,
     vision: VisionOptions,
+    arm: Arm = UR10,
 ) -> DriveCell:
-    """The simulated cell with its camera hidden at ``hidden``: point camera or rendered markers."""
+    """The simulated cell with its camera hidden at ``hidden`` and its arm ``arm`` (also hidden):
+    point camera or rendered markers."""
     if camera_kind == "sim":
-        sim = SimulatedCell(hidden, noise_mm, seed=seed, q_start_rad=home_joints_rad)
+        sim = SimulatedCell(hidden, noise_mm, seed=seed, q_start_rad=home_joints_rad, arm=arm)
         return DriveCell(sim, sim, _placer(sim), sim, sim.close)
     rig = MarkerRig.facing(nominal, box_centre_m)
-    sim = SimulatedCell(hidden, 0.0, seed=seed, q_start_rad=home_joints_rad, rig=rig, render=vision.render)
+    sim = SimulatedCell(
+        hidden, 0.0, seed=seed, q_start_rad=home_joints_rad, rig=rig, render=vision.render, arm=arm
+    )
     try:
         setup = MarkerSetup.load(vision.markers) if vision.markers else sim.marker_setup()
         intrinsics = Intrinsics.load(vision.intrinsics) if vision.intrinsics else None

@@ -91,7 +91,9 @@ class Sample:
 class HandEyeClient:
     """The API at ``base_url``. ``api_key`` goes in ``X-API-Key`` on every call (the service asks
     for it on the calls that write). ``http`` replaces the connection (e.g. FastAPI's TestClient,
-    which is an ``httpx.Client``); the client then uses that one's base URL."""
+    which is an ``httpx.Client``); the client then uses that one's base URL. ``kinematics`` (the
+    JSON form of the arm's own kinematics, services/robot/arm_calibration.read_kinematics_file)
+    goes with every act, calibration, plan and check: the tips then come from the arm's chain."""
 
     def __init__(
         self,
@@ -99,6 +101,7 @@ class HandEyeClient:
         api_key: str | None = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,
         http: httpx.Client | None = None,
+        kinematics: dict[str, Any] | None = None,
     ):
         self._owns_http = http is None
         if http is None:
@@ -107,6 +110,7 @@ class HandEyeClient:
         self.base_url = str(self._http.base_url).rstrip("/")
         self.timeout_s = timeout_s
         self._headers = {"X-API-Key": api_key} if api_key else {}
+        self._arm = {} if kinematics is None else {"kinematics": kinematics}
 
     def close(self) -> None:
         if self._owns_http:
@@ -160,7 +164,7 @@ class HandEyeClient:
             body["target_cov_cam_mm2"] = _matrix3("target_cov_cam_mm2", target_cov_cam_mm2)
         if tip_cov_cam_mm2 is not None:
             body["tip_cov_cam_mm2"] = _matrix3("tip_cov_cam_mm2", tip_cov_cam_mm2)
-        return self._request("POST", f"/models/{_path(model_id)}/act", json=body)
+        return self._request("POST", f"/models/{_path(model_id)}/act", json=body | self._arm)
 
     def calibrate(
         self,
@@ -175,7 +179,11 @@ class HandEyeClient:
             body["model_id"] = model_id
         if tool_offset_m is not None:
             body["tool_offset_m"] = _vector("tool_offset_m", tool_offset_m, 3)
-        return self._request("POST", "/calibrations", json=body)
+        return self._request("POST", "/calibrations", json=body | self._arm)
+
+    def calibration(self, calibration_id: str) -> dict[str, Any]:
+        """``GET /calibrations/{id}``: a stored calibration, its samples included."""
+        return self._request("GET", f"/calibrations/{_path(calibration_id)}")
 
     def plan(
         self,
@@ -195,7 +203,7 @@ class HandEyeClient:
         }  # fmt: skip
         if camera_noise_mm is not None:
             body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
-        return self._request("POST", "/calibrations/plan", json=body)
+        return self._request("POST", "/calibrations/plan", json=body | self._arm)
 
     def check(
         self, calibration_id: str, samples: Sequence[Sample], camera_noise_mm: float | None = None
@@ -205,7 +213,7 @@ class HandEyeClient:
         body: dict[str, Any] = {"samples": [s.to_json() for s in samples]}
         if camera_noise_mm is not None:
             body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
-        return self._request("POST", f"/calibrations/{_path(calibration_id)}/check", json=body)
+        return self._request("POST", f"/calibrations/{_path(calibration_id)}/check", json=body | self._arm)
 
     def check_calibration_access(self) -> None:
         """Fail now, not after a whole session, if ``POST /calibrations`` would refuse this client.

@@ -53,7 +53,8 @@ from services.cell.planned import CalibrationGoal, calibration_to_use
 from services.cell.protocol import NotSeen, Robot, SightingCamera
 from services.cell.reach import reach_session, transform_goal
 from services.cell.tip_offset import calibrate_tip_offsets
-from services.robot import kinematics
+from services.robot import arms, kinematics
+from services.robot.arm_calibration import perturbed_arm
 from services.task.camera import CameraPose
 from services.vision.pivot_bundle import load_tip_offsets
 
@@ -113,6 +114,8 @@ def drive(
     mode: DriveMode = "episodes",
     goal: CalibrationGoal | None = None,
     calibration_id: str | None = None,
+    kinematics: dict[str, Any] | None = None,
+    sim_arm_error: int | None = None,
 ) -> dict[str, Any]:
     """Drive a cell through ``targets`` episodes, calibrate from them, touch-test the
     calibration; returns the report (the JSON ``handeye drive`` prints last).
@@ -130,6 +133,11 @@ def drive(
     /calibrations/plan`` chooses until ``goal`` (:mod:`services.cell.planned`), then the touch
     test; "reach": the targets through a calibration first (:mod:`services.cell.reach`), the
     stored ``calibration_id`` if a check finds the camera unmoved, else a planned one.
+
+    ``kinematics`` (the JSON form of the arm's own kinematics) goes with every request, so the
+    service computes the tips with the arm's chain. ``sim_arm_error``: the simulated arm is off its
+    nominal DH by that seed's made-up factory calibration (services/robot/arm_calibration
+    .perturbed_arm: 2 mm on each a and d, 0.05 deg on each joint zero), hidden from the service.
     """
     _check_args(targets, camera_offset_deg, camera_offset_m, noise_mm, touches, samples)
     if mode not in DRIVE_MODES:
@@ -142,7 +150,7 @@ def drive(
     vision = vision or VisionOptions()
     out = out or sys.stderr
     owned = client is None
-    client = client or HandEyeClient(api_url, api_key)
+    client = client or HandEyeClient(api_url, api_key, kinematics=kinematics)
     started = time.monotonic()
     try:
         geometry = ModelGeometry.from_record(client.model(model_id))
@@ -174,9 +182,13 @@ def drive(
                 "trained_camera_randomise": geometry.camera_randomise,
                 "placement_inside_trained_range": _inside(rotation_deg, shift_m, geometry.camera_randomise),
             }
+            true_arm = arms.arm(geometry.robot)
+            if sim_arm_error is not None:
+                true_arm = perturbed_arm(true_arm, sim_arm_error)
+                report["sim_arm_error"] = sim_arm_error
             cell = open_simulated(
                 camera, hidden, geometry.nominal_camera, geometry.box_centre_m, noise_mm, [seed, 3],
-                geometry.home_joints_rad, vision,
+                geometry.home_joints_rad, vision, true_arm,
             )  # fmt: skip
         else:
             cell = open_real(camera, robot, vision, ask)
@@ -243,7 +255,11 @@ def _session(
     if isinstance(cell.camera, MarkerCamera):
         if record is not None:
             recorder = DriveRecorder(
-                record, cell.camera.setup, cell.camera.intrinsics, {"model_id": model_id}
+                record,
+                cell.camera.setup,
+                cell.camera.intrinsics,
+                {"model_id": model_id},
+                arms.arm(geometry.robot),
             )
     try:
         drawn = geometry.draw_targets(targets, [seed, 1]) if cell.simulated else [None] * targets
@@ -285,7 +301,9 @@ def _tip_offsets(
         raise ValueError("a dry run cannot find the tip offset (the arm must pivot): give --tip-offset")
     else:
         before = getattr(robot, "moves", 0)
-        result = calibrate_tip_offsets(robot, camera, geometry.box_centre_m, geometry.home_joints_rad)
+        result = calibrate_tip_offsets(
+            robot, camera, geometry.box_centre_m, geometry.home_joints_rad, arm=arms.arm(geometry.robot)
+        )
         offsets = result.fit.tip_offsets_marker_m
         sigmas_m = {i: s / 1000.0 for i, s in result.fit.tip_offset_sigma_mm.items()}
         source, pivot_moves = "pivot", getattr(robot, "moves", 0) - before

@@ -31,6 +31,7 @@ from services.outputs.recording import (
     compressed_image,
     frame_transform,
 )
+from services.robot.arms import UR10, Arm
 from services.robot.kinematics import flange_pose
 from services.task.camera import quaternion_from_R
 from services.vision.annotate import annotate
@@ -71,9 +72,15 @@ class DriveRecorder:
     """Writes ``path`` as the session goes; :meth:`close` finishes the file."""
 
     def __init__(
-        self, path: str | Path, setup: MarkerSetup, intrinsics: Intrinsics, metadata: dict[str, Any]
+        self,
+        path: str | Path,
+        setup: MarkerSetup,
+        intrinsics: Intrinsics,
+        metadata: dict[str, Any],
+        arm: Arm = UR10,
     ):
         self.path = Path(path)
+        self._arm = arm  # the flange pose from the joints: the model's arm, as the service computes it
         self._file = self.path.open("wb")
         self._log = McapLog(self._file, TOPICS, metadata)
         self._setup = setup
@@ -97,7 +104,7 @@ class DriveRecorder:
         if not ok:
             raise RuntimeError("OpenCV could not encode the annotated frame as JPEG")
         self._log.add("/camera/annotated", t_ns, compressed_image(t_ns, CAMERA_FRAME, jpeg.tobytes(), "jpeg"))
-        T = flange_pose(joints_rad)
+        T = flange_pose(joints_rad, self._arm)
         self._log.add(
             "/tf",
             t_ns,

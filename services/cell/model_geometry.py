@@ -23,6 +23,7 @@ class ModelGeometry:
     nominal_camera: CameraPose
     # The spec's camera.randomise ({rotation_deg, position_m}) or None: the placements it trained on.
     camera_randomise: dict[str, float] | None
+    robot: str = "ur10"  # the arm it was trained for
 
     @classmethod
     def from_record(cls, model: dict[str, Any]) -> ModelGeometry:
@@ -40,6 +41,7 @@ class ModelGeometry:
             tolerance_m=float(model["spec"]["tolerance_m"]),
             nominal_camera=CameraPose.from_quaternion(**model["camera_pose_base"]),
             camera_randomise=(model["spec"].get("camera") or {}).get("randomise"),
+            robot=model.get("robot", "ur10"),
         )
 
     @property

@@ -1,4 +1,4 @@
-"""What the simulated cell's camera looks at, and how it forms an image: the UR10 of ur10.xml with
+"""What the simulated cell's camera looks at, and how it forms an image: the arm of ur_arm.xml with
 a marker plate on the tool and one at the target, rendered by MuJoCo offscreen, through a lens.
 
 The rig (where the plates are) is the cell's truth, as a real cell's is: the client is told the
@@ -36,7 +36,8 @@ import mujoco
 import numpy as np
 
 from services.robot import kinematics
-from services.robot.sim import MODEL_PATH
+from services.robot.arms import UR10, Arm
+from services.robot.model import arm_spec
 from services.task.camera import CameraPose, R_mujoco_from_opencv, quaternion_from_R
 from services.vision.intrinsics import Intrinsics
 from services.vision.markers import dictionary
@@ -157,9 +158,9 @@ def marker_texture(dictionary_name: str, marker_id: int) -> tuple[np.ndarray, fl
     return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB), (cells + 2) / cells
 
 
-def rendered_model(rig: MarkerRig, settings: RenderSettings) -> mujoco.MjModel:
-    """ur10.xml with the two marker plates and an offscreen buffer for ``settings``' ideal render."""
-    spec = mujoco.MjSpec.from_file(str(MODEL_PATH))
+def rendered_model(rig: MarkerRig, settings: RenderSettings, arm: Arm = UR10) -> mujoco.MjModel:
+    """The arm's model with the two marker plates and an offscreen buffer for ``settings``' ideal render."""
+    spec = arm_spec(arm)
     width, height, fovy_deg = _ideal_render(settings)
     spec.visual.global_.offwidth = max(width, 640)
     spec.visual.global_.offheight = max(height, 480)
@@ -176,7 +177,7 @@ def rendered_model(rig: MarkerRig, settings: RenderSettings) -> mujoco.MjModel:
     assets: dict[str, bytes] = {}
     setup = rig.setup
     plates = [("target", m, "target", -m.offset, np.eye(3)) for m in setup.target] + [
-        ("tool", m, "wrist_3_link", _flange_in_wrist_3(p), rig.R_flange_plate)
+        ("tool", m, "wrist_3_link", *_flange_in_wrist_3(p, rig.R_flange_plate, arm))
         for m, p in zip(setup.tool, rig.p_flange_tool_plates_m, strict=True)
     ]
     for role, marker, body, pos, R in plates:
@@ -238,9 +239,13 @@ def board_model(
     return mujoco.MjModel.from_xml_string(xml, assets={"board.png": png.tobytes()})
 
 
-def _flange_in_wrist_3(p_flange_m: np.ndarray) -> np.ndarray:
-    """A flange-frame point in the wrist_3 body (ur10.xml: the flange site sits d6 up its z)."""
-    return np.asarray(p_flange_m, float) + np.array([0.0, 0.0, kinematics.D6_M])
+def _flange_in_wrist_3(
+    p_flange_m: np.ndarray, R_flange: np.ndarray, arm: Arm
+) -> tuple[np.ndarray, np.ndarray]:
+    """A flange-frame pose (point, rotation) in the wrist_3 body, where the arm's chain puts the
+    flange (the nominal DH: d6 up its z)."""
+    F = np.array(arm.chain().flange)
+    return F[:3, :3] @ np.asarray(p_flange_m, float) + F[:3, 3], F[:3, :3] @ R_flange
 
 
 # With a lens, the ideal render is made at this many times the output's resolution, sampled at

@@ -49,7 +49,8 @@ from services.cell.scene import (
     rendered_model,
 )
 from services.robot import kinematics, workspace
-from services.robot.sim import MAX_STEPS, UR10Sim
+from services.robot.arms import UR10, Arm
+from services.robot.sim import MAX_STEPS, ArmSim
 from services.task.camera import CameraPose
 from services.vision.intrinsics import Intrinsics
 from services.vision.setup import MarkerSetup
@@ -101,6 +102,7 @@ class CellConfig:
     q_start_rad: np.ndarray
     rig: MarkerRig | None = None
     render: RenderSettings | None = None
+    arm: Arm = UR10
 
 
 class _Cell:
@@ -117,12 +119,12 @@ class _Cell:
         self._rig = config.rig
         self._renderer: CameraRenderer | None = None
         if config.render is not None and config.rig is not None:
-            model = rendered_model(config.rig, config.render)
-            self._sim = UR10Sim(model)
+            model = rendered_model(config.rig, config.render, config.arm)
+            self._sim = ArmSim(model, config.arm)
             self._renderer = CameraRenderer(model, config.render)
             self._sim.set_camera_pose(config.camera.position_m, mujoco_camera_quaternion(config.camera))
         else:
-            self._sim = UR10Sim()
+            self._sim = ArmSim(arm=config.arm)
         self._image_noise = 0.0 if config.render is None else config.render.image_noise
         # The last render, kept until the arm or the target moves: frames of a still scene differ
         # by the sensor's noise only.
@@ -211,7 +213,7 @@ def _joint_vector(q_rad: Any, name: str) -> np.ndarray:
     q = np.asarray(q_rad, dtype=float)
     if q.shape != (6,) or not np.all(np.isfinite(q)):
         raise ValueError(f"{name} must be 6 finite joint angles (rad), got shape {q.shape}: {q.tolist()}")
-    violation = kinematics.limit_violation(q)
+    violation = kinematics.limit_violation(q)  # every UR's joints have the same limits
     if violation:
         raise ValueError(f"{name}: {violation}")
     return q
@@ -247,16 +249,18 @@ def _serve(conn, config: CellConfig) -> None:
 
 
 class SimulatedCell:
-    """A simulated UR10 and camera in a child process; implements Robot and Camera.
+    """A simulated UR arm and camera in a child process; implements Robot and Camera.
 
     ``camera`` is the true camera pose (hidden from the service), ``noise_mm`` the camera's noise
     (std per axis, per seen point), ``seed`` its random stream, ``q_start_rad`` where the arm stands
     at rest when the cell starts (default: on the workspace's IK branch, near every home pose).
+    ``arm`` is the true arm, also hidden: a nominal one, or one off its DH as a real arm is
+    (services/robot/arm_calibration.perturbed_arm), whose kinematics the service then does not know.
     Use it as a context manager, or call :meth:`close`; the child is a daemon, so it never outlives
     the parent either way. Errors in the child raise :class:`CellError` with its message.
     """
 
-    # The simulated UR10's needle (the tip site of ur10.xml) in the flange frame, m: what a real
+    # The simulated arm's needle (the tip site of ur_arm.xml) in the flange frame, m: what a real
     # integrator measures on their own tool and sends with every step and calibration.
     tool_offset_m: tuple[float, float, float] = tuple(kinematics.TOOL_OFFSET_M.tolist())
 
@@ -268,6 +272,7 @@ class SimulatedCell:
         q_start_rad: ArrayLike | None = None,
         rig: MarkerRig | None = None,
         render: RenderSettings | None = None,
+        arm: Arm = UR10,
     ):
         q_start = workspace.HOME_BRANCH_SEED_RAD if q_start_rad is None else q_start_rad
         if (rig is None) != (render is None):
@@ -276,7 +281,7 @@ class SimulatedCell:
             # Offscreen rendering on the CPU when there is no display; the child inherits it.
             os.environ.setdefault("MUJOCO_GL", "egl")
         self.render = render
-        config = CellConfig(camera, float(noise_mm), seed, np.asarray(q_start, dtype=float), rig, render)
+        config = CellConfig(camera, float(noise_mm), seed, np.asarray(q_start, dtype=float), rig, render, arm)
         ctx = multiprocessing.get_context("spawn")
         self._conn, child_conn = ctx.Pipe()
         self._process = ctx.Process(

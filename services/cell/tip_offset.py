@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 from services.cell.cameras import MarkerCamera
 from services.cell.protocol import Robot
 from services.robot import kinematics
+from services.robot.arms import UR10, Arm
 from services.vision.frames import FrameError
 from services.vision.markers import detect
 from services.vision.pivot import PivotError
@@ -70,15 +71,18 @@ def calibrate_tip_offsets(
     q_near_rad: ArrayLike,
     tool_offset_m: ArrayLike = kinematics.TOOL_OFFSET_M,
     orientations: list[np.ndarray] | None = None,
+    arm: Arm = UR10,
 ) -> TipOffsets:
     """Pivot the tool about its tip at ``pivot_base_m`` (base frame) and fit every tool marker's
-    tip offset. ``q_near_rad`` picks the IK branch (the model's home joints). Raises PivotError
-    when a tool marker was seen in too few poses or its poses do not agree."""
+    tip offset. ``q_near_rad`` picks the IK branch (the model's home joints), ``arm`` solves it
+    (the model's, nominal: the pivot needs the tip still, to the arm's repeatability, not its
+    accuracy). Raises PivotError when a tool marker was seen in too few poses or its poses do not
+    agree."""
     views: list[PivotView] = []
     q = np.asarray(q_near_rad, float)
     moves = 0
     for R_base_tool in orientations or pivot_orientations():
-        q = kinematics.ik(pivot_base_m, q, R_base_tool=R_base_tool, tool_offset_m=tool_offset_m)
+        q = kinematics.ik(pivot_base_m, q, R_base_tool=R_base_tool, tool_offset_m=tool_offset_m, arm=arm)
         robot.movej(q)
         moves += 1
         views.append(pivot_view([camera.source.grab() for _ in range(camera.settings.frames)], camera))

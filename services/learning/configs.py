@@ -48,8 +48,9 @@ class PPOConfig:
     gamma: Annotated[float, Field(ge=0, le=1)] = 0.9  # Table 1: 0.99
     clip_ratio: Annotated[float, Field(gt=0, le=1)] = 0.2  # Table 1
     hidden: Annotated[int, Field(ge=1, le=1024)] = 128  # Fig. 5
-    # The policy's std: a ceiling (the std at first, wide enough to find the mean: 0.6) ...
-    log_std_init: Annotated[float, Field(ge=-10, le=2)] = -0.5
+    # The policy's std: a ceiling (the std at first, wide enough to find the mean: 1.0; 0.6 left
+    # more seeds unconverged at the first probe, and 0.37 / 0.22 were 3-4x slower) ...
+    log_std_init: Annotated[float, Field(ge=-10, le=2)] = 0.0
     # ... and a floor (None: the log-std is a parameter PPO learns, from log_std_init).
     log_std_final: Annotated[float, Field(ge=-10, le=2)] | None = -4.5
     # How the std moves between the two. "achieved": every 4,096 env steps the deterministic
@@ -60,7 +61,10 @@ class PPOConfig:
     exploration: Literal["achieved", "scheduled"] = "achieved"
     exploration_error_ratio: Annotated[float, Field(gt=0, le=10)] = 1.5
     log_std_decay_steps: Annotated[int, Field(ge=1, le=1 << 30)] = 300_000
-    advantage: Literal["mc", "gae"] = "mc"  # "mc" is eq. (11), G - V
+    # "mc" is eq. (11), G - V. GAE's lower-variance advantage keeps the policy gradient on the mean
+    # above the noise once the std is narrow (12 seeds of the default job: median 4.6k env steps and
+    # worst 14k with GAE, 5.4k and 30k with "mc", both with the std ceiling of 0.6).
+    advantage: Literal["mc", "gae"] = "gae"
     gae_lambda: Annotated[float, Field(ge=0, le=1)] = 0.95
     value_coef: Annotated[float, Field(ge=0, le=100)] = 0.5
     entropy_coef: Annotated[float, Field(ge=0, le=1)] = 0.0

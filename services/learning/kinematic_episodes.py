@@ -40,8 +40,9 @@ def run_kinematic(
     n = len(targets_base_m)
     targets_base_m = np.asarray(targets_base_m, float).reshape(n, 3)
     R_cam_base = np.stack([c.R_base_cam.T for c in cameras])  # (N, 3, 3): base -> camera
+    arm = spec.arm()
     q_rad = np.tile(home_joints_rad(spec), (n, 1))
-    tip_base_m = kinematics.fk_batch(q_rad)
+    tip_base_m = kinematics.fk_batch(q_rad, arm=arm)
     prev_action = np.zeros((n, len(action_fn.free_axes)), np.float32)
     steps = np.zeros(n, int)
     ttd_m = np.empty(n)  # every episode takes at least one step, which sets it
@@ -63,8 +64,8 @@ def run_kinematic(
         noise = np.stack([action_fn.exploration_noise(rngs[i]) for i in running]) if static else None
         p_goal_m = action_fn.goal_batch(action, tip_base_m[running], ttd_seen_m, noise)
         # An unreachable goal leaves the arm where it is, as in the environment.
-        q_rad[running] = kinematics.ik_batch(p_goal_m, q_rad[running])[0]
-        tip_base_m[running] = kinematics.fk_batch(q_rad[running])
+        q_rad[running] = kinematics.ik_batch(p_goal_m, q_rad[running], arm=arm)[0]
+        tip_base_m[running] = kinematics.fk_batch(q_rad[running], arm=arm)
         ttd_m[running] = np.linalg.norm(targets_base_m[running] - tip_base_m[running], axis=1)
         prev_action[running] = action
         steps[running] += 1

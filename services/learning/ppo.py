@@ -37,6 +37,12 @@ from services.task.env import HandEyeEnv
 # many env steps of rollouts (~10 % more env steps)
 PROBE_EPISODES = 64
 PROBE_EVERY_ENV_STEPS = 4096
+# A probe narrows the log-std by at most this (a halving of the std); widening is not limited. The
+# probe's target std could be 7x narrower than the ceiling at the first probe: a narrowing that
+# abrupt shrank the policy-gradient signal on the mean faster than the mean got precise, and
+# nearly-converged policies fell apart (0.98 -> 0.1 on the stop rule's screen) and took 10-25k more
+# env steps to come back (the slow half of the seeds).
+MAX_LOG_STD_NARROWING = math.log(2.0)
 
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
@@ -200,7 +206,9 @@ def learn(
             probe = run_episodes(policy, spec, probe_targets_m, probe_seed)
             probe_steps = sum(r["steps"] for r in probe)
             error_m = float(np.median([r["final_error_m"] for r in probe]))
-            losses["log_std"] = achieved_log_std(cfg, error_m, envs[0])  # the next rollout's
+            achieved = achieved_log_std(cfg, error_m, envs[0])
+            now = float(net.log_std.detach().mean())
+            losses["log_std"] = max(achieved, now - MAX_LOG_STD_NARROWING)  # the next rollout's
             losses["probe_median_error_mm"] = error_m * 1000.0
             net.log_std.data.fill_(losses["log_std"])
         env_steps += horizon * n_env + probe_steps

@@ -23,6 +23,7 @@ from typing import Any, BinaryIO
 from mcap.writer import Writer
 
 from services.outputs.jsonable import json_default
+from services.robot.arms import UR10, Arm
 from services.robot.kinematics import TOOL_OFFSET_M, flange_pose
 from services.task.camera import CameraPose, quaternion_from_R
 
@@ -267,8 +268,8 @@ def _sphere(t_ns: int, name: str, p, radius_m: float, rgba) -> dict[str, Any]:
     }
 
 
-def _state_messages(t_ns: int, joints_rad, tip_base_m, target_base_m) -> Iterable[tuple[str, dict]]:
-    T_base_flange = flange_pose(joints_rad)
+def _state_messages(t_ns: int, joints_rad, tip_base_m, target_base_m, arm: Arm) -> Iterable[tuple[str, dict]]:
+    T_base_flange = flange_pose(joints_rad, arm)
     yield (
         "/tf",
         frame_transform(
@@ -287,7 +288,9 @@ def _state_messages(t_ns: int, joints_rad, tip_base_m, target_base_m) -> Iterabl
     )
 
 
-def _episode_messages(index: int, episode: Mapping[str, Any], camera: CameraPose, t0_ns: int, step_ns: int):
+def _episode_messages(
+    index: int, episode: Mapping[str, Any], camera: CameraPose, t0_ns: int, step_ns: int, arm: Arm
+):
     identity = (1.0, 0.0, 0.0, 0.0)
     yield t0_ns, "/tf", frame_transform(t0_ns, FLANGE_FRAME, TIP_FRAME, TOOL_OFFSET_M, identity)
     yield (
@@ -299,14 +302,14 @@ def _episode_messages(index: int, episode: Mapping[str, Any], camera: CameraPose
     )
     start = episode["start"]
     for topic, msg in _state_messages(
-        t0_ns, start["joints_rad"], start["tip_base_m"], start["target_base_m"]
+        t0_ns, start["joints_rad"], start["tip_base_m"], start["target_base_m"], arm
     ):
         yield t0_ns, topic, msg
     t_ns = t0_ns
     for k, step in enumerate(episode["trace"]):
         t_ns = t0_ns + (k + 1) * step_ns
         for topic, msg in _state_messages(
-            t_ns, step["joints_rad"], step["tip_base_m"], step["target_base_m"]
+            t_ns, step["joints_rad"], step["tip_base_m"], step["target_base_m"], arm
         ):
             yield t_ns, topic, msg
         yield (
@@ -380,9 +383,10 @@ class McapLog:
 
 
 def write_recording(
-    episodes: Sequence[Mapping[str, Any]], camera: CameraPose, metadata: dict[str, str]
+    episodes: Sequence[Mapping[str, Any]], camera: CameraPose, metadata: dict[str, str], arm: Arm = UR10
 ) -> bytes:
-    """MCAP bytes for episodes from :func:`services.learning.evaluation.run_episodes` with a ``trace``."""
+    """MCAP bytes for episodes from :func:`services.learning.evaluation.run_episodes` with a ``trace``
+    on ``arm`` (its flange pose from the joints)."""
     buffer = io.BytesIO()
     log = McapLog(buffer, TOPICS, metadata)
     step_ns = int(STEP_S * 1e9)
@@ -390,7 +394,7 @@ def write_recording(
     for index, episode in enumerate(episodes):
         if episode.get("trace") is None:
             raise ValueError(f"episode {index} has no trace: run_episodes(..., keep_steps=N) keeps it")
-        for t_ns, topic, msg in _episode_messages(index, episode, camera, t0_ns, step_ns):
+        for t_ns, topic, msg in _episode_messages(index, episode, camera, t0_ns, step_ns, arm):
             log.add(topic, t_ns, msg)
         t0_ns += (len(episode["trace"]) + 2) * step_ns
     log.finish()

@@ -23,12 +23,18 @@ def create_calibration(
     samples: list[dict[str, Any]],
     tool_offset_m: list[float],
     model_id: str | None,
+    kinematics: dict[str, Any] | None = None,
 ) -> Calibration:
-    """A new row from :func:`services.calibration.fit.fit_samples`'s record and the samples it fitted
-    (but the record's covariance sigmas, which follow from them)."""
+    """A new row from :func:`services.calibration.fit.fit_samples`'s record (with its arm allowance,
+    services/calibration/arm_allowance.py) and the samples it fitted (but the record's covariance
+    sigmas, which follow from them); ``kinematics`` the arm's own the fit used (None: nominal DH)."""
     columns = {k: v for k, v in fit.items() if k not in _DERIVED}
     calibration = Calibration(
-        model_id=model_id, tool_offset_m=list(tool_offset_m), samples=samples, **columns
+        model_id=model_id,
+        tool_offset_m=list(tool_offset_m),
+        samples=samples,
+        kinematics=kinematics,
+        **columns,
     )
     session.add(calibration)
     session.flush()

@@ -172,5 +172,11 @@ class Calibration(Base):
     sigma_method: Mapped[str] = mapped_column(String(32))
     bootstrap_resamples: Mapped[int | None] = mapped_column(Integer)
     tool_offset_m: Mapped[list[float]] = mapped_column(JSON)
+    # The arm the joints were of and the kinematics the fit used (NULL: the nominal DH, whose
+    # uncertainty the kinematic sigmas allow for; services/calibration/arm_allowance.py).
+    robot: Mapped[str] = mapped_column(String(16), default="ur10", server_default="ur10")
+    kinematics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    kinematic_rotation_sigma_deg: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    kinematic_translation_sigma_mm: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     samples: Mapped[list[dict[str, Any]]] = mapped_column(JSON, deferred=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)

@@ -1,4 +1,4 @@
-"""The geometry a client needs to do its own kinematics for a model: the UR10's DH parameters and
+"""The geometry a client needs to do its own kinematics for a model: the arm's DH parameters and
 joint limits, the needle's tool offset, where the base stands, and the model's camera, target box
 and home joints.
 
@@ -16,21 +16,27 @@ from typing import Any
 import numpy as np
 
 from services.robot import kinematics, workspace
+from services.robot.arms import Arm
 
 
 def geometry_record(
     *,
+    arm: Arm,
+    dimension: int,
     camera_position_m: Sequence[float],
     camera_quaternion_wxyz: Sequence[float],
     target_box_m: tuple[np.ndarray, np.ndarray],
     home_joints_rad: np.ndarray,
 ) -> dict[str, Any]:
-    """The record for a model whose camera stands at this pose in the base frame, whose targets
-    lie in the box ``target_box_m`` = (lo, hi) (base frame) and whose episodes start at
-    ``home_joints_rad``."""
+    """The record for a model of ``arm`` on the paper's ``dimension``-D placement, whose camera
+    stands at this pose in the base frame, whose targets lie in the box ``target_box_m`` = (lo, hi)
+    (base frame) and whose episodes start at ``home_joints_rad``. ``dh`` is the arm's nominal table;
+    ``kinematics`` says whether a calibrated chain was given with the model."""
     box_lo_m, box_hi_m = target_box_m
-    base_position_world_m, base_quaternion_world = workspace.BASE_POSE_WORLD
+    base_position_world_m, base_quaternion_world = workspace.base_pose_world(dimension, arm)
     return {
+        "robot": arm.name,
+        "kinematics": arm.calibration.source if arm.calibration is not None else "nominal DH",
         "camera_pose_base": {
             "position_m": list(camera_position_m),
             "quaternion_wxyz": list(camera_quaternion_wxyz),
@@ -41,11 +47,7 @@ def geometry_record(
             "position_m": base_position_world_m.tolist(),
             "quaternion_wxyz": base_quaternion_world.tolist(),
         },
-        "dh": {
-            "d_m": kinematics.DH_D_M.tolist(),
-            "a_m": kinematics.DH_A_M.tolist(),
-            "alpha_rad": kinematics.DH_ALPHA_RAD.tolist(),
-        },
-        "joint_limits_rad": kinematics.Q_LIMIT_RAD.tolist(),
+        "dh": arm.dh_record(),
+        "joint_limits_rad": list(arm.q_limit_rad),
         "home_joints_rad": home_joints_rad.tolist(),
     }

@@ -1,15 +1,15 @@
-"""MuJoCo simulation of the UR10 with its needle, in the UR DH base frame (the model's world)."""
+"""MuJoCo simulation of a UR arm with its needle, in the UR DH base frame (the model's world)."""
 
 import copy
 import functools
 from collections.abc import Callable
-from pathlib import Path
 
 import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
-MODEL_PATH = Path(__file__).with_name("ur10.xml")
+from services.robot.arms import UR10, Arm
+from services.robot.model import compiled_model
 
 # Settled: every joint within this angle of its goal and slower than SETTLE_SPEED_RAD_S.
 # The tip moves at most sum_i |J_i| * angle; the joints' lever arms to the tip add up to < 3.85 m
@@ -33,12 +33,6 @@ MAX_STEPS = 250
 SETTLE_FALLBACK_STEPS = 96
 
 
-@functools.cache
-def compiled_model() -> mujoco.MjModel:
-    """The compiled UR10 model, parsed once per process and shared by every UR10Sim."""
-    return mujoco.MjModel.from_xml_path(str(MODEL_PATH))
-
-
 # The settling model's step is the model's divided by this.
 SETTLING_SUBSTEPS = 2
 
@@ -52,8 +46,8 @@ def settling_model(model: mujoco.MjModel) -> mujoco.MjModel:
 
 
 @functools.cache
-def _settling_model() -> mujoco.MjModel:
-    return settling_model(compiled_model())
+def _settling_model(arm: Arm) -> mujoco.MjModel:
+    return settling_model(compiled_model(arm))
 
 
 def _at_rest(q_rad: list[float], q_goal_rad: list[float], qvel_rad_s: list[float]) -> bool:
@@ -64,16 +58,17 @@ def _at_rest(q_rad: list[float], q_goal_rad: list[float], qvel_rad_s: list[float
     )
 
 
-class UR10Sim:
-    """One UR10 state (MjData) on the shared model. All positions are in the base frame.
+class ArmSim:
+    """One arm state (MjData) on the arm's shared model. All positions are in the base frame.
 
     ``model`` replaces the shared one with a model of the same arm that carries more to look at
     (the rendered cell's marker plates: visual geoms on bodies with explicit inertials, so the
     dynamics are the same); it needs its own settling twin (:func:`settling_model`)."""
 
-    def __init__(self, model: mujoco.MjModel | None = None) -> None:
-        self.model = compiled_model() if model is None else model
-        self._settling = _settling_model() if model is None else settling_model(model)
+    def __init__(self, model: mujoco.MjModel | None = None, arm: Arm = UR10) -> None:
+        self.arm = arm
+        self.model = compiled_model(arm) if model is None else model
+        self._settling = _settling_model(arm) if model is None else settling_model(model)
         self.data = mujoco.MjData(self.model)
         self._tip_site = self.model.site("tip").id
         self._target_mocap = self.model.body("target").mocapid[0]

@@ -58,6 +58,7 @@ import numpy as np
 from scipy.stats import norm
 
 from services.robot import kinematics
+from services.robot.arms import Arm
 from services.serving.predict import LoadedModel
 from services.task.env import clip_action, observation
 
@@ -112,6 +113,8 @@ class Measurement:
     # None: camera_noise_mm (or the training noise) on each axis of that point.
     target_cov_cam_mm2: np.ndarray | None = None
     tip_cov_cam_mm2: np.ndarray | None = None
+    # The arm whose joints these are (services/serving/arm_choice.py); None: the model's.
+    arm: Arm | None = None
 
 
 def done_threshold_m(tolerance_m: float, camera_noise_mm: float) -> float:
@@ -177,13 +180,14 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
             "trained with adaptive or dass action shaping"
         )
     n_act = len(loaded.action_fn.free_axes)
+    arm = seen.arm or loaded.spec.arm()
     tool_offset_m = _tool_offset(seen.tool_offset_m)
     noise_mm = spec.camera.noise_mm if seen.camera_noise_mm is None else seen.camera_noise_mm
     noise = _SeenNoise.of(seen, noise_mm)
     uncertifiable = noise.check_can_be_done(spec.tolerance_m)
-    joints_rad = _joints(seen.joints_rad)
+    joints_rad = _joints(seen.joints_rad, arm)
     prev_action = _prev_action(seen.prev_action, n_act)
-    tip_base_m = _tip_base_m(loaded, joints_rad, tool_offset_m)
+    tip_base_m = _tip_base_m(loaded, joints_rad, tool_offset_m, arm)
     e_cam_m = _seen_error_cam_m(loaded, seen.target_cam_m, seen.tip_cam_m, tip_base_m)
 
     obs, seen_distance_m = observation(e_cam_m, prev_action, loaded.action_fn)
@@ -200,6 +204,8 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
         or None,
         "tip_base_m": tip_base_m.tolist(),
         "tool_offset_m": tool_offset_m.tolist(),
+        "robot": arm.name,
+        "kinematics": arm.calibration.source if arm.calibration is not None else "nominal DH",
     }
     if seen_distance_m <= threshold_m:  # stop: hold still where the tip is
         return move | {
@@ -213,7 +219,7 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
     tip_goal_base_m = loaded.action_fn.goal(action, tip_base_m, seen_distance_m, rng=None)
     field = "tool_offset_m" if seen.tool_offset_m is not None else "joints_rad"
     try:
-        q_goal_rad = kinematics.ik(tip_goal_base_m, joints_rad, tool_offset_m=tool_offset_m)
+        q_goal_rad = kinematics.ik(tip_goal_base_m, joints_rad, tool_offset_m=tool_offset_m, arm=arm)
     except kinematics.Unreachable as exc:
         raise StepRefused(field, f"the next tip goal cannot be reached from these joints: {exc}") from exc
     turn_rad = np.abs(q_goal_rad - joints_rad)
@@ -373,8 +379,8 @@ def _tool_offset(tool_offset_m: np.ndarray | None) -> np.ndarray:
     return offset
 
 
-def _joints(joints_rad: np.ndarray) -> np.ndarray:
-    violation = kinematics.limit_violation(joints_rad)
+def _joints(joints_rad: np.ndarray, arm: Arm) -> np.ndarray:
+    violation = kinematics.limit_violation(joints_rad, arm)
     if violation:
         raise StepRefused("joints_rad", violation)
     return np.asarray(joints_rad, float)
@@ -394,8 +400,10 @@ def _prev_action(prev_action: np.ndarray | None, n_act: int) -> np.ndarray:
     return a.astype(np.float32)
 
 
-def _tip_base_m(loaded: LoadedModel, joints_rad: np.ndarray, tool_offset_m: np.ndarray) -> np.ndarray:
-    tip_base_m, R_base_tool = kinematics.fk(joints_rad, tool_offset_m)
+def _tip_base_m(
+    loaded: LoadedModel, joints_rad: np.ndarray, tool_offset_m: np.ndarray, arm: Arm
+) -> np.ndarray:
+    tip_base_m, R_base_tool = kinematics.fk(joints_rad, tool_offset_m, arm)
     tilt_deg = math.degrees(math.acos(max(-1.0, min(1.0, -R_base_tool[2, 2]))))
     if tilt_deg > MAX_TOOL_TILT_DEG:
         raise StepRefused(

@@ -497,7 +497,9 @@ def predict_transform(
         q_goals_rad = []
         for i, goal_base_m in enumerate(goals_base_m):
             try:
-                q_goals_rad.append(kinematics.ik(goal_base_m, env.q_home_rad, tool_offset_m=ik_tool_m))
+                q_goals_rad.append(
+                    kinematics.ik(goal_base_m, env.q_home_rad, tool_offset_m=ik_tool_m, arm=env.arm)
+                )
             except kinematics.Unreachable as exc:
                 which = f"targets[{i}]: " if len(goals_base_m) > 1 else ""
                 raise TargetOutOfReach(
@@ -507,7 +509,7 @@ def predict_transform(
         for p_cam, goal_base_m, q_goal_rad in zip(targets_cam_m, goals_base_m, q_goals_rad, strict=True):
             tip_base_m = movej_from_home(env.sim, env.q_home_rad, q_goal_rad)
             if tool_offset_m is not None:  # the client's tool, not the simulator's needle
-                tip_base_m = kinematics.fk(env.sim.joints_rad(), ik_tool_m)[0]
+                tip_base_m = kinematics.fk(env.sim.joints_rad(), ik_tool_m, arm=env.arm)[0]
             result = {
                 "model_id": loaded.model_id,
                 "mode": "transform",

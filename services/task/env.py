@@ -1,7 +1,8 @@
-"""``HandEye-v0``: the eye-to-hand reaching task of the paper on a simulated UR10.
+"""``HandEye-v0``: the eye-to-hand reaching task of the paper on a simulated UR arm (the spec's robot;
+the paper's UR10 by default).
 
 One step: the actor's action becomes a tip goal through the spec's action function, the goal
-becomes joint goals through the inverse kinematics (needle kept vertical), the UR10's position
+becomes joint goals through the inverse kinematics (needle kept vertical), the arm's position
 servos drive the arm there in MuJoCo until it settles, and the camera measures the tip again.
 
 The observation is what a robot with an uncalibrated camera has: the target-minus-tip error as the
@@ -21,9 +22,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from services.robot import kinematics, workspace
+from services.robot import arms, kinematics, workspace
 from services.robot.geometry import geometry_record
-from services.robot.sim import MAX_STEPS, UR10Sim
+from services.robot.sim import MAX_STEPS, ArmSim
 from services.spec import CameraRange, JobSpec
 from services.task.camera import CameraPose, R_mujoco_from_opencv, quaternion_from_R
 from services.task.shaping import ActionFunction, RewardFunction
@@ -35,7 +36,7 @@ def target_box(spec: JobSpec) -> tuple[np.ndarray, np.ndarray]:
     """The spec's target box in the base frame: its own, or the paper's for its dimension."""
     if spec.target_box_m is not None:
         return np.array(spec.target_box_m.lo), np.array(spec.target_box_m.hi)
-    lo, hi = workspace.target_box_base_m(spec.dimension)
+    lo, hi = workspace.target_box_base_m(spec.dimension, arms.arm(spec.robot))
     return np.array(lo, dtype=float), np.array(hi, dtype=float)
 
 
@@ -54,20 +55,31 @@ def home_joints_rad(spec: JobSpec) -> np.ndarray:
     """Where every episode starts: the needle vertical at the centre of the spec's box, on the
     IK branch the workspace was laid out for."""
     lo, hi = target_box(spec)
-    return kinematics.ik((lo + hi) / 2.0, workspace.home_joints_rad(spec.dimension))
+    arm = spec.arm()
+    return kinematics.ik((lo + hi) / 2.0, _branch_seed_rad(spec), arm=arm)
+
+
+def _branch_seed_rad(spec: JobSpec) -> np.ndarray:
+    """The home of the paper's box for the spec's dimension, or the branch seed for a box its arm
+    was not placed for."""
+    try:
+        return workspace.home_joints_rad(spec.dimension, arms.arm(spec.robot))
+    except kinematics.Unreachable:
+        return workspace.HOME_BRANCH_SEED_RAD
 
 
 def box_out_of_reach(spec: JobSpec) -> str | None:
     """Why the arm cannot work the spec's target box with the needle vertical, or None: the
     centre, where every episode starts, and every corner must have a joint solution."""
     lo, hi = target_box(spec)
+    arm = spec.arm()
     try:
         q_home_rad = home_joints_rad(spec)
     except kinematics.Unreachable as exc:
         return f"its centre {np.round((lo + hi) / 2, 4).tolist()} m, where every episode starts: {exc}"
     for corner in itertools.product(*zip(lo, hi, strict=True)):
         try:
-            kinematics.ik(np.array(corner), q_home_rad)
+            kinematics.ik(np.array(corner), q_home_rad, arm=arm)
         except kinematics.Unreachable as exc:
             return f"its corner {np.round(corner, 4).tolist()} m: {exc}"
     return None
@@ -77,6 +89,8 @@ def model_geometry(spec: JobSpec) -> dict[str, Any]:
     """The geometry record the registry stores with a model trained on this spec: what a client
     needs for its own kinematics of the robot, the camera and the target box."""
     return geometry_record(
+        arm=spec.arm(),
+        dimension=spec.dimension,
         camera_position_m=spec.camera.position_m,
         camera_quaternion_wxyz=spec.camera.quaternion_wxyz,
         target_box_m=target_box(spec),
@@ -151,7 +165,8 @@ class HandEyeEnv(gym.Env):
         self.camera = self.nominal_camera
         self._camera_pinned = False
         self.noise_m = self.job.camera.noise_mm / 1000.0
-        self.sim = UR10Sim()
+        self.arm = self.job.arm()
+        self.sim = ArmSim(arm=self.arm)
         self.q_home_rad = home_joints_rad(self.job)
         self._physics = self.job.sim == "physics"
 
@@ -185,7 +200,7 @@ class HandEyeEnv(gym.Env):
         p_goal_m = self.action_fn.goal(action, self.tip_m, self.ttd_seen_m, self.np_random)
         info_extra: dict[str, Any] = {}
         try:
-            q_goal = kinematics.ik(p_goal_m, self.sim.joints_rad())
+            q_goal = kinematics.ik(p_goal_m, self.sim.joints_rad(), arm=self.arm)
         except kinematics.Unreachable as exc:  # the arm holds still, as a real controller would
             q_goal = self.sim.joints_rad()
             info_extra["ik_error"] = str(exc)

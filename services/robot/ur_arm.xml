@@ -1,5 +1,9 @@
 <!--
-UR10 (CB3, not UR10e) for the hand-eye calibration environment.
+A UR arm for the hand-eye calibration environment: the structure every UR shares, written out with
+the UR10's (CB3) numbers. services/robot/model.py sets each arm's numbers from its table
+(services/robot/arms.py: geometry, inertials, drives, servo gains), so the UR10 built there is this
+file and the other URs are this file with their own numbers; the comments below tell how the UR10's
+were found, and the builder follows the same rules.
 
 Written from Universal Robots' published DH parameters and link masses/centres of mass. Every
 body frame is a DH frame, so joint zeros and signs are the UR controller's and joint goals can be
