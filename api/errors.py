@@ -97,7 +97,9 @@ def field_errors(errors: Iterable[dict[str, Any]], model: type | None = JobSpec)
                 msg=err.get("msg", "invalid"),
                 type=err.get("type", "value_error"),
                 loc=loc,
-                allowed=allowed(model, path) if model is not None and loc[:1] == ["body"] else None,
+                # A service limit says its own (configured) bound; a spec field the model's.
+                allowed=err.get("allowed")
+                or (allowed(model, path) if model is not None and loc[:1] == ["body"] else None),
             )
         )
     return out

@@ -14,6 +14,7 @@ import time
 from functools import lru_cache
 from pathlib import Path
 
+import redis.connection
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -121,6 +122,16 @@ class Settings(BaseSettings):
 
     log_level: str = "INFO"
     sqlite_busy_timeout_s: float = Field(30.0, gt=0)
+
+    @field_validator("redis_url")
+    @classmethod
+    def _a_redis_url(cls, value: str) -> str:
+        """A malformed URL is named at start-up, not found by /healthz's first call (a 500 then)."""
+        try:
+            redis.connection.parse_url(value)
+        except ValueError as exc:  # redis-py names the scheme or the part it cannot read
+            raise ValueError(f"not a Redis URL ({exc}), e.g. redis://127.0.0.1:6379/0") from None
+        return value
 
     @field_validator("predict_rate_per_s", "predict_concurrency", mode="before")
     @classmethod

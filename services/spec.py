@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, field_validator, model_validator
 
 from services.learning.configs import BaselineConfigs, PPOConfig
 from services.robot import arm_calibration, arms
@@ -32,13 +32,15 @@ DEFAULT_CAMERA_QUATERNION_WXYZ = (0.213582, 0.477468, 0.732373, 0.435932)
 
 
 class _Strict(BaseModel):
+    # Numbers are StrictInt / StrictFloat: a JSON true is no dimension and "1" no seed (both were
+    # coerced to 1); an int is still a float.
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
 # The arms of services/robot/arms.py: CB3 and e-Series.
 Robot = Literal["ur3", "ur5", "ur10", "ur3e", "ur5e", "ur10e", "ur16e"]
 assert get_args(Robot) == arms.ROBOT_NAMES, "the spec's robots and the arm table must agree"
-Six = tuple[float, float, float, float, float, float]
+Six = tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat, StrictFloat, StrictFloat]
 
 
 class DHDeltas(_Strict):
@@ -62,12 +64,12 @@ class DHDeltas(_Strict):
 class YamlJoint(_Strict):
     """One joint origin of the kinematics YAML (metres, radians)."""
 
-    x: float = Field(ge=-10, le=10)
-    y: float = Field(ge=-10, le=10)
-    z: float = Field(ge=-10, le=10)
-    roll: float = Field(ge=-7, le=7)
-    pitch: float = Field(ge=-7, le=7)
-    yaw: float = Field(ge=-7, le=7)
+    x: StrictFloat = Field(ge=-10, le=10)
+    y: StrictFloat = Field(ge=-10, le=10)
+    z: StrictFloat = Field(ge=-10, le=10)
+    roll: StrictFloat = Field(ge=-7, le=7)
+    pitch: StrictFloat = Field(ge=-7, le=7)
+    yaw: StrictFloat = Field(ge=-7, le=7)
 
 
 class KinematicsYaml(_Strict):
@@ -125,8 +127,8 @@ class ArmKinematics(_Strict):
 class StaticReward(_Strict):
     """Eq. (3): reward ``m`` while TTD > d, ``n`` within it (d is the spec's ``tolerance_m``)."""
 
-    m: float = 0.0
-    n: float = 2.0
+    m: StrictFloat = 0.0
+    n: StrictFloat = 2.0
 
 
 class Shaping(_Strict):
@@ -134,19 +136,19 @@ class Shaping(_Strict):
 
     reward: ShapingKind = "dass"
     action: ShapingKind = "dass"
-    thresholds_m: tuple[float, float, float] = Field(
+    thresholds_m: tuple[StrictFloat, StrictFloat, StrictFloat] = Field(
         (0.173, 0.0866, 0.0433), description="DASS TTD tiers a > b > c (eq. 16)"
     )
-    reward_gains: tuple[float, float, float, float] = Field(
+    reward_gains: tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat] = Field(
         (10.0, 20.0, 40.0, 80.0), description="DASS reward gains delta_1..4, far to near (eq. 16)"
     )
-    action_gains_m: tuple[float, float, float, float] = Field(
+    action_gains_m: tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat] = Field(
         (0.1, 0.05, 0.025, 0.0125), description="DASS action gains phi_1..4 in metres (eq. 17)"
     )
-    k: float = Field(1.0, gt=0, le=1e4, description="progress reward amplification (eq. 12)")
-    lambda_m: float = Field(0.05, gt=0, le=1.0, description="adaptive action gain (eq. 13)")
+    k: StrictFloat = Field(1.0, gt=0, le=1e4, description="progress reward amplification (eq. 12)")
+    lambda_m: StrictFloat = Field(0.05, gt=0, le=1.0, description="adaptive action gain (eq. 13)")
     static_reward: StaticReward = StaticReward()
-    static_noise: float = Field(
+    static_noise: StrictFloat = Field(
         0.1, ge=0, le=1, description="omega of eq. (4): exploration noise, clipped to +-0.1"
     )
 
@@ -196,16 +198,18 @@ class CameraRange(_Strict):
     A model trained so reaches targets for placements it never saw (``/predict`` says whether a
     placement is inside the range)."""
 
-    rotation_deg: float = Field(0.0, ge=0, le=45, description="+- degrees about each camera axis")
-    position_m: float = Field(0.0, ge=0, le=0.5, description="+- metres along each base axis")
+    rotation_deg: StrictFloat = Field(0.0, ge=0, le=45, description="+- degrees about each camera axis")
+    position_m: StrictFloat = Field(0.0, ge=0, le=0.5, description="+- metres along each base axis")
 
 
 class CameraSpec(_Strict):
     """Pose of the camera (OpenCV optical axes) in the base frame, and its measurement noise."""
 
-    position_m: tuple[float, float, float] = DEFAULT_CAMERA_POSITION_M
-    quaternion_wxyz: tuple[float, float, float, float] = DEFAULT_CAMERA_QUATERNION_WXYZ
-    noise_mm: float = Field(0.0, ge=0, le=50, description="std of Gaussian noise on each seen point")
+    position_m: tuple[StrictFloat, StrictFloat, StrictFloat] = DEFAULT_CAMERA_POSITION_M
+    quaternion_wxyz: tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat] = (
+        DEFAULT_CAMERA_QUATERNION_WXYZ
+    )
+    noise_mm: StrictFloat = Field(0.0, ge=0, le=50, description="std of Gaussian noise on each seen point")
     randomise: CameraRange | None = Field(
         None, description="train on random placements around this pose (None: this pose only)"
     )
@@ -235,8 +239,8 @@ class CameraSpec(_Strict):
 class Box(_Strict):
     """An axis-aligned box in the base frame; ``lo == hi`` on an axis fixes that coordinate."""
 
-    lo: tuple[float, float, float]
-    hi: tuple[float, float, float]
+    lo: tuple[StrictFloat, StrictFloat, StrictFloat]
+    hi: tuple[StrictFloat, StrictFloat, StrictFloat]
 
     @model_validator(mode="after")
     def _ordered(self) -> Box:
@@ -247,12 +251,12 @@ class Box(_Strict):
 
 
 class Budget(_Strict):
-    max_episodes: int = Field(1 << 20, ge=1, le=1 << 24, description="Table 1: 2^20")
-    max_seconds: float = Field(600.0, gt=0, le=7 * 24 * 3600)
-    stop_at_success: float | None = Field(
+    max_episodes: StrictInt = Field(1 << 20, ge=1, le=1 << 24, description="Table 1: 2^20")
+    max_seconds: StrictFloat = Field(600.0, gt=0, le=7 * 24 * 3600)
+    stop_at_success: StrictFloat | None = Field(
         0.99, gt=0, le=1, description="stop once held-out success reaches this (None: never)"
     )
-    stop_at_median_error_mm: float | None = Field(
+    stop_at_median_error_mm: StrictFloat | None = Field(
         2.0, gt=0, le=100, description="...and the held-out median final error is within this"
     )
 
@@ -273,7 +277,7 @@ class JobSpec(_Strict):
     kinematics: ArmKinematics | None = Field(
         None, description="the arm's own calibrated kinematics (None: its nominal DH); the model keeps them"
     )
-    dimension: int = Field(3, ge=1, le=3, description="target-space dimension (paper's boxes)")
+    dimension: StrictInt = Field(3, ge=1, le=3, description="target-space dimension (paper's boxes)")
     algorithm: Algorithm = "ppo"
     shaping: Shaping = Shaping()
     camera: CameraSpec = CameraSpec()
@@ -281,22 +285,26 @@ class JobSpec(_Strict):
     # tolerance, so a 5 mm model stops wherever it first gets inside 5 mm (median ~3.5 mm) and the
     # stop rule's 2 mm median never fires; at 2 mm the same learner stops in 10-20k env steps with
     # a median of ~1.5 mm (docs/reproduction.md, "What changed").
-    tolerance_m: float = Field(0.002, gt=0, le=0.1, description="success when TTD <= this (paper: 0.005)")
-    seed: int = Field(0, ge=0, lt=2**31)
+    tolerance_m: StrictFloat = Field(
+        0.002, gt=0, le=0.1, description="success when TTD <= this (paper: 0.005)"
+    )
+    seed: StrictInt = Field(0, ge=0, lt=2**31)
     budget: Budget = Budget()
     sim: Literal["physics", "kinematic"] = Field(
         "physics", description="physics: MuJoCo dynamics with the UR10's position servos"
     )
     target_box_m: Box | None = Field(None, description="override of the paper's box (base frame)")
-    max_steps: int = Field(16, ge=1, le=256, description="steps an episode (Table 1: 2^4)")
-    eval_episodes: int = Field(1000, ge=1, le=100_000)
-    eval_seed: int = Field(1_000_003, ge=0, lt=2**31)
+    max_steps: StrictInt = Field(16, ge=1, le=256, description="steps an episode (Table 1: 2^4)")
+    eval_episodes: StrictInt = Field(1000, ge=1, le=100_000)
+    eval_seed: StrictInt = Field(1_000_003, ge=0, lt=2**31)
     ppo: PPOConfig = Field(default_factory=PPOConfig)
     sb3: BaselineConfigs = Field(
         default_factory=BaselineConfigs, description="SB3 peers' hyper-parameters, by algorithm"
     )
     warm_start: WarmStart | None = Field(None, description="service only: fine-tune a registered model")
-    retries: int = Field(0, ge=0, le=1, description="service only: run again once if the worker dies mid-job")
+    retries: StrictInt = Field(
+        0, ge=0, le=1, description="service only: run again once if the worker dies mid-job"
+    )
 
     @model_validator(mode="after")
     def _kinematics_fit_the_robot(self) -> JobSpec:

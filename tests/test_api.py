@@ -59,7 +59,6 @@ def test_zero_or_non_unit_quaternion(client, q):
 @pytest.mark.parametrize(
     "body, field",
     [
-        ('{"dimension": NaN}', "dimension"),
         ('{"tolerance_m": NaN}', "tolerance_m"),
         ('{"camera": {"position_m": [0, Infinity, 0]}}', "camera.position_m.1"),
         ('{"budget": {"max_seconds": -Infinity}}', "budget.max_seconds"),
@@ -69,6 +68,8 @@ def test_zero_or_non_unit_quaternion(client, q):
 )
 def test_nan_and_inf_anywhere(client, body, field):
     assert_422(post_raw(client, body), field, "finite")
+    # An integer field says what it wants: an integer (NaN is a float).
+    assert_422(post_raw(client, '{"dimension": NaN}'), "dimension", "valid integer")
 
 
 @pytest.mark.parametrize(
@@ -94,7 +95,7 @@ def test_dass_rule_broken(client, shaping, field, words):
         ({"max_episodes": -5}, "budget.max_episodes", ("greater than or equal to 1", "1 <= max_episodes")),
         ({"max_episodes": 0}, "budget.max_episodes", ("1 <= max_episodes",)),
         ({"max_seconds": -1}, "budget.max_seconds", ("greater than 0", "0 < max_seconds")),
-        ({"max_episodes": 300_000}, "budget.max_episodes", ("200000", "HANDEYE_MAX_EPISODES")),
+        ({"max_episodes": 300_000}, "budget.max_episodes", ("200,000", "HANDEYE_MAX_EPISODES")),
         ({"max_seconds": 7200}, "budget.max_seconds", ("3600", "HANDEYE_MAX_SECONDS")),
     ],
 )
@@ -132,6 +133,38 @@ def test_more_bad_bodies_never_500(client, body):
     r = post_raw(client, body)
     assert r.status_code == 422, r.text
     assert all(e["field"] and e["msg"] for e in r.json()["detail"])
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ('{"dimension": true}', "dimension"),
+        ('{"dimension": "1"}', "dimension"),
+        ('{"seed": 1.5}', "seed"),
+        ('{"ppo": {"epochs": "4"}}', "ppo.epochs"),
+        ('{"camera": {"position_m": [true, 0, 1]}}', "camera.position_m.0"),
+        ('{"budget": {"max_seconds": "60"}}', "budget.max_seconds"),
+    ],
+)
+def test_a_number_is_a_number_not_a_boolean_or_a_string(client, body, field):
+    """Issue 24, 7: {"dimension": true} and {"dimension": "1"} were accepted and trained dimension 1."""
+    r = post_raw(client, body)
+    assert r.status_code == 422, r.text
+    assert [e["field"] for e in r.json()["detail"]] == [field]
+    assert client.app.state.queue.count == 0
+    assert post_raw(client, '{"dimension": 1, "sim": "kinematic", "tolerance_m": 0}').status_code == 422
+    ok = client.post(
+        "/jobs", json={**GOOD, "tolerance_m": 0.005, "budget": {"max_episodes": 10, "max_seconds": 60}}
+    )
+    assert ok.status_code == 202, ok.text
+
+
+def test_a_service_limit_names_its_configured_bound_and_the_number_as_sent(client):
+    """Issue 24, 9: the message printed 'got 1.04858e+06' beside the spec's bound, not the service's."""
+    r = client.post("/jobs", json={"dimension": 1, "budget": {"max_episodes": 1 << 20}})
+    [error] = r.json()["detail"]
+    assert error["field"] == "budget.max_episodes" and "got 1,048,576" in error["msg"], error
+    assert error["allowed"] == "max_episodes <= 200,000 (HANDEYE_MAX_EPISODES)", error
 
 
 def test_a_target_box_the_arm_cannot_reach_is_a_422_naming_the_corner(client):

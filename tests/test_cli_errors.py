@@ -353,6 +353,17 @@ def test_a_bad_setting_is_named_by_its_variable_not_called_a_spec(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_malformed_redis_url_is_named_at_start_up_without_its_password(tmp_path):
+    """Issue 24, 9: it was accepted, and /healthz then answered 500."""
+    proc = run_cli(["serve", "--port", "1"], tmp_path, HANDEYE_REDIS_URL="redis://:s3cret@localhost:bad/0")
+    assert proc.returncode == 2 and "s3cret" not in proc.stderr
+    assert proc.stderr.splitlines() == [
+        "handeye: invalid setting HANDEYE_REDIS_URL: Value error, not a Redis URL (Port could not be "
+        "cast to integer value as 'bad'), e.g. redis://127.0.0.1:6379/0"
+    ]
+
+
+@pytest.mark.slow
 def test_a_worker_that_cannot_reach_redis_ends_with_one_line(tmp_path):
     port = free_port()  # nothing listens there
     proc = run_cli(["worker", "--burst"], tmp_path, HANDEYE_REDIS_URL=f"redis://127.0.0.1:{port}/0")

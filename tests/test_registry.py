@@ -107,7 +107,7 @@ def test_reaper_fails_a_silent_job_with_a_reason(sessions):
         job = s.get(Job, job_id)
     assert [r.job_id for r in reaped] == [job_id] and not reaped[0].requeued
     assert job.status == JobStatus.failed and job.finished_at is not None
-    assert "heartbeat" in job.error and "host:1" in job.error
+    assert "heartbeat" in job.error and "host:1" in job.error and '"retries": 1' in job.error
     with sessions() as s:
         assert not jobs.heartbeat(s, job_id, attempt)  # the dead worker, were it alive, stops
 
@@ -124,6 +124,9 @@ def test_reaper_requeues_once_when_attempts_remain(sessions):
         (r,) = jobs.reap_stale(s, 30, now=later + timedelta(seconds=100))
         s.commit()
         assert not r.requeued and s.get(Job, job_id).status == JobStatus.failed
+        # Issue 24, 9: a job that had its retry is not told to set retries.
+        error = s.get(Job, job_id).error
+        assert "retries" not in error and "all 2 of its attempts died" in error, error
 
 
 def _register(sessions, weights: bytes) -> str:

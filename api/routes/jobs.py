@@ -58,12 +58,18 @@ def _check_limits(spec: JobSpec, settings: Settings) -> None:
                 {
                     "loc": loc,
                     "type": "less_than_equal",
-                    "msg": f"Input should be less than or equal to {ceiling:g}, this service's limit "
-                    f"({env}); got {value:g}",
+                    "msg": f"Input should be less than or equal to {_number(ceiling)}, this service's "
+                    f"limit ({env}); got {_number(value)}",
+                    "allowed": f"{name or group} <= {_number(ceiling)} ({env})",
                 }
             )
     if errors:
         raise RequestValidationError(errors)
+
+
+def _number(value: float) -> str:
+    """1,048,576 for an int (not 1.04858e+06), the shortest exact form for a float."""
+    return f"{value:,}" if isinstance(value, int) else f"{value:g}"
 
 
 def _check_reachable(spec: JobSpec) -> None:

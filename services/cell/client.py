@@ -13,6 +13,7 @@ the URL that could not be reached. Vectors are checked before they are sent (NaN
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -111,6 +112,14 @@ class HandEyeClient:
         self.timeout_s = timeout_s
         self._headers = {"X-API-Key": api_key} if api_key else {}
         self._arm = {} if kinematics is None else {"kinematics": kinematics}
+
+    def with_kinematics(self, kinematics: dict[str, Any] | None) -> HandEyeClient:
+        """This client (the same connection, which the original still owns) sending ``kinematics``
+        with every act, calibration, plan and check."""
+        other = copy.copy(self)
+        other._owns_http = False
+        other._arm = {} if kinematics is None else {"kinematics": kinematics}
+        return other
 
     def close(self) -> None:
         if self._owns_http:

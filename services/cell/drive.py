@@ -54,7 +54,7 @@ from services.cell.protocol import NotSeen, Robot, SightingCamera
 from services.cell.reach import reach_session, transform_goal
 from services.cell.tip_offset import calibrate_tip_offsets
 from services.robot import arms, kinematics
-from services.robot.arm_calibration import perturbed_arm
+from services.robot.arm_calibration import DELTA_KEYS, perturbed_arm
 from services.task.camera import CameraPose
 from services.vision.pivot_bundle import load_tip_offsets
 
@@ -62,6 +62,11 @@ SampleMode = Literal["all", "final"]
 SAMPLE_MODES: tuple[SampleMode, ...] = ("all", "final")
 DriveMode = Literal["episodes", "calibrate", "reach"]
 DRIVE_MODES: tuple[DriveMode, ...] = ("episodes", "calibrate", "reach")
+# What a simulated cell whose arm is the nominal one tells the service: its kinematics, exactly.
+EXACT_SIMULATED_ARM: dict[str, Any] = {
+    "deltas": {key: [0.0] * 6 for key in DELTA_KEYS},
+    "source": "simulated cell: the nominal arm",
+}
 
 
 class CountingRobot:
@@ -135,9 +140,11 @@ def drive(
     stored ``calibration_id`` if a check finds the camera unmoved, else a planned one.
 
     ``kinematics`` (the JSON form of the arm's own kinematics) goes with every request, so the
-    service computes the tips with the arm's chain. ``sim_arm_error``: the simulated arm is off its
-    nominal DH by that seed's made-up factory calibration (services/robot/arm_calibration
-    .perturbed_arm: 2 mm on each a and d, 0.05 deg on each joint zero), hidden from the service.
+    service computes the tips with the arm's chain; a simulated cell's nominal arm sends its exact
+    kinematics (zero deltas: no allowance for an arm error it does not have). ``sim_arm_error``:
+    the simulated arm is off its nominal DH by that seed's made-up factory calibration
+    (services/robot/arm_calibration.perturbed_arm: 2 mm on each a and d, 0.05 deg on each joint
+    zero), hidden from the service, which then allows for an uncalibrated arm.
     """
     _check_args(targets, camera_offset_deg, camera_offset_m, noise_mm, touches, samples)
     if mode not in DRIVE_MODES:
@@ -150,7 +157,9 @@ def drive(
     vision = vision or VisionOptions()
     out = out or sys.stderr
     owned = client is None
-    client = client or HandEyeClient(api_url, api_key, kinematics=kinematics)
+    if kinematics is None and robot == "sim" and sim_arm_error is None:
+        kinematics = EXACT_SIMULATED_ARM  # the simulated arm is the nominal one, and we know it
+    client = (client or HandEyeClient(api_url, api_key)).with_kinematics(kinematics)
     started = time.monotonic()
     try:
         geometry = ModelGeometry.from_record(client.model(model_id))

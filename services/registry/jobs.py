@@ -240,6 +240,13 @@ def reap_stale(session: Session, heartbeat_timeout_s: float, now: datetime | Non
                 heartbeat_at=None,
             )
         else:
+            # A job that already had its retry was not saved by one: say so, not "set retries".
+            remedy = (
+                'Resubmit the job (set "retries": 1 in the spec to retry automatically).'
+                if job.max_attempts == 1
+                else f"Resubmit the job once the workers' logs say why all {job.max_attempts} of its "
+                "attempts died (its retry is spent)."
+            )
             ok = _transition(
                 session,
                 job.id,
@@ -247,7 +254,7 @@ def reap_stale(session: Session, heartbeat_timeout_s: float, now: datetime | Non
                 JobStatus.running,
                 status=JobStatus.failed,
                 finished_at=now,
-                error=f'{why}. Resubmit the job (set "retries": 1 in the spec to retry automatically).',
+                error=f"{why}. {remedy}",
             )
         if ok:
             reaped.append(Reaped(job.id, job.attempt < job.max_attempts, job.attempt))
