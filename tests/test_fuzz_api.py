@@ -27,6 +27,7 @@ from schemathesis.checks import positive_data_acceptance
 from schemathesis.core.result import Ok
 
 from api.main import create_app
+from api.schemas import _EXAMPLE_SAMPLES
 from services.registry.trained_models import get_model
 from services.spec import JobSpec
 from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
@@ -93,3 +94,16 @@ def test_no_500_and_every_answer_matches_the_schema(app):
         except Unsatisfiable:
             # Nothing invalid to make: every parameter of this operation is a free string.
             assert mode is GenerationMode.NEGATIVE, operation.label
+
+
+def test_every_calibration_format_matches_its_declared_schema(app):
+    """Issue 24, 6: format=easy_handeye's YAML was declared a JSON string; schemathesis reads the
+    YAML as the object it is (ST108). The three formats of a real calibration, validated."""
+    client = TestClient(app)  # the fixture's lifespan is running
+    answer = client.post("/calibrations", json={"samples": _EXAMPLE_SAMPLES}, headers={"X-API-Key": KEY})
+    assert answer.status_code == 201, answer.text
+    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+    operation = schema["/calibrations/{calibration_id}"]["GET"]
+    for fmt in ("json", "easy_handeye", "ros2"):
+        case = operation.Case(path_parameters={"calibration_id": answer.json()["id"]}, query={"format": fmt})
+        case.call_and_validate(headers={"X-API-Key": KEY})

@@ -360,6 +360,25 @@ def test_weights_that_hash_right_but_are_no_policy_file_are_refused(client, junk
     assert junk not in answers[-1].content or not junk
 
 
+def test_another_models_policy_under_this_models_row_is_refused(client):
+    """Issue 24, 5: a valid policy of another spec (its hash updated with it) was served, and its
+    own spec won over the registry row's (a 1-D policy under a 3-D model judged /predict against
+    the 1-D box while GET /models said 3-D)."""
+    model_id = register_untrained_model(client.app.state.sessions, {**TINY_JOB, "dimension": 3})
+    other = register_untrained_model(client.app.state.sessions, TINY_JOB)  # 1-D
+    target = target_in_box(client, model_id)
+    _store(client, model_id, _stored_weights(client, other), with_matching_sha=True)
+    time.sleep(client.app.state.settings.weights_recheck_s + 0.1)  # the serving rows' window
+    for r in _serving_answers(client, model_id, target):
+        assert r.status_code == 500, r.text
+        detail = r.json()["detail"]
+        assert "another spec" in detail and "dimension" in detail and model_id in detail, detail
+    assert (
+        client.get("/predict", params={"model_id": other, "target": target_in_box(client, other)}).status_code
+        == 200
+    )
+
+
 def test_a_model_registered_with_bad_weights_is_refused_before_its_first_load(client):
     """The same without a cached policy: the first load is refused with the reason, not a bare 500."""
     model_id = register_untrained_model(client.app.state.sessions, TINY_JOB)
@@ -379,9 +398,9 @@ def test_the_guard_checks_a_policy_file_once_per_sha_and_hashes_every_window(tmp
     model_id = register_untrained_model(sessions, TINY_JOB)
     checked: list[int] = []
 
-    def check(weights: bytes) -> str | None:
+    def check(weights: bytes, registered_spec: dict) -> str | None:
         checked.append(len(weights))
-        return policy_file_problem(weights)
+        return policy_file_problem(weights, registered_spec)
 
     guard, strict_guard = WeightsGuard(60.0, check), WeightsGuard(0.0, check)
     with sessions() as session:

@@ -78,11 +78,40 @@ _FIT = (
     "`kinematic_rotation_sigma_deg` / `kinematic_translation_sigma_mm` (0 with kinematics; "
     'docs/robot.md, "Any UR arm")'
 )
+_XYZ = {"type": "object", "required": ["x", "y", "z"], "properties": {k: {"type": "number"} for k in "xyz"}}
+_EASY_HANDEYE_SCHEMA = {
+    "type": "object",
+    "description": "easy_handeye2's calibration file: its parameters and the transform (eye on base: "
+    "robot_base_frame to tracking_base_frame)",
+    "required": ["parameters", "transform"],
+    "properties": {
+        "parameters": {
+            "type": "object",
+            "required": ["calibration_type", "robot_base_frame", "tracking_base_frame"],
+        },
+        "transform": {
+            "type": "object",
+            "required": ["translation", "rotation"],
+            "properties": {
+                "translation": _XYZ,
+                "rotation": {
+                    "type": "object",
+                    "required": ["x", "y", "z", "w"],
+                    "properties": {k: {"type": "number"} for k in "xyzw"},
+                },
+            },
+        },
+    },
+}
 _FORMATS: Responses = {
     200: {
         "description": "the record (format=json), easy_handeye2's calibration file (format=easy_handeye) "
         "or the arguments of `ros2 run tf2_ros static_transform_publisher` (format=ros2)",
-        "content": {media: {"schema": {"type": "string"}} for media in ("application/yaml", "text/plain")},
+        "content": {
+            # The YAML file is an object (clients and schemathesis read it as one), the arguments text.
+            "application/yaml": {"schema": _EASY_HANDEYE_SCHEMA},
+            "text/plain": {"schema": {"type": "string"}},
+        },
     }
 }
 _FORMAT = Query(

@@ -135,7 +135,7 @@ def _warm_start_problem(session: Session, model: Model | None, model_id: str, sp
     except WeightsCorrupt as exc:
         return f"cannot warm-start from it: {exc}"
     # A hash that matches proves only that the bytes are the ones stored: not that they are a policy.
-    not_a_policy = policy_file_problem(weights)
+    not_a_policy = policy_file_problem(weights, model.spec)
     if not_a_policy:
         return (
             f"cannot warm-start from model {model_id}: its stored weights are not a policy file "

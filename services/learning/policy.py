@@ -106,10 +106,12 @@ def read_policy_file(file: PolicyFile) -> dict[str, Any]:
     return torch.load(file, map_location="cpu", weights_only=True)
 
 
-def policy_file_problem(data: bytes) -> str | None:
+def policy_file_problem(data: bytes, registered_spec: dict[str, Any] | None = None) -> str | None:
     """What keeps ``data`` from being a policy file this version reads, or None if it is one: a
     torch file (read with ``weights_only``: no code runs) holding a dict with the format header,
-    one of the algorithms and a spec. The CLI and the API refuse foreign files with this reason."""
+    one of the algorithms and a spec; with ``registered_spec``, that very spec (the registry row's:
+    another model's policy under this model's row would be served against the wrong box). The CLI
+    and the API refuse foreign files with this reason."""
     from services.spec import ALGORITHMS
 
     try:
@@ -124,6 +126,14 @@ def policy_file_problem(data: bytes) -> str | None:
         return f"it holds a dict of format {saved.get('format')!r}, algorithm {saved.get('algorithm')!r}"
     if not isinstance(saved.get("spec"), dict):
         return f"it holds a {POLICY_FORMAT!r} dict without its spec"
+    if registered_spec is not None and saved["spec"] != registered_spec:
+        differ = sorted(
+            k for k in {*saved["spec"], *registered_spec} if saved["spec"].get(k) != registered_spec.get(k)
+        )
+        return (
+            f"it is the policy of another spec: its {', '.join(differ)} differ from the registered "
+            "model's (another model's weights under this one's row)"
+        )
     return None
 
 

@@ -9,6 +9,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from pydantic import ValidationError
 from sqlalchemy import func, select
@@ -138,9 +139,10 @@ def get_artifact(session: Session, job_id: str, name: str) -> Artifact | None:
     ).one_or_none()
 
 
-# What is wrong with some bytes as a policy file, or None if they are one. The registry knows no
-# learning code: the process that serves policies passes its reader's check in.
-PolicyFileCheck = Callable[[bytes], str | None]
+# What is wrong with some bytes as the policy file of a model whose registered spec is the second
+# argument, or None if they are one. The registry knows no learning code: the process that serves
+# policies passes its reader's check in.
+PolicyFileCheck = Callable[[bytes, dict[str, Any]], str | None]
 
 
 @dataclass
@@ -234,7 +236,7 @@ class WeightsGuard:
             entry = self._entry(key)
             known, problem = entry.file_checked, entry.problem
         if not known:
-            problem = self._check_file(weights)
+            problem = self._check_file(weights, model.spec)
             if problem is not None:
                 problem = (
                     f"weights of model {model.id} hash to their registered sha256 "
