@@ -28,6 +28,7 @@ from api import errors  # noqa: E402
 from api.deps import ApiKeyDep  # noqa: E402
 from api.limits import BodySizeLimit  # noqa: E402
 from api.rate_limits import ClientLimits  # noqa: E402
+from api.redirects import RelativeRedirects  # noqa: E402
 from api.responses import RATE_LIMITED, UNAUTHORIZED, Responses  # noqa: E402
 from api.routes import act, calibrations, health, jobs, models, predict, recipes  # noqa: E402
 from services.learning.policy import policy_file_problem  # noqa: E402
@@ -86,13 +87,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(
         title="handeye-rl calibration service",
-        description="Train eye-to-hand calibration policies (PPO with DASS shaping) for a UR10, "
+        description="Train eye-to-hand calibration policies (PPO with DASS shaping) for a UR arm "
+        "(the paper's UR10 by default), "
         "and ask them for joint goals that reach camera-seen targets.",
         version="0.1.0",
         lifespan=lifespan,
     )
     errors.install(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(RelativeRedirects)
     app.state.predict_limits = ClientLimits.from_settings(settings)
     serving, serving_responses = _serving_guards(settings, app.state.predict_limits)
     routers = (

@@ -528,3 +528,10 @@ def test_422_body_is_plain_json(client):
     body = post_raw(client, '{"tolerance_m": NaN, "dimension": 9}').json()
     assert json.loads(json.dumps(body, allow_nan=False)) == body
     assert {e["field"] for e in body["detail"]} == {"tolerance_m", "dimension"}
+
+
+def test_a_trailing_slash_redirect_stays_on_this_server(client):
+    """Issue 24, 9: the 307 built its Location from the Host header, which the client sets."""
+    r = client.get("/jobs/?limit=1", headers={"Host": "evil.example"}, follow_redirects=False)
+    assert r.status_code == 307 and r.headers["location"] == "/jobs?limit=1", r.headers
+    assert client.get("/jobs/", follow_redirects=True).status_code == 200
