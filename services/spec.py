@@ -8,6 +8,7 @@ metres unless a name says otherwise.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal, get_args
 
@@ -104,24 +105,31 @@ class ArmKinematics(_Strict):
 
     def arm(self, robot: str) -> arms.Arm:
         """The named arm with this chain; ValueError when the chain is not that arm's."""
-        nominal = arms.arm(robot)
-        if self.deltas is not None:
-            source = self.source or "calibration.conf deltas"
-            chain = arm_calibration.chain_from_deltas(nominal, self.deltas.model_dump(), source)
-        else:
-            assert self.kinematics is not None
-            source = self.source or "kinematics YAML"
-            joints = self.kinematics.model_dump(exclude={"hash"})
-            chain = arm_calibration.chain_from_yaml_joints(joints, self.rpy_order, source)
-        off_m = arm_calibration.departure_m(nominal, chain)
-        if off_m > arm_calibration.MAX_DEPARTURE_M:
-            raise ValueError(
-                f"these kinematics move the flange up to {off_m * 1e3:.0f} mm from the nominal "
-                f"{nominal.label}'s (a calibration moves it a few mm; at most "
-                f"{arm_calibration.MAX_DEPARTURE_M * 1e3:.0f} is accepted): they are another arm's, "
-                "or in other units"
-            )
-        return nominal.calibrated(chain)
+        return _calibrated_arm(self, robot)
+
+
+# A model's kinematics are asked for on every /act, env and stop-rule screen: the chain and its
+# check (64 flange poses) are made once per (kinematics, robot). Errors are not cached.
+@functools.lru_cache(maxsize=64)
+def _calibrated_arm(kinematics: ArmKinematics, robot: str) -> arms.Arm:
+    nominal = arms.arm(robot)
+    if kinematics.deltas is not None:
+        source = kinematics.source or "calibration.conf deltas"
+        chain = arm_calibration.chain_from_deltas(nominal, kinematics.deltas.model_dump(), source)
+    else:
+        assert kinematics.kinematics is not None
+        source = kinematics.source or "kinematics YAML"
+        joints = kinematics.kinematics.model_dump(exclude={"hash"})
+        chain = arm_calibration.chain_from_yaml_joints(joints, kinematics.rpy_order, source)
+    off_m = arm_calibration.departure_m(nominal, chain)
+    if off_m > arm_calibration.MAX_DEPARTURE_M:
+        raise ValueError(
+            f"these kinematics move the flange up to {off_m * 1e3:.0f} mm from the nominal "
+            f"{nominal.label}'s (a calibration moves it a few mm; at most "
+            f"{arm_calibration.MAX_DEPARTURE_M * 1e3:.0f} is accepted): they are another arm's, "
+            "or in other units"
+        )
+    return nominal.calibrated(chain)
 
 
 class StaticReward(_Strict):

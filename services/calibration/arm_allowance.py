@@ -73,7 +73,9 @@ def allow_for_arm(
     uncertainty: ArmUncertainty,
 ) -> dict:
     """``fit_samples``' record with the arm's kinematic sigma (over its inliers) added in quadrature
-    to the reported sigmas, and said: ``kinematic_*_sigma_*``, ``robot``, ``kinematics``."""
+    to the bootstrap sigmas, and said: ``kinematic_*_sigma_*``, ``robot``. (The covariance sigmas
+    are derived when a record is read, api.schemas.CalibrationRecordOut.from_row, which adds the
+    same kinematic sigmas.)"""
     inliers = np.asarray(record["inlier_mask"], bool)
     rotation_deg, translation_mm = kinematic_pose_sigma(
         arm,
@@ -86,9 +88,6 @@ def allow_for_arm(
     for key, extra in (("rotation_sigma_deg", rotation_deg), ("translation_sigma_mm", translation_mm)):
         if out[key] is not None:
             out[key] = math.hypot(out[key], extra)
-    if out.get("rotation_sigma_model_deg") is not None:
-        out["rotation_sigma_model_deg"] = math.hypot(out["rotation_sigma_model_deg"], rotation_deg)
-        out["translation_sigma_model_mm"] = math.hypot(out["translation_sigma_model_mm"], translation_mm)
     if out["rotation_sigma_deg"] is not None and (rotation_deg or translation_mm):
         out["sigma_method"] = "bootstrap+arm"
     out |= {

@@ -64,10 +64,6 @@ class Arm:
     # This arm's own chain, as its controller's calibration measured it; None: the nominal DH.
     calibration: JointChain | None = None
 
-    @property
-    def generation(self) -> str:
-        return "e-Series" if self.name.endswith("e") else "CB3"
-
     def chain(self) -> JointChain:
         """The chain the forward kinematics follows: the calibrated one, or the nominal DH's."""
         return self.calibration or JointChain.from_dh(self.d_m, self.a_m, self.alpha_rad)

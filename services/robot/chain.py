@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -78,13 +79,22 @@ class JointChain:
 
     def origin_matrices(self) -> np.ndarray:
         """(6, 4, 4) numpy copy of the origins."""
+        return self._origins.copy()
+
+    # The tuples as arrays, made once: every forward kinematics and Newton step reads them.
+    @cached_property
+    def _origins(self) -> np.ndarray:
         return np.array(self.origins)
+
+    @cached_property
+    def _flange(self) -> np.ndarray:
+        return np.array(self.flange)
 
     def flange_poses(self, q_rad: np.ndarray) -> np.ndarray:
         """T_base_flange (N, 4, 4) for joint vectors (N, 6): the chain's product, row by row."""
         q = np.asarray(q_rad, float)
         n = len(q)
-        origins = self.origin_matrices()
+        origins = self._origins
         T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
         c, s = np.cos(q), np.sin(q)
         for i in range(6):
@@ -93,7 +103,7 @@ class JointChain:
             turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1] = c[:, i], -s[:, i], s[:, i], c[:, i]
             turn[:, 2, 2] = turn[:, 3, 3] = 1.0
             T = T @ turn
-        return T @ np.array(self.flange)
+        return T @ self._flange
 
     def jacobian(self, q_rad: ArrayLike, p_point_flange_m: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """(T_base_flange (4, 4), J (6, 6)) at one joint vector: J's rows are the linear velocity
@@ -103,11 +113,11 @@ class JointChain:
         axes, origins_m = [], []
         T = np.eye(4)
         for i in range(6):
-            T = T @ np.array(self.origins[i])
+            T = T @ self._origins[i]
             axes.append(T[:3, 2].copy())
             origins_m.append(T[:3, 3].copy())
             T = T @ rz(q[i])
-        T = T @ np.array(self.flange)
+        T = T @ self._flange
         p_m = T[:3, :3] @ np.asarray(p_point_flange_m, float) + T[:3, 3]
         J = np.zeros((6, 6))
         for i in range(6):

@@ -57,13 +57,10 @@ BASE_POSITION_WORLD_M: dict[str, dict[int, tuple[float, float, float]]] = {
 
 
 def base_position_world_m(dimension: int, arm: Arm = UR10) -> np.ndarray:
-    """Where ``arm``'s base stands for the paper's ``dimension``-D box (world frame, m); an arm
-    placed for none of its boxes stands where the UR10 does."""
-    placements = BASE_POSITION_WORLD_M.get(arm.name, {})
-    if dimension in placements:
-        return np.array(placements[dimension])
-    nearest = min(placements, key=lambda d: abs(d - dimension), default=None)
-    return np.array(placements[nearest] if nearest is not None else _UR10_BASE_M)
+    """Where ``arm``'s base stands for the paper's ``dimension``-D box (world frame, m): its
+    placement for that box, else for the nearest box it works."""
+    placements = BASE_POSITION_WORLD_M[arm.name]
+    return np.array(placements[min(placements, key=lambda d: abs(d - dimension))])
 
 
 @functools.cache

@@ -1,7 +1,7 @@
 """Which arm a request's joints belong to: the model's (its robot and the kinematics it was given),
 the request's own calibrated kinematics of that arm, or a refusal naming both arms when the request
-is for another one. /act, /calibrations (fit, plan, check) and /predict compute the tip from the
-joints with the arm chosen here."""
+is for another one. /act and /calibrations (fit, plan, check) compute the tip from the joints with
+the arm chosen here; /predict moves the model's own arm (its spec's robot and kinematics)."""
 
 from __future__ import annotations
 
