@@ -82,6 +82,10 @@ services:
       timeout: 5s
       start_period: 30s
       retries: 10
+    # A small init as PID 1, passing signals on: a process that is PID 1 itself ignores a SIGTERM
+    # that comes before it has set its handler (during its imports, seconds), and the stop then
+    # waits out the whole grace period (docs/operations.md, "Stopping").
+    init: true
     restart: unless-stopped
 
   worker:
@@ -113,6 +117,7 @@ services:
     # from the start if its spec has "retries": 1. `docker compose down -t 30` stops sooner the
     # same way. Measured: docs/operations.md, "Stopping".
     stop_grace_period: 12m
+    init: true  # as the API's: a SIGTERM while the worker starts up stops it at once
     restart: unless-stopped
 
 volumes:

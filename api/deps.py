@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Annotated
@@ -14,23 +15,38 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyHeader
 from rq import Queue
-from sqlalchemy.orm import Session
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
 from starlette.datastructures import State
 
 from services.registry.tables import Job, JobStatus, Model
 from services.registry.trained_models import ModelRows, WeightsCorrupt, WeightsGuard
-from services.serving.predict import LoadedModel, ModelIncompatible, PolicyCache
+from services.serving.loaded_model import LoadedModel, ModelIncompatible, PolicyCache
 from services.settings import Settings
+
+log = logging.getLogger("handeye.api")
+
+
+def _session(sessions: sessionmaker[Session]) -> Iterator[Session]:
+    session = sessions()
+    try:
+        yield session
+    finally:
+        # This runs once the answer is on its way. A connection cut since the session's last
+        # statement fails the rollback in close(); the pool drops that connection and the client
+        # has its answer, so it is a warning, not an error with a traceback after a 200.
+        try:
+            session.close()
+        except SQLAlchemyError as exc:
+            log.warning("database connection lost after the answer was sent: %s", type(exc).__name__)
 
 
 def get_session(request: Request) -> Iterator[Session]:
-    with request.app.state.sessions() as session:
-        yield session
+    yield from _session(request.app.state.sessions)
 
 
 def get_read_session(request: Request) -> Iterator[Session]:
-    with request.app.state.read_sessions() as session:
-        yield session
+    yield from _session(request.app.state.read_sessions)
 
 
 # The dependencies that only read app.state are async: FastAPI runs a plain def dependency in its

@@ -27,7 +27,9 @@ from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from api.schemas import ErrorOut, FieldError, PredictBatchIn, ValidationErrorOut
+from api.schemas.common import ErrorOut, FieldError, ValidationErrorOut
+from api.schemas.experiments import ExperimentIn
+from api.schemas.predict import PredictBatchIn
 from services.spec import JobSpec
 
 log = logging.getLogger("handeye.api")
@@ -61,6 +63,7 @@ def _unwrap_optional(tp: Any) -> Any:
 
 def allowed(model: type, path: Iterable[str | int]) -> str | None:
     """The bounds or choices of the field at ``path`` in ``model`` (e.g. ``1 <= dimension <= 3``)."""
+    path = list(path)
     tp: Any = model
     info, name = None, None
     for part in path:
@@ -73,6 +76,10 @@ def allowed(model: type, path: Iterable[str | int]) -> str | None:
         tp = info.annotation
     if info is None:
         return None
+    inner = _unwrap_optional(info.annotation)
+    if path and isinstance(path[-1], int) and typing.get_origin(inner) is list:
+        # an element of a list field: its own bounds or choices (a grid's dimensions, seeds)
+        info = FieldInfo.from_annotation(typing.get_args(inner)[0])
     if typing.get_origin(_unwrap_optional(info.annotation)) is typing.Literal:
         return f"{name} one of " + ", ".join(repr(c) for c in typing.get_args(info.annotation))
     lower = upper = ""
@@ -113,18 +120,16 @@ def validation_response(errors: list[FieldError]) -> JSONResponse:
     return JSONResponse(status_code=422, content=body.model_dump(mode="json"))
 
 
+def invalid(loc: tuple[str | int, ...], msg: str, kind: str = "value_error") -> RequestValidationError:
+    """A 422 on one field, in FastAPI's own shape (``loc`` starts with "body", "query" or "path"),
+    for a check that a schema cannot make (a service limit, a registry look-up, a refused arm)."""
+    return RequestValidationError([{"loc": loc, "type": kind, "msg": msg}])
+
+
 def check_count(field: str, items: Sized, limit: int, what: str, setting: str) -> None:
     """A body list longer than a service setting allows: a 422 on the field naming the setting."""
     if len(items) > limit:
-        raise RequestValidationError(
-            [
-                {
-                    "loc": ("body", field),
-                    "type": "too_long",
-                    "msg": f"at most {limit} {what} ({setting}); got {len(items)}",
-                }
-            ]
-        )
+        raise invalid(("body", field), f"at most {limit} {what} ({setting}); got {len(items)}", "too_long")
 
 
 def unparseable_body(cause: BaseException | None) -> JSONResponse | None:
@@ -170,7 +175,9 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         # The body's model, for the allowed values of a bad body field (a query's are in its msg).
-        model = {"/jobs": JobSpec, "/predict": PredictBatchIn}.get(request.url.path)
+        model = {"/jobs": JobSpec, "/predict": PredictBatchIn, "/experiments": ExperimentIn}.get(
+            request.url.path
+        )
         return validation_response(field_errors(exc.errors(), model))
 
     @app.exception_handler(StarletteHTTPException)

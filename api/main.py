@@ -23,25 +23,51 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 import torch  # noqa: E402
 from fastapi import Depends, FastAPI  # noqa: E402
 from fastapi.params import Depends as Dependency  # noqa: E402
+from fastapi.routing import APIRoute  # noqa: E402
 
 from api import errors  # noqa: E402
 from api.deps import ApiKeyDep  # noqa: E402
-from api.limits import BodySizeLimit  # noqa: E402
+from api.limits import BodySizeLimit, Limit  # noqa: E402
 from api.rate_limits import ClientLimits  # noqa: E402
 from api.redirects import RelativeRedirects  # noqa: E402
 from api.responses import RATE_LIMITED, UNAUTHORIZED, Responses  # noqa: E402
-from api.routes import act, calibrations, health, jobs, models, predict, recipes  # noqa: E402
+from api.routes import act, calibrations, experiments, health, jobs, models, predict, recipes  # noqa: E402
 from services.learning.policy import policy_file_problem  # noqa: E402
 from services.registry.db import make_engine, make_sessionmaker, redacted  # noqa: E402
 from services.registry.migrate import upgrade  # noqa: E402
 from services.registry.trained_models import ModelRows, WeightsGuard  # noqa: E402
 from services.runtime import freeze_start_up_heap  # noqa: E402
-from services.serving.predict import PolicyCache  # noqa: E402
+from services.serving.loaded_model import PolicyCache  # noqa: E402
 from services.settings import Settings, get_settings  # noqa: E402
 from worker.queue import job_queue, redis_connection  # noqa: E402
 from worker.reaper import Reaper  # noqa: E402
 
 log = logging.getLogger("handeye.api")
+
+
+# The most a sample of POST /calibrations takes in JSON (joints, tip and its covariance, at full
+# precision: ~430 bytes), rounded up: HANDEYE_CALIBRATION_MAX_SAMPLES, not the body, binds first.
+CALIBRATION_SAMPLE_BYTES = 1024
+
+
+def larger_body_limits(settings: Settings) -> dict[str, Limit]:
+    """Paths whose bodies may pass HANDEYE_MAX_BODY_BYTES: /calibrations, up to its samples limit."""
+    samples = settings.calibration_max_samples * CALIBRATION_SAMPLE_BYTES
+    if samples <= settings.max_body_bytes:
+        return {}
+    return {
+        "/calibrations": Limit(
+            samples, f"HANDEYE_CALIBRATION_MAX_SAMPLES x {CALIBRATION_SAMPLE_BYTES:,} bytes"
+        )
+    }
+
+
+def operation_id(route: APIRoute) -> str:
+    """The OpenAPI operationId of a route without an explicit one: its function's name in camel
+    case (``submit_job`` -> ``submitJob``), for client generators' method names;
+    tests/test_fuzz_api.py holds them unique."""
+    first, *rest = route.name.split("_")
+    return first + "".join(word.title() for word in rest)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -86,6 +112,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             engine.dispose()
 
     app = FastAPI(
+        generate_unique_id_function=operation_id,
         title="handeye-rl calibration service",
         description="Train eye-to-hand calibration policies (PPO with DASS shaping) for a UR arm "
         "(the paper's UR10 by default), "
@@ -94,12 +121,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     errors.install(app)
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodySizeLimit,
+        default=Limit(settings.max_body_bytes, "HANDEYE_MAX_BODY_BYTES"),
+        by_prefix=larger_body_limits(settings),
+    )
     app.add_middleware(RelativeRedirects)
     app.state.predict_limits = ClientLimits.from_settings(settings)
     serving, serving_responses = _serving_guards(settings, app.state.predict_limits)
     routers = (
         jobs.router,
+        experiments.router,
         models.router,
         act.router,
         predict.router,

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from api.schemas import ErrorOut, ValidationErrorOut
+from api.schemas.common import ErrorOut, ValidationErrorOut
 
 Responses = dict[int | str, dict[str, Any]]
 

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 from bench_drive import DRIVE_JOB, train_model
-from bench_load import Stack, write_result
+from stack import Stack, write_result
 
 from services.calibration.fit import pose_errors
 from services.cell.client import HandEyeClient, Sample

@@ -30,12 +30,12 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from bench_load import Stack, write_result
+from stack import Stack, write_result
 
 from services.cell.drive import drive
 from services.robot import kinematics
 from services.serving.closed_loop import Measurement, next_move
-from services.serving.predict import load_model
+from services.serving.loaded_model import load_model
 
 # The randomised-camera recipe a real cell uses: +-20 deg about each camera axis, +-10 cm along
 # each base axis, trained with the camera noise it will see.

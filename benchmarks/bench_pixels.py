@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 from bench_drive import train_model
-from bench_load import Stack, write_result
+from stack import Stack, write_result
 
 from services.cell.cells import VisionOptions
 from services.cell.drive import drive

@@ -34,7 +34,7 @@ from typing import Any
 import torch
 
 from services.learning.evaluation import evaluate, evaluate_placements
-from services.learning.policy import load_policy
+from services.learning.learners import load_policy
 from services.learning.training import VALIDATION_EPISODES, train
 from services.recipes import recipe_spec
 from services.spec import CameraRange, JobSpec
@@ -61,7 +61,7 @@ def trained(out: Path, name: str, spec: JobSpec, init=None) -> tuple[Any, dict[s
         f"stopped by {result.metrics['stopped_by']}",
         flush=True,
     )
-    return result.policy, result.metrics
+    return result.policy, dict(result.metrics)
 
 
 def episodes_to_success(

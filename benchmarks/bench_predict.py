@@ -36,7 +36,8 @@ from urllib.parse import urlparse
 import httpx
 import numpy as np
 
-from services.serving.predict import LoadedModel, load_model, predict
+from services.serving.loaded_model import LoadedModel, load_model
+from services.serving.predict import predict
 from services.task.camera import CameraPose
 
 MAX_REQUESTS, MAX_SECONDS = 20_000, 300.0

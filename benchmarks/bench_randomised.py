@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import statistics
+from typing import Any
 
 import torch._dynamo  # noqa: F401  (the first Adam imports it, 1.7 s: paid at import, as a warm worker has)
 from bench_train import as_a_warm_worker, fmt
@@ -43,7 +44,8 @@ def main() -> None:
             result.policy, spec, spec.camera.randomise, args.placements, args.targets, args.placement_seed
         )
         runs.append({"seed": seed, "metrics": result.metrics, "placements": judged})
-        cells = [result.metrics[c] for c in COLUMNS] + [judged[c] for c in JUDGED]
+        metrics: dict[str, Any] = dict(result.metrics)
+        cells = [metrics[c] for c in COLUMNS] + [judged[c] for c in JUDGED]
         print(f"| {seed} | " + " | ".join(fmt(v) for v in cells) + " |", flush=True)
     for key in ("train_seconds", "env_steps"):
         print(f"median {key}: {fmt(statistics.median(r['metrics'][key] for r in runs))}")

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench_load import write_result
+from stack import write_result
 
 from services.cell.client import HandEyeClient
 from services.cell.drive import drive

@@ -100,7 +100,7 @@ def run_train(contestant: str, seed: int, target: str, cap_s: float, robot: str)
     reached = m["stopped_by"] == "stop_at_success"
     counts = (m["train_seconds"], m["env_steps"], m["episodes"], m["validation_env_steps"], m["validations"])
     held = (m["success_rate"], m["median_error_mm"])
-    return [Record(contestant, seed, target, reached, *counts, None, m["stopped_by"], *held)]
+    return [Record(contestant, seed, target, reached, *counts, None, str(m["stopped_by"]), *held)]
 
 
 def run_plain(seed: int, target: str, cap_s: float, robot: str) -> list[Record]:
@@ -113,7 +113,8 @@ def run_plain(seed: int, target: str, cap_s: float, robot: str) -> list[Record]:
     from stable_baselines3.common.callbacks import BaseCallback
 
     import services.task.env  # noqa: F401  (registers HandEye-v0)
-    from services.learning.evaluation import held_out_targets, run_episodes, summarise
+    from services.learning.episodes import episode_seeds, run_episodes
+    from services.learning.evaluation import held_out_targets, summarise
 
     torch.set_num_threads(1)
     spec = _spec(PLAIN, seed, target, cap_s, robot)
@@ -141,7 +142,8 @@ def run_plain(seed: int, target: str, cap_s: float, robot: str) -> list[Record]:
             return not self.done
 
         def _record(self, reached: bool, stopped_by: str) -> None:
-            runs = run_episodes(Deterministic(self.model), spec, final_targets, spec.eval_seed)
+            seeds = episode_seeds(spec.eval_seed, len(final_targets))
+            runs = run_episodes(Deterministic(self.model), spec, final_targets, seeds)
             held = summarise(runs)
             counts = (self.train_s, self.num_timesteps, self.episodes, self.check_env_steps, self.checks)
             self.record = Record(
@@ -154,7 +156,8 @@ def run_plain(seed: int, target: str, cap_s: float, robot: str) -> list[Record]:
                 return
             paused = time.perf_counter()
             self.train_s += paused - self.resumed
-            runs = run_episodes(Deterministic(self.model), spec, check_targets, spec.eval_seed + 1)
+            seeds = episode_seeds(spec.eval_seed + 1, len(check_targets))
+            runs = run_episodes(Deterministic(self.model), spec, check_targets, seeds)
             check = summarise(runs)
             self.check_env_steps += sum(r["steps"] for r in runs)
             self.checks += 1

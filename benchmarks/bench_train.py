@@ -79,7 +79,7 @@ def main() -> None:
     for name in args.runs:
         per_seed = []
         for seed in args.seeds:
-            m = train({**RUNS[name], "seed": seed}).metrics
+            m: dict[str, Any] = dict(train({**RUNS[name], "seed": seed}).metrics)
             per_seed.append(m)
             results.append({"run": name, "seed": seed, **m})
             print(f"| {name} | {seed} | " + " | ".join(fmt(m[c]) for c in COLUMNS) + " |", flush=True)

@@ -31,9 +31,9 @@ from typing import Any
 import cv2
 import mujoco
 import numpy as np
-from bench_load import write_result
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
+from stack import write_result
 
 from services.cell.cameras import MarkerCamera
 from services.cell.drive import draw_placement

@@ -61,6 +61,11 @@ class Settings(BaseSettings):
     heartbeat_s: float = Field(5.0, gt=0)
     heartbeat_timeout_s: float = Field(60.0, gt=0)
     reaper_interval_s: float = Field(15.0, gt=0)
+    # A trained model the database cannot take (outage, read-only file) is retried this long, then
+    # kept in data_dir/pending/ and registered by its worker once the database is back.
+    registration_retry_s: float = Field(
+        60.0, ge=0, description="seconds a worker retries registering a model before keeping it on disk"
+    )
 
     recorded_episodes: int = Field(
         20, ge=1, le=1000, description="evaluation episodes written to each job's MCAP"

@@ -19,7 +19,7 @@ from services.robot import arm_calibration, arms
 from services.task.camera import CameraPose
 
 # ppo: ours, the paper's. The rest are Stable-Baselines3's, on the same env (services/learning/baselines.py);
-# services.learning.training.LEARNERS has one learner for each.
+# services.learning.learners.LEARNERS has one learner for each.
 Algorithm = Literal["ppo", "sac", "ddpg", "sb3-ppo"]
 ALGORITHMS: tuple[str, ...] = get_args(Algorithm)
 ShapingKind = Literal["static", "adaptive", "dass"]
@@ -279,6 +279,21 @@ class WarmStart(_Strict):
 
 
 class JobSpec(_Strict):
+    # Examples for the OpenAPI (client generators and /docs): every field has a default.
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {"dimension": 3},
+                {"dimension": 3, "robot": "ur10e", "seed": 1, "budget": {"max_seconds": 120}},
+                {
+                    "dimension": 3,
+                    "camera": {"randomise": {"rotation_deg": 20, "position_m": 0.1}},
+                    "budget": {"stop_at_success": 0.995},
+                },
+            ]
+        }
+    )
+
     robot: Robot = Field(
         "ur10", description="the arm: CB3 ur3/ur5/ur10 (the paper's) or e-Series ur3e/ur5e/ur10e/ur16e"
     )

@@ -104,13 +104,13 @@ def untrained_policy(spec):
     """A real policy network of the spec's shape with seeded random weights: no training run."""
     import torch
 
-    from services.learning.ppo import ActorCritic, Policy
+    from services.learning.ppo import ActorCritic, PPOPolicy
     from services.task.env import target_box
 
     lo, hi = target_box(spec)
     n_act = int((hi > lo).sum())
     torch.manual_seed(0)
-    return Policy(ActorCritic(3 + n_act, n_act), spec.model_dump(mode="json"))
+    return PPOPolicy(ActorCritic(3 + n_act, n_act), spec.model_dump(mode="json"))
 
 
 def register_untrained_model(sessions, spec_json: dict, calibration: dict | None = None) -> str:
@@ -276,3 +276,24 @@ def wait_for_status(base_url: str, job_id: str, statuses: set[str], timeout_s: f
         if time.monotonic() > deadline:
             raise AssertionError(f"job {job_id} still {job['status']} after {timeout_s} s: {job}")
         time.sleep(0.5)
+
+
+@pytest.fixture
+def video(tmp_path: Path) -> Path:
+    """A video file of known frames for the frame sources' tests (tests/camera_fakes.py)."""
+    from tests.camera_fakes import write_video
+
+    return write_video(tmp_path / "run.avi")
+
+
+def allow_connections(database_url: str, allow: bool) -> None:
+    """Cut a PostgreSQL database off for real, or let it be reached again: the server refuses new
+    connections to it and terminates the ones it has (the outage tests' fault)."""
+    database = database_url.rsplit("/", 1)[-1]  # a URL's database, or a bare name
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'ALTER DATABASE "{database}" ALLOW_CONNECTIONS {str(allow).lower()}'))
+        if not allow:
+            backends = "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = :d"
+            c.execute(text(backends), {"d": database})
+    admin.dispose()

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from services.learning.policy import load_policy
+from services.learning.learners import load_policy
 from services.robot import kinematics
 from services.robot.arm_calibration import chain_from_deltas, random_deltas
 from services.robot.arms import UR10

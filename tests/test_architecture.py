@@ -31,17 +31,36 @@ ALLOWED: dict[str, set[str]] = {
     "services.outputs": {"services.outputs", "services.task", "services.robot", "services.spec"},
     "services.serving": {
         "services.serving",
+        "services.lru",
         "services.calibration",
         "services.learning",
         "services.task",
         "services.robot",
         "services.spec",
     },
-    "services.registry": {"services.registry", "services.spec"},
+    "services.lru": set(),
+    "services.registry": {"services.registry", "services.spec", "services.lru"},
     # Alembic's environment is an entry point of its own (the `alembic` command): it reads the URL
     # from the settings, as the command line does.
     "services.registry.migrations": {"services.registry", "services.spec", "services.settings"},
-    "services.recipes": {"services.spec"},  # named job specs: data, validated by the spec
+    "services.recipes": {"services.spec"},
+    # A trained job's registration: the steps between train(spec) and the registry's succeed.
+    "services.registration": {
+        "services.calibration",
+        "services.learning",
+        "services.outputs",
+        "services.registry",
+        "services.settings",
+        "services.spec",
+        "services.task",
+    },
+    # The grid through the queue: the registry's runs, aggregated by the in-process grid's report.
+    "services.experiments": {
+        "services.experiments",
+        "services.registry",
+        "services.learning.experiment",
+        "services.spec",
+    },  # named job specs: data, validated by the spec
     # The robot side talks to the service over HTTP only: no registry, serving or learning.
     # Images in, points out: OpenCV and numpy only, nothing of the robot or the service.
     "services.vision": {"services.vision"},
@@ -106,3 +125,66 @@ def test_the_rules_cover_every_package_and_only_real_ones():
     modules = {_module_of(p) for package in PACKAGES for p in (REPO / package).rglob("*.py")}
     for rule in ALLOWED:
         assert any(m == rule or m.startswith(rule + ".") for m in modules), f"no module under {rule}"
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """Project module -> the project modules it imports (anywhere in the file, a function's lazy
+    import too: it is a dependency all the same)."""
+    paths = {_module_of(p): p for package in PACKAGES for p in (REPO / package).rglob("*.py")}
+    graph = {}
+    for module, path in paths.items():
+        targets = set()
+        for _, name in _imports(path):
+            while name and name not in paths:  # "from services.learning import ppo" -> ...ppo
+                name = name.rpartition(".")[0]
+            if name and name != module and not module.startswith(name + "."):  # not its own package
+                targets.add(name)
+        graph[module] = targets
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Every group of modules that import one another, directly or around a circle (the strongly
+    connected components of more than one module, by Tarjan's algorithm)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while (w := stack.pop()) != v:
+                group.append(w)
+            if group:
+                cycles.append(sorted([v, *group]))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return cycles
+
+
+def test_no_module_imports_itself_around_a_circle():
+    """Inside a package too: an interface that imports its implementations (policy -> ppo ->
+    policy, once) makes every change to either a change to both."""
+    assert import_cycles(_module_graph()) == []
+
+
+def test_the_cycle_check_finds_a_circle():
+    circle = {
+        "a.policy": {"a.ppo"},
+        "a.ppo": {"a.evaluation"},
+        "a.evaluation": {"a.policy"},
+        "a.x": {"a.ppo"},
+    }
+    assert import_cycles(circle) == [["a.evaluation", "a.policy", "a.ppo"]]
+    assert import_cycles({"a": {"b"}, "b": set()}) == []

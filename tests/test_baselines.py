@@ -8,9 +8,10 @@ import pytest
 
 from services.learning.baselines import SB3Policy
 from services.learning.configs import DDPGConfig, SACConfig
-from services.learning.policy import load_policy
+from services.learning.learners import load_policy
 from services.learning.training import train
-from services.serving.predict import load_model, predict
+from services.serving.loaded_model import load_model
+from services.serving.predict import predict
 from services.spec import JobSpec
 
 PEERS = ("sac", "ddpg", "sb3-ppo")

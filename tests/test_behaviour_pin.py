@@ -79,10 +79,10 @@ def fingerprint(state_dict: dict[str, torch.Tensor]) -> dict[str, list[float]]:
 def pinned_values(spec: dict[str, Any] = SPEC) -> dict[str, Any]:
     torch.set_num_threads(1)
     result = train(spec)
-    assert isinstance(result.policy, ppo.Policy)
+    assert isinstance(result.policy, ppo.PPOPolicy)
     return {
         "weights": fingerprint(result.policy.net.state_dict()),
-        **{key: result.metrics[key] for key in COUNTS + METRICS},
+        **{key: value for key, value in result.metrics.items() if key in COUNTS + METRICS},
     }
 
 

@@ -298,6 +298,8 @@ BAD_VALUES = [  # (command, argparse's error after "argument ")
     ("experiment --quick --out {out} --seeds 0 -1", "--seeds: must be >= 0, got -1"),
     ("experiment --quick --out {out} --eval-episodes 0", "--eval-episodes: must be >= 1, got 0"),
     ("experiment --quick --out {out} --workers 0", "--workers: must be >= 1, got 0"),
+    # the help says at most the cores: more is refused, not silently run on fewer (issue 23)
+    ("experiment --quick --out {out} --workers 999", f"--workers: must be <= {os.cpu_count()}, got 999"),
     ("serve --port 99999", "--port: must be <= 65535, got 99999"),
 ]
 

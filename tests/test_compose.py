@@ -185,9 +185,18 @@ def test_secrets_stay_out_of_the_image():
 
 def test_dockerfile_installs_cpu_torch_then_the_project():
     text = (REPO / "Dockerfile").read_text()
-    assert text.startswith("#") and "FROM python:3.11-slim" in text
-    torch_at = text.index("pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu")
+    steps = _dockerfile()
+    # The base and torch's index are build arguments (CI builds from a local Debian, with its own
+    # torch wheel: scripts/ci_docker.sh); their defaults are what a user's build uses.
+    assert text.startswith("#")
+    assert steps[:2] == [("ARG", "BASE_IMAGE=python:3.11-slim"), ("FROM", "${BASE_IMAGE}")]
+    assert ("ARG", "TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu") in steps
+    torch_at = text.index('pip install torch==2.13.0 --index-url "$TORCH_INDEX_URL"')
     assert torch_at < text.index("pip install --no-deps --no-build-isolation -e .")
+    # Whatever python3 the base has, `python`, `pip` and `handeye` are a venv's, first on PATH.
+    assert ("RUN", "python3 -m venv /opt/venv") in steps
+    env = next(args for ins, args in steps if ins == "ENV")
+    assert "PATH=/opt/venv/bin:$PATH" in env.split()
     cmd = text[text.index("CMD [") + 4 :].strip()
     _check_command(yaml.safe_load(cmd))
 
@@ -318,6 +327,66 @@ def test_ci_builds_brings_up_walks_through_and_tests():
         words = shlex.split(line) if line.strip().startswith("docker compose exec") else []
         if words:
             _check_command(words[words.index("api") + 1 :])
+
+
+def _ci_compose() -> dict[str, Any]:
+    """.ci/compose.yaml with .ci/compose.postgres.yaml merged in, as docker-compose 1.29 merges
+    an override: mappings (environment, depends_on) key by key, anything else replaced."""
+    merged = yaml.safe_load((REPO / ".ci/compose.yaml").read_text())
+    override = yaml.safe_load((REPO / ".ci/compose.postgres.yaml").read_text())
+    for name, service in override["services"].items():
+        base = merged["services"].setdefault(name, {})
+        for key, value in service.items():
+            base[key] = {**base.get(key, {}), **value} if isinstance(value, dict) else value
+    merged["volumes"].update(override["volumes"])
+    return merged
+
+
+def test_ci_compose_files_are_compose_yaml():
+    """CI runs the stack with docker-compose 1.29 from .ci/ (scripts/ci_docker.sh): the same
+    services, commands, health checks, volumes, dependencies, grace periods and settings as
+    compose.yaml. What may differ is what 1.29 cannot read, and where the images come from."""
+    user, ci = _compose(), _ci_compose()
+    assert set(ci["services"]) == set(user["services"]) and set(ci["volumes"]) == set(user["volumes"])
+    allowed = {"build", "image", "ports", "env_file", "environment", "depends_on"}
+    for name, theirs in user["services"].items():
+        ours = ci["services"][name]
+        for key in set(theirs) | set(ours):
+            if key not in allowed:
+                assert ours.get(key) == theirs.get(key), (name, key)
+        # The conditions without 1.29's unknown `required: false`: in CI postgres is in the stack
+        # only with the postgres profile's file.
+        strip = lambda deps: {d: {"condition": c["condition"]} for d, c in deps.items()}  # noqa: E731
+        assert strip(ours.get("depends_on", {})) == strip(theirs.get("depends_on", {})), name
+        assert set(ours.get("environment", {})) == set(theirs.get("environment", {})), name
+        for variable, value in theirs.get("environment", {}).items():
+            if variable != "HANDEYE_DATABASE_URL":  # 1.29 has no ${A:-${B:+...}}: spelled out
+                assert ours["environment"][variable] == value, (name, variable)
+        assert ("ports" in ours) == ("ports" in theirs), name
+        assert [p.rsplit(":", 1)[1] for p in ours.get("ports", [])] == [
+            p.rsplit(":", 1)[1] for p in theirs.get("ports", [])
+        ], name
+    for name in ("api", "worker"):
+        # With the profile's file, the URL compose.yaml builds from POSTGRES_PASSWORD.
+        assert ci["services"][name]["environment"]["HANDEYE_DATABASE_URL"] == PG_URL
+    assert ci["services"]["api"]["image"] == ci["services"]["worker"]["image"]
+    # An init as PID 1 passes a SIGTERM on even while Python starts (docs/operations.md, "Stopping").
+    assert user["services"]["api"]["init"] is True and user["services"]["worker"]["init"] is True
+
+
+def test_ci_docker_scripts_are_executable_and_parse():
+    for script in (
+        "scripts/ci_docker.sh",
+        "scripts/make_base_image.sh",
+        ".ci/docker/redis-entrypoint.sh",
+        ".ci/docker/postgres-entrypoint.sh",
+    ):
+        path = REPO / script
+        assert os.access(path, os.X_OK), script
+        subprocess.run(["bash", "-n", str(path)], check=True)
+    # CI runs the Docker step after the service walkthrough.
+    run = (REPO / ".ci/run").read_text().split()
+    assert run.index("scripts/ci_docker.sh") > run.index("scripts/ci_walkthrough.sh")
 
 
 def test_scripts_are_executable_and_parse():

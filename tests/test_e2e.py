@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from services.learning.ppo import Policy
+from services.learning.ppo import PPOPolicy
 from services.robot.kinematics import fk
 from services.task.camera import CameraPose
 from tests.conftest import SMALL_JOB, TINY_JOB, wait_for_status
@@ -93,7 +93,7 @@ def test_train_register_predict_record(make_service, database_url):
 
     weights = httpx.get(f"{base}/models/{model_id}/weights")
     assert weights.headers["X-Weights-SHA256"] == model["weights_sha256"]
-    assert Policy.load(io.BytesIO(weights.content)).spec["dimension"] == 1
+    assert PPOPolicy.load(io.BytesIO(weights.content)).spec["dimension"] == 1
     curve = httpx.get(f"{base}/models/{model_id}/curve.png")
     assert curve.status_code == 200 and curve.content[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -27,11 +27,11 @@ from schemathesis.checks import positive_data_acceptance
 from schemathesis.core.result import Ok
 
 from api.main import create_app
-from api.schemas import _EXAMPLE_SAMPLES
+from api.schemas.calibrations import _EXAMPLE_SAMPLES
+from services.registration import calibration_record
 from services.registry.trained_models import get_model
 from services.spec import JobSpec
 from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
-from worker.tasks import calibration_record
 
 KEY = "fuzz-key"  # with it set, schemathesis also checks that guarded operations refuse bad keys
 
@@ -107,3 +107,27 @@ def test_every_calibration_format_matches_its_declared_schema(app):
     for fmt in ("json", "easy_handeye", "ros2"):
         case = operation.Case(path_parameters={"calibration_id": answer.json()["id"]}, query={"format": fmt})
         case.call_and_validate(headers={"X-API-Key": KEY})
+
+
+def test_the_openapi_is_ready_for_client_generators(app):
+    """Issue 23: explicit, unique operationIds (method names of generated clients), examples that
+    the service accepts, typed /recipes answers, and no FastAPI default HTTPValidationError (every
+    422 the service sends is ValidationErrorOut)."""
+    from api.schemas.predict import PredictBatchIn
+
+    spec = app.openapi()
+    operations = [op for path in spec["paths"].values() for op in path.values()]
+    ids = [op["operationId"] for op in operations]
+    assert len(ids) == len(set(ids)) and all("_" not in i for i in ids), ids
+    assert "HTTPValidationError" not in spec["components"]["schemas"]
+    for op in operations:
+        if "422" in op["responses"]:
+            assert op["responses"]["422"]["content"]["application/json"]["schema"]["$ref"].endswith(
+                "/ValidationErrorOut"
+            ), op["operationId"]
+    for example in spec["components"]["schemas"]["JobSpec"]["examples"]:
+        JobSpec.model_validate(example)
+    for example in PredictBatchIn.model_json_schema()["examples"]:
+        PredictBatchIn.model_validate(example)
+    recipes = spec["paths"]["/recipes"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
+    assert recipes["additionalProperties"]["$ref"].endswith("/RecipeOut")

@@ -5,23 +5,25 @@ as ``HandEyeEnv`` with ``sim="kinematic"`` reset with the same seed, to float64'
 from __future__ import annotations
 
 import io
-from typing import get_args
+from typing import Any, get_args
 
 import numpy as np
 import pytest
 
-from api.schemas import PredictSim
+from api.schemas.predict import PredictSim
+from services.learning.episodes import StepCounts, episode_seeds, run_episodes
 from services.learning.evaluation import held_out_targets
 from services.learning.kinematic_episodes import run_kinematic
 from services.learning.policy import act_padded
-from services.learning.ppo import ActorCritic, Policy
+from services.learning.ppo import ActorCritic, PPOPolicy
 from services.robot import kinematics
-from services.serving.predict import SIMS, LoadedModel, load_model, predict
+from services.serving.loaded_model import SIMS, LoadedModel, load_model
+from services.serving.predict import predict
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv, free_axes, target_box
 from services.task.shaping import ActionFunction, tier, tiers
 
-SPECS = {
+SPECS: dict[str, dict[str, Any]] = {
     "3d-dass": {"dimension": 3},
     "2d-static-noisy": {
         "dimension": 2,
@@ -65,24 +67,21 @@ def test_the_array_episode_is_the_environments(name, per_episode_seeds):
     lo, hi = target_box(spec)
     action_fn = ActionFunction(spec.shaping, lo, hi, free_axes(lo, hi))
     seeds = range(11, 11 + len(targets)) if per_episode_seeds else [11] * len(targets)
-    infos, calls = run_kinematic(
-        policy,
-        spec,
-        action_fn,
-        targets,
-        [spec.camera.pose()] * len(targets),
-        seeds if per_episode_seeds else 11,
+    counts = StepCounts()
+    episodes = run_kinematic(
+        policy, spec, action_fn, targets, [spec.camera.pose()] * len(targets), seeds, counts
     )
-    assert calls == max(info["steps"] for info in infos)
-    for target, got, seed in zip(targets, infos, seeds, strict=True):
+    assert counts.policy_calls == max(e["steps"] for e in episodes)
+    assert counts.env_steps == sum(e["steps"] for e in episodes)
+    for target, got, seed in zip(targets, episodes, seeds, strict=True):
         want = _env_episode(policy, spec, target, seed=seed)
         assert (got["steps"], got["success"]) == (want["steps"], want["success"])
         np.testing.assert_allclose(got["joints_rad"], want["joints_rad"], atol=1e-9)
         np.testing.assert_allclose(got["tip_base_m"], want["tip_base_m"], atol=1e-9)
-        assert got["ttd_m"] == pytest.approx(want["ttd_m"], abs=1e-9)
+        assert got["final_error_m"] == pytest.approx(want["ttd_m"], abs=1e-9)
     if spec.shaping.action != "static":  # eq. (4)'s goals are absolute: this actor never arrives
-        steps = {info["steps"] for info in infos}
-        assert len(steps) > 1 and any(info["success"] for info in infos), steps
+        steps = {e["steps"] for e in episodes}
+        assert len(steps) > 1 and any(e["success"] for e in episodes), steps
 
 
 @pytest.mark.parametrize("tool_offset_m", [kinematics.TOOL_OFFSET_M, np.array([0.03, -0.02, 0.1])])
@@ -120,7 +119,7 @@ def _loaded(spec_json: dict) -> LoadedModel:
     """A model loaded for serving: an untrained policy of ours for this spec."""
     spec = JobSpec.model_validate(spec_json)
     env = HandEyeEnv(spec)
-    policy = Policy(
+    policy = PPOPolicy(
         ActorCritic(env.observation_space.shape[0], env.action_space.shape[0]), spec.model_dump(mode="json")
     )
     weights = io.BytesIO()
@@ -147,3 +146,26 @@ def test_the_array_tiers_are_the_scalar_ones_at_every_threshold():
     thresholds_m = JobSpec().shaping.thresholds_m
     ttd_m = np.array([0.0, *thresholds_m, *(np.array(thresholds_m) + 1e-9), 0.5])
     assert tiers(ttd_m, thresholds_m).tolist() == [tier(float(t), thresholds_m) for t in ttd_m]
+
+
+@pytest.mark.parametrize("name", ["2d-static-noisy", "3d-dass"])
+def test_both_runners_draw_each_episodes_own_noise_whatever_slot_it_runs_in(name):
+    """Issue 23: the environments' runner seeded a slot's first episode only, so the stop rule's
+    screen (arrays) and its confirmation (environments) drew the same camera noise for the first
+    16 of 300 validation episodes. Now each episode has its seed: 40 noisy episodes are the same
+    in 16, 5 or 1 environments, and the same as the array episode."""
+    spec = JobSpec.model_validate({**SPECS[name], "camera": {"noise_mm": 0.5}, "sim": "kinematic"})
+    policy = Steering(spec)
+    targets = held_out_targets(spec, 40, seed=3)
+    seeds = episode_seeds(100, len(targets))
+    cameras = [spec.camera.pose()] * len(targets)
+    lo, hi = target_box(spec)
+    arrays = run_kinematic(
+        policy, spec, ActionFunction(spec.shaping, lo, hi, free_axes(lo, hi)), targets, cameras, seeds
+    )
+    for n_envs in (16, 5, 1):
+        envs = run_episodes(policy, spec, targets, seeds, n_envs=n_envs)
+        for got, want in zip(envs, arrays, strict=True):
+            assert (got["steps"], got["success"]) == (want["steps"], want["success"])
+            np.testing.assert_allclose(got["joints_rad"], want["joints_rad"], atol=1e-9)
+    assert len({e["final_error_m"] for e in arrays}) > 30  # the noise differs episode to episode

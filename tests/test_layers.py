@@ -45,9 +45,9 @@ def test_serving_our_ppo_loads_no_stable_baselines3(tmp_path):
     path = str(tmp_path / "policy.pt")
     out = _fresh(
         "import sys\n"
-        "from services.learning.ppo import ActorCritic, Policy\n"
-        "from services.learning.policy import load_policy\n"
-        f"Policy(ActorCritic(4, 1), {{'dimension': 1}}).save({path!r})\n"
+        "from services.learning.ppo import ActorCritic, PPOPolicy\n"
+        "from services.learning.learners import load_policy\n"
+        f"PPOPolicy(ActorCritic(4, 1), {{'dimension': 1}}).save({path!r})\n"
         f"print(type(load_policy({path!r})).__name__, 'stable_baselines3' in sys.modules)\n"
     )
-    assert out.split() == ["Policy", "False"]
+    assert out.split() == ["PPOPolicy", "False"]

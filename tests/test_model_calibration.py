@@ -12,12 +12,12 @@ import json
 import numpy as np
 import pytest
 
+from services.registration import calibration_record
 from services.robot.kinematics import fk
 from services.spec import JobSpec
 from services.task.camera import CameraPose
 from tests.conftest import TINY_JOB, register_untrained_model, untrained_policy
 from tests.test_api import assert_422
-from worker.tasks import calibration_record
 
 SPEC_2D = {**TINY_JOB, "dimension": 2}
 

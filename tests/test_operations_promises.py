@@ -43,6 +43,7 @@ from tests.conftest import (
     REPO,
     TINY_JOB,
     Service,
+    allow_connections,
     service_env,
     wait_for_status,
 )
@@ -153,6 +154,7 @@ def service(tmp_path_factory, pg_database) -> Iterator[Service]:
         # The calibration after training is not what these tests are about: its minimum.
         HANDEYE_CALIBRATION_TARGETS="3",
         HANDEYE_CALIBRATION_TOUCHES="1",
+        HANDEYE_REGISTRATION_RETRY_S="4",
     )
     service = Service(env, log_dir)
     service.start_api()
@@ -168,16 +170,6 @@ def service(tmp_path_factory, pg_database) -> Iterator[Service]:
 
 
 OUTAGE_S = 2.0
-
-
-def _allow_connections(database: str, allow: bool) -> None:
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'ALTER DATABASE "{database}" ALLOW_CONNECTIONS {str(allow).lower()}'))
-        if not allow:  # and drop the connections the API and the worker hold
-            backends = "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = :d"
-            c.execute(text(backends), {"d": database})
-    admin.dispose()
 
 
 def test_database_outage_mid_job_is_503_and_the_job_trains_through(service, pg_database):
@@ -198,7 +190,7 @@ def test_database_outage_mid_job_is_503_and_the_job_trains_through(service, pg_d
         time.sleep(0.05)
     jobs_before = httpx.get(f"{base}/jobs", params={"limit": 500}).json()
 
-    _allow_connections(pg_database, False)
+    allow_connections(pg_database, False)
     down_at = time.monotonic()
     try:
         answers = [
@@ -209,7 +201,7 @@ def test_database_outage_mid_job_is_503_and_the_job_trains_through(service, pg_d
         health = httpx.get(f"{base}/healthz", timeout=30)
         time.sleep(max(0.0, OUTAGE_S - (time.monotonic() - down_at)))
     finally:
-        _allow_connections(pg_database, True)
+        allow_connections(pg_database, True)
     for r in answers:
         assert r.status_code == 503 and r.headers["Retry-After"] == "7", r.text
         detail = r.json()["detail"]
@@ -235,6 +227,47 @@ def test_database_outage_mid_job_is_503_and_the_job_trains_through(service, pg_d
     worker_log = service.logs(f"worker{service.workers.index(worker_of(job, workers))}")
     assert "heartbeat failed" in worker_log, worker_log
     assert all(w.poll() is None for w in workers)  # no process gave up
+
+
+LONG_OUTAGE_S = 12.0  # past the heartbeat timeout (6 s) and the registration retry (4 s) both
+
+
+def test_database_outage_as_a_job_ends_keeps_its_model(service, pg_database):
+    """Issue 24, 3: the database out while a finished job registers its model. The worker retries
+    (HANDEYE_REGISTRATION_RETRY_S, 4 s here), then keeps the model on its disk; the job's heartbeat
+    is silent past the timeout, so a reaper may take the job for a dead worker's once the database
+    is back; the kept model is registered all the same, and the job ends succeeded at attempt 1.
+    On the old code the model was thrown away and the reaper failed the job ("died")."""
+    base = service.base_url
+    (worker,) = listening(service, live(service, 1))
+    job_id = submit(base, timed_job(3))
+    started = f'"job started", "job_id": "{job_id}"'
+    deadline = time.monotonic() + 60
+    while started not in all_logs(service):
+        assert time.monotonic() < deadline, get_job(base, job_id)
+        time.sleep(0.05)
+    time.sleep(1.0)  # the cut comes mid-training; the job ends inside it (3 s of 12)
+    allow_connections(pg_database, False)
+    try:
+        time.sleep(LONG_OUTAGE_S)
+    finally:
+        allow_connections(pg_database, True)
+
+    deadline = time.monotonic() + 60
+    while (job := get_job(base, job_id))["status"] != "succeeded":  # a reaper may fail it first
+        assert job["status"] != "cancelled" and time.monotonic() < deadline, (job, all_logs(service)[-4000:])
+        time.sleep(0.3)
+    assert job["attempt"] == 1 and job["model_id"] and job["error"] is None, job
+    model = httpx.get(f"{base}/models/{job['model_id']}").json()
+    weights = httpx.get(f"{base}/models/{job['model_id']}/weights", headers=AUTH)
+    assert weights.status_code == 200 and weights.headers["X-Weights-SHA256"] == model["weights_sha256"]
+    assert httpx.get(f"{base}/jobs/{job_id}/recording.mcap", headers=AUTH).status_code == 200
+    log = service.logs(f"worker{service.workers.index(worker)}")
+    assert "registering the model failed" in log and "kept model registered" in log, log
+    assert not list((Path(service.log_dir) / "data" / "pending").glob("*.zip"))  # nothing left behind
+    assert worker.poll() is None
+    time.sleep(2.5)  # several reaper passes: a succeeded job stays succeeded
+    assert get_job(base, job_id)["status"] == "succeeded"
 
 
 # -- worker deaths and shutdowns -------------------------------------------------------------------

@@ -14,7 +14,8 @@ import pytest
 from sqlalchemy import update
 
 from services.learning import ppo
-from services.learning.evaluation import evaluate_placements, random_placements, run_episodes
+from services.learning.episodes import run_episodes
+from services.learning.evaluation import evaluate_placements, random_placements
 from services.learning.training import WarmStartMismatch, train
 from services.registry.tables import Model
 from services.spec import CameraRange, JobSpec
@@ -91,7 +92,7 @@ def test_run_episodes_puts_each_episode_on_its_own_camera():
     env = HandEyeEnv(spec)
     targets = np.tile(env.box_lo_m + 0.8 * (env.box_hi_m - env.box_lo_m), (3, 1))
     turned = home.moved([0.0, 0.0, 40.0], [0.0, 0.0, 0.0])
-    results = run_episodes(policy, spec, targets, 0, [home, turned, home])
+    results = run_episodes(policy, spec, targets, [0, 0, 0], [home, turned, home])
     errors = [r["final_error_m"] for r in results]
     assert errors[0] == errors[2] != errors[1]
 
@@ -118,7 +119,7 @@ def test_warm_start_begins_from_the_model_at_the_end_of_its_schedules():
     result = train(
         spec.model_copy(update={"budget": spec.budget.model_copy(update={"max_episodes": 1})}), init=source
     )
-    assert isinstance(result.policy, ppo.Policy)
+    assert isinstance(result.policy, ppo.PPOPolicy)
     # "achieved" exploration goes on from the std the source ended with (its own, within bounds)
     assert float(result.policy.net.log_std.mean()) == pytest.approx(float(source.net.log_std.mean()))
     scheduled = spec.model_copy(
@@ -130,7 +131,7 @@ def test_warm_start_begins_from_the_model_at_the_end_of_its_schedules():
     cfg = scheduled.ppo
     # a schedule starts at its end: a wide std would throw away the precision the policy has
     rescheduled = train(scheduled, init=source).policy
-    assert isinstance(rescheduled, ppo.Policy)
+    assert isinstance(rescheduled, ppo.PPOPolicy)
     assert float(rescheduled.net.log_std.mean()) == pytest.approx(cfg.log_std_final)
     # one update at the schedule's final learning rate moves the actor a little, not to scratch
     drift = np.abs(result.policy.act(obs) - source.act(obs)).max()

@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 import torch
 
-from services.learning import kinematic_episodes
+from services.learning import episodes, kinematic_episodes
 from services.learning.policy import act_padded
 from services.learning.training import train
-from services.serving import predict as predictor
-from services.serving.predict import SIMS, LoadedModel, load_model, predict
+from services.serving import loaded_model
+from services.serving.loaded_model import SIMS, LoadedModel, load_model
+from services.serving.predict import predict
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv
 
@@ -241,7 +242,7 @@ def test_a_round_that_fails_fails_its_requests_and_the_batcher_serves_on(loaded,
     def broken(*args, **kwargs):
         raise RuntimeError("policy exploded")
 
-    monkeypatch.setattr(predictor, "act_padded", broken)
+    monkeypatch.setattr(episodes, "act_padded", broken)
     monkeypatch.setattr(kinematic_episodes, "act_padded", broken)
     with pytest.raises(RuntimeError, match="policy exploded"):
         predict(loaded, target, sim=sim)
@@ -250,7 +251,7 @@ def test_a_round_that_fails_fails_its_requests_and_the_batcher_serves_on(loaded,
 
 
 def test_an_idle_batcher_thread_ends_and_the_next_request_starts_one(loaded):
-    batcher = predictor.Batcher(loaded, idle_s=0.05)
+    batcher = loaded_model.Batcher(loaded, idle_s=0.05)
     target = targets_cam(loaded, 1, seed=4)
     base = np.array([loaded.camera.to_base(p) for p in target])
     first = batcher.submit(base, loaded.camera).result()
@@ -267,7 +268,7 @@ def test_a_request_given_up_on_is_dropped_and_the_batcher_serves_on(loaded):
     """An async route's cancelled await cancels its request's Future: the round drops it (was: its
     answer raised in the batcher thread, which died, and every later request for the model waited
     for ever)."""
-    batcher = predictor.Batcher(loaded)
+    batcher = loaded_model.Batcher(loaded)
     base = np.array([loaded.camera.to_base(p) for p in targets_cam(loaded, 200, seed=8)])
     busy = batcher.submit(base, loaded.camera, sim="physics")  # a round long enough to queue behind
     while batcher.counts.rounds == 0:

@@ -2,7 +2,7 @@
 
 import json
 
-from handeye.cli import _spec_from_args as spec_from_args
+from handeye.arguments import spec_from_args
 from handeye.cli import build_parser
 from services.recipes import RECIPES, merged, recipe_spec
 from services.spec import JobSpec

@@ -18,8 +18,9 @@ import torch
 from jsonschema.validators import validator_for
 from mcap.reader import make_reader
 
-from services.learning.evaluation import held_out_targets, run_episodes
-from services.learning.ppo import ActorCritic, Policy
+from services.learning.episodes import episode_seeds, run_episodes
+from services.learning.evaluation import held_out_targets
+from services.learning.ppo import ActorCritic, PPOPolicy
 from services.outputs.recording import STEP_S, write_recording
 from services.robot.kinematics import TOOL_OFFSET_M, flange_pose
 from services.spec import JobSpec
@@ -29,8 +30,8 @@ from services.task.camera import CameraPose
 def _recording(n: int = 3):
     spec = JobSpec.model_validate({"dimension": 1, "sim": "kinematic", "max_steps": 6})
     torch.manual_seed(0)
-    policy = Policy(ActorCritic(4, 1), spec.model_dump(mode="json"))
-    episodes = run_episodes(policy, spec, held_out_targets(spec, n, 5), 5, keep_steps=n)
+    policy = PPOPolicy(ActorCritic(4, 1), spec.model_dump(mode="json"))
+    episodes = run_episodes(policy, spec, held_out_targets(spec, n, 5), episode_seeds(5, n), keep_steps=n)
     camera = CameraPose.from_quaternion(spec.camera.position_m, spec.camera.quaternion_wxyz)
     return episodes, write_recording(episodes, camera, {"job_id": "abc"})
 

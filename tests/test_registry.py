@@ -129,9 +129,8 @@ def test_reaper_requeues_once_when_attempts_remain(sessions):
         assert "retries" not in error and "all 2 of its attempts died" in error, error
 
 
-def _register(sessions, weights: bytes) -> str:
-    job_id, attempt = _running(sessions)
-    reg = jobs.Registration(
+def _registration(weights: bytes = b"w") -> jobs.Registration:
+    return jobs.Registration(
         algorithm="ppo",
         dimension=1,
         spec=SPEC,
@@ -140,8 +139,57 @@ def _register(sessions, weights: bytes) -> str:
         geometry={},
         weights=weights,
         artifacts={"recording.mcap": ("application/octet-stream", b"m")},
-        progress={},
+        progress={"episodes": 3},
     )
+
+
+def test_a_model_finished_after_its_job_was_reaped_still_succeeds_it(sessions):
+    """Issue 24, 3: a database outage silences a finishing job's heartbeat; once the database is
+    back a reaper may take the job for a dead worker's before the model is registered. The model
+    wins: failed or queued again at its attempt, or running a later one, the job succeeds with it.
+    A cancel, or another attempt's success, is never overturned."""
+    later = utcnow() + timedelta(seconds=100)
+    failed_id, attempt = _running(sessions)
+    requeued_id, _ = _running(sessions, max_attempts=2)
+    retried_id, _ = _running(sessions, max_attempts=2)
+    with sessions() as s:
+        assert len(jobs.reap_stale(s, 30, now=later)) == 3  # failed, queued, queued
+        assert jobs.claim(s, retried_id, "host:2") == 2
+        s.commit()
+        for job_id in (failed_id, requeued_id, retried_id):
+            assert jobs.succeed(s, job_id, attempt, _registration(), "host:1") is not None, job_id
+        s.commit()
+        for job_id in (failed_id, requeued_id, retried_id):
+            job = s.get(Job, job_id)
+            s.refresh(job)
+            assert (job.status, job.attempt, job.worker, job.error) == (
+                JobStatus.succeeded,
+                1,
+                "host:1",
+                None,
+            )
+            assert job.model_id is not None and job.progress == {"episodes": 3}
+        assert jobs.claim(s, requeued_id, "host:3") is None  # the requeue's RQ job finds it done
+        assert not jobs.heartbeat(s, retried_id, 2)  # the second attempt's worker stops
+
+    cancelled_id, attempt = _running(sessions)
+    done_id, _ = _running(sessions, max_attempts=2)
+    with sessions() as s:
+        assert jobs.cancel(s, s.get(Job, cancelled_id))
+        jobs.reap_stale(s, 30, now=later)
+        assert jobs.claim(s, done_id, "host:2") == 2
+        assert jobs.succeed(s, done_id, 2, _registration(), "host:2") is not None
+        s.commit()
+        assert jobs.succeed(s, cancelled_id, attempt, _registration()) is None
+        assert jobs.succeed(s, done_id, attempt, _registration()) is None  # attempt 2's model stays
+        s.commit()
+        assert s.get(Job, cancelled_id).status == JobStatus.cancelled
+        assert s.get(Job, done_id).attempt == 2
+
+
+def _register(sessions, weights: bytes) -> str:
+    job_id, attempt = _running(sessions)
+    reg = _registration(weights)
     with sessions() as s:
         model_id = jobs.succeed(s, job_id, attempt, reg)
         s.commit()

@@ -46,16 +46,37 @@ def test_body_over_the_limit_is_413_naming_it(settings):
         big = {**TINY_JOB, "padding": "x" * 4096}
         r = c.post("/jobs", json=big)
         assert r.status_code == 413
-        assert "HANDEYE_MAX_BODY_BYTES" in r.json()["detail"] and "2048" in r.json()["detail"]
+        assert "HANDEYE_MAX_BODY_BYTES" in r.json()["detail"] and "2,048" in r.json()["detail"]
 
         def chunks():  # no Content-Length: counted as it arrives
             for _ in range(8):
                 yield b" " * 1024
 
         r = c.post("/predict", content=chunks(), headers={"content-type": "application/json"})
-        assert r.status_code == 413 and "at most 2048 bytes" in r.json()["detail"]
+        assert r.status_code == 413 and "at most 2,048 bytes" in r.json()["detail"]
         assert c.get("/jobs").json()["total"] == 0
         assert c.post("/jobs", json=TINY_JOB).status_code == 202  # under the limit: accepted
+
+
+def test_the_samples_limit_binds_before_the_body_limit_on_calibrations(settings):
+    """Issue 24, 9: 10,001 samples (2.3 MB) met the 1 MiB body limit, not the samples limit the
+    docs name. /calibrations takes HANDEYE_CALIBRATION_MAX_SAMPLES x 1,024 bytes; elsewhere the body
+    limit holds, and past the calibration ceiling too a 413 names what sets it."""
+    assert settings.calibration_max_samples == 10_000 and settings.max_body_bytes == 1 << 20  # defaults
+    sample = {
+        "tip_cam_m": [-0.118761234567891, -0.121157234567891, 1.73292123456789],
+        "joints_rad": [0.1234567891234567] * 6,
+    }
+    with TestClient(create_app(settings)) as c:
+        r = c.post("/calibrations", json={"samples": [sample] * 10_001})
+        assert r.status_code == 422, r.text[:300]
+        (error,) = r.json()["detail"]
+        assert error["field"] == "samples" and "HANDEYE_CALIBRATION_MAX_SAMPLES" in error["msg"], error
+        padded = {"samples": [sample], "pad": "x" * (10_000 * 1024)}
+        r = c.post("/calibrations", json=padded)
+        assert r.status_code == 413 and "HANDEYE_CALIBRATION_MAX_SAMPLES x 1,024 bytes" in r.json()["detail"]
+        r = c.post("/jobs", json={**TINY_JOB, "padding": "x" * (2 << 20)})
+        assert r.status_code == 413 and "1,048,576 bytes (HANDEYE_MAX_BODY_BYTES)" in r.json()["detail"]
 
 
 def test_full_queue_is_429_naming_the_limit(settings):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 import uuid
 from collections.abc import Iterator
@@ -172,6 +173,82 @@ def test_redis_outage_refuses_submissions_and_recovers_by_itself(service, redis)
     job = wait_for_status(base, job_id, {"succeeded", "failed", "cancelled"}, timeout_s=120)
     assert job["status"] == "succeeded", job  # the worker that lived through the outage ran it
     # (Such a worker's warm shutdown can hang in RQ's pubsub thread; docs/operations.md.)
+
+
+def healthz_workers(base: str) -> int | None:
+    """The workers /healthz counts on the queue (None while Redis is down)."""
+    detail = httpx.get(f"{base}/healthz", timeout=10).json()["redis"]
+    return int(detail["detail"].split(", ")[1].split()[0]) if detail["ok"] else None
+
+
+def wait_registered(service: Service, timeout_s: float = 30) -> float:
+    """Seconds until /healthz and the compose health check (python -m worker.health) both count
+    the service's live worker again."""
+    t0 = time.monotonic()
+    while True:
+        health = subprocess.run(
+            [sys.executable, "-m", "worker.health"], env=service.env, capture_output=True, text=True
+        )
+        if healthz_workers(service.base_url) == 1 and health.returncode == 0:
+            return time.monotonic() - t0
+        assert time.monotonic() - t0 < timeout_s, (health.stdout, health.stderr, service.logs("api"))
+        time.sleep(0.2)
+
+
+def live_worker(service: Service) -> subprocess.Popen:
+    (worker,) = [w for w in service.workers if w.poll() is None]
+    return worker
+
+
+def test_a_job_ending_while_redis_is_down_leaves_its_worker_taking_jobs(service, redis):
+    """Issue 24, 1: RQ's work loop quit on the Redis error of a job's end (its bookkeeping), and
+    the process exited; queued jobs then waited for a worker nobody started."""
+    base = service.base_url
+    worker = live_worker(service)
+    job_id = submit(
+        base, {**LONG_JOB, "budget": {"max_episodes": 150_000, "max_seconds": 3, "stop_at_success": None}}
+    )
+    wait_running(base, job_id)
+    redis.stop()
+    job = wait_for_status(base, job_id, {"succeeded", "failed", "cancelled"}, timeout_s=120)
+    assert job["status"] == "succeeded" and job["model_id"], job  # the registry does not need Redis
+    log_name = f"worker{service.workers.index(worker)}"
+    deadline = time.monotonic() + 30
+    while "taking jobs again once Redis answers" not in service.logs(log_name):
+        assert worker.poll() is None, service.logs(log_name)  # on today's main: "quitting", exit
+        assert time.monotonic() < deadline, service.logs(log_name)
+        time.sleep(0.2)
+    time.sleep(2)  # Redis stays down a while longer: the worker waits for it, alive
+    assert worker.poll() is None, service.logs(log_name)
+
+    redis.start()  # empty: the worker's registration and the RQ job are gone with the old one
+    wait_registered(service)
+    next_id = submit(base, TINY_JOB)
+    job = wait_for_status(base, next_id, {"succeeded", "failed", "cancelled"}, timeout_s=120)
+    assert job["status"] == "succeeded" and job["worker"].endswith(f":{worker.pid}"), job
+
+
+def test_a_worker_is_registered_again_after_redis_restarts_empty(service, redis):
+    """Issue 24, 2: a worker that lived through a Redis restart was not registered any more, so
+    /healthz counted 0 workers and compose's health check failed while it ran jobs."""
+    base = service.base_url
+    worker = live_worker(service)
+    wait_registered(service)
+    redis.stop()
+    redis.start()  # idle worker, Redis back empty
+    wait_registered(service)
+
+    job_id = submit(base, LONG_JOB)
+    wait_running(base, job_id)
+    redis.stop()
+    redis.start()  # Redis back empty while the worker trains: registered mid-job
+    wait_registered(service)
+    assert httpx.get(f"{base}/jobs/{job_id}").json()["status"] == "running"
+    assert httpx.post(f"{base}/jobs/{job_id}/cancel", headers=AUTH).json()["status"] == "cancelled"
+    assert worker.poll() is None
+    assert "registered again" in service.logs(f"worker{service.workers.index(worker)}")
+    worker.terminate()  # and a worker that lived through Redis restarts still stops when asked
+    assert worker.wait(timeout=30) == 0, service.logs(f"worker{service.workers.index(worker)}")
 
 
 def test_the_api_key_is_never_logged(service):

@@ -27,10 +27,9 @@ import httpx
 import pytest
 from redis import Redis
 from rq import Queue
-from sqlalchemy import create_engine, text
 
 from services.settings import Settings
-from tests.conftest import PG_ADMIN_URL, REDIS_URL, REPO, TINY_JOB, free_port, service_env
+from tests.conftest import REDIS_URL, REPO, TINY_JOB, allow_connections, free_port, service_env
 
 pytestmark = pytest.mark.slow
 
@@ -63,17 +62,6 @@ def run(argv: list[str], env: dict[str, str], timeout_s: float = 120) -> subproc
 
 def spawn(argv: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
     return subprocess.Popen(argv, cwd=REPO, env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT)
-
-
-def _allow_connections(url: str, allow: bool) -> None:
-    database = url.rsplit("/", 1)[1]
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'ALTER DATABASE "{database}" ALLOW_CONNECTIONS {str(allow).lower()}'))
-        if not allow:
-            backends = "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = :d"
-            c.execute(text(backends), {"d": database})
-    admin.dispose()
 
 
 @pytest.fixture
@@ -144,13 +132,13 @@ def test_no_secret_in_any_answer_or_log_line(tmp_path, pg_url, queue_name):
         answers = drive_the_api(base, api, dead)
         job_id = run_a_job(base, worker_env)
         # The database goes away with the worker idle and the API up: both log it, and say so.
-        _allow_connections(db_url, False)
+        allow_connections(db_url, False)
         try:
             health = httpx.get(f"{base}/healthz", timeout=30)
             listing = httpx.get(f"{base}/jobs/{job_id}", timeout=30)
             time.sleep(2.5)  # a few reaper passes fail in both processes
         finally:
-            _allow_connections(db_url, True)
+            allow_connections(db_url, True)
         assert health.status_code == 503 and not health.json()["database"]["ok"], health.text
         assert "postgres:***@127.0.0.1" in health.json()["database"]["detail"], health.text
         assert listing.status_code == 503, listing.text

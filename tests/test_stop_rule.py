@@ -26,7 +26,7 @@ def test_a_1d_job_stops_by_the_stop_rule_and_holds_on_held_out_targets(sim, tole
         "budget": {"max_seconds": 120},
     }
     m = train(spec).metrics
-    assert m["stopped_by"] == "stop_at_success"
+    assert m["stopped_by"] == "stop_at_success" and m["validation"] is not None
     # the kinematic screen passed and the job's own simulator confirmed it on all the targets
     assert m["validation"]["episodes"] == VALIDATION_EPISODES and m["validation"]["sim"] == sim
     assert m["validation"]["success_rate"] >= 0.99 and m["validation"]["median_error_mm"] <= 2.0

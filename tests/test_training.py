@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from handeye import cli
+from services.learning.learners import LEARNERS
 from services.learning.policy import Episode
-from services.learning.ppo import Policy
-from services.learning.training import LEARNERS, learning_curve, train
-from services.spec import ALGORITHMS
+from services.learning.ppo import PPOPolicy
+from services.learning.training import learning_curve, train
+from services.spec import ALGORITHMS, JobSpec
 
 TINY = {
     "dimension": 1,
@@ -39,7 +40,7 @@ def test_same_spec_and_seed_give_identical_results():
 def test_save_then_load_gives_identical_actions(tmp_path):
     result = train(TINY)
     result.policy.save(tmp_path / "policy.pt")
-    loaded = Policy.load(tmp_path / "policy.pt")
+    loaded = PPOPolicy.load(tmp_path / "policy.pt")
     obs = np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32)
     np.testing.assert_array_equal(result.policy.act(obs), loaded.act(obs))
     assert loaded.spec == result.policy.spec and loaded.spec["dimension"] == 1
@@ -87,8 +88,10 @@ def test_cli_train_and_evaluate(tmp_path, capsys):
     assert (out / "policy.pt").exists() and (out / "curve.png").stat().st_size > 10_000
     capsys.readouterr()
     assert cli.main(["evaluate", "--model", str(out), "--episodes", "30", "--seed", "5"]) == 0
-    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    printed = capsys.readouterr()
+    last = json.loads(printed.out.strip().splitlines()[-1])
     assert last["episodes"] == 30
+    assert "30/30" in printed.err and "episode" in printed.err  # the progress bar, on stderr
     assert {"success_rate", "median_error_mm", "p95_error_mm"} <= set(last)
 
 
@@ -102,7 +105,7 @@ def test_cli_reports_a_bad_spec_without_a_traceback(tmp_path, capsys):
 
 def test_every_algorithm_of_the_spec_has_a_learner_and_no_other():
     assert tuple(LEARNERS) == ALGORITHMS
-    signatures = {tuple(inspect.signature(learn).parameters) for learn in LEARNERS.values()}
+    signatures = {tuple(inspect.signature(row().learn).parameters) for row in LEARNERS.values()}
     assert signatures == {("spec", "envs", "on_rollout", "init")}
 
 
@@ -123,3 +126,28 @@ def test_the_wall_time_budget_cuts_a_long_rollout_short(algorithm, settings):
     assert metrics["stopped_by"] == "max_seconds"
     rollout_steps = (1 << 16) if algorithm == "ppo" else (1 << 20)
     assert 0 < metrics["env_steps"] < rollout_steps / 4, metrics["env_steps"]
+
+
+def test_each_update_reports_its_clip_fraction_and_explained_variance():
+    """What CleanRL reports to judge a PPO update, beside the losses: the fraction of ratios the
+    clip bound (0 at the first minibatch, so below 1) and the critic's explained variance (at most
+    1; a critic that learns explains more of the returns later than at first)."""
+    from services.learning import ppo
+    from services.task.env import HandEyeEnv
+
+    spec = JobSpec.model_validate(TINY)
+    stats: list[dict[str, float]] = []
+
+    def on_rollout(rollout, _policy) -> bool:
+        stats.append(rollout.losses)
+        return len(stats) < 12
+
+    ppo.learn(spec, [HandEyeEnv(spec) for _ in range(spec.ppo.n_envs)], on_rollout)
+    assert len(stats) == 12
+    for s in stats:
+        assert 0.0 <= s["clip_fraction"] < 1.0 and s["explained_variance"] <= 1.0
+        assert s["approx_kl"] >= 0.0 and np.isfinite(s["value_loss"])
+    assert any(s["clip_fraction"] > 0 for s in stats)
+    assert np.mean([s["explained_variance"] for s in stats[-4:]]) > np.mean(
+        [s["explained_variance"] for s in stats[:2]]
+    )

@@ -121,7 +121,7 @@ def test_the_wheel_migrates_serves_and_runs_a_job(installed, tmp_path, queue_nam
                 logs / "worker.log"
             ).read_text()
             time.sleep(0.3)
-        assert "schema revision 0004" in health["database"]["detail"], health
+        assert "schema revision 0005" in health["database"]["detail"], health
         spec = {"dimension": 1, "sim": "kinematic", "budget": {"max_seconds": 30, "max_episodes": 20000}}
         posted = httpx.post(f"{base_url}/jobs", json=spec, timeout=10)
         assert posted.status_code == 202, posted.text
@@ -134,3 +134,17 @@ def test_the_wheel_migrates_serves_and_runs_a_job(installed, tmp_path, queue_nam
             proc.terminate()
         for proc in (worker, api):
             proc.wait(timeout=30)
+
+
+def test_the_wheel_says_what_it_is(installed, tmp_path):
+    """Its metadata: the license (the file shipped with it), the Python it needs, classifiers."""
+    out = run(
+        installed,
+        tmp_path,
+        {},
+        "-c",
+        "from importlib.metadata import metadata, files; m = metadata('handeye-rl'); "
+        "print(m['License-Expression'], m['Requires-Python'], len(m.get_all('Classifier')), "
+        "any(f.name == 'LICENSE' for f in files('handeye-rl')))",
+    )
+    assert out.stdout.split() == ["MIT", ">=3.11", "10", "True"], out.stderr

@@ -1,9 +1,9 @@
 """``python -m worker`` (or ``handeye worker``): one RQ worker on the ``HANDEYE_QUEUE_NAME`` queue.
 
-It is RQ's SimpleWorker: each job runs in this process, never in a forked work-horse, so torch is
-never initialised in a parent and then used in a fork (which can hang). Torch runs on one thread;
-scale by running more workers (``docker compose up --scale worker=4``), on as many hosts as share
-the Redis and the database.
+It is RQ's SimpleWorker (``worker/rq_worker.py``): each job runs in this process, never in a forked
+work-horse, so torch is never initialised in a parent and then used in a fork (which can hang),
+and it outlives Redis outages. Torch runs on one thread; scale by running more workers
+(``docker compose up --scale worker=4``), on as many hosts as share the Redis and the database.
 """
 
 from __future__ import annotations
@@ -20,31 +20,18 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 
 # torch's compiler, which the first Adam optimiser imports: 1.7 s of the first job's clock otherwise
 import torch._dynamo  # noqa: E402,F401
-from rq import SimpleWorker  # noqa: E402
 
 from services.registry.db import make_engine, make_sessionmaker  # noqa: E402
 from services.registry.migrate import upgrade  # noqa: E402
+from services.registry.pending import register_pending  # noqa: E402
 from services.runtime import freeze_start_up_heap  # noqa: E402
 from services.settings import configure_logging, get_settings  # noqa: E402
 from worker.queue import job_queue, redis_connection  # noqa: E402
 from worker.reaper import Reaper  # noqa: E402
+from worker.rq_worker import Worker, work  # noqa: E402
 from worker.tasks import run_job  # noqa: E402,F401  (torch and MuJoCo load now, not at the first job)
 
 log = logging.getLogger("handeye.worker")
-
-
-class Worker(SimpleWorker):
-    """RQ's SimpleWorker, its command listener woken every second instead of every 60: on SIGTERM
-    RQ joins that thread, and redis-py's join waits for the thread's next wake-up, so an idle
-    worker took up to 60 s to exit (and a compose grace period had to allow for it)."""
-
-    def subscribe(self) -> None:
-        self.pubsub = self.connection.pubsub()
-        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
-        # RQ annotates the attribute as None, though it assigns this same thread to it.
-        self.pubsub_thread = self.pubsub.run_in_thread(  # type: ignore[assignment]
-            sleep_time=1, daemon=True, exception_handler=self._pubsub_exception_handler
-        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,14 +46,16 @@ def main(argv: list[str] | None = None) -> int:
     upgrade(engine)
     connection = redis_connection(settings)
     queue = job_queue(settings, connection)
-    reaper = Reaper(make_sessionmaker(engine), queue, settings)
+    sessions = make_sessionmaker(engine)
+    register_pending(sessions, settings.data_dir)  # models a past run of this worker kept on disk
+    reaper = Reaper(sessions, queue, settings, kept_models=settings.data_dir)
     reaper.start()
     name = f"handeye.{socket.gethostname()}.{os.getpid()}.{uuid.uuid4().hex[:6]}"
     log.info("worker starting", extra={"worker": name, "queue": settings.queue_name})
-    worker = Worker([queue], connection=connection, name=name)
+    worker = Worker([queue], connection=connection, name=name, registration_check_s=settings.heartbeat_s)
     freeze_start_up_heap()  # jobs run in this process: their collections skip its start-up
     try:
-        worker.work(burst=args.burst, logging_level=settings.log_level.upper(), with_scheduler=False)
+        work(worker, burst=args.burst, logging_level=settings.log_level.upper())
     finally:
         reaper.stop()
     return 0

@@ -1,12 +1,15 @@
 """The reaper: fails (or queues again) running jobs whose worker went silent, and re-enqueues
 queued jobs whose RQ job was lost. Every worker and every API process runs one; the registry's
-conditional updates make concurrent reapers harmless."""
+conditional updates make concurrent reapers harmless. A worker's reaper also registers the models
+it kept on disk while the database was out (services/registry/pending.py), before it reaps, so
+their jobs succeed rather than being taken for a dead worker's."""
 
 from __future__ import annotations
 
 import logging
 import threading
 from datetime import timedelta
+from pathlib import Path
 
 from redis.exceptions import RedisError
 from rq import Queue
@@ -15,6 +18,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.registry.jobs import reap_stale
+from services.registry.pending import register_pending
 from services.registry.tables import Job, JobStatus, utcnow
 from services.settings import Settings
 from worker.queue import enqueue, is_enqueued
@@ -47,17 +51,28 @@ def reap_once(sessions: sessionmaker[Session], queue: Queue, settings: Settings)
 class Reaper(threading.Thread):
     THREAD_NAME = "handeye-reaper"
 
-    def __init__(self, sessions: sessionmaker[Session], queue: Queue, settings: Settings):
+    def __init__(
+        self,
+        sessions: sessionmaker[Session],
+        queue: Queue,
+        settings: Settings,
+        kept_models: Path | None = None,
+    ):
+        """``kept_models``: the data directory whose pending/ models this process registers (a
+        worker's own; the API's reaper has none)."""
         super().__init__(name=self.THREAD_NAME, daemon=True)
         self.sessions, self.queue, self.settings = sessions, queue, settings
-        self._stop = threading.Event()
+        self.kept_models = kept_models
+        self._stopping = threading.Event()
 
     def run(self) -> None:
-        while not self._stop.wait(self.settings.reaper_interval_s):
+        while not self._stopping.wait(self.settings.reaper_interval_s):
             try:
+                if self.kept_models is not None:
+                    register_pending(self.sessions, self.kept_models)
                 reap_once(self.sessions, self.queue, self.settings)
             except (SQLAlchemyError, RedisError) as exc:  # a blip must not end the reaper
                 log.warning("reaper pass failed: %s", exc)
 
     def stop(self) -> None:
-        self._stop.set()
+        self._stopping.set()

@@ -9,37 +9,31 @@ heartbeat every ``heartbeat_s``; when the registry says the job is no longer thi
 from __future__ import annotations
 
 import io
-import json
 import logging
 import os
 import socket
-import tempfile
 import threading
 import time
 from functools import cache
-from pathlib import Path
 from typing import Any
 
 import torch
 from rq.timeouts import JobTimeoutException
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.calibration.fit import DegeneratePoints
-from services.calibration.from_policy import calibrate
-from services.learning.evaluation import held_out_targets, run_episodes
-from services.learning.policy import Policy, load_policy
-from services.learning.training import TrainResult, train
-from services.outputs.jsonable import json_default
-from services.outputs.plots import curve_title, plot_learning_curve
-from services.outputs.recording import write_recording
+from services.learning.learners import load_policy
+from services.learning.policy import Policy
+from services.learning.records import Progress
+from services.learning.training import train
+from services.registration import finish
 from services.registry import jobs
-from services.registry import model_calibration as stored_calibration
 from services.registry.db import make_engine, make_sessionmaker
+from services.registry.pending import Pending, keep
 from services.registry.tables import Job
 from services.registry.trained_models import get_model, load_weights
 from services.settings import Settings, get_settings
 from services.spec import JobSpec
-from services.task.env import model_geometry
 
 log = logging.getLogger("handeye.worker")
 
@@ -62,8 +56,8 @@ class Heartbeat(threading.Thread):
         self._wake = threading.Event()
         self._progress: dict[str, Any] | None = None
 
-    def report(self, progress: dict[str, Any]) -> None:
-        self._progress = progress
+    def report(self, progress: Progress) -> None:
+        self._progress = progress.model_dump()
         self._wake.set()
 
     def should_stop(self) -> bool:
@@ -112,18 +106,16 @@ def run_job(job_id: str) -> str | None:
         if beat.should_stop():
             log.info("job stopped: cancelled or reaped", extra={"job_id": job_id})
             return None
-        registration = _registration(job_id, spec, result, settings)
-        with sessions() as session:
-            model_id = jobs.succeed(session, job_id, attempt, registration)
-            session.commit()
+        registration = finish(job_id, spec, result, settings, reraise=(JobTimeoutException,))
+        model_id = register(sessions, Pending(job_id, attempt, worker_name(), registration), settings)
     except BaseException as exc:
-        with sessions() as session:
-            jobs.fail(session, job_id, attempt, _reason(exc, settings, job.spec))
-            session.commit()
+        _record_failure(sessions, job_id, attempt, _reason(exc, settings, job.spec))
         log.exception("job failed", extra={"job_id": job_id})
         raise
     finally:
         beat.stop()
+    if model_id == KEPT:
+        return None
     if model_id is None:
         log.info(
             "trained, but the job was cancelled or reaped meanwhile; nothing registered",
@@ -135,6 +127,62 @@ def run_job(job_id: str) -> str | None:
         extra={"job_id": job_id, "model_id": model_id, "success_rate": result.metrics["success_rate"]},
     )
     return model_id
+
+
+KEPT = "kept"  # register()'s answer when the model waits on disk for the database
+
+
+def register(sessions: sessionmaker[Session], pending: Pending, settings: Settings) -> str | None:
+    """Register the trained model: its id, None if the job is no longer this attempt's (cancelled
+    meanwhile), or KEPT. A database that does not answer is retried with backoff for
+    HANDEYE_REGISTRATION_RETRY_S (the heartbeat goes on trying too); after that the model is kept
+    in the data directory's pending/ folder, which this worker's reaper thread registers from once
+    the database is back (services/registry/pending.py). Either way no trained model is lost."""
+    deadline = time.monotonic() + settings.registration_retry_s
+    pause_s = 0.5
+    while True:
+        try:
+            with sessions() as session:
+                model_id = jobs.succeed(
+                    session, pending.job_id, pending.attempt, pending.registration, pending.worker
+                )
+                session.commit()
+            return model_id
+        except OperationalError as exc:  # refused, cut, read-only or locked: the database, not us
+            if time.monotonic() + pause_s > deadline:
+                path = keep(settings.data_dir, pending)
+                log.warning(
+                    "the database did not take the model for %.0f s (%s); kept in %s, registered "
+                    "when the database is back",
+                    settings.registration_retry_s,
+                    type(exc).__name__,
+                    path,
+                    extra={"job_id": pending.job_id},
+                )
+                return KEPT
+            log.warning(
+                "registering the model failed (%s); retrying in %.1f s",
+                type(exc).__name__,
+                pause_s,
+                extra={"job_id": pending.job_id},
+            )
+            time.sleep(pause_s)
+            pause_s = min(2 * pause_s, 10.0)
+
+
+def _record_failure(sessions: sessionmaker[Session], job_id: str, attempt: int, reason: str) -> None:
+    """Fail the job with the reason; when the database is out too, say so and leave the job to the
+    reaper (it is failed, or queued again, once its heartbeat is old and the database is back)."""
+    try:
+        with sessions() as session:
+            jobs.fail(session, job_id, attempt, reason)
+            session.commit()
+    except OperationalError as exc:
+        log.error(
+            "could not record the job's failure (%s: database unreachable); the reaper will",
+            type(exc).__name__,
+            extra={"job_id": job_id},
+        )
 
 
 def _warm_start_policy(sessions: sessionmaker[Session], spec: JobSpec) -> Policy | None:
@@ -166,95 +214,3 @@ def _reason(exc: BaseException, settings: Settings, spec: dict[str, Any]) -> str
             "or ppo.rollout_steps"
         )
     return f"{type(exc).__name__}: {exc} (the worker log has the traceback under this job id)"
-
-
-def _registration(job_id: str, spec: JobSpec, result: TrainResult, settings: Settings) -> jobs.Registration:
-    t0 = time.perf_counter()
-    camera = spec.camera.pose()
-    n = min(settings.recorded_episodes, spec.eval_episodes)
-    episodes = run_episodes(
-        result.policy, spec, held_out_targets(spec, n, spec.eval_seed), spec.eval_seed, camera, keep_steps=n
-    )  # on the camera the recording names: a randomised spec would otherwise draw one per episode
-    recording = write_recording(
-        episodes, camera, {"job_id": job_id, "spec": spec.model_dump_json()}, spec.arm()
-    )
-    weights = io.BytesIO()
-    result.policy.save(weights)
-    with tempfile.TemporaryDirectory() as tmp:
-        png = plot_learning_curve(
-            result.curve, Path(tmp) / "curve.png", curve_title(spec, job_id)
-        ).read_bytes()
-    log.info("recorded", extra={"job_id": job_id, "episodes": n, "seconds": time.perf_counter() - t0})
-    calibration = calibration_record(job_id, result.policy, spec, settings)
-    metrics = _finite(result.metrics)
-    final_progress = {
-        "episodes": metrics["episodes"],
-        "env_steps": metrics["env_steps"],
-        "rolling_success": metrics["final_rolling_success"],
-        "mean_return": metrics["mean_return"],
-        "elapsed_s": metrics["train_seconds"],
-        "eta_s": 0.0,
-        # the stop rule's last check of the deterministic policy (None without a stop rule)
-        "validation_success": (metrics["validation"] or {}).get("success_rate"),
-        "validation_median_error_mm": (metrics["validation"] or {}).get("median_error_mm"),
-        "validation_sim": (metrics["validation"] or {}).get("sim"),
-    }
-    return jobs.Registration(
-        algorithm=spec.algorithm,
-        dimension=spec.dimension,
-        spec=spec.model_dump(mode="json"),
-        metrics=metrics,
-        curve=_finite(result.curve),
-        geometry=model_geometry(spec),
-        weights=weights.getvalue(),
-        artifacts={
-            "recording.mcap": ("application/octet-stream", recording),
-            "curve.png": ("image/png", png),
-        },
-        progress=final_progress,
-        calibration=calibration,
-    )
-
-
-def calibration_record(job_id: str, policy: Policy, spec: JobSpec, settings: Settings) -> dict[str, Any]:
-    """What the registry stores as the model's calibration: ``T_base_cam`` fitted from the policy's
-    episodes and its accuracy (status ok), or why there is none (status unavailable).
-
-    It never fails the job: the policy is worth registering without a calibration. The one
-    exception is RQ's hard timeout, which stops the job here as anywhere else.
-    """
-    t0 = time.perf_counter()
-    try:
-        report = calibrate(
-            policy, spec, settings.calibration_targets, spec.eval_seed, n_touches=settings.calibration_touches
-        )
-    except JobTimeoutException:
-        raise
-    except DegeneratePoints as exc:
-        log.info("not calibrated: %s", exc, extra={"job_id": job_id})
-        return stored_calibration.unavailable(str(exc))
-    except Exception as exc:
-        log.exception("calibration failed; registering the model without it", extra={"job_id": job_id})
-        return stored_calibration.unavailable(
-            f"the calibration failed ({type(exc).__name__}: {exc}); the model was registered "
-            f"without one, and the worker log has the traceback under job id {job_id}"
-        )
-    seconds = time.perf_counter() - t0
-    log.info(
-        "calibrated",
-        extra={
-            "job_id": job_id,
-            "seconds": round(seconds, 3),
-            "pairs": report["pairs_used"],
-            "touches": report["touches"],
-            "rotation_error_deg": report["rotation_error_deg"],
-            "translation_error_mm": report["translation_error_mm"],
-            "touch_median_error_mm": report["touch_median_error_mm"],
-        },
-    )
-    return _finite({"status": stored_calibration.OK, **report, "seconds": seconds})
-
-
-def _finite(value: Any) -> Any:
-    """A JSON-ready copy: PostgreSQL's json type refuses NaN and infinities, so they become null."""
-    return json.loads(json.dumps(value, default=json_default), parse_constant=lambda _: None)

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, status
-from fastapi.exceptions import RequestValidationError
 
 from api.deps import ModelsDep
+from api.errors import invalid
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
-from api.schemas import ActIn, ActOut
+from api.schemas.act import ActIn, ActOut
 from services.serving import closed_loop
 from services.serving.arm_choice import ArmRefused, request_arm
 
@@ -45,9 +45,7 @@ def act(model_id: str, body: ActIn, models: ModelsDep) -> ActOut:
     try:
         arm = request_arm(loaded.spec, body.robot, body.kinematics)
     except ArmRefused as exc:
-        raise RequestValidationError(
-            [{"loc": ("body", exc.field), "type": "refused", "msg": str(exc)}]
-        ) from exc
+        raise invalid(("body", exc.field), str(exc), "refused") from exc
     seen = closed_loop.Measurement(
         target_cam_m=np.array(body.target_cam_m),
         tip_cam_m=np.array(body.tip_cam_m),
@@ -62,9 +60,7 @@ def act(model_id: str, body: ActIn, models: ModelsDep) -> ActOut:
     try:
         move = closed_loop.next_move(loaded, seen)
     except closed_loop.StepRefused as exc:
-        raise RequestValidationError(
-            [{"loc": ("body", exc.field), "type": "refused", "msg": str(exc)}]
-        ) from exc
+        raise invalid(("body", exc.field), str(exc), "refused") from exc
     except closed_loop.ModelCannotStep as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     return ActOut(model_id=model_id, **move)

@@ -10,22 +10,22 @@ from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 
 from api.deps import ApiKeyDep, ReadSessionDep, SessionDep, SettingsDep
-from api.errors import check_count
+from api.errors import check_count, invalid
 from api.responses import INVALID, NOT_FOUND, TOO_LARGE, UNAUTHORIZED, UNREADABLE, Responses
-from api.schemas import (
-    MAX_OFFSET,
-    CalibrationFormat,
-    CalibrationFromSamplesIn,
-    CalibrationRecordList,
-    CalibrationRecordOut,
-    ModelOut,
-)
-from api.schemas_calibration import (
+from api.schemas.calibration_plan import (
     CalibrationCheckIn,
     CalibrationCheckOut,
     CalibrationPlanIn,
     CalibrationPlanOut,
 )
+from api.schemas.calibrations import (
+    CalibrationFormat,
+    CalibrationFromSamplesIn,
+    CalibrationRecordList,
+    CalibrationRecordOut,
+)
+from api.schemas.common import MAX_OFFSET
+from api.schemas.models import ModelOut
 from services.calibration import export
 from services.calibration.arm_allowance import ArmUncertainty, allow_for_arm
 from services.calibration.check import check_samples
@@ -34,9 +34,9 @@ from services.calibration.fit import (
     BOOTSTRAP_RESAMPLES,
     MIN_BOOTSTRAP_INLIERS,
     DegeneratePoints,
-    fit_samples,
 )
 from services.calibration.plan import PlanError, SigmaGoal, plan_from_samples
+from services.calibration.samples import fit_samples
 from services.registry.client_calibrations import create_calibration, get_calibration, list_calibrations
 from services.registry.tables import Calibration
 from services.registry.trained_models import get_model, model_spec
@@ -152,6 +152,7 @@ def _check_names(name: str | None, **frames: str) -> None:
     responses={**UNAUTHORIZED, **UNREADABLE, **TOO_LARGE},
     summary="Fit and store T_base_cam from samples of the client's robot and camera",
     description=_FIT,
+    operation_id="createCalibration",
 )
 def create(
     body: CalibrationFromSamplesIn, response: Response, session: SessionDep, settings: SettingsDep
@@ -166,15 +167,11 @@ def create(
     )
     model = None if body.model_id is None else get_model(session, body.model_id)
     if body.model_id is not None and model is None:
-        raise RequestValidationError(
-            [
-                {
-                    "loc": ("body", "model_id"),
-                    "type": "not_found",
-                    "msg": f"no model with id {body.model_id!r} is registered (GET /models lists them); "
-                    "leave model_id out to store the calibration on its own",
-                }
-            ]
+        raise invalid(
+            ("body", "model_id"),
+            f"no model with id {body.model_id!r} is registered (GET /models lists them); "
+            "leave model_id out to store the calibration on its own",
+            "not_found",
         )
     arm, kinematics = _arm(None if model is None else model_spec(model), body.robot, body.kinematics)
     samples = [s.model_dump(mode="json") for s in body.samples]
@@ -191,8 +188,7 @@ def create(
             arm=arm,
         )
     except DegeneratePoints as exc:
-        error = {"loc": ("body", "samples"), "type": "degenerate", "msg": str(exc)}
-        raise RequestValidationError([error]) from exc
+        raise invalid(("body", "samples"), str(exc), "degenerate") from exc
     fit = allow_for_arm(fit, arm, joints_rad, tool_offset_m, tip_cam_m, arm_uncertainty(settings))
     calibration = create_calibration(session, fit, samples, body.tool_offset_m, body.model_id, kinematics)
     session.commit()
@@ -209,9 +205,7 @@ def _arm(trained, robot: str | None, kinematics: ArmKinematics | None) -> tuple[
     try:
         arm = request_arm(trained, robot, kinematics)
     except ArmRefused as exc:
-        raise RequestValidationError(
-            [{"loc": ("body", exc.field), "type": "refused", "msg": str(exc)}]
-        ) from exc
+        raise invalid(("body", exc.field), str(exc), "refused") from exc
     used = kinematics if kinematics is not None else None if trained is None else trained.kinematics
     return arm, None if used is None else used.model_dump(mode="json")
 
@@ -237,6 +231,7 @@ _PLAN = (
     responses={**UNAUTHORIZED, **UNREADABLE, **TOO_LARGE, **NOT_FOUND},
     summary="The next pose of a planned calibration, and whether its sigma goal is met",
     description=_PLAN,
+    operation_id="planCalibration",
 )
 def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep) -> CalibrationPlanOut:
     check_count(
@@ -251,12 +246,8 @@ def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep
     if body.model_id is not None:
         model = get_model(session, body.model_id)
         if model is None:
-            error = {
-                "loc": ("body", "model_id"),
-                "type": "not_found",
-                "msg": f"no model with id {body.model_id!r} is registered (GET /models lists them)",
-            }
-            raise RequestValidationError([error])
+            missing = f"no model with id {body.model_id!r} is registered (GET /models lists them)"
+            raise invalid(("body", "model_id"), missing, "not_found")
         out = ModelOut.from_row(model)
         trained = model_spec(model)
         lo, hi = (box.lo, box.hi) if box is not None else (out.target_box_base_m.lo, out.target_box_base_m.hi)
@@ -281,9 +272,7 @@ def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep
         )
     except PlanError as exc:
         field = "box_base_m" if body.box_base_m is not None else "model_id"
-        raise RequestValidationError(
-            [{"loc": ("body", field), "type": "value_error", "msg": str(exc)}]
-        ) from exc
+        raise invalid(("body", field), str(exc)) from exc
     return CalibrationPlanOut.from_step(step, {"lo": list(lo), "hi": list(hi)}, candidates)
 
 
@@ -294,7 +283,7 @@ def _stored_arm(calibration: Calibration, kinematics: ArmKinematics | None) -> A
     return arm
 
 
-@router.get("", response_model=CalibrationRecordList)
+@router.get("", response_model=CalibrationRecordList, operation_id="listCalibrations")
 def list_all(
     session: ReadSessionDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
@@ -309,7 +298,12 @@ def list_all(
     return CalibrationRecordList(items=items, total=total, limit=limit, offset=offset)
 
 
-@router.get("/{calibration_id}", response_model=CalibrationRecordOut, responses={**NOT_FOUND, **_FORMATS})
+@router.get(
+    "/{calibration_id}",
+    response_model=CalibrationRecordOut,
+    responses={**NOT_FOUND, **_FORMATS},
+    operation_id="getCalibration",
+)
 def get_one(
     calibration_id: str,
     session: ReadSessionDep,
@@ -377,6 +371,7 @@ def get_one(
     dependencies=[ApiKeyDep],
     responses={**UNAUTHORIZED, **UNREADABLE, **TOO_LARGE, **NOT_FOUND},
     summary="Has the camera moved? New samples against a stored calibration",
+    operation_id="checkCalibration",
 )
 def check(
     calibration_id: str, body: CalibrationCheckIn, session: ReadSessionDep, settings: SettingsDep

@@ -8,7 +8,7 @@ from rq import Worker
 from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
-from api.schemas import Check, Health
+from api.schemas.health import Check, Health
 from services.registry.db import redacted
 from services.registry.migrate import current_revision, head_revision
 

@@ -8,8 +8,8 @@ from fastapi import APIRouter, HTTPException, Query, Response, status
 
 from api.deps import ApiKeyDep, ModelDep, ModelsDep, ReadSessionDep
 from api.responses import CORRUPT, INVALID, NOT_FOUND, UNAUTHORIZED, conflict
-from api.schemas import (
-    MAX_OFFSET,
+from api.schemas.common import MAX_OFFSET
+from api.schemas.models import (
     CalibrationOk,
     CalibrationOut,
     CalibrationUnavailableOut,
@@ -23,7 +23,7 @@ router = APIRouter(prefix="/models", tags=["models"], responses=INVALID)
 _STILL_TRAINING = conflict("the id is a job's that is still training")
 
 
-@router.get("", response_model=ModelList)
+@router.get("", response_model=ModelList, operation_id="listModels")
 def list_all(
     session: ReadSessionDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
@@ -33,13 +33,21 @@ def list_all(
     return ModelList(items=[ModelOut.from_row(m) for m in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{model_id}", response_model=ModelOut, responses={**NOT_FOUND, **_STILL_TRAINING})
+@router.get(
+    "/{model_id}",
+    response_model=ModelOut,
+    responses={**NOT_FOUND, **_STILL_TRAINING},
+    operation_id="getModel",
+)
 def get_one(model: ModelDep) -> ModelOut:
     return ModelOut.from_row(model)
 
 
 @router.get(
-    "/{model_id}/calibration", response_model=CalibrationOut, responses={**NOT_FOUND, **_STILL_TRAINING}
+    "/{model_id}/calibration",
+    response_model=CalibrationOut,
+    responses={**NOT_FOUND, **_STILL_TRAINING},
+    operation_id="getModelCalibration",
 )
 def get_calibration(model: ModelDep) -> CalibrationOk | CalibrationUnavailableOut:
     """The camera pose ``T_base_cam`` the worker fitted from the policy's episodes after training,
@@ -64,7 +72,7 @@ def get_calibration(model: ModelDep) -> CalibrationOk | CalibrationUnavailableOu
     },
 )
 def get_weights(model: ModelDep, models: ModelsDep) -> Response:
-    """The policy as a torch file (``services.learning.ppo.Policy.load`` reads it), checked against
+    """The policy as a torch file (``services.learning.learners.load_policy`` reads it), checked against
     its sha256 before it is sent."""
     return Response(
         models.weights(model),

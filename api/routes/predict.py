@@ -16,9 +16,9 @@ from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from api.deps import Models, Serving, ServingDep, SettingsDep
-from api.errors import check_count
+from api.errors import check_count, invalid
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
-from api.schemas import (
+from api.schemas.predict import (
     CALIBRATION_ID_DESCRIPTION,
     MODE_DESCRIPTION,
     SIM_DESCRIPTION,
@@ -29,10 +29,12 @@ from api.schemas import (
     PredictOut,
     PredictSim,
 )
+from services.learning.episodes import EvaluatedEpisode
 from services.registry.client_calibrations import T_base_cam_of, get_calibration
 from services.registry.model_calibration import CalibrationUnavailable, fitted_T_base_cam
 from services.registry.tables import Calibration
 from services.serving import predict as predictor
+from services.serving.loaded_model import LoadedModel, TargetOutOfReach
 from services.task.camera import CameraPose
 
 router = APIRouter(prefix="/predict", tags=["predict"])
@@ -54,15 +56,7 @@ def _csv(name: str, raw: str, n: int) -> tuple[float, ...]:
     except ValueError:
         values = ()
     if len(values) != n or not all(math.isfinite(v) for v in values):
-        raise RequestValidationError(
-            [
-                {
-                    "loc": ("query", name),
-                    "type": "value_error",
-                    "msg": f"expected {n} finite numbers separated by commas, got {raw!r}",
-                }
-            ]
-        )
+        raise invalid(("query", name), f"expected {n} finite numbers separated by commas, got {raw!r}")
     return values
 
 
@@ -71,14 +65,10 @@ def _placement(position: str | None, quaternion: str | None) -> CameraPose | Non
         return None
     if position is None or quaternion is None:
         missing = "camera_position_m" if position is None else "camera_quaternion_wxyz"
-        raise RequestValidationError(
-            [
-                {
-                    "loc": ("query", missing),
-                    "type": "missing",
-                    "msg": "a camera placement needs both camera_position_m and camera_quaternion_wxyz",
-                }
-            ]
+        raise invalid(
+            ("query", missing),
+            "a camera placement needs both camera_position_m and camera_quaternion_wxyz",
+            "missing",
         )
     try:
         camera = CameraPlacement(
@@ -104,27 +94,17 @@ def _client_calibration(session, calibration_id: str | None, mode: PredictMode, 
     if calibration_id is None:
         return None
     if mode != "transform":
-        raise RequestValidationError(
-            [
-                {
-                    "loc": loc,
-                    "type": "value_error",
-                    "msg": "calibration_id is for mode=transform (the target mapped through that "
-                    "calibration); mode=policy runs the policy, which uses no calibration",
-                }
-            ]
+        raise invalid(
+            loc,
+            "calibration_id is for mode=transform (the target mapped through that "
+            "calibration); mode=policy runs the policy, which uses no calibration",
         )
     calibration = get_calibration(session, calibration_id)
     if calibration is None:
-        raise RequestValidationError(
-            [
-                {
-                    "loc": loc,
-                    "type": "not_found",
-                    "msg": f"no calibration with id {calibration_id!r} is stored "
-                    "(GET /calibrations lists them)",
-                }
-            ]
+        raise invalid(
+            loc,
+            f"no calibration with id {calibration_id!r} is stored (GET /calibrations lists them)",
+            "not_found",
         )
     return calibration
 
@@ -155,22 +135,22 @@ async def _answers(serving: Serving, ask: _Ask, render: Callable[[list[dict]], R
     own. Policy mode gives a Prediction whose episodes are still to run, transform mode answers."""
     loaded = serving.warm(ask.model_id) if ask.mode == "policy" and ask.calibration_id is None else None
     answer = _policy(loaded, ask) if loaded is not None else await run_in_threadpool(_cold, serving, ask)
-    infos = None
+    episodes = None
     if isinstance(answer, predictor.Prediction):
-        infos = await asyncio.wrap_future(answer.pending)
+        episodes = await asyncio.wrap_future(answer.pending)
     if len(ask.targets_cam_m) > LOOP_TARGETS:
-        return await run_in_threadpool(_render, render, answer, infos)
-    return _render(render, answer, infos)
+        return await run_in_threadpool(_render, render, answer, episodes)
+    return _render(render, answer, episodes)
 
 
 def _render(
     render: Callable[[list[dict]], Response],
     answer: list[dict] | predictor.Prediction,
-    infos: list[dict] | None,
+    episodes: list[EvaluatedEpisode] | None,
 ) -> Response:
     if isinstance(answer, predictor.Prediction):
-        assert infos is not None
-        return render(answer.results(infos))
+        assert episodes is not None
+        return render(answer.results(episodes))
     return render(answer)
 
 
@@ -179,55 +159,52 @@ def _cold(serving: Serving, ask: _Ask) -> list[dict] | predictor.Prediction:
         return _run(models, ask)
 
 
-def _policy(loaded: predictor.LoadedModel, ask: _Ask) -> predictor.Prediction:
+def _policy(loaded: LoadedModel, ask: _Ask) -> predictor.Prediction:
     try:
         return predictor.Prediction(loaded, ask.targets_cam_m, ask.camera, ask.sim)
-    except predictor.TargetOutOfReach as exc:
+    except TargetOutOfReach as exc:
         raise _out_of_reach(ask, exc) from exc
 
 
-def _out_of_reach(ask: _Ask, exc: predictor.TargetOutOfReach) -> RequestValidationError:
-    return RequestValidationError([{"loc": ask.targets_loc, "type": "out_of_reach", "msg": str(exc)}])
+def _out_of_reach(ask: _Ask, exc: TargetOutOfReach) -> RequestValidationError:
+    return invalid(ask.targets_loc, str(exc), "out_of_reach")
 
 
 def _run(models: Models, ask: _Ask) -> list[dict] | predictor.Prediction:
     calibration = _client_calibration(models.session, ask.calibration_id, ask.mode, ask.calibration_loc)
     model = models.find(ask.model_id)
-    T_base_cam = None
+    fit = None
     if calibration is not None:
-        T_base_cam = T_base_cam_of(calibration)
+        tool_offset_m = np.asarray(calibration.tool_offset_m, float)
+        fit = predictor.Fit(T_base_cam_of(calibration), calibration.id, tool_offset_m)
     elif ask.mode == "transform":
         try:
-            T_base_cam = fitted_T_base_cam(model)
+            fit = predictor.Fit(fitted_T_base_cam(model))
         except CalibrationUnavailable as exc:
             raise HTTPException(
                 status.HTTP_409_CONFLICT,
                 f"{exc}. mode=transform maps targets through it; use mode=policy (the default) "
                 "for this model",
             ) from exc
-    loaded = models.served(model)
-    if T_base_cam is None:
-        return _policy(loaded, ask)
     try:
-        if calibration is not None:
-            return predictor.predict_transform(
-                loaded,
-                ask.targets_cam_m,
-                T_base_cam,
-                ask.camera,
-                calibration_id=calibration.id,
-                tool_offset_m=np.asarray(calibration.tool_offset_m, float),
-            )
-        return predictor.predict_transform(loaded, ask.targets_cam_m, T_base_cam, ask.camera)
-    except predictor.TargetOutOfReach as exc:
+        return predictor.answer(models.served(model), ask.targets_cam_m, ask.camera, ask.sim, fit)
+    except TargetOutOfReach as exc:
         raise _out_of_reach(ask, exc) from exc
 
 
 @router.get("", response_model=PredictOut, responses=_ERRORS)
 async def predict_one(
     serving: ServingDep,
-    model_id: Annotated[str, Query(description="a model id from GET /models")],
-    target: Annotated[str, Query(description="x,y,z: the target as the camera sees it (camera frame, m)")],
+    model_id: Annotated[
+        str, Query(description="a model id from GET /models", examples=["8a1d71582285ae5cc4d46aae98c7ed5f"])
+    ],
+    target: Annotated[
+        str,
+        Query(
+            description="x,y,z: the target as the camera sees it (camera frame, m)",
+            examples=["-0.05,-0.12,1.7"],
+        ),
+    ],
     camera_position_m: Annotated[
         str | None, Query(description="x,y,z: a moved camera's position in the base frame, m")
     ] = None,

@@ -2,34 +2,30 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, HTTPException
 
-from api.responses import NOT_FOUND
+from api.responses import INVALID, NOT_FOUND
+from api.schemas.recipes import RecipeOut
 from services.recipes import DESCRIPTIONS, RECIPES, recipe_spec
+from services.spec import JobSpec
 
 router = APIRouter(prefix="/recipes", tags=["recipes"])
 
 
 @router.get("")
-def list_recipes() -> dict[str, dict[str, Any]]:
+def list_recipes() -> dict[str, RecipeOut]:
     """Each recipe: what it is for, the fields it sets, and the whole job spec it makes (the body
     to POST to /jobs, with any fields changed)."""
     return {
-        name: {
-            "description": DESCRIPTIONS[name],
-            "sets": RECIPES[name],
-            "spec": recipe_spec(name).model_dump(mode="json"),
-        }
+        name: RecipeOut(description=DESCRIPTIONS[name], sets=RECIPES[name], spec=recipe_spec(name))
         for name in RECIPES
     }
 
 
-@router.get("/{name}", responses=NOT_FOUND)
-def get_recipe(name: str) -> dict[str, Any]:
+@router.get("/{name}", responses={**NOT_FOUND, **INVALID})
+def get_recipe(name: str) -> JobSpec:
     """The whole job spec of one recipe: ``curl .../recipes/randomised-camera | curl -X POST
     .../jobs -H 'Content-Type: application/json' -d @-``."""
     if name not in RECIPES:
         raise HTTPException(404, f"no recipe {name!r}; the recipes are {', '.join(RECIPES)}")
-    return recipe_spec(name).model_dump(mode="json")
+    return recipe_spec(name)

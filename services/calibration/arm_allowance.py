@@ -74,7 +74,7 @@ def allow_for_arm(
 ) -> dict:
     """``fit_samples``' record with the arm's kinematic sigma (over its inliers) added in quadrature
     to the bootstrap sigmas, and said: ``kinematic_*_sigma_*``, ``robot``. (The covariance sigmas
-    are derived when a record is read, api.schemas.CalibrationRecordOut.from_row, which adds the
+    are derived when a record is read, api.schemas.calibrations.CalibrationRecordOut.from_row, which adds the
     same kinematic sigmas.)"""
     inliers = np.asarray(record["inlier_mask"], bool)
     rotation_deg, translation_mm = kinematic_pose_sigma(

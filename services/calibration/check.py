@@ -27,10 +27,9 @@ from services.calibration.fit import (
     pair_jacobians,
     pair_weights,
     pose_errors,
-    sample_covariances_m2,
-    tips_base_m,
     transform,
 )
+from services.calibration.samples import sample_covariances_m2, tips_base_m
 from services.robot.arms import UR10, Arm
 
 DEFAULT_FALSE_ALARM = 0.01

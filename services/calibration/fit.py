@@ -3,9 +3,9 @@
 Each pair is one point seen twice: by the camera (``p_cam_m``, camera frame, with its noise) and
 by the robot (``p_base_m``, base frame, the tip from the joint readings). ``fit_rigid`` fits
 ``p_base = R_base_cam p_cam + t_base_cam`` with outlier rejection; ``bootstrap_pose_sigma`` says
-how far the fit moves under resampling; ``fit_samples`` is the whole path for samples a client
-collected on its own robot (``POST /calibrations``). Where the pairs come from when the policy
-collects them in the simulator is :mod:`services.calibration.from_policy`.
+how far the fit moves under resampling. The whole path for samples a client collected on its own
+robot (``POST /calibrations``) is :mod:`services.calibration.samples`; where the pairs come from
+when the policy collects them in the simulator, :mod:`services.calibration.from_policy`.
 
 What bounds the accuracy: the camera noise sigma per axis, the number of pairs N and their
 spread s: rotation error ~ sigma / (s sqrt(N)), and the camera *position* error is that rotation
@@ -31,10 +31,6 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi, chi2
-
-from services.robot import kinematics
-from services.robot.arms import UR10, Arm
-from services.task.camera import quaternion_from_R
 
 # A pair is an outlier when its residual is beyond the 99.9 % quantile of the residual norm of
 # clean pairs (a 3-D Gaussian error has a chi(3)-distributed norm): 1 in 1000 clean pairs is lost.
@@ -288,10 +284,6 @@ BOOTSTRAP_RESAMPLES = 200
 # Measured on synthetic cells (60-point 3-D box, 0.5 mm camera noise, 100 cells each): the true
 # error was within 3 sigma in 90 of 100 cells with 6 inliers, 98 with 10, 100 with 15.
 MIN_BOOTSTRAP_INLIERS = 10
-# Tips closer than this (RMS) to one straight line leave the rotation about that line to the
-# camera noise: with 0.5 mm noise and 1 mm of spread it is off by tens of degrees. A real cell
-# spreads its samples over centimetres, so this refuses only samples that cannot calibrate.
-MIN_OFF_LINE_SPREAD_M = 1e-3
 _MAX_DRAWS_PER_RESAMPLE = 20
 
 
@@ -384,119 +376,3 @@ def pose_sigmas(C: np.ndarray) -> tuple[float, float]:
     """(RMS rotation angle in degrees, RMS camera-position distance in mm) of a pose covariance
     ``C`` (6, 6: rotation increment in rad, camera position in m), the inverse normal matrix."""
     return float(np.degrees(np.sqrt(np.trace(C[:3, :3])))), float(np.sqrt(np.trace(C[3:, 3:])) * 1e3)
-
-
-def tips_base_m(
-    joints_rad: np.ndarray, tool_offset_m: np.ndarray = kinematics.TOOL_OFFSET_M, arm: Arm = UR10
-) -> np.ndarray:
-    """The tip (N, 3), base frame, of each joint vector of ``joints_rad`` (N, 6), by the arm's
-    kinematics (its calibrated chain, or the nominal DH)."""
-    joints_rad = np.asarray(joints_rad, float).reshape(-1, 6)
-    return np.array([kinematics.fk(q, tool_offset_m, arm)[0] for q in joints_rad]).reshape(-1, 3)
-
-
-def sample_covariances_m2(
-    n: int, tip_cov_cam_mm2: np.ndarray | None = None, camera_noise_mm: float | None = None
-) -> np.ndarray:
-    """``n`` samples' covariances (n, 3, 3), camera frame, m²: as sent (mm²), or ``camera_noise_mm``
-    per axis for every one."""
-    if tip_cov_cam_mm2 is not None:
-        return np.asarray(tip_cov_cam_mm2, float).reshape(n, 3, 3) * 1e-6
-    if camera_noise_mm is None:
-        raise ValueError("a sample's noise is its covariance or camera_noise_mm; neither was given")
-    return np.broadcast_to(np.eye(3) * (camera_noise_mm * 1e-3) ** 2, (n, 3, 3))
-
-
-def off_line_spread_m(p_m: np.ndarray) -> float:
-    """RMS distance (m) of the points from their best-fit straight line: 0 when collinear."""
-    q = np.asarray(p_m, float) - np.mean(p_m, axis=0)
-    s = np.linalg.svd(q, compute_uv=False)
-    return float(np.sqrt(np.sum(s[1:] ** 2) / len(q)))
-
-
-def check_samples_spread(p_base_m: np.ndarray, p_cam_m: np.ndarray) -> None:
-    """Refuse samples whose tips lie on (or within a millimetre of) one line, in either frame:
-    the rotation about that line is not observable, whatever the fit would print."""
-    for frame, p_m in (("base frame, from the joints", p_base_m), ("camera frame, as seen", p_cam_m)):
-        spread_m = off_line_spread_m(p_m)
-        if spread_m < MIN_OFF_LINE_SPREAD_M:
-            raise DegeneratePoints(
-                f"the samples' tips ({frame}) lie on one line (RMS {spread_m * 1e3:.3f} mm off it; "
-                f"at least {MIN_OFF_LINE_SPREAD_M * 1e3:g} mm is needed): the camera's rotation about "
-                "that line is not observable; collect samples spread in 2 or 3 dimensions"
-            )
-
-
-def fit_samples(
-    tip_cam_m: np.ndarray,
-    joints_rad: np.ndarray,
-    tool_offset_m: np.ndarray = kinematics.TOOL_OFFSET_M,
-    seed: int = 0,
-    tip_cov_cam_mm2: np.ndarray | None = None,
-    arm: Arm = UR10,
-) -> dict[str, Any]:
-    """``T_base_cam`` from a client's samples: each the camera's sighting of the tip (camera
-    frame) and the controller's joints at the same settled pose, and optionally the sighting's
-    covariance (``tip_cov_cam_mm2``, (N, 3, 3), camera frame, mm^2: every sample's or none).
-
-    The tip in the base frame comes from the joints through the arm's kinematics (its calibrated
-    chain, or its published DH parameters) and ``tool_offset_m`` (the tip in the flange frame);
-    :func:`fit_rigid` fits the pairs with outlier rejection (with covariances
-    :func:`fit_rigid_weighted`: each pair weighted by its covariance, outliers by their Mahalanobis
-    residual), and :func:`bootstrap_pose_sigma` gives the uncertainty
-    from the inliers (``None`` sigmas below MIN_BOOTSTRAP_INLIERS inliers). With covariances the
-    record also has :func:`covariance_pose_sigma`'s sigmas (``*_sigma_model_*``; ``None`` without).
-    There is no truth to compare with: the camera is the client's. Seeded, so the same samples
-    always give the same record. Raises DegeneratePoints for samples that cannot fix a rigid
-    transform.
-    """
-    p_cam_m = np.asarray(tip_cam_m, float)
-    p_base_m = tips_base_m(joints_rad, tool_offset_m, arm)
-    cov_cam_m2 = None if tip_cov_cam_mm2 is None else sample_covariances_m2(len(p_cam_m), tip_cov_cam_mm2)
-    if len(p_cam_m) < 3:
-        raise DegeneratePoints(f"a rigid fit needs at least 3 samples, got {len(p_cam_m)}")
-    check_samples_spread(p_base_m, p_cam_m)
-    try:
-        if cov_cam_m2 is None:
-            fit = fit_rigid(p_cam_m, p_base_m, seed)
-        else:
-            fit = fit_rigid_weighted(p_cam_m, p_base_m, cov_cam_m2, seed)
-    except DegeneratePoints as exc:
-        raise DegeneratePoints(
-            f"the samples disagree with each other: after outlier rejection fewer than 3 off one "
-            f"line are left ({exc}); check that each sample's tip_cam_m and joints_rad were recorded "
-            "at the same settled pose, and with the tool_offset_m of the tool the camera sees"
-        ) from exc
-    # The outliers may have been all that lifted the samples off a line: check what the fit kept.
-    try:
-        check_samples_spread(p_base_m[fit.inliers], p_cam_m[fit.inliers])
-    except DegeneratePoints as exc:
-        raise DegeneratePoints(
-            f"{exc} (after {int((~fit.inliers).sum())} of {len(p_cam_m)} samples were rejected as outliers)"
-        ) from exc
-    n_inliers = int(fit.inliers.sum())
-    inlier_cov_m2 = None if cov_cam_m2 is None else cov_cam_m2[fit.inliers]
-    sigma = None
-    if n_inliers >= MIN_BOOTSTRAP_INLIERS:
-        sigma = bootstrap_pose_sigma(
-            p_cam_m[fit.inliers], p_base_m[fit.inliers], fit.T_base_cam, seed=seed, cov_cam_m2=inlier_cov_m2
-        )
-    T = fit.T_base_cam
-    model = None if inlier_cov_m2 is None else covariance_pose_sigma(p_cam_m[fit.inliers], inlier_cov_m2, T)
-    return {
-        "T_base_cam": T.tolist(),
-        "position_m": T[:3, 3].tolist(),
-        "quaternion_wxyz": quaternion_from_R(T[:3, :3]).tolist(),
-        "residual_rms_mm": fit.residual_rms_m * 1e3,
-        "residual_max_mm": float(fit.residuals_m[fit.inliers].max() * 1e3),
-        "residuals_mm": (fit.residuals_m * 1e3).tolist(),
-        "inlier_mask": fit.inliers.tolist(),
-        "n_samples": len(p_cam_m),
-        "n_inliers": n_inliers,
-        "rotation_sigma_deg": sigma.rotation_sigma_deg if sigma else None,
-        "translation_sigma_mm": sigma.translation_sigma_mm if sigma else None,
-        "sigma_method": "bootstrap",
-        "bootstrap_resamples": sigma.resamples if sigma else None,
-        "rotation_sigma_model_deg": model.rotation_sigma_deg if model else None,
-        "translation_sigma_model_mm": model.translation_sigma_mm if model else None,
-    }

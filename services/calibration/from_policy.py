@@ -34,7 +34,7 @@ from typing import Any, Literal
 import numpy as np
 
 from services.calibration.fit import DegeneratePoints, fit_rigid, pose_errors, transform
-from services.learning.evaluation import EvaluatedEpisode, run_episodes
+from services.learning.episodes import EvaluatedEpisode, episode_seeds, run_episodes
 from services.learning.policy import Actor
 from services.robot import kinematics
 from services.robot.sim import MAX_STEPS, ArmSim
@@ -85,7 +85,7 @@ def collect_pairs(
     """
     lo, hi = target_box(spec)
     targets_base_m = np.random.default_rng([seed, 0]).uniform(lo, hi, (n_targets, 3))
-    episodes = run_episodes(policy, spec, targets_base_m, seed, camera=camera)
+    episodes = run_episodes(policy, spec, targets_base_m, episode_seeds(seed, n_targets), camera=camera)
     eye = _camera_rig(spec, camera, seed=[seed, 1])
     p_base_m = np.array([kinematics.fk(e["joints_rad"])[0] for e in episodes])
     seen_base_m = [e["tip_base_m"] if pairing == "tip" else e["target_base_m"] for e in episodes]

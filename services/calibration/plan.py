@@ -35,9 +35,8 @@ from services.calibration.fit import (
     normal_matrix,
     pair_weights,
     pose_sigmas,
-    sample_covariances_m2,
-    tips_base_m,
 )
+from services.calibration.samples import sample_covariances_m2, tips_base_m
 from services.robot import kinematics
 from services.robot.arms import UR10, Arm
 

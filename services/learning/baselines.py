@@ -93,7 +93,7 @@ class SB3Policy:
 
     @classmethod
     def from_saved(cls, saved: dict[str, Any]) -> SB3Policy:
-        """The policy a read policy file holds (``policy.load_policy`` reads the file)."""
+        """The policy a read policy file holds (``learners.load_policy`` reads the file)."""
         algorithm, config = saved["algorithm"], saved["config"]
         cfg = _CONFIGS[algorithm](**config)
         obs_space, act_space = _spaces(**saved["shape"])
@@ -103,6 +103,9 @@ class SB3Policy:
         net.load_state_dict(saved["state_dict"])
         net.set_training_mode(False)
         return cls(net, saved["spec"], algorithm, config)
+
+
+from_saved = SB3Policy.from_saved  # the loader of the learner table (services.learning.learners)
 
 
 def learn(

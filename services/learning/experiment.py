@@ -2,10 +2,10 @@
 
 The grid is algorithms x shaping {static, adaptive, dass} x dimension {1, 2, 3} x seeds. Every run
 is ``train(spec)`` with the same budget (episodes and/or wall time) and no early stop, so mean
-return, variance and accuracy are comparable across cells. Runs go in parallel over at most two
-processes (spawned, one torch thread each). Each finished run is appended to ``results.jsonl`` at
-once, with its full spec, metrics and learning curve; a run whose spec is already there is not run
-again, so an interrupted experiment resumes where it stopped.
+return, variance and accuracy are comparable across cells. Runs go in parallel over at most as
+many processes as the machine has cores (spawned, one torch thread each). Each finished run is
+appended to ``results.jsonl`` at once, with its full spec, metrics and learning curve; a run whose
+spec is already there is not run again, so an interrupted experiment resumes where it stopped.
 
 Outputs under ``--out``::
 
@@ -13,17 +13,23 @@ Outputs under ``--out``::
     runs/<cell>/policy.pt
     tables.md            Tables 2-4 in the paper's shape, from every row of results.jsonl
     figures/*.png        success per 20/50-episode window (Figs. 6-9, 11, 13), return (Figs. 10, 12)
+
+The report is a function of result rows (:func:`result_row`) only: :func:`tables`,
+:func:`tables_markdown` and :func:`render_figure` aggregate this file's rows here and the
+registered models' rows when the grid ran through the queue (``services/experiments.py``,
+``POST /experiments``), so both paths print the same tables for the same runs.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import multiprocessing
 import os
 from collections import defaultdict
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -106,13 +112,26 @@ def run_cell(cell: dict[str, Any], spec_json: dict[str, Any], out: str) -> dict[
     run_dir = Path(out) / "runs" / cell_key(cell)
     run_dir.mkdir(parents=True, exist_ok=True)
     result.policy.save(run_dir / "policy.pt")
-    return {
-        "key": cell_key(cell),
-        **cell,
-        "spec": spec_json,
-        "metrics": result.metrics,
-        "curve": result.curve,
-    }
+    return result_row(cell, spec_json, dict(result.metrics), result.curve)
+
+
+def result_row(
+    cell: dict[str, Any], spec_json: dict[str, Any], metrics: dict[str, Any], curve: dict[str, Any]
+) -> dict[str, Any]:
+    """One run's row, the unit the tables and figures aggregate: a ``results.jsonl`` line here, or
+    a registered model's spec, metrics and curve when the grid ran through the queue."""
+    return {"key": cell_key(cell), **cell, "spec": spec_json, "metrics": metrics, "curve": curve}
+
+
+def grid_json(grid: Grid) -> dict[str, Any]:
+    """The grid as JSON (tuples as lists): what an experiment stores and ``POST /experiments`` takes."""
+    return json.loads(json.dumps(asdict(grid)))
+
+
+def grid_from_json(raw: dict[str, Any]) -> Grid:
+    """The inverse of :func:`grid_json`."""
+    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}
+    return Grid(**fields)
 
 
 def run_grid(grid: Grid, out: Path, workers: int = 2, progress: bool = True) -> list[dict[str, Any]]:
@@ -136,7 +155,7 @@ def run_grid(grid: Grid, out: Path, workers: int = 2, progress: bool = True) -> 
     total = len(grid.cells())
     bar = tqdm(total=total, initial=total - len(todo), unit="run", disable=not progress)
     if todo:
-        workers = max(1, min(workers, os.cpu_count() or 1, 2, len(todo)))
+        workers = max(1, min(workers, os.cpu_count() or 1, len(todo)))
         context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch state
         with (
             ProcessPoolExecutor(workers, mp_context=context) as pool,
@@ -176,14 +195,23 @@ def _present(rows, key: str, order: Iterable) -> list:
     return [v for v in order if v in seen]
 
 
-def _stat(group: list[dict[str, Any]] | None, metric: str, digits: int = 2) -> str:
-    """Mean over seeds, with the standard deviation when there are several."""
+def _stat(group: list[dict[str, Any]] | None, metric: str) -> dict[str, Any] | None:
+    """Mean over seeds and the sample standard deviation (None for one seed); None: no run."""
     if not group:
-        return "-"
+        return None
+    # float(): a metric stored as null (a non-finite number the registry's JSON cannot hold) is NaN.
     values = np.array([row["metrics"][metric] for row in group], float)
-    if len(values) == 1:
-        return f"{values[0]:.{digits}f}"
-    return f"{values.mean():.{digits}f} ± {values.std(ddof=1):.{digits}f}"
+    sd = float(values.std(ddof=1)) if len(values) > 1 else None
+    return {"mean": float(values.mean()), "sd": sd, "n": len(values)}
+
+
+def _shown(stat: dict[str, Any] | None, digits: int) -> str:
+    """A table cell: mean, with ± the standard deviation when there are several seeds."""
+    if stat is None:
+        return "-"
+    if stat["sd"] is None:
+        return f"{stat['mean']:.{digits}f}"
+    return f"{stat['mean']:.{digits}f} ± {stat['sd']:.{digits}f}"
 
 
 def _markdown(header: list[str], body: list[list[str]]) -> str:
@@ -203,9 +231,26 @@ TABLES34 = (
 )
 
 
-def tables_markdown(rows: list[dict[str, Any]]) -> str:
-    """Tables 2-4 in the paper's shape: per dimension, mean training return, its variance and
-    accuracy (success over all training episodes), plus held-out success, mean ± sd over seeds."""
+def _table(
+    title: str, columns: list[tuple[str, int, str, str, str]], dimensions: list[int], groups: dict
+) -> dict[str, Any]:
+    """One table: a row per dimension, a column per (metric, digits, label, algorithm, shaping)."""
+    header = ["target space"] + [label for _, _, label, _, _ in columns]
+    values = [[_stat(groups.get((a, s, d)), m) for m, _, _, a, s in columns] for d in dimensions]
+    body = [
+        [f"{d}-D"] + [_shown(v, k) for v, (_, k, _, _, _) in zip(row, columns, strict=True)]
+        for d, row in zip(dimensions, values, strict=True)
+    ]
+    metrics = [{"metric": m, "algorithm": a, "shaping": s} for m, _, _, a, s in columns]
+    return {"title": title, "header": header, "body": body, "columns": metrics, "values": values}
+
+
+def tables(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Tables 2-4 in the paper's shape from result rows (:func:`result_row`), as data: per
+    dimension, mean training return, its variance and accuracy (success over all training
+    episodes), plus held-out success, mean ± sd over seeds. Each table has its markdown cells
+    (``header``, ``body``) and the numbers behind them (``values``: mean, sd, n per cell, or None).
+    :func:`tables_markdown` renders it; ``GET /experiments/{id}`` answers it as JSON."""
     groups = _groups(rows)
     algorithms = _present(rows, "algorithm", ALGORITHMS)
     shapings = _present(rows, "shaping", SHAPINGS)
@@ -213,34 +258,40 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
     seeds = defaultdict(set)
     for row in rows:
         seeds[row["algorithm"]].add(row["seed"])
-    budgets = {json.dumps(row["spec"]["budget"], sort_keys=True) for row in rows}
+    budgets = sorted({json.dumps(row["spec"]["budget"], sort_keys=True) for row in rows})
+    out = []
+    for a in algorithms:  # Table 2: static ("old") against the shaped settings
+        columns = [(m, k, f"{s} {label}", a, s) for m, label, k in TABLE2 for s in shapings]
+        out.append(_table(f"Table 2 shape: {a}, accuracy by shaping", columns, dimensions, groups))
+    for s in shapings:  # Tables 3 and 4: the algorithms side by side, one shaping
+        columns = [(m, k, f"{label} {a}", a, s) for m, label, k in TABLES34 for a in algorithms]
+        out.append(_table(f"Tables 3-4 shape: {s} shaping, by algorithm", columns, dimensions, groups))
+    return {
+        "runs": len(rows),
+        "seeds": {a: sorted(seeds[a]) for a in algorithms},
+        "budgets": [json.loads(b) for b in budgets],
+        "tables": out,
+    }
+
+
+def tables_markdown(rows: list[dict[str, Any]]) -> str:
+    """:func:`tables` as the markdown of ``tables.md``."""
+    data = tables(rows)
+    budgets = (json.dumps(b, sort_keys=True) for b in data["budgets"])
     parts = [
         "# Results\n",
-        f"{len(rows)} runs. Seeds: "
-        + "; ".join(f"{a}: {sorted(seeds[a])}" for a in algorithms)
+        f"{data['runs']} runs. Seeds: "
+        + "; ".join(f"{a}: {seeds}" for a, seeds in data["seeds"].items())
         + ". Budgets: "
-        + ", ".join(f"`{b}`" for b in sorted(budgets))
+        + ", ".join(f"`{b}`" for b in budgets)
         + ".\n",
         "Accuracy is the paper's: the success rate over all training episodes, from scratch. "
         "Held-out success is the trained policy's, deterministic, on the spec's held-out targets. "
         "Mean ± sample standard deviation over seeds.\n",
     ]
-    for a in algorithms:  # Table 2: static ("old") against the shaped settings
-        parts.append(f"\n## Table 2 shape: {a}, accuracy by shaping\n")
-        header = ["target space"] + [f"{s} {label}" for _, label, _ in TABLE2 for s in shapings]
-        body = [
-            [f"{d}-D"] + [_stat(groups.get((a, s, d)), m, k) for m, _, k in TABLE2 for s in shapings]
-            for d in dimensions
-        ]
-        parts.append(_markdown(header, body))
-    for s in shapings:  # Tables 3 and 4: the algorithms side by side, one shaping
-        parts.append(f"\n## Tables 3-4 shape: {s} shaping, by algorithm\n")
-        header = ["target space"] + [f"{label} {a}" for _, label, _ in TABLES34 for a in algorithms]
-        body = [
-            [f"{d}-D"] + [_stat(groups.get((a, s, d)), m, k) for m, _, k in TABLES34 for a in algorithms]
-            for d in dimensions
-        ]
-        parts.append(_markdown(header, body))
+    for table in data["tables"]:
+        parts.append(f"\n## {table['title']}\n")
+        parts.append(_markdown(table["header"], table["body"]))
     return "".join(parts)
 
 
@@ -251,52 +302,86 @@ def _mean_curve(group: list[dict[str, Any]], key: str) -> tuple[np.ndarray, np.n
     return x, np.mean([row["curve"][key][:n] for row in group], axis=0)
 
 
-def plot_figures(rows: list[dict[str, Any]], directory: Path) -> list[Path]:
+@dataclass(frozen=True)
+class FigureView:
+    """One figure of the report: ``metric`` per window for ``fixed`` = ``value`` (a shaping or an
+    algorithm), one line per value of the other, one panel per dimension."""
+
+    metric: str  # success_rate or mean_return
+    fixed: str  # "shaping" or "algorithm"
+    value: str
+    lines: tuple[str, ...]
+
+    @property
+    def name(self) -> str:
+        """The file's stem, e.g. ``success_shaping_dass``."""
+        return f"{'success' if self.metric == 'success_rate' else 'return'}_{self.fixed}_{self.value}"
+
+    def cell(self, line: str) -> tuple[str, str]:
+        """(algorithm, shaping) of one line."""
+        return (line, self.value) if self.fixed == "shaping" else (self.value, line)
+
+
+def figure_views(rows: list[dict[str, Any]]) -> list[FigureView]:
     """Per shaping, the algorithms side by side; per algorithm, the shapings side by side; for
-    success per window (raw and smoothed) and mean return per window. One panel per dimension."""
-    import matplotlib
+    success per window (raw and smoothed) and for mean return per window."""
+    algorithms = tuple(_present(rows, "algorithm", ALGORITHMS))
+    shapings = tuple(_present(rows, "shaping", SHAPINGS))
+    views = [("shaping", s, algorithms) for s in shapings] + [("algorithm", a, shapings) for a in algorithms]
+    return [
+        FigureView(metric, fixed, value, lines)
+        for fixed, value, lines in views
+        for metric in ("success_rate", "mean_return")
+    ]
 
-    matplotlib.use("Agg")
-    import matplotlib
-    import matplotlib.pyplot as plt
 
-    directory.mkdir(parents=True, exist_ok=True)
+def render_figure(rows: list[dict[str, Any]], view: FigureView) -> bytes:
+    """One figure as PNG bytes. Matplotlib's object API, not pyplot: pyplot's global state is not
+    safe in a server's request threads, and nothing here needs a window."""
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     groups = _groups(rows)
-    algorithms = _present(rows, "algorithm", ALGORITHMS)
-    shapings = _present(rows, "shaping", SHAPINGS)
     dimensions = _present(rows, "dimension", DIMENSIONS)
     # 7 names take tab10's first 7 colours: strict=False on purpose.
     colours = dict(zip(ALGORITHMS + SHAPINGS, matplotlib.color_sequences["tab10"], strict=False))
+    metric = view.metric
+    fig = Figure(figsize=(5 * len(dimensions), 4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(dimensions), squeeze=False)
+    for ax, d in zip(axes[0], dimensions, strict=True):
+        for line in view.lines:
+            group = groups.get((*view.cell(line), d))
+            if not group:
+                continue
+            x, raw = _mean_curve(group, metric)
+            _, smooth = _mean_curve(group, f"{metric}_smoothed")
+            ax.plot(x, raw, color=colours[line], lw=0.7, alpha=0.35)
+            ax.plot(x, smooth, color=colours[line], lw=2, label=f"{line} (n={len(group)})")
+        window = 50 if d == 3 else 20
+        ax.set_title(f"{d}-D target space")
+        ax.set_xlabel("training episode")
+        ylabel = "success rate" if metric == "success_rate" else "mean return"
+        ax.set_ylabel(f"{ylabel} per {window} episodes")
+        if metric == "success_rate":
+            ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    what = "average success" if metric == "success_rate" else "average return"
+    fig.suptitle(f"{what} per window (thin) and smoothed (thick), {view.fixed} {view.value}; mean over seeds")
+    fig.tight_layout()
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=100)
+    return png.getvalue()
+
+
+def plot_figures(rows: list[dict[str, Any]], directory: Path) -> list[Path]:
+    """Every figure of :func:`figure_views` as ``directory/<name>.png``."""
+    directory.mkdir(parents=True, exist_ok=True)
     figures = []
-    views = [("shaping", s, algorithms, lambda line, s=s: (line, s)) for s in shapings]
-    views += [("algorithm", a, shapings, lambda line, a=a: (a, line)) for a in algorithms]
-    for fixed, value, lines, cell_of in views:
-        for metric, ylabel in (("success_rate", "success rate"), ("mean_return", "mean return")):
-            fig, axes = plt.subplots(1, len(dimensions), figsize=(5 * len(dimensions), 4), squeeze=False)
-            for ax, d in zip(axes[0], dimensions, strict=True):
-                for line in lines:
-                    a, s = cell_of(line)
-                    group = groups.get((a, s, d))
-                    if not group:
-                        continue
-                    x, raw = _mean_curve(group, metric)
-                    _, smooth = _mean_curve(group, f"{metric}_smoothed")
-                    ax.plot(x, raw, color=colours[line], lw=0.7, alpha=0.35)
-                    ax.plot(x, smooth, color=colours[line], lw=2, label=f"{line} (n={len(group)})")
-                window = 50 if d == 3 else 20
-                ax.set_title(f"{d}-D target space")
-                ax.set_xlabel("training episode")
-                ax.set_ylabel(f"{ylabel} per {window} episodes")
-                if metric == "success_rate":
-                    ax.set_ylim(-0.02, 1.02)
-                ax.grid(alpha=0.3)
-                ax.legend(loc="best", fontsize=8)
-            what = "average success" if metric == "success_rate" else "average return"
-            fig.suptitle(f"{what} per window (thin) and smoothed (thick), {fixed} {value}; mean over seeds")
-            fig.tight_layout()
-            name = "success" if metric == "success_rate" else "return"
-            path = directory / f"{name}_{fixed}_{value}.png"
-            fig.savefig(path, dpi=100)
-            plt.close(fig)
-            figures.append(path)
+    for view in figure_views(rows):
+        path = directory / f"{view.name}.png"
+        path.write_bytes(render_figure(rows, view))
+        figures.append(path)
     return figures

@@ -12,11 +12,11 @@ UR10; the physics servo episode (``sim=physics``) settles within 0.05 mm of the 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 from gymnasium.utils import seeding
 
+from services.learning.episodes import EvaluatedEpisode, StepCounts, finished
 from services.learning.policy import Actor, act_padded
 from services.robot import kinematics
 from services.spec import JobSpec
@@ -31,12 +31,13 @@ def run_kinematic(
     action_fn: ActionFunction,
     targets_base_m: np.ndarray,
     cameras: Sequence[CameraPose],
-    seed: int | Sequence[int],
-) -> tuple[list[dict[str, Any]], int]:
+    seeds: Sequence[int],
+    counts: StepCounts | None = None,
+) -> list[EvaluatedEpisode]:
     """One deterministic kinematic episode per target (base frame, with its true camera) from the
-    home pose, reset with ``seed``: one for every episode (as ``/predict``'s physics episodes are,
-    so that an answer is the same in any company), or one per episode (the stop rule's screen).
-    Returns each episode's last info (the environment's keys) and the policy calls made."""
+    home pose, episode ``i`` seeded with ``seeds[i]`` as ``HandEyeEnv.reset(seed=...)`` seeds its
+    generator (the seeding rule of services/learning/episodes.py). Returns each episode's record;
+    ``counts`` adds the policy calls and env steps."""
     n = len(targets_base_m)
     targets_base_m = np.asarray(targets_base_m, float).reshape(n, 3)
     R_cam_base = np.stack([c.R_base_cam.T for c in cameras])  # (N, 3, 3): base -> camera
@@ -48,11 +49,11 @@ def run_kinematic(
     ttd_m = np.empty(n)  # every episode takes at least one step, which sets it
     noise_m = spec.camera.noise_mm / 1000.0
     static = spec.shaping.action == "static"
+    if len(seeds) != n:
+        raise ValueError(f"{len(seeds)} seeds for {n} targets: give one seed per episode")
     # Each episode's own generator, seeded as HandEyeEnv.reset(seed=seed) seeds its np_random.
-    seeds = [int(seed)] * n if isinstance(seed, int) else [int(s) for s in seed]
-    rngs = [seeding.np_random(s)[0] for s in seeds] if noise_m > 0 or static else []
+    rngs = [seeding.np_random(int(s))[0] for s in seeds] if noise_m > 0 or static else []
     running = np.arange(n)
-    calls = 0
     while len(running):
         e_cam_m = np.einsum("nij,nj->ni", R_cam_base[running], targets_base_m[running] - tip_base_m[running])
         if noise_m > 0:  # the seen target's noise minus the seen tip's, as HandEyeEnv._observe
@@ -60,7 +61,9 @@ def run_kinematic(
             e_cam_m += draws[:, 0] - draws[:, 1]
         obs, ttd_seen_m = observation_batch(e_cam_m, prev_action[running], action_fn)
         action = clip_action(act_padded(policy, obs))
-        calls += 1
+        if counts is not None:
+            counts.policy_calls += 1
+            counts.env_steps += len(running)
         noise = np.stack([action_fn.exploration_noise(rngs[i]) for i in running]) if static else None
         p_goal_m = action_fn.goal_batch(action, tip_base_m[running], ttd_seen_m, noise)
         # An unreachable goal leaves the arm where it is, as in the environment.
@@ -71,16 +74,20 @@ def run_kinematic(
         steps[running] += 1
         done = (ttd_m[running] <= spec.tolerance_m) | (steps[running] >= spec.max_steps)
         running = running[~done]
-    infos = [
-        {
-            "ttd_m": float(ttd_m[i]),
-            "success": bool(ttd_m[i] <= spec.tolerance_m),
-            "joints_rad": q_rad[i].copy(),
-            "tip_base_m": tip_base_m[i].copy(),
-            "target_base_m": targets_base_m[i].copy(),
-            "steps": int(steps[i]),
-            "unsettled_moves": 0,  # no servo: the arm is at its goal
-        }
+    return [
+        finished(
+            {
+                "ttd_m": ttd_m[i],
+                "success": ttd_m[i] <= spec.tolerance_m,
+                "joints_rad": q_rad[i],
+                "tip_base_m": tip_base_m[i],
+                "target_base_m": targets_base_m[i],
+                "steps": steps[i],
+                "unsettled_moves": 0,  # no servo: the arm is at its goal
+            },
+            ep_return=float("nan"),  # the arrays compute no reward
+            start={},
+            trace=None,
+        )
         for i in range(n)
     ]
-    return infos, calls

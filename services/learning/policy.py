@@ -4,8 +4,8 @@
 Every algorithm saves one file format: a torch file holding a dict ``{"format":
 "handeye-policy/1", "algorithm", "spec", ...}``, the rest being what that algorithm needs to rebuild
 its network (tensors and plain data only). It is read with ``weights_only=True``, so loading a file
-runs no code from it. :func:`load_policy` reads any of them; it imports a learner's module only for
-that learner's file, so serving our PPO never loads Stable-Baselines3.
+runs no code from it. ``services.learning.learners.load_policy`` reads any of them. This module is
+the leaf every learner imports: it imports none of them.
 """
 
 from __future__ import annotations
@@ -135,16 +135,3 @@ def policy_file_problem(data: bytes, registered_spec: dict[str, Any] | None = No
             "model's (another model's weights under this one's row)"
         )
     return None
-
-
-def load_policy(file: PolicyFile) -> Policy:
-    """The policy saved at ``file`` (a path or a binary file object), whatever its algorithm."""
-    saved = read_policy_file(file)
-    # Imported here: each learner's module imports this one, and only an SB3 file needs SB3.
-    if saved["algorithm"] == "ppo":
-        from services.learning import ppo
-
-        return ppo.Policy.from_saved(saved)
-    from services.learning import baselines
-
-    return baselines.SB3Policy.from_saved(saved)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -19,17 +20,18 @@ from torch import nn
 from torch.distributions import Normal
 
 from services.learning.configs import PPOConfig
-from services.learning.evaluation import held_out_targets, run_episodes
+from services.learning.episodes import episode_seeds, run_episodes
+from services.learning.evaluation import held_out_targets
 from services.learning.policy import (
     Episode,
     OnRollout,
+    Policy,
     PolicyFile,
     Rollout,
     episode_record,
     read_policy_file,
     save_policy_file,
 )
-from services.learning.policy import Policy as AnyPolicy  # the interface; Policy here is ours
 from services.spec import JobSpec
 from services.task.env import HandEyeEnv
 
@@ -72,7 +74,7 @@ class ActorCritic(nn.Module):
         return self.critic(obs).squeeze(-1)
 
 
-class Policy:
+class PPOPolicy:
     """A trained actor with the spec it was trained for, a :class:`services.learning.policy.Policy`.
     Inference is deterministic (the mean)."""
 
@@ -91,24 +93,28 @@ class Policy:
         save_policy_file(path, self.algorithm, self.spec, payload)
 
     @classmethod
-    def load(cls, file: PolicyFile) -> Policy:
-        """Our policy saved at ``file`` (``policy.load_policy`` reads any algorithm's)."""
+    def load(cls, file: PolicyFile) -> PPOPolicy:
+        """Our policy saved at ``file`` (``learners.load_policy`` reads any algorithm's)."""
         return cls.from_saved(read_policy_file(file))
 
     @classmethod
-    def from_saved(cls, saved: dict[str, Any]) -> Policy:
+    def from_saved(cls, saved: dict[str, Any]) -> PPOPolicy:
         """The policy a read policy file holds."""
         net = ActorCritic(**saved["shape"])
         net.load_state_dict(saved["state_dict"])
         return cls(net, saved["spec"], saved["algorithm"])
 
 
+from_saved = PPOPolicy.from_saved  # the loader of the learner table (services.learning.learners)
+
+
 def learn(
-    spec: JobSpec, envs: list[HandEyeEnv], on_rollout: OnRollout, init: AnyPolicy | None = None
-) -> Policy:
+    spec: JobSpec, envs: list[HandEyeEnv], on_rollout: OnRollout, init: Policy | None = None
+) -> PPOPolicy:
     """Train ``spec.ppo`` on ``envs`` until ``on_rollout(rollout, live_policy)`` returns False;
     returns the policy, carrying the spec's JSON (the signature of every learner, see
-    ``services.learning.training.LEARNERS``).
+    ``services.learning.learners``). Each round: collect a rollout, update on it, and, every few
+    rounds with "achieved" exploration, probe the deterministic policy to set the next std.
 
     ``init`` warm-starts from a trained policy of ours (its actor and critic; its log-std when
     the config learns it or sets it by achievement): the run is a fine-tuning, so the
@@ -117,14 +123,13 @@ def learn(
     cfg, seed = spec.ppo, spec.seed
     torch.set_num_threads(1)
     torch.manual_seed(seed)
-    n_env = len(envs)
-    horizon = max(1, cfg.rollout_steps // n_env)
-    n_obs = envs[0].observation_space.shape[0]
-    n_act = envs[0].action_space.shape[0]
-    net = ActorCritic(n_obs, n_act, cfg.hidden, cfg.log_std_init)
+    horizon = max(1, cfg.rollout_steps // len(envs))
+    net = ActorCritic(
+        envs[0].observation_space.shape[0], envs[0].action_space.shape[0], cfg.hidden, cfg.log_std_init
+    )
     schedule_steps = 0  # env steps into the schedules
     if init is not None:
-        if not isinstance(init, Policy):
+        if not isinstance(init, PPOPolicy):
             raise TypeError(f"a warm start needs a policy of ours (ppo), not an {init.algorithm!r} one")
         net.load_state_dict(init.net.state_dict())
         schedule_steps = max(cfg.learning_rate_decay_steps, cfg.log_std_decay_steps)
@@ -133,23 +138,9 @@ def learn(
         # from scratch: the ceiling; warm-started: the std the policy ended with, within the bounds
         net.log_std.data.clamp_(cfg.log_std_final, cfg.log_std_init)
     optimiser = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, eps=1e-5)
-    policy = Policy(net, spec.model_dump(mode="json"))
-
-    # The deterministic policy's precision, which "achieved" exploration follows, is probed on
-    # targets of the training seed's own (never the validation or held-out ones).
-    probe_seed = seed + 7_919
-    probe_targets_m = held_out_targets(spec, PROBE_EPISODES, probe_seed)
-    probe_every = max(1, PROBE_EVERY_ENV_STEPS // (horizon * n_env))  # rollouts
-    rollouts = 0
-    obs = np.stack([env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)])
-    ep_return = np.zeros(n_env)
-    ep_length = np.zeros(n_env, dtype=int)
-    b_obs = np.zeros((horizon, n_env, n_obs), np.float32)
-    b_act = np.zeros((horizon, n_env, n_act), np.float32)
-    b_logp = np.zeros((horizon, n_env), np.float32)
-    b_rew = np.zeros((horizon, n_env), np.float32)
-    b_done = np.zeros((horizon, n_env), np.float32)
-    b_val = np.zeros((horizon, n_env), np.float32)
+    policy = PPOPolicy(net, spec.model_dump(mode="json"))
+    collector = RolloutCollector(envs, horizon, seed)
+    probe = StdProbe(spec, envs[0], every_rollouts=max(1, PROBE_EVERY_ENV_STEPS // collector.steps))
 
     # The budget's wall time is a limit, not a checkpoint between rollouts: a rollout still
     # collecting when it runs out is cut there and reported without an update, and train() stops
@@ -163,58 +154,130 @@ def learn(
         if cfg.log_std_final is not None and cfg.exploration == "scheduled":
             frac = min(1.0, (schedule_steps + env_steps) / cfg.log_std_decay_steps)
             net.log_std.data.fill_(cfg.log_std_init + (cfg.log_std_final - cfg.log_std_init) * frac)
+        episodes, steps = collector.collect(net, cfg.gamma, deadline_s)
+        if steps < collector.steps:  # the budget ran out mid-rollout
+            log_std = {"log_std": float(net.log_std.detach().mean())}
+            on_rollout(Rollout(episodes, steps, time.perf_counter() - t0, log_std), policy)
+            return policy
+        stats = _update(net, optimiser, cfg, collector.batch(net, cfg))
+        if cfg.log_std_final is not None and cfg.exploration == "achieved":
+            stats |= probe.after_rollout(policy, net, cfg)
+        env_steps += steps + int(stats.get("probe_env_steps", 0))
+        rollout = Rollout(
+            episodes, steps + int(stats.get("probe_env_steps", 0)), time.perf_counter() - t0, stats
+        )
+        if not on_rollout(rollout, policy):
+            return policy
+
+
+class RolloutCollector:
+    """Steps the environments in lock-step, ``horizon`` steps each per rollout, with the live
+    network's noisy actions, and keeps each environment's running episode across rollouts."""
+
+    def __init__(self, envs: list[HandEyeEnv], horizon: int, seed: int):
+        self.envs, self.horizon = envs, horizon
+        n_env, n_obs, n_act = len(envs), envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
+        self.steps = horizon * n_env  # env steps in a whole rollout
+        self.obs = np.stack([env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)])
+        self.ep_return = np.zeros(n_env)
+        self.ep_length = np.zeros(n_env, dtype=int)
+        self.b_obs = np.zeros((horizon, n_env, n_obs), np.float32)
+        self.b_act = np.zeros((horizon, n_env, n_act), np.float32)
+        self.b_logp = np.zeros((horizon, n_env), np.float32)
+        self.b_rew = np.zeros((horizon, n_env), np.float32)
+        self.b_done = np.zeros((horizon, n_env), np.float32)
+        self.b_val = np.zeros((horizon, n_env), np.float32)
+
+    def collect(self, net: ActorCritic, gamma: float, deadline_s: float) -> tuple[list[Episode], int]:
+        """One rollout into the buffers: the episodes that finished in it, and the env steps taken
+        (fewer than ``self.steps`` if ``deadline_s`` came first)."""
         episodes: list[Episode] = []
-        for t in range(horizon):
+        for t in range(self.horizon):
             if time.perf_counter() >= deadline_s:
-                log_std = {"log_std": float(net.log_std.detach().mean())}
-                on_rollout(Rollout(episodes, t * n_env, time.perf_counter() - t0, log_std), policy)
-                return policy
-            obs_t = torch.as_tensor(obs)
+                return episodes, t * len(self.envs)
+            obs_t = torch.as_tensor(self.obs)
             with torch.no_grad():
                 dist = net.distribution(obs_t)
                 action = dist.sample()
-                b_logp[t] = dist.log_prob(action).sum(-1).numpy()
-                b_val[t] = net.value(obs_t).numpy()
-            b_obs[t], b_act[t] = obs, action.numpy()
+                self.b_logp[t] = dist.log_prob(action).sum(-1).numpy()
+                self.b_val[t] = net.value(obs_t).numpy()
+            self.b_obs[t], self.b_act[t] = self.obs, action.numpy()
             truncated_obs = []
-            for i, env in enumerate(envs):
-                o, r, terminated, truncated, info = env.step(b_act[t, i])
-                ep_return[i] += r
-                ep_length[i] += 1
-                b_rew[t, i] = r
-                b_done[t, i] = terminated or truncated
+            for i, env in enumerate(self.envs):
+                o, r, terminated, truncated, info = env.step(self.b_act[t, i])
+                self.ep_return[i] += r
+                self.ep_length[i] += 1
+                self.b_rew[t, i] = r
+                self.b_done[t, i] = terminated or truncated
                 if terminated or truncated:
                     if truncated:  # a time limit, not a true end: bootstrap from the last state
                         truncated_obs.append((i, o))
-                    episodes.append(episode_record(ep_return[i], ep_length[i], info))
-                    ep_return[i], ep_length[i] = 0.0, 0
+                    episodes.append(episode_record(self.ep_return[i], self.ep_length[i], info))
+                    self.ep_return[i], self.ep_length[i] = 0.0, 0
                     o, _ = env.reset()
-                obs[i] = o
+                self.obs[i] = o
             if truncated_obs:
                 idx, last = zip(*truncated_obs, strict=True)
                 with torch.no_grad():
                     v_last = net.value(torch.as_tensor(np.stack(last))).numpy()
-                bootstrap_truncated(b_rew[t], list(idx), v_last, cfg.gamma)
+                bootstrap_truncated(self.b_rew[t], list(idx), v_last, gamma)
+        return episodes, self.steps
 
+    def batch(self, net: ActorCritic, cfg: PPOConfig) -> Batch:
+        """The collected rollout, flat, with its returns and advantages."""
         with torch.no_grad():
-            v_next = net.value(torch.as_tensor(obs)).numpy()
-        b_ret, b_adv = returns_and_advantages(b_rew, b_done, b_val, v_next, cfg)
-        losses = _update(net, optimiser, cfg, b_obs, b_act, b_logp, b_ret, b_adv)
-        probe_steps = 0
-        rollouts += 1
-        if cfg.log_std_final is not None and cfg.exploration == "achieved" and rollouts % probe_every == 0:
-            probe = run_episodes(policy, spec, probe_targets_m, probe_seed)
-            probe_steps = sum(r["steps"] for r in probe)
-            error_m = float(np.median([r["final_error_m"] for r in probe]))
-            achieved = achieved_log_std(cfg, error_m, envs[0])
-            now = float(net.log_std.detach().mean())
-            losses["log_std"] = max(achieved, now - MAX_LOG_STD_NARROWING)  # the next rollout's
-            losses["probe_median_error_mm"] = error_m * 1000.0
-            net.log_std.data.fill_(losses["log_std"])
-        env_steps += horizon * n_env + probe_steps
-        rollout = Rollout(episodes, horizon * n_env + probe_steps, time.perf_counter() - t0, losses)
-        if not on_rollout(rollout, policy):
-            return policy
+            v_next = net.value(torch.as_tensor(self.obs)).numpy()
+        ret, adv = returns_and_advantages(self.b_rew, self.b_done, self.b_val, v_next, cfg)
+
+        n = self.steps
+        return Batch(
+            obs=torch.as_tensor(self.b_obs.reshape(n, -1)),
+            act=torch.as_tensor(self.b_act.reshape(n, -1)),
+            logp=torch.as_tensor(self.b_logp.reshape(n)),
+            ret=torch.as_tensor(ret.reshape(n)),
+            adv=torch.as_tensor(adv.reshape(n)),
+            val=torch.as_tensor(self.b_val.reshape(n)),
+        )
+
+
+@dataclass(frozen=True)
+class Batch:
+    """One rollout, flattened over time and environments, as the update takes it."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    logp: torch.Tensor  # of the actions when they were taken
+    ret: torch.Tensor
+    adv: torch.Tensor
+    val: torch.Tensor  # the critic's values when the actions were taken
+
+
+class StdProbe:
+    """ "achieved" exploration: every ``every_rollouts`` rollouts, the deterministic policy's median
+    miss on targets of the training seed's own (never the validation or held-out ones) sets the
+    std of the next rollouts."""
+
+    def __init__(self, spec: JobSpec, env: HandEyeEnv, every_rollouts: int):
+        self.spec, self.env, self.every = spec, env, every_rollouts
+        self.seed = spec.seed + 7_919
+        self.targets_m = held_out_targets(spec, PROBE_EPISODES, self.seed)
+        self.rollouts = 0
+
+    def after_rollout(self, policy: PPOPolicy, net: ActorCritic, cfg: PPOConfig) -> dict[str, float]:
+        """Set the log-std if this rollout is a probe's; what it measured (nothing otherwise)."""
+        self.rollouts += 1
+        if self.rollouts % self.every:
+            return {}
+        probe = run_episodes(policy, self.spec, self.targets_m, episode_seeds(self.seed, PROBE_EPISODES))
+        error_m = float(np.median([r["final_error_m"] for r in probe]))
+        achieved = achieved_log_std(cfg, error_m, self.env)
+        log_std = max(achieved, float(net.log_std.detach().mean()) - MAX_LOG_STD_NARROWING)
+        net.log_std.data.fill_(log_std)  # the next rollout's
+        return {
+            "log_std": log_std,
+            "probe_median_error_mm": error_m * 1000.0,
+            "probe_env_steps": float(sum(r["steps"] for r in probe)),
+        }
 
 
 def achieved_log_std(cfg: PPOConfig, error_m: float, env: HandEyeEnv) -> float:
@@ -246,24 +309,18 @@ def bootstrap_truncated(rew_t: np.ndarray, envs: list[int], v_last: np.ndarray, 
 
 
 def returns_and_advantages(rew, done, val, v_next, cfg: PPOConfig):
+    """Generalised advantage estimation; "mc" is its lambda = 1 case, which telescopes to eq. (8)'s
+    discounted return (bootstrapped at the rollout's end) minus the critic's value, eq. (11)."""
+    lam = 1.0 if cfg.advantage == "mc" else cfg.gae_lambda
     horizon = rew.shape[0]
-    ret = np.zeros_like(rew)
     adv = np.zeros_like(rew)
-    if cfg.advantage == "mc":  # eq. (8) and (11): discounted return, minus the critic's value
-        g = v_next
-        for t in reversed(range(horizon)):
-            g = rew[t] + cfg.gamma * g * (1.0 - done[t])
-            ret[t] = g
-        adv = ret - val
-    else:  # generalised advantage estimation
-        last = np.zeros_like(v_next)
-        for t in reversed(range(horizon)):
-            nv = v_next if t == horizon - 1 else val[t + 1]
-            delta = rew[t] + cfg.gamma * nv * (1.0 - done[t]) - val[t]
-            last = delta + cfg.gamma * cfg.gae_lambda * (1.0 - done[t]) * last
-            adv[t] = last
-        ret = adv + val
-    return ret, adv
+    last = np.zeros_like(v_next)
+    for t in reversed(range(horizon)):
+        nv = v_next if t == horizon - 1 else val[t + 1]
+        delta = rew[t] + cfg.gamma * nv * (1.0 - done[t]) - val[t]
+        last = delta + cfg.gamma * lam * (1.0 - done[t]) * last
+        adv[t] = last
+    return adv + val, adv
 
 
 def clipped_surrogate_loss(ratio: torch.Tensor, adv: torch.Tensor, clip_ratio: float) -> torch.Tensor:
@@ -273,25 +330,26 @@ def clipped_surrogate_loss(ratio: torch.Tensor, adv: torch.Tensor, clip_ratio: f
     return -surrogate.mean()
 
 
-def _update(net, optimiser, cfg: PPOConfig, b_obs, b_act, b_logp, b_ret, b_adv) -> dict[str, float]:
-    obs = torch.as_tensor(b_obs.reshape(-1, b_obs.shape[-1]))
-    act = torch.as_tensor(b_act.reshape(-1, b_act.shape[-1]))
-    logp_old = torch.as_tensor(b_logp.reshape(-1))
-    ret = torch.as_tensor(b_ret.reshape(-1))
-    adv = torch.as_tensor(b_adv.reshape(-1))
-    n = obs.shape[0]
+def _update(
+    net: ActorCritic, optimiser: torch.optim.Optimizer, cfg: PPOConfig, batch: Batch
+) -> dict[str, float]:
+    """``cfg.epochs`` passes of minibatch steps on the clipped surrogate, the value loss and the
+    entropy bonus; the mean losses, and what CleanRL reports to judge an update: the approximate
+    KL, the fraction of ratios the clip bound, and how much of the returns' variance the critic
+    explained before the update."""
+    n = batch.obs.shape[0]
     mb = min(cfg.minibatch_size, n)
-    stats = {"policy_loss": 0.0, "value_loss": 0.0, "approx_kl": 0.0}
+    stats = {"policy_loss": 0.0, "value_loss": 0.0, "approx_kl": 0.0, "clip_fraction": 0.0}
     count = 0
     for _ in range(cfg.epochs):
         for idx in torch.randperm(n).split(mb):
-            dist = net.distribution(obs[idx])
-            logp = dist.log_prob(act[idx]).sum(-1)
-            ratio = (logp - logp_old[idx]).exp()
-            a = adv[idx]
+            dist = net.distribution(batch.obs[idx])
+            logp = dist.log_prob(batch.act[idx]).sum(-1)
+            ratio = (logp - batch.logp[idx]).exp()
+            a = batch.adv[idx]
             a = (a - a.mean()) / (a.std() + 1e-8) if len(idx) > 1 else a
             policy_loss = clipped_surrogate_loss(ratio, a, cfg.clip_ratio)
-            value_loss = 0.5 * (net.value(obs[idx]) - ret[idx]).pow(2).mean()
+            value_loss = 0.5 * (net.value(batch.obs[idx]) - batch.ret[idx]).pow(2).mean()
             entropy = dist.entropy().sum(-1).mean()
             loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy
             optimiser.zero_grad()
@@ -299,8 +357,14 @@ def _update(net, optimiser, cfg: PPOConfig, b_obs, b_act, b_logp, b_ret, b_adv) 
             nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
             optimiser.step()
             with torch.no_grad():
-                stats["approx_kl"] += float(((ratio - 1) - (logp - logp_old[idx])).mean())
+                stats["approx_kl"] += float(((ratio - 1) - (logp - batch.logp[idx])).mean())
+                stats["clip_fraction"] += float(((ratio - 1.0).abs() > cfg.clip_ratio).float().mean())
             stats["policy_loss"] += policy_loss.item()
             stats["value_loss"] += value_loss.item()
             count += 1
-    return {k: v / count for k, v in stats.items()} | {"log_std": float(net.log_std.detach().mean())}
+    var_ret = float(batch.ret.var())
+    explained = 1.0 - float((batch.ret - batch.val).var()) / var_ret if var_ret > 0 else float("nan")
+    return {k: v / count for k, v in stats.items()} | {
+        "explained_variance": explained,
+        "log_std": float(net.log_std.detach().mean()),
+    }

@@ -18,25 +18,22 @@ is cheap enough to run every other rollout, where a physics check costs about a 
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from services.learning import baselines, ppo
 from services.learning.configs import PPOConfig, SB3Config
-from services.learning.evaluation import (
-    evaluate,
-    held_out_targets,
-    random_placements,
-    run_episodes,
-    summarise,
-)
+from services.learning.episodes import episode_seeds, run_episodes
+from services.learning.evaluation import evaluate, held_out_targets, random_placements, summarise
 from services.learning.kinematic_episodes import run_kinematic
-from services.learning.policy import Actor, Episode, OnRollout, Policy, Rollout, episode_record
+from services.learning.learners import learner
+from services.learning.policy import Actor, Episode, OnRollout, Policy, Rollout
+from services.learning.records import Progress, TrainMetrics
 from services.learning.warm_start import WarmStartMismatch, warm_start_problem
 from services.spec import JobSpec
 from services.task.camera import CameraPose
@@ -50,30 +47,7 @@ SCREEN_EVERY_ENV_STEPS = 1024
 VALIDATION_EPISODES = 300  # 0.99 on 300 passes a true 0.99 policy 65 % of the time, 0.98 15 %, 0.97 2 %
 ROLLING_EPISODES = 500  # rolling training success (progress only) is over this many latest episodes
 
-ProgressFn = Callable[[dict[str, Any]], None]
-
-
-class Learner(Protocol):
-    """Trains the spec's algorithm on ``envs`` until ``on_rollout(rollout, live_policy)`` returns
-    False, warm-started from ``init`` where the learner can; returns the policy."""
-
-    def __call__(
-        self,
-        spec: JobSpec,
-        envs: list[HandEyeEnv],
-        on_rollout: OnRollout,
-        init: Policy | None = None,
-    ) -> Policy: ...
-
-
-# One learner per algorithm of services.spec.ALGORITHMS (a test holds the two together): adding an
-# algorithm is its own module, its config in services.learning.configs, and a row here.
-LEARNERS: dict[str, Learner] = {
-    "ppo": ppo.learn,
-    "sac": baselines.learn,
-    "ddpg": baselines.learn,
-    "sb3-ppo": baselines.learn,
-}
+ProgressFn = Callable[[Progress], None]
 
 
 def success_window(dimension: int) -> int:
@@ -83,7 +57,7 @@ def success_window(dimension: int) -> int:
 @dataclass
 class TrainResult:
     policy: Policy
-    metrics: dict[str, Any]
+    metrics: TrainMetrics
     curve: dict[str, list[float]]
 
 
@@ -176,8 +150,8 @@ def train(
     held_out = evaluate(policy, spec)
     window = success_window(spec.dimension)
     returns = np.array([e["return"] for e in episodes])
-    metrics = {
-        **held_out,
+    metrics: TrainMetrics = {
+        **held_out,  # type: ignore[typeddict-item]  # summarise's keys, declared in TrainMetrics
         "episodes_evaluated": held_out["episodes"],
         "train_seconds": train_seconds,
         "eval_seconds": time.perf_counter() - t_eval,
@@ -212,7 +186,7 @@ def algorithm_config(spec: JobSpec) -> PPOConfig | SB3Config:
 def learn(spec: JobSpec, on_rollout: OnRollout, init: Policy | None = None) -> Policy:
     """Train the spec's algorithm on fresh environments until ``on_rollout`` returns False."""
     envs = [HandEyeEnv(spec) for _ in range(algorithm_config(spec).n_envs)]
-    return LEARNERS[spec.algorithm](spec, envs, on_rollout, init)
+    return learner(spec.algorithm).learn(spec, envs, on_rollout, init)
 
 
 @dataclass(frozen=True)
@@ -238,20 +212,20 @@ class ValidationSet:
         )
         return cls(spec, seed, held_out_targets(spec, VALIDATION_EPISODES, seed), cameras)
 
+    @property
+    def seeds(self) -> range:
+        return episode_seeds(self.seed, len(self.cameras))
+
     def screen(self, policy: Actor) -> tuple[dict[str, Any], int]:
-        """All targets at once in the kinematic model, each episode its own noise (camera noise,
-        static shaping), as the confirmation's environments draw it."""
-        seeds = range(self.seed, self.seed + len(self.cameras))
-        infos, _ = run_kinematic(
-            policy, self.spec, action_function(self.spec), self.targets_base_m, self.cameras, seeds
-        )
-        # array episodes keep no return: the summary has none
-        summary = summarise([episode_record(0.0, i["steps"], i) for i in infos])
-        return summary | {"sim": "kinematic"}, sum(i["steps"] for i in infos)
+        """All targets at once in the kinematic model, each episode with the seed, and so the
+        camera noise and static exploration, its confirmation episode has."""
+        action_fn = action_function(self.spec)
+        episodes = run_kinematic(policy, self.spec, action_fn, self.targets_base_m, self.cameras, self.seeds)
+        return summarise(episodes) | {"sim": "kinematic"}, sum(e["steps"] for e in episodes)
 
     def confirm(self, policy: Actor) -> tuple[dict[str, Any], int]:
-        """The same targets and cameras in the job's own simulator: what the stop rule judges."""
-        episodes = run_episodes(policy, self.spec, self.targets_base_m, self.seed, self.cameras)
+        """The same episodes in the job's own simulator: what the stop rule judges."""
+        episodes = run_episodes(policy, self.spec, self.targets_base_m, self.seeds, self.cameras)
         return summarise(episodes) | {"sim": self.spec.sim}, sum(e["steps"] for e in episodes)
 
 
@@ -267,22 +241,29 @@ def meets_stop_rule(summary: dict[str, Any], budget) -> bool:
     return limit_mm is None or summary["median_error_mm"] <= limit_mm
 
 
-def _progress(episodes, rolling, state, elapsed, budget, rollout) -> dict[str, Any]:
+def _progress(episodes, rolling, state, elapsed, budget, rollout) -> Progress:
     n = len(episodes)
     rate = n / elapsed if elapsed > 0 else 0.0
     eta = budget.max_seconds - elapsed
     if rate > 0:
         eta = min(eta, (budget.max_episodes - n) / rate)
-    return {
-        "episodes": n,
-        "env_steps": state["env_steps"],
-        "rolling_success": _success_rate(rolling),
-        # the latest stop-rule check of the deterministic policy (None before the first)
-        "validation_success": (state["validation"] or {}).get("success_rate"),
-        "validation_median_error_mm": (state["validation"] or {}).get("median_error_mm"),
-        "validation_sim": (state["validation"] or {}).get("sim"),
-        "mean_return": float(np.mean([e["return"] for e in rolling])) if rolling else 0.0,
-        "elapsed_s": elapsed,
-        "eta_s": max(0.0, eta),
-        "log_std": rollout.losses.get("log_std"),  # ours only: the peers have no such number
-    }
+    check = state["validation"] or {}  # the latest stop-rule check (none before the first)
+    return Progress(
+        episodes=n,
+        env_steps=state["env_steps"],
+        rolling_success=_success_rate(rolling),
+        validation_success=check.get("success_rate"),
+        validation_median_error_mm=check.get("median_error_mm"),
+        validation_sim=check.get("sim"),
+        mean_return=float(np.mean([e["return"] for e in rolling])) if rolling else 0.0,
+        elapsed_s=elapsed,
+        eta_s=max(0.0, eta),
+        # ours only: the peers report no such numbers
+        log_std=rollout.losses.get("log_std"),
+        clip_fraction=rollout.losses.get("clip_fraction"),
+        explained_variance=_finite_or_none(rollout.losses.get("explained_variance")),
+    )
+
+
+def _finite_or_none(x: float | None) -> float | None:
+    return x if x is not None and math.isfinite(x) else None

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session, undefer
 from services.registry.tables import Calibration
 
 # The fit record's keys that follow from the stored samples and fit: derived when a record is read
-# (api.schemas.CalibrationRecordOut.from_row), not stored.
+# (api.schemas.calibrations.CalibrationRecordOut.from_row), not stored.
 _DERIVED = ("rotation_sigma_model_deg", "translation_sigma_model_mm")
 
 
@@ -25,7 +25,7 @@ def create_calibration(
     model_id: str | None,
     kinematics: dict[str, Any] | None = None,
 ) -> Calibration:
-    """A new row from :func:`services.calibration.fit.fit_samples`'s record (with its arm allowance,
+    """A new row from :func:`services.calibration.samples.fit_samples`'s record (with its arm allowance,
     services/calibration/arm_allowance.py) and the samples it fitted (but the record's covariance
     sigmas, which follow from them); ``kinematics`` the arm's own the fit used (None: nominal DH)."""
     columns = {k: v for k, v in fit.items() if k not in _DERIVED}

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, cast
 
-from sqlalchemy import delete, func, select, text, update
+from sqlalchemy import and_, delete, func, or_, select, text, update
 from sqlalchemy.engine import CursorResult, Result
 from sqlalchemy.orm import Session
 
@@ -164,18 +164,33 @@ class Registration:
     calibration: dict[str, Any] | None = None
 
 
-def succeed(session: Session, job_id: str, attempt: int, reg: Registration) -> str | None:
+def succeed(
+    session: Session, job_id: str, attempt: int, reg: Registration, worker: str | None = None
+) -> str | None:
     """Register the model and artifacts and mark the job succeeded, in the caller's transaction;
-    returns the model id, or None (nothing written) if the job stopped being this attempt's."""
-    if not _transition(
-        session,
-        job_id,
-        attempt,
-        JobStatus.running,
-        status=JobStatus.succeeded,
-        finished_at=utcnow(),
-        progress=reg.progress,
-    ):
+    returns the model id, or None (nothing written) if the job is no longer this attempt's to end.
+
+    It is, while the attempt runs; and also when the reaper took it meanwhile for a dead worker's
+    (a database outage silenced the heartbeat, and the model was finished): failed or queued again
+    at this attempt, or running a later one (whose worker stops at its next heartbeat). A trained
+    model is never thrown away for a misdiagnosis. A cancelled job, or one another attempt ended,
+    is left as it is."""
+    ours = or_(
+        and_(Job.attempt == attempt, Job.status.in_([JobStatus.running, JobStatus.failed, JobStatus.queued])),
+        and_(Job.attempt > attempt, Job.status == JobStatus.running),
+    )
+    done = {"status": JobStatus.succeeded, "finished_at": utcnow(), "progress": reg.progress, "error": None}
+    if worker is not None:
+        done["worker"] = worker
+    result = _rows(
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id, ours)
+            .values(attempt=attempt, **done)
+            .execution_options(synchronize_session=False)
+        )
+    )
+    if result.rowcount != 1:
         return None
     model = Model(
         job_id=job_id,

@@ -1,5 +1,5 @@
-"""The registry's tables: jobs, the models they produce, each job's artifacts (MCAP, PNG), and the
-calibrations clients fitted from samples of their own robots.
+"""The registry's tables: jobs, the models they produce, each job's artifacts (MCAP, PNG), the
+calibrations clients fitted from samples of their own robots, and experiments (grids of jobs).
 
 The schema is created only by the Alembic migrations in ``migrations/``; these mappings must match
 them (a test compares the two). Large payloads (weights, recordings) live in the database as blobs,
@@ -180,3 +180,34 @@ class Calibration(Base):
     kinematic_translation_sigma_mm: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     samples: Mapped[list[dict[str, Any]]] = mapped_column(JSON, deferred=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+class Experiment(Base):
+    """A grid of training runs submitted as ordinary jobs (``POST /experiments``): the grid as
+    it was resolved (``services.learning.experiment.grid_json``), its cells' jobs in
+    :class:`ExperimentJob`. Its progress and results are read from those jobs and their models."""
+
+    __tablename__ = "experiments"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    grid: Mapped[dict[str, Any]]
+    grid_sha256: Mapped[str] = mapped_column(String(64))
+    idempotency_key: Mapped[str | None] = mapped_column(String(255), unique=True)
+    cells: Mapped[int] = mapped_column(Integer)  # the grid's size, known before its jobs are admitted
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+    jobs: Mapped[list[ExperimentJob]] = relationship(
+        order_by="ExperimentJob.position", cascade="all, delete-orphan", lazy="selectin"
+    )
+
+
+class ExperimentJob(Base):
+    """One cell of an experiment and the job that runs it: a link table, so the jobs table stays
+    what POST /jobs makes (a cell's job is an ordinary job)."""
+
+    __tablename__ = "experiment_jobs"
+
+    experiment_id: Mapped[str] = mapped_column(ForeignKey("experiments.id"), primary_key=True)
+    position: Mapped[int] = mapped_column(Integer, primary_key=True)  # the cell's place in Grid.cells()
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    cell: Mapped[dict[str, Any]]  # algorithm, shaping, dimension, seed

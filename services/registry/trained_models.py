@@ -6,7 +6,6 @@ from __future__ import annotations
 import hashlib
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -15,6 +14,7 @@ from pydantic import ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, undefer
 
+from services.lru import LRU
 from services.registry.tables import Artifact, Model
 from services.spec import JobSpec
 
@@ -55,18 +55,18 @@ class ModelRows:
     share between request threads."""
 
     def __init__(self, fresh_s: float, capacity: int = 1024) -> None:
-        self.fresh_s, self._capacity = fresh_s, capacity
-        self._rows: OrderedDict[str, _Row] = OrderedDict()
+        self.fresh_s = fresh_s
+        self._rows: LRU[str, _Row] = LRU(capacity)
         self._lock = threading.Lock()
 
     def fresh(self, model_id: str) -> Model | None:
         """The row if it was read less than ``fresh_s`` ago (or is being read again), else None
         (no SQL)."""
         with self._lock:
-            hit = self._rows.get(model_id)
+            hit = self._rows.peek(model_id)
             if hit is None or not self._current(hit):
                 return None
-            self._rows.move_to_end(model_id)
+            self._rows.get(model_id)  # now the most recently used
             return hit.model
 
     def _current(self, hit: _Row) -> bool:
@@ -78,7 +78,6 @@ class ModelRows:
         with self._lock:
             hit = self._rows.get(model_id)
             if hit is not None:
-                self._rows.move_to_end(model_id)
                 if self._current(hit):
                     return hit.model
                 hit.rereading = True
@@ -91,13 +90,10 @@ class ModelRows:
             raise
         with self._lock:
             if row is None:
-                self._rows.pop(model_id, None)
+                self._rows.pop(model_id)
                 return None
             session.expunge(row)
-            self._rows[model_id] = _Row(time.monotonic(), row)
-            self._rows.move_to_end(model_id)
-            while len(self._rows) > self._capacity:
-                self._rows.popitem(last=False)
+            self._rows.put(model_id, _Row(time.monotonic(), row))
         return row
 
 
@@ -172,20 +168,12 @@ class WeightsGuard:
     def __init__(self, recheck_s: float, check_file: PolicyFileCheck, capacity: int = 4096) -> None:
         self.recheck_s = recheck_s
         self._check_file = check_file
-        self._capacity = capacity
-        self._known: OrderedDict[tuple[str, str], _Known] = OrderedDict()
+        self._known: LRU[tuple[str, str], _Known] = LRU(capacity)
         self._lock = threading.Lock()
 
     def _entry(self, key: tuple[str, str]) -> _Known:
         """The entry of ``key``, made if needed and marked most recently used (hold the lock)."""
-        entry = self._known.get(key)
-        if entry is None:
-            entry = self._known[key] = _Known()
-            while len(self._known) > self._capacity:
-                self._known.popitem(last=False)
-        else:
-            self._known.move_to_end(key)
-        return entry
+        return self._known.setdefault(key, _Known)
 
     def verified(self, session: Session, model: Model) -> bytes | None:
         """Raise :class:`WeightsCorrupt` (or :class:`WeightsNotAPolicy`) if the model's stored
@@ -211,10 +199,10 @@ class WeightsGuard:
         nothing and return None."""
         key = (model.id, model.weights_sha256)
         with self._lock:
-            entry = self._known.get(key)
+            entry = self._known.peek(key)
             if entry is None or entry.problem is not None or not self._vouched(entry):
                 return False
-            self._known.move_to_end(key)
+            self._known.get(key)  # now the most recently used
             return True
 
     def _vouched(self, entry: _Known) -> bool:

@@ -53,13 +53,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TypedDict
 
 import numpy as np
 from scipy.stats import norm
 
 from services.robot import kinematics
 from services.robot.arms import Arm
-from services.serving.predict import LoadedModel
+from services.serving.loaded_model import LoadedModel
 from services.task.env import clip_action, observation
 
 # One check of a tip truly at the tolerance says done with probability 1 - DONE_CONFIDENCE at most.
@@ -168,7 +169,35 @@ def farthest_seen_distance_mm(e_mm: np.ndarray, S_mm2: np.ndarray, z: float = _D
     return out if e.ndim > 1 else out[0]
 
 
-def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
+class Seen(TypedDict):
+    """What a step saw and judged ``done`` by: the seen distance, the noise, the arm."""
+
+    seen_distance_m: float
+    tolerance_m: float
+    done_threshold_m: float
+    noise_along_error_mm: float
+    done_margin_mm: float
+    camera_noise_mm: float | None  # None: each point's covariance was sent instead
+    training_noise_mm: float
+    noise_warning: str | None
+    tip_base_m: list[float]
+    tool_offset_m: list[float]
+    robot: str
+    kinematics: str
+
+
+class Move(Seen):
+    """One closed-loop step's answer (``/act``'s body, ``ActOut``, less the model id): the joint
+    goals and whether the tip is done, with what the step saw."""
+
+    done: bool
+    joint_goals_rad: list[float]
+    tip_goal_base_m: list[float]
+    action: list[float]
+    step_m: float
+
+
+def next_move(loaded: LoadedModel, seen: Measurement) -> Move:
     """The policy's next move for what the cell measured; raises StepRefused (a field of the
     measurement is outside what the policy was trained on, or the move is not reachable) or
     ModelCannotStep."""
@@ -192,7 +221,7 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
 
     obs, seen_distance_m = observation(e_cam_m, prev_action, loaded.action_fn)
     threshold_m, sigma_along_mm, margin_mm = noise.done_threshold(spec.tolerance_m, e_cam_m)
-    move = {
+    seen_part: Seen = {
         "seen_distance_m": seen_distance_m,
         "tolerance_m": spec.tolerance_m,
         "done_threshold_m": threshold_m,
@@ -208,13 +237,14 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
         "kinematics": arm.calibration.source if arm.calibration is not None else "nominal DH",
     }
     if seen_distance_m <= threshold_m:  # stop: hold still where the tip is
-        return move | {
-            "done": True,
-            "joint_goals_rad": joints_rad.tolist(),
-            "tip_goal_base_m": tip_base_m.tolist(),
-            "action": [0.0] * n_act,
-            "step_m": 0.0,
-        }
+        return Move(
+            done=True,
+            joint_goals_rad=joints_rad.tolist(),
+            tip_goal_base_m=tip_base_m.tolist(),
+            action=[0.0] * n_act,
+            step_m=0.0,
+            **seen_part,
+        )
     action = clip_action(loaded.policy.act(obs[None])[0])
     tip_goal_base_m = loaded.action_fn.goal(action, tip_base_m, seen_distance_m, rng=None)
     field = "tool_offset_m" if seen.tool_offset_m is not None else "joints_rad"
@@ -232,13 +262,14 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> dict:
             f"{MAX_JOINT_STEP_RAD} rad a policy step ever needs (an IK branch change or a wrist "
             "flip): start the episode at the model's home_joints_rad",
         )
-    return move | {
-        "done": False,
-        "joint_goals_rad": q_goal_rad.tolist(),
-        "tip_goal_base_m": tip_goal_base_m.tolist(),
-        "action": action.tolist(),
-        "step_m": float(np.linalg.norm(tip_goal_base_m - tip_base_m)),
-    }
+    return Move(
+        done=False,
+        joint_goals_rad=q_goal_rad.tolist(),
+        tip_goal_base_m=tip_goal_base_m.tolist(),
+        action=action.tolist(),
+        step_m=float(np.linalg.norm(tip_goal_base_m - tip_base_m)),
+        **seen_part,
+    )
 
 
 @dataclass(frozen=True)

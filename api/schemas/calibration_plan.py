@@ -7,13 +7,13 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator, model_validator
 
-from api.schemas import (
+from api.schemas.calibrations import (
     KINEMATICS_FIELD_DESCRIPTION,
     ROBOT_FIELD_DESCRIPTION,
     CalibrationSample,
-    Vec3,
     check_covariances_all_or_none,
 )
+from api.schemas.common import Vec3
 from services.calibration.plan import PlanStep
 from services.robot import kinematics
 from services.spec import ArmKinematics, Box, Robot
