@@ -26,6 +26,7 @@ import io
 import json
 import multiprocessing
 import os
+import textwrap
 from collections import defaultdict
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -358,7 +359,8 @@ def render_figure(rows: list[dict[str, Any]], view: FigureView) -> bytes:
             x, raw = _mean_curve(group, metric)
             _, smooth = _mean_curve(group, f"{metric}_smoothed")
             ax.plot(x, raw, color=colours[line], lw=0.7, alpha=0.35)
-            ax.plot(x, smooth, color=colours[line], lw=2, label=f"{line} (n={len(group)})")
+            marker = "o" if len(x) == 1 else None  # one window is a point, which a line cannot show
+            ax.plot(x, smooth, color=colours[line], lw=2, marker=marker, label=f"{line} (n={len(group)})")
         window = 50 if d == 3 else 20
         ax.set_title(f"{d}-D target space")
         ax.set_xlabel("training episode")
@@ -369,7 +371,9 @@ def render_figure(rows: list[dict[str, Any]], view: FigureView) -> bytes:
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
     what = "average success" if metric == "success_rate" else "average return"
-    fig.suptitle(f"{what} per window (thin) and smoothed (thick), {view.fixed} {view.value}; mean over seeds")
+    title = f"{what} per window (thin) and smoothed (thick), {view.fixed} {view.value}; mean over seeds"
+    # wrapped to the figure's width: one panel (a 1-D-only grid) is 5 inches, too narrow for one line
+    fig.suptitle("\n".join(textwrap.wrap(title, width=45 * len(dimensions))))
     fig.tight_layout()
     png = io.BytesIO()
     fig.savefig(png, format="png", dpi=100)
