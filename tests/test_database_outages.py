@@ -135,3 +135,6 @@ def test_a_longer_outage_keeps_the_model_on_disk_until_the_database_takes_it(
         job = s.get(Job, job_id)
         assert job.status == JobStatus.succeeded and job.model is not None
         assert job.model.weights == kept_model(job_id).registration.weights
+    (settings.data_dir / "pending" / "foreign.zip").write_bytes(b"not a zip")  # set aside, not fatal
+    assert register_pending(sessions, settings.data_dir) == 0
+    assert not waiting(settings.data_dir) and (settings.data_dir / "pending" / "foreign.unreadable").exists()

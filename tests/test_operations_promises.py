@@ -304,7 +304,7 @@ def test_sigterm_lets_the_running_job_finish_and_a_second_sigterm_stops_it(servi
     """docs/operations.md: a worker stopped with SIGTERM mid-job finishes that job first (RQ's warm
     shutdown) and takes no other; a second SIGTERM ends it at once, and its job fails saying the
     worker was shut down. The warm one then exits within seconds (RQ's command listener, which
-    SIGTERM joins, once slept 60 s between wake-ups: worker/__main__.py wakes it every second)."""
+    SIGTERM joins, once slept 60 s between wake-ups: worker/rq_worker.py wakes it every second)."""
     base = service.base_url
     workers = live(service, 2)
     try:

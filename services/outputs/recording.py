@@ -385,7 +385,7 @@ class McapLog:
 def write_recording(
     episodes: Sequence[Mapping[str, Any]], camera: CameraPose, metadata: dict[str, str], arm: Arm = UR10
 ) -> bytes:
-    """MCAP bytes for episodes from :func:`services.learning.evaluation.run_episodes` with a ``trace``
+    """MCAP bytes for episodes from :func:`services.learning.episodes.run_episodes` with a ``trace``
     on ``arm`` (its flange pose from the joints)."""
     buffer = io.BytesIO()
     log = McapLog(buffer, TOPICS, metadata)

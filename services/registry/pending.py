@@ -80,10 +80,18 @@ def waiting(data_dir: Path) -> list[Path]:
 def register_pending(sessions: sessionmaker[Session], data_dir: Path) -> int:
     """Register every kept model the database takes now; returns how many were registered. A file
     is removed once its model is registered, or once its job can never take it (cancelled, or
-    ended by another attempt); it stays while the database is still out."""
+    ended by another attempt); it stays while the database is still out, and one that cannot be
+    read is renamed ``.unreadable`` and logged."""
     registered = 0
     for path in waiting(data_dir):
-        pending = read(path)
+        try:
+            pending = read(path)
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            # Not one this code wrote (or damaged): set aside for a person, never retried forever
+            # nor allowed to stop the worker that finds it.
+            path.rename(path.with_suffix(".unreadable"))
+            log.error("kept model %s unreadable (%s); renamed .unreadable", path.name, type(exc).__name__)
+            continue
         try:
             with sessions() as session:
                 model_id = succeed(

@@ -227,7 +227,7 @@ class Batcher:
     def submit(
         self, targets_base_m: np.ndarray, camera: CameraPose, sim: str = "kinematic"
     ) -> Future[list[EvaluatedEpisode]]:
-        """The last info of each target's episode (base frame, ``camera`` the true one, ``sim`` one
+        """The record of each target's episode (base frame, ``camera`` the true one, ``sim`` one
         of SIMS), to come from the next round: a thread waits for it (``.result()``), an async
         caller awaits it (``asyncio.wrap_future``) and holds no thread while the round runs."""
         if sim not in SIMS:
