@@ -100,6 +100,15 @@ def all_logs(service: Service) -> str:
     return "".join(p.read_text(errors="replace") for p in sorted(Path(service.log_dir).glob("*.log")))
 
 
+def wait_started(service: Service, job_id: str) -> None:
+    """Until a worker has claimed and read the job (its "job started" log line): training begins."""
+    started = f'"job started", "job_id": "{job_id}"'
+    deadline = time.monotonic() + 60
+    while started not in all_logs(service):
+        assert time.monotonic() < deadline, get_job(service.base_url, job_id)
+        time.sleep(0.05)
+
+
 def kill_all(workers: list[subprocess.Popen]) -> None:
     for worker in workers:
         if worker.poll() is None:
@@ -183,11 +192,7 @@ def test_database_outage_mid_job_is_503_and_the_job_trains_through(service, pg_d
     # The outage begins as soon as the worker has claimed and read the job ("job started") and
     # starts training, so it falls inside the budget however slowly this machine runs (the budget
     # is wall time from the start of training).
-    started = f'"job started", "job_id": "{job_id}"'
-    deadline = time.monotonic() + 60
-    while started not in all_logs(service):
-        assert time.monotonic() < deadline, get_job(base, job_id)
-        time.sleep(0.05)
+    wait_started(service, job_id)
     jobs_before = httpx.get(f"{base}/jobs", params={"limit": 500}).json()
 
     allow_connections(pg_database, False)
@@ -241,11 +246,7 @@ def test_database_outage_as_a_job_ends_keeps_its_model(service, pg_database):
     base = service.base_url
     (worker,) = listening(service, live(service, 1))
     job_id = submit(base, timed_job(3))
-    started = f'"job started", "job_id": "{job_id}"'
-    deadline = time.monotonic() + 60
-    while started not in all_logs(service):
-        assert time.monotonic() < deadline, get_job(base, job_id)
-        time.sleep(0.05)
+    wait_started(service, job_id)
     time.sleep(1.0)  # the cut comes mid-training; the job ends inside it (3 s of 12)
     allow_connections(pg_database, False)
     try:

@@ -29,7 +29,7 @@ from services.learning.training import train
 from services.registration import finish
 from services.registry import jobs
 from services.registry.db import make_engine, make_sessionmaker
-from services.registry.pending import Pending, keep
+from services.registry.pending import Pending, keep, succeed_with
 from services.registry.tables import Job
 from services.registry.trained_models import get_model, load_weights
 from services.settings import Settings, get_settings
@@ -142,12 +142,7 @@ def register(sessions: sessionmaker[Session], pending: Pending, settings: Settin
     pause_s = 0.5
     while True:
         try:
-            with sessions() as session:
-                model_id = jobs.succeed(
-                    session, pending.job_id, pending.attempt, pending.registration, pending.worker
-                )
-                session.commit()
-            return model_id
+            return succeed_with(sessions, pending)
         except OperationalError as exc:  # refused, cut, read-only or locked: the database, not us
             if time.monotonic() + pause_s > deadline:
                 path = keep(settings.data_dir, pending)

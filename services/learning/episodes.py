@@ -19,7 +19,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from services.learning.policy import Actor, Episode, act_padded
+from services.learning.policy import Actor, Episode, act_padded, episode_record
 from services.spec import JobSpec
 from services.task.camera import CameraPose
 from services.task.env import HandEyeEnv
@@ -121,19 +121,16 @@ def run_episodes(
 def finished(
     info: dict[str, Any], ep_return: float, start: dict[str, Any], trace: list[dict[str, Any]] | None
 ) -> EvaluatedEpisode:
-    """The record of an episode that ended with the environment's (or the arrays') last ``info``."""
-    return {
-        "success": bool(info["success"]),
-        "final_error_m": float(info["ttd_m"]),
-        "steps": int(info["steps"]),
-        "unsettled_moves": int(info["unsettled_moves"]),
-        "return": ep_return,
-        "joints_rad": np.asarray(info["joints_rad"]).tolist(),
-        "tip_base_m": np.asarray(info["tip_base_m"]).tolist(),
-        "target_base_m": np.asarray(info["target_base_m"]).tolist(),
-        "start": start,
-        "trace": trace,
-    }
+    """The record of an episode that ended with the environment's (or the arrays') last ``info``:
+    the learners' own record, and where the arm ended."""
+    return EvaluatedEpisode(
+        **episode_record(ep_return, info["steps"], info),
+        joints_rad=np.asarray(info["joints_rad"]).tolist(),
+        tip_base_m=np.asarray(info["tip_base_m"]).tolist(),
+        target_base_m=np.asarray(info["target_base_m"]).tolist(),
+        start=start,
+        trace=trace,
+    )
 
 
 def jsonable(info: dict[str, Any]) -> dict[str, Any]:

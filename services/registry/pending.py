@@ -73,6 +73,15 @@ def read(path: Path) -> Pending:
     return Pending(meta["job_id"], meta["attempt"], meta["worker"], reg)
 
 
+def succeed_with(sessions: sessionmaker[Session], pending: Pending) -> str | None:
+    """``jobs.succeed`` for the kept model, in a transaction of its own: the model id, or None if
+    its job can never take it. Database errors go to the caller (the worker retries them)."""
+    with sessions() as session:
+        model_id = succeed(session, pending.job_id, pending.attempt, pending.registration, pending.worker)
+        session.commit()
+    return model_id
+
+
 def waiting(data_dir: Path) -> list[Path]:
     return sorted((data_dir / FOLDER).glob("*.zip"))
 
@@ -93,11 +102,7 @@ def register_pending(sessions: sessionmaker[Session], data_dir: Path) -> int:
             log.error("kept model %s unreadable (%s); renamed .unreadable", path.name, type(exc).__name__)
             continue
         try:
-            with sessions() as session:
-                model_id = succeed(
-                    session, pending.job_id, pending.attempt, pending.registration, pending.worker
-                )
-                session.commit()
+            model_id = succeed_with(sessions, pending)
         except SQLAlchemyError as exc:
             log.warning(
                 "kept model not registered yet: %s", type(exc).__name__, extra={"job_id": pending.job_id}
