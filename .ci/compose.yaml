@@ -1,7 +1,7 @@
 # compose.yaml as CI runs it on its machine (scripts/ci_docker.sh), with Debian's docker-compose
 # 1.29 (Compose v2 cannot be installed there) and images built there (none can be pulled). The
 # services, commands, health checks, volumes, dependencies, grace period and settings are
-# compose.yaml's; tests/test_compose.py compares the two. What 1.29 lacks, and so this file:
+# compose.yaml's; tests/deploy/test_deploy_files.py compares the two. What 1.29 lacks, and so this file:
 #   * top-level `name:`            -> `docker-compose -p handeye-ci`
 #   * env_file with path/required  -> no env_file: CI has no .env; settings come from `environment`
 #   * nested and `:+` interpolation (the URL built from POSTGRES_PASSWORD), depends_on's

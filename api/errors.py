@@ -13,7 +13,7 @@ import re
 import sys
 import types
 import typing
-from collections.abc import Iterable, Sized
+from collections.abc import Callable, Iterable, Sized
 from typing import Any
 
 import annotated_types
@@ -33,6 +33,8 @@ from api.schemas.predict import PredictBatchIn
 from services.spec import JobSpec
 
 log = logging.getLogger("handeye.api")
+
+Loc = tuple[str | int, ...]  # where a 422 entry points: ("body", "camera", "noise_mm"), ("query", "k")
 
 _BOUNDS: tuple[tuple[type, str, str], ...] = (
     (annotated_types.Gt, "gt", "<"),
@@ -120,10 +122,31 @@ def validation_response(errors: list[FieldError]) -> JSONResponse:
     return JSONResponse(status_code=422, content=body.model_dump(mode="json"))
 
 
-def invalid(loc: tuple[str | int, ...], msg: str, kind: str = "value_error") -> RequestValidationError:
-    """A 422 on one field, in FastAPI's own shape (``loc`` starts with "body", "query" or "path"),
-    for a check that a schema cannot make (a service limit, a registry look-up, a refused arm)."""
-    return RequestValidationError([{"loc": loc, "type": kind, "msg": msg}])
+def field_error(loc: Loc, msg: str, kind: str = "value_error", bound: str | None = None) -> dict[str, Any]:
+    """One entry of a 422's list, in FastAPI's own shape (``loc`` starts with "body", "query" or
+    "path"), for a check that a schema cannot make (a service limit, a registry look-up, a refused
+    arm); ``bound`` is its ``allowed``, for a bound the schema does not know (a configured limit).
+    Only these keys: never the input that was refused."""
+    return {"loc": loc, "type": kind, "msg": msg} | ({"allowed": bound} if bound else {})
+
+
+def invalid(loc: Loc, msg: str, kind: str = "value_error") -> RequestValidationError:
+    """A 422 on one field (see :func:`field_error`)."""
+    return RequestValidationError([field_error(loc, msg, kind)])
+
+
+def relocated(
+    errors: Iterable[Any], at: Callable[[Loc], Loc], note: str = "", model: type | None = None
+) -> RequestValidationError:
+    """Another validation's errors (pydantic's or a check's) as this request's: each at ``at`` of
+    its location, its message followed by ``note`` (which starts with its own space), with its
+    field's bounds in ``model`` when given (else the ``allowed`` it came with)."""
+    out = []
+    for e in errors:
+        path: Loc = tuple(e["loc"])
+        bound = allowed(model, [p for p in path if isinstance(p, str | int)]) if model else e.get("allowed")
+        out.append(field_error(at(path), e["msg"] + note, e["type"], bound))
+    return RequestValidationError(out)
 
 
 def check_count(field: str, items: Sized, limit: int, what: str, setting: str) -> None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from fastapi.exceptions import RequestValidationError
 from sqlalchemy.orm import Session
 
-from api.errors import invalid
+from api.errors import field_error, invalid
 from services.learning.policy import policy_file_problem
 from services.learning.warm_start import warm_start_problem
 from services.registry.tables import Model
@@ -44,13 +44,13 @@ def _check_limits(spec: JobSpec, settings: Settings) -> None:
         if value > ceiling:
             loc = ("body", group, name) if name else ("body", group)
             errors.append(
-                {
-                    "loc": loc,
-                    "type": "less_than_equal",
-                    "msg": f"Input should be less than or equal to {_number(ceiling)}, this service's "
+                field_error(
+                    loc,
+                    f"Input should be less than or equal to {_number(ceiling)}, this service's "
                     f"limit ({env}); got {_number(value)}",
-                    "allowed": f"{name or group} <= {_number(ceiling)} ({env})",
-                }
+                    "less_than_equal",
+                    bound=f"{name or group} <= {_number(ceiling)} ({env})",
+                )
             )
     if errors:
         raise RequestValidationError(errors)

@@ -65,7 +65,7 @@ def larger_body_limits(settings: Settings) -> dict[str, Limit]:
 def operation_id(route: APIRoute) -> str:
     """The OpenAPI operationId of a route without an explicit one: its function's name in camel
     case (``submit_job`` -> ``submitJob``), for client generators' method names;
-    tests/test_fuzz_api.py holds them unique."""
+    tests/api/test_openapi_fuzz.py holds them unique."""
     first, *rest = route.name.split("_")
     return first + "".join(word.title() for word in rest)
 

@@ -17,6 +17,8 @@ COUNT = Annotated[int, Field(ge=1)]
 AT_LEAST_0 = Annotated[int, Field(ge=0)]
 POSITIVE = Annotated[float, Field(gt=0)]
 PORT = Annotated[int, Field(ge=0, le=65535)]
+
+Command = Callable[..., argparse.ArgumentParser]  # adds one subcommand: (name, help, **kwargs)
 # What an argparse type says of a bad value, by pydantic's error type (else pydantic's message).
 _BAD_VALUE = {
     "int_parsing": "must be an integer",
@@ -79,9 +81,12 @@ def read_spec_file(name: str) -> dict[str, Any]:
 def out_dir(name: str) -> Path:
     """The ``--out`` directory, made if missing; call it once everything else has been checked."""
     out = Path(name)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} is a file; expected a directory (made if missing)")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        if out.exists() and not out.is_dir():
+            raise UserError(f"--out {out} is a file; expected a directory (made if missing)")
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a read-only place, a file on the way, no permission
+        raise UserError(f"--out {out}: cannot make this directory ({exc.strerror}: {exc.filename})") from None
     return out
 
 

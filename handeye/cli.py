@@ -23,18 +23,19 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Annotated, Any, get_args
+from typing import TYPE_CHECKING, Annotated, Any, get_args
 
 from pydantic import Field, ValidationError
 
-from handeye.arguments import AT_LEAST_0, COUNT, PORT, POSITIVE, UserError, checked, spec_field
+from handeye.arguments import AT_LEAST_0, COUNT, PORT, POSITIVE, Command, UserError, checked, spec_field
 from handeye.commands import (
     cmd_calibrate,
     cmd_compare_calibration,
     cmd_db_upgrade,
-    cmd_drive,
     cmd_evaluate,
     cmd_experiment,
     cmd_kinematics,
@@ -42,6 +43,9 @@ from handeye.commands import (
     cmd_train,
     cmd_worker,
 )
+
+if TYPE_CHECKING:
+    from services.spec import JobSpec
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -60,20 +64,39 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from handeye.vision_commands import add_camera_arguments, add_vision_command
-    from services.learning.experiment import QUICK, Grid
-    from services.recipes import RECIPES
-    from services.spec import ALGORITHMS, Budget, CameraRange, CameraSpec, JobSpec, ShapingKind
+@dataclass(frozen=True)
+class SpecChoices:
+    """The choices, bounds and defaults the job spec defines, so the CLI cannot drift from POST /jobs."""
 
-    # The choices, bounds and defaults the spec defines, so the CLI cannot drift from POST /jobs.
-    shaping_kinds = get_args(ShapingKind)
+    defaults: JobSpec
+    shaping_kinds: tuple[str, ...]
+    sims: tuple[str, ...]
+    seed: Callable[[str], Any]  # argparse types that check a value as the spec's field would
+    noise_mm: Callable[[str], Any]
+
+
+def _spec_choices() -> SpecChoices:
+    from services.spec import CameraSpec, JobSpec, ShapingKind
+
     sims = get_args(JobSpec.model_fields["sim"].annotation)
-    defaults = JobSpec()
-    grid = Grid()
-    seed = spec_field(JobSpec, "seed")
-    noise_mm = spec_field(CameraSpec, "noise_mm")
+    seed, noise_mm = spec_field(JobSpec, "seed"), spec_field(CameraSpec, "noise_mm")
+    return SpecChoices(JobSpec(), get_args(ShapingKind), sims, seed, noise_mm)
 
+
+def _from_spec(value: Any) -> str:
+    return f"(default: --spec's, else {value})"
+
+
+def _from_grid(name: str) -> str:
+    """The full grid's setting and the --quick preset's."""
+    from services.learning.experiment import QUICK, Grid
+
+    full, quick = (getattr(g, name) for g in (Grid(), QUICK))
+    shown = (" ".join(map(str, v)) if isinstance(v, tuple) else str(v) for v in (full, quick))
+    return "(default: {}; --quick: {})".format(*shown)
+
+
+def build_parser() -> argparse.ArgumentParser:
     summary, _, examples = (__doc__ or "").partition("\n\n")
     # No abbreviated flags: `drive --mode calibrate` must not be read as `--model calibrate`.
     parser = argparse.ArgumentParser(
@@ -90,14 +113,27 @@ def build_parser() -> argparse.ArgumentParser:
         kwargs.setdefault("description", help)
         return sub.add_parser(name, help=help, formatter_class=_HelpFormatter, allow_abbrev=False, **kwargs)
 
-    def from_spec(value: Any) -> str:
-        return f"(default: --spec's, else {value})"
+    from handeye.drive_arguments import add_drive_command
+    from handeye.vision_commands import add_vision_command
 
-    def from_grid(name: str) -> str:  # the full grid's setting and the --quick preset's
-        full, quick = (getattr(g, name) for g in (grid, QUICK))
-        shown = (" ".join(map(str, v)) if isinstance(v, tuple) else str(v) for v in (full, quick))
-        return "(default: {}; --quick: {})".format(*shown)
+    choices = _spec_choices()
+    _add_train(command, choices)
+    _add_evaluate(command, choices)
+    _add_experiment(command, choices)
+    _add_calibrate(command, choices)
+    _add_compare_calibration(command, choices)
+    add_drive_command(command)
+    _add_kinematics(command)
+    add_vision_command(command)
+    _add_service_commands(command)
+    return parser
 
+
+def _add_train(command: Command, choices: SpecChoices) -> None:
+    from services.recipes import RECIPES
+    from services.spec import ALGORITHMS, Budget, JobSpec
+
+    defaults = choices.defaults
     t = command("train", "train a policy for one job spec")
     t.add_argument(
         "--recipe",
@@ -109,47 +145,59 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--dimension",
         type=spec_field(JobSpec, "dimension"),
-        help=f"target-space dimension {from_spec(defaults.dimension)}",
+        help=f"target-space dimension {_from_spec(defaults.dimension)}",
     )
-    t.add_argument("--algorithm", choices=ALGORITHMS, help=f"learner {from_spec(defaults.algorithm)}")
-    t.add_argument("--seed", type=seed, help=f"training seed {from_spec(defaults.seed)}")
-    t.add_argument("--sim", choices=sims, help=f"simulator {from_spec(defaults.sim)}")
+    t.add_argument("--algorithm", choices=ALGORITHMS, help=f"learner {_from_spec(defaults.algorithm)}")
+    t.add_argument("--seed", type=choices.seed, help=f"training seed {_from_spec(defaults.seed)}")
+    t.add_argument("--sim", choices=choices.sims, help=f"simulator {_from_spec(defaults.sim)}")
     t.add_argument(
-        "--reward", choices=shaping_kinds, help=f"reward shaping {from_spec(defaults.shaping.reward)}"
+        "--reward",
+        choices=choices.shaping_kinds,
+        help=f"reward shaping {_from_spec(defaults.shaping.reward)}",
     )
     t.add_argument(
-        "--action", choices=shaping_kinds, help=f"action shaping {from_spec(defaults.shaping.action)}"
+        "--action",
+        choices=choices.shaping_kinds,
+        help=f"action shaping {_from_spec(defaults.shaping.action)}",
     )
     t.add_argument(
         "--tolerance-m",
         dest="tolerance_m",
         type=spec_field(JobSpec, "tolerance_m"),
-        help=f"success distance, metres {from_spec(defaults.tolerance_m)}",
+        help=f"success distance, metres {_from_spec(defaults.tolerance_m)}",
     )
     t.add_argument(
         "--max-episodes",
         type=spec_field(Budget, "max_episodes"),
-        help=f"episode budget {from_spec(defaults.budget.max_episodes)}",
+        help=f"episode budget {_from_spec(defaults.budget.max_episodes)}",
     )
     t.add_argument(
         "--max-seconds",
         type=spec_field(Budget, "max_seconds"),
-        help=f"wall-time budget {from_spec(defaults.budget.max_seconds)}",
+        help=f"wall-time budget {_from_spec(defaults.budget.max_seconds)}",
     )
     t.add_argument(
         "--stop-at-success",
         type=spec_field(Budget, "stop_at_success"),
-        help=f"stop once held-out success reaches this {from_spec(defaults.budget.stop_at_success)}",
+        help=f"stop once held-out success reaches this {_from_spec(defaults.budget.stop_at_success)}",
     )
     t.add_argument("--warm-start", help="start from this trained model (a train --out directory)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
+
+def _add_evaluate(command: Command, choices: SpecChoices) -> None:
+    from services.spec import CameraRange, JobSpec
+
+    defaults = choices.defaults
     e = command("evaluate", "evaluate a trained policy on held-out targets")
     e.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     e.add_argument("--episodes", type=checked(COUNT), default=1000, help="held-out episodes")
     e.add_argument(
-        "--seed", type=spec_field(JobSpec, "eval_seed"), default=defaults.eval_seed, help="targets' seed"
+        "--seed",
+        type=spec_field(JobSpec, "eval_seed"),
+        default=defaults.eval_seed,
+        help="targets' seed",
     )
     e.add_argument(
         "--placements",
@@ -173,13 +221,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--quiet", action="store_true", help="no progress bar (stderr)")
     e.set_defaults(func=cmd_evaluate)
 
+
+def _add_experiment(command: Command, choices: SpecChoices) -> None:
+    from services.spec import ALGORITHMS, Budget, JobSpec
+
     x = command("experiment", "the paper's comparison: a grid of runs, tables, figures")
     x.add_argument("--out", required=True, help="directory for results.jsonl, tables.md, figures/")
     x.add_argument("--quick", action="store_true", help="small preset: 1 seed, 30 s a run, kinematic")
     x.add_argument("--algorithms", nargs="+", choices=ALGORITHMS, help="learners (default: all)")
-    x.add_argument("--shapings", nargs="+", choices=shaping_kinds, help="shapings (default: all)")
+    x.add_argument("--shapings", nargs="+", choices=choices.shaping_kinds, help="shapings (default: all)")
     x.add_argument("--dimensions", nargs="+", type=int, choices=[1, 2, 3], help="dimensions (default: all)")
-    x.add_argument("--seeds", nargs="+", type=seed, help=f"training seeds {from_grid('seeds')}")
+    x.add_argument("--seeds", nargs="+", type=choices.seed, help=f"training seeds {_from_grid('seeds')}")
     x.add_argument(
         "--max-episodes",
         type=spec_field(Budget, "max_episodes"),
@@ -188,13 +240,13 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument(
         "--max-seconds",
         type=spec_field(Budget, "max_seconds"),
-        help=f"wall-time budget of each run {from_grid('max_seconds')}",
+        help=f"wall-time budget of each run {_from_grid('max_seconds')}",
     )
-    x.add_argument("--sim", choices=sims, help=f"simulator {from_grid('sim')}")
+    x.add_argument("--sim", choices=choices.sims, help=f"simulator {_from_grid('sim')}")
     x.add_argument(
         "--eval-episodes",
         type=spec_field(JobSpec, "eval_episodes"),
-        help=f"held-out episodes after each run {from_grid('eval_episodes')}",
+        help=f"held-out episodes after each run {_from_grid('eval_episodes')}",
     )
     x.add_argument("--spec", help="job spec JSON file with any other settings, shared by every run")
     cores = os.cpu_count() or 1  # one torch thread a run: more runs than cores only queue for them
@@ -219,23 +271,30 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--quiet", action="store_true", help="no progress bar")
     x.set_defaults(func=cmd_experiment)
 
+
+def _add_calibrate(command: Command, choices: SpecChoices) -> None:
     c = command("calibrate", "fit T_base_cam from a trained policy's episodes (JSON)")
     c.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     c.add_argument("--targets", type=checked(COUNT), default=200, help="episodes, one point pair each")
-    c.add_argument("--seed", type=seed, default=0, help="seed of the episodes and touches")
+    c.add_argument("--seed", type=choices.seed, default=0, help="seed of the episodes and touches")
     c.add_argument(
-        "--noise-mm", dest="noise_mm", type=noise_mm, help="camera noise per axis (default: the model's spec)"
+        "--noise-mm",
+        dest="noise_mm",
+        type=choices.noise_mm,
+        help="camera noise per axis (default: the model's spec)",
     )
     c.add_argument("--touches", type=checked(COUNT), default=100, help="new targets of the touch test")
     c.set_defaults(func=cmd_calibrate)
 
+
+def _add_compare_calibration(command: Command, choices: SpecChoices) -> None:
     cc = command("compare-calibration", "ours against OpenCV's hand-eye solvers, by noise")
     cc.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     cc.add_argument("--out", required=True, help="directory for calibration.md, .png, _rows.json")
     cc.add_argument(
         "--noise-mm",
         dest="noise_mm",
-        type=noise_mm,
+        type=choices.noise_mm,
         nargs="+",
         default=[0.0, 0.5, 1.0, 2.0],
         help="camera noise levels, std per axis",
@@ -254,136 +313,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cc.set_defaults(func=cmd_compare_calibration)
 
-    dr = command(
-        "drive",
-        "drive a simulated cell with a hidden camera over the HTTP API, calibrate it (JSON)",
-        description="The robot-side reference client: per target, movej home, then see, POST "
-        "/models/{id}/act, movej until done or the model's max_steps; then POST /calibrations with "
-        "the sightings and a touch test through /predict?mode=transform. The cell is a simulated UR10 "
-        "in its own process whose camera is the model's moved by a random turn and shift drawn from "
-        "--seed, never sent to the service; its truth scores every number. The last stdout line is "
-        "one JSON object; progress and per-target lines go to stderr.",
-    )
-    dr.add_argument("--api", default="http://127.0.0.1:8000", help="the service's base URL")
-    dr.add_argument("--model", required=True, help="model id (GET /models)")
-    dr.add_argument(
-        "--targets",
-        type=int,
-        default=50,
-        help="episodes, one target each, uniform in the model's box",
-    )
-    dr.add_argument(
-        "--camera-offset-deg",
-        dest="camera_offset_deg",
-        type=float,
-        default=0.0,
-        help="hidden camera: uniform +- this turn about each camera axis",
-    )
-    dr.add_argument(
-        "--camera-offset-m",
-        dest="camera_offset_m",
-        type=float,
-        default=0.0,
-        help="hidden camera: uniform +- this shift along each base axis",
-    )
-    dr.add_argument(
-        "--noise-mm",
-        dest="noise_mm",
-        type=float,
-        default=0.0,
-        help="camera noise, std per axis of each seen point; also sent to /act, which allows for it in done",
-    )
-    dr.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        help="seeds the placement, targets, touches and camera noise",
-    )
-    dr.add_argument(
-        "--touches",
-        type=int,
-        default=20,
-        help="new targets of the touch test after calibrating",
-    )
-    dr.add_argument(
-        "--samples",
-        choices=["all", "final"],
-        default="all",
-        help="calibration pairs: every settled pose's sighting, or each episode's last",
-    )
-    dr.add_argument(
-        "--api-key", dest="api_key", help="X-API-Key for POST /calibrations (default: $HANDEYE_API_KEY)"
-    )
-    dr.add_argument(
-        "--dry-run",
-        dest="dry_run",
-        action="store_true",
-        help="print each joint goal instead of moving (what to run first on a real cell); "
-        "the arm stays home, so calibration and touch test are skipped",
-    )
-    dr.add_argument(
-        "--mode",
-        choices=["episodes", "calibrate", "reach"],
-        default="episodes",
-        help="episodes: the targets' episodes, the calibration from their sightings, the touches; "
-        "calibrate: the poses POST /calibrations/plan chooses until --sigma-deg and --sigma-mm, then "
-        "the touches; reach: a calibration (--calibration-id if a check finds the camera unmoved, "
-        "else a planned one), then each target through it in one move, the closed loop only where "
-        "that misses",
-    )
-    dr.add_argument(
-        "--calibration-id",
-        dest="calibration_id",
-        help="--mode reach: a stored calibration to check (3 moves) and reach through if the camera "
-        "has not moved",
-    )
-    dr.add_argument(
-        "--sigma-deg", dest="sigma_deg", type=float, default=None,
-        help="--mode calibrate: the rotation sigma to reach (RMS, degrees; default 0.06)",
-    )  # fmt: skip
-    dr.add_argument(
-        "--sigma-mm", dest="sigma_mm", type=float, default=None,
-        help="--mode calibrate: the camera-position sigma to reach (RMS, mm; default 0.6)",
-    )  # fmt: skip
-    dr.add_argument(
-        "--max-moves", dest="max_moves", type=int, default=None,
-        help="--mode calibrate: stop planning after this many moves, the goal met or not (default 60)",
-    )  # fmt: skip
-    dr.add_argument("--quiet", action="store_true", help="no progress bar or per-target lines")
-    add_camera_arguments(dr)
-    dr.add_argument(
-        "--tip-offset",
-        dest="tip_offset",
-        type=Path,
-        help="the needle tip on the tool's markers (handeye vision tip-offset); without it, a marker "
-        "camera's session starts with a pivot calibration",
-    )
-    dr.add_argument(
-        "--record", type=Path, help="write every sighting (annotated frame, joints, points) as MCAP"
-    )
-    dr.add_argument(
-        "--kinematics",
-        type=Path,
-        help="the arm's own kinematics, sent with every request: its controller's calibration.conf "
-        "or ur_calibration's kinematics YAML (handeye kinematics FILE shows what is read)",
-    )
-    dr.add_argument(
-        "--sim-arm-error",
-        dest="sim_arm_error",
-        type=int,
-        help="--robot sim: the simulated arm off its nominal DH by this seed's made-up factory "
-        "calibration (each a and d by up to 2 mm, each joint zero by up to 0.05 deg), hidden from "
-        "the service",
-    )
-    dr.set_defaults(func=cmd_drive)
 
+def _add_kinematics(command: Command) -> None:
     k = command("kinematics", "read a UR's calibration.conf or kinematics YAML; print the JSON the API takes")
     k.add_argument("file", type=Path, help="calibration.conf (the controller's) or ur_calibration's YAML")
     k.add_argument("--robot", default="ur10", help="the arm, to check the file against its nominal DH")
     k.set_defaults(func=cmd_kinematics)
 
-    add_vision_command(command)
 
+def _add_service_commands(command: Command) -> None:
     s = command("serve", "run the HTTP API (settings from HANDEYE_* variables)")
     s.add_argument("--host", default="127.0.0.1", help="address to listen on")
     s.add_argument("--port", type=checked(PORT), default=8000, help="port to listen on")
@@ -404,7 +342,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     up.add_argument("revision", nargs="?", default="head", help="the revision to upgrade to")
     up.set_defaults(func=cmd_db_upgrade)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from handeye.arguments import Command
+
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
@@ -86,7 +88,7 @@ def vision_options(args: argparse.Namespace, tip_offset: Path | None = None) -> 
     return VisionOptions(args.markers, args.intrinsics, tip_offset, args.frames, render, args.depth)
 
 
-def add_vision_command(command: Callable[..., argparse.ArgumentParser]) -> None:
+def add_vision_command(command: Command) -> None:
     v = command("vision", "the camera side of a cell: intrinsics, the tip offset, a look at one sighting")
     sub = v.add_subparsers(dest="vision_command", required=True, metavar="COMMAND")
 

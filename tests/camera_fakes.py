@@ -1,9 +1,11 @@
 """What the frame-source tests share: a small image size, its pinhole intrinsics, a grey-level
-reader, a PNG writer, and a video of known frames (tests/conftest.py's ``video`` fixture)."""
+reader, a PNG writer, a video of known frames (tests/conftest.py's ``video`` fixture), and a fake
+``cv2.VideoCapture``."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -31,3 +33,38 @@ def write_video(path: Path) -> Path:
         writer.write(np.full((H_PX, W_PX, 3), 20 * i, np.uint8))
     writer.release()
     return path
+
+
+class FakeCapture:
+    """A fake ``cv2.VideoCapture``: ``isOpened()``, ``grab() -> bool``, ``read() -> (bool, image)``,
+    ``set(propId, value) -> bool``, ``release()``, as OpenCV declares them in
+    opencv/opencv ``modules/videoio/include/opencv2/videoio.hpp``. Frames are ``size`` px, each a
+    grey one level brighter than the last; grabs and reads fail after ``frames`` frames. Every
+    call is appended to ``log``."""
+
+    def __init__(self, device: int | str, opened: bool = True, frames: int = 100, size=(W_PX, H_PX)):
+        self.log: list[tuple[str, tuple[Any, ...]]] = [("VideoCapture", (device,))]
+        self.opened, self.frames_left, self.size, self.level = opened, frames, size, 0
+
+    def isOpened(self) -> bool:
+        self.log.append(("isOpened", ()))
+        return self.opened
+
+    def set(self, prop_id: int, value: float) -> bool:
+        self.log.append(("set", (prop_id, value)))
+        return True
+
+    def grab(self) -> bool:
+        self.log.append(("grab", ()))
+        self.level += 1
+        self.frames_left -= 1
+        return self.frames_left >= 0
+
+    def read(self) -> tuple[bool, np.ndarray | None]:
+        self.log.append(("read", ()))
+        if not self.grab():
+            return False, None
+        return True, np.full((self.size[1], self.size[0], 3), self.level, np.uint8)
+
+    def release(self) -> None:
+        self.log.append(("release", ()))

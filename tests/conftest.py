@@ -65,9 +65,18 @@ def settings(tmp_path: Path, queue_name: str) -> Settings:
     return Settings(**values)
 
 
+def settings_of(tmp_path, database_url: str, queue_name: str, **extra: str) -> Settings:
+    """The ``settings`` fixture's, on another database and with extra HANDEYE_* variables (the
+    outage tests: a service of their own on PostgreSQL)."""
+    env = service_env(tmp_path, database_url, queue_name, **extra)
+    values: dict[str, Any] = {k.removeprefix("HANDEYE_").lower(): v for k, v in env.items()}
+    return Settings(**values)
+
+
 def exact_arm(settings: Settings) -> Settings:
     """``settings`` with no allowance for an arm off its nominal DH: for tests whose simulated
-    cells' arms are the nominal UR10 exactly (the allowance has its own tests, test_calibrations)."""
+    cells' arms are the nominal UR10 exactly (the allowance has its own tests,
+    tests/api/test_calibrations.py)."""
     return settings.model_copy(update={"arm_length_uncertainty_mm": 0.0, "arm_zero_uncertainty_deg": 0.0})
 
 

@@ -14,7 +14,9 @@ import os
 import socket
 import threading
 import time
+from dataclasses import dataclass
 from functools import cache
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -107,16 +109,16 @@ def run_job(job_id: str) -> str | None:
             log.info("job stopped: cancelled or reaped", extra={"job_id": job_id})
             return None
         registration = finish(job_id, spec, result, settings, reraise=(JobTimeoutException,))
-        model_id = register(sessions, Pending(job_id, attempt, worker_name(), registration), settings)
+        outcome = register(sessions, Pending(job_id, attempt, worker_name(), registration), settings)
     except BaseException as exc:
         _record_failure(sessions, job_id, attempt, _reason(exc, settings, job.spec))
         log.exception("job failed", extra={"job_id": job_id})
         raise
     finally:
         beat.stop()
-    if model_id == KEPT:
+    if outcome.kept is not None:
         return None
-    if model_id is None:
+    if outcome.model_id is None:
         log.info(
             "trained, but the job was cancelled or reaped meanwhile; nothing registered",
             extra={"job_id": job_id},
@@ -124,25 +126,35 @@ def run_job(job_id: str) -> str | None:
         return None
     log.info(
         "job succeeded",
-        extra={"job_id": job_id, "model_id": model_id, "success_rate": result.metrics["success_rate"]},
+        extra={
+            "job_id": job_id,
+            "model_id": outcome.model_id,
+            "success_rate": result.metrics["success_rate"],
+        },
     )
-    return model_id
+    return outcome.model_id
 
 
-KEPT = "kept"  # register()'s answer when the model waits on disk for the database
+@dataclass(frozen=True)
+class Outcome:
+    """What became of a trained model: registered (``model_id``), kept on disk for a database that
+    did not take it (``kept``, its file), or neither: the job was no longer this attempt's."""
+
+    model_id: str | None = None
+    kept: Path | None = None
 
 
-def register(sessions: sessionmaker[Session], pending: Pending, settings: Settings) -> str | None:
-    """Register the trained model: its id, None if the job is no longer this attempt's (cancelled
-    meanwhile), or KEPT. A database that does not answer is retried with backoff for
-    HANDEYE_REGISTRATION_RETRY_S (the heartbeat goes on trying too); after that the model is kept
-    in the data directory's pending/ folder, which this worker's reaper thread registers from once
-    the database is back (services/registry/pending.py). Either way no trained model is lost."""
+def register(sessions: sessionmaker[Session], pending: Pending, settings: Settings) -> Outcome:
+    """Register the trained model (see :class:`Outcome`). A database that does not answer is
+    retried with backoff for HANDEYE_REGISTRATION_RETRY_S (the heartbeat goes on trying too);
+    after that the model is kept in the data directory's pending/ folder, which this worker's
+    reaper thread registers from once the database is back
+    (services/registry/pending.py). Either way no trained model is lost."""
     deadline = time.monotonic() + settings.registration_retry_s
     pause_s = 0.5
     while True:
         try:
-            return succeed_with(sessions, pending)
+            return Outcome(model_id=succeed_with(sessions, pending))
         except OperationalError as exc:  # refused, cut, read-only or locked: the database, not us
             if time.monotonic() + pause_s > deadline:
                 path = keep(settings.data_dir, pending)
@@ -154,7 +166,7 @@ def register(sessions: sessionmaker[Session], pending: Pending, settings: Settin
                     path,
                     extra={"job_id": pending.job_id},
                 )
-                return KEPT
+                return Outcome(kept=path)
             log.warning(
                 "registering the model failed (%s); retrying in %.1f s",
                 type(exc).__name__,

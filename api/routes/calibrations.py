@@ -10,7 +10,7 @@ from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 
 from api.deps import ApiKeyDep, ReadSessionDep, SessionDep, SettingsDep
-from api.errors import check_count, invalid
+from api.errors import check_count, field_error, invalid
 from api.responses import INVALID, NOT_FOUND, TOO_LARGE, UNAUTHORIZED, UNREADABLE, Responses
 from api.schemas.calibration_plan import (
     CalibrationCheckIn,
@@ -139,7 +139,7 @@ def _check_names(name: str | None, **frames: str) -> None:
     problems = [(param, export.frame_name_problem(value)) for param, value in frames.items()]
     if name is not None:
         problems.append(("name", export.calibration_name_problem(name)))
-    errors = [{"loc": ("query", param), "type": "value_error", "msg": msg} for param, msg in problems if msg]
+    errors = [field_error(("query", param), msg) for param, msg in problems if msg]
     if errors:
         raise RequestValidationError(errors)
 

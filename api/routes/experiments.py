@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from api import job_checks
 from api.deps import ApiKeyDep, QueueDep, ReadSessionDep, SessionDep, SettingsDep
-from api.errors import allowed, invalid
+from api.errors import invalid, relocated
 from api.responses import (
     INVALID,
     NOT_FOUND,
@@ -65,17 +65,7 @@ def _body_loc(loc: tuple[Any, ...]) -> tuple[Any, ...]:
 
 def _spec_errors(exc: ValidationError, cell: dict[str, Any] | None) -> RequestValidationError:
     where = f" (in cell {cell_key(cell)})" if cell is not None else ""
-    return RequestValidationError(
-        [
-            {
-                "loc": _body_loc(tuple(e["loc"])),
-                "type": e["type"],
-                "msg": e["msg"] + where,
-                "allowed": allowed(JobSpec, [p for p in e["loc"] if isinstance(p, str | int)]),
-            }
-            for e in exc.errors()
-        ]
-    )
+    return relocated(exc.errors(), _body_loc, where, model=JobSpec)
 
 
 def _cells(grid: Grid, session: Session, settings: Settings) -> list[tuple[dict[str, Any], JobSpec]]:
@@ -103,9 +93,7 @@ def _cells(grid: Grid, session: Session, settings: Settings) -> list[tuple[dict[
         try:
             job_checks.check_job(session, spec, settings)
         except RequestValidationError as exc:
-            raise RequestValidationError(
-                [{**e, "loc": _body_loc(tuple(e["loc"])[1:])} for e in exc.errors()]
-            ) from None
+            raise relocated(exc.errors(), lambda loc: _body_loc(loc[1:])) from None
         cells.append((cell, spec))
     return cells
 

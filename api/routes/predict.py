@@ -16,7 +16,7 @@ from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from api.deps import Models, Serving, ServingDep, SettingsDep
-from api.errors import check_count, invalid
+from api.errors import check_count, invalid, relocated
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
 from api.schemas.predict import (
     CALIBRATION_ID_DESCRIPTION,
@@ -77,9 +77,7 @@ def _placement(position: str | None, quaternion: str | None) -> CameraPose | Non
         )
     except ValidationError as exc:
         names = {"position_m": "camera_position_m", "quaternion_wxyz": "camera_quaternion_wxyz"}
-        raise RequestValidationError(
-            [{**e, "loc": ("query", names.get(str(e["loc"][0]), str(e["loc"][0])))} for e in exc.errors()]
-        ) from exc
+        raise relocated(exc.errors(), lambda loc: ("query", names.get(str(loc[0]), str(loc[0])))) from exc
     return _pose(camera)
 
 

@@ -13,7 +13,7 @@ from api.schemas.calibrations import (
     CalibrationSample,
     check_covariances_all_or_none,
 )
-from api.schemas.common import Vec3
+from api.schemas.common import ToolOffsetM, Vec3, tool_offset_field
 from services.calibration.plan import PlanStep
 from services.robot import kinematics
 from services.spec import ArmKinematics, Box, Robot
@@ -64,12 +64,7 @@ class CalibrationPlanIn(BaseModel):
         max_length=6,
         description="the IK branch to plan on (UR convention): default the model's home joints",
     )
-    tool_offset_m: list[StrictFloat] = Field(
-        default_factory=lambda: kinematics.TOOL_OFFSET_M.tolist(),
-        min_length=3,
-        max_length=3,
-        description="the tip the camera sees, in the flange frame (m); default the 15 cm needle",
-    )
+    tool_offset_m: ToolOffsetM = tool_offset_field()
     camera_noise_mm: StrictFloat | None = Field(
         None,
         gt=0,

@@ -12,7 +12,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator
 from pydantic.json_schema import JsonValue
 
-from api.schemas.common import Vec3, Vec4
+from api.schemas.common import ToolOffsetM, Vec3, Vec4, tool_offset_field
 from api.schemas.covariance import COVARIANCE_DESCRIPTION, Cov3, valid_covariance
 from services.calibration.fit import (
     BOOTSTRAP_RESAMPLES,
@@ -169,12 +169,7 @@ class CalibrationFromSamplesIn(BaseModel):
         "spread samples give smaller sigmas; at most HANDEYE_CALIBRATION_MAX_SAMPLES",
         json_schema_extra={"minItems": 3},
     )
-    tool_offset_m: list[StrictFloat] = Field(
-        default_factory=lambda: kinematics.TOOL_OFFSET_M.tolist(),
-        min_length=3,
-        max_length=3,
-        description="the tip the camera sees, in the flange frame (m); default the 15 cm needle",
-    )
+    tool_offset_m: ToolOffsetM = tool_offset_field()
     model_id: str | None = Field(
         None,
         max_length=64,
@@ -193,17 +188,6 @@ class CalibrationFromSamplesIn(BaseModel):
                 f"free); got {len(v)}"
             )
         check_covariances_all_or_none(v)
-        return v
-
-    @field_validator("tool_offset_m")
-    @classmethod
-    def _a_ur10_tool(cls, v: list[float]) -> list[float]:
-        length_m = math.hypot(*v)
-        if length_m > kinematics.MAX_TOOL_OFFSET_M:
-            raise ValueError(
-                f"the tool offset is {length_m:.3g} m long; at most {kinematics.MAX_TOOL_OFFSET_M} m "
-                "is allowed: check the unit (metres, flange frame; the model's needle is [0, 0, 0.15])"
-            )
         return v
 
 

@@ -4,11 +4,35 @@ Frames and units are in the field names (``_base``, ``_cam``, ``_m``)."""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat
+from typing import Annotated, Any
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StrictFloat
+
+from services.robot import kinematics
 
 # Strict numbers: FastAPI validates the parsed JSON, where lax floats would take true as 1.0.
 Vec3 = tuple[StrictFloat, StrictFloat, StrictFloat]
 Vec4 = tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat]
+
+
+def _a_tool(tool_offset_m: list[float]) -> list[float]:
+    problem = kinematics.tool_offset_problem(tool_offset_m)
+    if problem:
+        raise ValueError(problem)
+    return tool_offset_m
+
+
+# The tip the camera sees, in the flange frame (m), as a body sends it: three numbers, within reach.
+ToolOffsetM = Annotated[list[StrictFloat], Field(min_length=3, max_length=3), AfterValidator(_a_tool)]
+
+
+def tool_offset_field() -> Any:
+    """The ``tool_offset_m`` of a body that may leave it out: the 15 cm needle."""
+    return Field(
+        default_factory=lambda: kinematics.TOOL_OFFSET_M.tolist(),
+        description="the tip the camera sees, in the flange frame (m); default the 15 cm needle",
+    )
+
 
 # Page offsets stop at the largest INTEGER every database binds (SQLite: signed 64-bit).
 MAX_OFFSET = 2**63 - 1

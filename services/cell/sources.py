@@ -210,8 +210,9 @@ class FilesSource:
 
 class RealSenseSource:
     """An Intel RealSense over pyrealsense2: the colour stream, BGR8, and with ``depth`` the depth
-    stream aligned to it. It has not run on a real camera here: tests/test_sources.py drives it
-    through a fake of pyrealsense2's pipeline, profiles and frames.
+    stream aligned to it. It has not run on a real camera here:
+    tests/services/cell/test_source_realsense.py drives it through a fake of pyrealsense2's
+    pipeline, profiles and frames.
 
     ``serial`` picks the camera (None: the first found); ``width`` x ``height`` px at ``fps`` is
     the colour stream's mode. ``intrinsics`` are the colour stream's factory intrinsics, read from

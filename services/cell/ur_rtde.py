@@ -14,8 +14,8 @@ sent as one blocking ``moveJ`` at the configured joint speed and acceleration, a
 this class refuses is a ValueError and nothing is sent; a controller that refuses, stops or does
 not arrive is a :class:`RobotError` whose message has the controller's own state in words.
 
-It has not run on a real arm here: tests/test_ur_rtde.py drives it through fakes of ur_rtde's two
-interfaces (the calls and their order recorded), not through a controller or URSim.
+It has not run on a real arm here: tests/services/cell/test_ur_rtde.py drives it through fakes of
+ur_rtde's two interfaces (the calls and their order recorded), not through a controller or URSim.
 
 The step rule is the service's: no policy step turns a joint more than 0.5 rad
 (``services.serving.closed_loop.MAX_JOINT_STEP_RAD``), so a larger turn between two sightings is an

@@ -35,7 +35,8 @@ class Actor(Protocol):
 # A policy call's rows are padded to a multiple of this. torch's CPU matrix product rounds a row
 # alike in every batch whose row count is a multiple of its kernel's tile (4 rows on the machine
 # measured, torch 2.13 on AMD EPYC; a batch of one takes another kernel altogether): 16 leaves room
-# for wider tiles. tests/test_predict_scaling.py checks it on the machine that runs the tests.
+# for wider tiles. tests/services/serving/test_predict_batching.py checks it on the machine that runs
+# the tests.
 POLICY_ROWS = 16
 
 

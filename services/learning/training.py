@@ -33,7 +33,7 @@ from services.learning.evaluation import evaluate, held_out_targets, random_plac
 from services.learning.kinematic_episodes import run_kinematic
 from services.learning.learners import learner
 from services.learning.policy import Actor, Episode, OnRollout, Policy, Rollout
-from services.learning.records import Progress, TrainMetrics
+from services.learning.records import Progress, StoppedBy, TrainMetrics
 from services.learning.warm_start import WarmStartMismatch, warm_start_problem
 from services.spec import JobSpec
 from services.task.camera import CameraPose
@@ -52,6 +52,21 @@ ProgressFn = Callable[[Progress], None]
 
 def success_window(dimension: int) -> int:
     return 50 if dimension == 3 else 20
+
+
+@dataclass
+class _RunState:
+    """What a run has done so far: its env steps, the stop rule's checks (screens in the kinematic
+    model, confirmations in the job's sim) and their latest result, and why it stopped."""
+
+    env_steps: int = 0
+    screens: int = 0
+    screen_env_steps: int = 0
+    validations: int = 0
+    validation_env_steps: int = 0
+    next_screen: int = 0  # the env steps of the next screen
+    stopped_by: StoppedBy | None = "max_episodes"
+    validation: dict[str, Any] | None = None
 
 
 @dataclass
@@ -99,49 +114,40 @@ def train(
     budget = spec.budget
     episodes: list[Episode] = []
     rolling: deque[Episode] = deque(maxlen=ROLLING_EPISODES)
-    state: dict[str, Any] = {
-        "env_steps": 0,
-        "validation_env_steps": 0,
-        "validations": 0,
-        "screen_env_steps": 0,
-        "screens": 0,
-        "next_screen": SCREEN_EVERY_ENV_STEPS,
-        "stopped_by": "max_episodes",
-        "validation": None,
-    }
+    run = _RunState(next_screen=SCREEN_EVERY_ENV_STEPS)
     t_start = time.perf_counter()
     validation = ValidationSet.of(spec)
 
     def passes_stop_rule(live: Policy) -> bool:
-        state["validation"], env_steps = validation.screen(live)
-        state["screen_env_steps"] += env_steps
-        state["screens"] += 1
-        if not meets_stop_rule(state["validation"], budget):
+        run.validation, env_steps = validation.screen(live)
+        run.screen_env_steps += env_steps
+        run.screens += 1
+        if not meets_stop_rule(run.validation, budget):
             return False
-        state["validation"], env_steps = validation.confirm(live)
-        state["validation_env_steps"] += env_steps
-        state["validations"] += 1
-        return meets_stop_rule(state["validation"], budget)
+        run.validation, env_steps = validation.confirm(live)
+        run.validation_env_steps += env_steps
+        run.validations += 1
+        return meets_stop_rule(run.validation, budget)
 
     def on_rollout(rollout: Rollout, live: Policy) -> bool:
         episodes.extend(rollout.episodes)
         rolling.extend(rollout.episodes)
-        state["env_steps"] += rollout.env_steps
+        run.env_steps += rollout.env_steps
         elapsed = time.perf_counter() - t_start
         if len(episodes) >= budget.max_episodes:
-            state["stopped_by"] = "max_episodes"
+            run.stopped_by = "max_episodes"
         elif elapsed >= budget.max_seconds:
-            state["stopped_by"] = "max_seconds"
+            run.stopped_by = "max_seconds"
         elif should_stop is not None and should_stop():
-            state["stopped_by"] = "cancelled"
-        elif budget.stop_at_success is not None and state["env_steps"] >= state["next_screen"]:
-            state["next_screen"] = state["env_steps"] + SCREEN_EVERY_ENV_STEPS
-            state["stopped_by"] = "stop_at_success" if passes_stop_rule(live) else None
+            run.stopped_by = "cancelled"
+        elif budget.stop_at_success is not None and run.env_steps >= run.next_screen:
+            run.next_screen = run.env_steps + SCREEN_EVERY_ENV_STEPS
+            run.stopped_by = "stop_at_success" if passes_stop_rule(live) else None
         else:
-            state["stopped_by"] = None
+            run.stopped_by = None
         if progress is not None:  # after the check, so that it shows the latest one
-            progress(_progress(episodes, rolling, state, elapsed, budget, rollout))
-        return state["stopped_by"] is None
+            progress(_progress(episodes, rolling, run, elapsed, budget, rollout))
+        return run.stopped_by is None
 
     policy = learn(spec, on_rollout, init)
     train_seconds = time.perf_counter() - t_start
@@ -156,14 +162,14 @@ def train(
         "train_seconds": train_seconds,
         "eval_seconds": time.perf_counter() - t_eval,
         "episodes": len(episodes),
-        "env_steps": state["env_steps"],
-        "env_steps_per_second": state["env_steps"] / train_seconds,
-        "validation_env_steps": state["validation_env_steps"],
-        "validations": state["validations"],
-        "screen_env_steps": state["screen_env_steps"],
-        "screens": state["screens"],
-        "stopped_by": state["stopped_by"],
-        "validation": state["validation"],
+        "env_steps": run.env_steps,
+        "env_steps_per_second": run.env_steps / train_seconds,
+        "validation_env_steps": run.validation_env_steps,
+        "validations": run.validations,
+        "screen_env_steps": run.screen_env_steps,
+        "screens": run.screens,
+        "stopped_by": run.stopped_by,
+        "validation": run.validation,
         "mean_return": float(returns.mean()) if len(returns) else 0.0,
         "return_variance": float(returns.var()) if len(returns) else 0.0,
         "train_accuracy": _success_rate(episodes),
@@ -241,16 +247,16 @@ def meets_stop_rule(summary: dict[str, Any], budget) -> bool:
     return limit_mm is None or summary["median_error_mm"] <= limit_mm
 
 
-def _progress(episodes, rolling, state, elapsed, budget, rollout) -> Progress:
+def _progress(episodes, rolling, run: _RunState, elapsed, budget, rollout) -> Progress:
     n = len(episodes)
     rate = n / elapsed if elapsed > 0 else 0.0
     eta = budget.max_seconds - elapsed
     if rate > 0:
         eta = min(eta, (budget.max_episodes - n) / rate)
-    check = state["validation"] or {}  # the latest stop-rule check (none before the first)
+    check = run.validation or {}  # the latest stop-rule check (none before the first)
     return Progress(
         episodes=n,
-        env_steps=state["env_steps"],
+        env_steps=run.env_steps,
         rolling_success=_success_rate(rolling),
         validation_success=check.get("success_rate"),
         validation_median_error_mm=check.get("median_error_mm"),

@@ -35,8 +35,9 @@ TARGET_RADIUS_M, TIP_RADIUS_M = 0.01, 0.006
 # (foxglove-sdk, schemas/jsonschema/FrameTransform.json and SceneUpdate.json) without their
 # descriptions: the same properties, types and bounds, and every field required but a time's sec
 # and nsec. Foxglove reads messages on these schema names by that layout, so each message carries
-# every field, an empty list for a primitive kind it does not draw. tests/test_recording.py holds
-# these schemas and every recorded message to the published files.
+# every field, an empty list for a primitive kind it does not draw.
+# tests/services/outputs/test_recording.py holds these schemas and every recorded message to the
+# published files.
 _NUMBER, _BOOLEAN, _STRING = {"type": "number"}, {"type": "boolean"}, {"type": "string"}
 _NSEC = {"type": "integer", "minimum": 0, "maximum": 999_999_999}
 

@@ -40,6 +40,17 @@ _TWO_PI = 2 * math.pi
 _SINGULAR_SIN = 1e-6
 
 
+def tool_offset_problem(tool_offset_m: ArrayLike) -> str | None:
+    """Why ``tool_offset_m`` is no tool of a UR arm's (too far from the flange), or None."""
+    length_m = float(np.linalg.norm(np.asarray(tool_offset_m, float)))
+    if length_m <= MAX_TOOL_OFFSET_M:
+        return None
+    return (
+        f"a tool tip {length_m:.3g} m from the flange; at most {MAX_TOOL_OFFSET_M} m is allowed: check "
+        "the unit (metres, flange frame; the model's needle is [0, 0, 0.15])"
+    )
+
+
 def limit_violation(q_rad: ArrayLike, arm: Arm = UR10) -> str | None:
     """Why ``q_rad`` is no reading of the arm's joints (the first joint outside its limits), or None."""
     # strict=False, as zip always was here: the length of a caller's vector is the caller's to check.

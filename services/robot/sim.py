@@ -28,7 +28,8 @@ MAX_STEPS = 250
 # step, its sign flipping each step (0.2 % of moves: implicitfast integrates a clamped actuator's
 # kv damping explicitly, and at 16 ms that overshoots). The rest of the move then runs at half the
 # step, where the cycle dies out: over 10,000 random moves in the three boxes, 20 never settled
-# without the switch, none with it, the slowest after 109 steps' time (tests/test_robot.py).
+# without the switch, none with it, the slowest after 109 steps' time
+# (tests/services/robot/test_kinematics_and_sim.py).
 # The full implicit integrator at 16 ms was tried too: it only lets the cycle drift, for ~150 steps.
 SETTLE_FALLBACK_STEPS = 96
 

@@ -31,9 +31,9 @@ TARGET_BOX_WORLD_M = {
 # (shoulder singularity), the elbow angle from straight and from folded. The result: the base on a
 # 1.4 m pedestal beside the boxes, which lie 0.59-1.09 m in front of it (base -x) and from 0.41 m
 # below to 0.19 m above its mounting plate. Margins over all three boxes (21-point grid,
-# re-checked by tests/test_robot.py): wrist centre >= 0.59 m from the base axis (0.43 m beyond
-# d4), elbow 43..135 degrees, wrist_2 exactly -90 degrees, every point on one IK branch
-# (HOME_BRANCH_SEED_RAD) with the nearest other branch >= 1.8 rad away in joint space.
+# re-checked by tests/services/robot/test_kinematics_and_sim.py): wrist centre >= 0.59 m from the
+# base axis (0.43 m beyond d4), elbow 43..135 degrees, wrist_2 exactly -90 degrees, every point on
+# one IK branch (HOME_BRANCH_SEED_RAD) with the nearest other branch >= 1.8 rad away in joint space.
 #
 # Every other arm: one pose per box, by the same search for that box alone (10 cm, then 2 cm
 # around the best; scripts/place_arms.py), maximising min(wrist margin beyond d4 / (|a2| + |a3|),

@@ -38,7 +38,7 @@ one axis also turns the seen error. With 0.7 mm along the optical axis and 0.02 
 point and a 5 mm tolerance, a margin of ``z sigma_u`` alone says done for 10.6 % of the sightings of
 a tip at the tolerance whose error points 15 to 20 deg out of the image plane (the depth noise that
 cancels the error's depth leaves a seen error across the axis, where ``sigma_u`` is 0.03 mm); the
-ellipsoid keeps every direction at 1 % (``tests/test_anisotropic_noise.py``). The smallest margin
+ellipsoid keeps every direction at 1 % (``tests/api/test_anisotropic_noise.py``). The smallest margin
 of any seen error is ``z sqrt(lambda_max(S))`` (at e = 0, where the ellipsoid is centred): when it
 is the whole tolerance no sighting with that noise can be done: refused when the scalar
 ``camera_noise_mm`` carries it (the camera's declared noise: every sighting would be the same),
@@ -399,15 +399,10 @@ class _SeenNoise:
 def _tool_offset(tool_offset_m: np.ndarray | None) -> np.ndarray:
     if tool_offset_m is None:
         return kinematics.TOOL_OFFSET_M
-    offset = np.asarray(tool_offset_m, float)
-    if np.linalg.norm(offset) > kinematics.MAX_TOOL_OFFSET_M:
-        raise StepRefused(
-            "tool_offset_m",
-            f"a tool tip {np.linalg.norm(offset):.3f} m from the flange; at most "
-            f"{kinematics.MAX_TOOL_OFFSET_M} m is allowed: check the unit (metres, flange frame; the "
-            "model's needle is [0, 0, 0.15])",
-        )
-    return offset
+    problem = kinematics.tool_offset_problem(tool_offset_m)
+    if problem:
+        raise StepRefused("tool_offset_m", problem)
+    return np.asarray(tool_offset_m, float)
 
 
 def _joints(joints_rad: np.ndarray, arm: Arm) -> np.ndarray:

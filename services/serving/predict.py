@@ -23,7 +23,7 @@ ends a step apart.
 A policy call is padded to a multiple of ``policy.POLICY_ROWS`` rows: a batched forward pass then
 rounds every row the same way whatever else is in the batch, so a target's answer does not depend
 on which requests it was coalesced with, and a GET, a POST batch and a coalesced request give the
-same answer for it (``tests/test_predict_scaling.py``).
+same answer for it (``tests/services/serving/test_predict_batching.py``).
 """
 
 from __future__ import annotations

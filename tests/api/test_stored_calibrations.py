@@ -1,0 +1,158 @@
+"""What a stored calibration (``/calibrations``) is used for, through the real app: its ROS exports
+(easy_handeye2's file, static_transform_publisher's arguments) and ``/predict`` through it. The
+migration that made its table is tested with data in tests/services/registry/test_migrations.py."""
+
+from __future__ import annotations
+
+import shlex
+
+import numpy as np
+import yaml
+
+from services.robot import kinematics
+from services.task.camera import CameraPose, quaternion_from_R
+from tests.api.calibration_cells import (
+    BOX_HI_M,
+    BOX_LO_M,
+    T_of,
+    cell_samples,
+    field_errors,
+    post,
+    true_camera,
+)
+from tests.conftest import register_untrained_model
+
+# -- exports -----------------------------------------------------------------------------------------
+
+
+def test_easy_handeye_export_is_the_file_easy_handeye2_saves(client):
+    record = post(client, cell_samples(true_camera(), seed=10)).json()
+    r = client.get(f"/calibrations/{record['id']}?format=easy_handeye")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/yaml")
+    assert r.headers["content-disposition"] == f'attachment; filename="handeye_rl_{record["id"]}.calib"'
+    assert "camera's pose in the robot base frame" in r.text  # the comment says which way it goes
+    calib = yaml.safe_load(r.text)
+    assert set(calib) == {"parameters", "transform"}
+    assert calib["parameters"] == {
+        "name": f"handeye_rl_{record['id']}",
+        "calibration_type": "eye_on_base",
+        "robot_base_frame": "base",
+        "robot_effector_frame": "tool0",
+        "tracking_base_frame": "camera_color_optical_frame",
+        "tracking_marker_frame": "needle_tip",
+        "freehand_robot_movement": False,
+        "move_group_namespace": "/",
+        "move_group": "manipulator",
+    }
+    t, q = calib["transform"]["translation"], calib["transform"]["rotation"]
+    assert [t["x"], t["y"], t["z"]] == record["position_m"]
+    w, x, y, z = record["quaternion_wxyz"]
+    assert [q["x"], q["y"], q["z"], q["w"]] == [x, y, z, w]
+    R = CameraPose.from_quaternion([0, 0, 0], [q["w"], q["x"], q["y"], q["z"]]).R_base_cam
+    assert np.allclose(R, T_of(record)[:3, :3], atol=1e-12)
+
+    named = client.get(
+        f"/calibrations/{record['id']}?format=easy_handeye&robot_base_frame=ur/base&name=cell-3"
+        "&tracking_base_frame=zed_left_camera_optical_frame&robot_effector_frame=flange"
+    )
+    params = yaml.safe_load(named.text)["parameters"]
+    assert params["robot_base_frame"] == "ur/base" and params["name"] == "cell-3"
+    assert params["tracking_base_frame"] == "zed_left_camera_optical_frame"
+    assert params["robot_effector_frame"] == "flange"
+
+
+def test_ros2_export_is_static_transform_publisher_arguments(client):
+    record = post(client, cell_samples(true_camera(), seed=11)).json()
+    r = client.get(f"/calibrations/{record['id']}?format=ros2&tracking_base_frame=cam_optical")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    args = shlex.split(r.text)
+    named = dict(zip(args[::2], args[1::2], strict=True))
+    assert list(named) == [
+        "--x",
+        "--y",
+        "--z",
+        "--qx",
+        "--qy",
+        "--qz",
+        "--qw",
+        "--frame-id",
+        "--child-frame-id",
+    ]
+    assert [float(named[k]) for k in ("--x", "--y", "--z")] == record["position_m"]
+    w, x, y, z = record["quaternion_wxyz"]
+    assert [float(named[k]) for k in ("--qx", "--qy", "--qz", "--qw")] == [x, y, z, w]
+    assert named["--frame-id"] == "base" and named["--child-frame-id"] == "cam_optical"
+
+
+def test_bad_frame_names_and_formats_are_422s(client):
+    calibration_id = post(client, cell_samples(true_camera(), seed=12, n=12)).json()["id"]
+    path = f"/calibrations/{calibration_id}"
+    errors = field_errors(
+        client.get(f"{path}?format=easy_handeye&robot_base_frame=/base&tracking_base_frame=my cam")
+    )
+    assert (
+        "leading '/'" in errors["robot_base_frame"]
+        and "not a ROS frame name" in errors["tracking_base_frame"]
+    )
+    errors = field_errors(client.get(f"{path}?format=ros2&tracking_marker_frame=1tip"))
+    assert "not a ROS frame name" in errors["tracking_marker_frame"]
+    assert "name" in field_errors(client.get(f"{path}?format=easy_handeye&name=../../etc/passwd"))
+    assert "format" in field_errors(client.get(f"{path}?format=urdf"))
+    assert client.get("/calibrations/" + "0" * 32 + "?format=ros2").status_code == 404
+
+
+# -- /predict through a stored calibration ------------------------------------------------------------
+
+
+def test_predict_transform_through_a_client_calibration(client):
+    model_id = register_untrained_model(client.app.state.sessions, {"dimension": 3, "sim": "kinematic"})
+    camera = true_camera()
+    calibration_id = post(client, cell_samples(camera, seed=13), model_id=model_id).json()["id"]
+    rng = np.random.default_rng(14)
+    targets_base_m = rng.uniform(BOX_LO_M, BOX_HI_M, (5, 3))
+    targets_cam_m = [camera.to_camera(p) for p in targets_base_m]
+
+    for target_base_m, target_cam_m in zip(targets_base_m, targets_cam_m, strict=True):
+        r = client.get(
+            "/predict",
+            params={
+                "model_id": model_id,
+                "mode": "transform",
+                "calibration_id": calibration_id,
+                "target": ",".join(repr(float(v)) for v in target_cam_m),
+            },
+        )
+        assert r.status_code == 200, r.text
+        out = r.json()
+        tip_m = kinematics.fk(out["joint_goals_rad"])[0]
+        assert np.linalg.norm(tip_m - target_base_m) < 2e-3  # by the test's own truth
+        assert out["reached"] is None and out["final_error_m"] is None and "no ground truth" in out["detail"]
+        assert (
+            np.allclose(out["target_base_m"], out["goal_base_m"])
+            and np.linalg.norm(np.array(out["tip_base_m"]) - out["goal_base_m"]) < 1e-3
+        )
+
+    batch = {
+        "model_id": model_id,
+        "mode": "transform",
+        "calibration_id": calibration_id,
+        "targets_cam_m": [p.tolist() for p in targets_cam_m],
+    }
+    results = client.post("/predict", json=batch).json()["results"]
+    assert len(results) == 5 and all(r["final_error_m"] is None for r in results)
+    # With the true camera as a placement the simulator judges the touches.
+    placement = {
+        "position_m": camera.position_m.tolist(),
+        "quaternion_wxyz": quaternion_from_R(camera.R_base_cam).tolist(),
+    }
+    judged = client.post("/predict", json={**batch, "camera": placement}).json()["results"]
+    assert all(r["reached"] is True and r["final_error_m"] < 2e-3 for r in judged), judged
+
+    target = ",".join(repr(float(v)) for v in targets_cam_m[0])
+    policy = {"model_id": model_id, "target": target, "calibration_id": calibration_id}
+    errors = field_errors(client.get("/predict", params=policy))
+    assert "for mode=transform" in errors["calibration_id"]
+    errors = field_errors(client.post("/predict", json={**batch, "calibration_id": "0" * 32}))
+    assert "no calibration with id" in errors["calibration_id"]
+    # Without calibration_id, transform mode still wants the model's own calibration (it has none).
+    assert client.get(f"/predict?model_id={model_id}&target={target}&mode=transform").status_code == 409
