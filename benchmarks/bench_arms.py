@@ -14,7 +14,9 @@ up to 2 mm, each joint zero by up to 0.05 deg), its point camera at ``--noise-mm
    sighting (nominal DH, with the service's allowance for an uncalibrated arm): its error against
    the true camera, and whether 3 sigma covers it; the touch test through it;
 2. the same samples posted again with the cell's true kinematics (its calibration.conf deltas):
-   the calibration's error then.
+   the calibration's error then;
+3. a second session on the same cell with those kinematics sent (``handeye drive --kinematics``):
+   its touch test through its calibration, whose joint goals /predict solves on that arm.
 
 Prints a table and one JSON line; writes ``--out`` (benchmarks/results/arms.json).
 """
@@ -45,25 +47,31 @@ ARM_SEED_OFFSET = 100
 
 def placement(base_url: str, model_id: str, geometry: ModelGeometry, seed: int, args) -> dict[str, Any]:
     arm_seed = ARM_SEED_OFFSET + seed
-    report = drive(
-        base_url,
-        model_id,
-        targets=args.targets,
-        camera_offset_deg=args.offset_deg,
-        camera_offset_m=args.offset_m,
-        noise_mm=args.noise_mm,
-        seed=seed,
-        touches=args.touches,
-        progress=False,
-        out=io.StringIO(),
-        sim_arm_error=arm_seed,
-    )
+
+    def session(**kwargs: Any) -> dict[str, Any]:  # handeye drive on this placement's cell
+        return drive(
+            base_url,
+            model_id,
+            targets=args.targets,
+            camera_offset_deg=args.offset_deg,
+            camera_offset_m=args.offset_m,
+            noise_mm=args.noise_mm,
+            seed=seed,
+            touches=args.touches,
+            progress=False,
+            out=io.StringIO(),
+            sim_arm_error=arm_seed,
+            **kwargs,
+        )
+
+    report = session()
     report.pop("episodes")
     camera, _, _ = draw_placement(geometry.nominal_camera, args.offset_deg, args.offset_m, seed)
     api = HandEyeClient(base_url, kinematics={"deltas": random_deltas(arm_seed)})
     stored = api.calibration(report["calibration_id"])
     samples = [Sample(s["tip_cam_m"], s["joints_rad"], s.get("tip_cov_cam_mm2")) for s in stored["samples"]]
     known = api.calibrate(samples, model_id=model_id)
+    with_kinematics = session(kinematics={"deltas": random_deltas(arm_seed)})
     rotation_deg, translation_mm = pose_errors(np.asarray(known["T_base_cam"]), camera.T_base_cam)
     covered = (
         report["rotation_error_deg"] <= 3 * report["rotation_sigma_deg"]
@@ -91,6 +99,7 @@ def placement(base_url: str, model_id: str, geometry: ModelGeometry, seed: int, 
             "translation_error_mm": translation_mm,
             "rotation_sigma_deg": known["rotation_sigma_deg"],
             "translation_sigma_mm": known["translation_sigma_mm"],
+            "session_touch_median_error_mm": with_kinematics["touch_median_error_mm"],
         },
     }
 
@@ -129,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{n['rotation_error_deg']:.3f} deg / {n['translation_error_mm']:.2f} mm (sigma "
                 f"{n['rotation_sigma_deg']:.3f} / {n['translation_sigma_mm']:.2f}, "
                 f"covered {n['covered_3sigma']}); "
-                f"kinematics given {k['rotation_error_deg']:.3f} deg / {k['translation_error_mm']:.2f} mm",
+                f"kinematics given {k['rotation_error_deg']:.3f} deg / {k['translation_error_mm']:.2f} mm, "
+                f"touches through its session's calibration {k['session_touch_median_error_mm']:.2f} mm",
                 flush=True,
             )
     finally:
@@ -158,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         "known_translation_error_mm_median": median("kinematics_given", "translation_error_mm"),
         "known_rotation_error_deg_worst": worst("kinematics_given", "rotation_error_deg"),
         "known_translation_error_mm_worst": worst("kinematics_given", "translation_error_mm"),
+        "known_touch_median_error_mm": median("kinematics_given", "session_touch_median_error_mm"),
         "moves_median": statistics.median(r["moves"] for r in rows),
         "seconds": round(time.perf_counter() - started, 1),
     }

@@ -33,8 +33,11 @@ from services.learning.episodes import EvaluatedEpisode
 from services.registry.client_calibrations import T_base_cam_of, get_calibration
 from services.registry.model_calibration import CalibrationUnavailable, fitted_T_base_cam
 from services.registry.tables import Calibration
+from services.robot.arms import Arm
 from services.serving import predict as predictor
+from services.serving.arm_choice import ArmRefused, calibration_arm
 from services.serving.loaded_model import LoadedModel, TargetOutOfReach
+from services.spec import ArmKinematics
 from services.task.camera import CameraPose
 
 router = APIRouter(prefix="/predict", tags=["predict"])
@@ -107,6 +110,18 @@ def _client_calibration(session, calibration_id: str | None, mode: PredictMode, 
     return calibration
 
 
+def _fitted_arm(loaded: LoadedModel, calibration: Calibration, loc) -> Arm:
+    """The arm ``calibration`` was fitted on, which its joint goals are solved on: a 422 on
+    calibration_id when that is another arm than the model's."""
+    stored = None if calibration.kinematics is None else ArmKinematics.model_validate(calibration.kinematics)
+    try:
+        return calibration_arm(loaded.spec, calibration.robot, stored)
+    except ArmRefused as exc:
+        raise invalid(
+            loc, f"calibration {calibration.id} was fitted on another arm: {exc}", "refused"
+        ) from exc
+
+
 # Answers for more targets than this are formatted and serialised in a worker thread: 256 of them
 # take ~10 ms, which every other request would wait out on the event loop.
 LOOP_TARGETS = 16
@@ -172,9 +187,11 @@ def _run(models: Models, ask: _Ask) -> list[dict] | predictor.Prediction:
     calibration = _client_calibration(models.session, ask.calibration_id, ask.mode, ask.calibration_loc)
     model = models.find(ask.model_id)
     fit = None
+    loaded = models.served(model)
     if calibration is not None:
         tool_offset_m = np.asarray(calibration.tool_offset_m, float)
-        fit = predictor.Fit(T_base_cam_of(calibration), calibration.id, tool_offset_m)
+        arm = _fitted_arm(loaded, calibration, ask.calibration_loc)
+        fit = predictor.Fit(T_base_cam_of(calibration), calibration.id, tool_offset_m, arm)
     elif ask.mode == "transform":
         try:
             fit = predictor.Fit(fitted_T_base_cam(model))
@@ -185,7 +202,7 @@ def _run(models: Models, ask: _Ask) -> list[dict] | predictor.Prediction:
                 "for this model",
             ) from exc
     try:
-        return predictor.answer(models.served(model), ask.targets_cam_m, ask.camera, ask.sim, fit)
+        return predictor.answer(loaded, ask.targets_cam_m, ask.camera, ask.sim, fit)
     except TargetOutOfReach as exc:
         raise _out_of_reach(ask, exc) from exc
 

@@ -100,7 +100,15 @@ class PredictOut(BaseModel):
         None, description="transform mode: the target mapped through the fitted T_base_cam (the IK goal)"
     )
     joint_goals_rad: list[float] = Field(description="6 joint goals, UR controller convention")
-    tip_base_m: Vec3 = Field(description="where the simulated needle tip ended")
+    tip_base_m: Vec3 = Field(
+        description="where the simulated needle tip ended (through a stored calibration: the tip of "
+        "the arm it was fitted on, at the joints the simulator settled at)"
+    )
+    kinematics: str | None = Field(
+        None,
+        description="transform mode: the arm the joint goals were solved on, 'nominal DH' or where its "
+        "calibrated kinematics came from (a stored calibration's, else the model's)",
+    )
     steps: int = Field(description="policy steps taken; 1 in transform mode (one movej)")
     reached: bool | None = Field(
         description="tip within the model's tolerance of the target (simulator truth); null with a "

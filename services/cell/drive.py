@@ -55,6 +55,8 @@ from services.cell.reach import reach_session, transform_goal
 from services.cell.tip_offset import calibrate_tip_offsets
 from services.robot import arms, kinematics
 from services.robot.arm_calibration import DELTA_KEYS, perturbed_arm
+from services.robot.arms import Arm
+from services.spec import ArmKinematics
 from services.task.camera import CameraPose
 from services.vision.pivot_bundle import load_tip_offsets
 
@@ -163,6 +165,7 @@ def drive(
     started = time.monotonic()
     try:
         geometry = ModelGeometry.from_record(client.model(model_id))
+        arm = session_arm(geometry.robot, kinematics or geometry.kinematics)
         if not dry_run:  # a missing key would otherwise show only after the whole session
             client.check_calibration_access()
         hidden, rotation_deg, shift_m = draw_placement(
@@ -202,8 +205,8 @@ def drive(
         else:
             cell = open_real(camera, robot, vision, ask)
         try:
-            report |= _session(client, model_id, cell, geometry, targets, seed, noise_mm, touches, samples,
-                               dry_run, progress, out, vision, record, mode,
+            report |= _session(client, model_id, cell, geometry, arm, targets, seed, noise_mm, touches,
+                               samples, dry_run, progress, out, vision, record, mode,
                                goal or CalibrationGoal(), calibration_id)  # fmt: skip
         finally:
             cell.close()
@@ -219,6 +222,7 @@ def _session(
     model_id: str,
     cell: DriveCell,
     geometry: ModelGeometry,
+    arm: Arm,
     targets: int,
     seed: int,
     noise_mm: float,
@@ -234,7 +238,7 @@ def _session(
     calibration_id: str | None,
 ) -> dict[str, Any]:
     """Tip offsets (a marker camera), the episodes and the calibration from them (or the planned
-    calibration), and the touches on one cell."""
+    calibration), and the touches on one cell whose arm the service computes as ``arm``."""
     assert cell.robot is not None, "drive's cells all have a robot"
     counting = CountingRobot(cell.robot)
     robot: Robot = DryRunRobot(counting, out) if dry_run else counting
@@ -247,7 +251,7 @@ def _session(
     report: dict[str, Any] = {}
     recorder = None
     if isinstance(cell.camera, MarkerCamera):
-        report |= _tip_offsets(cell, robot, geometry, vision, dry_run)
+        report |= _tip_offsets(cell, robot, geometry, arm, vision, dry_run)
     if mode != "episodes":
         known = calibration_id if mode == "reach" else None
         report |= calibration_to_use(client, model_id, cell, robot, geometry.box_centre_m, noise_mm, goal,
@@ -268,7 +272,7 @@ def _session(
                 cell.camera.setup,
                 cell.camera.intrinsics,
                 {"model_id": model_id},
-                arms.arm(geometry.robot),
+                arm,
             )
     try:
         drawn = geometry.draw_targets(targets, [seed, 1]) if cell.simulated else [None] * targets
@@ -296,10 +300,20 @@ def _session(
     return report
 
 
+def session_arm(robot: str, kinematics: dict[str, Any] | None) -> Arm:
+    """The arm a session's tips and flange poses are computed on, as the service computes them:
+    the arm's own ``kinematics`` (their JSON form: the session's, else the model's), else its
+    nominal DH. ValueError when the kinematics are not that arm's."""
+    if kinematics is None:
+        return arms.arm(robot)
+    return ArmKinematics.model_validate(kinematics).arm(robot)
+
+
 def _tip_offsets(
-    cell: DriveCell, robot: Robot, geometry: ModelGeometry, vision: VisionOptions, dry_run: bool
+    cell: DriveCell, robot: Robot, geometry: ModelGeometry, arm: Arm, vision: VisionOptions, dry_run: bool
 ) -> dict[str, Any]:
-    """The needle tip on the tool's markers: from the file, or by a pivot at the box's centre."""
+    """The needle tip on the tool's markers: from the file, or by a pivot at the box's centre
+    (its poses solved, and its flange poses computed, on ``arm``)."""
     assert isinstance(cell.camera, MarkerCamera)
     camera = cell.camera
     if vision.tip_offset is not None:
@@ -311,7 +325,7 @@ def _tip_offsets(
     else:
         before = getattr(robot, "moves", 0)
         result = calibrate_tip_offsets(
-            robot, camera, geometry.box_centre_m, geometry.home_joints_rad, arm=arms.arm(geometry.robot)
+            robot, camera, geometry.box_centre_m, geometry.home_joints_rad, arm=arm
         )
         offsets = result.fit.tip_offsets_marker_m
         sigmas_m = {i: s / 1000.0 for i, s in result.fit.tip_offset_sigma_mm.items()}

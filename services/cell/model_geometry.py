@@ -24,6 +24,7 @@ class ModelGeometry:
     # The spec's camera.randomise ({rotation_deg, position_m}) or None: the placements it trained on.
     camera_randomise: dict[str, float] | None
     robot: str = "ur10"  # the arm it was trained for
+    kinematics: dict[str, Any] | None = None  # that arm's own, as its spec gave them (None: nominal DH)
 
     @classmethod
     def from_record(cls, model: dict[str, Any]) -> ModelGeometry:
@@ -42,6 +43,7 @@ class ModelGeometry:
             nominal_camera=CameraPose.from_quaternion(**model["camera_pose_base"]),
             camera_randomise=(model["spec"].get("camera") or {}).get("randomise"),
             robot=model.get("robot", "ur10"),
+            kinematics=model["spec"].get("kinematics"),
         )
 
     @property

@@ -1,7 +1,8 @@
 """Which arm a request's joints belong to: the model's (its robot and the kinematics it was given),
 the request's own calibrated kinematics of that arm, or a refusal naming both arms when the request
 is for another one. /act and /calibrations (fit, plan, check) compute the tip from the joints with
-the arm chosen here; /predict moves the model's own arm (its spec's robot and kinematics)."""
+the arm chosen here; /predict moves the model's own arm (its spec's robot and kinematics), or through
+a stored calibration the arm that calibration was fitted on."""
 
 from __future__ import annotations
 
@@ -38,3 +39,11 @@ def request_arm(trained: JobSpec | None, robot: str | None, kinematics: ArmKinem
     if trained is not None:
         return trained.arm()
     return arm(name)
+
+
+def calibration_arm(trained: JobSpec, robot: str, kinematics: ArmKinematics | None) -> Arm:
+    """The arm a stored calibration was fitted on (its ``robot`` with its ``kinematics``, or the
+    nominal DH), whose joint goals put the tip where its ``T_base_cam`` says, for a model trained
+    on ``trained``; ArmRefused naming both arms when it is another arm than the model's."""
+    request_arm(trained, robot, None)
+    return request_arm(None, robot, kinematics)

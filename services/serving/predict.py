@@ -38,6 +38,7 @@ from services.calibration.fit import transform
 from services.calibration.from_policy import movej_from_home
 from services.learning.episodes import EvaluatedEpisode
 from services.robot import kinematics
+from services.robot.arms import Arm
 from services.serving.loaded_model import (
     LoadedModel,
     TargetOutOfReach,
@@ -115,11 +116,13 @@ def predict(
 @dataclass(frozen=True)
 class Fit:
     """What a transform-mode answer maps targets through: the model's own fitted ``T_base_cam``, or
-    a client's stored calibration (its id and its tool), whose true camera the service does not know."""
+    a client's stored calibration (its id, its tool and the arm it was fitted on), whose true
+    camera the service does not know."""
 
     T_base_cam: np.ndarray
     calibration_id: str | None = None
     tool_offset_m: np.ndarray | None = None
+    arm: Arm | None = None  # None: the model's arm
 
 
 def answer(
@@ -140,6 +143,7 @@ def answer(
         camera,
         calibration_id=fit.calibration_id,
         tool_offset_m=fit.tool_offset_m,
+        arm=fit.arm,
     )
 
 
@@ -151,6 +155,7 @@ def predict_transform(
     *,
     calibration_id: str | None = None,
     tool_offset_m: np.ndarray | None = None,
+    arm: Arm | None = None,
 ) -> list[dict[str, Any]]:
     """Joint goals through the fitted ``T_base_cam``, no policy: goal = R p_cam + t, IK from the
     home pose, one movej in the physics simulator; the error is the settled tip's distance from
@@ -160,7 +165,9 @@ def predict_transform(
     pose the service does not know: only ``camera`` can say where it is, and without one
     ``reached`` and ``final_error_m`` are None and ``target_base_m`` is the target mapped through
     the fit. ``tool_offset_m`` (the calibration's tool) is the tip IK places and the tip reported;
-    None is the model's needle.
+    None is the model's needle. ``arm`` (the calibration's: its own kinematics, or the nominal DH it
+    was fitted with) is the arm IK solves on and the reported tip is of; None is the model's. The
+    simulator moves the model's arm to those joints: only their settled angles are used then.
 
     Every goal is solved before anything moves: raises TargetOutOfReach naming the first target
     whose goal has no joint solution. There is no box check as in policy mode: the arm goes
@@ -176,11 +183,12 @@ def predict_transform(
     tolerance_m = loaded.spec.tolerance_m
     results = []
     with loaded.env() as env:  # only its arm and home pose: no episode runs
+        ik_arm = arm or env.arm
         q_goals_rad = []
         for i, goal_base_m in enumerate(goals_base_m):
             try:
                 q_goals_rad.append(
-                    kinematics.ik(goal_base_m, env.q_home_rad, tool_offset_m=ik_tool_m, arm=env.arm)
+                    kinematics.ik(goal_base_m, env.q_home_rad, tool_offset_m=ik_tool_m, arm=ik_arm)
                 )
             except kinematics.Unreachable as exc:
                 which = f"targets[{i}]: " if len(goals_base_m) > 1 else ""
@@ -190,8 +198,8 @@ def predict_transform(
                 ) from exc
         for p_cam, goal_base_m, q_goal_rad in zip(targets_cam_m, goals_base_m, q_goals_rad, strict=True):
             tip_base_m = movej_from_home(env.sim, env.q_home_rad, q_goal_rad)
-            if tool_offset_m is not None:  # the client's tool, not the simulator's needle
-                tip_base_m = kinematics.fk(env.sim.joints_rad(), ik_tool_m, arm=env.arm)[0]
+            if tool_offset_m is not None or arm is not None:  # the client's tool and arm
+                tip_base_m = kinematics.fk(env.sim.joints_rad(), ik_tool_m, arm=ik_arm)[0]
             result = {
                 "model_id": loaded.model_id,
                 "mode": "transform",
@@ -200,6 +208,7 @@ def predict_transform(
                 "goal_base_m": goal_base_m.tolist(),
                 "joint_goals_rad": q_goal_rad.tolist(),
                 "tip_base_m": tip_base_m.tolist(),
+                "kinematics": ik_arm.calibration.source if ik_arm.calibration is not None else "nominal DH",
                 "steps": 1,
                 "placement": placement,
             }

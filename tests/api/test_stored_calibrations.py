@@ -10,6 +10,8 @@ import numpy as np
 import yaml
 
 from services.robot import kinematics
+from services.robot.arm_calibration import perturbed_arm, random_deltas
+from services.robot.arms import UR10, arm
 from services.task.camera import CameraPose, quaternion_from_R
 from tests.api.calibration_cells import (
     BOX_HI_M,
@@ -156,3 +158,35 @@ def test_predict_transform_through_a_client_calibration(client):
     assert "no calibration with id" in errors["calibration_id"]
     # Without calibration_id, transform mode still wants the model's own calibration (it has none).
     assert client.get(f"/predict?model_id={model_id}&target={target}&mode=transform").status_code == 409
+
+
+def test_predict_through_a_calibration_solves_on_the_arm_it_was_fitted_on(client):
+    """A cell whose arm is off its nominal DH, calibrated with its kinematics: the joint goals put
+    that arm's tip on the goal (IK on the calibrated arm, not the model's nominal one, which would
+    miss by the arm's error), and the answer says which kinematics it solved on."""
+    model_id = register_untrained_model(client.app.state.sessions, {"dimension": 3, "sim": "kinematic"})
+    true_arm, camera = perturbed_arm(UR10, 301), true_camera()
+    samples = cell_samples(camera, seed=15, arm=true_arm)
+    fitted = post(client, samples, model_id=model_id, kinematics={"deltas": random_deltas(301)}).json()
+    targets_base_m = np.random.default_rng(16).uniform(BOX_LO_M, BOX_HI_M, (5, 3))
+    batch = {
+        "model_id": model_id,
+        "mode": "transform",
+        "calibration_id": fitted["id"],
+        "targets_cam_m": [camera.to_camera(p).tolist() for p in targets_base_m],
+    }
+    results = client.post("/predict", json=batch).json()["results"]
+    nominal_misses_m = []
+    for r, target_base_m in zip(results, targets_base_m, strict=True):
+        tip_m = kinematics.fk(r["joint_goals_rad"], arm=true_arm)[0]
+        assert np.linalg.norm(tip_m - r["goal_base_m"]) < 1e-5, r  # the calibrated IK's own precision
+        assert np.linalg.norm(tip_m - target_base_m) < 2e-3  # the fit's error, by the test's truth
+        assert np.linalg.norm(np.array(r["tip_base_m"]) - r["goal_base_m"]) < 1e-3
+        assert r["kinematics"] != "nominal DH"
+        nominal_misses_m.append(np.linalg.norm(kinematics.fk(r["joint_goals_rad"])[0] - r["goal_base_m"]))
+    assert max(nominal_misses_m) > 5e-4  # the nominal arm would have put the tip elsewhere
+
+    # A calibration of another arm cannot be solved on this model's: a 422 naming both.
+    other = post(client, cell_samples(camera, seed=17, arm=arm("ur10e")), robot="ur10e").json()
+    errors = field_errors(client.post("/predict", json={**batch, "calibration_id": other["id"]}))
+    assert "UR10e" in errors["calibration_id"] and "UR10 " in errors["calibration_id"], errors

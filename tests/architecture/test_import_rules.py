@@ -71,6 +71,7 @@ ALLOWED: dict[str, set[str]] = {
         "services.calibration.fit",
         "services.task.camera",
         "services.robot",
+        "services.spec",  # the arm's own kinematics, read as the service reads them (ArmKinematics)
     },
     "worker": {"worker", "services"},
     "api": {"api", "services", "worker.queue", "worker.reaper"},

@@ -24,6 +24,9 @@ from services.cell.drive import drive
 from services.cell.episode import run_episode
 from services.cell.scene import MarkerRig, RenderSettings
 from services.cell.simulated import RenderedSource, SimulatedCell
+from services.robot.arm_calibration import perturbed_arm, random_deltas
+from services.robot.arms import UR10
+from services.robot.kinematics import flange_pose
 from services.spec import JobSpec
 from services.task.env import home_joints_rad, target_box
 from tests.conftest import register_untrained_model
@@ -68,6 +71,35 @@ def test_drive_from_pixels_pivots_drives_calibrates_and_records(client, model_id
     assert not list(validator.iter_errors(images[0]))
     frame = cv2.imdecode(np.frombuffer(base64.b64decode(images[0]["data"]), np.uint8), cv2.IMREAD_COLOR)
     assert images[0]["format"] == "jpeg" and frame is not None and frame.shape == (600, 800, 3)
+
+
+def test_an_arm_with_its_own_kinematics_pivots_and_records_on_them(client, model_id, tmp_path):
+    """A cell whose arm is off its nominal DH, its kinematics sent: the pivot solves its poses and
+    flange poses on that arm, and the recording's base -> flange is that arm's, not the nominal
+    one's (which would be millimetres off)."""
+    record = tmp_path / "session.mcap"
+    report = drive(
+        "", model_id, targets=1, seed=2, touches=0, progress=False, client=HandEyeClient(http=client),
+        camera="rendered", vision=VISION, record=record, kinematics={"deltas": random_deltas(301)},
+        sim_arm_error=301,
+    )  # fmt: skip
+    assert report["tip_offset_source"] == "pivot"
+    assert max(report["tip_offset_error_mm"].values()) < 1.0, report["tip_offset_error_mm"]
+    with record.open("rb") as f:
+        messages = [
+            json.loads(m.data)
+            for _, _, m in make_reader(f).iter_messages(topics=["/tf", "/handeye/sighting"])
+        ]
+    flanges, sightings = messages[0::2], messages[1::2]
+    assert len(flanges) == len(sightings) == report["recorded_sightings"] > 0
+    true_arm, misses_nominal_m = perturbed_arm(UR10, 301), []
+    for flange, sighting in zip(flanges, sightings, strict=True):
+        recorded_m = np.array([flange["translation"][k] for k in "xyz"])
+        np.testing.assert_allclose(
+            recorded_m, flange_pose(sighting["joints_rad"], true_arm)[:3, 3], atol=1e-9
+        )
+        misses_nominal_m.append(np.linalg.norm(recorded_m - flange_pose(sighting["joints_rad"])[:3, 3]))
+    assert min(misses_nominal_m) > 1e-4
 
 
 def test_a_marker_out_of_view_ends_the_episode_with_nothing_sent(client, model_id):
