@@ -37,7 +37,12 @@ from services.calibration.fit import (
 )
 from services.calibration.plan import PlanError, SigmaGoal, plan_from_samples
 from services.calibration.samples import fit_samples
-from services.registry.client_calibrations import create_calibration, get_calibration, list_calibrations
+from services.registry.client_calibrations import (
+    create_calibration,
+    get_calibration,
+    kinematics_of,
+    list_calibrations,
+)
 from services.registry.tables import Calibration
 from services.registry.trained_models import get_model, model_spec
 from services.robot.arms import Arm
@@ -278,8 +283,7 @@ def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep
 
 def _stored_arm(calibration: Calibration, kinematics: ArmKinematics | None) -> Arm:
     """The arm a stored calibration was fitted on, or the same arm with the request's kinematics."""
-    stored = None if calibration.kinematics is None else ArmKinematics.model_validate(calibration.kinematics)
-    arm, _ = _arm(None, calibration.robot, kinematics or stored)
+    arm, _ = _arm(None, calibration.robot, kinematics or kinematics_of(calibration))
     return arm
 
 

@@ -30,14 +30,13 @@ from api.schemas.predict import (
     PredictSim,
 )
 from services.learning.episodes import EvaluatedEpisode
-from services.registry.client_calibrations import T_base_cam_of, get_calibration
+from services.registry.client_calibrations import T_base_cam_of, get_calibration, kinematics_of
 from services.registry.model_calibration import CalibrationUnavailable, fitted_T_base_cam
-from services.registry.tables import Calibration
+from services.registry.tables import Calibration, Model
 from services.robot.arms import Arm
 from services.serving import predict as predictor
 from services.serving.arm_choice import ArmRefused, calibration_arm
 from services.serving.loaded_model import LoadedModel, TargetOutOfReach
-from services.spec import ArmKinematics
 from services.task.camera import CameraPose
 
 router = APIRouter(prefix="/predict", tags=["predict"])
@@ -113,9 +112,8 @@ def _client_calibration(session, calibration_id: str | None, mode: PredictMode, 
 def _fitted_arm(loaded: LoadedModel, calibration: Calibration, loc) -> Arm:
     """The arm ``calibration`` was fitted on, which its joint goals are solved on: a 422 on
     calibration_id when that is another arm than the model's."""
-    stored = None if calibration.kinematics is None else ArmKinematics.model_validate(calibration.kinematics)
     try:
-        return calibration_arm(loaded.spec, calibration.robot, stored)
+        return calibration_arm(loaded.spec, calibration.robot, kinematics_of(calibration))
     except ArmRefused as exc:
         raise invalid(
             loc, f"calibration {calibration.id} was fitted on another arm: {exc}", "refused"
@@ -186,25 +184,29 @@ def _out_of_reach(ask: _Ask, exc: TargetOutOfReach) -> RequestValidationError:
 def _run(models: Models, ask: _Ask) -> list[dict] | predictor.Prediction:
     calibration = _client_calibration(models.session, ask.calibration_id, ask.mode, ask.calibration_loc)
     model = models.find(ask.model_id)
-    fit = None
-    loaded = models.served(model)
+    fit: predictor.Fit | None
     if calibration is not None:
+        loaded = models.served(model)
         tool_offset_m = np.asarray(calibration.tool_offset_m, float)
         arm = _fitted_arm(loaded, calibration, ask.calibration_loc)
         fit = predictor.Fit(T_base_cam_of(calibration), calibration.id, tool_offset_m, arm)
-    elif ask.mode == "transform":
-        try:
-            fit = predictor.Fit(fitted_T_base_cam(model))
-        except CalibrationUnavailable as exc:
-            raise HTTPException(
-                status.HTTP_409_CONFLICT,
-                f"{exc}. mode=transform maps targets through it; use mode=policy (the default) "
-                "for this model",
-            ) from exc
+    else:  # the model's own calibration is checked before its policy is loaded
+        fit = _models_own_fit(model) if ask.mode == "transform" else None
+        loaded = models.served(model)
     try:
         return predictor.answer(loaded, ask.targets_cam_m, ask.camera, ask.sim, fit)
     except TargetOutOfReach as exc:
         raise _out_of_reach(ask, exc) from exc
+
+
+def _models_own_fit(model: Model) -> predictor.Fit:
+    try:
+        return predictor.Fit(fitted_T_base_cam(model))
+    except CalibrationUnavailable as exc:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"{exc}. mode=transform maps targets through it; use mode=policy (the default) for this model",
+        ) from exc
 
 
 @router.get("", response_model=PredictOut, responses=_ERRORS)

@@ -11,6 +11,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, undefer
 
 from services.registry.tables import Calibration
+from services.spec import ArmKinematics
 
 # The fit record's keys that follow from the stored samples and fit: derived when a record is read
 # (api.schemas.calibrations.CalibrationRecordOut.from_row), not stored.
@@ -60,6 +61,11 @@ def list_calibrations(
         query.order_by(Calibration.created_at.desc(), Calibration.id).limit(limit).offset(offset)
     ).all()
     return list(rows), total
+
+
+def kinematics_of(calibration: Calibration) -> ArmKinematics | None:
+    """The arm's own kinematics the calibration was fitted with (None: its nominal DH)."""
+    return None if calibration.kinematics is None else ArmKinematics.model_validate(calibration.kinematics)
 
 
 def T_base_cam_of(calibration: Calibration) -> np.ndarray:

@@ -23,14 +23,8 @@ def request_arm(trained: JobSpec | None, robot: str | None, kinematics: ArmKinem
     for ``robot`` (None: the model's, or the paper's UR10 without a model) and may carry the arm's
     own ``kinematics`` (None: the model's, else the nominal DH)."""
     name = robot or (trained.robot if trained is not None else DEFAULT_ROBOT)
-    if trained is not None and name != trained.robot:
-        ours, theirs = arm(trained.robot), arm(name)
-        raise ArmRefused(
-            "robot",
-            f"this model was trained for the {ours.label} (d = {list(ours.d_m)} m, a = {list(ours.a_m)} m); "
-            f"the request is for the {theirs.label} (d = {list(theirs.d_m)} m, a = {list(theirs.a_m)} m): "
-            f"its joints put the tip elsewhere; train a model with robot {name!r} (POST /jobs)",
-        )
+    if trained is not None:
+        _refuse_another_arm(trained, name)
     if kinematics is not None:
         try:
             return kinematics.arm(name)
@@ -45,5 +39,16 @@ def calibration_arm(trained: JobSpec, robot: str, kinematics: ArmKinematics | No
     """The arm a stored calibration was fitted on (its ``robot`` with its ``kinematics``, or the
     nominal DH), whose joint goals put the tip where its ``T_base_cam`` says, for a model trained
     on ``trained``; ArmRefused naming both arms when it is another arm than the model's."""
-    request_arm(trained, robot, None)
+    _refuse_another_arm(trained, robot)
     return request_arm(None, robot, kinematics)
+
+
+def _refuse_another_arm(trained: JobSpec, name: str) -> None:
+    if name != trained.robot:
+        ours, theirs = arm(trained.robot), arm(name)
+        raise ArmRefused(
+            "robot",
+            f"this model was trained for the {ours.label} (d = {list(ours.d_m)} m, a = {list(ours.a_m)} m); "
+            f"the request is for the {theirs.label} (d = {list(theirs.d_m)} m, a = {list(theirs.a_m)} m): "
+            f"its joints put the tip elsewhere; train a model with robot {name!r} (POST /jobs)",
+        )
