@@ -232,14 +232,14 @@ class Service:
         self.api = self._spawn("api", [sys.executable, "-m", "handeye", "serve", "--port", str(self.port)])
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            assert self.api.poll() is None, self.logs("api")
+            assert self.api.poll() is None, self.tail("api")
             try:
                 if httpx.get(f"{self.base_url}/healthz", timeout=2).status_code == 200:
                     return
             except httpx.TransportError:
                 pass
             time.sleep(0.3)
-        raise AssertionError("API did not become healthy:\n" + self.logs("api"))
+        raise AssertionError("API did not become healthy:\n" + self.tail("api"))
 
     def start_worker(self) -> subprocess.Popen:
         worker = self._spawn(f"worker{len(self.workers)}", [sys.executable, "-m", "worker"])
@@ -247,8 +247,13 @@ class Service:
         return worker
 
     def logs(self, name: str) -> str:
+        """Everything the process wrote: what a test looks for in it may be anywhere."""
         path = self.log_dir / f"{name}.log"
-        return path.read_text(errors="replace")[-6000:] if path.exists() else ""
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def tail(self, name: str) -> str:
+        """The last lines of a process's log, short enough for an assertion's message."""
+        return self.logs(name)[-6000:]
 
     def stop(self) -> None:
         for proc in [*self.workers, self.api]:

@@ -40,7 +40,7 @@ def test_drive_reaches_targets_and_calibrates_a_hidden_camera_over_http(make_ser
     r = httpx.post(f"{base}/jobs", json=DRIVE_JOB)
     assert r.status_code == 202, r.text
     job = wait_for_status(base, r.json()["id"], {"succeeded", "failed"}, timeout_s=300)
-    assert job["status"] == "succeeded", (job["error"], service.logs("worker0"))
+    assert job["status"] == "succeeded", (job["error"], service.tail("worker0"))
     model_id = job["model_id"]
 
     argv = [
@@ -66,7 +66,7 @@ def test_drive_reaches_targets_and_calibrates_a_hidden_camera_over_http(make_ser
         "5",
     ]
     done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, (done.stderr[-4000:], service.logs("api"))
+    assert done.returncode == 0, (done.stderr[-4000:], service.tail("api"))
     report = json.loads(done.stdout.strip().splitlines()[-1])
 
     assert report["model_id"] == model_id and report["targets"] == 12 and len(report["episodes"]) == 12

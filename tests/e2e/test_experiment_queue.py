@@ -83,7 +83,7 @@ def test_the_grid_through_the_queue_reports_the_in_process_tables(make_service, 
     assert cli.main(_argv(out) + ["--queue", "--api", base]) == 0
     report = httpx.get(f"{base}/experiments/{created['id']}", timeout=30).json()
     assert report["status"] == "finished", report
-    assert report["progress"]["succeeded"] == 2, (report, service.logs("worker0"))
+    assert report["progress"]["succeeded"] == 2, (report, service.tail("worker0"))
     assert len(httpx.get(f"{base}/jobs", params={"limit": 500}).json()["items"]) == 2  # not queued twice
 
     in_process.join(timeout=120)

@@ -40,7 +40,7 @@ def test_train_register_predict_record(make_service, database_url):
     assert r.json()["status"] == "queued"
 
     job = wait_for_status(base, job_id, {"succeeded", "failed"}, timeout_s=240)
-    assert job["status"] == "succeeded", (job["error"], service.logs("worker0"))
+    assert job["status"] == "succeeded", (job["error"], service.tail("worker0"))
     assert job["progress"]["episodes"] > 0 and job["progress"]["env_steps"] > 0
     # stopped by the rule: its last check of the deterministic policy is in the progress
     assert job["progress"]["validation_success"] >= 0.95, job  # SMALL_JOB stops at 0.95
@@ -122,7 +122,7 @@ def test_worker_calibrates_a_2d_model_and_predict_uses_it(make_service, database
     base = service.base_url
     job_id = httpx.post(f"{base}/jobs", json={**TINY_JOB, "dimension": 2}).json()["id"]
     job = wait_for_status(base, job_id, {"succeeded", "failed"}, timeout_s=120)
-    assert job["status"] == "succeeded", (job["error"], service.logs("worker0"))
+    assert job["status"] == "succeeded", (job["error"], service.tail("worker0"))
     model_id = job["model_id"]
 
     calibration = httpx.get(f"{base}/models/{model_id}/calibration").json()
@@ -160,7 +160,7 @@ def test_worker_calibrates_a_2d_model_and_predict_uses_it(make_service, database
     warm = {**TINY_JOB, "dimension": 2, "warm_start": {"model_id": model_id}}
     warm_id = httpx.post(f"{base}/jobs", json=warm).json()["id"]
     job = wait_for_status(base, warm_id, {"succeeded", "failed"}, timeout_s=120)
-    assert job["status"] == "succeeded", (job["error"], service.logs("worker0"))
+    assert job["status"] == "succeeded", (job["error"], service.tail("worker0"))
     warm_model = httpx.get(f"{base}/models/{job['model_id']}").json()
     assert warm_model["metrics"]["warm_started"] is True
     assert warm_model["spec"]["warm_start"] == {"model_id": model_id}

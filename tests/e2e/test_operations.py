@@ -96,7 +96,7 @@ def worker_of(job: dict, workers: list[subprocess.Popen]) -> subprocess.Popen:
 
 
 def all_logs(service: Service) -> str:
-    """Every line the API and the workers wrote so far (Service.logs keeps only the tail)."""
+    """Every line the API and the workers wrote so far."""
     return "".join(p.read_text(errors="replace") for p in sorted(Path(service.log_dir).glob("*.log")))
 
 
@@ -230,7 +230,7 @@ def test_database_outage_mid_job_is_503_and_the_job_trains_through(service, pg_d
         if j["id"] != job_id:
             assert after[j["id"]] == j
     worker_log = service.logs(f"worker{service.workers.index(worker_of(job, workers))}")
-    assert "heartbeat failed" in worker_log, worker_log
+    assert "heartbeat failed" in worker_log, worker_log[-6000:]
     assert all(w.poll() is None for w in workers)  # no process gave up
 
 
@@ -264,7 +264,7 @@ def test_database_outage_as_a_job_ends_keeps_its_model(service, pg_database):
     assert weights.status_code == 200 and weights.headers["X-Weights-SHA256"] == model["weights_sha256"]
     assert httpx.get(f"{base}/jobs/{job_id}/recording.mcap", headers=AUTH).status_code == 200
     log = service.logs(f"worker{service.workers.index(worker)}")
-    assert "registering the model failed" in log and "kept model registered" in log, log
+    assert "registering the model failed" in log and "kept model registered" in log, log[-6000:]
     assert not list((Path(service.log_dir) / "data" / "pending").glob("*.zip"))  # nothing left behind
     assert worker.poll() is None
     time.sleep(2.5)  # several reaper passes: a succeeded job stays succeeded

@@ -191,7 +191,7 @@ def wait_registered(service: Service, timeout_s: float = 30) -> float:
         )
         if healthz_workers(service.base_url) == 1 and health.returncode == 0:
             return time.monotonic() - t0
-        assert time.monotonic() - t0 < timeout_s, (health.stdout, health.stderr, service.logs("api"))
+        assert time.monotonic() - t0 < timeout_s, (health.stdout, health.stderr, service.tail("api"))
         time.sleep(0.2)
 
 
@@ -215,11 +215,11 @@ def test_a_job_ending_while_redis_is_down_leaves_its_worker_taking_jobs(service,
     log_name = f"worker{service.workers.index(worker)}"
     deadline = time.monotonic() + 30
     while "taking jobs again once Redis answers" not in service.logs(log_name):
-        assert worker.poll() is None, service.logs(log_name)  # on today's main: "quitting", exit
-        assert time.monotonic() < deadline, service.logs(log_name)
+        assert worker.poll() is None, service.tail(log_name)  # on today's main: "quitting", exit
+        assert time.monotonic() < deadline, service.tail(log_name)
         time.sleep(0.2)
     time.sleep(2)  # Redis stays down a while longer: the worker waits for it, alive
-    assert worker.poll() is None, service.logs(log_name)
+    assert worker.poll() is None, service.tail(log_name)
 
     redis.start()  # empty: the worker's registration and the RQ job are gone with the old one
     wait_registered(service)
@@ -248,7 +248,7 @@ def test_a_worker_is_registered_again_after_redis_restarts_empty(service, redis)
     assert worker.poll() is None
     assert "registered again" in service.logs(f"worker{service.workers.index(worker)}")
     worker.terminate()  # and a worker that lived through Redis restarts still stops when asked
-    assert worker.wait(timeout=30) == 0, service.logs(f"worker{service.workers.index(worker)}")
+    assert worker.wait(timeout=30) == 0, service.tail(f"worker{service.workers.index(worker)}")
 
 
 def test_the_api_key_is_never_logged(service):
