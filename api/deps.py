@@ -180,22 +180,28 @@ def _digest(key: str) -> bytes:
     return hashlib.sha256(key.encode()).digest()
 
 
-async def require_api_key(
-    settings: SettingsDep, x_api_key: Annotated[str | None, Depends(_api_key_header)] = None
-) -> None:
+def key_problem(settings: Settings, x_api_key: str | None) -> str | None:
+    """Why ``x_api_key`` does not open the service's keyed endpoints, or None (also when the
+    service has no key)."""
     if settings.api_key is None:
-        return
+        return None
     if not x_api_key:
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "this endpoint needs the service's API key in the X-API-Key header",
-        )
+        return "this endpoint needs the service's API key in the X-API-Key header"
     # compare_digest on fixed-length digests: the time taken reveals neither how much of a guessed
     # key was right nor how long the real key is.
     if not hmac.compare_digest(_digest(x_api_key), _digest(settings.api_key)):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED, "the X-API-Key header does not match the service's API key"
-        )
+        return "the X-API-Key header does not match the service's API key"
+    return None
+
+
+async def require_api_key(
+    settings: SettingsDep, x_api_key: Annotated[str | None, Depends(_api_key_header)] = None
+) -> None:
+    """The key on an operation: the OpenAPI declares it; api/key_first.py checks it before the
+    body is read."""
+    problem = key_problem(settings, x_api_key)
+    if problem is not None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, problem)
 
 
 ApiKeyDep = Depends(require_api_key)

@@ -27,6 +27,7 @@ from fastapi.routing import APIRoute  # noqa: E402
 
 from api import errors  # noqa: E402
 from api.deps import ApiKeyDep  # noqa: E402
+from api.key_first import KeyBeforeBody  # noqa: E402
 from api.limits import BodySizeLimit, Limit  # noqa: E402
 from api.rate_limits import ClientLimits  # noqa: E402
 from api.redirects import RelativeRedirects  # noqa: E402
@@ -127,6 +128,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         by_prefix=larger_body_limits(settings),
     )
     app.add_middleware(RelativeRedirects)
+    app.add_middleware(KeyBeforeBody, api=app, settings=settings)  # outermost: before the body's size
     app.state.predict_limits = ClientLimits.from_settings(settings)
     serving, serving_responses = _serving_guards(settings, app.state.predict_limits)
     routers = (

@@ -87,7 +87,7 @@ def wait_healthy(
 class Stack:
     """redis-server, the API and the workers, on loopback, in a temporary directory."""
 
-    def __init__(self, workdir: Path, workers: int, api_workers: int = 1):
+    def __init__(self, workdir: Path, workers: int, api_workers: int = 1, env: dict[str, str] | None = None):
         self.workdir, self.api_workers = workdir, api_workers
         self.counts_path = workdir / "predict_counts.json"
         redis_port, self.api_port = free_port(), free_port()
@@ -100,6 +100,7 @@ class Stack:
             "HANDEYE_QUEUE_NAME": "bench-load",
             "HANDEYE_API_KEY": "",
             "HANDEYE_MAX_QUEUED_JOBS": str(MAX_QUEUED_JOBS),
+            **(env or {}),
         }
         self.procs: list[subprocess.Popen] = []
         self._spawn(

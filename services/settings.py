@@ -115,6 +115,12 @@ class Settings(BaseSettings):
     calibration_max_samples: int = Field(
         10_000, ge=3, description="samples one POST /calibrations may carry (422 beyond)"
     )
+    # The most one request's computation may take (the calibration routes' fits, bootstraps,
+    # plans and checks): past it the work stops and the answer is a 503 naming this setting. A
+    # request at the sample limit takes a few seconds on 2 cores (docs/operations.md).
+    request_work_s: float = Field(
+        60.0, gt=0, description="seconds one calibration request may compute before it is stopped (503)"
+    )
     # A calibration fitted without the arm's own kinematics allows for an arm this far from its
     # nominal DH (services/calibration/arm_allowance.py): an uncalibrated UR's factory deltas are
     # millimetres on a and d and hundredths of a degree on the joint zeros. 0 and 0: no allowance.

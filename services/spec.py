@@ -218,6 +218,14 @@ class CameraSpec(_Strict):
         DEFAULT_CAMERA_QUATERNION_WXYZ
     )
     noise_mm: StrictFloat = Field(0.0, ge=0, le=50, description="std of Gaussian noise on each seen point")
+    depth_noise_mm: StrictFloat | None = Field(
+        None,
+        ge=0,
+        le=50,
+        description="std along the line of sight to each seen point, where noise_mm is then the std "
+        "across it (per axis): one camera and markers see depth about ten times worse than across "
+        "the image (e.g. noise_mm 0.05, depth_noise_mm 0.5). None: noise_mm on every axis",
+    )
     randomise: CameraRange | None = Field(
         None, description="train on random placements around this pose (None: this pose only)"
     )
@@ -238,6 +246,16 @@ class CameraSpec(_Strict):
                 f"quaternion_wxyz must be a unit quaternion (w, x, y, z); its norm is {norm:.6g}"
             )
         return tuple(c / norm for c in v)
+
+    @property
+    def along_noise_mm(self) -> float:
+        """The noise along the line of sight: ``depth_noise_mm``, else ``noise_mm``."""
+        return self.noise_mm if self.depth_noise_mm is None else self.depth_noise_mm
+
+    @property
+    def rms_noise_mm(self) -> float:
+        """The noise as one number: the RMS per axis over the two axes across and the one along."""
+        return math.sqrt((2 * self.noise_mm**2 + self.along_noise_mm**2) / 3)
 
     def pose(self) -> CameraPose:
         """This camera's pose (the nominal one, for a spec that randomises it)."""

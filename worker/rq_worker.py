@@ -4,7 +4,8 @@ nothing restarted by hand (docs/operations.md, "Redis back").
 
 RQ alone does neither: its work loop quits on the first Redis error outside its blocking dequeue
 (a job ending while Redis is down), and a worker's registration is written once at start-up, so a
-Redis that restarts empty forgets the worker until its next job.
+Redis that restarts empty forgets the worker (its heartbeat then re-creates the worker's hash with
+only ``last_heartbeat``, but neither of the sets RQ lists workers by).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from redis import Redis
 from redis.exceptions import RedisError
 from rq import SimpleWorker
 from rq.exceptions import StopRequested
+from rq.worker_registration import WORKERS_BY_QUEUE_KEY
 
 log = logging.getLogger("handeye.worker")
 
@@ -73,7 +75,16 @@ class Worker(SimpleWorker):
             raise
 
     def registered(self) -> bool:
-        return bool(self.connection.exists(self.key))
+        """Whether Redis lists this worker as RQ's own registration does: its hash with a birth, and
+        its key in ``rq:workers`` and in each of its queues' worker sets (``Worker.all`` and
+        ``/healthz`` read those sets). The hash alone says nothing: RQ's heartbeat re-creates it,
+        with only ``last_heartbeat``, on a Redis that restarted empty."""
+        with self.connection.pipeline() as pipeline:
+            pipeline.hexists(self.key, "birth")
+            pipeline.sismember(self.redis_workers_keys, self.key)
+            for name in self.queue_names():
+                pipeline.sismember(WORKERS_BY_QUEUE_KEY % name, self.key)
+            return all(pipeline.execute())
 
     def register_again(self) -> None:
         """Write this worker's registration anew (Redis restarted empty, or was flushed)."""

@@ -6,9 +6,11 @@ from __future__ import annotations
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
+from sqlalchemy.orm import Session
 
+from api.bounded import bounded
 from api.deps import ApiKeyDep, ReadSessionDep, SessionDep, SettingsDep
 from api.errors import check_count, field_error, invalid
 from api.responses import INVALID, NOT_FOUND, TOO_LARGE, UNAUTHORIZED, UNREADABLE, Responses
@@ -159,10 +161,20 @@ def _check_names(name: str | None, **frames: str) -> None:
     description=_FIT,
     operation_id="createCalibration",
 )
-def create(
-    body: CalibrationFromSamplesIn, response: Response, session: SessionDep, settings: SettingsDep
+async def create(
+    body: CalibrationFromSamplesIn,
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    settings: SettingsDep,
 ) -> CalibrationRecordOut:
     """The OpenAPI description is ``_FIT``: how the samples become ``T_base_cam`` and its sigmas."""
+    return await bounded(request, settings, _fit_and_store, body, response, session, settings)
+
+
+def _fit_and_store(
+    body: CalibrationFromSamplesIn, response: Response, session: Session, settings: Settings
+) -> CalibrationRecordOut:
     check_count(
         "samples",
         body.samples,
@@ -238,7 +250,13 @@ _PLAN = (
     description=_PLAN,
     operation_id="planCalibration",
 )
-def plan(body: CalibrationPlanIn, session: ReadSessionDep, settings: SettingsDep) -> CalibrationPlanOut:
+async def plan(
+    body: CalibrationPlanIn, request: Request, session: ReadSessionDep, settings: SettingsDep
+) -> CalibrationPlanOut:
+    return await bounded(request, settings, _plan, body, session, settings)
+
+
+def _plan(body: CalibrationPlanIn, session: Session, settings: Settings) -> CalibrationPlanOut:
     check_count(
         "samples",
         body.samples,
@@ -377,8 +395,12 @@ def get_one(
     summary="Has the camera moved? New samples against a stored calibration",
     operation_id="checkCalibration",
 )
-def check(
-    calibration_id: str, body: CalibrationCheckIn, session: ReadSessionDep, settings: SettingsDep
+async def check(
+    calibration_id: str,
+    body: CalibrationCheckIn,
+    request: Request,
+    session: ReadSessionDep,
+    settings: SettingsDep,
 ) -> CalibrationCheckOut:
     """Each new sample's residual through the stored `T_base_cam`, in its noise (the sighting's,
     the arm's and the stored fit's own, common to all of them): their chi-square against its
@@ -386,6 +408,12 @@ def check(
     checks (6 of 1,000 at the default 1 % and 0.5 mm of noise, `benchmarks/bench_calibrate.py`); a
     camera turned 1 degree or shifted 5 mm is found from one sample (BENCHMARKS.md). With 3 or more
     samples the answer says how far it moved, from their own fit."""
+    return await bounded(request, settings, _check, calibration_id, body, session, settings)
+
+
+def _check(
+    calibration_id: str, body: CalibrationCheckIn, session: Session, settings: Settings
+) -> CalibrationCheckOut:
     check_count("samples", body.samples, settings.calibration_max_samples, "samples a check",
                 "HANDEYE_CALIBRATION_MAX_SAMPLES")  # fmt: skip
     calibration = _find(session, calibration_id, with_samples=True)

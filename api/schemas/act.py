@@ -142,12 +142,13 @@ class ActOut(BaseModel):
     )
     camera_noise_mm: float | None = Field(
         description="the scalar noise per axis (mm) done allowed for on each point sent without a "
-        "covariance: camera_noise_mm, or training_noise_mm when it was left out; null when both "
-        "points came with a covariance"
+        "covariance: camera_noise_mm, or when it was left out the training camera's noise on its "
+        "noisiest axis (camera.depth_noise_mm when set); null when both points came with a covariance"
     )
     training_noise_mm: float = Field(
         description="the camera noise per axis on each seen point the model was trained with (mm): "
-        "its spec's camera.noise_mm"
+        "its spec's camera.noise_mm, or with camera.depth_noise_mm the RMS over the two axes across "
+        "the line of sight and the one along it"
     )
     noise_warning: str | None = Field(
         description="null, or a sentence when the noise sent is beyond what the model was trained "

@@ -87,9 +87,9 @@ class CalibrationPlanIn(BaseModel):
     @model_validator(mode="after")
     def _consistent(self) -> CalibrationPlanIn:
         check_covariances_all_or_none(self.samples)
-        if self.camera_noise_mm is None and not (
-            self.samples and self.samples[0].tip_cov_cam_mm2 is not None
-        ):
+        # No sample yet: the first poses are spread over the box, weighed by nothing, and a camera
+        # whose sightings carry their covariances says its noise with its first sample.
+        if self.camera_noise_mm is None and self.samples and self.samples[0].tip_cov_cam_mm2 is None:
             raise ValueError(
                 "camera_noise_mm is needed (one sighting's noise per axis, mm) unless every sample "
                 "carries tip_cov_cam_mm2: the plan weighs the next sample by it"

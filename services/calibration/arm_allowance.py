@@ -22,6 +22,7 @@ from services.calibration.fit import kabsch, pose_errors
 from services.robot import kinematics
 from services.robot.arm_calibration import chain_from_deltas, random_deltas
 from services.robot.arms import Arm
+from services.work_limit import checkpoint
 
 DRAWS = 64
 
@@ -53,6 +54,7 @@ def kinematic_pose_sigma(
     T_nominal = kabsch(p_cam_m, kinematics.fk_batch(joints, tool_offset_m, arm))
     rotations_deg, translations_mm = [], []
     for k in range(DRAWS):
+        checkpoint()
         deltas = random_deltas(seed + k, uncertainty.length_mm / 1e3, math.radians(uncertainty.zero_deg))
         drawn = arm.calibrated(chain_from_deltas(arm, deltas, "drawn"))
         T_drawn = kabsch(p_cam_m, kinematics.fk_batch(joints, tool_offset_m, drawn))

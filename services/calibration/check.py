@@ -6,10 +6,12 @@ arm's, as in :func:`services.calibration.fit.pair_weights`) plus the stored fit'
 is common to all of them: ``J_i C J_j^T`` between samples i and j, ``C`` the stored fit's pose
 covariance (its normal matrix's inverse, from the stored samples) and ``J_i = [-[q_i]x, I]``. So
 the residuals stacked (3n) have one joint covariance ``S``, and ``r^T S^-1 r`` is a chi-square
-with 3n degrees of freedom: "moved" when it exceeds that chi-square's ``1 - false_alarm``
-quantile. An unmoved camera is then called moved in ``false_alarm`` of the checks, whatever n;
-how far it moved is the new samples' own fit against the stored one (3 or more samples off one
-line), or with fewer their mean residual (a shift).
+with 3n degrees of freedom (computed through Woodbury's identity: S is block-diagonal plus rank 6,
+so the check takes O(n) time and memory, never the dense 3n x 3n matrix): "moved" when it
+exceeds that chi-square's ``1 - false_alarm`` quantile. An unmoved camera is then called moved
+in ``false_alarm`` of the checks, whatever n; how far it moved is the new samples' own fit
+against the stored one (3 or more samples off one line), or with fewer their mean residual (a
+shift).
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import block_diag
 from scipy.stats import chi2
 
 from services.calibration.fit import (
@@ -70,19 +71,23 @@ def check_camera(
     T = np.asarray(T_base_cam, float)
     R, t = T[:3, :3], T[:3, 3]
     stored_q = np.asarray(stored_cam_m, float) @ R.T
-    C = np.linalg.inv(normal_matrix(stored_q, pair_weights(R, stored_cov_cam_m2)))
+    H_stored = normal_matrix(stored_q, pair_weights(R, stored_cov_cam_m2))  # C^-1
     new_cam_m, new_base_m = np.asarray(new_cam_m, float), np.asarray(new_base_m, float)
     n = len(new_cam_m)
     q = new_cam_m @ R.T
-    r = (q + t - new_base_m).reshape(-1)
-    J = pair_jacobians(q).reshape(3 * n, 6)
-    noise = np.linalg.inv(pair_weights(R, new_cov_cam_m2))  # (n, 3, 3): sighting and arm
-    S = J @ C @ J.T + block_diag(*noise)
-    statistic = float(r @ np.linalg.solve(S, r))
+    r = q + t - new_base_m  # (n, 3)
+    J = pair_jacobians(q)  # (n, 3, 6)
+    W = pair_weights(R, new_cov_cam_m2)  # (n, 3, 3): the inverse of the sighting's and arm's noise D_i
+    # S = D + J C J^T is block-diagonal plus rank 6, so by Woodbury
+    # r^T S^-1 r = r^T D^-1 r - u^T (C^-1 + J^T D^-1 J)^-1 u with u = J^T D^-1 r: O(n), never 3n x 3n.
+    Wr = np.einsum("nij,nj->ni", W, r)
+    u = np.einsum("nji,nj->i", J, Wr)
+    statistic = float(np.sum(r * Wr) - u @ np.linalg.solve(H_stored + normal_matrix(q, W), u))
     dof = 3 * n
     threshold = float(chi2.ppf(1.0 - false_alarm, dof))
-    blocks = [slice(3 * i, 3 * i + 3) for i in range(n)]
-    own = [float(np.sqrt(r[b] @ np.linalg.solve(S[b, b], r[b]))) for b in blocks]
+    # Each sample alone: its block of S, J_i C J_i^T + D_i.
+    S_own = J @ np.linalg.inv(H_stored) @ J.transpose(0, 2, 1) + np.linalg.inv(W)
+    own = np.sqrt(np.einsum("ni,ni->n", r, np.linalg.solve(S_own, r[..., None])[..., 0])).tolist()
     rotation_deg = translation_mm = None
     if n >= 3:
         try:

@@ -29,8 +29,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi, chi2
+
+from services.work_limit import checkpoint
 
 # A pair is an outlier when its residual is beyond the 99.9 % quantile of the residual norm of
 # clean pairs (a 3-D Gaussian error has a chi(3)-distributed norm): 1 in 1000 clean pairs is lost.
@@ -120,6 +123,7 @@ def fit_rigid(p_cam_m: np.ndarray, p_base_m: np.ndarray, seed: int = 0) -> Rigid
     best_median = float(np.median(residuals(best_T)))
     rng = np.random.default_rng(seed)
     for _ in range(_HYPOTHESES if n > 3 else 0):
+        checkpoint()
         idx = rng.choice(n, 3, replace=False)
         try:
             T = kabsch(p_cam_m[idx], p_base_m[idx])
@@ -133,6 +137,7 @@ def fit_rigid(p_cam_m: np.ndarray, p_base_m: np.ndarray, seed: int = 0) -> Rigid
     sigma_m = best_median / _CHI3_MEDIAN
     inliers = r <= max(_INLIER_QUANTILE * sigma_m, _MIN_THRESHOLD_M)
     for _ in range(_MAX_REFITS):
+        checkpoint()
         T = kabsch(p_cam_m[inliers], p_base_m[inliers])
         r = residuals(T)
         sigma_m = float(np.sqrt(np.mean(r[inliers] ** 2) / 3.0))  # per-axis noise from the RMS
@@ -171,10 +176,21 @@ class WeightedRigidFit(RigidFit):
 def pair_weights(R_base_cam: np.ndarray, cov_cam_m2: np.ndarray) -> np.ndarray:
     """``W_i = (R Sigma_i R^T + sigma_arm^2 I)^-1`` (N, 3, 3), 1/m^2: the inverse covariance of pair i's
     residual in the base frame, its camera covariance turned into the base frame plus the arm's."""
+    return turned(R_base_cam, camera_frame_weights(cov_cam_m2))
+
+
+def camera_frame_weights(cov_cam_m2: np.ndarray) -> np.ndarray:
+    """``(Sigma_i + sigma_arm^2 I)^-1`` (N, 3, 3), camera frame: :func:`pair_weights` before the turn.
+    The arm's allowance is isotropic, so ``R (Sigma + s^2 I) R^T = R Sigma R^T + s^2 I`` and the
+    inverse turns with the camera: a fit inverts once, not at every step."""
     cov_cam_m2 = np.asarray(cov_cam_m2, float)
     cov_cam_m2 = (cov_cam_m2 + cov_cam_m2.transpose(0, 2, 1)) / 2  # a client's rounding asymmetry
-    cov_base_m2 = R_base_cam @ cov_cam_m2 @ R_base_cam.T
-    return np.linalg.inv(cov_base_m2 + (ARM_SIGMA_MM * 1e-3) ** 2 * np.eye(3))
+    return np.linalg.inv(cov_cam_m2 + (ARM_SIGMA_MM * 1e-3) ** 2 * np.eye(3))
+
+
+def turned(R: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """``R A_i R^T`` for every 3x3 block of ``A`` (N, 3, 3)."""
+    return R @ A @ R.T
 
 
 def pair_jacobians(q_base_m: np.ndarray) -> np.ndarray:
@@ -187,9 +203,17 @@ def pair_jacobians(q_base_m: np.ndarray) -> np.ndarray:
 
 
 def normal_matrix(q_base_m: np.ndarray, W: np.ndarray) -> np.ndarray:
-    """``sum J_i^T W_i J_i`` (6x6), J_i of :func:`pair_jacobians`."""
+    """``sum J_i^T W_i J_i`` (6x6), J_i of :func:`pair_jacobians`: one matrix product over the
+    stacked rows, O(N) time and memory."""
     J = pair_jacobians(q_base_m)
-    return np.einsum("nji,njk,nkl->il", J, W, J)
+    return J.reshape(-1, 6).T @ (W @ J).reshape(-1, 6)
+
+
+def camera_normal_matrices(p_cam_m: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """Each pair's ``J_i^T A_i J_i`` (N, 6, 6) in the camera frame, ``J_i = [-[p_i]x, I]``: what
+    :func:`normal_matrix` sums, turned by D = blockdiag(R^T, R^T) (``H_base = D^T H_cam D``)."""
+    J = pair_jacobians(p_cam_m)
+    return J.transpose(0, 2, 1) @ (A @ J)
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -199,40 +223,72 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=1).reshape(-1, 3, 3)
 
 
-def weighted_refine(
-    p_cam_m: np.ndarray, p_base_m: np.ndarray, cov_cam_m2: np.ndarray, T_start: np.ndarray
-) -> np.ndarray:
-    """``T_base_cam`` minimising sum r_i^T W_i r_i, by Gauss-Newton from ``T_start``.
+class WeightedPairs:
+    """Point pairs with their sightings' covariances, as the weighted fit uses them.
 
-    Each step solves the normal equations for a rotation increment w (so3, applied on the left:
-    R <- exp([w]) R) and a translation increment, then recomputes W with the new R: the camera's
-    covariances turn with the camera. (The objective is the Gaussian likelihood of the pairs: its
-    log-determinant term does not depend on R, since a rotation keeps the eigenvalues.)"""
-    R, t = T_start[:3, :3].copy(), T_start[:3, 3].copy()
-    for _ in range(_GN_MAX_STEPS):
-        W = pair_weights(R, cov_cam_m2)
-        q_base_m = p_cam_m @ R.T
-        r = q_base_m + t - p_base_m
-        H = normal_matrix(q_base_m, W)
-        Wr = np.einsum("nij,nj->ni", W, r)
-        g = np.concatenate([np.sum(np.cross(q_base_m, Wr), axis=0), np.sum(Wr, axis=0)])
-        step = -np.linalg.solve(H, g)
-        R = Rotation.from_rotvec(step[:3]).as_matrix() @ R
-        t = t + step[3:]
-        if np.abs(step).max() < _GN_STEP_TOLERANCE:
-            break
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
+    The residual r_i = R p_i + t - b_i weighs by W_i = R A_i R^T, A_i = (Sigma_i + sigma_arm^2 I)^-1
+    (:func:`camera_frame_weights`). In the camera frame (s_i = R^T r_i) neither the weights nor the
+    Jacobians ``[-[p_i]x, I]`` depend on the fit, so each pair's normal matrix h_i is computed once,
+    and a Gauss-Newton step costs a few products over the pairs: O(N) time and memory, even for a
+    bootstrap resample (its pairs drawn as counts, not copied)."""
 
+    def __init__(self, p_cam_m: np.ndarray, p_base_m: np.ndarray, cov_cam_m2: np.ndarray) -> None:
+        self.p_cam_m = np.asarray(p_cam_m, float)
+        self.p_base_m = np.asarray(p_base_m, float)
+        self.A = camera_frame_weights(cov_cam_m2)
+        self.h = camera_normal_matrices(self.p_cam_m, self.A)
 
-def mahalanobis(
-    T: np.ndarray, p_cam_m: np.ndarray, p_base_m: np.ndarray, cov_cam_m2: np.ndarray
-) -> np.ndarray:
-    """Every pair's residual in its own noise, sqrt(r_i^T W_i r_i), at ``T``."""
-    r = transform(T, p_cam_m) - p_base_m
-    W = pair_weights(T[:3, :3], cov_cam_m2)
-    return np.sqrt(np.einsum("ni,nij,nj->n", r, W, r))
+    def __len__(self) -> int:
+        return len(self.p_cam_m)
+
+    def subset(self, mask: np.ndarray) -> WeightedPairs:
+        pairs = object.__new__(WeightedPairs)
+        pairs.p_cam_m, pairs.p_base_m = self.p_cam_m[mask], self.p_base_m[mask]
+        pairs.A, pairs.h = self.A[mask], self.h[mask]
+        return pairs
+
+    def camera_residuals(self, T: np.ndarray) -> np.ndarray:
+        """s_i = R^T r_i (N, 3): each residual in the camera frame, where A_i weighs it."""
+        return (transform(T, self.p_cam_m) - self.p_base_m) @ T[:3, :3]
+
+    def mahalanobis(self, T: np.ndarray) -> np.ndarray:
+        """Every pair's residual in its own noise, sqrt(r_i^T W_i r_i), at ``T``."""
+        s = self.camera_residuals(T)
+        return np.sqrt(np.einsum("ni,nij,nj->n", s, self.A, s))
+
+    def normal_matrix_cam(self, counts: np.ndarray | None = None) -> np.ndarray:
+        """``sum c_i h_i`` (6x6): the normal matrix in the camera frame. The base frame's is
+        ``D^T H D``, D = blockdiag(R^T, R^T), so both give the same sigmas (traces)."""
+        flat = self.h.reshape(len(self), 36)
+        return (flat.sum(axis=0) if counts is None else counts @ flat).reshape(6, 6)
+
+    def refine(self, T_start: np.ndarray, counts: np.ndarray | None = None) -> np.ndarray:
+        """``T_base_cam`` minimising sum c_i r_i^T W_i r_i (``counts`` c_i, 1 each by default),
+        by Gauss-Newton from ``T_start``.
+
+        Each step solves the normal equations for a rotation increment w (so3, applied on the
+        left: R <- exp([w]) R) and a translation increment, with W at the current R: the camera's
+        covariances turn with the camera. (The objective is the Gaussian likelihood of the pairs:
+        its log-determinant term does not depend on R, since a rotation keeps the eigenvalues.)
+        In the camera frame that system's matrix is the same at every step, so it is factored once."""
+        H = cho_factor(self.normal_matrix_cam(counts))
+        R, t = T_start[:3, :3].copy(), T_start[:3, 3].copy()
+        for _ in range(_GN_MAX_STEPS):
+            checkpoint()
+            s = (self.p_cam_m @ R.T + t - self.p_base_m) @ R
+            As = np.einsum("nij,nj->ni", self.A, s)
+            if counts is not None:
+                As *= counts[:, None]
+            g = np.concatenate([np.cross(self.p_cam_m, As).sum(axis=0), As.sum(axis=0)])
+            step_cam = -cho_solve(H, g)
+            step = np.concatenate([R @ step_cam[:3], R @ step_cam[3:]])  # the base frame's increments
+            R = Rotation.from_rotvec(step[:3]).as_matrix() @ R
+            t = t + step[3:]
+            if np.abs(step).max() < _GN_STEP_TOLERANCE:
+                break
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        return T
 
 
 def fit_rigid_weighted(
@@ -242,7 +298,7 @@ def fit_rigid_weighted(
 
     Starts from :func:`fit_rigid` (the robust Kabsch fit), then alternates: the Mahalanobis residual
     d_i of every pair at the current fit; inliers d^2 <= s^2 x the 99.9 % quantile of a chi-square
-    with 3 dof; the weighted fit on them (:func:`weighted_refine`), until the inlier set stops
+    with 3 dof; the weighted fit on them (:meth:`WeightedPairs.refine`), until the inlier set stops
     changing. The scale s^2 is 1 (the covariances as sent) unless the residuals show more scatter
     than they claim (the median of d^2 over a chi-square's at the start, the inliers' mean d^2 / 3
     after), then that: covariances that are too small would otherwise reject clean pairs, and
@@ -252,17 +308,18 @@ def fit_rigid_weighted(
     """
     p_cam_m = np.asarray(p_cam_m, float)
     p_base_m = np.asarray(p_base_m, float)
-    cov_cam_m2 = np.asarray(cov_cam_m2, float)
+    pairs = WeightedPairs(p_cam_m, p_base_m, cov_cam_m2)
     T = fit_rigid(p_cam_m, p_base_m, seed).T_base_cam
     # Weights are at most 1 / sigma_arm^2, so a residual of _MIN_THRESHOLD_M has d^2 below this.
     min_d2 = (_MIN_THRESHOLD_M / (ARM_SIGMA_MM * 1e-3)) ** 2
-    d = mahalanobis(T, p_cam_m, p_base_m, cov_cam_m2)
+    d = pairs.mahalanobis(T)
     scale2 = max(1.0, float(np.median(d**2)) / _CHI2_3_MEDIAN)
     inliers = d**2 <= max(_INLIER_CHI2_QUANTILE * scale2, min_d2)
     for _ in range(_MAX_REFITS):
+        checkpoint()
         _check_fixes_a_rigid_transform(p_cam_m[inliers])  # else the normal matrix is singular
-        T = weighted_refine(p_cam_m[inliers], p_base_m[inliers], cov_cam_m2[inliers], T)
-        d = mahalanobis(T, p_cam_m, p_base_m, cov_cam_m2)
+        T = pairs.subset(inliers).refine(T)
+        d = pairs.mahalanobis(T)
         scale2 = max(1.0, float(np.mean(d[inliers] ** 2) / 3.0))
         new = d**2 <= max(_INLIER_CHI2_QUANTILE * scale2, min_d2)
         if np.array_equal(new, inliers):
@@ -309,7 +366,7 @@ def bootstrap_pose_sigma(
     ``p_cam_m``, ``p_base_m`` are the fit's inlier pairs and ``T_base_cam`` the Kabsch fit of all
     of them (with ``cov_cam_m2``, the pairs' covariances: the weighted fit). Each resample draws as
     many pairs as there are, with replacement (seeded: the same pairs give the same sigmas), and is
-    fitted the same way (Kabsch; with covariances Kabsch refined by :func:`weighted_refine`); draws
+    fitted the same way (Kabsch; with covariances :meth:`WeightedPairs.refine` from the full fit); draws
     whose pairs lie on one line are drawn again. With ``dR_k`` the rotation from the full fit's
     ``R_base_cam`` to resample k's and ``dt_k`` the distance between their camera positions
     (``t_base_cam``):
@@ -328,20 +385,24 @@ def bootstrap_pose_sigma(
     p_cam_m = np.asarray(p_cam_m, float)
     p_base_m = np.asarray(p_base_m, float)
     n = len(p_cam_m)
+    pairs = None if cov_cam_m2 is None else WeightedPairs(p_cam_m, p_base_m, cov_cam_m2)
     R_full, t_full = T_base_cam[:3, :3], T_base_cam[:3, 3]
     rng = np.random.default_rng(seed)
     angles_rad: list[float] = []
     shifts_m: list[np.floating[Any]] = []
     for _ in range(resamples * _MAX_DRAWS_PER_RESAMPLE):
+        checkpoint()
         if len(angles_rad) == resamples:
             break
         idx = rng.integers(0, n, n)
         try:
-            T = kabsch(p_cam_m[idx], p_base_m[idx])
+            if pairs is None:
+                T = kabsch(p_cam_m[idx], p_base_m[idx])
+            else:  # from the full fit, a few steps from the resample's own optimum
+                _check_fixes_a_rigid_transform(p_cam_m[idx])
+                T = pairs.refine(T_base_cam, counts=np.bincount(idx, minlength=n).astype(float))
         except DegeneratePoints:
             continue
-        if cov_cam_m2 is not None:
-            T = weighted_refine(p_cam_m[idx], p_base_m[idx], cov_cam_m2[idx], T)
         angles_rad.append(Rotation.from_matrix(T[:3, :3] @ R_full.T).magnitude())
         shifts_m.append(np.linalg.norm(T[:3, 3] - t_full))
     if not angles_rad:
@@ -364,11 +425,8 @@ def covariance_pose_sigma(p_cam_m: np.ndarray, cov_cam_m2: np.ndarray, T_base_ca
     translation block). They are as right as the client's covariances (and ARM_SIGMA_MM) are: unlike
     the bootstrap, they do not look at the residuals. ``resamples`` is 0.
     """
-    p_cam_m = np.asarray(p_cam_m, float)
-    R = T_base_cam[:3, :3]
-    rotation_deg, translation_mm = pose_sigmas(
-        np.linalg.inv(normal_matrix(p_cam_m @ R.T, pair_weights(R, cov_cam_m2)))
-    )
+    H_cam = camera_normal_matrices(np.asarray(p_cam_m, float), camera_frame_weights(cov_cam_m2)).sum(axis=0)
+    rotation_deg, translation_mm = pose_sigmas(np.linalg.inv(H_cam))  # traces: the same in either frame
     return PoseSigma(rotation_sigma_deg=rotation_deg, translation_sigma_mm=translation_mm, resamples=0)
 
 

@@ -39,6 +39,7 @@ from services.calibration.fit import (
 from services.calibration.samples import sample_covariances_m2, tips_base_m
 from services.robot import kinematics
 from services.robot.arms import UR10, Arm
+from services.work_limit import checkpoint
 
 # Tips on a grid of this many points an axis of the box: corners, edges and inside. Finer grids
 # pick the same corners and edges (the information of a sample grows with its lever).
@@ -127,7 +128,7 @@ def plan_next(
     cov_cam_m2: np.ndarray,
     pool: list[Candidate],
     goal: SigmaGoal,
-    next_cov_cam_m2: np.ndarray,
+    next_cov_cam_m2: np.ndarray | None,
 ) -> PlanStep:
     """The next pose for samples so far (``tip_base_m``, ``tip_cam_m`` (N, 3), their covariances
     ``cov_cam_m2`` (N, 3, 3), camera frame), from ``pool``, for a new sample of covariance
@@ -144,6 +145,7 @@ def plan_next(
             gaps = np.linalg.norm(tips[:, None, :] - tip_base_m[None, :, :], axis=2).min(axis=1)
             pick = int(np.argmax(gaps))
         return PlanStep(pool[pick], "spread", False, len(tip_base_m), None, None, None, None, None)
+    assert next_cov_cam_m2 is not None, "the samples that fitted a camera say the next one's noise"
     T = fit.T_base_cam
     R, t = T[:3, :3], T[:3, 3]
     keep = fit.inliers
@@ -154,6 +156,7 @@ def plan_next(
     W = pair_weights(R, np.broadcast_to(next_cov_cam_m2, (len(pool), 3, 3)))
     scores, after = [], []
     for i in range(len(pool)):
+        checkpoint()
         sigmas = pose_sigmas(np.linalg.inv(H + normal_matrix(q_m[i : i + 1], W[i : i + 1])))
         after.append(sigmas)
         scores.append(max(sigmas[0] / goal.rotation_deg, sigmas[1] / goal.translation_mm))
@@ -205,7 +208,11 @@ def plan_from_samples(
     tip_base_m = tips_base_m(joints_rad, tool_offset_m, arm)
     cov_cam_m2 = sample_covariances_m2(len(tip_base_m), tip_cov_cam_mm2, camera_noise_mm)
     next_cov = (
-        np.eye(3) * (camera_noise_mm * 1e-3) ** 2 if camera_noise_mm is not None else cov_cam_m2.mean(axis=0)
+        np.eye(3) * (camera_noise_mm * 1e-3) ** 2
+        if camera_noise_mm is not None
+        else cov_cam_m2.mean(axis=0)
+        if len(cov_cam_m2)
+        else None  # no sample yet: the spread phase weighs nothing
     )
     return plan_next(tip_base_m, tip_cam_m, cov_cam_m2, pool, goal, next_cov), len(pool)
 

@@ -33,8 +33,7 @@ def tips_base_m(
 ) -> np.ndarray:
     """The tip (N, 3), base frame, of each joint vector of ``joints_rad`` (N, 6), by the arm's
     kinematics (its calibrated chain, or the nominal DH)."""
-    joints_rad = np.asarray(joints_rad, float).reshape(-1, 6)
-    return np.array([kinematics.fk(q, tool_offset_m, arm)[0] for q in joints_rad]).reshape(-1, 3)
+    return kinematics.fk_batch(np.asarray(joints_rad, float).reshape(-1, 6), tool_offset_m, arm)
 
 
 def sample_covariances_m2(
@@ -44,6 +43,8 @@ def sample_covariances_m2(
     per axis for every one."""
     if tip_cov_cam_mm2 is not None:
         return np.asarray(tip_cov_cam_mm2, float).reshape(n, 3, 3) * 1e-6
+    if n == 0:
+        return np.zeros((0, 3, 3))
     if camera_noise_mm is None:
         raise ValueError("a sample's noise is its covariance or camera_noise_mm; neither was given")
     return np.broadcast_to(np.eye(3) * (camera_noise_mm * 1e-3) ** 2, (n, 3, 3))

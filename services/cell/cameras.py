@@ -10,12 +10,19 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from services.cell.sources import open_source
 from services.vision.frames import DepthSource, FrameSource
 from services.vision.intrinsics import Intrinsics
+from services.vision.plate_track import PlateTrack
 from services.vision.setup import MarkerSetup
 from services.vision.sighting import DEFAULT_SIGHTING, Sighting, SightingSettings, sight
+
+# Sightings whose tool orientations differ by less than this share the plate's rotation: at a 15 cm
+# lever the difference moves the tip 0.13 mm (a settled UR holds its orientation to ~0.01 degree).
+TOOL_ORIENTATION_TOLERANCE_RAD = np.radians(0.05)
+MAX_TOOL_ORIENTATIONS = 8
 
 
 class MarkerCamera:
@@ -51,19 +58,42 @@ class MarkerCamera:
         self.settings = settings
         self.use_depth = use_depth
         self.last: Sighting | None = None
+        self.tool_tracks: list[tuple[np.ndarray, PlateTrack]] = []
+        self._target_track: PlateTrack | None = None
 
-    def sight(self) -> Sighting:
+    def sight(self, tool_rotation_base: np.ndarray | None = None, target_still: bool = False) -> Sighting:
+        """Both points from ``settings.frames`` frames. What the cell knows makes them better
+        (services/vision/plate_track.py): ``tool_rotation_base``, the tool's orientation in the
+        base frame at this pose (from the arm's joints), joins the sightings at that orientation,
+        which share the tool plate's rotation; ``target_still`` says the target has not moved
+        since this camera's previous sighting, whose views of it this one then adds to."""
+        tracks = {"tip": self._tool_track(tool_rotation_base)} if tool_rotation_base is not None else {}
+        if not target_still or self._target_track is None:
+            self._target_track = PlateTrack("pose")
+        tracks["target"] = self._target_track
         if not self.use_depth:
             frames = [self.source.grab() for _ in range(self.settings.frames)]
-            self.last = sight(frames, self.setup, self.intrinsics, self.settings)
+            self.last = sight(frames, self.setup, self.intrinsics, self.settings, tracks)
             return self.last
         assert isinstance(self.source, DepthSource)
         frames = [self.source.grab() for _ in range(self.settings.frames - 1)]
         image, depth_m = self.source.grab_with_depth()
-        seen = sight([*frames, image], self.setup, self.intrinsics, self.settings)
+        seen = sight([*frames, image], self.setup, self.intrinsics, self.settings, tracks)
         depths = {i: depth_at(depth_m, o.corners_px.mean(axis=0)) for i, o in seen.observations.items()}
         self.last = replace(seen, depth_at_markers_m=depths)
         return self.last
+
+    def _tool_track(self, R_base_tool: np.ndarray) -> PlateTrack:
+        """The track of the tool plate at this orientation (within TOOL_ORIENTATION_TOLERANCE_RAD
+        of one seen before), the most recent first; a new one otherwise."""
+        R = np.asarray(R_base_tool, float)
+        for k, (R_seen, track) in enumerate(self.tool_tracks):
+            if Rotation.from_matrix(R @ R_seen.T).magnitude() <= TOOL_ORIENTATION_TOLERANCE_RAD:
+                self.tool_tracks.insert(0, self.tool_tracks.pop(k))
+                return track
+        track = PlateTrack("rotation")
+        self.tool_tracks = [(R, track), *self.tool_tracks][:MAX_TOOL_ORIENTATIONS]
+        return track
 
     def see(self) -> tuple[np.ndarray, np.ndarray]:
         sighting = self.sight()

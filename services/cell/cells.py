@@ -25,6 +25,7 @@ from services.cell.protocol import Camera, Robot
 from services.cell.scene import RENDERED_CAMERA, MarkerRig, RenderSettings
 from services.cell.simulated import RenderedSource, SimulatedCell
 from services.cell.ur_rtde import URRTDERobot
+from services.robot import kinematics
 from services.robot.arms import UR10, Arm
 from services.task.camera import CameraPose
 from services.vision.intrinsics import Intrinsics
@@ -68,10 +69,17 @@ class DriveCell:
     place: Callable[[str, np.ndarray | None], None]  # (which target, e.g. 'target 3 of 20'; the drawn one)
     sim: SimulatedCell | None = None
     close: Callable[[], None] = lambda: None
+    # The arm the session computes flange poses on (the service's view of it): its forward
+    # kinematics give the tool's orientation at every pose, which a marker camera uses.
+    arm: Arm | None = None
 
     @property
     def simulated(self) -> bool:
         return self.sim is not None
+
+    def tool_rotation_base(self, joints_rad: np.ndarray) -> np.ndarray | None:
+        """The tool's orientation in the base frame at ``joints_rad`` (None without an arm)."""
+        return None if self.arm is None else kinematics.flange_pose(joints_rad, self.arm)[:3, :3]
 
     def truth(self) -> tuple[np.ndarray, np.ndarray] | None:
         return None if self.sim is None else self.sim.truth()

@@ -240,6 +240,7 @@ def _session(
     """Tip offsets (a marker camera), the episodes and the calibration from them (or the planned
     calibration), and the touches on one cell whose arm the service computes as ``arm``."""
     assert cell.robot is not None, "drive's cells all have a robot"
+    cell.arm = arm
     counting = CountingRobot(cell.robot)
     robot: Robot = DryRunRobot(counting, out) if dry_run else counting
     if dry_run:
@@ -398,7 +399,7 @@ def _drive_targets(
             cell.place(f"target {i + 1} of {n}", target_base_m)
             episode = run_episode(
                 client, model_id, robot, cell.camera, geometry.home_joints_rad, geometry.max_steps,
-                kinematics.TOOL_OFFSET_M, camera_noise_mm, recorder, i,
+                kinematics.TOOL_OFFSET_M, camera_noise_mm, recorder, i, tool_rotation=cell.tool_rotation_base,
             )  # fmt: skip
             row = episode_row(cell, geometry.tolerance_m, target_base_m, episode)
             episodes.append(episode)

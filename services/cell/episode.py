@@ -16,6 +16,7 @@ there, with nothing sent for that pose.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -70,6 +71,8 @@ def run_episode(
     recorder: SightingRecorder | None = None,
     index: int = 0,
     go_home: bool = True,
+    tool_rotation: Callable[[np.ndarray], np.ndarray | None] | None = None,
+    target_still: bool = False,
 ) -> Episode:
     """One episode from home towards the target the camera sees (module docstring).
 
@@ -80,6 +83,9 @@ def run_episode(
     camera cannot see ends it with the camera's message in ``unseen``. ``camera_noise_mm`` is sent
     for a camera without covariances; ``recorder`` gets each sighting, ``index`` the episode's.
     ``go_home=False`` starts where the arm is (after a move through a calibration).
+    ``tool_rotation`` (the tool's orientation in the base frame at given joints: the arm's forward
+    kinematics) and the target lying still through the episode (``target_still``: since the
+    camera's sighting before the episode, too) are told to a camera that sights.
     """
     episode = Episode()
     if go_home:
@@ -90,7 +96,9 @@ def run_episode(
         sighting: Sighting | None = None
         try:
             if isinstance(camera, SightingCamera):
-                sighting = camera.sight()
+                still = target_still or episode.moves > 0
+                rotation = None if tool_rotation is None else tool_rotation(joints_rad)
+                sighting = camera.sight(tool_rotation_base=rotation, target_still=still)
                 target_cam_m, tip_cam_m = sighting.target.p_cam_m, sighting.tip.p_cam_m
             else:
                 target_cam_m, tip_cam_m = camera.see()

@@ -68,7 +68,9 @@ def calibrate_planned(
         plan = client.plan(model_id, samples, _sent_noise_mm(cell, noise_mm), goal.sigma_deg, goal.sigma_mm)
         if plan["goal_met"] or moves >= goal.max_moves:
             break
-        samples.append(_sample_at(cell, robot, plan["next"]["joints_rad"], noise_mm))
+        samples.append(
+            _sample_at(cell, robot, plan["next"]["joints_rad"], noise_mm, target_still=bool(samples))
+        )
         moves += 1
         if progress:
             sigma = plan["translation_sigma_mm"]
@@ -151,7 +153,7 @@ def check_stored(
     taken: list[Sample] = []
     for _ in range(samples):
         plan = client.plan(model_id, taken, _sent_noise_mm(cell, noise_mm), 1.0, 10.0)
-        taken.append(_sample_at(cell, robot, plan["next"]["joints_rad"], noise_mm))
+        taken.append(_sample_at(cell, robot, plan["next"]["joints_rad"], noise_mm, target_still=bool(taken)))
     answer = client.check(calibration_id, taken, _sent_noise_mm(cell, noise_mm))
     return answer | {"check_moves": samples, "samples": taken}
 
@@ -162,12 +164,15 @@ def _sent_noise_mm(cell: DriveCell, noise_mm: float) -> float | None:
     return None if isinstance(cell.camera, SightingCamera) else max(noise_mm, _MIN_NOISE_MM)
 
 
-def _sample_at(cell: DriveCell, robot: Robot, joints_rad: Any, noise_mm: float) -> Sample:
-    """One long movej, then the tip's sighting there with its covariance."""
+def _sample_at(cell: DriveCell, robot: Robot, joints_rad: Any, noise_mm: float, target_still: bool) -> Sample:
+    """One long movej, then the tip's sighting there with its covariance (a marker camera told the
+    tool's orientation there, and whether the target has stayed put since the last sample)."""
     robot.movej(np.asarray(joints_rad, float), long_move=True)
     q_rad = np.asarray(robot.joints_rad(), float)
     if isinstance(cell.camera, SightingCamera):
-        tip = cell.camera.sight().tip
+        tip = cell.camera.sight(
+            tool_rotation_base=cell.tool_rotation_base(q_rad), target_still=target_still
+        ).tip
         return Sample(tip.p_cam_m, q_rad, tip.cov_cam_m2 * 1e6)
     _, tip_cam_m = cell.camera.see()
     return Sample(np.asarray(tip_cam_m, float), q_rad, np.eye(3) * max(noise_mm, _MIN_NOISE_MM) ** 2)

@@ -71,6 +71,9 @@ class SightingCamera(Camera, Protocol):
     took for this sighting (:class:`services.cell.cameras.MarkerCamera` is one). ``handeye drive``
     sends those covariances with every step and calibration sample."""
 
-    def sight(self) -> Sighting:
-        """Both points, their covariances and the frames they came from; raises NotSeen."""
+    def sight(self, tool_rotation_base: np.ndarray | None = None, target_still: bool = False) -> Sighting:
+        """Both points, their covariances and the frames they came from; raises NotSeen.
+        ``tool_rotation_base`` (the tool's orientation in the base frame, from the joints) and
+        ``target_still`` (the target has not moved since the previous sighting) are what the cell
+        knows besides the image: a camera may use them, or not."""
         ...

@@ -77,7 +77,8 @@ def reach_targets(
         through = _through_calibration(client, model_id, calibration_id, cell, robot)
         episode = run_episode(
             client, model_id, robot, cell.camera, home_joints_rad, max_steps, kinematics.TOOL_OFFSET_M,
-            camera_noise_mm, index=i, go_home=not through,
+            camera_noise_mm, index=i, go_home=not through, tool_rotation=cell.tool_rotation_base,
+            target_still=True,  # the target has not moved since the sighting the transform used
         )  # fmt: skip
         episode.moves += int(through)
         row = episode_row(cell, tolerance_m, target_base_m, episode) | {"transform_moves": int(through)}

@@ -20,7 +20,7 @@ from services.learning.episodes import EvaluatedEpisode, StepCounts, finished
 from services.learning.policy import Actor, act_padded
 from services.robot import kinematics
 from services.spec import JobSpec
-from services.task.camera import CameraPose
+from services.task.camera import CameraPose, seen_point_noise
 from services.task.env import clip_action, home_joints_rad, observation_batch
 from services.task.shaping import ActionFunction
 
@@ -48,17 +48,26 @@ def run_kinematic(
     steps = np.zeros(n, int)
     ttd_m = np.empty(n)  # every episode takes at least one step, which sets it
     noise_m = spec.camera.noise_mm / 1000.0
+    along_m = spec.camera.along_noise_mm / 1000.0
+    position_m = np.stack([c.position_m for c in cameras])
     static = spec.shaping.action == "static"
     if len(seeds) != n:
         raise ValueError(f"{len(seeds)} seeds for {n} targets: give one seed per episode")
     # Each episode's own generator, seeded as HandEyeEnv.reset(seed=seed) seeds its np_random.
-    rngs = [seeding.np_random(int(s))[0] for s in seeds] if noise_m > 0 or static else []
+    noisy = noise_m > 0 or along_m > 0
+    rngs = [seeding.np_random(int(s))[0] for s in seeds] if noisy or static else []
     running = np.arange(n)
     while len(running):
         e_cam_m = np.einsum("nij,nj->ni", R_cam_base[running], targets_base_m[running] - tip_base_m[running])
-        if noise_m > 0:  # the seen target's noise minus the seen tip's, as HandEyeEnv._observe
-            draws = np.stack([rngs[i].normal(0.0, noise_m, (2, 3)) for i in running])
-            e_cam_m += draws[:, 0] - draws[:, 1]
+        if noisy:  # the seen target's noise minus the seen tip's, as HandEyeEnv._observe
+            draws = np.stack([rngs[i].normal(0.0, 1.0, (2, 3)) for i in running])
+            seen_cam_m = np.einsum(
+                "nij,nkj->nki",
+                R_cam_base[running],
+                np.stack([targets_base_m[running], tip_base_m[running]], axis=1) - position_m[running, None],
+            )
+            seen_noise = seen_point_noise(draws, seen_cam_m, noise_m, along_m)
+            e_cam_m += seen_noise[:, 0] - seen_noise[:, 1]
         obs, ttd_seen_m = observation_batch(e_cam_m, prev_action[running], action_fn)
         action = clip_action(act_padded(policy, obs))
         if counts is not None:

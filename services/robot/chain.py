@@ -94,16 +94,15 @@ class JointChain:
         """T_base_flange (N, 4, 4) for joint vectors (N, 6): the chain's product, row by row."""
         q = np.asarray(q_rad, float)
         n = len(q)
-        origins = self._origins
-        T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+        T = np.broadcast_to(np.eye(4), (n, 4, 4))
         c, s = np.cos(q), np.sin(q)
         for i in range(6):
-            T = T @ origins[i]
-            turn = np.zeros((n, 4, 4))
-            turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1] = c[:, i], -s[:, i], s[:, i], c[:, i]
-            turn[:, 2, 2] = turn[:, 3, 3] = 1.0
-            T = T @ turn
-        return T @ self._flange
+            T = (T.reshape(-1, 4) @ self._origins[i]).reshape(n, 4, 4)  # one product for all rows
+            # T @ rz(q_i): the turn mixes the first two columns only
+            x, y = T[:, :, 0].copy(), T[:, :, 1].copy()
+            T[:, :, 0] = x * c[:, i, None] + y * s[:, i, None]
+            T[:, :, 1] = y * c[:, i, None] - x * s[:, i, None]
+        return (T.reshape(-1, 4) @ self._flange).reshape(n, 4, 4)
 
     def jacobian(self, q_rad: ArrayLike, p_point_flange_m: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """(T_base_flange (4, 4), J (6, 6)) at one joint vector: J's rows are the linear velocity

@@ -211,7 +211,11 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> Move:
     n_act = len(loaded.action_fn.free_axes)
     arm = seen.arm or loaded.spec.arm()
     tool_offset_m = _tool_offset(seen.tool_offset_m)
-    noise_mm = spec.camera.noise_mm if seen.camera_noise_mm is None else seen.camera_noise_mm
+    # Nothing sent: the training camera's noise, its noisiest axis on every axis (a model trained
+    # with depth noise never certifies done on the across-noise alone).
+    noise_mm = spec.camera.along_noise_mm if seen.camera_noise_mm is None else seen.camera_noise_mm
+    if seen.camera_noise_mm is None:
+        noise_mm = max(noise_mm, spec.camera.noise_mm)
     noise = _SeenNoise.of(seen, noise_mm)
     uncertifiable = noise.check_can_be_done(spec.tolerance_m)
     joints_rad = _joints(seen.joints_rad, arm)
@@ -228,8 +232,8 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> Move:
         "noise_along_error_mm": sigma_along_mm,
         "done_margin_mm": margin_mm,
         "camera_noise_mm": noise.scalar_mm,
-        "training_noise_mm": spec.camera.noise_mm,
-        "noise_warning": "; ".join(w for w in (uncertifiable, noise.warning(spec.camera.noise_mm)) if w)
+        "training_noise_mm": spec.camera.rms_noise_mm,
+        "noise_warning": "; ".join(w for w in (uncertifiable, noise.warning(spec.camera.rms_noise_mm)) if w)
         or None,
         "tip_base_m": tip_base_m.tolist(),
         "tool_offset_m": tool_offset_m.tolist(),
@@ -386,7 +390,8 @@ class _SeenNoise:
         trained = (
             "beyond the noiseless camera (camera.noise_mm 0)"
             if training_noise_mm == 0
-            else f"{sent_mm / training_noise_mm:.1f}x the {training_noise_mm:g} mm (camera.noise_mm)"
+            else f"{sent_mm / training_noise_mm:.1f}x the {training_noise_mm:g} mm (camera.noise_mm, "
+            "with depth_noise_mm its RMS over the axes)"
         )
         return (
             f"the camera noise sent, {what}, is {trained} this model was trained with: its policy "

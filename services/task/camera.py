@@ -81,3 +81,18 @@ class CameraPose:
         turn = nominal.R_base_cam.T @ self.R_base_cam
         rotation_deg = Rotation.from_matrix(turn).as_euler("xyz", degrees=True)
         return rotation_deg, self.position_m - nominal.position_m
+
+
+def seen_point_noise(
+    standard_normal: np.ndarray, p_cam_m: np.ndarray, across_m: float, along_m: float
+) -> np.ndarray:
+    """A seen point's error (..., 3), camera frame, from standard normal draws of the same shape:
+    ``across_m`` per axis across the line of sight to ``p_cam_m`` and ``along_m`` along it (one
+    camera and markers see depth about ten times worse than across). With both equal it is
+    ``across_m * standard_normal`` exactly, the isotropic camera of a plain ``noise_mm``."""
+    g = np.asarray(standard_normal, float)
+    if along_m == across_m:
+        return across_m * g
+    u = np.asarray(p_cam_m, float)
+    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    return across_m * g + (along_m - across_m) * np.sum(u * g, axis=-1, keepdims=True) * u

@@ -26,7 +26,7 @@ from services.robot import arms, kinematics, workspace
 from services.robot.geometry import geometry_record
 from services.robot.sim import MAX_STEPS, ArmSim
 from services.spec import CameraRange, JobSpec
-from services.task.camera import CameraPose, R_mujoco_from_opencv, quaternion_from_R
+from services.task.camera import CameraPose, R_mujoco_from_opencv, quaternion_from_R, seen_point_noise
 from services.task.shaping import ActionFunction, RewardFunction
 
 ENV_ID = "HandEye-v0"
@@ -164,7 +164,8 @@ class HandEyeEnv(gym.Env):
         self.nominal_camera = self.job.camera.pose()
         self.camera = self.nominal_camera
         self._camera_pinned = False
-        self.noise_m = self.job.camera.noise_mm / 1000.0
+        self.noise_m = self.job.camera.noise_mm / 1000.0  # across the line of sight (all axes: isotropic)
+        self.along_noise_m = self.job.camera.along_noise_mm / 1000.0
         self.arm = self.job.arm()
         self.sim = ArmSim(arm=self.arm)
         self.q_home_rad = home_joints_rad(self.job)
@@ -226,8 +227,9 @@ class HandEyeEnv(gym.Env):
     def seen_camera_m(self, p_base_m: np.ndarray) -> np.ndarray:
         """A point as the (noisy) camera measures it, camera frame."""
         p_cam = self.camera.to_camera(p_base_m)
-        if self.noise_m > 0:
-            p_cam = p_cam + self.np_random.normal(0.0, self.noise_m, 3)
+        if self.noise_m > 0 or self.along_noise_m > 0:
+            g = self.np_random.normal(0.0, 1.0, 3)
+            p_cam = p_cam + seen_point_noise(g, p_cam, self.noise_m, self.along_noise_m)
         return p_cam
 
     def render(self) -> np.ndarray | None:
@@ -253,8 +255,10 @@ class HandEyeEnv(gym.Env):
     def _observe(self) -> np.ndarray:
         # The camera's translation cancels in a difference of two seen points; the noise does not.
         e_cam_m = self.camera.R_base_cam.T @ (self.target_m - self.tip_m)
-        if self.noise_m > 0:
-            n_target, n_tip = self.np_random.normal(0.0, self.noise_m, (2, 3))
+        if self.noise_m > 0 or self.along_noise_m > 0:
+            seen_cam_m = np.stack([self.camera.to_camera(self.target_m), self.camera.to_camera(self.tip_m)])
+            g = self.np_random.normal(0.0, 1.0, (2, 3))
+            n_target, n_tip = seen_point_noise(g, seen_cam_m, self.noise_m, self.along_noise_m)
             e_cam_m += n_target - n_tip
         obs, self.ttd_seen_m = observation(e_cam_m, self.prev_action, self.action_fn)
         return obs

@@ -40,14 +40,30 @@ DICTIONARIES: dict[str, int] = {
 _EDGE_TRIM = 0.12
 _MIN_EDGE_SAMPLES = 8
 # The intensity profile across an edge: +-this many px about the current line, at this step.
-_PROFILE_HALF_PX = (3.0, 1.5)  # the first pass starts from OpenCV's corners, the second from its own lines
+_PROFILE_HALF_PX = 3.5
 _PROFILE_STEP_PX = 0.2
-# The gradient's centroid is taken within this distance of its peak: the edge's own blur, not the
-# marker's inner bits or the next edge.
-_CENTROID_HALF_PX = 1.2
+# The gradient's centroid is taken in a window of +-this many px about itself (found by moving the
+# window to the centroid it gives, from the gradient's peak): wide enough for a blurred edge's whole
+# response, which a window about the peak sample cuts unevenly (an edge along the pixel grid, whose
+# interpolated gradient is flat across each pixel, moved by 0.1-0.3 px with 0.5-1 px of blur), and
+# narrow enough to leave out the next edge of the same sign (a cell away).
+_CENTROID_HALF_PX = 2.5
+_CENTROID_ITERATIONS = 4
+# The black border's samples this far inside an edge (px), and the grey level at or below which a
+# sample counts as clipped: the sensor's noise cut at black, which no longer averages to the black.
+_DARK_SIDE_PX = 1.5
+_BLACK_CLIP_LEVEL = 0.5
+# Neighbouring edge samples' errors correlate at most this much in the noise estimate (at 0.9,
+# n samples count as n / 19): beyond it the residuals are a bent edge's, not noise.
+_MAX_SAMPLE_CORRELATION = 0.9
 # An edge sample whose gradient peak is below this share of its edge's median is no edge of the
 # marker's (something covers the white margin there) and is dropped.
 _MIN_EDGE_CONTRAST = 0.6
+# A marker is left out when one edge's step from white to black is below this share of its four
+# edges' median: something lies over that edge's white margin (another plate, an arm link, a
+# shadow), and the straight edge found there is the cover's, up to a pixel from the marker's (a
+# target marker half under the tool's plate put the target 30 mm off, its covariance blind to it).
+_MIN_SIDE_CONTRAST = 0.6
 # Edge samples farther than this many robust sigmas from the line (an occluder, a glint) are dropped.
 _OUTLIER_SIGMAS = 4.0
 # A marker is left out (as if not seen) when its edges are not straight lines or its corners not a
@@ -85,7 +101,9 @@ class MarkerObservation:
     ``pose_cov`` (6, 6): covariance of (rotation vector, rad; translation, m) from
     ``corner_sigma_px``, first order. ``candidates``: both poses of the planar ambiguity
     (``(R_cam_marker, t_cam_marker_m)``, the better first), for a fit of several markers to choose
-    from (:mod:`services.vision.plate`)."""
+    from (:mod:`services.vision.plate`). ``clipped_share``: the share of the black border's
+    samples at black (0): an image too dark for its noise, whose clipped noise biases every edge
+    towards the white (a sighting widens such a marker's floor)."""
 
     marker_id: int
     corners_px: np.ndarray
@@ -98,6 +116,7 @@ class MarkerObservation:
     corner_sigma_n: float
     pose_cov: np.ndarray
     candidates: tuple[tuple[np.ndarray, np.ndarray], ...]
+    clipped_share: float = 0.0
 
     def point_cam_m(self, offset_marker_m: np.ndarray) -> np.ndarray:
         """A point fixed in the marker frame (e.g. the needle tip), in the camera frame."""
@@ -169,13 +188,14 @@ def _observe(
     refined = refine_corners(gray, corners_px, intrinsics)
     if refined is None:
         return None
-    corners_n, edge_rms_n, samples_per_edge = refined
+    corners_n, edge_rms_n, samples_per_edge, clipped_share = refined
     pose = _pose(corners_n, side_m)
     if pose is None:
         return None
     rvec, tvec, reprojection_rms_n, candidates = pose
-    # A corner is the crossing of two lines fitted to n samples each: about 2 sigma / sqrt(n)
-    # (the line's offset and its angle over the side's length), per line, in quadrature.
+    # A corner is the crossing of two lines fitted to n (independent) samples each: about
+    # 2 sigma / sqrt(n) (the line's offset and its angle over the side's length), per line, in
+    # quadrature.
     f = 0.5 * (intrinsics.fx + intrinsics.fy)
     corner_sigma_n = float(edge_rms_n * np.sqrt(8.0 / samples_per_edge))
     pose_cov = _pose_covariance(rvec, tvec, side_m, corner_sigma_n)
@@ -204,39 +224,45 @@ def _observe(
         corner_sigma_n=corner_sigma_n,
         pose_cov=pose_cov,
         candidates=candidates,
+        clipped_share=clipped_share,
     )
 
 
 def refine_corners(
     gray: np.ndarray, corners_px: np.ndarray, intrinsics: Intrinsics
-) -> tuple[np.ndarray, float, int] | None:
+) -> tuple[np.ndarray, float, float, float] | None:
     """Corners (4, 2) in undistorted normalised coordinates from the four edges' fitted lines
-    (module docstring), with the edge samples' RMS distance from their lines (normalised units)
-    and the samples per edge; None when an edge cannot be found (a marker cut by the image border
-    or mostly occluded)."""
+    (module docstring), with the edge samples' RMS distance from their lines (normalised units),
+    the independent samples per edge they are worth and the share of the border clipped at black;
+    None when an edge cannot be found (a marker cut by the image border or mostly occluded)."""
     side_px = float(np.mean(np.linalg.norm(corners_px - np.roll(corners_px, -1, axis=0), axis=1)))
     n = max(_MIN_EDGE_SAMPLES, int(side_px * (1 - 2 * _EDGE_TRIM)))
     quad_px = corners_px
     corners_n = np.zeros((4, 2))
-    rms_n = 0.0
-    for half_px in _PROFILE_HALF_PX:
-        found = _edge_lines(gray, quad_px, n, half_px, intrinsics)
+    rms_n, independent, clipped = 0.0, 1.0, 0.0
+    for _ in range(2):  # from OpenCV's corners, then from the first pass's lines
+        found = _edge_lines(gray, quad_px, n, _PROFILE_HALF_PX, intrinsics)
         corners = None if found is None else _intersections(found[0])
         if found is None or corners is None:
             return None
-        corners_n, rms_n = corners, found[1]
+        corners_n, rms_n, independent, clipped = corners, found[1], found[2], found[3]
         quad_px = intrinsics.project(np.column_stack([corners_n, np.ones(4)]))
-    return corners_n, rms_n, n
+    return corners_n, rms_n, max(n * independent, 2.0), clipped
 
 
 def _edge_lines(
     gray: np.ndarray, quad_px: np.ndarray, n: int, half_px: float, intrinsics: Intrinsics
-) -> tuple[list[tuple[np.ndarray, float]], float] | None:
-    """One line (unit normal, offset) per edge in normalised coordinates, and the samples' RMS."""
+) -> tuple[list[tuple[np.ndarray, float]], float, float, float] | None:
+    """One line (unit normal, offset) per edge in normalised coordinates, the samples' RMS from
+    their lines, the share of the samples that count as independent (from their residuals'
+    correlation with the next sample's: an AR(1) process's n (1 - rho) / (1 + rho)), and the
+    share of the black border's samples clipped at black."""
     centre = quad_px.mean(axis=0)
     s = np.arange(-half_px, half_px + 1e-9, _PROFILE_STEP_PX)
     lines: list[tuple[np.ndarray, float]] = []
-    square_sum, count = 0.0, 0
+    square_sum, lag_sum, count = 0.0, 0.0, 0
+    clipped, dark_count = 0, 0
+    steps: list[float] = []  # each edge's step from the white margin to the black border
     for k in range(4):
         a, b = quad_px[k], quad_px[(k + 1) % 4]
         along = (b - a) / np.linalg.norm(b - a)
@@ -249,6 +275,10 @@ def _edge_lines(
         y = (base[:, 1:2] + s[None] * normal[1]).astype(np.float32)
         inside = (x >= 0) & (y >= 0) & (x <= gray.shape[1] - 1) & (y <= gray.shape[0] - 1)
         profile = cv2.remap(gray, x, y, cv2.INTER_LINEAR)
+        dark = profile[:, s >= _DARK_SIDE_PX]
+        clipped += int(np.sum(dark <= _BLACK_CLIP_LEVEL))
+        dark_count += dark.size
+        steps.append(float(np.median(profile[:, s <= -_DARK_SIDE_PX].mean(axis=1) - dark.mean(axis=1))))
         gradient = -np.gradient(profile, _PROFILE_STEP_PX, axis=1)  # light outside, dark inside
         offsets = _gradient_centroids(gradient, s, inside.all(axis=1))
         ok = np.isfinite(offsets)
@@ -261,25 +291,34 @@ def _edge_lines(
         (unit_normal, offset), residuals = line
         lines.append((unit_normal, offset))
         square_sum += float(np.sum(residuals**2))
+        lag_sum += float(np.sum(residuals[1:] * residuals[:-1]))
         count += len(residuals)
-    return lines, float(np.sqrt(square_sum / count))
+    if min(steps) < _MIN_SIDE_CONTRAST * float(np.median(steps)):
+        return None  # an edge whose white margin something covers: its line is the cover's edge
+    # Neighbouring samples share pixels (each profile is interpolated from the image, and the
+    # centroid window is pixels wide): their errors correlate, and n of them count as fewer.
+    rho = min(max(lag_sum / square_sum, 0.0), _MAX_SAMPLE_CORRELATION) if square_sum > 0 else 0.0
+    return lines, float(np.sqrt(square_sum / count)), (1.0 - rho) / (1.0 + rho), clipped / max(dark_count, 1)
 
 
 def _gradient_centroids(gradient: np.ndarray, s: np.ndarray, usable: np.ndarray) -> np.ndarray:
-    """Per profile, the centroid of the positive gradient within _CENTROID_HALF_PX of its peak;
-    NaN for a profile that leaves the image, shows no edge (a peak at the window's end) or a weak
+    """Per profile, the centroid of the positive gradient in a window of +-_CENTROID_HALF_PX about
+    that centroid itself (the window's end samples weighted by how much of their step lies in it);
+    NaN for a profile that leaves the image, shows no edge (a peak at the profile's end) or a weak
     one (below _MIN_EDGE_CONTRAST of the edge's median): where something dark covers the white
     margin, the black border has no edge of its own, and the gradient there is the occluder's."""
     peak = np.argmax(gradient, axis=1)
     height = gradient[np.arange(len(gradient)), peak]
     strong = height >= _MIN_EDGE_CONTRAST * np.median(height[usable]) if usable.any() else usable
+    ok = usable & strong & (peak > 0) & (peak < len(s) - 1) & (height > 0)
+    positive = np.clip(gradient[ok], 0.0, None)
+    step = s[1] - s[0]
+    centre = s[peak[ok]]
+    for _ in range(_CENTROID_ITERATIONS):
+        w = positive * np.clip((_CENTROID_HALF_PX - np.abs(s[None] - centre[:, None])) / step + 0.5, 0.0, 1.0)
+        centre = (w @ s) / w.sum(axis=1)
     out = np.full(len(gradient), np.nan)
-    for i, j in enumerate(peak.tolist()):
-        if not (usable[i] and strong[i]) or j == 0 or j == len(s) - 1 or gradient[i, j] <= 0:
-            continue
-        near = np.abs(s - s[j]) <= _CENTROID_HALF_PX
-        w = np.clip(gradient[i, near], 0.0, None)
-        out[i] = float(np.dot(w, s[near]) / w.sum())
+    out[ok] = centre
     return out
 
 
@@ -318,6 +357,13 @@ def object_corners_m(side_m: float) -> np.ndarray:
     """The black square's corners in the marker frame, in the order OpenCV's IPPE_SQUARE takes."""
     h = side_m / 2
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+def planar_poses(corners_n: np.ndarray, side_m: float) -> tuple[tuple[np.ndarray, np.ndarray], ...] | None:
+    """Both poses ``(R_cam_marker, t_cam_marker_m)`` of the planar ambiguity of a square marker of
+    ``side_m`` with corners ``corners_n`` (normalised), the better first; None if neither fits."""
+    pose = _pose(corners_n, side_m)
+    return None if pose is None else pose[3]
 
 
 def _pose(

@@ -39,17 +39,23 @@ whole, not as one number.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from services.vision.intrinsics import Intrinsics
-from services.vision.markers import MarkerObservation, detect
-from services.vision.plate import fit_plate
+from services.vision.markers import MarkerObservation, detect, planar_poses
+from services.vision.plate import PlateFit, PlateView, fit_views
+from services.vision.plate_track import PlateTrack
 from services.vision.setup import MarkerSetup, MarkerSpec
 
 CORNER_FLOOR_PX = 0.05
+# A marker whose black border is clipped at black in more than this share of its samples (an image
+# too dark for its noise) has every edge pulled towards the white, the same at every corner and in
+# every frame: its floor is this many times wider (8 corners of one bias average to no less).
+CLIPPED_SHARE = 0.05
+CLIPPED_FLOOR_FACTOR = 3.0
 # A frame whose point lies this many standard deviations from the frames' median is dropped.
 _OUTLIER_SIGMAS = 5.0
 
@@ -136,109 +142,131 @@ class Sighting:
         return self.target.p_cam_m - self.tip.p_cam_m
 
 
-@dataclass(frozen=True)
-class _FramePoint:
-    p_cam_m: np.ndarray
-    cov_stat_m2: np.ndarray
-    cov_floor_m2: np.ndarray
-    marker_ids: tuple[int, ...]
-
-
 def sight(
     frames: Sequence[np.ndarray],
     setup: MarkerSetup,
     intrinsics: Intrinsics,
     settings: SightingSettings = DEFAULT_SIGHTING,
+    tracks: Mapping[str, PlateTrack] | None = None,
 ) -> Sighting:
-    """The target and the tip from ``frames`` (module docstring). Raises NotSeen."""
+    """The target and the tip from ``frames`` (module docstring); ``tracks`` (by role, "target" or
+    "tip") the plates whose earlier sightings share this one's rotation or pose, which this
+    sighting then joins. Raises NotSeen."""
     if not frames:
         raise ValueError("a sighting needs at least one frame")
     per_frame = [detect(image, setup.dictionary, intrinsics, setup.sides_m) for image in frames]
     focal_px = 0.5 * (intrinsics.fx + intrinsics.fy)
-    points = {
-        role: [_frame_point(found, specs, settings.corner_floor_px, focal_px) for found in per_frame]
-        for role, specs in (("target", setup.target), ("tip", setup.tool))
-    }
+    floor_n = settings.corner_floor_px / focal_px
     need = settings.required(len(frames))
+    points = {}
     for role, specs in (("target", setup.target), ("tip", setup.tool)):
-        seen = sum(p is not None for p in points[role])
-        if seen < need:
+        frames_seen = [f for f, found in enumerate(per_frame) if any(m.id in found for m in specs)]
+        if len(frames_seen) < need:
             ids = [m.id for m in specs]
             raise NotSeen(
                 f"the {role}'s marker{'s' if len(ids) > 1 else ''} {ids} ({setup.dictionary}) "
-                f"{'were' if len(ids) > 1 else 'was'} seen in {seen} of {len(frames)} frames; at least "
-                f"{need} needed (occluded, out of view or blurred: look at `handeye vision check`'s image)"
+                f"{'were' if len(ids) > 1 else 'was'} seen in {len(frames_seen)} of {len(frames)} frames; "
+                f"at least {need} needed (occluded, out of view or blurred: look at `handeye vision "
+                "check`'s image)"
             )
+        track = tracks.get(role) if tracks else None
+        points[role] = _point(per_frame, frames_seen, specs, floor_n, need, track)
     return Sighting(
-        target=_average([p for p in points["target"] if p is not None]),
-        tip=_average([p for p in points["tip"] if p is not None]),
+        target=points["target"],
+        tip=points["tip"],
         frames_taken=len(frames),
         image=frames[-1],
         observations=per_frame[-1],
     )
 
 
-def _frame_point(
-    found: dict[int, MarkerObservation],
+def _point(
+    per_frame: list[dict[int, MarkerObservation]],
+    frames_seen: list[int],
     specs: tuple[MarkerSpec, ...],
-    corner_floor_px: float,
-    focal_px: float,
-) -> _FramePoint | None:
-    """The point from every marker of it seen in one frame, one plate fit; None if none was seen."""
-    seen = [(found[spec.id], spec) for spec in specs if spec.id in found]
-    plate = fit_plate([o for o, _ in seen], [spec for _, spec in seen]) if seen else None
-    if plate is None:
-        return None
-    # The offsets' own error (a pivot's, for the tip): the plate's axes are the markers', so it
-    # turns into the camera frame with the plate.
-    offset_cov = np.mean([spec.offset_cov_m2 for _, spec in seen], axis=0)
-    widen = _misfit(plate.reprojection_rms_n, plate.corner_sigma_n, corner_floor_px / focal_px, len(seen))
-    return _FramePoint(
-        plate.t_cam_plate_m,
-        widen * plate.point_cov_cam_m2(),
-        widen * plate.point_cov_cam_m2(corner_floor_px / focal_px)
-        + plate.R_cam_plate @ offset_cov @ plate.R_cam_plate.T,
-        plate.marker_ids,
-    )
-
-
-def _misfit(rms_n: float, sigma_n: float, floor_n: float, markers: int) -> float:
-    """How much wider than its corners' noise the plate fit's residual says the pose is: its
-    reprojection chi-square per degree of freedom (8 coordinates a marker, 6 fitted) against the
-    corners' noise and floor, at least 1. A marker the arm cuts in part, or one plate bent against
-    another, keeps its corners' own noise small while its corners disagree with the plate's other
-    marker: its frames agree with each other, so only this shows it."""
-    coordinates = 8 * markers
-    return max(1.0, rms_n**2 * coordinates / (coordinates - 6) / (sigma_n**2 + floor_n**2))
-
-
-def _average(points: list[_FramePoint]) -> PointSighting:
-    """The frames' mean after dropping outliers, with its covariance (module docstring)."""
-    p = np.array([f.p_cam_m for f in points])
-    stat = np.mean([f.cov_stat_m2 for f in points], axis=0)
-    floor = np.mean([f.cov_floor_m2 for f in points], axis=0)
-    keep = np.ones(len(points), bool)
-    if len(points) >= 3:
-        median = np.median(p, axis=0)
-        # Whichever is larger: the frames' own robust scatter, or what one frame's noise predicts.
-        scale = max(1.4826 * float(np.median(np.linalg.norm(p - median, axis=1))), math.sqrt(np.trace(stat)))
-        keep = np.linalg.norm(p - median, axis=1) <= _OUTLIER_SIGMAS * scale
-    kept = p[keep]
-    mean = kept.mean(axis=0)
-    n = len(kept)
-    inflation = 1.0
-    if n >= 2:
-        # The frames' scatter against one frame's predicted noise: chi-square per degree of freedom.
-        info = np.linalg.pinv(stat)
-        chi2 = sum(float((x - mean) @ info @ (x - mean)) for x in kept) / (3 * (n - 1))
-        inflation = max(1.0, chi2)
-    spread = kept.std(axis=0, ddof=1) if n >= 2 else np.zeros(3)
-    ids = tuple(sorted({i for f, k in zip(points, keep, strict=True) if k for i in f.marker_ids}))
+    floor_n: float,
+    need: int,
+    track: PlateTrack | None,
+) -> PointSighting:
+    """One point from the frames its markers were seen in: each marker's corners averaged over the
+    frames kept, one plate fit (with the track's views when there is one), its mixture's mean and
+    covariance."""
+    kept = _agreeing_frames(per_frame, frames_seen, specs)
+    counts = {m.id: sum(m.id in per_frame[f] for f in kept) for m in specs}
+    # Markers seen in enough of the kept frames; a marker that flickers is likely cut or smeared.
+    used = [m for m in specs if counts[m.id] >= min(need, len(kept))] or [
+        max(specs, key=lambda m: counts[m.id])
+    ]
+    observations, corners, noises, floors = [], [], [], []
+    for spec in used:
+        seen = [per_frame[f][spec.id] for f in kept if spec.id in per_frame[f]]
+        mean = np.mean([o.corners_n for o in seen], axis=0)
+        sigma2 = float(np.mean([o.corner_sigma_n**2 for o in seen])) / len(seen)
+        if len(seen) >= 2:
+            # The frames' scatter against their predicted noise: chi-square per degree of freedom.
+            scatter = sum(float(np.sum((o.corners_n - mean) ** 2)) / o.corner_sigma_n**2 for o in seen)
+            sigma2 *= max(1.0, scatter / (8 * (len(seen) - 1)))
+        planar = planar_poses(mean, spec.side_m)
+        if planar is None:
+            continue
+        observations.append(replace(seen[-1], corners_n=mean, candidates=planar))
+        corners.append(mean)
+        noises.append(math.sqrt(sigma2))
+        clipped = float(np.mean([o.clipped_share for o in seen])) > CLIPPED_SHARE
+        floors.append(floor_n * (CLIPPED_FLOOR_FACTOR if clipped else 1.0))
+    marker_specs = [spec for spec in used if spec.id in {o.marker_id for o in observations}]
+    view = PlateView.of(observations, marker_specs, corners, noises, floors) if observations else None
+    fit = None if view is None else track.fit_with(view) if track is not None else fit_views([view], "pose")
+    if view is None or fit is None:
+        raise NotSeen(f"no pose of the plate of markers {[m.id for m in specs]} fits their corners")
+    offset_cov = np.mean([spec.offset_cov_m2 for spec in marker_specs], axis=0)
+    p_cam_m, cov_cam_m2 = fit.point(-1, offset_cov)
     return PointSighting(
-        p_cam_m=mean,
-        cov_cam_m2=inflation * stat / n + floor,
-        spread_cam_m=spread,
-        marker_ids=ids,
-        frames=n,
-        frames_rejected=int((~keep).sum()),
+        p_cam_m=p_cam_m,
+        cov_cam_m2=cov_cam_m2,
+        spread_cam_m=_frame_spread(per_frame, kept, marker_specs, fit),
+        marker_ids=tuple(sorted(o.marker_id for o in observations)),
+        frames=len(kept),
+        frames_rejected=len(frames_seen) - len(kept),
     )
+
+
+def _agreeing_frames(
+    per_frame: list[dict[int, MarkerObservation]], frames_seen: list[int], specs: tuple[MarkerSpec, ...]
+) -> list[int]:
+    """The frames whose corners of every marker of the point agree with the other frames' (a
+    marker misread in one frame, a glint, a torn frame are dropped): each marker's RMS corner
+    distance from its median over the frames, within _OUTLIER_SIGMAS of whichever is larger, the
+    frames' own robust scatter or one frame's predicted noise. With fewer than 3 frames all stay."""
+    if len(frames_seen) < 3:
+        return frames_seen
+    bad: set[int] = set()
+    for spec in specs:
+        seen = [(f, per_frame[f][spec.id]) for f in frames_seen if spec.id in per_frame[f]]
+        if len(seen) < 3:
+            continue
+        median = np.median([o.corners_n for _, o in seen], axis=0)
+        distance = np.array([np.sqrt(np.mean(np.sum((o.corners_n - median) ** 2, axis=1))) for _, o in seen])
+        noise = float(np.mean([o.corner_sigma_n for _, o in seen]))
+        scale = max(1.4826 * float(np.median(distance)), noise)
+        bad |= {f for (f, _), d in zip(seen, distance, strict=True) if d > _OUTLIER_SIGMAS * scale}
+    return [f for f in frames_seen if f not in bad]
+
+
+def _frame_spread(
+    per_frame: list[dict[int, MarkerObservation]], kept: list[int], specs: list[MarkerSpec], fit: PlateFit
+) -> np.ndarray:
+    """The kept frames' standard deviation per axis of the point, each frame's plate fitted from the
+    sighting's pose (what one frame scatters; 0 with one frame)."""
+    if len(kept) < 2:
+        return np.zeros(3)
+    start = (fit.best.R_cam_plate, fit.best.t_cam_plate_m[-1])
+    points = []
+    for f in kept:
+        seen = [(per_frame[f][m.id], m) for m in specs if m.id in per_frame[f]]
+        if not seen:
+            continue
+        one = fit_views([PlateView.of([o for o, _ in seen], [m for _, m in seen])], "pose", [start])
+        if one is not None:
+            points.append(one.best.t_cam_plate_m[-1])
+    return np.std(points, axis=0, ddof=1) if len(points) >= 2 else np.zeros(3)

@@ -57,6 +57,38 @@ def test_mutations_and_downloads_need_the_key(keyed, model_id):
         assert r.status_code in (200, 202, 409), (path, r.text)  # 409: cancelling a succeeded job
 
 
+def test_the_key_is_checked_before_the_body_is_read(settings):
+    """Issue 35, 3: without a key, bad UTF-8 was a 400, bad JSON a 422 and 10 MB were parsed before
+    their 401. Every keyed operation (HANDEYE_PREDICT_REQUIRES_KEY too) now answers 401 from the
+    headers alone, whatever follows them."""
+    keyed_settings = settings.model_copy(update={"api_key": KEY, "predict_requires_key": True})
+    with TestClient(create_app(keyed_settings)) as c:
+        operations = [
+            (method.upper(), path.replace("{", "").replace("}", ""))
+            for path, ops in c.get("/openapi.json").json()["paths"].items()
+            for method, op in ops.items()
+            if op.get("security")
+        ]
+        assert {("POST", "/calibrations/calibration_id/check"), ("POST", "/predict")} <= set(operations)
+        bodies = {
+            "bad UTF-8": b'{"samples": "\xff\xfe"}',
+            "bad JSON": b'{"samples": [',
+            "10 MB": b"[" + b"1," * 5_000_000 + b"1]",
+        }
+
+        def chunked():  # no Content-Length: the middleware must not wait for the body either
+            yield b'{"samples": ['
+            raise AssertionError("the body was read")
+
+        for method, path in operations:
+            for name, body in {**bodies, "chunked": chunked()}.items():
+                r = c.request(method, path, content=body, headers={"content-type": "application/json"})
+                assert r.status_code == 401, (method, path, name, r.status_code, r.text[:200])
+                assert "X-API-Key" in r.json()["detail"]
+        r = c.post("/calibrations", content=bodies["bad JSON"], headers={"X-API-Key": KEY})
+        assert r.status_code == 422  # with the key, the body is read and judged as before
+
+
 def test_reads_and_predict_stay_open(keyed, model_id):
     job_id = keyed.get(f"/models/{model_id}").json()["job_id"]
     for path in ("/jobs", f"/jobs/{job_id}", "/models", f"/models/{model_id}", "/healthz"):

@@ -101,10 +101,26 @@ def test_a_box_the_client_allows_and_its_own_home(client):
     assert np.all(tip >= np.array(lo) - 1e-9) and np.all(tip <= np.array(hi) + 1e-9)
 
 
+def test_the_first_poses_need_no_noise(client, model_id):
+    """Issue 31: a camera whose sightings carry their covariances says its noise with its first
+    sample; before it, the plan spreads its poses and needs none (it was a 422 on camera_noise_mm)."""
+    r = client.post("/calibrations/plan", json={"model_id": model_id, "samples": []})
+    assert r.status_code == 200 and r.json()["phase"] == "spread", r.text
+
+
 @pytest.mark.parametrize(
     ("body", "field", "complaint"),
     [
-        ({"samples": []}, "body", "camera_noise_mm is needed"),
+        (
+            {
+                "model_id": "0" * 32,
+                "samples": [
+                    {"tip_cam_m": [0.0, 0.0, 1.7], "joints_rad": [0.0, -1.0, 1.5, -2.0, -1.5708, 0.0]}
+                ],
+            },
+            "body",
+            "camera_noise_mm is needed",
+        ),
         ({"camera_noise_mm": 0.5}, "body", "without model_id, give box_base_m and home_joints_rad"),
         ({"camera_noise_mm": -1, "model_id": "0" * 32}, "camera_noise_mm", "greater than 0"),
         ({"camera_noise_mm": 0.5, "model_id": "f" * 32}, "model_id", "no model with id"),

@@ -14,6 +14,7 @@ from sqlalchemy import text
 from api.main import create_app
 from services.registry import jobs
 from services.registry.tables import Job
+from tests.api.calibration_cells import BOX_HI_M, BOX_LO_M, Q_HOME_RAD, cell_samples, true_camera
 from tests.conftest import REPO, TINY_JOB
 
 
@@ -139,3 +140,26 @@ def test_concurrent_progress_writers_never_lock_out_the_api(settings):
             for job_id, _ in running:
                 job = session.get(Job, job_id)
                 assert job is not None and job.progress["episodes"] == beats - 1
+
+
+def test_a_calibration_past_its_work_limit_is_a_503_naming_the_setting(settings):
+    """Issue 35, 1: a request's computation is bounded; past HANDEYE_REQUEST_WORK_S it stops."""
+    samples = cell_samples(true_camera(), seed=7, n=200)
+    box = {"lo": BOX_LO_M.tolist(), "hi": BOX_HI_M.tolist()}
+    plan = {
+        "samples": samples,
+        "box_base_m": box,
+        "home_joints_rad": Q_HOME_RAD.tolist(),
+        "camera_noise_mm": 0.5,
+    }
+    with limited(settings, request_work_s=1e-6) as c:
+        for r in (
+            c.post("/calibrations", json={"samples": samples}),
+            c.post("/calibrations/plan", json=plan),
+        ):
+            assert r.status_code == 503, r.text
+            assert "HANDEYE_REQUEST_WORK_S" in r.json()["detail"] and r.headers["Retry-After"], r.text
+        assert c.get("/calibrations").json()["total"] == 0  # nothing stored
+    with limited(settings) as c:
+        assert c.post("/calibrations", json={"samples": samples}).status_code == 201
+        assert c.post("/calibrations/plan", json=plan).status_code == 200

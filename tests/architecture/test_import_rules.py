@@ -23,6 +23,7 @@ ALLOWED: dict[str, set[str]] = {
     "services.learning": {"services.learning", "services.task", "services.robot", "services.spec"},
     "services.calibration": {
         "services.calibration",
+        "services.work_limit",
         "services.learning",
         "services.task",
         "services.robot",
@@ -39,6 +40,7 @@ ALLOWED: dict[str, set[str]] = {
         "services.spec",
     },
     "services.lru": set(),
+    "services.work_limit": set(),
     "services.registry": {"services.registry", "services.spec", "services.lru"},
     # Alembic's environment is an entry point of its own (the `alembic` command): it reads the URL
     # from the settings, as the command line does.

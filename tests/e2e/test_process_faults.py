@@ -16,6 +16,8 @@ from pathlib import Path
 
 import httpx
 import pytest
+from redis import Redis
+from rq import Worker as RQWorker
 
 from services.task.camera import CameraPose
 from tests.conftest import SMALL_JOB, TINY_JOB, RedisServer, Service, service_env, wait_for_status
@@ -228,20 +230,36 @@ def test_a_job_ending_while_redis_is_down_leaves_its_worker_taking_jobs(service,
     assert job["status"] == "succeeded" and job["worker"].endswith(f":{worker.pid}"), job
 
 
+def restart_empty_with_rq_heartbeat(redis: RedisServer, service: Service) -> None:
+    """Stop Redis and start it empty, then send the workers' heartbeats as RQ's own code does
+    before the registration check can look (RQ's idle loop sends one as soon as Redis answers): it
+    re-creates each worker's hash with only ``last_heartbeat``, in neither of the sets RQ lists
+    workers by. Issue 35, 2: a check of the hash alone then found the worker registered and never
+    wrote its registration again."""
+    prefix = RQWorker.redis_worker_namespace_prefix
+    connection = Redis.from_url(redis.url, decode_responses=True)
+    names = [str(key).removeprefix(prefix) for key in connection.smembers("rq:workers")]
+    assert names, "no worker was registered before the restart"
+    redis.stop()
+    redis.start()
+    queue = service.env["HANDEYE_QUEUE_NAME"]
+    for name in names:
+        RQWorker([queue], connection=Redis.from_url(redis.url), name=name).heartbeat()
+
+
 def test_a_worker_is_registered_again_after_redis_restarts_empty(service, redis):
-    """Issue 24, 2: a worker that lived through a Redis restart was not registered any more, so
-    /healthz counted 0 workers and compose's health check failed while it ran jobs."""
+    """Issue 24, 2 and issue 35, 2: a worker that lived through a Redis restart was not registered
+    any more, so /healthz counted 0 workers and compose's health check failed while it ran jobs;
+    RQ's heartbeat, which re-creates the worker's hash, must not hide that."""
     base = service.base_url
     worker = live_worker(service)
     wait_registered(service)
-    redis.stop()
-    redis.start()  # idle worker, Redis back empty
+    restart_empty_with_rq_heartbeat(redis, service)  # idle worker, Redis back empty
     wait_registered(service)
 
     job_id = submit(base, LONG_JOB)
     wait_running(base, job_id)
-    redis.stop()
-    redis.start()  # Redis back empty while the worker trains: registered mid-job
+    restart_empty_with_rq_heartbeat(redis, service)  # Redis back empty while the worker trains
     wait_registered(service)
     assert httpx.get(f"{base}/jobs/{job_id}").json()["status"] == "running"
     assert httpx.post(f"{base}/jobs/{job_id}/cancel", headers=AUTH).json()["status"] == "cancelled"

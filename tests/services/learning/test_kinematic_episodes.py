@@ -148,13 +148,20 @@ def test_the_array_tiers_are_the_scalar_ones_at_every_threshold():
     assert tiers(ttd_m, thresholds_m).tolist() == [tier(float(t), thresholds_m) for t in ttd_m]
 
 
-@pytest.mark.parametrize("name", ["2d-static-noisy", "3d-dass"])
-def test_both_runners_draw_each_episodes_own_noise_whatever_slot_it_runs_in(name):
+@pytest.mark.parametrize(
+    ("name", "camera"),
+    [
+        ("2d-static-noisy", {"noise_mm": 0.5}),
+        ("3d-dass", {"noise_mm": 0.5}),
+        ("3d-dass", {"noise_mm": 0.05, "depth_noise_mm": 0.6}),  # a camera and markers (issue 31)
+    ],
+)
+def test_both_runners_draw_each_episodes_own_noise_whatever_slot_it_runs_in(name, camera):
     """Issue 23: the environments' runner seeded a slot's first episode only, so the stop rule's
     screen (arrays) and its confirmation (environments) drew the same camera noise for the first
     16 of 300 validation episodes. Now each episode has its seed: 40 noisy episodes are the same
     in 16, 5 or 1 environments, and the same as the array episode."""
-    spec = JobSpec.model_validate({**SPECS[name], "camera": {"noise_mm": 0.5}, "sim": "kinematic"})
+    spec = JobSpec.model_validate({**SPECS[name], "camera": camera, "sim": "kinematic"})
     policy = Steering(spec)
     targets = held_out_targets(spec, 40, seed=3)
     seeds = episode_seeds(100, len(targets))
@@ -169,3 +176,19 @@ def test_both_runners_draw_each_episodes_own_noise_whatever_slot_it_runs_in(name
             assert (got["steps"], got["success"]) == (want["steps"], want["success"])
             np.testing.assert_allclose(got["joints_rad"], want["joints_rad"], atol=1e-9)
     assert len({e["final_error_m"] for e in arrays}) > 30  # the noise differs episode to episode
+
+
+def test_a_camera_with_depth_noise_is_noisy_along_its_line_of_sight():
+    """Issue 31, 3: one camera and markers see depth ten times worse than across; a job trains at
+    that noise (camera.depth_noise_mm along each seen point's line of sight, noise_mm across)."""
+    spec = JobSpec.model_validate({"camera": {"noise_mm": 0.05, "depth_noise_mm": 0.6}, "sim": "kinematic"})
+    env = HandEyeEnv(spec)
+    env.reset(seed=0)
+    p_cam_m = env.camera.to_camera(env.target_m)
+    errors = np.array([env.seen_camera_m(env.target_m) - p_cam_m for _ in range(20_000)])
+    u = p_cam_m / np.linalg.norm(p_cam_m)
+    along = errors @ u
+    across = errors - np.outer(along, u)
+    assert along.std() * 1e3 == pytest.approx(0.6, rel=0.03)
+    assert np.sqrt(np.mean(np.sum(across**2, axis=1)) / 2) * 1e3 == pytest.approx(0.05, rel=0.03)
+    assert spec.camera.rms_noise_mm == pytest.approx(np.sqrt((2 * 0.05**2 + 0.6**2) / 3))

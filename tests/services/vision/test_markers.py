@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from services.cell.scene import (
     CameraRenderer,
@@ -147,24 +148,29 @@ def test_a_marker_that_disagrees_with_its_plate_widens_the_points_covariance(sce
     marker, in every frame alike: the plate fit's misfit widens the point's covariance."""
     from dataclasses import replace
 
-    from services.vision.sighting import CORNER_FLOOR_PX, _frame_point
+    from services.vision.plate import PlateView, fit_views
+    from services.vision.sighting import CORNER_FLOOR_PX
 
     rng = np.random.default_rng(8)
     target, tip = near_target_states(1, seed=9)[0]
     scene.pose(target, tip)
     found = detect(scene.frame(rng), scene.setup.dictionary, scene.intrinsics, scene.setup.sides_m)
-    focal_px = scene.intrinsics.fx
-    whole = _frame_point(found, scene.setup.target, CORNER_FLOOR_PX, focal_px)
-    first = scene.setup.target[0].id
+    floor_n = CORNER_FLOOR_PX / scene.intrinsics.fx
+    specs = scene.setup.target
+
+    def point_cov(observations):
+        fit = fit_views([PlateView.of(observations, specs, floor_n=floor_n)], "pose")
+        assert fit is not None
+        return fit.point()[1]
+
+    whole = point_cov([found[m.id] for m in specs])
+    first = specs[0].id
     # One corner of one marker pulled 0.5 px inwards, as an occluder's edge would pull it.
     corners_n = found[first].corners_n.copy()
     inwards = corners_n.mean(axis=0) - corners_n[0]
-    corners_n[0] += 0.5 / focal_px * inwards / np.linalg.norm(inwards)
-    cut = _frame_point(found | {first: replace(found[first], corners_n=corners_n)}, scene.setup.target,
-                       CORNER_FLOOR_PX, focal_px)  # fmt: skip
-    assert whole is not None and cut is not None
-    assert np.trace(cut.cov_floor_m2) > 4 * np.trace(whole.cov_floor_m2)
-    assert np.trace(cut.cov_stat_m2) > 4 * np.trace(whole.cov_stat_m2)
+    corners_n[0] += 0.5 / scene.intrinsics.fx * inwards / np.linalg.norm(inwards)
+    cut = point_cov([replace(found[first], corners_n=corners_n), *(found[m.id] for m in specs[1:])])
+    assert np.trace(cut) > 4 * np.trace(whole)
 
 
 def test_a_frame_that_disagrees_with_the_others_is_dropped(scene):
@@ -261,3 +267,40 @@ def test_an_rgbd_camera_reports_its_depth_at_each_marker(scene):
     assert np.isnan(depth_at(np.zeros((10, 10)), np.array([5.0, 5.0])))
     with pytest.raises(ValueError, match="this camera has no depth stream"):
         MarkerCamera(ColourOnly(scene), scene.setup, use_depth=True)
+
+
+def test_a_cell_that_says_what_it_knows_gets_better_sightings(scene):
+    """Issue 31: a camera told that the target lay still and the tool kept its orientation fits
+    each sighting with the earlier ones: the still target's sightings add up (its noise averages
+    down: without a floor its covariance shrinks with them), the tool's share one rotation; a new
+    orientation starts a track of its own."""
+    from services.cell.cameras import MarkerCamera
+
+    class SceneSource:
+        intrinsics = scene.intrinsics
+        rng = np.random.default_rng(12)
+
+        def grab(self):
+            return scene.frame(self.rng)
+
+        def close(self):
+            pass
+
+    target, tip = near_target_states(1, seed=13)[0]
+    camera = MarkerCamera(
+        SceneSource(), scene.setup, settings=SightingSettings(frames=2, corner_floor_px=0.0)
+    )
+    R = kinematics.R_BASE_TOOL_DOWN
+    traces = []
+    for k in range(4):
+        scene.pose(target, tip + np.array([0.0, 0.01 * k, 0.0]))
+        seen = camera.sight(tool_rotation_base=R, target_still=k > 0)
+        traces.append(np.trace(seen.target.cov_cam_m2))
+        true_target = CAMERA.to_camera(target)
+        assert np.linalg.norm(seen.target.p_cam_m - true_target) < 2e-3
+    assert traces[-1] < 0.6 * traces[0]
+    ((_, track),) = camera.tool_tracks
+    assert len(track.views) == 4 and track.restarts == 0
+    turned = R @ Rotation.from_euler("z", 0.3).as_matrix()
+    camera.sight(tool_rotation_base=turned, target_still=True)
+    assert len(camera.tool_tracks) == 2
