@@ -4,15 +4,20 @@
 the same grid's cells become ordinary jobs (``POST /experiments``), any worker on any host runs
 them, and the report is aggregated from the registered models' metrics and curves alone (the
 database, never a worker's disk) by the very functions that write the in-process ``tables.md``
-and figures (:func:`~services.learning.experiment.tables`, ``render_figure``).
+and figures (:func:`~services.learning.experiment.tables`, ``render_figure``). A figure is drawn
+when first asked for and stored in the registry with the runs it was drawn from; later requests,
+on any API replica, are served the stored PNG.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import threading
 from dataclasses import dataclass
 from typing import Any
 
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from services.learning.experiment import (
@@ -25,7 +30,14 @@ from services.learning.experiment import (
     tables,
     tables_markdown,
 )
-from services.registry.experiments import CellJob, cell_jobs, finished_runs, status_counts
+from services.registry.experiments import (
+    CellJob,
+    cell_jobs,
+    finished_runs,
+    status_counts,
+    store_figure,
+    stored_figure,
+)
 from services.registry.tables import FINAL_STATUSES, Experiment
 from services.spec import JobSpec
 
@@ -94,19 +106,53 @@ class NoSuchFigure(LookupError):
         self.names = names
 
 
-def figure_png(session: Session, experiment: Experiment, name: str) -> bytes:
-    """The figure ``name`` (e.g. ``success_shaping_dass``) of a finished experiment as PNG,
-    rendered on request from the registry's rows. Raises :class:`StillRunning` or
-    :class:`NoSuchFigure`."""
+# One figure drawn at a time in this process. Drawing is about 0.5 s of Python holding the GIL:
+# two at once finish no sooner, but starve every other request's thread (/healthz took 1.3 s
+# beside eight draws); and a request that waited here finds the figure the other one drew.
+_DRAWING = threading.Lock()
+
+
+def figure_png(session: Session, experiment: Experiment, name: str, store: Session) -> bytes:
+    """The figure ``name`` (e.g. ``success_shaping_dass``) of a finished experiment as PNG: as
+    stored, or drawn now from the registry's rows and stored through ``store`` (a writing session:
+    ``session`` may be read-only). Raises :class:`StillRunning` or :class:`NoSuchFigure`."""
     cells = cell_jobs(session, experiment.id)
     if not _ended(experiment, cells):
         raise StillRunning(sum(c.status in FINAL_STATUSES for c in cells), experiment.cells)
-    rows = result_rows(session, experiment.id)
-    views: list[FigureView] = figure_views(rows)
+    ran = [c for c in cells if c.model_id is not None]
+    # The figures are named by the runs' algorithms and shapings alone: no curve is read to refuse
+    # a name.
+    views: list[FigureView] = figure_views([c.cell for c in ran])
     view = next((v for v in views if v.name == name), None)
     if view is None:
         raise NoSuchFigure([v.name for v in views])
-    return render_figure(rows, view)
+    runs = _runs_sha256(ran)
+    png = stored_figure(session, experiment.id, name, runs)
+    if png is not None:
+        return png
+    session.rollback()  # its connection back to the pool while this request waits to draw
+    with _DRAWING:
+        png = stored_figure(session, experiment.id, name, runs)  # drawn while this one waited
+        if png is None:
+            png = render_figure(result_rows(session, experiment.id), view)
+            _keep(store, experiment.id, name, runs, png)
+    return png
+
+
+def _runs_sha256(ran: list[CellJob]) -> str:
+    """What a figure is drawn from: the succeeded cells' models (a model never changes)."""
+    models = [[c.position, c.model_id] for c in ran]
+    return hashlib.sha256(json.dumps(models).encode()).hexdigest()
+
+
+def _keep(store: Session, experiment_id: str, name: str, runs: str, png: bytes) -> None:
+    try:
+        store_figure(store, experiment_id, name, runs, png)
+        store.commit()
+    except IntegrityError:
+        # Another API process stored this figure first (on PostgreSQL, both inserting): theirs is
+        # kept, and drawn again by the next request if it was drawn from other runs.
+        store.rollback()
 
 
 def _finite(value: Any) -> Any:

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from api import job_checks
 from api.deps import ApiKeyDep, QueueDep, ReadSessionDep, SessionDep, SettingsDep
-from api.errors import invalid, relocated
+from api.errors import field_error, invalid, relocated
 from api.responses import (
     INVALID,
     NOT_FOUND,
@@ -68,9 +68,33 @@ def _spec_errors(exc: ValidationError, cell: dict[str, Any] | None) -> RequestVa
     return relocated(exc.errors(), _body_loc, where, model=JobSpec)
 
 
+def _knob_in_base_spec(grid: Grid, path: tuple[str, ...], source: str | None) -> dict[str, Any]:
+    """The 422 entry of a base spec field the grid sets in every cell (``Grid.knobs``)."""
+    field = ".".join(path)
+    if source is None:
+        msg = (
+            f"the grid sets {field} to null in every cell, so that every run has its whole budget "
+            "and the cells compare"
+        )
+        allowed = "leave it out of base_spec"
+    elif source in ("max_episodes", "max_seconds"):
+        msg = (
+            f"the grid sets {field} in every cell from `budget.{source}` ({getattr(grid, source)} "
+            "here), so a value here would be ignored"
+        )
+        allowed = f"leave it out of base_spec, or send `budget.{source}`: null to keep base_spec's"
+    else:
+        msg = f"the grid sets {field} in every cell from `{source}`, so a value here would be ignored"
+        allowed = f"leave it out of base_spec and set `{source}`"
+    return field_error(("body", "base_spec", *path), msg, "set_by_grid", allowed)
+
+
 def _cells(grid: Grid, session: Session, settings: Settings) -> list[tuple[dict[str, Any], JobSpec]]:
     """Every cell's spec, each passing what POST /jobs would check of it; else a 422 naming the
     body's field (the base spec's on its own first, so its errors are not repeated per cell)."""
+    overridden = [_knob_in_base_spec(grid, path, source) for path, source in grid.overridden().items()]
+    if overridden:
+        raise RequestValidationError(overridden)
     try:
         JobSpec.model_validate(grid.base_spec)
     except ValidationError as exc:
@@ -167,10 +191,19 @@ def submit_experiment(
     )
 
 
+# A path segment is echoed in a 404 up to this many characters: enough for any real id or name.
+_ECHOED_CHARS = 60
+
+
+def _echoed(text: str) -> str:
+    """A client's path segment as a message may quote it: clipped, so a 10 kB name is not sent back."""
+    return repr(text if len(text) <= _ECHOED_CHARS else text[:_ECHOED_CHARS] + "…")
+
+
 def _get(session: Session, experiment_id: str) -> Experiment:
     experiment = get_experiment(session, experiment_id)
     if experiment is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no experiment with id {experiment_id!r}")
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no experiment with id {_echoed(experiment_id)}")
     return experiment
 
 
@@ -217,11 +250,14 @@ def get_experiment_report(experiment_id: str, session: ReadSessionDep) -> Experi
         200: {"content": {"image/png": {}}},
     },
 )
-def get_figure(experiment_id: str, name: str, session: ReadSessionDep) -> Response:
-    """One learning-curve figure of a finished experiment (the names are in its ``figures``)."""
+def get_figure(experiment_id: str, name: str, session: ReadSessionDep, store: SessionDep) -> Response:
+    """One learning-curve figure of a finished experiment (the names are in its ``figures``),
+    drawn when first asked for and served from the registry afterwards. A plain ``def``: FastAPI
+    runs it in its thread pool, so a figure being drawn never holds up the event loop."""
     experiment = _get(session, experiment_id)
     try:
-        png = experiments.figure_png(session, experiment, name)
+        # ``store`` writes only when this request draws the figure: a GET that fills the store.
+        png = experiments.figure_png(session, experiment, name, store)
     except experiments.StillRunning as exc:
         raise HTTPException(
             status.HTTP_409_CONFLICT,
@@ -229,8 +265,14 @@ def get_figure(experiment_id: str, name: str, session: ReadSessionDep) -> Respon
             "its figures come when the last ends",
         ) from exc
     except experiments.NoSuchFigure as exc:
-        raise HTTPException(
-            status.HTTP_404_NOT_FOUND,
-            f"experiment {experiment_id} has no figure {name!r}; it has " + ", ".join(exc.names),
-        ) from exc
+        raise HTTPException(status.HTTP_404_NOT_FOUND, _no_figure(experiment_id, name, exc.names)) from exc
     return Response(png, media_type="image/png")
+
+
+def _no_figure(experiment_id: str, name: str, names: list[str]) -> str:
+    if not names:
+        return (
+            f"experiment {experiment_id} has no figure {_echoed(name)}: it has no figures, as none of "
+            "its cells succeeded"
+        )
+    return f"experiment {experiment_id} has no figure {_echoed(name)}; its figures are {', '.join(names)}"

@@ -70,7 +70,11 @@ class ExperimentIn(BaseModel):
     sim: Literal["physics", "kinematic"] | None = None
     eval_episodes: StrictInt | None = Field(None, **_bounds(JobSpec.model_fields["eval_episodes"]))
     base_spec: dict[str, Any] | None = Field(
-        None, description="any other job spec fields, shared by every run (the body of POST /jobs)"
+        None,
+        description="any other job spec fields, shared by every run (the body of POST /jobs); not "
+        "the ones the grid sets in every cell (algorithm, dimension, seed, shaping.reward, "
+        "shaping.action, sim, eval_episodes, budget.stop_at_success, and budget.max_episodes or "
+        "budget.max_seconds unless the grid's budget sends it as null): a 422 names each",
     )
 
     _unique_lists = field_validator("algorithms", "shapings", "dimensions", "seeds")(_unique)

@@ -66,6 +66,29 @@ class Grid:
             for seed in self.seeds
         ]
 
+    def knobs(self) -> dict[tuple[str, ...], str | None]:
+        """The job spec fields :meth:`spec` sets in every cell whatever the base spec holds, by
+        path, each with the grid field it comes from (None: fixed, so that no run ends early)."""
+        knobs: dict[tuple[str, ...], str | None] = {
+            ("algorithm",): "algorithms",
+            ("dimension",): "dimensions",
+            ("seed",): "seeds",
+            ("shaping", "reward"): "shapings",
+            ("shaping", "action"): "shapings",
+            ("sim",): "sim",
+            ("eval_episodes",): "eval_episodes",
+            ("budget", "stop_at_success"): None,
+        }
+        for name in ("max_episodes", "max_seconds"):
+            if getattr(self, name) is not None:  # a budget of None keeps the base spec's
+                knobs[("budget", name)] = name
+        return knobs
+
+    def overridden(self) -> dict[tuple[str, ...], str | None]:
+        """The base spec's fields that :meth:`spec` replaces in every cell (see :meth:`knobs`):
+        values the grid would silently ignore."""
+        return {path: source for path, source in self.knobs().items() if _holds(self.base_spec, path)}
+
     def spec(self, cell: dict[str, Any]) -> JobSpec:
         """The job spec of one cell: the base spec, the cell's settings and the grid's budget."""
         raw = json.loads(json.dumps(self.base_spec))
@@ -85,6 +108,15 @@ class Grid:
         if self.max_seconds is not None:
             budget["max_seconds"] = self.max_seconds
         return JobSpec.model_validate(raw)
+
+
+def _holds(raw: Any, path: tuple[str, ...]) -> bool:
+    """Whether the JSON object ``raw`` has a value at ``path`` (null counts: it is sent)."""
+    for key in path:
+        if not isinstance(raw, dict) or key not in raw:
+            return False
+        raw = raw[key]
+    return True
 
 
 # Small enough to finish in about 10-12 minutes on two cores; see docs/reproduction.md.
@@ -325,7 +357,8 @@ class FigureView:
 
 def figure_views(rows: list[dict[str, Any]]) -> list[FigureView]:
     """Per shaping, the algorithms side by side; per algorithm, the shapings side by side; for
-    success per window (raw and smoothed) and for mean return per window."""
+    success per window (raw and smoothed) and for mean return per window. Only the rows'
+    ``algorithm`` and ``shaping`` are read: the runs' cells name the same figures."""
     algorithms = tuple(_present(rows, "algorithm", ALGORITHMS))
     shapings = tuple(_present(rows, "shaping", SHAPINGS))
     views = [("shaping", s, algorithms) for s in shapings] + [("algorithm", a, shapings) for a in algorithms]

@@ -7,7 +7,9 @@ admitted whole or not at all: if the queue fails or fills part-way, the cells ad
 are withdrawn (or cancelled, had a worker already taken one) and the experiment is deleted.
 
 Storage knows no learning: the caller passes each cell's validated spec, and reads results back
-as :class:`Run` records (the cell, the model's spec, metrics and curve) to aggregate itself.
+as :class:`Run` records (the cell, the model's spec, metrics and curve) to aggregate itself; the
+figures it drew from them it keeps here (:func:`store_figure`), each with the runs it was drawn
+from, so that any API replica serves them without drawing them again.
 """
 
 from __future__ import annotations
@@ -21,7 +23,15 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from services.registry import admission, jobs
-from services.registry.tables import Experiment, ExperimentJob, Job, JobStatus, Model
+from services.registry.tables import (
+    Experiment,
+    ExperimentFigure,
+    ExperimentJob,
+    Job,
+    JobStatus,
+    Model,
+    utcnow,
+)
 from services.spec import JobSpec
 
 
@@ -179,3 +189,24 @@ def finished_runs(session: Session, experiment_id: str) -> list[Run]:
         .order_by(ExperimentJob.position)
     )
     return [Run(cell, spec, metrics, curve) for cell, spec, metrics, curve in session.execute(query)]
+
+
+def stored_figure(session: Session, experiment_id: str, name: str, runs_sha256: str) -> bytes | None:
+    """The figure's PNG as stored, if it was drawn from these runs; None if it was never drawn, or
+    was drawn before a run that has since succeeded."""
+    query = select(ExperimentFigure.png).where(
+        ExperimentFigure.experiment_id == experiment_id,
+        ExperimentFigure.name == name,
+        ExperimentFigure.runs_sha256 == runs_sha256,
+    )
+    return session.scalars(query).one_or_none()
+
+
+def store_figure(session: Session, experiment_id: str, name: str, runs_sha256: str, png: bytes) -> None:
+    """Keep a figure drawn from these runs (in the caller's transaction), in place of one drawn
+    from other runs."""
+    session.merge(
+        ExperimentFigure(
+            experiment_id=experiment_id, name=name, runs_sha256=runs_sha256, png=png, drawn_at=utcnow()
+        )
+    )

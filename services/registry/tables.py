@@ -1,5 +1,6 @@
 """The registry's tables: jobs, the models they produce, each job's artifacts (MCAP, PNG), the
-calibrations clients fitted from samples of their own robots, and experiments (grids of jobs).
+calibrations clients fitted from samples of their own robots, and experiments (grids of jobs) with
+their figures as drawn.
 
 The schema is created only by the Alembic migrations in ``migrations/``; these mappings must match
 them (a test compares the two). Large payloads (weights, recordings) live in the database as blobs,
@@ -211,3 +212,19 @@ class ExperimentJob(Base):
     position: Mapped[int] = mapped_column(Integer, primary_key=True)  # the cell's place in Grid.cells()
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
     cell: Mapped[dict[str, Any]]  # algorithm, shaping, dimension, seed
+
+
+class ExperimentFigure(Base):
+    """A finished experiment's figure as drawn (PNG), so that a request serves these bytes instead
+    of drawing it again (about 0.5 s of a core), on any API replica. ``runs_sha256`` names the
+    runs it was drawn from: a cell's job the reaper failed can still succeed once its worker
+    registers the model (``services.registry.jobs.succeed``), and a figure drawn without that
+    run is drawn again."""
+
+    __tablename__ = "experiment_figures"
+
+    experiment_id: Mapped[str] = mapped_column(ForeignKey("experiments.id"), primary_key=True)
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)  # e.g. success_shaping_dass
+    runs_sha256: Mapped[str] = mapped_column(String(64))
+    png: Mapped[bytes] = mapped_column(LargeBinary)
+    drawn_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -121,7 +121,7 @@ def test_the_wheel_migrates_serves_and_runs_a_job(installed, tmp_path, queue_nam
                 logs / "worker.log"
             ).read_text()
             time.sleep(0.3)
-        assert "schema revision 0005" in health["database"]["detail"], health
+        assert "schema revision 0006" in health["database"]["detail"], health
         spec = {"dimension": 1, "sim": "kinematic", "budget": {"max_seconds": 30, "max_episodes": 20000}}
         posted = httpx.post(f"{base_url}/jobs", json=spec, timeout=10)
         assert posted.status_code == 202, posted.text

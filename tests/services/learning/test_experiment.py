@@ -1,11 +1,14 @@
-"""`handeye experiment` on a reduced grid: its outputs come from its runs, and it resumes."""
+"""`handeye experiment` on a reduced grid: its outputs come from its runs, and it resumes; the
+job spec fields a grid sets in every cell are the ones its base spec may not set."""
 
 import json
+from dataclasses import replace
+from typing import Any
 
 import pytest
 
 from handeye import cli
-from services.learning.experiment import Grid, cell_key, read_results, run_grid
+from services.learning.experiment import QUICK, Grid, cell_key, read_results, run_grid
 
 TINY = Grid(
     algorithms=("ppo", "ddpg"),
@@ -93,3 +96,35 @@ def test_refuses_a_changed_budget_in_the_same_directory(grid_out, capsys):
     assert "another spec" in capsys.readouterr().err
     assert len(read_results(grid_out)) == len(TINY.cells())
     json.loads((grid_out / "results.jsonl").read_text().splitlines()[0])
+
+
+def test_a_grids_knobs_are_the_base_spec_fields_every_cell_replaces():
+    """``Grid.knobs`` is what ``Grid.spec`` overrides: a base spec setting each of them to another
+    value than the grid's has every one replaced, and keeps its other fields (POST /experiments
+    refuses a base spec holding a knob: tests/api/test_experiments.py)."""
+    knobs_set: dict[str, Any] = {
+        "algorithm": "sac",
+        "dimension": 3,
+        "seed": 7,
+        "shaping": {"reward": "dass", "action": "dass", "k": 2.0},
+        "sim": "physics",
+        "eval_episodes": 5,
+        "budget": {"max_episodes": 7, "max_seconds": 5.0, "stop_at_success": 0.5},
+        "tolerance_m": 0.004,
+    }
+    grid = replace(QUICK, max_episodes=50, base_spec=knobs_set)
+    assert grid.overridden() == grid.knobs()
+    spec = grid.spec(grid.cells()[0]).model_dump(mode="json")
+    for path in grid.knobs():
+        sent: Any = knobs_set
+        used: Any = spec
+        for key in path:
+            sent, used = sent[key], used[key]
+        assert sent != used, path
+    assert spec["shaping"]["k"] == 2.0 and spec["tolerance_m"] == 0.004
+
+    # A budget the grid leaves as None is the base spec's (quick's max_episodes): not a knob then.
+    assert ("budget", "max_episodes") not in QUICK.knobs()
+    kept = replace(QUICK, base_spec={"budget": {"max_episodes": 300}, "shaping": {"k": 2.0}})
+    assert kept.overridden() == {}
+    assert kept.spec(kept.cells()[0]).budget.max_episodes == 300

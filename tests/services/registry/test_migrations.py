@@ -196,7 +196,7 @@ def test_a_database_at_0002_upgrades_with_its_models_and_calibrations_link_to_th
     assert "calibrations" not in inspect(engine).get_table_names()
 
     upgrade(engine)
-    assert current_revision(engine) == head_revision() == "0005"
+    assert current_revision(engine) == head_revision() == "0006"
     sessions = make_sessionmaker(engine)
     fit = {
         "T_base_cam": np.eye(4).tolist(),
