@@ -19,6 +19,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.datastructures import State
 
+from api.errors import quoted
 from services.registry.tables import Job, JobStatus, Model
 from services.registry.trained_models import ModelRows, WeightsCorrupt, WeightsGuard
 from services.serving.loaded_model import LoadedModel, ModelIncompatible, PolicyCache
@@ -99,7 +100,7 @@ class Models:
             )
         if job is not None:
             raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {model_id} {job.status}; it has no model")
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no model with id {model_id!r}")
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no model with id {quoted(model_id)}")
 
     def weights(self, model: Model) -> bytes:
         """The model's weights, checked against their sha256 now and as a policy file (once per

@@ -122,6 +122,18 @@ def validation_response(errors: list[FieldError]) -> JSONResponse:
     return JSONResponse(status_code=422, content=body.model_dump(mode="json"))
 
 
+# The most of a client's string a message quotes: an id is 32 characters; a 10 kB path segment is
+# not worth sending back.
+QUOTED_CHARS = 64
+
+
+def quoted(value: str, limit: int = QUOTED_CHARS) -> str:
+    """``value`` as a message quotes it: its repr, cut to ``limit`` characters with its length said."""
+    if len(value) <= limit:
+        return repr(value)
+    return f"{value[:limit]!r}... ({len(value):,} characters)"
+
+
 def field_error(loc: Loc, msg: str, kind: str = "value_error", bound: str | None = None) -> dict[str, Any]:
     """One entry of a 422's list, in FastAPI's own shape (``loc`` starts with "body", "query" or
     "path"), for a check that a schema cannot make (a service limit, a registry look-up, a refused

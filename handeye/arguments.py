@@ -1,5 +1,5 @@
 """What the ``handeye`` commands check their arguments with: bounded number types for argparse,
-the ``--spec`` file, the ``--out`` directory, the settings, and the one error a user sees
+the ``--spec`` file, the ``--out`` directory or file, the settings, and the one error a user sees
 (:class:`UserError`: one ``handeye: ...`` line, exit 2)."""
 
 from __future__ import annotations
@@ -88,6 +88,31 @@ def out_dir(name: str) -> Path:
     except OSError as exc:  # a read-only place, a file on the way, no permission
         raise UserError(f"--out {out}: cannot make this directory ({exc.strerror}: {exc.filename})") from None
     return out
+
+
+def out_file(flag: str, path: Path) -> Path:
+    """A file a command writes at its end (an image, a YAML): its folder must exist now, before the
+    command's work (a sighting takes seconds, a pivot calibration minutes), and the path must not
+    be a folder. The folder is not made: a mistyped one is more likely than a new one."""
+    folder = path.parent
+    if path.is_dir():
+        raise UserError(f"{flag} {path} is a folder; expected a file in a folder that exists")
+    if not folder.is_dir():
+        why = "is a file" if folder.exists() else "does not exist"
+        raise UserError(f"{flag} {path}: its folder {folder} {why}; expected a file in a folder that exists")
+    return path
+
+
+def validation_line(exc: ValidationError, limit: int = 4) -> str:
+    """A pydantic error in one line: each bad field's dotted path and message (the first ``limit``
+    of them, then how many more), without pydantic's input dumps and links."""
+    errors = exc.errors()
+    shown = [
+        f"{'.'.join(map(str, e['loc'])) or 'the document'}: {e['msg'].removeprefix('Value error, ')}"
+        for e in errors[:limit]
+    ]
+    more = f" (and {len(errors) - limit} more)" if len(errors) > limit else ""
+    return "; ".join(shown) + more
 
 
 def user_settings():

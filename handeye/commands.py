@@ -17,10 +17,12 @@ from handeye.arguments import (
     UserError,
     first_line,
     out_dir,
+    out_file,
     read_spec_file,
     spec_from_args,
     store_errors,
     user_settings,
+    validation_line,
 )
 
 
@@ -243,6 +245,9 @@ def cmd_drive(args: argparse.Namespace) -> int:
         # The key is read here, not as the option's default, so --help never prints it.
         api_key = args.api_key or os.environ.get("HANDEYE_API_KEY") or None
         vision = vision_options(args, args.tip_offset)
+        if args.record is not None:
+            out_file("--record", args.record)
+        kinematics = _read_kinematics(args.kinematics)
         report = drive(
             args.api,
             args.model,
@@ -262,7 +267,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
             record=args.record,
             mode=args.mode,
             calibration_id=args.calibration_id,
-            kinematics=_read_kinematics(args.kinematics),
+            kinematics=kinematics,
             sim_arm_error=args.sim_arm_error,
             goal=CalibrationGoal(
                 **{
@@ -283,15 +288,27 @@ def cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
-def _read_kinematics(path: Path | None) -> dict | None:
+def _read_kinematics(path: Path | None, flag: str | None = "--kinematics") -> dict | None:
+    """The JSON form of a calibration.conf or kinematics YAML (given with ``flag``, or as an
+    argument), checked as the service checks it before anything else is done: a wrong type in the
+    file is one line naming the file and the field, not pydantic's dump, nor an error once a
+    session has started."""
     from services.robot.arm_calibration import read_kinematics_file
+    from services.spec import ArmKinematics
 
     if path is None:
         return None
+    given = f"{flag} {path}" if flag else str(path)
     try:
-        return read_kinematics_file(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise UserError(f"--kinematics {path}: {exc}") from None
+        document = read_kinematics_file(path.read_text())
+        ArmKinematics.model_validate(document)
+    except ValidationError as exc:  # before ValueError: it is one
+        raise UserError(f"{given}: {validation_line(exc)}") from None
+    except OSError as exc:
+        raise UserError(f"{given}: cannot read it ({exc.strerror or exc})") from None
+    except ValueError as exc:  # not the text of either file, or not UTF-8
+        raise UserError(f"{given}: {exc}") from None
+    return document
 
 
 def cmd_kinematics(args: argparse.Namespace) -> int:
@@ -303,12 +320,14 @@ def cmd_kinematics(args: argparse.Namespace) -> int:
 
     if args.robot not in ROBOT_NAMES:
         raise UserError(f"--robot must be one of {', '.join(ROBOT_NAMES)}, got {args.robot!r}")
-    document = _read_kinematics(args.file)
+    document = _read_kinematics(args.file, None)
     try:
         calibrated = ArmKinematics.model_validate({**(document or {}), "source": args.file.name}).arm(
             args.robot
         )
-    except (ValidationError, ValueError) as exc:
+    except ValidationError as exc:  # the file's own fields were checked: its name (source)
+        raise UserError(f"{args.file}: {validation_line(exc)}") from None
+    except ValueError as exc:
         raise UserError(f"{args.file}: {exc}") from None
     assert calibrated.calibration is not None
     moved_mm = departure_m(arm(args.robot), calibrated.calibration) * 1e3

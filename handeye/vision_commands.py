@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from handeye.arguments import Command
+from handeye.arguments import Command, out_file
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -82,10 +82,27 @@ def vision_options(args: argparse.Namespace, tip_offset: Path | None = None) -> 
     ):
         if path is not None and not path.is_file():
             raise ValueError(f"{flag} {path}: no such file")
+    _read_files(args.markers, args.intrinsics, tip_offset)
     if not 1 <= args.frames <= 1000:
         raise ValueError(f"--frames must be 1-1000, got {args.frames}")
     render = RenderSettings(width, height, args.fov_deg, lens, args.image_noise)
     return VisionOptions(args.markers, args.intrinsics, tip_offset, args.frames, render, args.depth)
+
+
+def _read_files(markers: Path | None, intrinsics: Path | None, tip_offset: Path | None) -> None:
+    """Each file read once now, so that a bad one is its one-line error (naming the file and the
+    field) before any work: a cell opened, a service asked, a sighting taken. The cell reads them
+    again when it opens; they are small."""
+    from services.vision.intrinsics import Intrinsics
+    from services.vision.pivot_bundle import load_tip_offsets
+    from services.vision.setup import MarkerSetup
+
+    if markers is not None:
+        MarkerSetup.load(markers)
+    if intrinsics is not None:
+        Intrinsics.load(intrinsics)
+    if tip_offset is not None:
+        load_tip_offsets(tip_offset)
 
 
 def add_vision_command(command: Command) -> None:
@@ -149,6 +166,7 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
     from services.vision.charuco import CharucoBoardSpec, calibrate_intrinsics
 
     board = CharucoBoardSpec.parse(args.board)
+    out_file("--out", args.out)
     if not args.images.is_dir():
         raise ValueError(f"--images {args.images}: not a folder")
     images = sorted(p for p in args.images.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
@@ -184,6 +202,7 @@ def cmd_tip_offset(args: argparse.Namespace) -> int:
     from services.vision.pivot_bundle import save_tip_offsets
 
     vision = vision_options(args)
+    out_file("--out", args.out)
     if args.camera.startswith("files:"):  # a recording of a pivot made by hand: every image one pose
         args.robot = "none"
     with _opened_cell(args, vision) as (cell, camera):
@@ -228,6 +247,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     from services.vision.pivot_bundle import load_tip_offsets
 
     vision = vision_options(args, args.tip_offset)
+    _image_out(args.out)
     args.robot = "sim" if args.camera in ("sim", "rendered") else "none"
     with _opened_cell(args, vision) as (cell, camera):
         if args.tip_offset is not None:
@@ -235,10 +255,8 @@ def cmd_check(args: argparse.Namespace) -> int:
             camera.setup = camera.setup.with_tip_offsets(loaded.offsets_marker_m, loaded.sigmas_marker_m)
         sighting = camera.sight()
     image = annotate(sighting, camera.setup, camera.intrinsics)
-    if not cv2.imwrite(str(args.out), image):
-        raise ValueError(
-            f"--out {args.out}: OpenCV cannot write it (a .png or .jpg path in a folder that exists)"
-        )
+    if not cv2.imwrite(str(args.out), image):  # checked before the sighting: a full disk, say
+        raise ValueError(f"--out {args.out}: OpenCV could not write the image")
     point = {}
     for name, p in (("target", sighting.target), ("tip", sighting.tip)):
         point[name] = {
@@ -271,6 +289,16 @@ def cmd_check(args: argparse.Namespace) -> int:
         )
     print(json.dumps(report))
     return 0
+
+
+def _image_out(path: Path) -> None:
+    """``vision check --out``: an image file OpenCV can write, in a folder that exists, checked
+    before the sighting (seconds of frames) rather than after it."""
+    import cv2
+
+    out_file("--out", path)
+    if not cv2.haveImageWriter(str(path)):
+        raise ValueError(f"--out {path}: OpenCV writes no image of this kind; give a .png or .jpg file")
 
 
 class _opened_cell:

@@ -90,6 +90,17 @@ class ArmKinematics(_Strict):
     the controller's DH ``deltas`` or ur_calibration's ``kinematics`` YAML (with the order its
     roll/pitch/yaw were written in). ``handeye kinematics FILE`` prints this from either file."""
 
+    # The schema says what _one_format enforces (a null is as good as leaving a format out):
+    # exactly one of the two is an object.
+    model_config = ConfigDict(
+        json_schema_extra={
+            "oneOf": [
+                {"required": [name], "properties": {name: {"type": "object"}}}
+                for name in ("deltas", "kinematics")
+            ]
+        }
+    )
+
     deltas: DHDeltas | None = None
     kinematics: KinematicsYaml | None = None
     rpy_order: Literal["ur_calibration", "urdf"] = Field(

@@ -3,16 +3,17 @@ stored, listed, and exported for ROS (easy_handeye2's file, static_transform_pub
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Request, Response, status
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from sqlalchemy.orm import Session
+from starlette.convertors import StringConvertor, register_url_convertor
 
 from api.bounded import bounded
 from api.deps import ApiKeyDep, ReadSessionDep, SessionDep, SettingsDep
-from api.errors import check_count, field_error, invalid
+from api.errors import check_count, field_error, invalid, quoted
 from api.responses import INVALID, NOT_FOUND, TOO_LARGE, UNAUTHORIZED, UNREADABLE, Responses
 from api.schemas.calibration_plan import (
     CalibrationCheckIn,
@@ -53,6 +54,26 @@ from services.settings import Settings
 from services.spec import ArmKinematics
 
 router = APIRouter(prefix="/calibrations", tags=["calibrations"], responses=INVALID)
+
+# Paths under /calibrations/ that are operations, not calibration ids.
+_OPERATIONS = ("plan",)
+
+
+class CalibrationIdConvertor(StringConvertor):
+    """A path segment that may be a calibration id: any but an operation's name. Starlette matches
+    routes on the path alone, so ``/{calibration_id}`` also matched ``/calibrations/plan``: GET
+    there was a 404 "no calibration with id 'plan'" and OPTIONS said GET was allowed. Any other
+    segment still reaches the route, whose 404 names the id."""
+
+    regex = "(?!(?:" + "|".join(_OPERATIONS) + ")(?:/|$))[^/]+"
+
+
+register_url_convertor("calibration_id", CalibrationIdConvertor())
+# The schema says the same, so no client (nor fuzzer) takes "plan" for an id.
+_CALIBRATION_ID = Path(
+    description="a calibration id from GET /calibrations",
+    json_schema_extra={"pattern": "^(?!(?:" + "|".join(_OPERATIONS) + ")$)[^/]+$"},
+)
 
 _FIT = (
     "Each sample is one settled pose: the needle tip as the client's camera saw it (camera frame, "
@@ -125,9 +146,24 @@ _FORMAT = Query(
     description="json: the record; easy_handeye: the YAML easy_handeye2 saves (eye_on_base); "
     "ros2: the arguments of ros2 run tf2_ros static_transform_publisher"
 )
-_ROBOT_BASE_FRAME = Query(description="the UR controller's base frame (ur_description calls it base)")
-_NAME = Query(
-    description="easy_handeye2's calibration name (its file is <name>.calib); default handeye_rl_<id>"
+
+
+def _named(description: str, pattern: str) -> Any:
+    """A query parameter checked by ``_check_names``: the OpenAPI states its rule, the check's
+    own messages say what is wrong (FastAPI's pattern error would only repeat the regex)."""
+    return Query(
+        description=description,
+        json_schema_extra={"pattern": f"^(?:{pattern})$", "maxLength": export.MAX_NAME_LENGTH},
+    )
+
+
+def _frame(description: str) -> Any:
+    return _named(f"{description}; a ROS frame name (e.g. ur/base)", export.FRAME_PATTERN)
+
+
+_NAME = _named(
+    "easy_handeye2's calibration name (its file is <name>.calib); default handeye_rl_<id>",
+    export.NAME_PATTERN,
 )
 
 
@@ -136,7 +172,7 @@ def _find(session, calibration_id: str, with_samples: bool = False) -> Calibrati
     if calibration is None:
         raise HTTPException(
             status.HTTP_404_NOT_FOUND,
-            f"no calibration with id {calibration_id!r} (GET /calibrations lists them)",
+            f"no calibration with id {quoted(calibration_id)} (GET /calibrations lists them)",
         )
     return calibration
 
@@ -321,21 +357,21 @@ def list_all(
 
 
 @router.get(
-    "/{calibration_id}",
+    "/{calibration_id:calibration_id}",
     response_model=CalibrationRecordOut,
     responses={**NOT_FOUND, **_FORMATS},
     operation_id="getCalibration",
 )
 def get_one(
-    calibration_id: str,
+    calibration_id: Annotated[str, _CALIBRATION_ID],
     session: ReadSessionDep,
     format: Annotated[CalibrationFormat, _FORMAT] = "json",
-    robot_base_frame: Annotated[str, _ROBOT_BASE_FRAME] = "base",
-    robot_effector_frame: Annotated[str, Query(description="the flange frame")] = "tool0",
-    tracking_base_frame: Annotated[
-        str, Query(description="the camera (optical) frame")
-    ] = "camera_color_optical_frame",
-    tracking_marker_frame: Annotated[str, Query(description="what the camera tracked")] = "needle_tip",
+    robot_base_frame: Annotated[
+        str, _frame("the UR controller's base frame (ur_description calls it base)")
+    ] = "base",
+    robot_effector_frame: Annotated[str, _frame("the flange frame")] = "tool0",
+    tracking_base_frame: Annotated[str, _frame("the camera (optical) frame")] = "camera_color_optical_frame",
+    tracking_marker_frame: Annotated[str, _frame("what the camera tracked")] = "needle_tip",
     name: Annotated[str | None, _NAME] = None,
 ) -> CalibrationRecordOut | Response:
     """One calibration with its samples; ``format`` exports it for ROS. Both exports publish
@@ -388,7 +424,7 @@ def get_one(
 
 
 @router.post(
-    "/{calibration_id}/check",
+    "/{calibration_id:calibration_id}/check",
     response_model=CalibrationCheckOut,
     dependencies=[ApiKeyDep],
     responses={**UNAUTHORIZED, **UNREADABLE, **TOO_LARGE, **NOT_FOUND},
@@ -396,7 +432,7 @@ def get_one(
     operation_id="checkCalibration",
 )
 async def check(
-    calibration_id: str,
+    calibration_id: Annotated[str, _CALIBRATION_ID],
     body: CalibrationCheckIn,
     request: Request,
     session: ReadSessionDep,

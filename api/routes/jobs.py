@@ -9,7 +9,7 @@ from fastapi import APIRouter, Header, HTTPException, Query, Response, status
 
 from api import job_checks
 from api.deps import ApiKeyDep, QueueDep, ReadSessionDep, SessionDep, SettingsDep
-from api.errors import invalid
+from api.errors import invalid, quoted
 from api.responses import (
     INVALID,
     NOT_FOUND,
@@ -37,7 +37,7 @@ log = logging.getLogger("handeye.api")
 def _get_job(session, job_id: str) -> Job:
     job = session.get(Job, job_id)
     if job is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job with id {job_id!r}")
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job with id {quoted(job_id)}")
     return job
 
 

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import asyncio
 import math
+import re
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response, status
@@ -16,8 +18,9 @@ from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from api.deps import Models, Serving, ServingDep, SettingsDep
-from api.errors import check_count, invalid, relocated
+from api.errors import check_count, invalid, quoted, relocated
 from api.responses import CORRUPT, INVALID, NOT_FOUND, TOO_LARGE, UNREADABLE, conflict
+from api.schemas.common import MAX_SEEN_DISTANCE_M
 from api.schemas.predict import (
     CALIBRATION_ID_DESCRIPTION,
     MODE_DESCRIPTION,
@@ -51,15 +54,36 @@ _ERRORS = {
 }
 
 
-def _csv(name: str, raw: str, n: int) -> tuple[float, ...]:
-    parts = raw.split(",")
-    try:
-        values = tuple(float(p) for p in parts)
-    except ValueError:
-        values = ()
-    if len(values) != n or not all(math.isfinite(v) for v in values):
-        raise invalid(("query", name), f"expected {n} finite numbers separated by commas, got {raw!r}")
+# A number of a comma-separated query value: a JSON number, optionally with a leading "+" and spaces
+# around it. The OpenAPI states this pattern and _csv reads exactly it (float() alone would also take
+# "1_000", "nan" or Unicode digits, which no schema says).
+_NUMBER = r"[ \t]*[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?[ \t]*"
+
+
+def csv_pattern(n: int) -> str:
+    """The pattern of ``n`` numbers separated by commas, as the OpenAPI states it."""
+    return "^" + ",".join([_NUMBER] * n) + "$"
+
+
+def _csv(name: str, raw: str, n: int, bound: float | None = None) -> tuple[float, ...]:
+    """``raw``'s ``n`` comma-separated numbers, each finite (and within +-``bound``): or a 422 on
+    ``name`` saying what it takes."""
+    within = "" if bound is None else f", each within +-{bound:g} m"
+    expected = f"expected {n} finite numbers separated by commas{within}"
+    if not re.fullmatch(csv_pattern(n), raw):
+        raise invalid(("query", name), f"{expected}, got {quoted(raw)}")
+    values = tuple(float(p) for p in raw.split(","))
+    if not all(math.isfinite(v) for v in values):  # the pattern admits 1e999, which is inf
+        raise invalid(("query", name), f"{expected}; {quoted(raw)} has one over {sys.float_info.max:.4g}")
+    if bound is not None and any(abs(v) > bound for v in values):
+        largest = max(values, key=abs)
+        raise invalid(("query", name), f"{expected}; {quoted(raw)} has {largest:.4g}")
     return values
+
+
+def _csv_query(description: str, n: int, **query: Any) -> Any:
+    """A query parameter of ``n`` comma-separated numbers, its pattern in the OpenAPI."""
+    return Query(description=description, json_schema_extra={"pattern": csv_pattern(n)}, **query)
 
 
 def _placement(position: str | None, quaternion: str | None) -> CameraPose | None:
@@ -217,16 +241,19 @@ async def predict_one(
     ],
     target: Annotated[
         str,
-        Query(
-            description="x,y,z: the target as the camera sees it (camera frame, m)",
+        _csv_query(
+            "x,y,z: the target as the camera sees it (camera frame, m; each within "
+            f"+-{MAX_SEEN_DISTANCE_M:g} m)",
+            3,
             examples=["-0.05,-0.12,1.7"],
         ),
     ],
     camera_position_m: Annotated[
-        str | None, Query(description="x,y,z: a moved camera's position in the base frame, m")
+        str | None, _csv_query("x,y,z: a moved camera's position in the base frame, m", 3)
     ] = None,
     camera_quaternion_wxyz: Annotated[
-        str | None, Query(description="w,x,y,z: a moved camera's orientation R_base_cam")
+        str | None,
+        _csv_query("w,x,y,z: a moved camera's orientation R_base_cam", 4),
     ] = None,
     mode: Annotated[PredictMode, Query(description=MODE_DESCRIPTION)] = "policy",
     sim: Annotated[PredictSim, Query(description=SIM_DESCRIPTION)] = "kinematic",
@@ -235,7 +262,7 @@ async def predict_one(
     ] = None,
 ) -> Response:
     """Six joint goals that bring the needle tip to one camera-seen target."""
-    target_cam_m = _csv("target", target, 3)
+    target_cam_m = _csv("target", target, 3, MAX_SEEN_DISTANCE_M)
     ask = _Ask(
         model_id,
         np.array([target_cam_m]),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException
 
+from api.errors import quoted
 from api.responses import INVALID, NOT_FOUND
 from api.schemas.recipes import RecipeOut
 from services.recipes import DESCRIPTIONS, RECIPES, recipe_spec
@@ -27,5 +28,5 @@ def get_recipe(name: str) -> JobSpec:
     """The whole job spec of one recipe: ``curl .../recipes/randomised-camera | curl -X POST
     .../jobs -H 'Content-Type: application/json' -d @-``."""
     if name not in RECIPES:
-        raise HTTPException(404, f"no recipe {name!r}; the recipes are {', '.join(RECIPES)}")
+        raise HTTPException(404, f"no recipe {quoted(name)}; the recipes are {', '.join(RECIPES)}")
     return recipe_spec(name)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator
 
-from api.schemas.common import Vec3
+from api.schemas.common import MAX_SEEN_DISTANCE_M, SeenPoint, Vec3
 from api.schemas.covariance import COVARIANCE_DESCRIPTION, Cov3, valid_covariance
 from services.serving.closed_loop import NOISE_WARNING_FACTOR, NOISE_WARNING_MIN_EXCESS_MM
 from services.spec import ArmKinematics, Robot
@@ -31,8 +31,14 @@ class ActIn(BaseModel):
         },
     )
 
-    target_cam_m: Vec3 = Field(description="the target as the camera sees it (camera frame, OpenCV axes, m)")
-    tip_cam_m: Vec3 = Field(description="the needle tip as the camera sees it now (camera frame, m)")
+    target_cam_m: SeenPoint = Field(
+        description="the target as the camera sees it (camera frame, OpenCV axes, m; each coordinate "
+        f"within +-{MAX_SEEN_DISTANCE_M:g} m)"
+    )
+    tip_cam_m: SeenPoint = Field(
+        description="the needle tip as the camera sees it now (camera frame, m; each coordinate within "
+        f"+-{MAX_SEEN_DISTANCE_M:g} m)"
+    )
     joints_rad: tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat, StrictFloat, StrictFloat] = Field(
         description="the controller's actual joints, UR convention (rad)"
     )

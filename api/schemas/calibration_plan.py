@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, ValidationInfo, field_validator
 
 from api.schemas.calibrations import (
     KINEMATICS_FIELD_DESCRIPTION,
@@ -56,10 +56,13 @@ class CalibrationPlanIn(BaseModel):
         "joints; without one, box_base_m and home_joints_rad are needed",
     )
     box_base_m: Box | None = Field(
-        None, description="the box the plan may send the tip to (base frame, m): default the model's"
+        None,
+        validate_default=True,
+        description="the box the plan may send the tip to (base frame, m): default the model's",
     )
     home_joints_rad: list[StrictFloat] | None = Field(
         None,
+        validate_default=True,
         min_length=6,
         max_length=6,
         description="the IK branch to plan on (UR convention): default the model's home joints",
@@ -69,12 +72,19 @@ class CalibrationPlanIn(BaseModel):
         None,
         gt=0,
         le=100,
+        validate_default=True,
         description="one sighting's noise per axis (mm): the samples' without tip_cov_cam_mm2, and the next "
         "one's; with covariances on the samples the next sample is taken to be as noisy as their mean",
     )
     goal: SigmaGoalIn = Field(default_factory=SigmaGoalIn)
     robot: Robot | None = Field(None, description=ROBOT_FIELD_DESCRIPTION)
     kinematics: ArmKinematics | None = Field(None, description=KINEMATICS_FIELD_DESCRIPTION)
+
+    @field_validator("samples")
+    @classmethod
+    def _samples(cls, v: list[CalibrationSample]) -> list[CalibrationSample]:
+        check_covariances_all_or_none(v)
+        return v
 
     @field_validator("home_joints_rad")
     @classmethod
@@ -84,19 +94,32 @@ class CalibrationPlanIn(BaseModel):
             raise ValueError(f"{violation}: not a UR joint vector")
         return v
 
-    @model_validator(mode="after")
-    def _consistent(self) -> CalibrationPlanIn:
-        check_covariances_all_or_none(self.samples)
+    # Rules across fields, each a validator of the field it asks for (validate_default: it runs
+    # when the field is left out), so that the 422 names that field, not the body. A field
+    # validator sees the fields before it (info.data); one that failed is not there, and its own
+    # error says what is wrong.
+    @field_validator("box_base_m", "home_joints_rad")
+    @classmethod
+    def _given_without_a_model(cls, v: Any, info: ValidationInfo) -> Any:
+        if v is None and "model_id" in info.data and info.data["model_id"] is None:
+            raise ValueError(
+                f"{info.field_name} is needed without model_id: give model_id (its trained box and "
+                "home joints), or both box_base_m and home_joints_rad"
+            )
+        return v
+
+    @field_validator("camera_noise_mm")
+    @classmethod
+    def _noise_given(cls, v: float | None, info: ValidationInfo) -> float | None:
         # No sample yet: the first poses are spread over the box, weighed by nothing, and a camera
         # whose sightings carry their covariances says its noise with its first sample.
-        if self.camera_noise_mm is None and self.samples and self.samples[0].tip_cov_cam_mm2 is None:
+        samples = info.data.get("samples")
+        if v is None and samples and samples[0].tip_cov_cam_mm2 is None:
             raise ValueError(
                 "camera_noise_mm is needed (one sighting's noise per axis, mm) unless every sample "
                 "carries tip_cov_cam_mm2: the plan weighs the next sample by it"
             )
-        if self.model_id is None and (self.box_base_m is None or self.home_joints_rad is None):
-            raise ValueError("without model_id, give box_base_m and home_joints_rad")
-        return self
+        return v
 
 
 class PlannedPoseOut(BaseModel):
@@ -152,6 +175,7 @@ class CalibrationCheckIn(BaseModel):
         None,
         gt=0,
         le=100,
+        validate_default=True,
         description="one sighting's noise per axis (mm), for samples without tip_cov_cam_mm2",
     )
     false_alarm: StrictFloat = Field(
@@ -161,14 +185,23 @@ class CalibrationCheckIn(BaseModel):
         None, description="the arm's own kinematics; default: those the calibration was fitted with"
     )
 
-    @model_validator(mode="after")
-    def _consistent(self) -> CalibrationCheckIn:
-        if not self.samples:
-            raise ValueError("a check needs at least 1 sample (3-5 say by how much the camera moved)")
-        check_covariances_all_or_none(self.samples)
-        if self.samples[0].tip_cov_cam_mm2 is None and self.camera_noise_mm is None:
+    @field_validator("samples")
+    @classmethod
+    def _samples(cls, v: list[CalibrationSample]) -> list[CalibrationSample]:
+        if not v:
+            raise ValueError(
+                "a check needs at least 1 sample (3-5 say by how much the camera moved), got none"
+            )
+        check_covariances_all_or_none(v)
+        return v
+
+    @field_validator("camera_noise_mm")
+    @classmethod
+    def _noise_given(cls, v: float | None, info: ValidationInfo) -> float | None:
+        samples = info.data.get("samples")  # absent when they were refused
+        if v is None and samples and samples[0].tip_cov_cam_mm2 is None:
             raise ValueError("camera_noise_mm is needed for samples without tip_cov_cam_mm2")
-        return self
+        return v
 
 
 class CalibrationCheckOut(BaseModel):

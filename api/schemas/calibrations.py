@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator
 from pydantic.json_schema import JsonValue
 
-from api.schemas.common import ToolOffsetM, Vec3, Vec4, tool_offset_field
+from api.schemas.common import SeenCoordinate, ToolOffsetM, Vec3, Vec4, tool_offset_field
 from api.schemas.covariance import COVARIANCE_DESCRIPTION, Cov3, valid_covariance
 from services.calibration.fit import (
     BOOTSTRAP_RESAMPLES,
@@ -92,16 +92,12 @@ MODEL_SIGMA_DESCRIPTION = (
 )
 
 
-# No camera that can see a needle tip sees it 100 m away; bounding the input keeps the fit finite.
-MAX_SEEN_DISTANCE_M = 100.0
-
-
 class CalibrationSample(BaseModel):
     """One settled pose: what the client's camera saw of the needle tip, and the joints then."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    tip_cam_m: list[Annotated[StrictFloat, Field(ge=-MAX_SEEN_DISTANCE_M, le=MAX_SEEN_DISTANCE_M)]] = Field(
+    tip_cam_m: list[SeenCoordinate] = Field(
         min_length=3,
         max_length=3,
         description="the needle tip as the client's camera sees it: camera frame (OpenCV axes: x "

@@ -14,6 +14,13 @@ from services.robot import kinematics
 Vec3 = tuple[StrictFloat, StrictFloat, StrictFloat]
 Vec4 = tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat]
 
+# No camera that can see a needle tip sees it 100 m away. Bounding each coordinate of a seen point
+# where it is sent blames a wrong one on its own field (a tip at 1e6 m was refused as the target's
+# distance from it, at 1e300 m as "inf m") and keeps every distance computed from it finite.
+MAX_SEEN_DISTANCE_M = 100.0
+SeenCoordinate = Annotated[StrictFloat, Field(ge=-MAX_SEEN_DISTANCE_M, le=MAX_SEEN_DISTANCE_M)]
+SeenPoint = tuple[SeenCoordinate, SeenCoordinate, SeenCoordinate]
+
 
 def _a_tool(tool_offset_m: list[float]) -> list[float]:
     problem = kinematics.tool_offset_problem(tool_offset_m)

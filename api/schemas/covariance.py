@@ -5,13 +5,19 @@ Frames and units are in the field names (``_base``, ``_cam``, ``_m``)."""
 from __future__ import annotations
 
 import math
+from typing import Annotated
 
-from api.schemas.common import Vec3
+from pydantic import Field, StrictFloat
 
-Cov3 = tuple[Vec3, Vec3, Vec3]
 # No variance beyond (50 mm)^2, camera_noise_mm's bound; no entry of a covariance exceeds its
 # largest eigenvalue, so entries beyond it are refused before the eigenvalues are computed.
 MAX_VARIANCE_MM2 = 50.0**2
+# The schema states that bound on each entry; covariance_problem enforces it with its own message
+# (what a covariance's unit is), which pydantic's "less than or equal to 2500" would replace.
+_Entry = Annotated[
+    StrictFloat, Field(json_schema_extra={"minimum": -MAX_VARIANCE_MM2, "maximum": MAX_VARIANCE_MM2})
+]
+Cov3 = tuple[tuple[_Entry, _Entry, _Entry], tuple[_Entry, _Entry, _Entry], tuple[_Entry, _Entry, _Entry]]
 # A client's covariance from its own maths is symmetric and PSD only to rounding (~1e-16 of its
 # size); this much (relative to its largest entry, at least (1 um)^2) is let through as rounding.
 _COVARIANCE_ROUNDING = 1e-6

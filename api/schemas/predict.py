@@ -8,7 +8,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from api.schemas.common import Vec3
+from api.schemas.common import MAX_SEEN_DISTANCE_M, SeenPoint, Vec3
 from services.spec import CameraSpec
 
 
@@ -67,7 +67,11 @@ class PredictBatchIn(BaseModel):
     )
 
     model_id: str
-    targets_cam_m: list[Vec3] = Field(min_length=1, description="targets as the camera sees them")
+    targets_cam_m: list[SeenPoint] = Field(
+        min_length=1,
+        description="targets as the camera sees them (camera frame, m; each coordinate within "
+        f"+-{MAX_SEEN_DISTANCE_M:g} m)",
+    )
     camera: CameraPlacement | None = None
     mode: PredictMode = Field("policy", description=MODE_DESCRIPTION)
     sim: PredictSim = Field("kinematic", description=SIM_DESCRIPTION)

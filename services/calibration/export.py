@@ -18,9 +18,12 @@ import numpy as np
 import yaml
 
 # A tf2 frame id: names of letters, digits and underscores, not starting with a digit, optionally
-# joined by "/" (a namespace); no leading "/" (tf2 in ROS 2 refuses one).
-_FRAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
-_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+# joined by "/" (a namespace); no leading "/" (tf2 in ROS 2 refuses one). Both patterns are public
+# for the API's OpenAPI, which states them for its query parameters.
+FRAME_PATTERN = r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*"
+NAME_PATTERN = r"[A-Za-z0-9_][A-Za-z0-9_.-]*"
+_FRAME_RE = re.compile(FRAME_PATTERN)
+_NAME_RE = re.compile(NAME_PATTERN)
 MAX_NAME_LENGTH = 255
 
 
@@ -39,7 +42,9 @@ def frame_name_problem(name: str) -> str | None:
 
 def calibration_name_problem(name: str) -> str | None:
     """Why ``name`` cannot name an easy_handeye2 calibration (it becomes ``<name>.calib``), or None."""
-    if len(name) <= MAX_NAME_LENGTH and _NAME_RE.fullmatch(name):
+    if len(name) > MAX_NAME_LENGTH:
+        return f"a calibration name has at most {MAX_NAME_LENGTH} characters, got {len(name)}"
+    if _NAME_RE.fullmatch(name):
         return None
     return (
         f"{name!r} cannot name a calibration file: up to {MAX_NAME_LENGTH} letters, digits, '_', "

@@ -31,6 +31,7 @@ import yaml
 
 from services.robot.arms import Arm
 from services.robot.chain import JointChain
+from services.yaml_errors import yaml_problem
 
 YAML_JOINTS = ("shoulder", "upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3")
 DELTA_KEYS = ("delta_theta", "delta_a", "delta_d", "delta_alpha")
@@ -92,25 +93,41 @@ def read_kinematics_file(text: str) -> dict[str, Any]:
     """The JSON form (``{"deltas": {...}}`` or ``{"kinematics": {...}}``) of a calibration.conf or a
     kinematics YAML's text; ValueError says what the text is not."""
     if "[mounting]" in text:
-        parser = configparser.ConfigParser(inline_comment_prefixes=("#",))
-        parser.read_string(text)
-        section = parser["mounting"]
-        missing = [key for key in DELTA_KEYS if key not in section]
-        if missing:
-            raise ValueError(f"calibration.conf's [mounting] lacks {', '.join(missing)}")
-        return {
-            "deltas": {key: [float(v) for v in section[key].strip(" []").split(",")] for key in DELTA_KEYS}
-        }
+        return {"deltas": _mounting_deltas(text)}
     try:
         document = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ValueError(f"neither a calibration.conf ([mounting]) nor YAML: {exc}") from None
+        raise ValueError(f"neither a calibration.conf ([mounting]) nor YAML: {yaml_problem(exc)}") from None
     if not isinstance(document, dict) or not isinstance(document.get("kinematics"), dict):
         raise ValueError(
             "neither a calibration.conf (a [mounting] section with delta_theta, delta_a, delta_d, "
             "delta_alpha) nor a kinematics YAML (a 'kinematics:' mapping of shoulder ... wrist_3)"
         )
     return {"kinematics": document["kinematics"]}
+
+
+def _mounting_deltas(text: str) -> dict[str, list[float]]:
+    """The DH deltas of a calibration.conf's [mounting] section; ValueError names the key that is
+    missing or holds something else than numbers."""
+    parser = configparser.ConfigParser(inline_comment_prefixes=("#",))
+    try:
+        parser.read_string(text)
+    except configparser.Error as exc:  # its text spans lines, one per bad line of the file
+        raise ValueError(f"not a calibration.conf: {' '.join(str(exc).split())}") from None
+    section = parser["mounting"]
+    missing = [key for key in DELTA_KEYS if key not in section]
+    if missing:
+        raise ValueError(f"calibration.conf's [mounting] lacks {', '.join(missing)}")
+    deltas = {}
+    for key in DELTA_KEYS:
+        try:
+            deltas[key] = [float(v) for v in section[key].strip(" []").split(",")]
+        except ValueError:
+            raise ValueError(
+                f"calibration.conf's [mounting] {key} must be a list of numbers, [v1, ..., v6], "
+                f"got {section[key][:60]!r}"
+            ) from None
+    return deltas
 
 
 def random_deltas(

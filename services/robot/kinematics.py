@@ -10,6 +10,7 @@ DH (standard, Craig's "distal" form): T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha
 """
 
 import math
+import sys
 from collections.abc import Iterable
 
 import numpy as np
@@ -42,11 +43,13 @@ _SINGULAR_SIN = 1e-6
 
 def tool_offset_problem(tool_offset_m: ArrayLike) -> str | None:
     """Why ``tool_offset_m`` is no tool of a UR arm's (too far from the flange), or None."""
-    length_m = float(np.linalg.norm(np.asarray(tool_offset_m, float)))
+    # hypot scales as it sums: a component of 1e300 m gives 1e300, where norm's squares were inf.
+    length_m = math.hypot(*np.asarray(tool_offset_m, float).tolist())
     if length_m <= MAX_TOOL_OFFSET_M:
         return None
+    distance = f"{length_m:.3g} m" if math.isfinite(length_m) else f"over {sys.float_info.max:.3g} m"
     return (
-        f"a tool tip {length_m:.3g} m from the flange; at most {MAX_TOOL_OFFSET_M} m is allowed: check "
+        f"a tool tip {distance} from the flange; at most {MAX_TOOL_OFFSET_M} m is allowed: check "
         "the unit (metres, flange frame; the model's needle is [0, 0, 0.15])"
     )
 
@@ -57,10 +60,16 @@ def limit_violation(q_rad: ArrayLike, arm: Arm = UR10) -> str | None:
     for i, (angle, limit) in enumerate(zip(np.asarray(q_rad, float).tolist(), arm.q_limit_rad, strict=False)):
         if abs(angle) > limit:
             return (
-                f"joint {i} ({JOINT_NAMES[i]}) is {angle:.4f} rad, outside the {arm.label}'s limits "
+                f"joint {i} ({JOINT_NAMES[i]}) is {_angle(angle)} rad, outside the {arm.label}'s limits "
                 f"[-{limit:.4f}, {limit:.4f}] rad"
             )
     return None
+
+
+def _angle(rad: float) -> str:
+    """An angle as a message shows it: 4 decimals, or 4 digits for one no joint comes near (1e300
+    printed with 4 decimals is 300 digits)."""
+    return f"{rad:.4f}" if abs(rad) < 1e6 else f"{rad:.4g}"
 
 
 class Unreachable(ValueError):

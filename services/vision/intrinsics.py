@@ -16,6 +16,7 @@ Distortion is OpenCV's vector (k1, k2, p1, p2[, k3[, k4, k5, k6[, s1..s4[, tx, t
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,8 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike
 
+from services.yaml_errors import yaml_problem
+
 IntrinsicsFormat = Literal["opencv", "ros"]
 _DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)
 _ROS_MODEL = {5: "plumb_bob", 8: "rational_polynomial"}
@@ -35,6 +38,50 @@ _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-
 
 class IntrinsicsError(ValueError):
     """An intrinsics file or matrix that cannot describe a camera; the message says what is wrong."""
+
+
+# OpenCV's FileStorage writes a NaN or an infinity as these, which YAML reads as strings: they are
+# read as the numbers they stand for (and then refused as not finite, naming the matrix).
+_OPENCV_SPECIAL = {".Nan": math.nan, ".Inf": math.inf, "-.Inf": -math.inf, "+.Inf": math.inf}
+
+
+def _numbers(name: str, data: Any) -> np.ndarray:
+    """A matrix's ``data``: a list of numbers; IntrinsicsError names the first entry that is not one."""
+    if not isinstance(data, list):
+        raise IntrinsicsError(f"{name} must be a list of numbers, got {_shown(data)}")
+    values = [_number(x) for x in data]
+    for i, x in enumerate(values):
+        if x is None:
+            raise IntrinsicsError(f"{name}[{i}] must be a number, got {_shown(data[i])}")
+    return np.array(values, float)
+
+
+def _number(value: Any) -> float | None:
+    """An entry of a matrix as a float, or None when it is no number. A string float() reads is
+    one (YAML 1.1 reads 1e-3, without a dot, as a string), and so are OpenCV's .Nan and .Inf."""
+    if isinstance(value, str):
+        if value in _OPENCV_SPECIAL:
+            return _OPENCV_SPECIAL[value]
+        try:
+            return float(value)
+        except ValueError:
+            return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return float(value)
+
+
+def _whole(name: str, value: Any) -> int:
+    """A count (a matrix's rows or cols, the image's width or height): a whole number."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise IntrinsicsError(f"{name} must be a whole number, got {_shown(value)}")
+    return value
+
+
+def _shown(value: Any) -> str:
+    """A value read from the file, as a message quotes it (at most 40 characters of it)."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:40] + "..."
 
 
 @dataclass(frozen=True)
@@ -167,7 +214,7 @@ class Intrinsics:
         try:
             document = yaml.safe_load(plain)
         except yaml.YAMLError as exc:
-            raise IntrinsicsError(f"{path} is not YAML: {exc}") from exc
+            raise IntrinsicsError(f"{path} is not YAML: {yaml_problem(exc)}") from exc
         try:
             return cls._from_document(document)
         except IntrinsicsError as exc:
@@ -190,16 +237,16 @@ class Intrinsics:
             value = document[name]
             if not isinstance(value, dict) or not {"rows", "cols", "data"} <= set(value):
                 raise IntrinsicsError(f"{name} must have rows, cols and data")
-            data = np.asarray(value["data"], float)
-            if data.size != int(value["rows"]) * int(value["cols"]):
-                raise IntrinsicsError(f"{name}: {data.size} numbers for {value['rows']} x {value['cols']}")
-            return data.reshape(int(value["rows"]), int(value["cols"]))
+            rows, cols = _whole(f"{name}.rows", value["rows"]), _whole(f"{name}.cols", value["cols"])
+            data = _numbers(f"{name}.data", value["data"])
+            if data.size != rows * cols:
+                raise IntrinsicsError(f"{name}: {data.size} numbers for {rows} x {cols}")
+            return data.reshape(rows, cols)
 
         distortion = (
             matrix("distortion_coefficients").ravel()
             if "distortion_coefficients" in document
             else np.zeros(0)
         )
-        return cls(
-            matrix("camera_matrix"), distortion, int(document["image_width"]), int(document["image_height"])
-        )
+        width, height = (_whole(name, document[name]) for name in ("image_width", "image_height"))
+        return cls(matrix("camera_matrix"), distortion, width, height)

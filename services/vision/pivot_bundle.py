@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 from services.vision.markers import object_corners_m
 from services.vision.pivot import PivotError, calibrate_pivot
 from services.vision.setup import MarkerSpec
+from services.yaml_errors import yaml_problem
 
 
 @dataclass(frozen=True)
@@ -180,7 +181,7 @@ def load_tip_offsets(path: str | Path) -> TipOffsets:
     except OSError as exc:
         raise PivotError(f"cannot read tip offset file {path}: {exc.strerror or exc}") from exc
     except yaml.YAMLError as exc:
-        raise PivotError(f"tip offset file {path} is not YAML: {exc}") from exc
+        raise PivotError(f"tip offset file {path} is not YAML: {yaml_problem(exc)}") from exc
     markers = document.get("tool_markers") if isinstance(document, dict) else None
     if not isinstance(markers, dict) or not markers:
         raise PivotError(
@@ -188,7 +189,13 @@ def load_tip_offsets(path: str | Path) -> TipOffsets:
             "the needle tip in that marker's frame, [x, y, z] metres)"
         )
     offsets, sigmas = {}, {}
-    for marker_id, entry in markers.items():
+    for key, entry in markers.items():
+        marker_id = int(key) if isinstance(key, str) and key.isascii() and key.isdigit() else key  # "4"
+        if isinstance(marker_id, bool) or not isinstance(marker_id, int) or marker_id < 0:
+            raise PivotError(
+                f"tip offset file {path}: the keys of tool_markers are marker ids (integers >= 0), "
+                f"got {marker_id!r}"
+            )
         entry = entry if isinstance(entry, dict) else {}
         offsets[int(marker_id)] = _vector(path, marker_id, entry, "tip_offset_marker_m", "metres")
         sigma_mm = _vector(path, marker_id, entry, "tip_offset_sigma_mm", "mm", default=(0.0, 0.0, 0.0))

@@ -29,6 +29,29 @@ import numpy as np
 import yaml
 
 from services.vision.markers import MarkerError, dictionary
+from services.yaml_errors import yaml_problem
+
+
+def _number(value: Any) -> float | None:
+    """``value`` as a float when it is a number, None when not (a file's "a", a list, true), so the
+    message can name the field: float() would raise naming neither it nor the file. A string
+    float() reads is a number: YAML 1.1 reads 6e-2 (without a dot) as a string."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return None
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        return None
+    return float(value)
+
+
+def _numbers(values: Any) -> tuple[float, ...] | None:
+    """``values`` as floats when it is a sequence of numbers, None when not."""
+    if isinstance(values, str | bytes | dict) or not hasattr(values, "__iter__"):
+        return None
+    numbers = [_number(v) for v in values]
+    return tuple(n for n in numbers if n is not None) if None not in numbers else None
 
 
 @dataclass(frozen=True)
@@ -42,22 +65,29 @@ class MarkerSpec:
     offset_sigma_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.id, int) and self.id >= 0):
+        if not (isinstance(self.id, int) and not isinstance(self.id, bool) and self.id >= 0):
             raise MarkerError(f"a marker id is an integer >= 0, got {self.id!r}")
-        if not (np.isfinite(self.side_m) and 0.005 <= self.side_m <= 1.0):
+        side_m = _number(self.side_m)
+        if not (side_m is not None and np.isfinite(side_m) and 0.005 <= side_m <= 1.0):
             raise MarkerError(f"side_m is the black square's side in metres, 0.005-1, got {self.side_m!r}")
-        offset = tuple(float(v) for v in self.offset_m)
-        if len(offset) != 3 or not np.all(np.isfinite(offset)) or np.linalg.norm(offset) > 1.0:
+        offset = _numbers(self.offset_m)
+        if (
+            offset is None
+            or len(offset) != 3
+            or not np.all(np.isfinite(offset))
+            or np.linalg.norm(offset) > 1.0
+        ):
             raise MarkerError(
                 f"offset_m is a point (3 numbers, m, within 1 m of the marker), got {self.offset_m!r}"
             )
-        object.__setattr__(self, "offset_m", offset)
-        sigma = tuple(float(v) for v in self.offset_sigma_m)
-        if len(sigma) != 3 or not all(0.0 <= v <= 0.1 for v in sigma):  # also refuses NaN
+        sigma = _numbers(self.offset_sigma_m)
+        if sigma is None or len(sigma) != 3 or not all(0.0 <= v <= 0.1 for v in sigma):  # also refuses NaN
             raise MarkerError(
                 f"offset_sigma_m is the offset's standard error per axis (3 numbers, 0-0.1 m), "
                 f"got {self.offset_sigma_m!r}"
             )
+        object.__setattr__(self, "side_m", side_m)
+        object.__setattr__(self, "offset_m", offset)
         object.__setattr__(self, "offset_sigma_m", sigma)
 
     @property
@@ -139,12 +169,20 @@ class MarkerSetup:
         def markers(role: str) -> tuple[MarkerSpec, ...]:
             value = document[role]
             entries = value if isinstance(value, list) else [value]
+            return tuple(
+                marker(role if entries is not value else f"{role}[{i}]", entry)
+                for i, entry in enumerate(entries)
+            )
+
+        def marker(where: str, entry: Any) -> MarkerSpec:
             try:
-                return tuple(MarkerSpec(**entry) for entry in entries)
+                return MarkerSpec(**entry)
             except TypeError as exc:  # a missing or unknown key, or not a mapping
                 raise MarkerError(
-                    f"{role}: a marker is {{id, side_m, offset_m, offset_sigma_m (optional)}}: {exc}"
+                    f"{where}: a marker is {{id, side_m, offset_m, offset_sigma_m (optional)}}: {exc}"
                 ) from exc
+            except MarkerError as exc:  # which marker, as the file says it
+                raise MarkerError(f"{where}: {exc}") from exc
 
         return cls(markers("target"), markers("tool"), document.get("dictionary", "DICT_4X4_50"))
 
@@ -158,5 +196,7 @@ class MarkerSetup:
             return cls.from_dict(document)
         except OSError as exc:
             raise MarkerError(f"cannot read the marker setup {path}: {exc.strerror or exc}") from exc
-        except (ValueError, yaml.YAMLError) as exc:
+        except yaml.YAMLError as exc:
+            raise MarkerError(f"{path} is not YAML: {yaml_problem(exc)}") from exc
+        except ValueError as exc:  # a MarkerError, or JSON that is not
             raise MarkerError(f"{path}: {exc}") from exc

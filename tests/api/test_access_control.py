@@ -170,6 +170,15 @@ def test_downloads_cannot_leave_the_registry(client, path):
     assert b"root:" not in r.content
 
 
+@pytest.mark.parametrize("prefix", ["/calibrations/", "/jobs/", "/models/", "/recipes/"])
+def test_an_unknown_id_is_quoted_cut_with_its_length(client, prefix):
+    """Issue 35, 6: a 404 echoed the id it was given whole, 10 kB back for 10 kB sent."""
+    r = client.get(prefix + "x" * 10_000)
+    assert r.status_code == 404, r.text
+    detail = r.json()["detail"]
+    assert "'" + "x" * 64 + "'... (10,000 characters)" in detail and len(detail) < 250, detail
+
+
 def test_ids_are_random_128_bit_and_unrelated(client):
     ids = [client.post("/jobs", json={**TINY_JOB, "seed": i}).json()["id"] for i in range(64)]
     assert len(set(ids)) == len(ids)

@@ -230,3 +230,28 @@ def test_act_is_in_the_openapi_with_examples(client):
     assert {"200", "404", "409", "422"} <= set(op["responses"])
     components = schema["components"]["schemas"]
     assert components["ActIn"]["examples"] and components["ActOut"]["examples"]
+
+
+@pytest.mark.parametrize("huge_m", [1e6, 1e300])
+@pytest.mark.parametrize("field", ["tip_cam_m", "target_cam_m"])
+def test_a_point_no_camera_sees_is_refused_on_its_own_field(client, model_3d, field, huge_m):
+    """Issue 35, 6: a tip 1e6 m away was refused as the target's distance from it, on
+    target_cam_m, and at 1e300 m the message said "inf m". Each point is bounded on its own."""
+    env, _, _ = _home_env(client, model_3d, SPEC_3D)
+    body = _body(env, None)
+    body[field] = [0.0, 0.0, huge_m]
+    r = client.post(f"/models/{model_3d}/act", json=body)
+    assert r.status_code == 422, r.text
+    assert [e["loc"] for e in r.json()["detail"]] == [["body", field, 2]], r.text
+    assert "less than or equal to 100" in r.json()["message"] and "inf" not in r.text
+
+
+def test_a_huge_tool_or_joint_is_reported_as_sent_never_as_inf(client, model_3d):
+    env, _, _ = _home_env(client, model_3d, SPEC_3D)
+    r = client.post(f"/models/{model_3d}/act", json=_body(env, None, tool_offset_m=[0.0, 0.0, 1e300]))
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "tool_offset_m", r.text
+    assert "a tool tip 1e+300 m from the flange; at most 0.5 m" in r.text and "inf" not in r.text
+    r = client.post(f"/models/{model_3d}/act", json=_body(env, None, joints_rad=[1e300] + [0.0] * 5))
+    (error,) = r.json()["detail"]
+    assert error["field"] == "joints_rad" and "joint 0 (shoulder_pan) is 1e+300 rad" in error["msg"]
+    assert len(error["msg"]) < 200, error  # 1e300 with 4 decimals was 300 digits

@@ -118,10 +118,17 @@ def test_the_first_poses_need_no_noise(client, model_id):
                     {"tip_cam_m": [0.0, 0.0, 1.7], "joints_rad": [0.0, -1.0, 1.5, -2.0, -1.5708, 0.0]}
                 ],
             },
-            "body",
+            "camera_noise_mm",
             "camera_noise_mm is needed",
         ),
-        ({"camera_noise_mm": 0.5}, "body", "without model_id, give box_base_m and home_joints_rad"),
+        # A rule across fields names the field it asks for, not the body (issue 35, 6).
+        ({"camera_noise_mm": 0.5}, "box_base_m", "box_base_m is needed without model_id"),
+        ({"camera_noise_mm": 0.5}, "home_joints_rad", "or both box_base_m and home_joints_rad"),
+        (
+            {"camera_noise_mm": 0.5, "box_base_m": {"lo": [-0.8, -0.3, 0.0], "hi": [-0.6, 0.2, 0.1]}},
+            "home_joints_rad",
+            "home_joints_rad is needed without model_id",
+        ),
         ({"camera_noise_mm": -1, "model_id": "0" * 32}, "camera_noise_mm", "greater than 0"),
         ({"camera_noise_mm": 0.5, "model_id": "f" * 32}, "model_id", "no model with id"),
         (
@@ -238,18 +245,16 @@ def test_a_bad_check_names_what_is_wrong(client):
         "id"
     ]
     unweighted = random_samples(camera, rng, 2, weighted=False)
-    assert (
-        "camera_noise_mm is needed"
-        in field_errors(client.post(f"/calibrations/{calibration_id}/check", json={"samples": unweighted}))[
-            "body"
-        ]
-    )
-    assert (
-        "at least 1 sample"
-        in field_errors(
-            client.post(f"/calibrations/{calibration_id}/check", json={"samples": [], "camera_noise_mm": 0.5})
-        )["body"]
-    )
+    path = f"/calibrations/{calibration_id}/check"
+    errors = field_errors(client.post(path, json={"samples": unweighted}))
+    assert "camera_noise_mm is needed" in errors["camera_noise_mm"], errors
+    # Issue 35, 6: an empty list was blamed on the body; it is the samples', saying what they take.
+    r = client.post(path, json={"samples": [], "camera_noise_mm": 0.5})
+    assert r.json()["detail"][0]["loc"] == ["body", "samples"], r.text
+    assert "a check needs at least 1 sample" in field_errors(r)["samples"]
+    mixed = random_samples(camera, rng, 2) + unweighted
+    errors = field_errors(client.post(path, json={"samples": mixed, "camera_noise_mm": 0.5}))
+    assert "2 of 4 samples carry tip_cov_cam_mm2" in errors["samples"], errors
     r = client.post(f"/calibrations/{'0' * 32}/check", json={"samples": unweighted, "camera_noise_mm": 0.5})
     assert r.status_code == 404 and "no calibration with id" in r.text
 

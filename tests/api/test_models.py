@@ -147,6 +147,23 @@ def test_predict_bad_query_is_422(client, model_id, params, field):
     assert_422(client.get("/predict", params=params), field)
 
 
+@pytest.mark.parametrize(
+    ("target", "words"),
+    [
+        ("0,0,1e300", ("each within +-100 m", "'0,0,1e300' has 1e+300")),
+        ("0,0,1e999", ("finite", "has one over 1.798e+308")),  # the pattern's, but beyond a float
+        ("1_000,0,1", ("expected 3 finite numbers",)),  # float() reads it; the schema's pattern not
+        ("9" * 10_000, ("'" + "9" * 64 + "'... (10,000 characters)",)),
+    ],
+)
+def test_a_target_is_refused_naming_what_it_takes_and_quoting_it_cut(client, model_id, target, words):
+    """Issue 35, 6: the refused text was echoed whole (10 kB back for 10 kB sent) and a target at
+    1e300 m reached the box check, whose message printed 300 digits."""
+    r = client.get("/predict", params={"model_id": model_id, "target": target})
+    error = assert_422(r, "target", *words)
+    assert len(error["msg"]) < 250, error
+
+
 def test_predict_batch_bad_body_is_422(client, model_id):
     assert_422(client.post("/predict", json={"model_id": model_id, "targets_cam_m": []}), "targets_cam_m")
     body = f'{{"model_id": "{model_id}", "targets_cam_m": [[0, NaN, 0]]}}'

@@ -9,8 +9,10 @@ examples per operation.
 
 Every default check runs but one: ``positive_data_acceptance`` (a schema-valid request must not be
 refused). The JSON schema cannot say what the service rightly refuses with a 422: the DASS rule on
-gain sequences, unit quaternions, targets outside the model's box, and this service's own budget
-ceilings (the spec's defaults are above the ones set here)."""
+gain sequences, unit quaternions, targets outside the model's box, rules across fields, registry
+look-ups of ids in bodies, and this service's own budget ceilings (the spec's defaults are above the
+ones set here); docs/operations.md ("Fuzzing and properties") lists them. What the schema can state
+it does: tests/api/test_openapi_constraints.py holds it and the server to the same answer."""
 
 from __future__ import annotations
 

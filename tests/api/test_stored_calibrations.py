@@ -190,3 +190,22 @@ def test_predict_through_a_calibration_solves_on_the_arm_it_was_fitted_on(client
     other = post(client, cell_samples(camera, seed=17, arm=arm("ur10e")), robot="ur10e").json()
     errors = field_errors(client.post("/predict", json={**batch, "calibration_id": other["id"]}))
     assert "UR10e" in errors["calibration_id"] and "UR10 " in errors["calibration_id"], errors
+
+
+# -- the paths under /calibrations ---------------------------------------------------------------
+
+
+def test_plan_is_no_calibration_id(client):
+    """Issue 35, 6: ``/{calibration_id}`` matched "plan", so OPTIONS /calibrations/plan allowed GET
+    (schemathesis ST205) and GET was a 404 for a calibration named 'plan'. Only POST is served
+    there; every other segment is still an id, whose 404 names it."""
+    for method in ("OPTIONS", "GET", "PUT"):
+        r = client.request(method, "/calibrations/plan")
+        assert (r.status_code, r.headers.get("allow")) == (405, "POST"), (method, r.text)
+    calibration_id = post(client, cell_samples(true_camera(), seed=12, n=12)).json()["id"]
+    assert client.get(f"/calibrations/{calibration_id}").status_code == 200
+    assert client.options(f"/calibrations/{calibration_id}").headers["allow"] == "GET"
+    assert client.options(f"/calibrations/{calibration_id}/check").headers["allow"] == "POST"
+    r = client.get("/calibrations/planned")
+    assert r.status_code == 404 and "no calibration with id 'planned'" in r.json()["detail"]
+    assert client.options("/calibrations").headers["allow"] == "GET, POST"

@@ -14,7 +14,7 @@ PACKAGES = ("services", "api", "worker", "handeye")
 # of higher ones; the domain (services) knows nothing of its processes (api, worker, handeye).
 ALLOWED: dict[str, set[str]] = {
     "services": set(),  # the package itself; a module no rule below covers may import nothing
-    "services.robot": {"services.robot"},
+    "services.robot": {"services.robot", "services.yaml_errors"},
     "services.task.camera": set(),
     "services.learning.configs": set(),
     "services.spec": {"services.task.camera", "services.learning.configs", "services.robot"},
@@ -40,6 +40,7 @@ ALLOWED: dict[str, set[str]] = {
         "services.spec",
     },
     "services.lru": set(),
+    "services.yaml_errors": set(),
     "services.work_limit": set(),
     "services.registry": {"services.registry", "services.spec", "services.lru"},
     # Alembic's environment is an entry point of its own (the `alembic` command): it reads the URL
@@ -65,7 +66,7 @@ ALLOWED: dict[str, set[str]] = {
     },  # named job specs: data, validated by the spec
     # The robot side talks to the service over HTTP only: no registry, serving or learning.
     # Images in, points out: OpenCV and numpy only, nothing of the robot or the service.
-    "services.vision": {"services.vision"},
+    "services.vision": {"services.vision", "services.yaml_errors"},
     "services.cell": {
         "services.cell",
         "services.vision",

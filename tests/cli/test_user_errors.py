@@ -14,6 +14,7 @@ import os
 import pickle
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
@@ -379,6 +380,147 @@ def test_a_worker_that_cannot_reach_redis_ends_with_one_line(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     last = proc.stderr.splitlines()[-1]  # after the worker's own JSON log lines
     assert last.startswith("handeye: worker: Error 111 connecting to 127.0.0.1") and str(port) in last
+
+
+# -- the cell's files: one line naming the file and the field (issue 35, 7) ----------------------
+
+OPENCV_INTRINSICS = """%YAML:1.0
+---
+image_width: 640
+image_height: 480
+camera_matrix: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 600., 0., 320., 0., {fy}, 240., 0., 0., 1. ]
+distortion_coefficients: !!opencv-matrix
+   rows: 1
+   cols: 5
+   dt: d
+   data: [ 0., 0., 0., 0., 0. ]
+"""
+NO_API = "http://127.0.0.1:9"  # nothing listens: a file's error must come before the service is asked
+
+
+def cell_commands(flag: str, file: Path, tmp: Path) -> dict[str, list[str]]:
+    """The commands that read ``file`` as ``flag`` (--intrinsics, --markers) before their work."""
+    camera = ["--camera", "opencv:0", flag, str(file)]
+    return {
+        "vision check": ["vision", "check", *camera, "--out", str(tmp / "x.png")],
+        "drive": ["drive", "--api", NO_API, "--model", "m", *camera, "--quiet"],
+    }
+
+
+def with_markers(argv: list[str], files: Path) -> list[str]:
+    """``argv`` with a good --markers file (a real camera needs one), unless it names its own."""
+    return argv if "--markers" in argv else [*argv, "--markers", str(files / "markers.yaml")]
+
+
+@pytest.fixture(scope="module")
+def cell_files(files) -> Path:
+    (files / "markers.yaml").write_text("target: {id: 0, side_m: 0.06}\ntool: {id: 1, side_m: 0.06}\n")
+    (files / "markers-syntax.yaml").write_text(
+        "target: {id: 0, side_m: 0.06\ntool: {id: 1, side_m: 0.06}\n"  # the flow mapping is not closed
+    )
+    (files / "markers-types.yaml").write_text(
+        "target: [{id: 0, side_m: 0.06}, {id: 2, side_m: 0.06, offset_m: [0, a, 0]}]\n"
+        "tool: {id: 1, side_m: a}\n"
+    )
+    (files / "intrinsics-letter.yaml").write_text(OPENCV_INTRINSICS.format(fy="a"))
+    (files / "intrinsics-nan.yaml").write_text(OPENCV_INTRINSICS.format(fy=".Nan"))
+    (files / "kinematics-types.yaml").write_text(
+        "kinematics:\n  shoulder: {x: a, y: 0, z: 0.1273, roll: 0, pitch: 0, yaw: 0}\n  upper_arm: [1, 2]\n"
+    )
+    (files / "calibration.conf").write_text(
+        "[mounting]\ndelta_theta = [0, 0, 0, 0, 0, 0]\ndelta_a = [0, a, 0, 0, 0, 0]\n"
+        "delta_d = [0, 0, 0, 0, 0, 0]\ndelta_alpha = [0, 0, 0, 0, 0, 0]\n"
+    )
+    return files
+
+
+INTRINSICS = {  # what each file's line says after its name
+    "intrinsics-letter.yaml": "camera_matrix.data[4] must be a number, got 'a'",
+    # OpenCV writes a NaN as .Nan (YAML reads a string): read as the NaN it is, refused as one
+    "intrinsics-nan.yaml": "camera_matrix must be 3x3 finite numbers, got [[600.0, 0.0, 320.0], [0.0, nan,",
+}
+
+
+@pytest.mark.parametrize("command", ["vision check", "drive"])
+@pytest.mark.parametrize("name", list(INTRINSICS))
+def test_an_intrinsics_file_with_a_non_number_names_the_file_and_the_entry(
+    cell_files, tmp_path, capsys, command, name
+):
+    """It was "could not convert string to float: 'a'", naming neither the file nor the field."""
+    file = cell_files / name
+    line = one_line(with_markers(cell_commands("--intrinsics", file, tmp_path)[command], cell_files), capsys)
+    assert f"{file}: {INTRINSICS[name]}" in line and line.startswith("handeye"), line
+    assert not (tmp_path / "x.png").exists()
+
+
+MARKERS = {
+    # It was PyYAML's 5 lines: the context and the problem, each with its mark and a caret.
+    "markers-syntax.yaml": " is not YAML: line 2, column 5: expected ',' or '}', but got ':' "
+    "(while parsing a flow mapping from line 1, column 9)",
+    "markers-types.yaml": ": target[1]: offset_m is a point (3 numbers, m, within 1 m of the marker), "
+    "got [0, 'a', 0]",
+}
+
+
+@pytest.mark.parametrize("command", ["vision check", "drive"])
+@pytest.mark.parametrize("name", list(MARKERS))
+def test_a_bad_markers_file_is_one_line_with_its_line_or_field(cell_files, tmp_path, capsys, command, name):
+    file = cell_files / name
+    line = one_line(cell_commands("--markers", file, tmp_path)[command], capsys)
+    assert f"{file}{MARKERS[name]}" in line, line
+
+
+KINEMATICS = {
+    # It was pydantic's dump: 19 lines, each field's input repeated and a link.
+    "kinematics-types.yaml": "kinematics.shoulder.x: Input should be a valid number; kinematics.upper_arm: "
+    "Input should be a valid dictionary or instance of YamlJoint; kinematics.forearm: Field required; "
+    "kinematics.wrist_1: Field required (and 2 more)",
+    "calibration.conf": "calibration.conf's [mounting] delta_a must be a list of numbers, [v1, ..., v6], "
+    "got '[0, a, 0, 0, 0, 0]'",
+}
+
+
+@pytest.mark.parametrize("name", list(KINEMATICS))
+def test_a_kinematics_file_of_wrong_types_is_one_line_naming_the_fields(cell_files, capsys, name):
+    file = cell_files / name
+    assert one_line(["kinematics", str(file)], capsys) == f"handeye: {file}: {KINEMATICS[name]}"
+    line = one_line(["drive", "--api", NO_API, "--model", "m", "--kinematics", str(file), "--quiet"], capsys)
+    assert line == f"handeye: --kinematics {file}: {KINEMATICS[name]}"
+
+
+def out_commands(out: Path) -> dict[str, list[str]]:
+    """Every command that writes a file at the end of its work (a sighting, a pivot, a fit)."""
+    return {
+        "vision check": ["vision", "check", "--camera", "rendered", "--out", str(out)],
+        "vision tip-offset": ["vision", "tip-offset", "--camera", "rendered", "--out", str(out)],
+        "vision intrinsics": ["vision", "intrinsics", "--images", str(REPO / "tests"),
+                              "--board", "squares=7x5,square=0.04,marker=0.03", "--out", str(out)],
+        "drive --record": ["drive", "--api", NO_API, "--model", "m", "--record", str(out), "--quiet"],
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("command", list(out_commands(Path())))
+def test_an_out_file_in_a_missing_folder_is_named_before_any_work(tmp_path, capsys, command):
+    """It was found after the work: 10 s of sighting for vision check."""
+    out = tmp_path / "no-such-folder" / "out.png"
+    flag = "--record" if command.startswith("drive") else "--out"
+    started = time.monotonic()
+    line = one_line(out_commands(out)[command], capsys)
+    # Nothing was rendered or asked: a rendered sighting alone takes seconds.
+    assert time.monotonic() - started < 5, command
+    folder = f"its folder {out.parent} does not exist; expected a file in a folder that exists"
+    assert line == f"handeye: {flag} {out}: {folder}"
+    assert not out.parent.exists()
+
+
+def test_a_check_image_opencv_cannot_write_is_named_before_the_sighting(tmp_path, capsys):
+    out = tmp_path / "check.txt"
+    line = one_line(["vision", "check", "--camera", "rendered", "--out", str(out)], capsys)
+    assert line == f"handeye: --out {out}: OpenCV writes no image of this kind; give a .png or .jpg file"
 
 
 # -- help and version ---------------------------------------------------------------------------
