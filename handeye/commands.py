@@ -122,6 +122,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         overrides["base_spec"] = read_spec_file(args.spec)
         JobSpec.model_validate(overrides["base_spec"])  # a valid spec by itself, as Grid.spec needs
     grid = replace(grid, **overrides)
+    ignored = [".".join(path) for path in grid.overridden()]
+    if ignored:  # the service's POST /experiments refuses the same (a 422 on base_spec's field)
+        raise UserError(
+            f"--spec {args.spec}: the grid sets {', '.join(ignored)} in every cell, so the file's "
+            "value would be ignored; leave it out of the file and use the grid's own flags"
+        )
     for cell in grid.cells():  # every run's spec is valid before out/ is made or a run starts
         grid.spec(cell)
     if args.queue:

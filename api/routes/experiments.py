@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from api import job_checks
 from api.deps import ApiKeyDep, QueueDep, ReadSessionDep, SessionDep, SettingsDep
-from api.errors import field_error, invalid, relocated
+from api.errors import field_error, invalid, quoted, relocated
 from api.responses import (
     INVALID,
     NOT_FOUND,
@@ -191,19 +191,10 @@ def submit_experiment(
     )
 
 
-# A path segment is echoed in a 404 up to this many characters: enough for any real id or name.
-_ECHOED_CHARS = 60
-
-
-def _echoed(text: str) -> str:
-    """A client's path segment as a message may quote it: clipped, so a 10 kB name is not sent back."""
-    return repr(text if len(text) <= _ECHOED_CHARS else text[:_ECHOED_CHARS] + "…")
-
-
 def _get(session: Session, experiment_id: str) -> Experiment:
     experiment = get_experiment(session, experiment_id)
     if experiment is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no experiment with id {_echoed(experiment_id)}")
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no experiment with id {quoted(experiment_id)}")
     return experiment
 
 
@@ -272,7 +263,7 @@ def get_figure(experiment_id: str, name: str, session: ReadSessionDep, store: Se
 def _no_figure(experiment_id: str, name: str, names: list[str]) -> str:
     if not names:
         return (
-            f"experiment {experiment_id} has no figure {_echoed(name)}: it has no figures, as none of "
+            f"experiment {experiment_id} has no figure {quoted(name)}: it has no figures, as none of "
             "its cells succeeded"
         )
-    return f"experiment {experiment_id} has no figure {_echoed(name)}; its figures are {', '.join(names)}"
+    return f"experiment {experiment_id} has no figure {quoted(name)}; its figures are {', '.join(names)}"

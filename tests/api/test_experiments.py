@@ -259,14 +259,15 @@ def test_a_missing_figure_is_a_404_that_clips_the_name_and_says_what_there_is(cl
     long = "x" * 10_000
     unknown = client.get(f"/experiments/{long}/figures/success_shaping_dass.png")
     assert unknown.status_code == 404 and len(unknown.json()["detail"]) < 200
-    assert unknown.json()["detail"] == f"no experiment with id {'x' * 60 + '…'!r}"
+    assert unknown.json()["detail"] == f"no experiment with id {'x' * 64!r}... (10,000 characters)"
 
     created = client.post("/experiments", json=TINY_BODY).json()
     _end_cells(client, created)
     missing = client.get(f"/experiments/{created['id']}/figures/{long}.png")
     assert missing.status_code == 404
     detail = missing.json()["detail"]
-    assert f"has no figure {'x' * 60 + '…'!r}; its figures are success_shaping_static," in detail
+    clipped = f"{'x' * 64!r}... (10,000 characters)"
+    assert f"has no figure {clipped}; its figures are success_shaping_static," in detail
     assert len(detail) < 600 and detail.endswith("return_algorithm_ppo")
 
     none_ran = client.post("/experiments", json={**TINY_BODY, "seeds": [1]}).json()

@@ -14,7 +14,6 @@ import os
 import pickle
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
@@ -275,6 +274,18 @@ def test_a_spec_section_that_is_not_an_object_is_named_even_with_flags_for_it(fi
     assert line == "handeye: invalid spec: budget: Input should be a valid dictionary or instance of Budget"
 
 
+def test_an_experiment_spec_that_sets_a_knob_of_the_grid_is_refused(tmp_path, capsys):
+    """Issue 35: the grid set it in every cell, silently; POST /experiments refuses it too."""
+    spec, out = tmp_path / "base.json", tmp_path / "out"
+    spec.write_text(json.dumps({"dimension": 3, "seed": 4, "tolerance_m": 0.004}))
+    line = one_line(spec_commands(spec, out)[1], capsys)
+    assert line == (
+        f"handeye: --spec {spec}: the grid sets dimension, seed in every cell, so the file's value "
+        "would be ignored; leave it out of the file and use the grid's own flags"
+    )
+    assert not out.exists()
+
+
 # -- flag values: argparse's usage and error, before anything runs -------------------------------
 
 BAD_VALUES = [  # (command, argparse's error after "argument ")
@@ -503,15 +514,22 @@ def out_commands(out: Path) -> dict[str, list[str]]:
     }  # fmt: skip
 
 
+def _no_work_expected(*args, **kwargs):
+    raise AssertionError("the command started its work before it checked its --out")
+
+
 @pytest.mark.parametrize("command", list(out_commands(Path())))
-def test_an_out_file_in_a_missing_folder_is_named_before_any_work(tmp_path, capsys, command):
+def test_an_out_file_in_a_missing_folder_is_named_before_any_work(tmp_path, capsys, monkeypatch, command):
     """It was found after the work: 10 s of sighting for vision check."""
     out = tmp_path / "no-such-folder" / "out.png"
     flag = "--record" if command.startswith("drive") else "--out"
-    started = time.monotonic()
+    for work in (
+        "handeye.vision_commands._opened_cell",  # a camera's frames: vision check, tip-offset
+        "services.vision.charuco.calibrate_intrinsics",
+        "services.cell.drive.drive",
+    ):
+        monkeypatch.setattr(work, _no_work_expected)
     line = one_line(out_commands(out)[command], capsys)
-    # Nothing was rendered or asked: a rendered sighting alone takes seconds.
-    assert time.monotonic() - started < 5, command
     folder = f"its folder {out.parent} does not exist; expected a file in a folder that exists"
     assert line == f"handeye: {flag} {out}: {folder}"
     assert not out.parent.exists()
