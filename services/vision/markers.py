@@ -12,8 +12,10 @@ the whole marker by +0.43 px (its pixel-centre convention). So OpenCV only finds
 markers here; each of the four edges is then located along its normal at one point a pixel (the
 centroid of the intensity gradient, which a symmetric blur, the lens's or the renderer's, does not
 move), a straight line is fitted to each edge in undistorted coordinates (a straight edge is
-straight there, whatever the lens), and the corners are the lines' intersections: 0.007 px
-outward on average on the same renders, 0.07 px at most (``benchmarks/bench_vision.py``).
+straight there, whatever the lens), and the corners are the lines' intersections: 0.003 px
+outward on average on the same renders, median |error| 0.005 px (``benchmarks/bench_vision.py``).
+The centroid's window is recentred on the edge it finds: a window fixed on the detector's guess
+cut an axis-aligned edge's gradient unevenly and moved it 0.15-0.3 px.
 
 Frames: the marker frame is OpenCV's (origin at the centre of the black square, x to the right of
 the marker image, y up, z out of its face); ``R_cam_marker``, ``t_cam_marker_m`` map marker

@@ -23,13 +23,15 @@ part by the arm keeps straight edges of its own while its corners disagree with 
 marker, the same in every frame (one wrong ``done`` of 103 on the rendered cell without it, at a
 true 6.2 mm for the 5 mm tolerance; none with it on that placement's 20 episodes).
 
-``corner_floor_px`` defaults to 0.05 px, the smallest that covers the tails on the rendered cell
-seen from hidden placements (+-15 degrees / +-8 cm, 4 frames, 60 tips within 10 mm of the target,
-markers of ~30 px): no seen error outside its 99 % ellipsoid (largest chi-square 8.8 of 11.3),
-where 0.03 px left 7 % outside and 0.01 px 20 % (chi-square up to 97, errors of 2 mm along the
-line of sight where the covariance said 0.3). It is wide on average (chi-square per degree of
-freedom 0.33): what ``done`` needs is the tail, not the mean. Raise it for a real lens whose
-intrinsics calibration leaves a larger reprojection RMS.
+``corner_floor_px`` defaults to 0.02 px, chosen on the tuning seeds (0-69) of an independent
+scene generator (``benchmarks/scenes.py``: plates tilted 0-35 degrees, facing included, 1.2-2.2 m,
+dim and side light, low print contrast, blur + noise, JPEG, a bar across a marker; 700 sightings
+of 4 frames): the seen error target - tip inside its 99 % ellipsoid in 99.7 % of sightings (a
+cell's tracked sightings 99.0 %), where 0.015 px left the tracked ones at 98.2 %. It is wide on
+average (median chi-square per degree of freedom 0.31-0.35 where an honest Gaussian gives 0.79):
+what ``done`` needs is the tail, not the mean. Raise it for a real lens whose intrinsics
+calibration leaves a larger reprojection RMS. Held-out figures: BENCHMARKS.md, "Sightings on
+scenes the vision was not tuned on".
 
 A single camera sees depth far worse than across the image (a marker's distance comes from its
 apparent size): the covariances are long along the line of sight, which is why they are sent
@@ -50,7 +52,7 @@ from services.vision.plate import PlateFit, PlateView, fit_views
 from services.vision.plate_track import PlateTrack
 from services.vision.setup import MarkerSetup, MarkerSpec
 
-CORNER_FLOOR_PX = 0.05
+CORNER_FLOOR_PX = 0.02
 # A marker whose black border is clipped at black in more than this share of its samples (an image
 # too dark for its noise) has every edge pulled towards the white, the same at every corner and in
 # every frame: its floor is this many times wider (8 corners of one bias average to no less).
