@@ -30,6 +30,7 @@ from starlette.routing import Match
 from api.schemas.common import ErrorOut, FieldError, ValidationErrorOut
 from api.schemas.experiments import ExperimentIn
 from api.schemas.predict import PredictBatchIn
+from services.file_values import SHOWN_CHARS, shown
 from services.spec import JobSpec
 
 log = logging.getLogger("handeye.api")
@@ -124,14 +125,13 @@ def validation_response(errors: list[FieldError]) -> JSONResponse:
 
 # The most of a client's string a message quotes: an id is 32 characters; a 10 kB path segment is
 # not worth sending back.
-QUOTED_CHARS = 64
+QUOTED_CHARS = SHOWN_CHARS
 
 
 def quoted(value: str, limit: int = QUOTED_CHARS) -> str:
-    """``value`` as a message quotes it: its repr, cut to ``limit`` characters with its length said."""
-    if len(value) <= limit:
-        return repr(value)
-    return f"{value[:limit]!r}... ({len(value):,} characters)"
+    """``value`` as a message quotes it: its repr, cut to ``limit`` characters with its length said
+    (as the CLI's file readers quote a value they refuse: ``services.file_values.shown``)."""
+    return shown(value, limit)
 
 
 def field_error(loc: Loc, msg: str, kind: str = "value_error", bound: str | None = None) -> dict[str, Any]:

@@ -223,6 +223,7 @@ def _add_evaluate(command: Command, choices: SpecChoices) -> None:
 
 
 def _add_experiment(command: Command, choices: SpecChoices) -> None:
+    from services.learning.experiment import KNOBS
     from services.spec import ALGORITHMS, Budget, JobSpec
 
     x = command("experiment", "the paper's comparison: a grid of runs, tables, figures")
@@ -248,7 +249,13 @@ def _add_experiment(command: Command, choices: SpecChoices) -> None:
         type=spec_field(JobSpec, "eval_episodes"),
         help=f"held-out episodes after each run {_from_grid('eval_episodes')}",
     )
-    x.add_argument("--spec", help="job spec JSON file with any other settings, shared by every run")
+    x.add_argument(
+        "--spec",
+        help="job spec JSON file with any other settings, shared by every run. The grid sets "
+        f"{', '.join('.'.join(path) for path in KNOBS)} in every cell (a budget only when the grid "
+        "has one): the file may hold those only at the value every cell has, else it is refused; "
+        "set them with the flags above (budget.stop_at_success is always null: no flag sets it)",
+    )
     cores = os.cpu_count() or 1  # one torch thread a run: more runs than cores only queue for them
     x.add_argument(
         "--workers",

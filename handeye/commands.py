@@ -122,12 +122,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         overrides["base_spec"] = read_spec_file(args.spec)
         JobSpec.model_validate(overrides["base_spec"])  # a valid spec by itself, as Grid.spec needs
     grid = replace(grid, **overrides)
-    ignored = [".".join(path) for path in grid.overridden()]
-    if ignored:  # the service's POST /experiments refuses the same (a 422 on base_spec's field)
-        raise UserError(
-            f"--spec {args.spec}: the grid sets {', '.join(ignored)} in every cell, so the file's "
-            "value would be ignored; leave it out of the file and use the grid's own flags"
-        )
+    overridden = grid.overridden()
+    if overridden:  # the service's POST /experiments refuses the same (a 422 on each base_spec field)
+        raise UserError(f"--spec {args.spec}: {_knobs_in_spec(grid, overridden)}")
     for cell in grid.cells():  # every run's spec is valid before out/ is made or a run starts
         grid.spec(cell)
     if args.queue:
@@ -135,6 +132,37 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     rows = run_grid(grid, out_dir(args.out), args.workers, not args.quiet)
     print(f"{len(rows)} runs in {Path(args.out) / 'results.jsonl'}; tables.md and figures/ beside it")
     return 0
+
+
+def _knobs_in_spec(grid, overridden: dict[tuple[str, ...], str | None]) -> str:
+    """The fields of an experiment's ``--spec`` that the grid sets to another value in some cell
+    (``Grid.overridden``), in one line: each with the flag it comes from, as POST /experiments
+    names each with the body's field."""
+    fields: list[str] = []
+    flags: list[str] = []
+    for path, source in overridden.items():
+        field = ".".join(path)
+        if source is None:
+            fields.append(f"{field} to null (no flag changes it: every run has its whole budget)")
+            continue
+        flag = "--" + source.replace("_", "-")
+        value = getattr(grid, source)
+        given = list(value) if isinstance(value, tuple) else [value]
+        shown = " ".join(map(str, given[:5])) + (f" ... ({len(given):,} values)" if len(given) > 5 else "")
+        fields.append(f"{field} from {flag} ({shown} here)")
+        flags += [flag] if flag not in flags else []
+    one = len(fields) == 1
+    values, they, them = ("value", "it differs", "it") if one else ("values", "they differ", "them")
+    use = f" and use {_listed(flags)}" if flags else ""
+    return (
+        f"the grid sets {_listed(fields)} in every cell, so the file's {values} would be ignored "
+        f"where {they}; leave {them} out of the file{use}"
+    )
+
+
+def _listed(items: list[str]) -> str:
+    """``a``, ``a and b``, ``a, b and c``."""
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
 
 
 def _experiment_on_service(args: argparse.Namespace, grid) -> int:

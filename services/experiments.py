@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import threading
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from services.learning.experiment import (
@@ -40,6 +41,8 @@ from services.registry.experiments import (
 )
 from services.registry.tables import FINAL_STATUSES, Experiment
 from services.spec import JobSpec
+
+log = logging.getLogger(__name__)
 
 
 def cell_specs(grid: Grid) -> list[tuple[dict[str, Any], JobSpec]]:
@@ -116,7 +119,8 @@ def figure_png(session: Session, experiment: Experiment, name: str, store: Sessi
     """The figure ``name`` (e.g. ``success_shaping_dass``) of a finished experiment as PNG: as
     stored, or drawn now from the registry's rows and stored through ``store`` (a writing session:
     ``session`` may be read-only). Raises :class:`StillRunning` or :class:`NoSuchFigure`."""
-    cells = cell_jobs(session, experiment.id)
+    experiment_id = experiment.id  # read now: the rollback below expires ``experiment``
+    cells = cell_jobs(session, experiment_id)
     if not _ended(experiment, cells):
         raise StillRunning(sum(c.status in FINAL_STATUSES for c in cells), experiment.cells)
     ran = [c for c in cells if c.model_id is not None]
@@ -127,15 +131,17 @@ def figure_png(session: Session, experiment: Experiment, name: str, store: Sessi
     if view is None:
         raise NoSuchFigure([v.name for v in views])
     runs = _runs_sha256(ran)
-    png = stored_figure(session, experiment.id, name, runs)
+    png = stored_figure(session, experiment_id, name, runs)
     if png is not None:
         return png
-    session.rollback()  # its connection back to the pool while this request waits to draw
+    # Its connection back to the pool while this request waits to draw. It expires ``experiment``
+    # too: from here on only ``experiment_id`` is read, so nothing is loaded again.
+    session.rollback()
     with _DRAWING:
-        png = stored_figure(session, experiment.id, name, runs)  # drawn while this one waited
+        png = stored_figure(session, experiment_id, name, runs)  # drawn while this one waited
         if png is None:
-            png = render_figure(result_rows(session, experiment.id), view)
-            _keep(store, experiment.id, name, runs, png)
+            png = render_figure(result_rows(session, experiment_id), view)
+            _keep(store, experiment_id, name, runs, png)
     return png
 
 
@@ -146,6 +152,9 @@ def _runs_sha256(ran: list[CellJob]) -> str:
 
 
 def _keep(store: Session, experiment_id: str, name: str, runs: str, png: bytes) -> None:
+    """Store a figure just drawn. The stored copy is a cache: a write that fails (SQLite's
+    "database is locked", a dropped PostgreSQL connection) is logged and the PNG served all the
+    same; the next request draws it again and tries to store it then."""
     try:
         store_figure(store, experiment_id, name, runs, png)
         store.commit()
@@ -153,6 +162,21 @@ def _keep(store: Session, experiment_id: str, name: str, runs: str, png: bytes) 
         # Another API process stored this figure first (on PostgreSQL, both inserting): theirs is
         # kept, and drawn again by the next request if it was drawn from other runs.
         store.rollback()
+    except SQLAlchemyError as exc:
+        try:
+            store.rollback()
+        except SQLAlchemyError:  # a connection that is gone: the pool drops it
+            pass
+        # The driver's own error, not SQLAlchemy's text: that one holds the statement and its
+        # parameters, the PNG's bytes among them.
+        why = getattr(exc, "orig", None) or exc
+        log.warning(
+            "figure %s drawn but not stored, served all the same (drawn again when next asked for): %s: %s",
+            name,
+            type(why).__name__,
+            " ".join(str(why).split())[:200],
+            extra={"experiment_id": experiment_id},
+        )
 
 
 def _finite(value: Any) -> Any:

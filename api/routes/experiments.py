@@ -7,6 +7,7 @@ reach, a warm start) and admitted as an ordinary job; the report comes from the 
 
 from __future__ import annotations
 
+import json
 import logging
 from typing import Annotated, Any
 
@@ -37,7 +38,7 @@ from api.schemas.experiments import (
     FigureLink,
 )
 from services import experiments
-from services.learning.experiment import Grid, cell_key, grid_json
+from services.learning.experiment import BUDGETS, Grid, cell_key, grid_json
 from services.registry import admission
 from services.registry.db import redacted
 from services.registry.experiments import (
@@ -69,24 +70,40 @@ def _spec_errors(exc: ValidationError, cell: dict[str, Any] | None) -> RequestVa
 
 
 def _knob_in_base_spec(grid: Grid, path: tuple[str, ...], source: str | None) -> dict[str, Any]:
-    """The 422 entry of a base spec field the grid sets in every cell (``Grid.knobs``)."""
+    """The 422 entry of a base spec field the grid sets to another value in some cell
+    (``Grid.overridden``)."""
     field = ".".join(path)
     if source is None:
         msg = (
             f"the grid sets {field} to null in every cell, so that every run has its whole budget "
-            "and the cells compare"
+            "and the cells compare; base_spec's value would be ignored"
         )
-        allowed = "leave it out of base_spec"
-    elif source in ("max_episodes", "max_seconds"):
+        allowed = "leave it out of base_spec, or send null"
+    elif source in BUDGETS:
+        value = _shown(getattr(grid, source))
         msg = (
-            f"the grid sets {field} in every cell from `budget.{source}` ({getattr(grid, source)} "
-            "here), so a value here would be ignored"
+            f"the grid sets {field} in every cell from `budget.{source}` ({value} here), so "
+            "base_spec's value would be ignored"
         )
-        allowed = f"leave it out of base_spec, or send `budget.{source}`: null to keep base_spec's"
+        allowed = (
+            f"leave it out of base_spec or send {value}, or send `budget.{source}`: null to keep base_spec's"
+        )
     else:
-        msg = f"the grid sets {field} in every cell from `{source}`, so a value here would be ignored"
+        msg = (
+            f"the grid sets {field} in every cell from `{source}` ({_shown(getattr(grid, source))} "
+            "here), so base_spec's value would be ignored where it differs"
+        )
         allowed = f"leave it out of base_spec and set `{source}`"
     return field_error(("body", "base_spec", *path), msg, "set_by_grid", allowed)
+
+
+def _shown(value: Any, most: int = 5) -> str:
+    """A grid field's value as the body sends it (JSON), a long list cut to its first ``most``."""
+    if isinstance(value, tuple | list):
+        items = [json.dumps(v) for v in value]
+        more = f", ... ({len(items):,} values)" if len(items) > most else ""
+        return "[" + ", ".join(items[:most]) + more + "]"
+    return json.dumps(value)
 
 
 def _cells(grid: Grid, session: Session, settings: Settings) -> list[tuple[dict[str, Any], JobSpec]]:

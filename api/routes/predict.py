@@ -74,7 +74,7 @@ def _csv(name: str, raw: str, n: int, bound: float | None = None) -> tuple[float
         raise invalid(("query", name), f"{expected}, got {quoted(raw)}")
     values = tuple(float(p) for p in raw.split(","))
     if not all(math.isfinite(v) for v in values):  # the pattern admits 1e999, which is inf
-        raise invalid(("query", name), f"{expected}; {quoted(raw)} has one over {sys.float_info.max:.4g}")
+        raise invalid(("query", name), f"{expected}; {quoted(raw)} has one beyond ±{sys.float_info.max:.4g}")
     if bound is not None and any(abs(v) > bound for v in values):
         largest = max(values, key=abs)
         raise invalid(("query", name), f"{expected}; {quoted(raw)} has {largest:.4g}")

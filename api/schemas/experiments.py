@@ -12,7 +12,7 @@ import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_validator
 from pydantic.fields import FieldInfo
 
-from services.learning.experiment import QUICK, Grid
+from services.learning.experiment import BUDGETS, KNOBS, QUICK, Grid
 from services.registry.tables import JobStatus
 from services.spec import Algorithm, Budget, JobSpec, ShapingKind
 
@@ -43,13 +43,28 @@ Dimension = Annotated[StrictInt, Field(**_bounds(JobSpec.model_fields["dimension
 
 
 class ExperimentBudget(BaseModel):
-    """Every run's budget; a field sent as null keeps the job spec's default, one left out the
-    preset's (``quick``'s, else the full grid's)."""
+    """Every run's budget; a field sent as null keeps the base spec's value (else the job spec's
+    default), one left out the preset's (``quick``'s, else the full grid's)."""
 
     model_config = ConfigDict(extra="forbid")
 
     max_episodes: StrictInt | None = Field(None, **_bounds(Budget.model_fields["max_episodes"]))
     max_seconds: StrictFloat | None = Field(None, **_bounds(Budget.model_fields["max_seconds"]))
+
+
+def _base_spec_description() -> str:
+    """``base_spec``'s description, from the fields the grid sets (``KNOBS``): it cannot drift."""
+    fixed = [".".join(path) for path, source in KNOBS.items() if source not in BUDGETS]
+    budgets = [".".join(path) for path, source in KNOBS.items() if source in BUDGETS]
+    return (
+        "any other job spec fields, shared by every run (the body of POST /jobs). The grid sets "
+        f"{', '.join(fixed)} in every cell, and {' and '.join(budgets)} unless the grid's budget "
+        "sends it as null: base_spec may hold one of those only at the value the grid gives it in "
+        "every cell, and a 422 names each other one"
+    )
+
+
+_BASE_SPEC = _base_spec_description()
 
 
 class ExperimentIn(BaseModel):
@@ -69,13 +84,7 @@ class ExperimentIn(BaseModel):
     budget: ExperimentBudget | None = None
     sim: Literal["physics", "kinematic"] | None = None
     eval_episodes: StrictInt | None = Field(None, **_bounds(JobSpec.model_fields["eval_episodes"]))
-    base_spec: dict[str, Any] | None = Field(
-        None,
-        description="any other job spec fields, shared by every run (the body of POST /jobs); not "
-        "the ones the grid sets in every cell (algorithm, dimension, seed, shaping.reward, "
-        "shaping.action, sim, eval_episodes, budget.stop_at_success, and budget.max_episodes or "
-        "budget.max_seconds unless the grid's budget sends it as null): a 422 names each",
-    )
+    base_spec: dict[str, Any] | None = Field(None, description=_BASE_SPEC)
 
     _unique_lists = field_validator("algorithms", "shapings", "dimensions", "seeds")(_unique)
 

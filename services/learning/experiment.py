@@ -43,9 +43,30 @@ DIMENSIONS = (1, 2, 3)
 RESULTS_FILE = "results.jsonl"
 
 
+# The job spec fields a grid sets in every cell (Grid.spec), by path, each with the grid field it
+# comes from; None: fixed, so that no run ends early and the cells compare.
+KNOBS: dict[tuple[str, ...], str | None] = {
+    ("algorithm",): "algorithms",
+    ("dimension",): "dimensions",
+    ("seed",): "seeds",
+    ("shaping", "reward"): "shapings",
+    ("shaping", "action"): "shapings",
+    ("sim",): "sim",
+    ("eval_episodes",): "eval_episodes",
+    ("budget", "stop_at_success"): None,
+    ("budget", "max_episodes"): "max_episodes",
+    ("budget", "max_seconds"): "max_seconds",
+}
+# The grid's budget fields: a knob only when not None (None keeps the base spec's value).
+BUDGETS = ("max_episodes", "max_seconds")
+# The grid's lists, one value of each per cell: the cell's key for it.
+_CELL_KNOBS = {"algorithms": "algorithm", "shapings": "shaping", "dimensions": "dimension", "seeds": "seed"}
+
+
 @dataclass(frozen=True)
 class Grid:
-    """What to run. A budget of ``None`` keeps the spec's default for it."""
+    """What to run. A budget of ``None`` keeps the base spec's value for it (else the job spec's
+    default)."""
 
     algorithms: tuple[str, ...] = ALGORITHMS
     shapings: tuple[str, ...] = SHAPINGS
@@ -68,45 +89,47 @@ class Grid:
 
     def knobs(self) -> dict[tuple[str, ...], str | None]:
         """The job spec fields :meth:`spec` sets in every cell whatever the base spec holds, by
-        path, each with the grid field it comes from (None: fixed, so that no run ends early)."""
-        knobs: dict[tuple[str, ...], str | None] = {
-            ("algorithm",): "algorithms",
-            ("dimension",): "dimensions",
-            ("seed",): "seeds",
-            ("shaping", "reward"): "shapings",
-            ("shaping", "action"): "shapings",
-            ("sim",): "sim",
-            ("eval_episodes",): "eval_episodes",
-            ("budget", "stop_at_success"): None,
+        path, each with the grid field it comes from (:data:`KNOBS`): all of them but a budget
+        the grid leaves as None, which keeps the base spec's."""
+        return {
+            path: source
+            for path, source in KNOBS.items()
+            if source not in BUDGETS or getattr(self, source) is not None
         }
-        for name in ("max_episodes", "max_seconds"):
-            if getattr(self, name) is not None:  # a budget of None keeps the base spec's
-                knobs[("budget", name)] = name
-        return knobs
+
+    def knob_value(self, source: str | None, cell: dict[str, Any]) -> Any:
+        """What the knob from the grid field ``source`` (a value of :meth:`knobs`) is in ``cell``'s
+        spec: the cell's own for the grid's lists, the grid's for the others."""
+        if source is None:
+            return None
+        if source in _CELL_KNOBS:
+            return cell[_CELL_KNOBS[source]]
+        return getattr(self, source)
 
     def overridden(self) -> dict[tuple[str, ...], str | None]:
-        """The base spec's fields that :meth:`spec` replaces in every cell (see :meth:`knobs`):
-        values the grid would silently ignore."""
-        return {path: source for path, source in self.knobs().items() if _holds(self.base_spec, path)}
+        """The base spec's knobs (see :meth:`knobs`) that :meth:`spec` sets to another value in
+        some cell: values the grid would silently ignore. A knob the base spec sets to what every
+        cell has anyway (``"sim": "kinematic"`` in a kinematic grid, ``"stop_at_success": null``)
+        changes nothing and is not one of them."""
+        cells = self.cells()
+        return {
+            path: source
+            for path, source in self.knobs().items()
+            if _holds(self.base_spec, path)
+            and any(not _same(_at(self.base_spec, path), self.knob_value(source, cell)) for cell in cells)
+        }
 
     def spec(self, cell: dict[str, Any]) -> JobSpec:
-        """The job spec of one cell: the base spec, the cell's settings and the grid's budget."""
+        """The job spec of one cell: the base spec with every knob (:meth:`knobs`) set, the
+        cell's settings and the grid's budget, and the paper's tolerance unless it sets one."""
         raw = json.loads(json.dumps(self.base_spec))
         raw.setdefault("tolerance_m", PAPER_TOLERANCE_M)  # the paper's Tables 2-4 are at 5 mm
-        raw |= {
-            "algorithm": cell["algorithm"],
-            "dimension": cell["dimension"],
-            "seed": cell["seed"],
-            "sim": self.sim,
-            "eval_episodes": self.eval_episodes,
-        }
-        raw["shaping"] = raw.get("shaping", {}) | {"reward": cell["shaping"], "action": cell["shaping"]}
-        budget = raw.setdefault("budget", {})
-        budget["stop_at_success"] = None  # equal budgets: no run ends early
-        if self.max_episodes is not None:
-            budget["max_episodes"] = self.max_episodes
-        if self.max_seconds is not None:
-            budget["max_seconds"] = self.max_seconds
+        for path, source in self.knobs().items():  # budget.stop_at_success: no run ends early
+            *parents, last = path
+            parent = raw
+            for key in parents:
+                parent = parent.setdefault(key, {})
+            parent[last] = self.knob_value(source, cell)
         return JobSpec.model_validate(raw)
 
 
@@ -117,6 +140,19 @@ def _holds(raw: Any, path: tuple[str, ...]) -> bool:
             return False
         raw = raw[key]
     return True
+
+
+def _at(raw: Any, path: tuple[str, ...]) -> Any:
+    """The value at ``path`` of the JSON object ``raw``, which :func:`_holds` it."""
+    for key in path:
+        raw = raw[key]
+    return raw
+
+
+def _same(sent: Any, set_by_grid: Any) -> bool:
+    """Whether a base spec's value is the one the grid sets: equal, a boolean only to a boolean
+    (``True == 1`` in Python; in a job spec true is no count)."""
+    return sent == set_by_grid and isinstance(sent, bool) == isinstance(set_by_grid, bool)
 
 
 # Small enough to finish in about 10-12 minutes on two cores; see docs/reproduction.md.

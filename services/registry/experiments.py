@@ -30,7 +30,6 @@ from services.registry.tables import (
     Job,
     JobStatus,
     Model,
-    utcnow,
 )
 from services.spec import JobSpec
 
@@ -205,8 +204,4 @@ def stored_figure(session: Session, experiment_id: str, name: str, runs_sha256: 
 def store_figure(session: Session, experiment_id: str, name: str, runs_sha256: str, png: bytes) -> None:
     """Keep a figure drawn from these runs (in the caller's transaction), in place of one drawn
     from other runs."""
-    session.merge(
-        ExperimentFigure(
-            experiment_id=experiment_id, name=name, runs_sha256=runs_sha256, png=png, drawn_at=utcnow()
-        )
-    )
+    session.merge(ExperimentFigure(experiment_id=experiment_id, name=name, runs_sha256=runs_sha256, png=png))

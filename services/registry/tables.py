@@ -227,4 +227,4 @@ class ExperimentFigure(Base):
     name: Mapped[str] = mapped_column(String(64), primary_key=True)  # e.g. success_shaping_dass
     runs_sha256: Mapped[str] = mapped_column(String(64))
     png: Mapped[bytes] = mapped_column(LargeBinary)
-    drawn_at: Mapped[datetime] = mapped_column(default=utcnow)
+    drawn_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)  # drawn again: now

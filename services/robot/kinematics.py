@@ -42,15 +42,21 @@ _SINGULAR_SIN = 1e-6
 
 
 def tool_offset_problem(tool_offset_m: ArrayLike) -> str | None:
-    """Why ``tool_offset_m`` is no tool of a UR arm's (too far from the flange), or None."""
+    """Why ``tool_offset_m`` is no tool of a UR arm's (too far from the flange, or not a number),
+    or None."""
     # hypot scales as it sums: a component of 1e300 m gives 1e300, where norm's squares were inf.
     length_m = math.hypot(*np.asarray(tool_offset_m, float).tolist())
     if length_m <= MAX_TOOL_OFFSET_M:
         return None
-    distance = f"{length_m:.3g} m" if math.isfinite(length_m) else f"over {sys.float_info.max:.3g} m"
+    if math.isnan(length_m):  # NaN <= 0.5 is false: a NaN component is no tool either
+        tip = "a tool tip whose offset is not a number"
+    elif math.isinf(length_m):
+        tip = f"a tool tip over {sys.float_info.max:.3g} m from the flange"
+    else:
+        tip = f"a tool tip {length_m:.3g} m from the flange"
     return (
-        f"a tool tip {distance} from the flange; at most {MAX_TOOL_OFFSET_M} m is allowed: check "
-        "the unit (metres, flange frame; the model's needle is [0, 0, 0.15])"
+        f"{tip}; at most {MAX_TOOL_OFFSET_M} m is allowed: check the unit (metres, flange frame; "
+        "the model's needle is [0, 0, 0.15])"
     )
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike
 
+from services.file_values import number, shown
 from services.yaml_errors import yaml_problem
 
 IntrinsicsFormat = Literal["opencv", "ros"]
@@ -40,48 +41,28 @@ class IntrinsicsError(ValueError):
     """An intrinsics file or matrix that cannot describe a camera; the message says what is wrong."""
 
 
-# OpenCV's FileStorage writes a NaN or an infinity as these, which YAML reads as strings: they are
-# read as the numbers they stand for (and then refused as not finite, naming the matrix).
-_OPENCV_SPECIAL = {".Nan": math.nan, ".Inf": math.inf, "-.Inf": -math.inf, "+.Inf": math.inf}
+# OpenCV's FileStorage writes a NaN as .Nan, which YAML 1.1 reads as a string (its own NaN is .nan,
+# .NaN or .NAN; OpenCV's .Inf and -.Inf PyYAML reads as the floats they are): it is read as the NaN
+# it stands for, and then refused as not finite, naming the matrix.
+_OPENCV_NAN = ".Nan"
 
 
 def _numbers(name: str, data: Any) -> np.ndarray:
     """A matrix's ``data``: a list of numbers; IntrinsicsError names the first entry that is not one."""
     if not isinstance(data, list):
-        raise IntrinsicsError(f"{name} must be a list of numbers, got {_shown(data)}")
-    values = [_number(x) for x in data]
+        raise IntrinsicsError(f"{name} must be a list of numbers, got {shown(data)}")
+    values = [math.nan if x == _OPENCV_NAN else number(x) for x in data]
     for i, x in enumerate(values):
         if x is None:
-            raise IntrinsicsError(f"{name}[{i}] must be a number, got {_shown(data[i])}")
+            raise IntrinsicsError(f"{name}[{i}] must be a number, got {shown(data[i])}")
     return np.array(values, float)
-
-
-def _number(value: Any) -> float | None:
-    """An entry of a matrix as a float, or None when it is no number. A string float() reads is
-    one (YAML 1.1 reads 1e-3, without a dot, as a string), and so are OpenCV's .Nan and .Inf."""
-    if isinstance(value, str):
-        if value in _OPENCV_SPECIAL:
-            return _OPENCV_SPECIAL[value]
-        try:
-            return float(value)
-        except ValueError:
-            return None
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    return float(value)
 
 
 def _whole(name: str, value: Any) -> int:
     """A count (a matrix's rows or cols, the image's width or height): a whole number."""
     if isinstance(value, bool) or not isinstance(value, int):
-        raise IntrinsicsError(f"{name} must be a whole number, got {_shown(value)}")
+        raise IntrinsicsError(f"{name} must be a whole number, got {shown(value)}")
     return value
-
-
-def _shown(value: Any) -> str:
-    """A value read from the file, as a message quotes it (at most 40 characters of it)."""
-    text = repr(value)
-    return text if len(text) <= 40 else text[:40] + "..."
 
 
 @dataclass(frozen=True)

@@ -197,11 +197,11 @@ def load_tip_offsets(path: str | Path) -> TipOffsets:
                 f"got {marker_id!r}"
             )
         entry = entry if isinstance(entry, dict) else {}
-        offsets[int(marker_id)] = _vector(path, marker_id, entry, "tip_offset_marker_m", "metres")
+        offsets[marker_id] = _vector(path, marker_id, entry, "tip_offset_marker_m", "metres")
         sigma_mm = _vector(path, marker_id, entry, "tip_offset_sigma_mm", "mm", default=(0.0, 0.0, 0.0))
         if np.any(sigma_mm < 0):
             raise PivotError(f"tip offset file {path}: marker {marker_id}: tip_offset_sigma_mm must be >= 0")
-        sigmas[int(marker_id)] = sigma_mm / 1000.0
+        sigmas[marker_id] = sigma_mm / 1000.0
     return TipOffsets(offsets, sigmas)
 
 

@@ -28,30 +28,22 @@ from typing import Any
 import numpy as np
 import yaml
 
+from services.file_values import number
 from services.vision.markers import MarkerError, dictionary
 from services.yaml_errors import yaml_problem
-
-
-def _number(value: Any) -> float | None:
-    """``value`` as a float when it is a number, None when not (a file's "a", a list, true), so the
-    message can name the field: float() would raise naming neither it nor the file. A string
-    float() reads is a number: YAML 1.1 reads 6e-2 (without a dot) as a string."""
-    if isinstance(value, str):
-        try:
-            return float(value)
-        except ValueError:
-            return None
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        return None
-    return float(value)
 
 
 def _numbers(values: Any) -> tuple[float, ...] | None:
     """``values`` as floats when it is a sequence of numbers, None when not."""
     if isinstance(values, str | bytes | dict) or not hasattr(values, "__iter__"):
         return None
-    numbers = [_number(v) for v in values]
-    return tuple(n for n in numbers if n is not None) if None not in numbers else None
+    numbers = []
+    for v in values:
+        n = number(v)
+        if n is None:
+            return None
+        numbers.append(n)
+    return tuple(numbers)
 
 
 @dataclass(frozen=True)
@@ -67,7 +59,7 @@ class MarkerSpec:
     def __post_init__(self) -> None:
         if not (isinstance(self.id, int) and not isinstance(self.id, bool) and self.id >= 0):
             raise MarkerError(f"a marker id is an integer >= 0, got {self.id!r}")
-        side_m = _number(self.side_m)
+        side_m = number(self.side_m)
         if not (side_m is not None and np.isfinite(side_m) and 0.005 <= side_m <= 1.0):
             raise MarkerError(f"side_m is the black square's side in metres, 0.005-1, got {self.side_m!r}")
         offset = _numbers(self.offset_m)
@@ -168,11 +160,9 @@ class MarkerSetup:
 
         def markers(role: str) -> tuple[MarkerSpec, ...]:
             value = document[role]
-            entries = value if isinstance(value, list) else [value]
-            return tuple(
-                marker(role if entries is not value else f"{role}[{i}]", entry)
-                for i, entry in enumerate(entries)
-            )
+            if not isinstance(value, list):  # one marker, named as the file names it
+                return (marker(role, value),)
+            return tuple(marker(f"{role}[{i}]", entry) for i, entry in enumerate(value))
 
         def marker(where: str, entry: Any) -> MarkerSpec:
             try:

@@ -1,23 +1,31 @@
 """``/experiments`` in-process (no worker needed): the refusals name the field and what is allowed
-(a base spec that sets a knob the grid sets too), unknown ids are 404, an Idempotency-Key returns
-its experiment, a running experiment has no figures yet, and a finished one's figures are drawn
-once and served from the registry (its cells ended here as a worker ends them). The grid run
-through the queue by real processes: tests/e2e/test_experiment_queue.py."""
+(a base spec that sets a knob the grid sets too, to another value than every cell's), unknown ids
+are 404, an Idempotency-Key returns its experiment, a running experiment has no figures yet, and a
+finished one's figures are drawn once and served from the registry, or served all the same when
+the registry cannot store them (its cells ended here as a worker ends them). The grid run through
+the queue by real processes: tests/e2e/test_experiment_queue.py."""
 
 from __future__ import annotations
 
 import io
+import logging
+import sqlite3
 import threading
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from sqlalchemy import select
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session
 
+from api.deps import get_session
 from services import experiments
 from services.learning.policy import Episode
 from services.learning.training import learning_curve
 from services.registry import jobs
-from services.registry.tables import Job
+from services.registry.tables import ExperimentFigure, Job
 from services.spec import JobSpec
 from services.task.env import model_geometry
 from tests.api.helpers import _app, assert_422
@@ -104,6 +112,18 @@ def test_a_base_spec_that_sets_a_knob_of_the_grid_is_refused_on_that_field(clien
     assert "`budget.max_seconds`: null" in errors["base_spec.budget.max_seconds"]["allowed"]
     assert "from `shapings`" in errors["base_spec.shaping.reward"]["msg"]
 
+    # Only a value that differs from the grid's in some cell is refused: a dimension of 1 is every
+    # cell's in a 1-D grid, not in a 1-D and 2-D one; a whole job spec (a recipe's, piped) is
+    # refused on the one field it holds at another value than the grid's.
+    r = client.post("/experiments", json={**TINY_BODY, "dimensions": [1, 2], "base_spec": {"dimension": 1}})
+    assert_422(r, "base_spec.dimension", "from `dimensions` ([1, 2] here)", "set `dimensions`")
+    whole = client.get("/recipes/fixed-camera").json()
+    paper = {"algorithms": ["ppo"], "shapings": ["dass"], "dimensions": [3], "seeds": [0]}
+    r = client.post("/experiments", json={**paper, "base_spec": whole})
+    assert r.status_code == 422, r.text
+    assert [e["field"] for e in r.json()["detail"]] == ["base_spec.budget.stop_at_success"]
+    assert "to null in every cell" in r.json()["detail"][0]["msg"]
+
     # A budget the grid sends as null is base_spec's; fields the grid does not set are kept.
     body = {
         **TINY_BODY,
@@ -114,6 +134,33 @@ def test_a_base_spec_that_sets_a_knob_of_the_grid_is_refused_on_that_field(clien
     assert created.status_code == 202, created.text
     spec = client.get(f"/jobs/{created.json()['job_ids'][0]}").json()["spec"]
     assert spec["budget"]["max_seconds"] == 60.0 and spec["shaping"]["k"] == 2.0
+
+
+def test_a_base_spec_knob_at_the_value_the_grid_sets_is_accepted(client):
+    """Nothing of it would be ignored: every cell has that value anyway (issue 35, 5's review)."""
+    quick = {"quick": True, "budget": {"max_episodes": 1000}}  # the tests' episode limit: 200,000
+    for body in (
+        {**quick, "base_spec": {"sim": "kinematic"}},
+        {**quick, "base_spec": {"budget": {"stop_at_success": None, "max_seconds": 30}}},
+        {
+            **TINY_BODY,
+            "shapings": ["dass"],
+            "base_spec": {
+                **TINY.base_spec,
+                "algorithm": "ppo",
+                "dimension": 1,
+                "seed": 0,
+                "shaping": {"reward": "dass", "action": "dass", "k": 2.0},
+                "sim": "kinematic",
+                "eval_episodes": 10,
+                "budget": {"max_episodes": 20, "stop_at_success": None},
+            },
+        },
+    ):
+        created = client.post("/experiments", json=body)
+        assert created.status_code == 202, (body, created.text)
+    spec = client.get(f"/jobs/{created.json()['job_ids'][0]}").json()["spec"]
+    assert spec["shaping"]["k"] == 2.0 and spec["budget"]["max_episodes"] == 20
 
 
 def _registration(spec_json: dict, seed: int) -> jobs.Registration:
@@ -214,6 +261,8 @@ def test_a_run_that_succeeds_after_its_job_was_failed_is_drawn_into_the_figure(c
     url = f"/experiments/{created['id']}/figures/success_algorithm_ppo.png"
     without = client.get(url)
     assert without.status_code == 200 and draws == ["success_algorithm_ppo"]
+    with client.app.state.sessions() as session:
+        drawn_first = session.scalars(select(ExperimentFigure.drawn_at)).one()
 
     late = created["job_ids"][0]
     with client.app.state.sessions() as session:
@@ -223,6 +272,48 @@ def test_a_run_that_succeeds_after_its_job_was_failed_is_drawn_into_the_figure(c
     with_it = [client.get(url) for _ in range(2)]
     assert with_it[0].content == with_it[1].content != without.content
     assert draws == ["success_algorithm_ppo"] * 2
+    with client.app.state.sessions() as session:  # one row, replaced, dated when drawn again
+        (figure,) = session.scalars(select(ExperimentFigure)).all()
+        assert figure.png == with_it[0].content and figure.drawn_at > drawn_first
+
+
+def test_a_figure_that_cannot_be_stored_is_served_all_the_same(client, draws, monkeypatch, caplog):
+    """The stored copy is a cache: a write that fails for any reason (SQLite's "database is
+    locked" here, a dropped PostgreSQL connection) is a warning, and the PNG drawn is the answer."""
+    created = client.post("/experiments", json=TINY_BODY).json()
+    _end_cells(client, created)
+
+    def locked_store() -> Iterator[Session]:
+        """The figure's writing session: a real one of the app's database, whose commit fails as
+        a locked SQLite's does."""
+        session = client.app.state.sessions()
+
+        def commit() -> None:
+            session.flush()  # the INSERT is sent; the COMMIT is what the lock refuses
+            raise OperationalError("COMMIT", {}, sqlite3.OperationalError("database is locked"))
+
+        session.commit = commit
+        try:
+            yield session
+        finally:
+            session.close()
+
+    monkeypatch.setitem(client.app.dependency_overrides, get_session, locked_store)
+    url = f"/experiments/{created['id']}/figures/success_shaping_dass.png"
+    with caplog.at_level(logging.WARNING, logger="services.experiments"):
+        answer = client.get(url)
+    assert answer.status_code == 200, answer.text
+    assert answer.headers["content-type"] == "image/png" and answer.content.startswith(b"\x89PNG")
+    (warning,) = [r for r in caplog.records if r.name == "services.experiments"]
+    assert "success_shaping_dass drawn but not stored" in warning.getMessage()
+    assert "OperationalError: database is locked" in warning.getMessage()
+    assert getattr(warning, "experiment_id", None) == created["id"]
+
+    # Nothing was kept: the next request draws it again, and stores it once the database takes it.
+    assert client.get(url).content == answer.content and draws == ["success_shaping_dass"] * 2
+    monkeypatch.delitem(client.app.dependency_overrides, get_session)
+    assert [client.get(url).status_code for _ in range(3)] == [200] * 3
+    assert draws == ["success_shaping_dass"] * 3
 
 
 def test_eight_concurrent_figure_requests_draw_once_and_healthz_answers_meanwhile(client, monkeypatch):

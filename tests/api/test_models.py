@@ -151,7 +151,8 @@ def test_predict_bad_query_is_422(client, model_id, params, field):
     ("target", "words"),
     [
         ("0,0,1e300", ("each within +-100 m", "'0,0,1e300' has 1e+300")),
-        ("0,0,1e999", ("finite", "has one over 1.798e+308")),  # the pattern's, but beyond a float
+        ("0,0,1e999", ("finite", "has one beyond ±1.798e+308")),  # the pattern's, but beyond a float
+        ("0,-1e999,0", ("finite", "'0,-1e999,0' has one beyond ±1.798e+308")),  # not "over": -inf
         ("1_000,0,1", ("expected 3 finite numbers",)),  # float() reads it; the schema's pattern not
         ("9" * 10_000, ("'" + "9" * 64 + "'... (10,000 characters)",)),
     ],

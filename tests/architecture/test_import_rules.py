@@ -41,6 +41,7 @@ ALLOWED: dict[str, set[str]] = {
     },
     "services.lru": set(),
     "services.yaml_errors": set(),
+    "services.file_values": set(),
     "services.work_limit": set(),
     "services.registry": {"services.registry", "services.spec", "services.lru"},
     # Alembic's environment is an entry point of its own (the `alembic` command): it reads the URL
@@ -66,7 +67,7 @@ ALLOWED: dict[str, set[str]] = {
     },  # named job specs: data, validated by the spec
     # The robot side talks to the service over HTTP only: no registry, serving or learning.
     # Images in, points out: OpenCV and numpy only, nothing of the robot or the service.
-    "services.vision": {"services.vision", "services.yaml_errors"},
+    "services.vision": {"services.vision", "services.yaml_errors", "services.file_values"},
     "services.cell": {
         "services.cell",
         "services.vision",

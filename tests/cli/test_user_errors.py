@@ -275,15 +275,47 @@ def test_a_spec_section_that_is_not_an_object_is_named_even_with_flags_for_it(fi
 
 
 def test_an_experiment_spec_that_sets_a_knob_of_the_grid_is_refused(tmp_path, capsys):
-    """Issue 35: the grid set it in every cell, silently; POST /experiments refuses it too."""
+    """Issue 35: the grid set it in every cell, silently; POST /experiments refuses it too, on
+    each field, and as there only a value that differs from the grid's in some cell."""
     spec, out = tmp_path / "base.json", tmp_path / "out"
-    spec.write_text(json.dumps({"dimension": 3, "seed": 4, "tolerance_m": 0.004}))
+    spec.write_text(json.dumps({"dimension": 3, "tolerance_m": 0.004}))
     line = one_line(spec_commands(spec, out)[1], capsys)
     assert line == (
-        f"handeye: --spec {spec}: the grid sets dimension, seed in every cell, so the file's value "
-        "would be ignored; leave it out of the file and use the grid's own flags"
+        f"handeye: --spec {spec}: the grid sets dimension from --dimensions (1 2 3 here) in every "
+        "cell, so the file's value would be ignored where it differs; leave it out of the file and "
+        "use --dimensions"
     )
     assert not out.exists()
+
+    # Each field with where the grid sets it from (budget.stop_at_success: no flag), plural.
+    spec.write_text(
+        json.dumps({"seed": 4, "shaping": {"reward": "dass"}, "budget": {"stop_at_success": 0.9}})
+    )
+    line = one_line([*spec_commands(spec, out)[1], "--seeds", "0", "1"], capsys)
+    assert line == (
+        f"handeye: --spec {spec}: the grid sets seed from --seeds (0 1 here), shaping.reward from "
+        "--shapings (static adaptive dass here) and budget.stop_at_success to null (no flag changes "
+        "it: every run has its whole budget) in every cell, so the file's values would be ignored "
+        "where they differ; leave them out of the file and use --seeds and --shapings"
+    )
+    assert not out.exists()
+
+    # A value every cell has anyway is no knob overridden: the command goes on (to its --out, a
+    # file here, the first thing it checks once the grid is checked).
+    spec.write_text(
+        json.dumps(
+            {
+                "dimension": 3,
+                "sim": "kinematic",
+                "eval_episodes": 200,
+                "budget": {"max_seconds": 30, "stop_at_success": None},
+                "shaping": {"reward": "dass", "action": "dass"},
+            }
+        )
+    )
+    out.write_text("")
+    argv = [*spec_commands(spec, out)[1], "--dimensions", "3", "--shapings", "dass"]
+    assert one_line(argv, capsys) == f"handeye: --out {out} is a file; expected a directory (made if missing)"
 
 
 # -- flag values: argparse's usage and error, before anything runs -------------------------------

@@ -9,6 +9,7 @@ import pytest
 
 from handeye import cli
 from services.learning.experiment import QUICK, Grid, cell_key, read_results, run_grid
+from services.spec import PAPER_TOLERANCE_M, JobSpec
 
 TINY = Grid(
     algorithms=("ppo", "ddpg"),
@@ -98,10 +99,19 @@ def test_refuses_a_changed_budget_in_the_same_directory(grid_out, capsys):
     json.loads((grid_out / "results.jsonl").read_text().splitlines()[0])
 
 
+def _leaves(value: Any, path: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
+    """A JSON object's values by path, down to what is not an object."""
+    if not isinstance(value, dict):
+        return {path: value}
+    return {p: v for key, item in value.items() for p, v in _leaves(item, (*path, key)).items()}
+
+
 def test_a_grids_knobs_are_the_base_spec_fields_every_cell_replaces():
-    """``Grid.knobs`` is what ``Grid.spec`` overrides: a base spec setting each of them to another
-    value than the grid's has every one replaced, and keeps its other fields (POST /experiments
-    refuses a base spec holding a knob: tests/api/test_experiments.py)."""
+    """``Grid.knobs`` is what ``Grid.spec`` changes: with a base spec setting each of them to
+    another value than the grid's, every field of a cell's spec is compared with the base spec's,
+    and the ones that differ are the knobs, no more, no fewer (``tolerance_m`` aside: a default
+    the base spec may set). POST /experiments refuses such a base spec on each of them
+    (tests/api/test_experiments.py)."""
     knobs_set: dict[str, Any] = {
         "algorithm": "sac",
         "dimension": 3,
@@ -110,21 +120,51 @@ def test_a_grids_knobs_are_the_base_spec_fields_every_cell_replaces():
         "sim": "physics",
         "eval_episodes": 5,
         "budget": {"max_episodes": 7, "max_seconds": 5.0, "stop_at_success": 0.5},
-        "tolerance_m": 0.004,
     }
-    grid = replace(QUICK, max_episodes=50, base_spec=knobs_set)
+    # No cell has any of those values: every knob differs in every cell.
+    grid = replace(
+        QUICK,
+        algorithms=("ppo", "ddpg"),
+        shapings=("static", "adaptive"),
+        dimensions=(1, 2),
+        max_episodes=50,
+        base_spec=knobs_set,
+    )
     assert grid.overridden() == grid.knobs()
-    spec = grid.spec(grid.cells()[0]).model_dump(mode="json")
-    for path in grid.knobs():
-        sent: Any = knobs_set
-        used: Any = spec
-        for key in path:
-            sent, used = sent[key], used[key]
-        assert sent != used, path
-    assert spec["shaping"]["k"] == 2.0 and spec["tolerance_m"] == 0.004
+    base = _leaves(JobSpec.model_validate(knobs_set).model_dump(mode="json"))
+    for cell in grid.cells():
+        spec = _leaves(grid.spec(cell).model_dump(mode="json"))
+        assert spec.keys() == base.keys()
+        changed = {path for path in spec if spec[path] != base[path]} - {("tolerance_m",)}
+        assert changed == set(grid.knobs()), cell
+    assert spec[("shaping", "k")] == 2.0
+    assert grid.spec(grid.cells()[0]).tolerance_m == PAPER_TOLERANCE_M  # the paper's, by default
+    kept_tolerance = replace(grid, base_spec={"tolerance_m": 0.004})
+    assert kept_tolerance.spec(grid.cells()[0]).tolerance_m == 0.004
 
     # A budget the grid leaves as None is the base spec's (quick's max_episodes): not a knob then.
     assert ("budget", "max_episodes") not in QUICK.knobs()
     kept = replace(QUICK, base_spec={"budget": {"max_episodes": 300}, "shaping": {"k": 2.0}})
     assert kept.overridden() == {}
     assert kept.spec(kept.cells()[0]).budget.max_episodes == 300
+
+
+def test_a_knob_the_base_spec_sets_to_every_cells_value_is_not_overridden():
+    """Only a value :meth:`Grid.spec` replaces in some cell is overridden: one every cell has
+    anyway (the grid's sim, a null stop_at_success, 30 for 30.0 s) changes nothing."""
+    same = {
+        "sim": "kinematic",
+        "eval_episodes": 200,
+        "budget": {"stop_at_success": None, "max_seconds": 30},
+        "dimension": 2,
+        "shaping": {"reward": "dass"},
+    }
+    one = replace(QUICK, dimensions=(2,), shapings=("dass",), base_spec=same)
+    assert one.overridden() == {}
+    # The same base spec where a cell has another dimension or shaping: those two are overridden.
+    several = replace(one, dimensions=(1, 2), shapings=("static", "dass"))
+    assert several.overridden() == {("dimension",): "dimensions", ("shaping", "reward"): "shapings"}
+    # true is no count, though True == 1 in Python
+    assert replace(QUICK, eval_episodes=1, base_spec={"eval_episodes": True}).overridden() == {
+        ("eval_episodes",): "eval_episodes"
+    }

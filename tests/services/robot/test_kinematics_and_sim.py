@@ -146,6 +146,27 @@ def test_unreachable_goal_raises_with_reason():
     assert issubclass(Unreachable, ValueError)
 
 
+@pytest.mark.parametrize(
+    ("tool_offset_m", "problem"),
+    [
+        ([0.0, 0.0, 0.15], None),
+        ([0.0, 0.0, 150.0], "a tool tip 150 m from the flange; at most 0.5 m is allowed"),
+        ([0.0, 0.0, 1e300], "a tool tip 1e+300 m from the flange;"),  # hypot: no square overflows
+        ([0.0, math.inf, 0.15], "a tool tip over 1.8e+308 m from the flange;"),
+        # NaN <= 0.5 is false too; it is no distance, let alone one over the largest float
+        ([0.0, math.nan, 0.15], "a tool tip whose offset is not a number; at most 0.5 m is allowed"),
+        ([math.inf, math.nan, 0.0], "a tool tip over 1.8e+308 m from the flange;"),
+    ],
+)
+def test_a_tool_offset_that_is_no_tool_says_why(tool_offset_m, problem):
+    said = K.tool_offset_problem(tool_offset_m)
+    if problem is None:
+        assert said is None
+    else:
+        assert said is not None and said.startswith(problem), said
+        assert "check the unit" in said
+
+
 def test_ik_respects_limits():
     # The elbow is limited to +-pi: a seed far outside cannot pull it past the limit.
     q = ik(home_tip_base_m(3), [0, 0, 10.0, 0, 0, 0])
