@@ -20,7 +20,8 @@ same way in the camera (the tool at one flange orientation, whose tilt then has 
 corners behind it) or standing still altogether (the target while nobody moves it). The rotation
 (or the whole pose) is then one for all views, and each view's own translation is left to its own
 corners. The views' noise is independent, so their evidence adds: the wrong tilt, whose image
-moves with the line of sight, loses a little more at every sighting.
+moves with the line of sight, loses a little more at every sighting. Their floor is not: the
+shared rotation's covariance has the noise averaged over the views and one view's floor.
 
 Frames: the plate frame has its origin at the located point and the markers' axes (x right, y up
 on the print, z out of the face); ``R_cam_plate``, ``t_cam_plate_m`` map it into the camera frame.
@@ -31,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import cv2
@@ -252,11 +253,15 @@ def _gauss_newton(
         if max(np.abs(step_w).max(), np.abs(step_t).max()) < _STEP_TOLERANCE:
             break
     H_ww, g_w, H_wt, H_tt, g_t = _normal_equations(views, R, t, shared)
-    covariance = _covariance(H_ww, H_wt, H_tt)
-    if covariance is None:
+    cov_w = _rotation_covariance(H_ww, H_wt, H_tt)
+    if cov_w is None:
         return None
-    cov_w, cov_t, cov_wt = covariance
     log_volume = float(np.linalg.slogdet(cov_w)[1] - sum(np.linalg.slogdet(h)[1] for h in H_tt))
+    if shared == "rotation" and K > 1:
+        cov_w = _shared_floor_rotation_covariance(views, R, t)
+        if cov_w is None:
+            return None
+    cov_t, cov_wt = _translation_covariance(cov_w, H_wt, H_tt)
     if shared == "pose":  # one translation for all views: view k's point is that one
         cov_t, cov_wt, t = np.repeat(cov_t, K, 0), np.repeat(cov_wt, K, 0), np.repeat(t, K, 0)
     return PlatePose(R, t, chi2, cov_w, cov_t, cov_wt, log_volume)
@@ -312,15 +317,45 @@ def _solve(H_ww, g_w, H_wt, H_tt, g_t, damping: float):
     return step_w, step_t
 
 
-def _covariance(H_ww, H_wt, H_tt):
-    """The inverse normal matrix's blocks: the rotation's, each translation's and their cross terms."""
+def _rotation_covariance(H_ww, H_wt, H_tt) -> np.ndarray | None:
+    """The rotation's block of the inverse normal matrix (each translation eliminated)."""
     try:
         inv_tt = np.linalg.inv(H_tt)
-        S = H_ww - np.einsum("kij,kjl,kml->im", H_wt, inv_tt, H_wt)
-        cov_w = np.linalg.inv(S)
+        return np.linalg.inv(H_ww - np.einsum("kij,kjl,kml->im", H_wt, inv_tt, H_wt))
     except np.linalg.LinAlgError:
         return None
+
+
+def _translation_covariance(cov_w, H_wt, H_tt) -> tuple[np.ndarray, np.ndarray]:
+    """Each translation's covariance and its cross terms with the rotation, given the rotation's:
+    what its own corners leave, plus the rotation's error carried through its lever."""
+    inv_tt = np.linalg.inv(H_tt)
     A = np.einsum("kij,kjl->kil", H_wt, inv_tt)  # H_wt H_tt^-1
     cov_wt = -np.einsum("ij,kjl->kil", cov_w, A)  # cov(w, t_k)
     cov_t = inv_tt + np.einsum("kji,jl,klm->kim", A, cov_w, A)
-    return cov_w, cov_t, cov_wt
+    return cov_t, cov_wt
+
+
+def _shared_floor_rotation_covariance(views: Sequence[PlateView], R: np.ndarray, t: np.ndarray):
+    """The shared rotation's covariance when the views' floors are one error, not K: their noise
+    averages over the views (its information adds), but the floor (the print's geometry, the
+    light's shading of an edge, a lens error near the same place) tilts every view of a plate
+    turned the same way alike, so the rotation knows no better than one view's floor allows (the
+    views' floor information averaged, not added). Without it a track of a plate nearly facing the
+    camera under a side light grew sure of a tilt that every view had wrong (benchmarks/
+    bench_sightings.py, BENCHMARKS.md)."""
+    noise_only = [replace(v, sigma_n=np.sqrt(np.maximum(v.sigma_n**2 - v.floor_n**2, 1e-30))) for v in views]
+    H_ww, _, H_wt, H_tt, _ = _normal_equations(noise_only, R, t, "rotation")
+    cov_noise = _rotation_covariance(H_ww, H_wt, H_tt)
+    floored = [k for k, v in enumerate(views) if np.all(v.floor_n > 0)]
+    if cov_noise is None or not floored:
+        return cov_noise
+    informations = []
+    for k in floored:
+        floor_only = replace(views[k], sigma_n=views[k].floor_n)
+        H_ww, _, H_wt, H_tt, _ = _normal_equations([floor_only], R, t[k : k + 1], "rotation")
+        informations.append(H_ww - H_wt[0] @ np.linalg.solve(H_tt[0], H_wt[0].T))
+    try:
+        return cov_noise + np.linalg.inv(np.mean(informations, axis=0))
+    except np.linalg.LinAlgError:
+        return None

@@ -4,8 +4,10 @@ A cell knows more than one image shows. The tool's orientation comes from the ar
 kinematics, and the policy never turns it: every sighting at one flange orientation sees the tool
 plate turned the same way in the camera, so its tilt, which one sighting of a plate facing the
 camera barely fixes, has all of their corners behind it, and each sighting's tip is left to its
-own corners and that shared tilt (:func:`services.vision.plate.fit_views`). The views are of the
-plate at other places in the image, so their errors, the floor's too, are their own.
+own corners and that shared tilt (:func:`services.vision.plate.fit_views`). The views' noise is
+their own and averages; their floor (the print's geometry, the light along an edge) is the same
+in every view of a plate turned the same way, so the shared tilt is never surer than one view's
+floor allows.
 
 The target lies still while the arm moves to it: every sighting of it is more frames of one view.
 Its corners are averaged over the sightings, marker by marker (a marker the tool hides in one

@@ -36,23 +36,36 @@ def facing(p_cam_m: np.ndarray, tilt_deg: float, azimuth_deg: float) -> np.ndarr
     return np.column_stack([x, np.cross(toward, x), toward]) @ turn
 
 
-def view(R: np.ndarray, tip_cam_m: np.ndarray, rng: np.random.Generator, specs=TOOL) -> PlateView:
-    """The plate's corners seen with NOISE_PX of noise, and its markers' planar poses moved to the
-    plate's origin as the start poses (what PlateView.of makes of a detector's observations)."""
+def view(
+    R: np.ndarray,
+    tip_cam_m: np.ndarray,
+    rng: np.random.Generator,
+    specs=TOOL,
+    noise_px: float = NOISE_PX,
+    floor_px: float = FLOOR_PX,
+    R_seen: np.ndarray | None = None,
+) -> PlateView:
+    """The plate's corners seen with ``noise_px`` of noise (and said to have ``floor_px`` of floor),
+    and its markers' planar poses moved to the plate's origin as the start poses (what
+    PlateView.of makes of a detector's observations); ``R_seen``: the corners drawn as if the plate
+    were turned so about its markers' centre (an error every view shares)."""
     corners, starts = [], []
+    centre = -np.mean([spec.offset for spec in specs], axis=0)  # the markers' centre, plate frame
+    R_seen = R if R_seen is None else R_seen
     for spec in specs:
-        p = (object_corners_m(spec.side_m) - spec.offset) @ R.T + tip_cam_m
-        seen = p[:, :2] / p[:, 2:3] + rng.normal(0.0, NOISE_PX / F_PX, (4, 2))
+        obj = object_corners_m(spec.side_m) - spec.offset
+        p = (obj - centre) @ R_seen.T + R @ centre + tip_cam_m
+        seen = p[:, :2] / p[:, 2:3] + rng.normal(0.0, noise_px / F_PX, (4, 2))
         corners.append(seen)
         starts += [(R_m, R_m @ spec.offset + t_m) for R_m, t_m in planar_poses(seen, spec.side_m) or ()]
     n = 4 * len(specs)
     return PlateView(
         obj_m=np.vstack([object_corners_m(spec.side_m) - spec.offset for spec in specs]),
         img_n=np.vstack(corners),
-        sigma_n=np.full(n, np.hypot(NOISE_PX, FLOOR_PX) / F_PX),
+        sigma_n=np.full(n, np.hypot(noise_px, floor_px) / F_PX),
         starts=tuple(starts),
         marker_ids=tuple(spec.id for spec in specs),
-        floor_n=np.full(n, FLOOR_PX / F_PX),
+        floor_n=np.full(n, floor_px / F_PX),
     )
 
 
@@ -97,6 +110,28 @@ def test_sightings_that_share_the_tools_rotation_fix_its_tilt_together():
     tracked_mm = np.linalg.norm(np.array(tracked[5:]) - tips[5:], axis=1) * 1e3
     assert track.restarts == 0 and len(track.views) == 10
     assert np.median(tracked_mm) < 0.5 * np.median(lone_mm[5:]), (lone_mm, tracked_mm)
+
+
+def test_views_that_share_the_tools_rotation_share_its_floor_too():
+    """The floor is what no averaging removes (the print's geometry, the light along an edge), and a
+    plate turned the same way has it the same in every view. Ten sightings of the tool at one
+    orientation whose corners all carry one tilt error, two of one view's floor sigmas: fitted
+    together, their tip is inside its 99 % ellipsoid, as one view's is. Counted as ten independent
+    errors, the floors let the track grow sure of the wrong tilt (d^2 ~ 40 here)."""
+    rng = np.random.default_rng(2)
+    centre = np.array([0.0, 0.0, 1.9])
+    R = facing(centre, 15.0, 30.0)
+    one = fit_views([view(R, centre, rng, noise_px=0.0, floor_px=0.02)], "pose")
+    assert one is not None
+    variances, axes = np.linalg.eigh(one.best.cov_w)
+    R_seen = Rotation.from_rotvec(2.0 * np.sqrt(variances[-1]) * axes[:, -1]).as_matrix() @ R
+    tips = centre + rng.uniform(-0.1, 0.1, (10, 3))
+    track = PlateTrack("rotation")
+    fits = [track.fit_with(view(R, tip, rng, noise_px=0.005, floor_px=0.02, R_seen=R_seen)) for tip in tips]
+    assert track.restarts == 0 and len(track.views) == 10
+    mean, cov = fits[-1].point()  # type: ignore[union-attr]
+    assert np.linalg.norm(mean - tips[-1]) > 0.3e-3  # the shared tilt is there to be covered
+    assert (mean - tips[-1]) @ np.linalg.solve(cov, mean - tips[-1]) <= CHI2_99
 
 
 def test_a_still_targets_sightings_add_up_and_a_moved_one_starts_again():
