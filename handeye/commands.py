@@ -315,11 +315,23 @@ def cmd_drive(args: argparse.Namespace) -> int:
                 }
             ),  # fmt: skip
         )
+    except KeyboardInterrupt as exc:
+        # A real robot's move under way was stopped (stopJ) before this was raised to here; the
+        # cell was closed on the way out (its control script stopped, the camera released).
+        line = "interrupted (Ctrl-C); any move under way was stopped"
+        print(f"handeye drive: {_with_notes(line, exc)}", file=sys.stderr)
+        return 130
     except (ServiceError, CellError, ValueError, NotSeen, FrameError, RuntimeError, ImportError) as exc:
-        print(f"handeye drive: {exc}", file=sys.stderr)
+        print(f"handeye drive: {_with_notes(str(exc), exc)}", file=sys.stderr)
         return 2
     print(json.dumps(report))
     return 0
+
+
+def _with_notes(line: str, exc: BaseException) -> str:
+    """``line`` and the notes added to ``exc`` on the way (a robot's stopJ that failed, say), as
+    one line: what the person must still do is never left out."""
+    return "; ".join([line, *getattr(exc, "__notes__", [])])
 
 
 def _read_kinematics(path: Path | None, flag: str | None = "--kinematics") -> dict | None:

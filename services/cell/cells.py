@@ -24,7 +24,7 @@ from services.cell.cameras import MarkerCamera, open_camera
 from services.cell.protocol import Camera, Robot
 from services.cell.scene import RENDERED_CAMERA, MarkerRig, RenderSettings
 from services.cell.simulated import RenderedSource, SimulatedCell
-from services.cell.ur_rtde import URRTDERobot
+from services.cell.ur_rtde import PROTECTIVE_STOP, RobotError, URRTDERobot
 from services.robot import kinematics
 from services.robot.arms import UR10, Arm
 from services.task.camera import CameraPose
@@ -163,16 +163,62 @@ def open_real(
     intrinsics = Intrinsics.load(vision.intrinsics) if vision.intrinsics else None
     camera = open_camera(camera_spec, setup, intrinsics, vision.sighting, vision.depth)
     try:
-        robot = URRTDERobot(robot_spec.removeprefix("ur-rtde:"))
+        ur = URRTDERobot(robot_spec.removeprefix("ur-rtde:"))
     except BaseException:
         camera.close()
         raise
+    robot = RecoveringRobot(ur, ask)
 
     def place(which: str, _: np.ndarray | None) -> None:
         ask(f"place {which} inside the model's box, in the camera's view, and press Enter: ")
 
     def close() -> None:
-        robot.close()
+        ur.close()
         camera.close()
 
     return DriveCell(robot, camera, place, None, close)
+
+
+class RecoveringRobot:
+    """A real UR whose protective stops a person at the cell clears, and the session goes on.
+
+    A move refused or stopped for a protective stop (getSafetyMode 3) asks the person to clear it
+    on the pendant and press Enter; then :meth:`URRTDERobot.recover` (reconnect, upload ur_rtde's
+    control script again) and the same goal is sent again, its step checked from where the arm
+    stopped. Answering q, any other refusal or stop, and any other error are raised as they are:
+    only a stop a person has looked at is resumed from."""
+
+    def __init__(self, robot: URRTDERobot, ask: Callable[[str], str]):
+        self._robot = robot
+        self._ask = ask
+
+    def joints_rad(self) -> np.ndarray:
+        return self._robot.joints_rad()
+
+    def movej(self, q_rad: np.ndarray, *, long_move: bool = False) -> None:
+        while True:
+            try:
+                self._robot.movej(q_rad, long_move=long_move)
+                return
+            except RobotError as exc:
+                self._ask_to_clear(exc)
+            self._recover()
+
+    def _recover(self) -> None:
+        while True:
+            try:
+                self._robot.recover()
+                return
+            except RobotError as exc:  # still stopped: ask again
+                self._ask_to_clear(exc)
+
+    def _ask_to_clear(self, stop: RobotError) -> None:
+        """Return once the person says the protective stop is cleared; raise ``stop`` otherwise."""
+        if stop.safety_mode != PROTECTIVE_STOP:
+            raise stop
+        answer = self._ask(
+            f"{stop}\nClear the protective stop on the pendant and check the arm's path is clear; "
+            "press Enter to recover and go on, or q and Enter to stop the session: "
+        )
+        if answer.strip().lower() in {"q", "quit"}:
+            raise stop

@@ -5,17 +5,29 @@
         robot.movej(answer["joint_goals_rad"])            # a policy step: at most 0.5 rad a joint
 
 ur_rtde's two interfaces do the work: ``RTDEReceiveInterface`` reads the controller's state
-(``getActualQ``, ``isProtectiveStopped``, ``isEmergencyStopped``, ``getSafetyMode``,
-``getRobotStatus``) and ``RTDEControlInterface`` moves the arm (``moveJ``, ``isSteady``). Every
-``movej`` is checked before anything is sent (a goal of 6 finite angles inside the UR10's limits,
-no joint turning more than ``max_step_rad``, a controller that is connected and not stopped),
-sent as one blocking ``moveJ`` at the configured joint speed and acceleration, and checked after
-(no protective stop, the arm at rest, the actual joints at the goal). Anything else raises: a goal
-this class refuses is a ValueError and nothing is sent; a controller that refuses, stops or does
-not arrive is a :class:`RobotError` whose message has the controller's own state in words.
+(``getActualQ``, ``getSafetyMode``, ``isProtectiveStopped``, ``isEmergencyStopped``,
+``getRobotStatus``, ``getTargetSpeedFraction``) and ``RTDEControlInterface`` moves the arm
+(``moveJ``, ``getAsyncOperationProgress``, ``isSteady``, ``stopJ``). Every ``movej`` is checked
+before anything is sent (a goal of 6 finite angles inside the UR10's limits, no joint turning more
+than ``max_step_rad``, a controller that is connected and in normal or reduced safety mode: every
+other safety mode is refused by its name), sent as one asynchronous ``moveJ`` at the configured
+joint speed and acceleration, and followed until the arm is at rest: each poll checks the
+connection and the safety mode, and a move that outlasts its bound (its trajectory's time at the
+pendant's speed slider, plus ``settle_timeout_s``) or whose controller leaves normal or reduced
+mode is stopped with ``stopJ``. Ctrl-C (KeyboardInterrupt) or any other exception while the arm
+moves sends ``stopJ`` first and is then raised. After the move the safety mode is checked again
+and the arm must be at the goal. A goal this class refuses is a ValueError and nothing is sent; a
+controller that refuses, stops or does not arrive is a :class:`RobotError` whose message has the
+controller's own state in words and what to do.
 
-It has not run on a real arm here: tests/services/cell/test_ur_rtde.py drives it through fakes of
-ur_rtde's two interfaces (the calls and their order recorded), not through a controller or URSim.
+After a protective stop is cleared on the pendant, :meth:`URRTDERobot.recover` reconnects what
+lost its connection and uploads ur_rtde's control script again (a protective stop ends it), and
+the session can go on; ``handeye drive`` asks the person at the cell and does so
+(:class:`services.cell.cells.RecoveringRobot`).
+
+It has not run on a real arm here, nor on URSim: tests/services/cell/test_ur_rtde.py drives it
+through fakes of ur_rtde's two interfaces (the calls and their order recorded, time on a fake
+clock), written from ur_rtde's headers and control script, not from a controller's behaviour.
 
 The step rule is the service's: no policy step turns a joint more than 0.5 rad
 (``services.serving.closed_loop.MAX_JOINT_STEP_RAD``), so a larger turn between two sightings is an
@@ -33,6 +45,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -66,16 +79,41 @@ SAFETY_MODES = {
     12: "automatic mode safeguard stop",
     13: "system three-position enabling stop",
 }
+PROTECTIVE_STOP = 3
 # The modes in which the controller moves the arm at all.
 _MOVING_SAFETY_MODES = frozenset({1, 2})
+# What a person at the cell does about each mode that does not move the arm.
+_WHAT_TO_DO = {
+    3: "find the cause (a collision, a safety limit), clear the stop on the pendant, check the arm's "
+    "pose, then recover (URRTDERobot.recover uploads ur_rtde's control script again)",
+    4: "the arm is outside a safety limit: move it back inside in the pendant's recovery mode",
+    5: "a safeguard input (a door, a light curtain, a scanner) is open: clear the cell and reset it",
+    6: "release the emergency stop and re-enable the arm on the pendant",
+    7: "release the emergency stop and re-enable the arm on the pendant",
+    8: "the safety system found a violation: read the pendant's log and restart the safety system",
+    9: "the safety system reports a fault: read the pendant's log; restart the controller if it asks",
+    10: "confirm the joint ids on the pendant",
+    11: "the controller reports no safety mode yet: wait for it to boot and check the pendant",
+    12: "an automatic-mode safeguard input is open: clear the cell and reset it",
+    13: "the three-position enabling device was let go: hold it in its middle position",
+}
 # getRobotStatus's bits 0-3 (rtde_receive_interface.h).
 _ROBOT_STATUS_BITS = ("power on", "program running", "teach button pressed", "power button pressed")
 _PROGRAM_RUNNING_BIT = 1 << 1
+# A move's bound takes the pendant's speed slider into account down to this fraction: a slider
+# below it is treated as at it, and so such a slow move is stopped at its bound.
+_MIN_SPEED_FRACTION = 0.05
 
 
 class RobotError(RuntimeError):
     """The controller refused a move, stopped during it, or the arm is not where it was sent. The
-    message says what happened and the controller's state in words (safety mode, robot status)."""
+    message says what happened and the controller's state in words (safety mode, robot status).
+    ``safety_mode`` is getSafetyMode's value when that was the reason (3: a protective stop, which
+    :meth:`URRTDERobot.recover` can resume from once it is cleared), else None."""
+
+    def __init__(self, message: str, safety_mode: int | None = None):
+        super().__init__(message)
+        self.safety_mode = safety_mode
 
 
 class RTDEControl(Protocol):
@@ -86,9 +124,17 @@ class RTDEControl(Protocol):
         self, q: list[float], speed: float, acceleration: float, asynchronous: bool = False
     ) -> bool: ...
 
+    def getAsyncOperationProgress(self) -> int: ...
+
     def isSteady(self) -> bool: ...
 
+    def stopJ(self, a: float = 2.0, asynchronous: bool = False) -> None: ...
+
     def isConnected(self) -> bool: ...
+
+    def reconnect(self) -> bool: ...
+
+    def reuploadScript(self) -> bool: ...
 
     def stopScript(self) -> None: ...
 
@@ -109,7 +155,11 @@ class RTDEReceive(Protocol):
 
     def getRobotStatus(self) -> int: ...
 
+    def getTargetSpeedFraction(self) -> float: ...
+
     def isConnected(self) -> bool: ...
+
+    def reconnect(self) -> bool: ...
 
     def disconnect(self) -> None: ...
 
@@ -121,13 +171,16 @@ class URRTDERobot:
     joint speed and acceleration (of the leading joint): the service sends positions, so these are
     the cell's speed limit; keep them low and the controller's reduced mode on. ``max_step_rad`` is
     the most any joint may turn in one ``movej`` without ``long_move=True``.
-    ``settle_timeout_s`` bounds the wait for the arm to come to rest after moveJ returns, and
-    ``goal_tolerance_rad`` how far any actual joint may then be from its goal.
+    ``settle_timeout_s`` is each move's margin: a move is stopped (stopJ) when it has not come to
+    rest within its trajectory's time (from its joint distance, speed and acceleration, at the
+    pendant's speed slider) plus this. ``goal_tolerance_rad`` is how far any actual joint may then
+    be from its goal. ``stop_decel_rad_s2`` is stopJ's deceleration (ur_rtde's default).
 
     ``control`` and ``receive`` are ur_rtde's ``RTDEControlInterface`` and
     ``RTDEReceiveInterface`` when the caller has them already (or a test's fakes); when either is
-    None, this class imports ur_rtde and connects to ``host`` itself. Use it as a context manager
-    or call :meth:`close`, which stops the control script and disconnects both.
+    None, this class imports ur_rtde and connects to ``host`` itself. ``clock`` and ``sleep`` are
+    the time a move is followed by (a test's fake clock). Use it as a context manager or call
+    :meth:`close`, which stops the control script and disconnects both.
     """
 
     def __init__(
@@ -139,20 +192,27 @@ class URRTDERobot:
         *,
         settle_timeout_s: float = 5.0,
         goal_tolerance_rad: float = 1e-3,
+        stop_decel_rad_s2: float = 2.0,
         control: RTDEControl | None = None,
         receive: RTDEReceive | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
     ):
         _check_range("speed_rad_s", speed_rad_s, _MAX_SPEED_RAD_S, "rad/s")
         _check_range("accel_rad_s2", accel_rad_s2, _MAX_ACCEL_RAD_S2, "rad/s^2")
         _check_range("max_step_rad", max_step_rad, math.pi, "rad")
         _check_range("settle_timeout_s", settle_timeout_s, math.inf, "s")
         _check_range("goal_tolerance_rad", goal_tolerance_rad, 0.1, "rad")
+        _check_range("stop_decel_rad_s2", stop_decel_rad_s2, _MAX_ACCEL_RAD_S2, "rad/s^2")
         self.host = host
         self.speed_rad_s = float(speed_rad_s)
         self.accel_rad_s2 = float(accel_rad_s2)
         self.max_step_rad = float(max_step_rad)
         self.settle_timeout_s = float(settle_timeout_s)
         self.goal_tolerance_rad = float(goal_tolerance_rad)
+        self.stop_decel_rad_s2 = float(stop_decel_rad_s2)
+        self._clock = clock
+        self._sleep = sleep
         self._closed = False
         if control is None or receive is None:
             control, receive = _connect(host, control, receive)
@@ -177,9 +237,11 @@ class URRTDERobot:
 
         Refused before anything is sent (ValueError) when the goal is not 6 finite angles inside
         the UR10's limits or, unless ``long_move``, turns a joint more than ``max_step_rad`` from
-        the actual joints; refused (RobotError) when the controller is not connected, or is
-        protective- or emergency-stopped. Raises RobotError when moveJ fails, the arm stops or does
-        not settle, or it settles more than ``goal_tolerance_rad`` from the goal."""
+        the actual joints; refused (RobotError) when the controller is not connected or not in
+        normal or reduced safety mode. Raises RobotError, after stopJ, when the move outlasts its
+        bound, the safety mode leaves normal or reduced, or the connection is lost; and when moveJ
+        is refused or the arm settles more than ``goal_tolerance_rad`` from the goal. Any other
+        exception while the arm moves (KeyboardInterrupt too) sends stopJ and is raised."""
         self._check_open("movej")
         q_goal = np.asarray(q_rad, dtype=float)
         if q_goal.shape != (6,) or not np.all(np.isfinite(q_goal)):
@@ -200,19 +262,23 @@ class URRTDERobot:
                 "step may turn (an IK branch change or a wrist flip); nothing was sent. A deliberate "
                 "long move, such as going home, is movej(q, long_move=True)"
             )
+        bound_s = self._bound_s(float(turn_rad.max()))
+        self._send(q_goal)
         try:
-            done = self._control.moveJ(
-                q_goal.tolist(), self.speed_rad_s, self.accel_rad_s2, asynchronous=False
-            )
-        except RuntimeError as exc:  # ur_rtde raises when the connection or the control script is gone
-            raise RobotError(f"UR at {self.host}: moveJ failed: {exc}; controller: {self._state()}") from exc
-        if not done:
-            raise RobotError(
-                f"UR at {self.host}: moveJ to {np.round(q_goal, 4).tolist()} rad was refused or did "
-                f"not complete; controller: {self._state()}"
-            )
-        self._check_not_stopped("during moveJ")
-        self._wait_until_steady()
+            self._follow(q_goal, bound_s)
+        except BaseException as exc:
+            # Whatever ended the wait (a bound, a stop, a lost link, Ctrl-C), the arm may be moving.
+            failed_stop = self._stop_arm()
+            if isinstance(exc, RuntimeError) and not isinstance(exc, RobotError):
+                # ur_rtde raises RuntimeError when the link or the control script is gone.
+                exc = RobotError(
+                    f"UR at {self.host}: ur_rtde failed during the move: {exc}; stopJ was sent; "
+                    f"controller: {self._state_or_why()}"
+                ).with_traceback(exc.__traceback__)
+            if failed_stop:
+                exc.add_note(failed_stop)
+            raise exc
+        self._check_safety("after moveJ")
         q_at = self.joints_rad()
         off_rad = np.abs(q_at - q_goal)
         if off_rad.max() > self.goal_tolerance_rad:
@@ -223,6 +289,34 @@ class URRTDERobot:
                 f"({off_rad[i]:.5f} rad off, tolerance {self.goal_tolerance_rad} rad); "
                 f"controller: {self._state()}"
             )
+
+    # -- recovery ---------------------------------------------------------------------------------
+
+    def recover(self) -> list[str]:
+        """Resume after a stop that a person has cleared on the pendant (a protective stop, say):
+        reconnect an interface that lost its connection, check the controller is back in normal or
+        reduced safety mode (RobotError naming the mode if not: nothing is uploaded), and upload
+        ur_rtde's control script again if it is not running (a protective stop ends it). Returns
+        what was done, in words (empty when nothing was needed). No move is sent."""
+        self._check_open("recover")
+        done: list[str] = []
+        for name, interface in (("receive", self._receive), ("control", self._control)):
+            if not interface.isConnected():
+                if not interface.reconnect():
+                    raise RobotError(
+                        f"UR at {self.host}: the {name} interface could not reconnect: check the "
+                        "network and that the controller is in remote control"
+                    )
+                done.append(f"{name} interface reconnected")
+        self._check_safety("before recovery; nothing was uploaded")
+        if not int(self._receive.getRobotStatus()) & _PROGRAM_RUNNING_BIT:
+            if not self._control.reuploadScript():
+                raise RobotError(
+                    f"UR at {self.host}: uploading ur_rtde's control script again failed: is the "
+                    f"controller in remote control, with no program running? controller: {self._state()}"
+                )
+            done.append("ur_rtde's control script uploaded again")
+        return done
 
     # -- lifetime ---------------------------------------------------------------------------------
 
@@ -247,6 +341,71 @@ class URRTDERobot:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
+    # -- a move -----------------------------------------------------------------------------------
+
+    def _bound_s(self, turn_rad: float) -> float:
+        """How long a move of ``turn_rad`` (the leading joint's) may take before it is stopped: its
+        trajectory's time, slowed by the pendant's speed slider, plus ``settle_timeout_s``."""
+        fraction = float(self._receive.getTargetSpeedFraction())
+        if not math.isfinite(fraction):
+            fraction = _MIN_SPEED_FRACTION
+        fraction = min(max(fraction, _MIN_SPEED_FRACTION), 1.0)
+        return move_time_s(turn_rad, self.speed_rad_s, self.accel_rad_s2) / fraction + self.settle_timeout_s
+
+    def _send(self, q_goal: np.ndarray) -> None:
+        """One asynchronous moveJ: it returns once the controller has the move, so this process
+        can stop it (a blocking moveJ holds the caller up to ur_rtde's 300 s timeout)."""
+        try:
+            accepted = self._control.moveJ(
+                q_goal.tolist(), self.speed_rad_s, self.accel_rad_s2, asynchronous=True
+            )
+        except RuntimeError as exc:  # ur_rtde raises when the connection or the control script is gone
+            raise RobotError(f"UR at {self.host}: moveJ failed: {exc}; controller: {self._state()}") from exc
+        if not accepted:
+            raise RobotError(
+                f"UR at {self.host}: moveJ to {np.round(q_goal, 4).tolist()} rad was refused; "
+                f"controller: {self._state()}"
+            )
+
+    def _follow(self, q_goal: np.ndarray, bound_s: float) -> None:
+        """Poll the move until the arm is at rest, checking the link and the safety mode each cycle.
+
+        The move is done when ur_rtde's async progress is negative (its move thread has ended) and
+        the arm is steady. The control script starts that thread after moveJ has returned
+        (scripts/rtde_control.script), so the first polls may see the progress of no move yet: a
+        move counts as done only once it was seen running, or the arm is already at the goal."""
+        deadline = self._clock() + bound_s
+        seen_running = False
+        while True:
+            self._check_connected("during the move", moving=True)
+            self._check_safety("during the move")
+            running = self._control.getAsyncOperationProgress() >= 0 or not self._control.isSteady()
+            seen_running = seen_running or running
+            if not running and (seen_running or self._at(q_goal)):
+                return
+            if self._clock() > deadline:
+                raise RobotError(
+                    f"UR at {self.host}: the move did not come to rest within its bound of {bound_s:.2f} s "
+                    f"(its trajectory at the speed slider plus settle_timeout_s {self.settle_timeout_s:g} s)"
+                    f"; stopJ was sent; controller: {self._state()}"
+                )
+            self._sleep(_STEADY_POLL_S)
+
+    def _at(self, q_goal: np.ndarray) -> bool:
+        return bool(np.abs(self.joints_rad() - q_goal).max() <= self.goal_tolerance_rad)
+
+    def _stop_arm(self) -> str | None:
+        """stopJ, blocking until the arm is at rest. None once sent; when it fails (the link is
+        gone), a note for the error the person sees: the arm may still be moving."""
+        try:
+            self._control.stopJ(self.stop_decel_rad_s2, False)
+        except Exception as exc:  # noqa: BLE001 - noted on the error that is raised
+            return (
+                f"UR at {self.host}: stopJ failed too ({exc}): the arm may still be moving; stop it "
+                "on the pendant"
+            )
+        return None
+
     # -- checks -----------------------------------------------------------------------------------
 
     def _check_open(self, what: str) -> None:
@@ -255,37 +414,51 @@ class URRTDERobot:
 
     def _check_ready(self) -> None:
         """Refuse to send to a controller that cannot move the arm now."""
-        if not (self._receive.isConnected() and self._control.isConnected()):
-            raise RobotError(
-                f"UR at {self.host}: not connected (receive {_yes(self._receive.isConnected())}, "
-                f"control {_yes(self._control.isConnected())}); nothing was sent: check the network "
-                "and that the controller is in remote control, then reconnect"
-            )
-        self._check_not_stopped("before moveJ; nothing was sent")
+        self._check_connected("before moveJ; nothing was sent", moving=False)
+        self._check_safety("before moveJ; nothing was sent")
 
-    def _check_not_stopped(self, when: str) -> None:
+    def _check_connected(self, when: str, *, moving: bool) -> None:
+        receive, control = self._receive.isConnected(), self._control.isConnected()
+        if not (receive and control):
+            # Nothing on the controller stops a move whose sender is gone: a person must.
+            warning = ": the arm may still be moving; stop it on the pendant" if moving else ""
+            raise RobotError(
+                f"UR at {self.host}: not connected {when} (receive {_yes(receive)}, control "
+                f"{_yes(control)}){warning}. Check the network and that the controller is in remote "
+                "control, then recover (URRTDERobot.recover reconnects)"
+            )
+
+    def _check_safety(self, when: str) -> None:
+        """Refuse any safety mode but normal and reduced, by name; the stop flags are checked too,
+        so a controller whose mode and flags disagree is refused either way."""
+        mode = int(self._receive.getSafetyMode())
+        if mode not in _MOVING_SAFETY_MODES:
+            name = SAFETY_MODES.get(mode, f"unknown safety mode {mode}")
+            what_to_do = _WHAT_TO_DO.get(mode, "read the pendant's log")
+            raise RobotError(
+                f"UR at {self.host}: {name} {when}: the arm moves only in normal or reduced safety "
+                f"mode; {what_to_do}; controller: {self._state()}",
+                safety_mode=mode,
+            )
         if self._receive.isEmergencyStopped():
             raise RobotError(
                 f"UR at {self.host}: emergency-stopped {when}: release the emergency stop and re-enable "
-                f"the arm on the pendant; controller: {self._state()}"
+                f"the arm on the pendant; controller: {self._state()}",
+                safety_mode=mode,
             )
         if self._receive.isProtectiveStopped():
             raise RobotError(
-                f"UR at {self.host}: protective stop {when}: find the cause (a collision, a safety "
-                f"limit), clear it on the pendant, then check the arm's pose; controller: {self._state()}"
+                f"UR at {self.host}: protective stop {when}: {_WHAT_TO_DO[PROTECTIVE_STOP]}; "
+                f"controller: {self._state()}",
+                safety_mode=PROTECTIVE_STOP,
             )
 
-    def _wait_until_steady(self) -> None:
-        """moveJ returns when the controller's trajectory ends; the joints may still be settling."""
-        deadline = time.monotonic() + self.settle_timeout_s
-        while not self._control.isSteady():
-            self._check_not_stopped("while settling")
-            if time.monotonic() > deadline:
-                raise RobotError(
-                    f"UR at {self.host}: the arm did not come to rest within {self.settle_timeout_s:g} s "
-                    f"after moveJ; controller: {self._state()}"
-                )
-            time.sleep(_STEADY_POLL_S)
+    def _state_or_why(self) -> str:
+        """The controller's state, or why it cannot be read (the link that failed)."""
+        try:
+            return self._state()
+        except RuntimeError as exc:
+            return f"unreadable ({exc})"
 
     def _state(self) -> str:
         """The controller's state in words, as the receive interface reports it."""
@@ -303,6 +476,16 @@ class URRTDERobot:
                 " (ur_rtde's control script is not running: a program was started or stopped on the pendant)"
             )
         return words
+
+
+def move_time_s(turn_rad: float, speed_rad_s: float, accel_rad_s2: float) -> float:
+    """How long a joint move of ``turn_rad`` (the leading joint's) takes at ``speed_rad_s`` and
+    ``accel_rad_s2``: a trapezoid's ramps and cruise, or a triangle when the turn is too short to
+    reach the speed (URScript's movej profile)."""
+    ramp_rad = speed_rad_s**2 / accel_rad_s2  # turned while speeding up and slowing down
+    if turn_rad >= ramp_rad:
+        return turn_rad / speed_rad_s + speed_rad_s / accel_rad_s2
+    return 2.0 * math.sqrt(turn_rad / accel_rad_s2)
 
 
 def _connect(
