@@ -34,7 +34,9 @@ def add_camera_arguments(parser: argparse.ArgumentParser, robot: bool = True) ->
         "--markers", type=Path, help="marker setup YAML (ids, sizes, the target point's offsets)"
     )
     parser.add_argument(
-        "--intrinsics", type=Path, help="camera intrinsics, OpenCV FileStorage or ROS camera_info YAML"
+        "--intrinsics",
+        type=Path,
+        help="camera intrinsics, OpenCV FileStorage (YAML or XML) or ROS camera_info YAML",
     )
     parser.add_argument("--frames", type=int, default=4, help="frames averaged into one sighting")
     parser.add_argument(
@@ -121,7 +123,10 @@ def add_vision_command(command: Command) -> None:
     )
     i.add_argument("--out", type=Path, required=True, help="the intrinsics file to write")
     i.add_argument(
-        "--format", choices=["opencv", "ros"], default="opencv", help="OpenCV FileStorage or ROS camera_info"
+        "--format",
+        choices=["opencv", "ros"],
+        default="opencv",
+        help="OpenCV FileStorage (XML for an --out ending in .xml) or ROS camera_info",
     )
     i.set_defaults(func=cmd_intrinsics)
 

@@ -24,6 +24,21 @@ _GREEN, _RED, _YELLOW, _CYAN, _WHITE = (
 )
 
 
+# Each axis's colour (BGR) as cv2.drawFrameAxes draws it: x red, y green, z blue.
+_AXIS_COLOURS = ((0, 0, 255), (0, 255, 0), (255, 0, 0))
+
+
+def _axes(
+    image: np.ndarray, intrinsics: Intrinsics, R: np.ndarray, t: np.ndarray, length_m: float, scale: int
+) -> None:
+    """A marker's axes, drawn as cv2.drawFrameAxes does but projected by ``intrinsics`` (which
+    knows its lens: drawFrameAxes would read a fisheye's k1..k4 as a pinhole's k1, k2, p1, p2)."""
+    ends_m = np.vstack([np.zeros(3), np.eye(3) * length_m]) @ np.asarray(R).T + np.ravel(t)
+    origin, *ends = np.round(intrinsics.project(ends_m)).astype(int)
+    for end, colour in zip(ends, _AXIS_COLOURS, strict=True):
+        cv2.line(image, tuple(origin.tolist()), tuple(end.tolist()), colour, scale)
+
+
 def annotate(sighting: Sighting, setup: MarkerSetup, intrinsics: Intrinsics) -> np.ndarray:
     """A BGR copy of the sighting's last frame with everything found drawn on it."""
     image = (
@@ -37,11 +52,7 @@ def annotate(sighting: Sighting, setup: MarkerSetup, intrinsics: Intrinsics) -> 
         outline = np.round(o.corners_px).astype(np.int32)
         colour = _GREEN if role_of.get(marker_id) == "target" else _CYAN
         cv2.polylines(image, [outline], True, colour, scale, cv2.LINE_AA)
-        rvec, _ = cv2.Rodrigues(o.R_cam_marker)
-        side = setup.sides_m[marker_id]
-        cv2.drawFrameAxes(
-            image, intrinsics.camera_matrix, intrinsics.distortion, rvec, o.t_cam_marker_m, side / 3, scale
-        )
+        _axes(image, intrinsics, o.R_cam_marker, o.t_cam_marker_m, setup.sides_m[marker_id] / 3, scale)
         x, y = outline.min(axis=0)
         _text(image, f"{marker_id}", (int(x), int(y) - 4 * scale), colour, scale)
     lines: list[tuple[str, tuple[int, int, int]]] = []
