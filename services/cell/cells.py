@@ -24,7 +24,8 @@ from services.cell.cameras import MarkerCamera, open_camera
 from services.cell.protocol import Camera, Robot
 from services.cell.scene import RENDERED_CAMERA, MarkerRig, RenderSettings
 from services.cell.simulated import RenderedSource, SimulatedCell
-from services.cell.ur_rtde import PROTECTIVE_STOP, RobotError, URRTDERobot
+from services.cell.ur_controller import PROTECTIVE_STOP
+from services.cell.ur_rtde import RobotError, URRTDERobot
 from services.robot import kinematics
 from services.robot.arms import UR10, Arm
 from services.task.camera import CameraPose

@@ -52,13 +52,12 @@ from services.cell.model_geometry import ModelGeometry
 from services.cell.planned import CalibrationGoal, calibration_to_use
 from services.cell.protocol import NotSeen, Robot, SightingCamera
 from services.cell.reach import reach_session, transform_goal
-from services.cell.tip_offset import calibrate_tip_offsets
+from services.cell.tip_offset import session_tip_offsets
 from services.robot import arms, kinematics
 from services.robot.arm_calibration import DELTA_KEYS, perturbed_arm
 from services.robot.arms import Arm
 from services.spec import ArmKinematics
 from services.task.camera import CameraPose
-from services.vision.pivot_bundle import load_tip_offsets
 
 SampleMode = Literal["all", "final"]
 SAMPLE_MODES: tuple[SampleMode, ...] = ("all", "final")
@@ -252,7 +251,7 @@ def _session(
     report: dict[str, Any] = {}
     recorder = None
     if isinstance(cell.camera, MarkerCamera):
-        report |= _tip_offsets(cell, robot, geometry, arm, vision, dry_run)
+        report |= session_tip_offsets(cell, robot, geometry, arm, vision, dry_run)
     if mode != "episodes":
         known = calibration_id if mode == "reach" else None
         report |= calibration_to_use(client, model_id, cell, robot, geometry.box_centre_m, noise_mm, goal,
@@ -308,45 +307,6 @@ def session_arm(robot: str, kinematics: dict[str, Any] | None) -> Arm:
     if kinematics is None:
         return arms.arm(robot)
     return ArmKinematics.model_validate(kinematics).arm(robot)
-
-
-def _tip_offsets(
-    cell: DriveCell, robot: Robot, geometry: ModelGeometry, arm: Arm, vision: VisionOptions, dry_run: bool
-) -> dict[str, Any]:
-    """The needle tip on the tool's markers: from the file, or by a pivot at the box's centre
-    (its poses solved, and its flange poses computed, on ``arm``)."""
-    assert isinstance(cell.camera, MarkerCamera)
-    camera = cell.camera
-    if vision.tip_offset is not None:
-        loaded = load_tip_offsets(vision.tip_offset)
-        offsets, sigmas_m = loaded.offsets_marker_m, loaded.sigmas_marker_m
-        source, pivot_moves = str(vision.tip_offset), 0
-    elif dry_run:
-        raise ValueError("a dry run cannot find the tip offset (the arm must pivot): give --tip-offset")
-    else:
-        before = getattr(robot, "moves", 0)
-        result = calibrate_tip_offsets(
-            robot, camera, geometry.box_centre_m, geometry.home_joints_rad, arm=arm
-        )
-        offsets = result.fit.tip_offsets_marker_m
-        sigmas_m = {i: s / 1000.0 for i, s in result.fit.tip_offset_sigma_mm.items()}
-        source, pivot_moves = "pivot", getattr(robot, "moves", 0) - before
-    # The offset's error is the same in every sighting: the tip's covariance carries it.
-    camera.setup = camera.setup.with_tip_offsets(offsets, sigmas_m)
-    sigma = {str(i): (1000.0 * s).round(4).tolist() for i, s in sigmas_m.items()}
-    truth = cell.true_tip_offsets()
-    errors = (
-        None
-        if truth is None
-        else {str(i): float(np.linalg.norm(o - truth[i]) * 1e3) for i, o in offsets.items()}
-    )
-    return {
-        "tip_offset_source": source,
-        "tip_offset_moves": pivot_moves,
-        "tip_offset_sigma_mm": sigma,
-        "tip_offset_error_mm": errors,
-        "frames_per_sighting": camera.settings.frames,
-    }
 
 
 def _inside(rotation_deg: np.ndarray, shift_m: np.ndarray, randomise: dict[str, float] | None) -> bool:

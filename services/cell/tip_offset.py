@@ -11,24 +11,30 @@ Why the arm pivots on its own tool centre point: the tip's offset on the *flange
 controller and the service already use (``tool_offset_m``); what no one knows is where the
 markers sit around it, which is what this finds. An error in ``tool_offset_m`` moves the tip
 during the pivot and shows in the residual.
+
+:func:`session_tip_offsets` is what ``handeye drive`` does with it: the tip from a file when one is
+given, else by this pivot, set on the cell's camera with its sigmas.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from services.cell.cameras import MarkerCamera
+from services.cell.cells import DriveCell, VisionOptions
+from services.cell.model_geometry import ModelGeometry
 from services.cell.protocol import Robot
 from services.robot import kinematics
 from services.robot.arms import UR10, Arm
 from services.vision.frames import FrameError
 from services.vision.markers import detect
 from services.vision.pivot import PivotError
-from services.vision.pivot_bundle import BundlePivotFit, PivotView, fit_pivot_bundle
+from services.vision.pivot_bundle import BundlePivotFit, PivotView, fit_pivot_bundle, load_tip_offsets
 
 # A cone of tilts around the needle-down orientation, and turns about the needle: enough spread
 # for the offset along every axis, small enough that the plates keep facing the camera.
@@ -131,3 +137,44 @@ def _mean_pose(poses: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, 
     """The mean of a few nearly equal poses: the rotations' chordal mean, the translations' mean."""
     R = Rotation.from_matrix(np.array([p[0] for p in poses])).mean().as_matrix()
     return R, np.mean([p[1] for p in poses], axis=0)
+
+
+def session_tip_offsets(
+    cell: DriveCell, robot: Robot, geometry: ModelGeometry, arm: Arm, vision: VisionOptions, dry_run: bool
+) -> dict[str, Any]:
+    """A ``handeye drive`` session's needle tip on the tool's markers, set on the cell's camera:
+    from ``vision.tip_offset``'s file, or by a pivot at the model's box centre (its poses solved,
+    and its flange poses computed, on ``arm``). Returns the report's tip-offset keys (the pivot's
+    moves, the offsets' sigmas and, on a simulated cell, their errors by its truth)."""
+    assert isinstance(cell.camera, MarkerCamera)
+    camera = cell.camera
+    if vision.tip_offset is not None:
+        loaded = load_tip_offsets(vision.tip_offset)
+        offsets, sigmas_m = loaded.offsets_marker_m, loaded.sigmas_marker_m
+        source, pivot_moves = str(vision.tip_offset), 0
+    elif dry_run:
+        raise ValueError("a dry run cannot find the tip offset (the arm must pivot): give --tip-offset")
+    else:
+        before = getattr(robot, "moves", 0)
+        result = calibrate_tip_offsets(
+            robot, camera, geometry.box_centre_m, geometry.home_joints_rad, arm=arm
+        )
+        offsets = result.fit.tip_offsets_marker_m
+        sigmas_m = {i: s / 1000.0 for i, s in result.fit.tip_offset_sigma_mm.items()}
+        source, pivot_moves = "pivot", getattr(robot, "moves", 0) - before
+    # The offset's error is the same in every sighting: the tip's covariance carries it.
+    camera.setup = camera.setup.with_tip_offsets(offsets, sigmas_m)
+    sigma = {str(i): (1000.0 * s).round(4).tolist() for i, s in sigmas_m.items()}
+    truth = cell.true_tip_offsets()
+    errors = (
+        None
+        if truth is None
+        else {str(i): float(np.linalg.norm(o - truth[i]) * 1e3) for i, o in offsets.items()}
+    )
+    return {
+        "tip_offset_source": source,
+        "tip_offset_moves": pivot_moves,
+        "tip_offset_sigma_mm": sigma,
+        "tip_offset_error_mm": errors,
+        "frames_per_sighting": camera.settings.frames,
+    }

@@ -46,11 +46,22 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from services.cell.ur_controller import (
+    MOVING_SAFETY_MODES,
+    PROGRAM_RUNNING_BIT,
+    PROTECTIVE_STOP,
+    ROBOT_STATUS_BITS,
+    SAFETY_MODES,
+    WHAT_TO_DO,
+    RTDEControl,
+    RTDEReceive,
+    move_time_s,
+)
 from services.robot import kinematics
 
 # The service's step rule (services.serving.closed_loop.MAX_JOINT_STEP_RAD; the cell may not import
@@ -63,43 +74,6 @@ _MAX_ACCEL_RAD_S2 = 40.0
 # How often a settling arm is asked whether it is steady: one RTDE cycle at 125 Hz.
 _STEADY_POLL_S = 0.008
 
-# getSafetyMode's values (UR's RTDE guide; ur_dashboard_msgs/SafetyMode has the same numbers).
-SAFETY_MODES = {
-    1: "normal",
-    2: "reduced",
-    3: "protective stop",
-    4: "recovery",
-    5: "safeguard stop",
-    6: "system emergency stop",
-    7: "robot emergency stop",
-    8: "violation",
-    9: "fault",
-    10: "validate joint id",
-    11: "undefined safety mode",
-    12: "automatic mode safeguard stop",
-    13: "system three-position enabling stop",
-}
-PROTECTIVE_STOP = 3
-# The modes in which the controller moves the arm at all.
-_MOVING_SAFETY_MODES = frozenset({1, 2})
-# What a person at the cell does about each mode that does not move the arm.
-_WHAT_TO_DO = {
-    3: "find the cause (a collision, a safety limit), clear the stop on the pendant, check the arm's "
-    "pose, then recover (URRTDERobot.recover uploads ur_rtde's control script again)",
-    4: "the arm is outside a safety limit: move it back inside in the pendant's recovery mode",
-    5: "a safeguard input (a door, a light curtain, a scanner) is open: clear the cell and reset it",
-    6: "release the emergency stop and re-enable the arm on the pendant",
-    7: "release the emergency stop and re-enable the arm on the pendant",
-    8: "the safety system found a violation: read the pendant's log and restart the safety system",
-    9: "the safety system reports a fault: read the pendant's log; restart the controller if it asks",
-    10: "confirm the joint ids on the pendant",
-    11: "the controller reports no safety mode yet: wait for it to boot and check the pendant",
-    12: "an automatic-mode safeguard input is open: clear the cell and reset it",
-    13: "the three-position enabling device was let go: hold it in its middle position",
-}
-# getRobotStatus's bits 0-3 (rtde_receive_interface.h).
-_ROBOT_STATUS_BITS = ("power on", "program running", "teach button pressed", "power button pressed")
-_PROGRAM_RUNNING_BIT = 1 << 1
 # A move's bound takes the pendant's speed slider into account down to this fraction: a slider
 # below it is treated as at it, and so such a slow move is stopped at its bound.
 _MIN_SPEED_FRACTION = 0.05
@@ -114,54 +88,6 @@ class RobotError(RuntimeError):
     def __init__(self, message: str, safety_mode: int | None = None):
         super().__init__(message)
         self.safety_mode = safety_mode
-
-
-class RTDEControl(Protocol):
-    """The part of ``rtde_control.RTDEControlInterface`` this class uses (ur_rtde's
-    ``include/ur_rtde/rtde_control_interface.h`` and ``src/rtde_python_bindings.cpp``)."""
-
-    def moveJ(
-        self, q: list[float], speed: float, acceleration: float, asynchronous: bool = False
-    ) -> bool: ...
-
-    def getAsyncOperationProgress(self) -> int: ...
-
-    def isSteady(self) -> bool: ...
-
-    def stopJ(self, a: float = 2.0, asynchronous: bool = False) -> None: ...
-
-    def isConnected(self) -> bool: ...
-
-    def reconnect(self) -> bool: ...
-
-    def reuploadScript(self) -> bool: ...
-
-    def stopScript(self) -> None: ...
-
-    def disconnect(self) -> None: ...
-
-
-class RTDEReceive(Protocol):
-    """The part of ``rtde_receive.RTDEReceiveInterface`` this class uses (ur_rtde's
-    ``include/ur_rtde/rtde_receive_interface.h``)."""
-
-    def getActualQ(self) -> list[float]: ...
-
-    def isProtectiveStopped(self) -> bool: ...
-
-    def isEmergencyStopped(self) -> bool: ...
-
-    def getSafetyMode(self) -> int: ...
-
-    def getRobotStatus(self) -> int: ...
-
-    def getTargetSpeedFraction(self) -> float: ...
-
-    def isConnected(self) -> bool: ...
-
-    def reconnect(self) -> bool: ...
-
-    def disconnect(self) -> None: ...
 
 
 class URRTDERobot:
@@ -309,7 +235,7 @@ class URRTDERobot:
                     )
                 done.append(f"{name} interface reconnected")
         self._check_safety("before recovery; nothing was uploaded")
-        if not int(self._receive.getRobotStatus()) & _PROGRAM_RUNNING_BIT:
+        if not int(self._receive.getRobotStatus()) & PROGRAM_RUNNING_BIT:
             if not self._control.reuploadScript():
                 raise RobotError(
                     f"UR at {self.host}: uploading ur_rtde's control script again failed: is the "
@@ -432,9 +358,9 @@ class URRTDERobot:
         """Refuse any safety mode but normal and reduced, by name; the stop flags are checked too,
         so a controller whose mode and flags disagree is refused either way."""
         mode = int(self._receive.getSafetyMode())
-        if mode not in _MOVING_SAFETY_MODES:
+        if mode not in MOVING_SAFETY_MODES:
             name = SAFETY_MODES.get(mode, f"unknown safety mode {mode}")
-            what_to_do = _WHAT_TO_DO.get(mode, "read the pendant's log")
+            what_to_do = WHAT_TO_DO.get(mode, "read the pendant's log")
             raise RobotError(
                 f"UR at {self.host}: {name} {when}: the arm moves only in normal or reduced safety "
                 f"mode; {what_to_do}; controller: {self._state()}",
@@ -448,7 +374,7 @@ class URRTDERobot:
             )
         if self._receive.isProtectiveStopped():
             raise RobotError(
-                f"UR at {self.host}: protective stop {when}: {_WHAT_TO_DO[PROTECTIVE_STOP]}; "
+                f"UR at {self.host}: protective stop {when}: {WHAT_TO_DO[PROTECTIVE_STOP]}; "
                 f"controller: {self._state()}",
                 safety_mode=PROTECTIVE_STOP,
             )
@@ -464,28 +390,18 @@ class URRTDERobot:
         """The controller's state in words, as the receive interface reports it."""
         mode = int(self._receive.getSafetyMode())
         status = int(self._receive.getRobotStatus())
-        bits = [name for i, name in enumerate(_ROBOT_STATUS_BITS) if status & (1 << i)]
+        bits = [name for i, name in enumerate(ROBOT_STATUS_BITS) if status & (1 << i)]
         protective, emergency = self._receive.isProtectiveStopped(), self._receive.isEmergencyStopped()
         words = (
             f"safety mode {mode} ({SAFETY_MODES.get(mode, 'unknown')}), robot status {status:#06b} "
             f"({', '.join(bits) or 'power off'}), protective stop {_yes(protective)}, "
             f"emergency stop {_yes(emergency)}"
         )
-        if mode in _MOVING_SAFETY_MODES and status & 1 and not status & _PROGRAM_RUNNING_BIT:
+        if mode in MOVING_SAFETY_MODES and status & 1 and not status & PROGRAM_RUNNING_BIT:
             words += (
                 " (ur_rtde's control script is not running: a program was started or stopped on the pendant)"
             )
         return words
-
-
-def move_time_s(turn_rad: float, speed_rad_s: float, accel_rad_s2: float) -> float:
-    """How long a joint move of ``turn_rad`` (the leading joint's) takes at ``speed_rad_s`` and
-    ``accel_rad_s2``: a trapezoid's ramps and cruise, or a triangle when the turn is too short to
-    reach the speed (URScript's movej profile)."""
-    ramp_rad = speed_rad_s**2 / accel_rad_s2  # turned while speeding up and slowing down
-    if turn_rad >= ramp_rad:
-        return turn_rad / speed_rad_s + speed_rad_s / accel_rad_s2
-    return 2.0 * math.sqrt(turn_rad / accel_rad_s2)
 
 
 def _connect(

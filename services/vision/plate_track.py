@@ -25,7 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
+from scipy.special import chdtri
 
 from services.vision.plate import PlateFit, PlateView, Shared, fit_views
 
@@ -136,4 +136,6 @@ class PlateTrack:
 
 
 def _bound(dof: int) -> float:
-    return float(chi2_dist.ppf(_CONSISTENCY_QUANTILE, dof))
+    """The chi-square quantile; scipy.special's, not scipy.stats' (0.75 s more to import, on every
+    ``handeye`` command's start-up through the cell)."""
+    return float(chdtri(dof, 1.0 - _CONSISTENCY_QUANTILE))

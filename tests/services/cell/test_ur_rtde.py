@@ -16,7 +16,8 @@ import pytest
 
 from services.cell.cells import RecoveringRobot
 from services.cell.protocol import Robot
-from services.cell.ur_rtde import SAFETY_MODES, RobotError, URRTDERobot, move_time_s
+from services.cell.ur_controller import SAFETY_MODES, move_time_s
+from services.cell.ur_rtde import RobotError, URRTDERobot
 from services.robot.workspace import HOME_BRANCH_SEED_RAD
 
 HOST = "192.168.1.10"
