@@ -1,6 +1,7 @@
 """``handeye vision ...`` and the camera flags of ``handeye drive``: the camera side of a real cell.
 
     handeye vision intrinsics --images calib/ --board squares=7x5,square=0.04,marker=0.03 --out cam.yaml
+    handeye vision intrinsics --images calib/ --board kind=chessboard,corners=9x6,square=0.025 --out cam.yaml
     handeye vision tip-offset --camera opencv:0 --robot ur-rtde:10.0.0.2 --markers markers.yaml \\
         --intrinsics cam.yaml --out tip.yaml
     handeye vision check --camera opencv:0 --markers markers.yaml --intrinsics cam.yaml --out check.png
@@ -116,10 +117,17 @@ def add_vision_command(command: Command) -> None:
             name, help=help, description=help, formatter_class=v.formatter_class, allow_abbrev=False
         )
 
-    i = subcommand("intrinsics", "intrinsics from images of a ChArUco board: writes the YAML, prints the RMS")
+    i = subcommand(
+        "intrinsics",
+        "intrinsics from images of a ChArUco board or a chessboard: writes the YAML, prints each view's RMS",
+    )
     i.add_argument("--images", type=Path, required=True, help="a folder of board images (png, jpg, ...)")
     i.add_argument(
-        "--board", required=True, help="the board: squares=7x5,square=0.04,marker=0.03[,dict=DICT_5X5_100]"
+        "--board",
+        required=True,
+        help="the board: squares=7x5,square=0.04,marker=0.03[,dict=DICT_5X5_100][,legacy=true] (legacy: "
+        "the layout before OpenCV 4.6, calib.io's; tried by itself when no corners are found), or "
+        "kind=chessboard,corners=9x6,square=0.025 (inner corners)",
     )
     i.add_argument("--out", type=Path, required=True, help="the intrinsics file to write")
     i.add_argument(
@@ -127,6 +135,12 @@ def add_vision_command(command: Command) -> None:
         choices=["opencv", "ros"],
         default="opencv",
         help="OpenCV FileStorage (XML for an --out ending in .xml) or ROS camera_info",
+    )
+    i.add_argument(
+        "--keep-all-views",
+        action="store_true",
+        help="fit every view the board is seen in; by default a view whose reprojection RMS is above "
+        "max(3 x the median view's, 1 px) is left out and the rest fitted again",
     )
     i.set_defaults(func=cmd_intrinsics)
 
@@ -168,19 +182,29 @@ def _user_errors(command: Callable[[argparse.Namespace], int]) -> Callable[[argp
 
 @_user_errors
 def cmd_intrinsics(args: argparse.Namespace) -> int:
-    from services.vision.charuco import CharucoBoardSpec, calibrate_intrinsics
+    from services.vision.board_fit import OUTLIER_RULE
+    from services.vision.charuco import CharucoBoardSpec, calibrate_intrinsics, parse_board
 
-    board = CharucoBoardSpec.parse(args.board)
+    board = parse_board(args.board)
     out_file("--out", args.out)
     if not args.images.is_dir():
         raise ValueError(f"--images {args.images}: not a folder")
     images = sorted(p for p in args.images.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
     if not images:
         raise ValueError(f"--images {args.images}: no {', '.join(_IMAGE_SUFFIXES)} files")
-    fit = calibrate_intrinsics(images, board)
+    fit = calibrate_intrinsics(images, board, keep_all_views=args.keep_all_views)
     fit.intrinsics.save(args.out, args.format)
+    left_out = {rejected.index: rejected.reason for rejected in fit.views_rejected}
     for rejected in fit.views_rejected:
         print(f"left out {rejected.name}: {rejected.reason}", file=sys.stderr)
+    legacy = bool(fit.legacy_views)  # only a ChArUco board has layouts
+    if legacy and isinstance(board, CharucoBoardSpec) and not board.legacy:
+        print(
+            f"{len(fit.legacy_views)} of {len(fit.views_used)} views read in the legacy ChArUco layout "
+            "(OpenCV before 4.6, calib.io): the board is a legacy one (legacy=true in --board says so)",
+            file=sys.stderr,
+        )
+    seen_rms_px = dict(zip(fit.views_seen, fit.views_seen_rms_px, strict=True))
     K = fit.intrinsics.camera_matrix
     print(
         json.dumps(
@@ -194,6 +218,16 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
                 "cx": K[0, 2],
                 "cy": K[1, 2],
                 "distortion": fit.intrinsics.distortion.tolist(),
+                "board": "charuco" if isinstance(board, CharucoBoardSpec) else "chessboard",
+                "legacy_layout": legacy,
+                "views": [
+                    {"image": str(path), "rms_px": seen_rms_px.get(i), "left_out": left_out.get(i)}
+                    for i, path in enumerate(images)
+                ],
+                "worst_views": [{"image": str(images[i]), "rms_px": rms} for i, rms in fit.worst_views()],
+                "views_dropped": [str(images[i]) for i in fit.views_dropped],
+                "rms_limit_px": fit.rms_limit_px,
+                "outlier_rule": "off (--keep-all-views)" if args.keep_all_views else OUTLIER_RULE,
             }
         )
     )

@@ -1,53 +1,78 @@
-"""Camera intrinsics from images of a ChArUco board.
+"""Camera intrinsics from images of a calibration board: a ChArUco board (OpenCV's layout or the
+legacy one) or a plain chessboard (``services/vision/chessboard.py``).
 
 A ChArUco board is a chessboard with an ArUco marker in each white square: the markers name the
 chessboard corners, so a view that sees only part of the board still gives corners with known board
 coordinates. The board frame is OpenCV's: origin at the board's outer top-left corner, x along the
 ``squares_x`` squares, y along the ``squares_y`` squares, z into the board, metres.
 
-Boards follow OpenCV >= 4.6's pattern. A board with an even number of rows printed by an older
-OpenCV or by a third-party generator (calib.io) shows its markers but yields no corners.
+Two layouts: OpenCV >= 4.6's, whose top-left square is always black, and the legacy one of older
+OpenCV and of third-party generators (calib.io), whose top-left square is white when the board has
+an even number of rows (with an odd number the two are one board). A board read in the wrong
+layout shows its markers but yields no corners: such a view is read in the other layout too, and
+the fit says which views were legacy.
 """
 
 from __future__ import annotations
 
-import os
-import re
+import dataclasses
 from collections.abc import Iterable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
 
-from services.vision.intrinsics import Intrinsics
-from services.vision.markers import dictionary
+from services.vision.board_fit import (
+    MIN_VIEWS,
+    BoardCorners,
+    CornerFinder,
+    DistortionModel,
+    ImageInput,
+    IntrinsicsFit,
+    RejectedView,
+    fit_views,
+)
+from services.vision.board_spec import grid, lengths_m, spec_error, spec_fields, spec_kind, switch
+from services.vision.chessboard import CHESSBOARD_FORMAT, ChessboardSpec
+from services.vision.markers import DICTIONARIES, dictionary
 
-DistortionModel = Literal["plumb_bob", "rational_polynomial"]
-ImageInput = np.ndarray | str | os.PathLike[str]
+__all__ = [
+    "MIN_VIEWS",
+    "SPEC_FORMAT",
+    "CharucoBoardSpec",
+    "DistortionModel",
+    "ImageInput",
+    "IntrinsicsFit",
+    "RejectedView",
+    "calibrate_intrinsics",
+    "parse_board",
+]
 
 SPEC_FORMAT = (
-    "squares=<X>x<Y>,square=<metres>,marker=<metres>[,dict=<DICT_...>], "
-    "e.g. squares=7x5,square=0.04,marker=0.03,dict=DICT_5X5_100"
+    "squares=<X>x<Y>,square=<metres>,marker=<metres>[,dict=<DICT_...>][,legacy=true], "
+    "e.g. squares=7x5,square=0.04,marker=0.03,dict=DICT_5X5_100 "
+    f"(a chessboard: {CHESSBOARD_FORMAT})"
 )
-MIN_VIEWS = 4
-# calibrateCamera's flags and how many of the coefficients it returns (up to 14) the model has
-_DISTORTION = {"plumb_bob": (0, 5), "rational_polynomial": (cv2.CALIB_RATIONAL_MODEL, 8)}
+_KEYS = ("kind", "squares", "square", "marker", "dict", "legacy")
 # Below this a planar homography (calibrateCamera's start for each view) has no unique solution.
 _MIN_CORNERS_PER_VIEW = 4
+# Fewer markers of another dictionary than this, in a view that shows none of the board's, are
+# taken for a chance match in the scene, not for the board.
+_MIN_OTHER_MARKERS = 2
 
 
 @dataclass(frozen=True)
 class CharucoBoardSpec:
     """A ChArUco board: ``squares_x`` x ``squares_y`` squares of ``square_m`` metres, markers of
-    ``marker_m`` metres from OpenCV's predefined ``dictionary`` (a ``cv2.aruco.DICT_*`` name)."""
+    ``marker_m`` metres from OpenCV's predefined ``dictionary`` (a ``cv2.aruco.DICT_*`` name), in
+    OpenCV's layout or, ``legacy``, the one before OpenCV 4.6."""
 
     squares_x: int
     squares_y: int
     square_m: float
     marker_m: float
     dictionary: str = "DICT_5X5_100"
+    legacy: bool = False
 
     def __post_init__(self) -> None:
         for name in ("squares_x", "squares_y"):
@@ -64,6 +89,8 @@ class CharucoBoardSpec:
             )
         object.__setattr__(self, "square_m", float(self.square_m))
         object.__setattr__(self, "marker_m", float(self.marker_m))
+        if not isinstance(self.legacy, bool):
+            raise ValueError(f"legacy must be True or False, got {self.legacy!r}")
         dictionary(self.dictionary)  # an unknown name raises, listing the known ones
         markers_needed = self.squares_x * self.squares_y // 2
         markers_held = self._dictionary().bytesList.shape[0]
@@ -76,50 +103,29 @@ class CharucoBoardSpec:
     @classmethod
     def parse(cls, text: str) -> CharucoBoardSpec:
         """The board a command line names as ``squares=7x5,square=0.04,marker=0.03,dict=DICT_5X5_100``
-        (``dict`` optional). Raises ValueError saying what is wrong and what the format is."""
-        fields: dict[str, str] = {}
-        for item in text.split(","):
-            key, sep, value = (part.strip() for part in item.partition("="))
-            if not sep or not key or not value:
-                raise ValueError(
-                    f"board {text!r}: {item.strip()!r} is not key=value; the format is {SPEC_FORMAT}"
-                )
-            if key not in ("squares", "square", "marker", "dict"):
-                raise ValueError(f"board {text!r}: unknown key {key!r}; the format is {SPEC_FORMAT}")
-            if key in fields:
-                raise ValueError(f"board {text!r}: {key} given twice; the format is {SPEC_FORMAT}")
-            fields[key] = value
-        missing = [key for key in ("squares", "square", "marker") if key not in fields]
-        if missing:
-            raise ValueError(f"board {text!r}: missing {', '.join(missing)}; the format is {SPEC_FORMAT}")
-        squares = re.fullmatch(r"(\d+)[xX](\d+)", fields["squares"])
-        if squares is None:
-            raise ValueError(
-                f"board {text!r}: squares must be <X>x<Y> whole numbers, got {fields['squares']!r}; "
-                f"the format is {SPEC_FORMAT}"
-            )
+        (``dict`` optional; ``legacy=true`` for the pre-4.6 layout; ``kind=charuco`` allowed). Raises
+        ValueError saying what is wrong and what the format is."""
+        fields = spec_fields(text, _KEYS, ("squares", "square", "marker"), SPEC_FORMAT)
+        if fields.get("kind", "charuco") != "charuco":
+            raise spec_error(text, f"kind must be charuco or chessboard, got {fields['kind']!r}", SPEC_FORMAT)
+        squares_x, squares_y = grid(text, "squares", fields["squares"], SPEC_FORMAT)
+        square_m, marker_m = lengths_m(text, fields, ("square", "marker"), SPEC_FORMAT)
+        legacy = "legacy" in fields and switch(text, "legacy", fields["legacy"], SPEC_FORMAT)
         try:
-            square_m, marker_m = float(fields["square"]), float(fields["marker"])
+            return cls(squares_x, squares_y, square_m, marker_m, fields.get("dict", cls.dictionary), legacy)
         except ValueError as exc:
-            raise ValueError(
-                f"board {text!r}: square and marker must be lengths in metres ({exc}); "
-                f"the format is {SPEC_FORMAT}"
-            ) from exc
-        try:
-            return cls(
-                int(squares[1]), int(squares[2]), square_m, marker_m, fields.get("dict", cls.dictionary)
-            )
-        except ValueError as exc:
-            raise ValueError(f"board {text!r}: {exc}; the format is {SPEC_FORMAT}") from exc
+            raise spec_error(text, str(exc), SPEC_FORMAT) from exc
 
     def _dictionary(self) -> cv2.aruco.Dictionary:
         return dictionary(self.dictionary)
 
     def board(self) -> cv2.aruco.CharucoBoard:
         """The OpenCV board, lengths in metres, as the detector and ``matchImagePoints`` take it."""
-        return cv2.aruco.CharucoBoard(
+        board = cv2.aruco.CharucoBoard(
             (self.squares_x, self.squares_y), self.square_m, self.marker_m, self._dictionary()
         )
+        board.setLegacyPattern(self.legacy)
+        return board
 
     def image(self, px_per_square: int, margin_px: int) -> np.ndarray:
         """The board to print or render: uint8 grey, ``squares_x * px_per_square + 2 * margin_px``
@@ -142,122 +148,35 @@ class CharucoBoardSpec:
         )
         return self.board().generateImage(size, marginSize=margin_px)
 
+    def corner_finder(self, min_corners: int = 6) -> CornerFinder:
+        """The function that finds this board's ChArUco corners in a grey image (sub-pixel: the
+        detector refines each with cornerSubPix), or says why the view is of no use. A view whose
+        markers are seen but whose corners are not is read in the other layout too."""
+        layouts = [self]
+        if self.squares_y % 2 == 0:  # with an odd number of rows both layouts are one board
+            layouts.append(dataclasses.replace(self, legacy=not self.legacy))
+        boards = [spec.board() for spec in layouts]
+        detectors = [cv2.aruco.CharucoDetector(board) for board in boards]
 
-@dataclass(frozen=True)
-class RejectedView:
-    """An image the fit left out: its index in the input, its name (the path, or ``image <index>``)
-    and why."""
-
-    index: int
-    name: str
-    reason: str
-
-
-@dataclass(frozen=True)
-class IntrinsicsFit:
-    """The result of :func:`calibrate_intrinsics`.
-
-    ``rms_px`` is OpenCV's reprojection RMS over every corner used; ``per_view_rms_px[i]`` and
-    ``corners_used[i]`` are the RMS and the number of ChArUco corners of the input image
-    ``views_used[i]``.
-    """
-
-    intrinsics: Intrinsics
-    rms_px: float
-    per_view_rms_px: tuple[float, ...]
-    views_used: tuple[int, ...]
-    views_rejected: tuple[RejectedView, ...]
-    corners_used: tuple[int, ...]
-
-
-class _Corners(NamedTuple):
-    board_m: np.ndarray  # (N, 3) float32, the corners in the board frame
-    image_px: np.ndarray  # (N, 2) float32, where the image shows them
-
-
-def calibrate_intrinsics(
-    images: Iterable[ImageInput],
-    board: CharucoBoardSpec,
-    min_corners: int = 6,
-    distortion_model: DistortionModel = "plumb_bob",
-) -> IntrinsicsFit:
-    """Intrinsics of the camera that took ``images`` (uint8 BGR or grey arrays, or image file paths,
-    all one size) of ``board``, by ``cv2.calibrateCamera``.
-
-    Views with no board, fewer than ``min_corners`` ChArUco corners, or corners all on one line are
-    left out and listed in ``views_rejected``. ``distortion_model`` is ROS's name: ``plumb_bob`` fits
-    OpenCV's five coefficients (k1, k2, p1, p2, k3), ``rational_polynomial`` eight. Raises ValueError
-    when fewer than four views remain, when the images differ in size, or when one cannot be read.
-    """
-    if isinstance(images, str | os.PathLike | np.ndarray):
-        raise ValueError("images must be a sequence of images or paths, got a single one")
-    if min_corners < _MIN_CORNERS_PER_VIEW:
-        raise ValueError(f"min_corners must be at least {_MIN_CORNERS_PER_VIEW}, got {min_corners}")
-    if distortion_model not in _DISTORTION:
-        raise ValueError(
-            f"distortion_model must be one of {', '.join(_DISTORTION)}, got {distortion_model!r}"
-        )
-    cv_board = board.board()
-    detector = cv2.aruco.CharucoDetector(cv_board)
-    size: tuple[int, int] | None = None
-    used: list[tuple[int, _Corners]] = []
-    rejected: list[RejectedView] = []
-    for index, source in enumerate(images):
-        name = _name(index, source)
-        grey = _grey(source, name)
-        image_size = (grey.shape[1], grey.shape[0])
-        if size is None:
-            size = image_size
-        elif image_size != size:
-            raise ValueError(
-                f"images differ in size: the first is {size[0]}x{size[1]}, {name} is "
-                f"{image_size[0]}x{image_size[1]}; calibrate one camera mode at a time"
+        def find(grey: np.ndarray) -> BoardCorners | str:
+            for board, detector in zip(boards, detectors, strict=True):
+                corners_px, ids, _, marker_ids = detector.detectBoard(grey)
+                if marker_ids is None or len(marker_ids) == 0:
+                    return "no board seen" + _other_dictionary(grey, self.dictionary)
+                if corners_px is not None and len(corners_px) > 0:
+                    return _corners(board, corners_px, ids, min_corners)
+            either = " in either layout (OpenCV's or the legacy one)" if len(boards) > 1 else ""
+            return (
+                f"{len(marker_ids)} markers seen but no ChArUco corners{either}: another board? "
+                "(squares=, square= and marker= as printed)"
             )
-        corners = _detect(detector, cv_board, grey, min_corners)
-        if isinstance(corners, str):
-            rejected.append(RejectedView(index, name, corners))
-        else:
-            used.append((index, corners))
-    if size is None or len(used) < MIN_VIEWS:
-        reasons = "".join(f"; {view.name}: {view.reason}" for view in rejected)
-        raise ValueError(
-            f"calibration needs at least {MIN_VIEWS} views of the board, {len(used)} of "
-            f"{len(used) + len(rejected)} usable{reasons}"
-        )
-    return _fit(used, rejected, size, distortion_model)
+
+        return find
 
 
-def _name(index: int, source: ImageInput) -> str:
-    return f"image {index}" if isinstance(source, np.ndarray) else os.fspath(source)
-
-
-def _grey(source: ImageInput, name: str) -> np.ndarray:
-    if not isinstance(source, np.ndarray):
-        if not Path(source).is_file():
-            raise ValueError(f"no image file {name}")
-        image = cv2.imread(os.fspath(source), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise ValueError(f"cannot read {name}: not an image file OpenCV decodes")
-        return np.asarray(image)
-    if source.dtype != np.uint8:
-        raise ValueError(f"{name} must be uint8, got {source.dtype}")
-    if source.ndim == 2:
-        return source
-    if source.ndim == 3 and source.shape[2] == 3:
-        return cv2.cvtColor(source, cv2.COLOR_BGR2GRAY)
-    raise ValueError(f"{name} must be grey (H, W) or BGR (H, W, 3), got shape {source.shape}")
-
-
-def _detect(
-    detector: cv2.aruco.CharucoDetector, board: cv2.aruco.CharucoBoard, grey: np.ndarray, min_corners: int
-) -> _Corners | str:
-    """The view's ChArUco corners (sub-pixel: the detector refines each with cornerSubPix), or why
-    the view is of no use."""
-    corners_px, ids, _, marker_ids = detector.detectBoard(grey)
-    if marker_ids is None or len(marker_ids) == 0:
-        return "no board seen"
-    if corners_px is None or len(corners_px) == 0:
-        return f"{len(marker_ids)} markers seen but no ChArUco corners (another board, or an old pattern?)"
+def _corners(
+    board: cv2.aruco.CharucoBoard, corners_px: np.ndarray, ids: np.ndarray, min_corners: int
+) -> BoardCorners | str:
     if len(corners_px) < min_corners:
         return f"too few corners: {len(corners_px)} < {min_corners}"
     if board.checkCharucoCornersCollinear(ids):
@@ -265,29 +184,59 @@ def _detect(
     # the stubs type detectedCorners for a marker board (one quad per marker); a ChArUco board takes
     # its corners as one array
     board_m, image_px = board.matchImagePoints(corners_px, ids)  # type: ignore[call-overload]
-    return _Corners(board_m.reshape(-1, 3).astype(np.float32), image_px.reshape(-1, 2).astype(np.float32))
+    return BoardCorners(
+        board_m.reshape(-1, 3).astype(np.float32),
+        image_px.reshape(-1, 2).astype(np.float32),
+        board.getLegacyPattern(),
+    )
 
 
-def _fit(
-    used: list[tuple[int, _Corners]],
-    rejected: list[RejectedView],
-    size: tuple[int, int],
-    distortion_model: DistortionModel,
+def _other_dictionary(grey: np.ndarray, own: str) -> str:
+    """For a view that shows none of the board's markers: the predefined dictionary it shows the
+    most markers of (of those, the smallest: a family's dictionaries nest, DICT_5X5_50's markers are
+    DICT_5X5_1000's first 50), said as the ``dict=`` to give; "" when it shows none of any."""
+    best: tuple[int, int, str] | None = None  # (markers seen, -the dictionary's size, its name)
+    for name in DICTIONARIES:
+        if name == own.upper():
+            continue
+        candidate = dictionary(name)
+        _, ids, _ = cv2.aruco.ArucoDetector(candidate).detectMarkers(grey)
+        seen = 0 if ids is None else len(ids)
+        key = (seen, -candidate.bytesList.shape[0], name)
+        if seen >= _MIN_OTHER_MARKERS and (best is None or key > best):
+            best = key
+    if best is None:
+        return ""
+    return f": {best[0]} markers of {best[2]} seen, none of {own}; is the board dict={best[2]}?"
+
+
+def parse_board(text: str) -> CharucoBoardSpec | ChessboardSpec:
+    """The board a command line names: a ChArUco board (``CharucoBoardSpec.parse``'s form, the
+    default kind) or ``kind=chessboard`` (``ChessboardSpec.parse``'s)."""
+    if spec_kind(text, "charuco") == "chessboard":
+        return ChessboardSpec.parse(text)
+    return CharucoBoardSpec.parse(text)
+
+
+def calibrate_intrinsics(
+    images: Iterable[ImageInput],
+    board: CharucoBoardSpec | ChessboardSpec,
+    min_corners: int = 6,
+    distortion_model: DistortionModel = "plumb_bob",
+    keep_all_views: bool = False,
 ) -> IntrinsicsFit:
-    flags, coefficients = _DISTORTION[distortion_model]
-    rms, K, D, _, _, _, _, per_view = cv2.calibrateCameraExtended(
-        [corners.board_m for _, corners in used],
-        [corners.image_px for _, corners in used],
-        size,
-        np.eye(3),
-        np.zeros(coefficients),
-        flags=flags,
-    )
-    return IntrinsicsFit(
-        intrinsics=Intrinsics(np.asarray(K), np.asarray(D).ravel()[:coefficients], size[0], size[1]),
-        rms_px=float(rms),
-        per_view_rms_px=tuple(float(e) for e in np.asarray(per_view).ravel()),
-        views_used=tuple(index for index, _ in used),
-        views_rejected=tuple(rejected),
-        corners_used=tuple(len(corners.image_px) for _, corners in used),
-    )
+    """Intrinsics of the camera that took ``images`` (uint8 BGR or grey arrays, or image file paths,
+    all one size) of ``board``, by ``cv2.calibrateCamera``.
+
+    Views with no board, fewer than ``min_corners`` ChArUco corners (a chessboard shows all its
+    corners or none), or corners all on one line are left out and listed in ``views_rejected``, and
+    so are the views the outlier rule leaves out (``services.vision.board_fit.OUTLIER_RULE``) unless
+    ``keep_all_views``. ``distortion_model`` is ROS's name: ``plumb_bob`` fits OpenCV's five
+    coefficients (k1, k2, p1, p2, k3), ``rational_polynomial`` eight. Raises ValueError when fewer
+    than four views remain, when the images differ in size, or when one cannot be read.
+    """
+    if isinstance(board, ChessboardSpec):
+        return fit_views(images, board.corner_finder(), distortion_model, keep_all_views)
+    if min_corners < _MIN_CORNERS_PER_VIEW:
+        raise ValueError(f"min_corners must be at least {_MIN_CORNERS_PER_VIEW}, got {min_corners}")
+    return fit_views(images, board.corner_finder(min_corners), distortion_model, keep_all_views)

@@ -1,10 +1,5 @@
-"""services.vision.charuco: intrinsics from ChArUco views of a camera whose lens is known exactly.
-
-The views are synthesised without a renderer: each camera pixel's ray (the known camera's
-``Intrinsics.normalised``, so the lens distortion is exact) is carried onto the board plane by the
-homography of a known pose, and the board image of ``CharucoBoardSpec.image`` is sampled there,
-2x2 per pixel and averaged so that edges are anti-aliased as a real sensor integrates them.
-"""
+"""services.vision.charuco: intrinsics from ChArUco views of a camera whose lens is known exactly,
+synthesised by ``tests/services/vision/synthetic_views.py``."""
 
 from __future__ import annotations
 
@@ -14,71 +9,34 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from services.vision.charuco import SPEC_FORMAT, CharucoBoardSpec, IntrinsicsFit, calibrate_intrinsics
 from services.vision.intrinsics import Intrinsics
+from tests.services.vision.synthetic_views import (
+    BACKGROUND,
+    HEIGHT,
+    TRUTH,
+    WIDTH,
+    board_px_from_m,
+    noisy,
+    truth_camera,
+)
 
 BOARD = CharucoBoardSpec(7, 5, 0.04, 0.03)
 PX_PER_SQUARE, MARGIN_PX = 120, 40
-WIDTH, HEIGHT = 640, 480
-TRUTH = Intrinsics.pinhole(600.0, 605.0, 322.0, 236.0, WIDTH, HEIGHT, [-0.25, 0.08, 0.001, -0.0005, 0.0])
-SUPERSAMPLE = 2
 N_VIEWS = 18
-BACKGROUND = 160  # grey: neither the board's white margin nor its black squares
+CENTRE_BOARD_M = np.array([BOARD.squares_x * BOARD.square_m / 2, BOARD.squares_y * BOARD.square_m / 2, 0])
 
 
 @pytest.fixture(scope="module")
-def rays_cam() -> np.ndarray:
-    """(H*S, W*S, 3): the ray (x, y, 1) of every sub-pixel sample of the true camera."""
-    offsets = (np.arange(SUPERSAMPLE) + 0.5) / SUPERSAMPLE - 0.5
-    u = (np.arange(WIDTH)[:, None] + offsets).ravel()
-    v = (np.arange(HEIGHT)[:, None] + offsets).ravel()
-    uu, vv = np.meshgrid(u, v)
-    xy = TRUTH.normalised(np.column_stack([uu.ravel(), vv.ravel()]))
-    return np.column_stack([xy, np.ones(len(xy))]).reshape(len(v), len(u), 3)
-
-
-def render(rays_cam: np.ndarray, R_cam_board: np.ndarray, t_cam_board_m: np.ndarray) -> np.ndarray:
-    """The true camera's grey image of BOARD at the pose (R_cam_board, t_cam_board_m)."""
-    # a board point (x, y, 0) is at [r1 r2 t] (x, y, 1) in the camera: its inverse takes rays to the board
-    board_from_ray = np.linalg.inv(np.column_stack([R_cam_board[:, 0], R_cam_board[:, 1], t_cam_board_m]))
-    scale = PX_PER_SQUARE / BOARD.square_m
-    board_px_from_m = np.array([[scale, 0, MARGIN_PX - 0.5], [0, scale, MARGIN_PX - 0.5], [0, 0, 1]])
-    q = rays_cam @ (board_px_from_m @ board_from_ray).T
-    # q's last row is board_from_ray's: rays meeting the plane behind the camera (w < 0) see nothing
-    in_front = q[..., 2] > 0
-    map_x = np.where(in_front, q[..., 0] / q[..., 2], -1).astype(np.float32)
-    map_y = np.where(in_front, q[..., 1] / q[..., 2], -1).astype(np.float32)
+def views() -> list[np.ndarray]:
+    camera, rng = truth_camera(), np.random.default_rng(7)
     board_image = BOARD.image(PX_PER_SQUARE, MARGIN_PX)
-    fine = cv2.remap(board_image, map_x, map_y, cv2.INTER_LINEAR, borderValue=BACKGROUND)
-    return cv2.resize(fine, (WIDTH, HEIGHT), interpolation=cv2.INTER_AREA)
-
-
-def view_poses(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Board poses tilted up to 35 degrees, 0.45-0.7 m away, centred anywhere in the middle 60 %."""
-    rng = np.random.default_rng(seed)
-    centre_board_m = np.array([BOARD.squares_x * BOARD.square_m / 2, BOARD.squares_y * BOARD.square_m / 2, 0])
-    poses = []
-    for _ in range(n):
-        tilt_deg = [rng.uniform(-35, 35), rng.uniform(-35, 35), rng.uniform(-20, 20)]
-        R_cam_board = Rotation.from_euler("xyz", tilt_deg, degrees=True).as_matrix()
-        centre_px = rng.uniform(0.2, 0.8, 2) * [WIDTH, HEIGHT]
-        ray = np.append(TRUTH.normalised(centre_px)[0], 1.0)
-        centre_cam_m = rng.uniform(0.45, 0.7) * ray / np.linalg.norm(ray)
-        poses.append((R_cam_board, centre_cam_m - R_cam_board @ centre_board_m))
-    return poses
-
-
-@pytest.fixture(scope="module")
-def views(rays_cam: np.ndarray) -> list[np.ndarray]:
-    rng = np.random.default_rng(7)
-    images = []
-    for R_cam_board, t_cam_board_m in view_poses(N_VIEWS, seed=1):
-        image = render(rays_cam, R_cam_board, t_cam_board_m)
-        noisy = image + rng.normal(0.0, 2.0, image.shape)  # sensor noise, grey levels
-        images.append(np.clip(noisy, 0, 255).astype(np.uint8))
-    return images
+    to_px = board_px_from_m(PX_PER_SQUARE, BOARD.square_m, MARGIN_PX - 0.5)
+    return [
+        noisy(camera.render(board_image, to_px, R, t), rng)
+        for R, t in camera.view_poses(CENTRE_BOARD_M, N_VIEWS, seed=1)
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +63,7 @@ def test_the_fit_predicts_views_it_was_not_fitted_to(fit: IntrinsicsFit) -> None
     K = fit.intrinsics
     corners_board_m = np.asarray(BOARD.board().getChessboardCorners(), float)
     worst_px = []
-    for R_cam_board, t_cam_board_m in view_poses(20, seed=2):
+    for R_cam_board, t_cam_board_m in truth_camera().view_poses(CENTRE_BOARD_M, 20, seed=2):
         seen_px = TRUTH.project(corners_board_m @ R_cam_board.T + t_cam_board_m)
         inside = np.all((seen_px >= 0) & (seen_px < [WIDTH, HEIGHT]), axis=1)
         _, rvec, tvec = cv2.solvePnP(corners_board_m[inside], seen_px[inside], K.camera_matrix, K.distortion)
