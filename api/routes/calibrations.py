@@ -328,6 +328,7 @@ def _plan(body: CalibrationPlanIn, session: Session, settings: Settings) -> Cali
             np.asarray(body.tool_offset_m, float),
             SigmaGoal(body.goal.rotation_sigma_deg, body.goal.translation_sigma_mm),
             arm,
+            np.array(body.unseen_joints_rad, float).reshape(-1, 6),
         )
     except PlanError as exc:
         field = "box_base_m" if body.box_base_m is not None else "model_id"

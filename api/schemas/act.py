@@ -75,6 +75,17 @@ class ActIn(BaseModel):
         description="the arm's own calibrated kinematics (handeye kinematics FILE); default: the model's",
     )
 
+    calibration_id: str | None = Field(
+        None,
+        max_length=64,
+        description="a stored calibration of this camera (POST /calibrations): the tip is then also "
+        "where the arm's joints put it, mapped into the camera frame through the calibration, and "
+        "the step judges the tip by both, each weighed by its covariance (what reaching through a "
+        "calibration should verify with: the camera's depth noise alone may not certify done). A "
+        "sighting that disagrees with the calibration beyond both noises is judged by the camera "
+        "alone, and noise_warning says so",
+    )
+
     _covariances = field_validator("target_cov_cam_mm2", "tip_cov_cam_mm2")(valid_covariance)
 
 
@@ -83,7 +94,8 @@ class ActOut(BaseModel):
     and post the next measurement with this answer's ``action`` as ``prev_action``."""
 
     # A real answer (the README walkthrough's 2-D model at its home pose; the noise fields added
-    # since, computed for it: it was trained with a noiseless camera).
+    # since, computed for it: it was trained with a noiseless camera; the tip_* fields as a step
+    # sent with calibration_id shows them).
     model_config = ConfigDict(
         json_schema_extra={
             "examples": [
@@ -110,6 +122,8 @@ class ActOut(BaseModel):
                     "tool_offset_m": [0.0, 0.0, 0.15],
                     "robot": "ur10",
                     "kinematics": "nominal DH",
+                    "tip_judged_by": "camera and calibration",
+                    "tip_calibration_d2": 1.93,
                 }
             ]
         }
@@ -125,6 +139,16 @@ class ActOut(BaseModel):
     tip_base_m: Vec3 = Field(description="the tip now, from the joints and the tool offset (base frame, m)")
     robot: str = Field(description="the arm whose kinematics gave tip_base_m and the joint goals")
     kinematics: str = Field(description="'nominal DH', or the source of the calibrated kinematics used")
+    tip_judged_by: str = Field(
+        "camera",
+        description="'camera', or 'camera and calibration' when calibration_id was sent and the "
+        "sighting agreed with it (the tip the seen error and done were judged with)",
+    )
+    tip_calibration_d2: float | None = Field(
+        None,
+        description="with calibration_id: the sighted tip's squared Mahalanobis distance from where "
+        "the calibration puts it (chi-square, 3 degrees of freedom); null without one",
+    )
     action: list[float] = Field(description="the policy's action, in [-1, 1]: the next prev_action")
     seen_distance_m: float = Field(description="|target_cam_m - tip_cam_m|: the distance the camera sees")
     tolerance_m: float = Field(description="the model's tolerance")

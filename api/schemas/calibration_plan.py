@@ -22,6 +22,9 @@ DEFAULT_GOAL_DEG = 0.05
 DEFAULT_GOAL_MM = 0.5
 
 
+Joints6 = tuple[StrictFloat, StrictFloat, StrictFloat, StrictFloat, StrictFloat, StrictFloat]
+
+
 class SigmaGoalIn(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -77,6 +80,12 @@ class CalibrationPlanIn(BaseModel):
         "one's; with covariances on the samples the next sample is taken to be as noisy as their mean",
     )
     goal: SigmaGoalIn = Field(default_factory=SigmaGoalIn)
+    unseen_joints_rad: list[Joints6] = Field(
+        default_factory=list,
+        max_length=1000,
+        description="poses the plan sent where the camera could not see the tool (the target or the "
+        "arm in the way): the plan leaves them out",
+    )
     robot: Robot | None = Field(None, description=ROBOT_FIELD_DESCRIPTION)
     kinematics: ArmKinematics | None = Field(None, description=KINEMATICS_FIELD_DESCRIPTION)
 

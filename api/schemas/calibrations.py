@@ -14,13 +14,9 @@ from pydantic.json_schema import JsonValue
 
 from api.schemas.common import SeenCoordinate, ToolOffsetM, Vec3, Vec4, tool_offset_field
 from api.schemas.covariance import COVARIANCE_DESCRIPTION, Cov3, valid_covariance
-from services.calibration.fit import (
-    BOOTSTRAP_RESAMPLES,
-    MIN_BOOTSTRAP_INLIERS,
-    PoseSigma,
-    covariance_pose_sigma,
-)
-from services.robot import kinematics
+from services.calibration.fit import BOOTSTRAP_RESAMPLES, MIN_BOOTSTRAP_INLIERS, PoseSigma
+from services.calibration.samples import model_sigma, tips_base_m
+from services.robot import arms, kinematics
 from services.spec import ArmKinematics, Robot
 
 # T_base_cam fitted from samples a client collected on its own robot (POST /calibrations).
@@ -348,10 +344,14 @@ def _covariance_sigma(row) -> PoseSigma | None:
     inliers = [s for s, kept in zip(row.samples, row.inlier_mask, strict=True) if kept]
     if not inliers or inliers[0].get("tip_cov_cam_mm2") is None:  # all samples have one or none
         return None
-    return covariance_pose_sigma(
-        np.array([s["tip_cam_m"] for s in inliers], float),
-        np.array([s["tip_cov_cam_mm2"] for s in inliers], float) * 1e-6,
+    own = None if row.kinematics is None else ArmKinematics.model_validate(row.kinematics)
+    arm = own.arm(row.robot) if own is not None else arms.arm(row.robot)
+    joints_rad = np.array([s["joints_rad"] for s in inliers], float)
+    return model_sigma(
         np.asarray(row.T_base_cam, float),
+        np.array([s["tip_cam_m"] for s in inliers], float),
+        tips_base_m(joints_rad, np.asarray(row.tool_offset_m, float), arm),
+        np.array([s["tip_cov_cam_mm2"] for s in inliers], float) * 1e-6,
     )
 
 

@@ -46,6 +46,13 @@ _MIN_THRESHOLD_M = 1e-6
 # probability 1 - 1e-6 even when 30 % of the pairs are outliers ((1 - 0.7^3)^200).
 _HYPOTHESES = 200
 _MAX_REFITS = 20
+# A hypothesis triple thinner than this (its triangle's width over its length, base frame), or
+# narrower than _MIN_TRIANGLE_WIDTH_M, is skipped: two of its tips nearly coincide (a pose sampled
+# twice, an episode's last steps), so the rotation about its long side is the noise's, and a wrong
+# one still fits every sample at those two tips, which can be half of them: the median of a wrong
+# fit is then as small as a right one's (a plan's 8 samples, 4 at one pose: 22 mm residuals).
+_MIN_TRIANGLE_WIDTH = 0.05
+_MIN_TRIANGLE_WIDTH_M = 0.005
 
 
 class DegeneratePoints(ValueError):
@@ -125,6 +132,9 @@ def fit_rigid(p_cam_m: np.ndarray, p_base_m: np.ndarray, seed: int = 0) -> Rigid
     for _ in range(_HYPOTHESES if n > 3 else 0):
         checkpoint()
         idx = rng.choice(n, 3, replace=False)
+        width, length = np.linalg.svd(p_base_m[idx] - p_base_m[idx].mean(axis=0), compute_uv=False)[1::-1]
+        if width < max(_MIN_TRIANGLE_WIDTH * length, _MIN_TRIANGLE_WIDTH_M):
+            continue
         try:
             T = kabsch(p_cam_m[idx], p_base_m[idx])
         except DegeneratePoints:
@@ -414,7 +424,27 @@ def bootstrap_pose_sigma(
     )
 
 
-def covariance_pose_sigma(p_cam_m: np.ndarray, cov_cam_m2: np.ndarray, T_base_cam: np.ndarray) -> PoseSigma:
+# The residuals say whether the covariances were too wide: the squared Mahalanobis residuals summed
+# over 3N - 6 degrees of freedom. Sigmas are narrowed by that ratio's one-sided upper bound at this
+# confidence, never below it, and never widened (the bootstrap sigmas follow the scatter both ways).
+_SCALE_CONFIDENCE = 0.95
+
+
+def residual_scale2(mahalanobis: np.ndarray) -> float:
+    """The factor (<= 1) on the inlier pairs' covariances that their residuals (``mahalanobis``,
+    sqrt(r^T W r) each) allow at _SCALE_CONFIDENCE: a camera whose sightings claim more noise than
+    they scatter by (a vision's floor that does not show from pose to pose) gets the sigmas its
+    samples show, a cell of few samples that happen to fit well is not believed past them."""
+    d = np.asarray(mahalanobis, float)
+    dof = 3 * len(d) - 6
+    if dof <= 0:
+        return 1.0
+    return min(1.0, float(np.sum(d**2)) / float(chi2.ppf(1.0 - _SCALE_CONFIDENCE, dof)))
+
+
+def covariance_pose_sigma(
+    p_cam_m: np.ndarray, cov_cam_m2: np.ndarray, T_base_cam: np.ndarray, scale2: float = 1.0
+) -> PoseSigma:
     """The weighted fit's own uncertainty, from its covariances rather than their scatter.
 
     The Gauss-Newton normal matrix H = sum J_i^T W_i J_i at ``T_base_cam`` (the fit's inlier pairs,
@@ -422,11 +452,12 @@ def covariance_pose_sigma(p_cam_m: np.ndarray, cov_cam_m2: np.ndarray, T_base_ca
     increment w (R_est = exp([w]) R_true) and camera position, to first order. The sigmas follow
     :func:`bootstrap_pose_sigma`'s definitions: the RMS of the total rotation angle |w| is
     sqrt(trace of H^-1's rotation block), the RMS camera-position distance sqrt(trace of its
-    translation block). They are as right as the client's covariances (and ARM_SIGMA_MM) are: unlike
-    the bootstrap, they do not look at the residuals. ``resamples`` is 0.
+    translation block). They are as right as the client's covariances (and ARM_SIGMA_MM) are, times
+    ``scale2`` (:func:`residual_scale2`: what the residuals say of them). ``resamples`` is 0.
     """
     H_cam = camera_normal_matrices(np.asarray(p_cam_m, float), camera_frame_weights(cov_cam_m2)).sum(axis=0)
-    rotation_deg, translation_mm = pose_sigmas(np.linalg.inv(H_cam))  # traces: the same in either frame
+    C = np.linalg.inv(H_cam) * scale2
+    rotation_deg, translation_mm = pose_sigmas(C)  # traces: the same in either frame
     return PoseSigma(rotation_sigma_deg=rotation_deg, translation_sigma_mm=translation_mm, resamples=0)
 
 

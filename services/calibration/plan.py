@@ -9,12 +9,21 @@ first order, on the camera's pose only through the fit itself. So once a first f
 next pose is the candidate whose sample would leave the smallest uncertainty, measured against
 the goal: the one minimising ``max(rotation sigma / goal, translation sigma / goal)`` after it
 (the sigmas as :func:`covariance_pose_sigma` defines them: RMS rotation angle, RMS camera-position
-distance). That aims every move at whichever of the two is further from its goal.
+distance). That aims every move at whichever of the two is further from its goal. The
+covariances are taken as the residuals allow (:func:`services.calibration.fit.residual_scale2`:
+a vision whose covariances claim more than its sightings scatter by is believed as far as its
+residuals show, at 95 % confidence), the sigmas the calibration will report.
 
 Before the first fit (fewer than :data:`SPREAD_SAMPLES` samples) the camera is unknown, so the
 first poses are spread instead: each the candidate farthest from every tip so far, the first the
 box corner farthest from its centre. They stay in the box the camera sees: a model's trained box,
 which its camera placements were trained to see, or a box the client allows (and vouches for).
+
+A camera whose samples carry their own covariances (markers) is sampled once a pose: a second
+sighting from the same pose sees the same pixels of the same print through the same lens, so its
+error is largely the first's (the floor its covariance holds does not average), and counting it
+as new would shrink the sigmas the plan aims at without making the fit any better. The point
+camera's noise is fresh at every sighting, so its plan may come back to a pose.
 
 The candidates are a grid over the box (``GRID_PER_AXIS`` points an axis, its corners included),
 the needle vertical, each with its joint solution from the arm's home pose, so that every answer
@@ -29,12 +38,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.calibration.fit import (
+    MIN_BOOTSTRAP_INLIERS,
     DegeneratePoints,
     WeightedRigidFit,
     fit_rigid_weighted,
     normal_matrix,
     pair_weights,
     pose_sigmas,
+    residual_scale2,
 )
 from services.calibration.samples import sample_covariances_m2, tips_base_m
 from services.robot import kinematics
@@ -47,6 +58,13 @@ GRID_PER_AXIS = 5
 # Samples placed by spread before the first fit: 4 non-coplanar tips fix the camera to well under
 # a degree at 0.5 mm of noise over a 30 cm box, enough to linearise the next choice about.
 SPREAD_SAMPLES = 4
+# The goal is met only with this many samples: fewer leave an outlier unseen (4 samples fit 6
+# parameters with 6 residuals to spare) and the residuals' word on the covariances
+# (residual_scale2) too loose to narrow them by much; the bootstrap sigmas need as many.
+MIN_GOAL_SAMPLES = MIN_BOOTSTRAP_INLIERS
+# A candidate whose tip is this close to a sample's is that sample's pose (grid points are 5 cm or
+# more apart; a settled arm is within 0.1 mm of its goal).
+SAME_POSE_M = 1e-3
 
 
 class PlanError(ValueError):
@@ -56,7 +74,7 @@ class PlanError(ValueError):
 @dataclass(frozen=True)
 class SigmaGoal:
     """The calibration is done when both sigmas (RMS rotation angle, RMS camera-position
-    distance) are within these."""
+    distance) are within these, from at least MIN_GOAL_SAMPLES samples."""
 
     rotation_deg: float
     translation_mm: float
@@ -129,13 +147,18 @@ def plan_next(
     pool: list[Candidate],
     goal: SigmaGoal,
     next_cov_cam_m2: np.ndarray | None,
+    once_a_pose: bool = False,
 ) -> PlanStep:
     """The next pose for samples so far (``tip_base_m``, ``tip_cam_m`` (N, 3), their covariances
     ``cov_cam_m2`` (N, 3, 3), camera frame), from ``pool``, for a new sample of covariance
-    ``next_cov_cam_m2`` (3, 3) (module docstring)."""
+    ``next_cov_cam_m2`` (3, 3) (module docstring). ``once_a_pose``: leave out the poses sampled
+    already (while any is left)."""
     tip_base_m = np.asarray(tip_base_m, float).reshape(-1, 3)
     tip_cam_m = np.asarray(tip_cam_m, float).reshape(-1, 3)
     cov_cam_m2 = np.asarray(cov_cam_m2, float).reshape(-1, 3, 3)
+    if once_a_pose and len(tip_base_m):
+        fresh = [c for c in pool if np.linalg.norm(tip_base_m - c.tip_base_m, axis=1).min() > SAME_POSE_M]
+        pool = fresh or pool
     tips = np.array([c.tip_base_m for c in pool])
     fit = _fit(tip_cam_m, tip_base_m, cov_cam_m2) if len(tip_base_m) >= SPREAD_SAMPLES else None
     if fit is None:
@@ -149,11 +172,13 @@ def plan_next(
     T = fit.T_base_cam
     R, t = T[:3, :3], T[:3, 3]
     keep = fit.inliers
-    H = normal_matrix(tip_cam_m[keep] @ R.T, pair_weights(R, cov_cam_m2[keep]))
+    # The covariances as the residuals allow (residual_scale2), the next sample's alike.
+    scale2 = residual_scale2(fit.mahalanobis[keep])
+    H = normal_matrix(tip_cam_m[keep] @ R.T, pair_weights(R, cov_cam_m2[keep] * scale2))
     rotation_deg, translation_mm = pose_sigmas(np.linalg.inv(H))
     # Each candidate's own term: its tip as the fitted camera would see it, with the new noise.
     q_m = tips - t
-    W = pair_weights(R, np.broadcast_to(next_cov_cam_m2, (len(pool), 3, 3)))
+    W = pair_weights(R, np.broadcast_to(next_cov_cam_m2 * scale2, (len(pool), 3, 3)))
     scores, after = [], []
     for i in range(len(pool)):
         checkpoint()
@@ -164,7 +189,9 @@ def plan_next(
     return PlanStep(
         next=pool[pick],
         phase="optimal",
-        goal_met=rotation_deg <= goal.rotation_deg and translation_mm <= goal.translation_mm,
+        goal_met=len(tip_base_m) >= MIN_GOAL_SAMPLES
+        and rotation_deg <= goal.rotation_deg
+        and translation_mm <= goal.translation_mm,
         samples=len(tip_base_m),
         T_base_cam=T,
         rotation_sigma_deg=rotation_deg,
@@ -193,11 +220,13 @@ def plan_from_samples(
     tool_offset_m: np.ndarray,
     goal: SigmaGoal,
     arm: Arm = UR10,
+    unseen_joints_rad: np.ndarray | None = None,
 ) -> tuple[PlanStep, int]:
     """:func:`plan_next` for a client's samples (``POST /calibrations/plan``): the tips in the base
     frame from the joints, each sample's covariance as sent or ``camera_noise_mm`` per axis, the
-    next sample's ``camera_noise_mm`` or the samples' mean covariance. Returns the step and how
-    many candidates it chose from. Raises PlanError."""
+    next sample's ``camera_noise_mm`` or the samples' mean covariance; samples with covariances
+    sampled once a pose; the poses of ``unseen_joints_rad`` (the camera did not see the tool there)
+    left out. Returns the step and how many candidates it chose from. Raises PlanError."""
     pool = _pool(
         *(
             tuple(np.asarray(v, float).round(9).tolist())
@@ -206,6 +235,9 @@ def plan_from_samples(
         arm,
     )
     tip_base_m = tips_base_m(joints_rad, tool_offset_m, arm)
+    if unseen_joints_rad is not None and len(unseen_joints_rad):
+        unseen = tips_base_m(unseen_joints_rad, tool_offset_m, arm)
+        pool = [c for c in pool if np.linalg.norm(unseen - c.tip_base_m, axis=1).min() > SAME_POSE_M] or pool
     cov_cam_m2 = sample_covariances_m2(len(tip_base_m), tip_cov_cam_mm2, camera_noise_mm)
     next_cov = (
         np.eye(3) * (camera_noise_mm * 1e-3) ** 2
@@ -214,7 +246,10 @@ def plan_from_samples(
         if len(cov_cam_m2)
         else None  # no sample yet: the spread phase weighs nothing
     )
-    return plan_next(tip_base_m, tip_cam_m, cov_cam_m2, pool, goal, next_cov), len(pool)
+    step = plan_next(
+        tip_base_m, tip_cam_m, cov_cam_m2, pool, goal, next_cov, once_a_pose=tip_cov_cam_mm2 is not None
+    )
+    return step, len(pool)
 
 
 @functools.lru_cache(maxsize=32)

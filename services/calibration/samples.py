@@ -13,10 +13,13 @@ import numpy as np
 from services.calibration.fit import (
     MIN_BOOTSTRAP_INLIERS,
     DegeneratePoints,
+    PoseSigma,
+    WeightedPairs,
     bootstrap_pose_sigma,
     covariance_pose_sigma,
     fit_rigid,
     fit_rigid_weighted,
+    residual_scale2,
 )
 from services.robot import kinematics
 from services.robot.arms import UR10, Arm
@@ -68,6 +71,17 @@ def check_samples_spread(p_base_m: np.ndarray, p_cam_m: np.ndarray) -> None:
                 f"at least {MIN_OFF_LINE_SPREAD_M * 1e3:g} mm is needed): the camera's rotation about "
                 "that line is not observable; collect samples spread in 2 or 3 dimensions"
             )
+
+
+def model_sigma(
+    T_base_cam: np.ndarray, tip_cam_m: np.ndarray, tip_base_m: np.ndarray, cov_cam_m2: np.ndarray
+) -> PoseSigma:
+    """The weighted fit's covariance sigmas for its inlier samples (seen, from the joints, their
+    covariances in m^2), the covariances as the residuals allow (:func:`residual_scale2`): what
+    ``*_sigma_model_*`` report, on the answer and on every read of the stored record."""
+    pairs = WeightedPairs(np.asarray(tip_cam_m, float), np.asarray(tip_base_m, float), cov_cam_m2)
+    scale2 = residual_scale2(pairs.mahalanobis(np.asarray(T_base_cam, float)))
+    return covariance_pose_sigma(tip_cam_m, cov_cam_m2, T_base_cam, scale2)
 
 
 def fit_samples(
@@ -125,7 +139,9 @@ def fit_samples(
             p_cam_m[fit.inliers], p_base_m[fit.inliers], fit.T_base_cam, seed=seed, cov_cam_m2=inlier_cov_m2
         )
     T = fit.T_base_cam
-    model = None if inlier_cov_m2 is None else covariance_pose_sigma(p_cam_m[fit.inliers], inlier_cov_m2, T)
+    model = None
+    if inlier_cov_m2 is not None:
+        model = model_sigma(T, p_cam_m[fit.inliers], p_base_m[fit.inliers], inlier_cov_m2)
     return {
         "T_base_cam": T.tolist(),
         "position_m": T[:3, 3].tolist(),

@@ -149,14 +149,17 @@ class HandEyeClient:
         camera_noise_mm: float | None = None,
         target_cov_cam_mm2: ArrayLike | None = None,
         tip_cov_cam_mm2: ArrayLike | None = None,
+        calibration_id: str | None = None,
     ) -> dict[str, Any]:
         """``POST /models/{id}/act``: the next move for what the cell measured at rest now.
 
         ``prev_action`` is the previous answer's ``action`` in this episode (None at its first
         step); ``camera_noise_mm`` the camera's noise per axis, which the service allows for when
         it decides ``done``; ``target_cov_cam_mm2`` / ``tip_cov_cam_mm2`` a point's noise as a 3x3
-        covariance (camera frame, mm^2) instead, for a camera whose depth is noisier than its image.
-        The answer holds ``joint_goals_rad`` (for movej), ``action``, ``done``, ``seen_distance_m``,
+        covariance (camera frame, mm^2) instead, for a camera whose depth is noisier than its image;
+        ``calibration_id`` a stored calibration of this camera, through which the service also
+        judges the tip by the arm's joints (``tip_judged_by``). The answer holds
+        ``joint_goals_rad`` (for movej), ``action``, ``done``, ``seen_distance_m``,
         ``tip_goal_base_m``, ``step_m``, ``noise_warning``, ...
         """
         body: dict[str, Any] = {
@@ -173,6 +176,8 @@ class HandEyeClient:
             body["target_cov_cam_mm2"] = _matrix3("target_cov_cam_mm2", target_cov_cam_mm2)
         if tip_cov_cam_mm2 is not None:
             body["tip_cov_cam_mm2"] = _matrix3("tip_cov_cam_mm2", tip_cov_cam_mm2)
+        if calibration_id is not None:
+            body["calibration_id"] = calibration_id
         return self._request("POST", f"/models/{_path(model_id)}/act", json=body | self._arm)
 
     def calibrate(
@@ -201,9 +206,11 @@ class HandEyeClient:
         camera_noise_mm: float | None,
         sigma_deg: float,
         sigma_mm: float,
+        unseen_joints_rad: Sequence[ArrayLike] = (),
     ) -> dict[str, Any]:
         """``POST /calibrations/plan``: the next pose (``next.joints_rad``), ``phase``,
-        ``goal_met`` and the sigmas now and after it, for the samples so far."""
+        ``goal_met`` and the sigmas now and after it, for the samples so far; the poses of
+        ``unseen_joints_rad`` (the camera did not see the tool there) left out."""
         body: dict[str, Any] = {
             "model_id": model_id,
             "samples": [s.to_json() for s in samples],
@@ -212,6 +219,8 @@ class HandEyeClient:
         }  # fmt: skip
         if camera_noise_mm is not None:
             body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
+        if unseen_joints_rad:
+            body["unseen_joints_rad"] = [_vector("unseen_joints_rad", q, 6) for q in unseen_joints_rad]
         return self._request("POST", "/calibrations/plan", json=body | self._arm)
 
     def check(

@@ -73,6 +73,7 @@ def run_episode(
     go_home: bool = True,
     tool_rotation: Callable[[np.ndarray], np.ndarray | None] | None = None,
     target_still: bool = False,
+    calibration_id: str | None = None,
 ) -> Episode:
     """One episode from home towards the target the camera sees (module docstring).
 
@@ -136,6 +137,7 @@ def run_episode(
                 tool_offset_m,
                 None if covariances else camera_noise_mm,
                 **covariances,
+                calibration_id=calibration_id,
             )
         except ServiceError as exc:
             if exc.status != 422 or episode.moves == 0:

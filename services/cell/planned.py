@@ -19,7 +19,7 @@ from services.calibration.fit import pose_errors
 from services.cell.cells import DriveCell
 from services.cell.client import HandEyeClient, Sample
 from services.cell.drive_report import within
-from services.cell.protocol import Robot, SightingCamera
+from services.cell.protocol import NotSeen, Robot, SightingCamera
 from services.robot import kinematics
 
 # The plan's goal unless told otherwise: at 0.5 mm of camera noise over the 3-D box, ~25 moves,
@@ -63,15 +63,22 @@ def calibrate_planned(
     plan starts from. Returns the report's calibration keys (``calibration_moves`` the moves made
     here)."""
     samples: list[Sample] = list(taken or [])
+    unseen: list[np.ndarray] = []
     moves = 0
     while True:
-        plan = client.plan(model_id, samples, _sent_noise_mm(cell, noise_mm), goal.sigma_deg, goal.sigma_mm)
+        noise = _sent_noise_mm(cell, noise_mm)
+        plan = client.plan(model_id, samples, noise, goal.sigma_deg, goal.sigma_mm, unseen)
         if plan["goal_met"] or moves >= goal.max_moves:
             break
-        samples.append(
-            _sample_at(cell, robot, plan["next"]["joints_rad"], noise_mm, target_still=bool(samples))
-        )
+        q_rad = np.asarray(plan["next"]["joints_rad"], float)
         moves += 1
+        try:
+            samples.append(_sample_at(cell, robot, q_rad, noise_mm, target_still=bool(samples)))
+        except NotSeen as exc:  # the target or the arm in the way: the plan leaves this pose out
+            unseen.append(q_rad)
+            if progress:
+                print(f"calibration move {moves}: not seen, left out ({exc})", file=out)
+            continue
         if progress:
             sigma = plan["translation_sigma_mm"]
             shown = (
@@ -88,6 +95,7 @@ def calibrate_planned(
         "sigma_goal_deg": goal.sigma_deg,
         "sigma_goal_mm": goal.sigma_mm,
         "n_samples": answer["n_samples"],
+        "unseen_poses": len(unseen),
         "n_inliers": answer["n_inliers"],
         "residual_rms_mm": answer["residual_rms_mm"],
         "rotation_sigma_deg": answer["rotation_sigma_model_deg"],

@@ -4,7 +4,10 @@ only where that misses.
 Per target: one sighting where the arm stands, ``/predict?mode=transform`` through the calibration
 (the target in the base frame, IK from home), one long movej there, and an episode of ``/act``
 from that pose: its first call is the verifying sighting (``done`` there: one move for the
-target), and only if it is not done does the policy take over. A target the calibration puts
+target), and only if it is not done does the policy take over. Every step of it sends the
+calibration, so ``/act`` judges the tip by the camera and by the arm's joints through the
+calibration: near the calibration's samples the joints know the tip far better than the camera's
+depth does, and ``done`` then waits on the target's sighting alone. A target the calibration puts
 out of the box or out of reach is driven by the closed loop from home, as in ``--mode episodes``.
 """
 
@@ -79,6 +82,7 @@ def reach_targets(
             client, model_id, robot, cell.camera, home_joints_rad, max_steps, kinematics.TOOL_OFFSET_M,
             camera_noise_mm, index=i, go_home=not through, tool_rotation=cell.tool_rotation_base,
             target_still=True,  # the target has not moved since the sighting the transform used
+            calibration_id=calibration_id,  # the verifying step judges the tip by the joints too
         )  # fmt: skip
         episode.moves += int(through)
         row = episode_row(cell, tolerance_m, target_base_m, episode) | {"transform_moves": int(through)}

@@ -52,12 +52,13 @@ Frames: ``_cam`` camera frame (OpenCV axes), ``_base`` the UR base frame; metres
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TypedDict
 
 import numpy as np
 from scipy.stats import norm
 
+from services.calibration.prior import CONSISTENCY_QUANTILE, CalibratedCamera
 from services.robot import kinematics
 from services.robot.arms import Arm
 from services.serving.loaded_model import LoadedModel
@@ -116,6 +117,9 @@ class Measurement:
     tip_cov_cam_mm2: np.ndarray | None = None
     # The arm whose joints these are (services/serving/arm_choice.py); None: the model's.
     arm: Arm | None = None
+    # A stored calibration of this camera (calibration_id): the tip is then also where the arm's
+    # forward kinematics put it, through the calibration, and judged by both.
+    calibration: CalibratedCamera | None = None
 
 
 def done_threshold_m(tolerance_m: float, camera_noise_mm: float) -> float:
@@ -184,6 +188,18 @@ class Seen(TypedDict):
     tool_offset_m: list[float]
     robot: str
     kinematics: str
+    tip_judged_by: str
+    tip_calibration_d2: float | None
+
+
+@dataclass(frozen=True)
+class _Judged:
+    """How the tip was judged: ``by`` "camera" or "camera and calibration"; ``d2`` the sighting's
+    squared Mahalanobis distance from the calibration's prediction (None without one)."""
+
+    by: str
+    d2: float | None
+    warning: str | None
 
 
 class Move(Seen):
@@ -217,11 +233,12 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> Move:
     if seen.camera_noise_mm is None:
         noise_mm = max(noise_mm, spec.camera.noise_mm)
     noise = _SeenNoise.of(seen, noise_mm)
-    uncertifiable = noise.check_can_be_done(spec.tolerance_m)
     joints_rad = _joints(seen.joints_rad, arm)
     prev_action = _prev_action(seen.prev_action, n_act)
     tip_base_m = _tip_base_m(loaded, joints_rad, tool_offset_m, arm)
-    e_cam_m = _seen_error_cam_m(loaded, seen.target_cam_m, seen.tip_cam_m, tip_base_m)
+    tip_cam_m, noise, judged = _tip_with_calibration(seen, noise, tip_base_m)
+    uncertifiable = noise.check_can_be_done(spec.tolerance_m)
+    e_cam_m = _seen_error_cam_m(loaded, seen.target_cam_m, tip_cam_m, tip_base_m)
 
     obs, seen_distance_m = observation(e_cam_m, prev_action, loaded.action_fn)
     threshold_m, sigma_along_mm, margin_mm = noise.done_threshold(spec.tolerance_m, e_cam_m)
@@ -233,8 +250,12 @@ def next_move(loaded: LoadedModel, seen: Measurement) -> Move:
         "done_margin_mm": margin_mm,
         "camera_noise_mm": noise.scalar_mm,
         "training_noise_mm": spec.camera.rms_noise_mm,
-        "noise_warning": "; ".join(w for w in (uncertifiable, noise.warning(spec.camera.rms_noise_mm)) if w)
+        "noise_warning": "; ".join(
+            w for w in (judged.warning, uncertifiable, noise.warning(spec.camera.rms_noise_mm)) if w
+        )
         or None,
+        "tip_judged_by": judged.by,
+        "tip_calibration_d2": judged.d2,
         "tip_base_m": tip_base_m.tolist(),
         "tool_offset_m": tool_offset_m.tolist(),
         "robot": arm.name,
@@ -301,13 +322,13 @@ class _SeenNoise:
         """The scalar noise when some point uses it; None when both points sent a covariance."""
         return None if self.target_cov_mm2 is not None and self.tip_cov_mm2 is not None else self.noise_mm
 
-    def _point_mm2(self, cov_mm2: np.ndarray | None) -> np.ndarray:
+    def point_mm2(self, cov_mm2: np.ndarray | None) -> np.ndarray:
         return self.noise_mm**2 * np.eye(3) if cov_mm2 is None else cov_mm2
 
     @property
     def S_mm2(self) -> np.ndarray:
         """The seen error's covariance: the two sightings' noises are independent."""
-        return self._point_mm2(self.target_cov_mm2) + self._point_mm2(self.tip_cov_mm2)
+        return self.point_mm2(self.target_cov_mm2) + self.point_mm2(self.tip_cov_mm2)
 
     def check_can_be_done(self, tolerance_m: float) -> str | None:
         """When no seen error could ever be done (the margin is the whole tolerance): refuse
@@ -334,7 +355,7 @@ class _SeenNoise:
             return None
         u = Q[:, -1]
         named = ((self.target_cov_mm2, "target_cov_cam_mm2"), (self.tip_cov_mm2, "tip_cov_cam_mm2"))
-        shares_mm2 = [float(u @ self._point_mm2(cov) @ u) for cov, _ in named]
+        shares_mm2 = [float(u @ self.point_mm2(cov) @ u) for cov, _ in named]
         fields = ["camera_noise_mm" if cov is None else name for cov, name in named]
         field = fields[int(np.argmax(shares_mm2))]
         why = (
@@ -399,6 +420,27 @@ class _SeenNoise:
             "allows for the noise sent); average more frames per sighting, or train a model at the "
             f"measured noise: POST /jobs with camera.noise_mm {sent_mm:.2g}"
         )
+
+
+def _tip_with_calibration(
+    seen: Measurement, noise: _SeenNoise, tip_base_m: np.ndarray
+) -> tuple[np.ndarray, _SeenNoise, _Judged]:
+    """The tip the step judges by: the camera's sighting, fused with where the arm puts it
+    through the calibration when one was sent and the two agree (services/calibration/prior.py)."""
+    if seen.calibration is None:
+        return np.asarray(seen.tip_cam_m, float), noise, _Judged("camera", None, None)
+    tip_cov_m2 = noise.point_mm2(noise.tip_cov_mm2) * 1e-6
+    fused = seen.calibration.fuse(seen.tip_cam_m, tip_cov_m2, tip_base_m)
+    if not fused.fused:
+        warning = (
+            f"the camera sees the tip {fused.d2:.1f} (squared Mahalanobis distance) from where the "
+            f"calibration puts it, beyond the {CONSISTENCY_QUANTILE:.2%} bound of both noises: the "
+            "camera has moved since that calibration, or the tool is not the calibration's; the tip "
+            "is judged by the camera alone (check the calibration: POST /calibrations/{id}/check)"
+        )
+        return np.asarray(seen.tip_cam_m, float), noise, _Judged("camera", fused.d2, warning)
+    noise = replace(noise, tip_cov_mm2=fused.cov_cam_m2 * 1e6)
+    return fused.p_cam_m, noise, _Judged("camera and calibration", fused.d2, None)
 
 
 def _tool_offset(tool_offset_m: np.ndarray | None) -> np.ndarray:
