@@ -18,7 +18,7 @@ AT_LEAST_0 = Annotated[int, Field(ge=0)]
 POSITIVE = Annotated[float, Field(gt=0)]
 PORT = Annotated[int, Field(ge=0, le=65535)]
 
-Command = Callable[..., argparse.ArgumentParser]  # adds one subcommand: (name, help, **kwargs)
+Command = Callable[..., argparse.ArgumentParser]  # adds one subcommand: (name, **add_parser's kwargs)
 # What an argparse type says of a bad value, by pydantic's error type (else pydantic's message).
 _BAD_VALUE = {
     "int_parsing": "must be an integer",

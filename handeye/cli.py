@@ -12,6 +12,7 @@ r"""``handeye``: train, evaluate, calibrate and run the service from the command
     handeye drive --model ID --camera rendered --targets 20 --camera-offset-deg 15 \
         --camera-offset-m 0.08 --seed 0                     # the same, seen through markers
     handeye vision intrinsics --images calib/ --board squares=7x5,square=0.04,marker=0.03 --out cam.yaml
+    handeye export --calibration ID --realsense              # base -> camera_link, for realsense-ros
     handeye serve --host 0.0.0.0 --port 8000                 # the HTTP API
     handeye worker                                           # one training worker
     handeye db upgrade                                       # apply the database migrations
@@ -20,10 +21,13 @@ r"""``handeye``: train, evaluate, calibrate and run the service from the command
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import logging
 import os
 import sys
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -31,6 +35,7 @@ from typing import TYPE_CHECKING, Annotated, Any, get_args
 
 from pydantic import Field, ValidationError
 
+from handeye import verbosity
 from handeye.arguments import AT_LEAST_0, COUNT, PORT, POSITIVE, Command, UserError, checked, spec_field
 from handeye.commands import (
     cmd_calibrate,
@@ -46,6 +51,8 @@ from handeye.commands import (
 
 if TYPE_CHECKING:
     from services.spec import JobSpec
+
+log = logging.getLogger("handeye.cli")
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -75,6 +82,7 @@ class SpecChoices:
     noise_mm: Callable[[str], Any]
 
 
+@functools.cache
 def _spec_choices() -> SpecChoices:
     from services.spec import CameraSpec, JobSpec, ShapingKind
 
@@ -96,7 +104,52 @@ def _from_grid(name: str) -> str:
     return "(default: {}; --quick: {})".format(*shown)
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Every command in the order --help lists them: its one-line help and what adds its flags.
+def _commands() -> dict[str, tuple[str, Callable[[Command], None]]]:
+    return {
+        "train": ("train a policy for one job spec", lambda c: _add_train(c, _spec_choices())),
+        "evaluate": (
+            "evaluate a trained policy on held-out targets",
+            lambda c: _add_evaluate(c, _spec_choices()),
+        ),
+        "experiment": (
+            "the paper's comparison: a grid of runs, tables, figures",
+            lambda c: _add_experiment(c, _spec_choices()),
+        ),
+        "calibrate": (
+            "fit T_base_cam from a trained policy's episodes (JSON)",
+            lambda c: _add_calibrate(c, _spec_choices()),
+        ),
+        "compare-calibration": (
+            "ours against OpenCV's hand-eye solvers, by noise",
+            lambda c: _add_compare_calibration(c, _spec_choices()),
+        ),
+        "drive": (
+            "drive a simulated cell with a hidden camera over the HTTP API, calibrate it (JSON)",
+            _add_drive,
+        ),
+        "kinematics": (
+            "read a UR's calibration.conf or kinematics YAML; print the JSON the API takes",
+            _add_kinematics,
+        ),
+        "vision": (
+            "the camera side of a cell: intrinsics, the tip offset, a look at one sighting",
+            _add_vision,
+        ),
+        "export": (
+            "a stored calibration for ROS: base -> the camera, or -> its driver's root frame",
+            _add_export,
+        ),
+        "serve": ("run the HTTP API (settings from HANDEYE_* variables)", _add_serve),
+        "worker": ("run one training worker on the Redis queue", _add_worker),
+        "db": ("database maintenance", _add_db),
+    }
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The ``handeye`` parser; for ``argv``, with the flags of the command it runs alone (the others
+    listed, without theirs): :func:`main` builds it so, and ``handeye --help`` (no command) then
+    imports neither the job spec nor the cell that the commands' flags are checked against."""
     summary, _, examples = (__doc__ or "").partition("\n\n")
     # No abbreviated flags: `drive --mode calibrate` must not be read as `--model calibrate`.
     parser = argparse.ArgumentParser(
@@ -107,26 +160,47 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        help="log what the library does to stderr: -v its steps (INFO), -vv everything (DEBUG); "
+        "before the command",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    commands = _commands()
 
-    def command(name: str, help: str, **kwargs: Any) -> argparse.ArgumentParser:
+    def command(name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        help = commands[name][0]
         kwargs.setdefault("description", help)
         return sub.add_parser(name, help=help, formatter_class=_HelpFormatter, allow_abbrev=False, **kwargs)
 
+    # The command argv runs: its first word that is no flag (the top-level flags take no value).
+    only = None if argv is None else next((word for word in argv if not word.startswith("-")), "")
+    for name, (help, add) in commands.items():
+        if only is None or only == name:
+            add(command)
+        else:  # listed by name and help; its flags are added when it is the command run
+            sub.add_parser(name, help=help)
+    return parser
+
+
+def _add_drive(command: Command) -> None:
     from handeye.drive_arguments import add_drive_command
+
+    add_drive_command(command)
+
+
+def _add_vision(command: Command) -> None:
     from handeye.vision_commands import add_vision_command
 
-    choices = _spec_choices()
-    _add_train(command, choices)
-    _add_evaluate(command, choices)
-    _add_experiment(command, choices)
-    _add_calibrate(command, choices)
-    _add_compare_calibration(command, choices)
-    add_drive_command(command)
-    _add_kinematics(command)
     add_vision_command(command)
-    _add_service_commands(command)
-    return parser
+
+
+def _add_export(command: Command) -> None:
+    from handeye.export_command import add_export_command
+
+    add_export_command(command)
 
 
 def _add_train(command: Command, choices: SpecChoices) -> None:
@@ -134,7 +208,7 @@ def _add_train(command: Command, choices: SpecChoices) -> None:
     from services.spec import ALGORITHMS, Budget, JobSpec
 
     defaults = choices.defaults
-    t = command("train", "train a policy for one job spec")
+    t = command("train")
     t.add_argument(
         "--recipe",
         choices=list(RECIPES),
@@ -190,7 +264,7 @@ def _add_evaluate(command: Command, choices: SpecChoices) -> None:
     from services.spec import CameraRange, JobSpec
 
     defaults = choices.defaults
-    e = command("evaluate", "evaluate a trained policy on held-out targets")
+    e = command("evaluate")
     e.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     e.add_argument("--episodes", type=checked(COUNT), default=1000, help="held-out episodes")
     e.add_argument(
@@ -226,7 +300,7 @@ def _add_experiment(command: Command, choices: SpecChoices) -> None:
     from services.learning.experiment import KNOBS
     from services.spec import ALGORITHMS, Budget, JobSpec
 
-    x = command("experiment", "the paper's comparison: a grid of runs, tables, figures")
+    x = command("experiment")
     x.add_argument("--out", required=True, help="directory for results.jsonl, tables.md, figures/")
     x.add_argument("--quick", action="store_true", help="small preset: 1 seed, 30 s a run, kinematic")
     x.add_argument("--algorithms", nargs="+", choices=ALGORITHMS, help="learners (default: all)")
@@ -280,7 +354,7 @@ def _add_experiment(command: Command, choices: SpecChoices) -> None:
 
 
 def _add_calibrate(command: Command, choices: SpecChoices) -> None:
-    c = command("calibrate", "fit T_base_cam from a trained policy's episodes (JSON)")
+    c = command("calibrate")
     c.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     c.add_argument("--targets", type=checked(COUNT), default=200, help="episodes, one point pair each")
     c.add_argument("--seed", type=choices.seed, default=0, help="seed of the episodes and touches")
@@ -295,7 +369,7 @@ def _add_calibrate(command: Command, choices: SpecChoices) -> None:
 
 
 def _add_compare_calibration(command: Command, choices: SpecChoices) -> None:
-    cc = command("compare-calibration", "ours against OpenCV's hand-eye solvers, by noise")
+    cc = command("compare-calibration")
     cc.add_argument("--model", required=True, help="a train --out directory or a policy.pt")
     cc.add_argument("--out", required=True, help="directory for calibration.md, .png, _rows.json")
     cc.add_argument(
@@ -322,23 +396,27 @@ def _add_compare_calibration(command: Command, choices: SpecChoices) -> None:
 
 
 def _add_kinematics(command: Command) -> None:
-    k = command("kinematics", "read a UR's calibration.conf or kinematics YAML; print the JSON the API takes")
+    k = command("kinematics")
     k.add_argument("file", type=Path, help="calibration.conf (the controller's) or ur_calibration's YAML")
     k.add_argument("--robot", default="ur10", help="the arm, to check the file against its nominal DH")
     k.set_defaults(func=cmd_kinematics)
 
 
-def _add_service_commands(command: Command) -> None:
-    s = command("serve", "run the HTTP API (settings from HANDEYE_* variables)")
+def _add_serve(command: Command) -> None:
+    s = command("serve")
     s.add_argument("--host", default="127.0.0.1", help="address to listen on")
     s.add_argument("--port", type=checked(PORT), default=8000, help="port to listen on")
     s.set_defaults(func=cmd_serve)
 
-    w = command("worker", "run one training worker on the Redis queue")
+
+def _add_worker(command: Command) -> None:
+    w = command("worker")
     w.add_argument("--burst", action="store_true", help="exit once the queue is empty")
     w.set_defaults(func=cmd_worker)
 
-    db = command("db", "database maintenance")
+
+def _add_db(command: Command) -> None:
+    db = command("db")
     db_sub = db.add_subparsers(dest="db_command", required=True, metavar="COMMAND")
     up = db_sub.add_parser(
         "upgrade",
@@ -352,7 +430,20 @@ def _add_service_commands(command: Command) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(argv).parse_args(argv)
+    if not args.verbose:  # serve and worker log as their settings say; this run's lines are -v's
+        return _run(args)
+    verbosity.configure(args.verbose)
+    log.debug("handeye %s: %s", args.command, {k: v for k, v in vars(args).items() if k != "func"})
+    started = time.perf_counter()
+    code = _run(args)
+    log.info("handeye %s: exit %d after %.2f s", args.command, code, time.perf_counter() - started)
+    return code
+
+
+def _run(args: argparse.Namespace) -> int:
+    """The command's exit code; what it raises that a user caused is its one line and exit 2."""
     try:
         return args.func(args)
     except UserError as exc:

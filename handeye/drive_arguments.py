@@ -13,7 +13,6 @@ def add_drive_command(command: Command) -> None:
     """``handeye drive``: a cell (simulated, or a camera and a UR) driven through /act."""
     dr = command(
         "drive",
-        "drive a simulated cell with a hidden camera over the HTTP API, calibrate it (JSON)",
         description="The robot-side reference client: per target, movej home, then see, POST "
         "/models/{id}/act, movej until done or the model's max_steps; then POST /calibrations with "
         "the sightings and a touch test through /predict?mode=transform. The cell is a simulated UR10 "

@@ -24,8 +24,7 @@ _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 def add_camera_arguments(parser: argparse.ArgumentParser, robot: bool = True) -> None:
     """The flags that pick and configure a cell's camera (and robot), shared by drive and vision."""
-    from services.cell.cells import CAMERA_FORMS, ROBOT_FORMS
-    from services.cell.scene import RENDERED_CAMERA as rendered
+    from services.cell.choices import CAMERA_FORMS, RENDERED_FOVY_DEG, ROBOT_FORMS
 
     parser.add_argument("--camera", default="sim", help="the camera: " + "; ".join(CAMERA_FORMS))
     if robot:
@@ -48,7 +47,7 @@ def add_camera_arguments(parser: argparse.ArgumentParser, robot: bool = True) ->
         help="rendered camera: WIDTHxHEIGHT in pixels (the test suite uses small ones)",
     )
     parser.add_argument(
-        "--fov-deg", type=float, default=rendered.fovy_deg, help="rendered camera: vertical field of view"
+        "--fov-deg", type=float, default=RENDERED_FOVY_DEG, help="rendered camera: vertical field of view"
     )
     parser.add_argument(
         "--lens",
@@ -108,7 +107,7 @@ def _read_files(markers: Path | None, intrinsics: Path | None, tip_offset: Path 
 
 
 def add_vision_command(command: Command) -> None:
-    v = command("vision", "the camera side of a cell: intrinsics, the tip offset, a look at one sighting")
+    v = command("vision")
     sub = v.add_subparsers(dest="vision_command", required=True, metavar="COMMAND")
 
     def subcommand(name: str, help: str) -> argparse.ArgumentParser:

@@ -10,13 +10,15 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, field_validator, model_validator
 
 from services.learning.configs import BaselineConfigs, PPOConfig
 from services.robot import arm_calibration, arms
-from services.task.camera import CameraPose
+
+if TYPE_CHECKING:  # imported where used: scipy's import is a third of `handeye --help`'s start-up
+    from services.task.camera import CameraPose
 
 # ppo: ours, the paper's. The rest are Stable-Baselines3's, on the same env (services/learning/baselines.py);
 # services.learning.learners.LEARNERS has one learner for each.
@@ -270,6 +272,8 @@ class CameraSpec(_Strict):
 
     def pose(self) -> CameraPose:
         """This camera's pose (the nominal one, for a spec that randomises it)."""
+        from services.task.camera import CameraPose
+
         return CameraPose.from_quaternion(self.position_m, self.quaternion_wxyz)
 
 

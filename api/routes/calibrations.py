@@ -13,6 +13,7 @@ from starlette.convertors import StringConvertor, register_url_convertor
 
 from api.bounded import bounded
 from api.deps import ApiKeyDep, ReadSessionDep, SessionDep, SettingsDep
+from api.driver_frames import CAMERA_ROOT_FRAME, ROOT_TO_OPTICAL, driver_transform
 from api.errors import check_count, field_error, invalid, quoted
 from api.responses import INVALID, NOT_FOUND, TOO_LARGE, UNAUTHORIZED, UNREADABLE, Responses
 from api.schemas.calibration_plan import (
@@ -142,6 +143,7 @@ _FORMATS: Responses = {
         },
     }
 }
+_FRAMES = export.DEFAULT_FRAMES
 _FORMAT = Query(
     description="json: the record; easy_handeye: the YAML easy_handeye2 saves (eye_on_base); "
     "ros2: the arguments of ros2 run tf2_ros static_transform_publisher"
@@ -368,54 +370,51 @@ def get_one(
     format: Annotated[CalibrationFormat, _FORMAT] = "json",
     robot_base_frame: Annotated[
         str, _frame("the UR controller's base frame (ur_description calls it base)")
-    ] = "base",
-    robot_effector_frame: Annotated[str, _frame("the flange frame")] = "tool0",
-    tracking_base_frame: Annotated[str, _frame("the camera (optical) frame")] = "camera_color_optical_frame",
-    tracking_marker_frame: Annotated[str, _frame("what the camera tracked")] = "needle_tip",
+    ] = _FRAMES["robot_base_frame"],
+    robot_effector_frame: Annotated[str, _frame("the flange frame")] = _FRAMES["robot_effector_frame"],
+    tracking_base_frame: Annotated[str, _frame("the camera (optical) frame")] = _FRAMES[
+        "tracking_base_frame"
+    ],
+    tracking_marker_frame: Annotated[str, _frame("what the camera tracked")] = _FRAMES[
+        "tracking_marker_frame"
+    ],
     name: Annotated[str | None, _NAME] = None,
+    camera_root_frame: Annotated[str | None, _frame(CAMERA_ROOT_FRAME)] = None,
+    root_to_optical: Annotated[str | None, ROOT_TO_OPTICAL] = None,
 ) -> CalibrationRecordOut | Response:
     """One calibration with its samples; ``format`` exports it for ROS. Both exports publish
     ``robot_base_frame`` -> ``tracking_base_frame``: the camera's pose in the base frame
-    (``T_base_cam``). Use: ``ros2 run tf2_ros static_transform_publisher $(curl -s
-    '.../calibrations/{id}?format=ros2')``, or save the easy_handeye YAML as
-    ``~/.ros2/easy_handeye2/calibrations/<name>.calib`` and ``ros2 launch easy_handeye2
-    publish.launch.py name:=<name>``."""
+    (``T_base_cam``); or, with ``camera_root_frame`` and ``root_to_optical``, ``robot_base_frame``
+    -> ``camera_root_frame`` (a camera driver that publishes its own frames). Use: ``ros2 run
+    tf2_ros static_transform_publisher $(curl -s '.../calibrations/{id}?format=ros2')``, or save
+    the easy_handeye YAML as ``~/.ros2/easy_handeye2/calibrations/<name>.calib`` and ``ros2 launch
+    easy_handeye2 publish.launch.py name:=<name>``."""
+    roots = {"camera_root_frame": camera_root_frame} if camera_root_frame is not None else {}
     _check_names(
         name,
         robot_base_frame=robot_base_frame,
         robot_effector_frame=robot_effector_frame,
         tracking_base_frame=tracking_base_frame,
         tracking_marker_frame=tracking_marker_frame,
+        **roots,
     )
+    driver = driver_transform(camera_root_frame, root_to_optical, tracking_base_frame)
     calibration = _find(session, calibration_id, with_samples=format == "json")
     name = name if name is not None else f"handeye_rl_{calibration.id}"
     if format == "json":
         return CalibrationRecordOut.from_row(calibration)
-    if format == "ros2":
-        args = export.static_transform_publisher_args(
-            calibration.position_m,
-            calibration.quaternion_wxyz,
-            frame_id=robot_base_frame,
-            child_frame_id=tracking_base_frame,
-        )
-        return Response(args, media_type="text/plain")
-    sigma = (
-        f"sigmas (bootstrap): rotation {calibration.rotation_sigma_deg:.4g} deg, camera position "
-        f"{calibration.translation_sigma_mm:.4g} mm"
-        if calibration.rotation_sigma_deg is not None
-        else "sigmas: none (too few inliers for a bootstrap)"
-    )
-    text = export.easy_handeye_yaml(
-        calibration.position_m,
-        calibration.quaternion_wxyz,
+    text = export.calibration_export(
+        format,
+        {key: getattr(calibration, key) for key in export.RECORD_KEYS},
         name=name,
         robot_base_frame=robot_base_frame,
         robot_effector_frame=robot_effector_frame,
         tracking_base_frame=tracking_base_frame,
         tracking_marker_frame=tracking_marker_frame,
-        comment=f"handeye-rl calibration {calibration.id}: {calibration.n_inliers} of "
-        f"{calibration.n_samples} samples kept, residual RMS {calibration.residual_rms_mm:.3g} mm, {sigma}",
+        driver=driver,
     )
+    if format == "ros2":
+        return Response(text, media_type="text/plain")
     return Response(
         text,
         media_type="application/yaml",

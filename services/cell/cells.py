@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from services.cell.cameras import MarkerCamera, open_camera
+from services.cell.choices import CAMERA_FORMS, ROBOT_FORMS
 from services.cell.protocol import Camera, Robot
 from services.cell.scene import RENDERED_CAMERA, MarkerRig, RenderSettings
 from services.cell.simulated import RenderedSource, SimulatedCell
@@ -32,14 +33,6 @@ from services.task.camera import CameraPose
 from services.vision.intrinsics import Intrinsics
 from services.vision.setup import MarkerSetup
 from services.vision.sighting import SightingSettings
-
-CAMERA_FORMS = (
-    "sim (the simulated cell's 3-D point camera)",
-    "rendered (the simulated cell seen through markers, rendered by MuJoCo)",
-    "opencv:DEV, files:GLOB, realsense[:SERIAL] (a real camera: needs --markers, and --intrinsics "
-    "unless it has its own)",
-)
-ROBOT_FORMS = ("sim (the simulated UR10)", "ur-rtde:HOST (a real UR over RTDE)")
 
 
 @dataclass(frozen=True)

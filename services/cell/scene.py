@@ -35,6 +35,7 @@ import cv2
 import mujoco
 import numpy as np
 
+from services.cell.choices import RENDERED_DISTORTION, RENDERED_FOVY_DEG
 from services.robot import kinematics
 from services.robot.arms import UR10, Arm
 from services.robot.model import arm_spec
@@ -85,10 +86,8 @@ class RenderSettings:
         )
 
 
-# The rendered cell's camera unless told otherwise: a 1280 x 960 industrial camera with a wide lens
-# (60 degrees vertical: a placement turned 15 degrees still sees the whole box and its markers) and
-# its barrel distortion, which the vision must undo.
-RENDERED_CAMERA = RenderSettings(fovy_deg=60.0, distortion=(-0.08, 0.02, 0.0, 0.0, 0.0))
+# The rendered cell's camera unless told otherwise (services.cell.choices says why these).
+RENDERED_CAMERA = RenderSettings(fovy_deg=RENDERED_FOVY_DEG, distortion=RENDERED_DISTORTION)
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,30 @@ SPEC_FORMS = (
 )
 
 
+def import_pyrealsense2(what: str) -> Any:
+    """The ``pyrealsense2`` module, or an ImportError of one line saying why not: not installed
+    (what to install), or installed but not loadable: its own error then, most often a shared
+    library librealsense needs that the system lacks (libusb)."""
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:
+        if isinstance(exc, ModuleNotFoundError) and exc.name == "pyrealsense2":
+            raise ImportError(
+                f"{what} needs Intel's pyrealsense2: pip install 'handeye-rl[realsense]'"
+            ) from exc
+        why = " ".join(str(exc).split())
+        fix = (
+            "install libusb (Debian, Ubuntu: apt install libusb-1.0-0)"
+            if "libusb" in why
+            else "a library it needs is missing or of another version"
+        )
+        raise ImportError(
+            f"{what}: pyrealsense2 is installed but does not load: {why}; {fix}, then librealsense's "
+            'udev rules, for the camera to open without root (docs/robot.md, "A RealSense")'
+        ) from exc
+    return rs
+
+
 def open_source(spec: str, intrinsics: Intrinsics | None, depth: bool = False) -> FrameSource:
     """The source ``spec`` names (one of :data:`SPEC_FORMS`), with ``intrinsics`` when given.
 
@@ -240,12 +264,7 @@ class RealSenseSource:
         warmup_frames: int = DEFAULT_WARMUP_FRAMES,
         timeout_ms: int = DEFAULT_TIMEOUT_MS,
     ):
-        try:
-            import pyrealsense2 as rs
-        except ImportError as exc:
-            raise ImportError(
-                "RealSenseSource needs Intel's pyrealsense2: pip install 'handeye-rl[realsense]'"
-            ) from exc
+        rs = import_pyrealsense2("RealSenseSource")
         if intrinsics is not None and intrinsics.size != (width, height):
             raise ValueError(
                 f"the intrinsics are for {intrinsics.width} x {intrinsics.height} px images, the stream "

@@ -8,7 +8,9 @@ import shlex
 
 import numpy as np
 import yaml
+from scipy.spatial.transform import Rotation
 
+from services.calibration import camera_root
 from services.robot import kinematics
 from services.robot.arm_calibration import perturbed_arm, random_deltas
 from services.robot.arms import UR10, arm
@@ -101,6 +103,85 @@ def test_bad_frame_names_and_formats_are_422s(client):
     assert "name" in field_errors(client.get(f"{path}?format=easy_handeye&name=../../etc/passwd"))
     assert "format" in field_errors(client.get(f"{path}?format=urdf"))
     assert client.get("/calibrations/" + "0" * 32 + "?format=ros2").status_code == 404
+
+
+def _exported(text: str) -> tuple[np.ndarray, str, str]:
+    """static_transform_publisher's arguments as the transform they publish and its two frames."""
+    args = shlex.split(text)
+    named = dict(zip(args[::2], args[1::2], strict=True))
+    x, y, z, qx, qy, qz, qw = (float(named[f"--{k}"]) for k in ("x", "y", "z", "qx", "qy", "qz", "qw"))
+    T = np.eye(4)
+    T[:3, :3] = CameraPose.from_quaternion([0, 0, 0], [qw, qx, qy, qz]).R_base_cam
+    T[:3, 3] = [x, y, z]
+    return T, named["--frame-id"], named["--child-frame-id"]
+
+
+# realsense-ros's camera_link -> camera_color_optical_frame on a D435-like camera: the turn from body
+# to optical axes after the colour sensor's pose, 15 mm beside the depth sensor and turned a little.
+T_LINK_OPTICAL = np.eye(4)
+T_LINK_OPTICAL[:3, :3] = (
+    np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+    @ Rotation.from_euler("xyz", [0.3, -0.5, 0.2], degrees=True).as_matrix()
+)
+T_LINK_OPTICAL[:3, 3] = [0.0003, 0.0148, 0.0002]
+
+
+def test_ros2_export_to_the_drivers_root_frame_composes_to_the_calibration(client):
+    record = post(client, cell_samples(true_camera(), seed=13)).json()
+    T_link_optical = T_LINK_OPTICAL
+    numbers = camera_root.DriverTransform(T_link_optical).xyz_quaternion()
+    path = f"/calibrations/{record['id']}?format=ros2&camera_root_frame=camera_link"
+    forms = {
+        "x,y,z,qx,qy,qz,qw": ",".join(map(repr, numbers)),
+        "4 x 4": ",".join(map(repr, T_link_optical.ravel().tolist())),
+    }
+    for form, text in forms.items():
+        r = client.get(f"{path}&root_to_optical={text}")
+        assert r.status_code == 200, r.text
+        T_base_link, parent, child = _exported(r.text)
+        assert (parent, child) == ("base", "camera_link"), form
+        assert np.abs(T_base_link @ T_link_optical - T_of(record)).max() < 1e-9, form
+
+    yaml_text = client.get(
+        f"/calibrations/{record['id']}?format=easy_handeye&camera_root_frame=camera_link"
+        f"&root_to_optical={forms['4 x 4']}&robot_effector_frame=flange"
+    ).text
+    calib = yaml.safe_load(yaml_text)
+    assert calib["parameters"]["tracking_base_frame"] == "camera_link"  # what publish.launch.py publishes
+    assert calib["parameters"]["robot_effector_frame"] == "flange"
+    t = calib["transform"]["translation"]
+    assert [t["x"], t["y"], t["z"]] == T_base_link[:3, 3].tolist()
+    assert "# camera_link -> camera_color_optical_frame is the driver's own" in yaml_text
+    default = client.get(f"/calibrations/{record['id']}?format=ros2").text
+    assert _exported(default)[2] == "camera_color_optical_frame"  # without the parameters, as before
+
+
+def test_a_drivers_transform_that_is_none_or_alone_is_a_422_naming_it(client):
+    path = (
+        f"/calibrations/{post(client, cell_samples(true_camera(), seed=14, n=12)).json()['id']}?format=ros2"
+    )
+    assert (
+        "needs root_to_optical"
+        in field_errors(client.get(f"{path}&camera_root_frame=camera_link"))["root_to_optical"]
+    )
+    assert (
+        "needs camera_root_frame"
+        in field_errors(client.get(f"{path}&root_to_optical=0,0,0,0,0,0,1"))["camera_root_frame"]
+    )
+    refused = {
+        "1,2,3": "must be x,y,z,qx,qy,qz,qw",
+        "2,0,0,0,0,2,0,0,0,0,2,0,0,0,0,1": "is not rigid",
+        "0,0,0,0,0,0,2": "unit quaternion",
+    }
+    for numbers, says in refused.items():
+        errors = field_errors(client.get(f"{path}&camera_root_frame=camera_link&root_to_optical={numbers}"))
+        assert says in errors["root_to_optical"]
+    same = field_errors(
+        client.get(f"{path}&camera_root_frame=camera_color_optical_frame&root_to_optical=0,0,0,0,0,0,1")
+    )
+    assert "are both 'camera_color_optical_frame'" in same["camera_root_frame"]
+    bad = field_errors(client.get(f"{path}&camera_root_frame=/camera_link&root_to_optical=0,0,0,0,0,0,1"))
+    assert "leading '/'" in bad["camera_root_frame"]
 
 
 # -- /predict through a stored calibration ------------------------------------------------------------

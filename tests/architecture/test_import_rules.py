@@ -24,6 +24,8 @@ ALLOWED: dict[str, set[str]] = {
     "services.calibration": {
         "services.calibration",
         "services.work_limit",
+        "services.yaml_errors",  # a camera driver's transform file (camera_root.py)
+        "services.file_values",
         "services.learning",
         "services.task",
         "services.robot",
@@ -73,6 +75,7 @@ ALLOWED: dict[str, set[str]] = {
         "services.vision",
         "services.outputs.recording",
         "services.calibration.fit",
+        "services.calibration.camera_root",  # a RealSense's own frames, for the export's
         "services.task.camera",
         "services.robot",
         "services.spec",  # the arm's own kinematics, read as the service reads them (ArmKinematics)

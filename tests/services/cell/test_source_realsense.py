@@ -15,6 +15,7 @@ import pytest
 from services.cell.sources import FilesSource, OpenCVSource, RealSenseSource, open_source
 from services.vision.frames import DepthSource, FrameError, FrameSource
 from tests.camera_fakes import H_PX, INTRINSICS, W_PX, FakeCapture, grey_level, write_png
+from tests.services.cell.test_realsense_frames import break_pyrealsense2
 
 # -- RealSenseSource against a fake pyrealsense2 --------------------------------------------------
 
@@ -289,6 +290,15 @@ def test_without_pyrealsense2_the_message_says_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)
     with pytest.raises(ImportError, match=r"pip install 'handeye-rl\[realsense\]'"):
         RealSenseSource()
+
+
+def test_a_pyrealsense2_that_does_not_load_shows_its_own_error(monkeypatch):
+    break_pyrealsense2(monkeypatch)  # installed, but libusb is not
+    with pytest.raises(ImportError) as failed:
+        RealSenseSource()
+    message = str(failed.value)
+    assert message.startswith("RealSenseSource: pyrealsense2 is installed but does not load: libusb-1.0.so.0")
+    assert "apt install libusb-1.0-0" in message and "pip install" not in message
 
 
 # -- open_source ----------------------------------------------------------------------------------
