@@ -50,9 +50,11 @@ from services.cell.dry_run import DryRunRobot
 from services.cell.episode import Episode, run_episode
 from services.cell.model_geometry import ModelGeometry
 from services.cell.planned import CalibrationGoal, calibration_to_use
-from services.cell.protocol import NotSeen, Robot, SightingCamera
-from services.cell.reach import reach_session, transform_goal
+from services.cell.protocol import Robot, SightingCamera
+from services.cell.reach import reach_session
+from services.cell.recorded_camera import recording
 from services.cell.tip_offset import session_tip_offsets
+from services.cell.touch import touch_test
 from services.robot import arms, kinematics
 from services.robot.arm_calibration import DELTA_KEYS, perturbed_arm
 from services.robot.arms import Arm
@@ -237,7 +239,8 @@ def _session(
     calibration_id: str | None,
 ) -> dict[str, Any]:
     """Tip offsets (a marker camera), the episodes and the calibration from them (or the planned
-    calibration), and the touches on one cell whose arm the service computes as ``arm``."""
+    calibration), and the touches on one cell whose arm the service computes as ``arm``; every
+    sighting after the tip offsets recorded in ``record``."""
     assert cell.robot is not None, "drive's cells all have a robot"
     cell.arm = arm
     counting = CountingRobot(cell.robot)
@@ -249,55 +252,112 @@ def _session(
             file=out,
         )
     report: dict[str, Any] = {}
-    recorder = None
     if isinstance(cell.camera, MarkerCamera):
         report |= session_tip_offsets(cell, robot, geometry, arm, vision, dry_run)
-    if mode != "episodes":
-        known = calibration_id if mode == "reach" else None
-        report |= calibration_to_use(client, model_id, cell, robot, geometry.box_centre_m, noise_mm, goal,
-                                     known, out, progress)  # fmt: skip
-        if mode == "calibrate":
-            report |= _touch_test(client, model_id, cell, robot, geometry, report["calibration_id"], touches,
-                                  seed)  # fmt: skip
+    rows = None
+    metadata = {"model_id": model_id, "mode": mode}
+    with recording(record, cell, robot, arm, geometry.nominal_camera, noise_mm, metadata) as recorder:
+        if mode == "episodes":
+            found, rows = _episodes_session(
+                client, model_id, cell, robot, geometry, targets, seed, noise_mm, touches, samples, dry_run,
+                progress, out, recorder,
+            )  # fmt: skip
         else:
-            calibration = report["calibration_id"]
-            report |= reach_session(client, model_id, calibration, cell, robot, geometry, targets, seed,
-                                    noise_mm, out, progress) | no_touches(touches)  # fmt: skip
-        report["moves"] = counting.moves
-        return report
-    if isinstance(cell.camera, MarkerCamera):
-        if record is not None:
-            recorder = DriveRecorder(
-                record,
-                cell.camera.setup,
-                cell.camera.intrinsics,
-                {"model_id": model_id},
-                arm,
-            )
-    try:
-        drawn = geometry.draw_targets(targets, [seed, 1]) if cell.simulated else [None] * targets
-        episodes, rows = _drive_targets(
-            client, model_id, cell, robot, geometry, drawn, noise_mm, progress, out, recorder
-        )
-    finally:
-        if recorder is not None:
-            recorder.close()
-    report |= episode_summary(episodes, rows)
+            found = _calibrated_session(
+                client, model_id, cell, robot, geometry, targets, seed, noise_mm, touches, mode, goal,
+                calibration_id, out, progress, recorder,
+            )  # fmt: skip
+    report |= found
     if recorder is not None:
         report |= {"recording": str(recorder.path), "recorded_sightings": recorder.sightings}
-    if dry_run:
-        report |= no_calibration("dry run: nothing moved") | no_touches(touches)
-    else:
-        report |= _calibrate(client, model_id, cell, episodes, samples)
-        if report["calibration_id"] is None:
-            report |= no_touches(touches)
-        else:
-            report |= _touch_test(
-                client, model_id, cell, robot, geometry, report["calibration_id"], touches, seed
-            )
     report["moves"] = counting.moves
-    report["episodes"] = rows
+    if rows is not None:
+        report["episodes"] = rows
     return report
+
+
+def _episodes_session(
+    client: HandEyeClient,
+    model_id: str,
+    cell: DriveCell,
+    robot: Robot,
+    geometry: ModelGeometry,
+    targets: int,
+    seed: int,
+    noise_mm: float,
+    touches: int,
+    samples: SampleMode,
+    dry_run: bool,
+    progress: bool,
+    out: TextIO,
+    recorder: DriveRecorder | None,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The episodes, the calibration from their samples and the touches through it: the report's
+    keys and the episodes' rows."""
+    _phase(recorder, "episodes")
+    drawn = geometry.draw_targets(targets, [seed, 1]) if cell.simulated else [None] * targets
+    episodes, rows = _drive_targets(
+        client, model_id, cell, robot, geometry, drawn, noise_mm, progress, out, recorder
+    )
+    report = episode_summary(episodes, rows)
+    if dry_run:
+        return report | no_calibration("dry run: nothing moved") | no_touches(touches), rows
+    report |= _calibrate(client, model_id, cell, episodes, samples)
+    if report["calibration_id"] is None:
+        return report | no_touches(touches), rows
+    _stored(recorder, client, report["calibration_id"])
+    _phase(recorder, "touch")
+    return report | touch_test(
+        client, model_id, cell, robot, geometry, report["calibration_id"], touches, seed
+    ), rows
+
+
+def _calibrated_session(
+    client: HandEyeClient,
+    model_id: str,
+    cell: DriveCell,
+    robot: Robot,
+    geometry: ModelGeometry,
+    targets: int,
+    seed: int,
+    noise_mm: float,
+    touches: int,
+    mode: DriveMode,
+    goal: CalibrationGoal,
+    calibration_id: str | None,
+    out: TextIO,
+    progress: bool,
+    recorder: DriveRecorder | None,
+) -> dict[str, Any]:
+    """``--mode calibrate`` (the planned calibration, then the touches) or ``--mode reach`` (a
+    calibration to use, then the targets through it)."""
+    known = calibration_id if mode == "reach" else None
+    if known is not None:
+        _stored(recorder, client, known)  # what the session starts from, until a check says otherwise
+    _phase(recorder, "calibration")
+    report = calibration_to_use(client, model_id, cell, robot, geometry.box_centre_m, noise_mm, goal,
+                                known, out, progress)  # fmt: skip
+    if report["calibration_id"] != known:
+        _stored(recorder, client, report["calibration_id"])
+    if mode == "calibrate":
+        _phase(recorder, "touch")
+        return report | touch_test(client, model_id, cell, robot, geometry, report["calibration_id"], touches,
+                                    seed)  # fmt: skip
+    _phase(recorder, "reach")
+    return report | reach_session(client, model_id, report["calibration_id"], cell, robot, geometry, targets,
+                                  seed, noise_mm, out, progress, recorder) | no_touches(touches)  # fmt: skip
+
+
+def _phase(recorder: DriveRecorder | None, phase: str) -> None:
+    """Tell the recording, if any, what the session does now."""
+    if recorder is not None:
+        recorder.phase = phase
+
+
+def _stored(recorder: DriveRecorder | None, client: HandEyeClient, calibration_id: str) -> None:
+    """Tell the recording, if any, the stored calibration the session goes on with."""
+    if recorder is not None:
+        recorder.stored(np.asarray(client.calibration(calibration_id)["T_base_cam"], float), calibration_id)
 
 
 def session_arm(robot: str, kinematics: dict[str, Any] | None) -> Arm:
@@ -414,56 +474,4 @@ def _calibrate(
         # Whether the service's uncertainty covers the error it made (3 sigma), by the truth.
         "rotation_within_3_sigma": within(rotation_error_deg, rotation_sigma_deg),
         "translation_within_3_sigma": within(translation_error_mm, translation_sigma_mm),
-    }
-
-
-def _touch_test(
-    client: HandEyeClient,
-    model_id: str,
-    cell: DriveCell,
-    robot: Robot,
-    geometry: ModelGeometry,
-    calibration_id: str,
-    touches: int,
-    seed: int,
-) -> dict[str, Any]:
-    """New targets, each seen by the camera from home, mapped through the stored calibration by
-    ``/predict?mode=transform`` and moved to in one movej; the error is the cell's truth, and the
-    seen distance after the move what the camera says of it. A target the service refuses (422 on
-    ``target``: outside the box or out of reach through this calibration) counts as unreachable;
-    one the camera cannot see is skipped and counted."""
-    drawn = geometry.draw_targets(touches, [seed, 2]) if cell.simulated else [None] * touches
-    errors_mm: list[float] = []
-    seen_mm: list[float] = []
-    unreachable = unseen = 0
-    for i, target_base_m in enumerate(drawn):
-        cell.place(f"touch target {i + 1} of {touches}", target_base_m)
-        robot.movej(geometry.home_joints_rad, long_move=True)
-        try:
-            target_cam_m, _ = cell.camera.see()
-        except NotSeen:
-            unseen += 1
-            continue
-        goal_rad = transform_goal(client, model_id, target_cam_m, calibration_id)
-        if goal_rad is None:  # a refused target is a miss of the calibration
-            unreachable += 1
-            continue
-        robot.movej(goal_rad, long_move=True)
-        truth = cell.truth()
-        if truth is not None:
-            errors_mm.append(float(np.linalg.norm(truth[1] - truth[0]) * 1e3))
-        try:
-            after_target_m, after_tip_m = cell.camera.see()
-            seen_mm.append(float(np.linalg.norm(after_target_m - after_tip_m) * 1e3))
-        except NotSeen:  # the tool on the target may hide it: the truth (if any) still scores the touch
-            pass
-    errors = np.array(errors_mm)
-    return {
-        "touches": touches,
-        "touches_unreachable": unreachable,
-        "touches_unseen": unseen,
-        "touch_median_error_mm": float(np.median(errors)) if len(errors) else None,
-        "touch_p95_error_mm": float(np.percentile(errors, 95)) if len(errors) else None,
-        "touch_max_error_mm": float(errors.max()) if len(errors) else None,
-        "touch_seen_median_mm": float(np.median(seen_mm)) if seen_mm else None,
     }

@@ -30,14 +30,15 @@ from services.vision.sighting import Sighting
 
 class SightingRecorder(Protocol):
     """Gets every sighting of an episode with the joints it was taken at and what ``/act`` said
-    (None for the last pose, or when the episode ended there)."""
+    (None for the last pose, or when the episode ended there); ``sighting`` is None for a camera
+    that sees only the two points."""
 
     def sighting(
         self,
         episode: int,
         step: int,
         joints_rad: np.ndarray,
-        sighting: Sighting,
+        sighting: Sighting | None,
         answer: dict[str, Any] | None,
     ) -> None: ...
 
@@ -163,5 +164,5 @@ def _record(
     sighting: Sighting | None,
     answer: dict[str, Any] | None,
 ) -> None:
-    if recorder is not None and sighting is not None:
+    if recorder is not None:
         recorder.sighting(index, step, joints_rad, sighting, answer)

@@ -18,7 +18,7 @@ import numpy as np
 from services.cell.cells import DriveCell
 from services.cell.client import HandEyeClient, ServiceError
 from services.cell.drive_report import episode_row, episode_summary, target_line
-from services.cell.episode import Episode, run_episode
+from services.cell.episode import Episode, SightingRecorder, run_episode
 from services.cell.model_geometry import ModelGeometry
 from services.cell.protocol import NotSeen, Robot, SightingCamera
 from services.robot import kinematics
@@ -36,13 +36,15 @@ def reach_session(
     noise_mm: float,
     out: TextIO,
     progress: bool,
+    recorder: SightingRecorder | None = None,
 ) -> dict[str, Any]:
     """``targets`` targets (drawn from ``seed`` on a simulated cell) reached through the
-    calibration: the report's episode keys, ``reach_moves_per_target`` and the rows."""
+    calibration: the report's episode keys, ``reach_moves_per_target`` and the rows. ``recorder``
+    gets each episode's sightings with ``/act``'s answers (``handeye drive --record``)."""
     drawn = list(geometry.draw_targets(targets, [seed, 1])) if cell.simulated else [None] * targets
     episodes, rows = reach_targets(
         client, model_id, calibration_id, cell, robot, geometry.home_joints_rad, geometry.max_steps,
-        geometry.tolerance_m, drawn, noise_mm, out, progress,
+        geometry.tolerance_m, drawn, noise_mm, out, progress, recorder,
     )  # fmt: skip
     return episode_summary(episodes, rows) | {
         "reach_moves_per_target": float(np.mean([r["steps"] for r in rows])),
@@ -64,6 +66,7 @@ def reach_targets(
     noise_mm: float,
     out: TextIO,
     progress: bool = True,
+    recorder: SightingRecorder | None = None,
 ) -> tuple[list[Episode], list[dict[str, Any]]]:
     """The targets reached through ``calibration_id`` (module docstring). Each row's ``steps`` is
     every move the target cost, the transform's included; ``transform_moves`` says whether it
@@ -78,6 +81,7 @@ def reach_targets(
         episode = run_episode(
             client, model_id, robot, cell.camera, home_joints_rad, max_steps, kinematics.TOOL_OFFSET_M,
             camera_noise_mm, index=i, go_home=not through, tool_rotation=cell.tool_rotation_base,
+            recorder=recorder,
             target_still=True,  # the target has not moved since the sighting the transform used
         )  # fmt: skip
         episode.moves += int(through)

@@ -24,6 +24,20 @@ _GREEN, _RED, _YELLOW, _CYAN, _WHITE = (
 )
 
 
+# Each point's colour (BGR), and each marker's by the point it locates (see marker_colour).
+POINT_COLOURS = {"target": _GREEN, "tip": _YELLOW}
+
+
+def roles(setup: MarkerSetup) -> dict[int, str]:
+    """Each marker's role by id: "target" or "tool"."""
+    return {m.id: "target" for m in setup.target} | {m.id: "tool" for m in setup.tool}
+
+
+def marker_colour(role: str | None) -> tuple[int, int, int]:
+    """A marker's colour (BGR): a target marker's green, a tool's (or an unknown one's) cyan."""
+    return _GREEN if role == "target" else _CYAN
+
+
 # Each axis's colour (BGR) as cv2.drawFrameAxes draws it: x red, y green, z blue.
 _AXIS_COLOURS = ((0, 0, 255), (0, 255, 0), (255, 0, 0))
 
@@ -47,25 +61,35 @@ def annotate(sighting: Sighting, setup: MarkerSetup, intrinsics: Intrinsics) -> 
         else cv2.cvtColor(sighting.image, cv2.COLOR_GRAY2BGR)
     )
     scale = max(1, round(image.shape[1] / 1280))
-    role_of = {m.id: "target" for m in setup.target} | {m.id: "tool" for m in setup.tool}
+    role_of = roles(setup)
     for marker_id, o in sighting.observations.items():
         outline = np.round(o.corners_px).astype(np.int32)
-        colour = _GREEN if role_of.get(marker_id) == "target" else _CYAN
+        colour = marker_colour(role_of.get(marker_id))
         cv2.polylines(image, [outline], True, colour, scale, cv2.LINE_AA)
         _axes(image, intrinsics, o.R_cam_marker, o.t_cam_marker_m, setup.sides_m[marker_id] / 3, scale)
         x, y = outline.min(axis=0)
         _text(image, f"{marker_id}", (int(x), int(y) - 4 * scale), colour, scale)
-    lines: list[tuple[str, tuple[int, int, int]]] = []
-    for name, point, colour in (("target", sighting.target, _GREEN), ("tip", sighting.tip, _YELLOW)):
+    for point, colour in ((sighting.target, POINT_COLOURS["target"]), (sighting.tip, POINT_COLOURS["tip"])):
         u, v = intrinsics.project(point.p_cam_m)[0]
         cv2.drawMarker(image, (int(round(u)), int(round(v))), colour, cv2.MARKER_CROSS, 18 * scale, 2 * scale)
+    for i, (text, colour) in enumerate(captions(sighting, setup)):
+        _text(image, text, (10 * scale, (24 + 20 * i) * scale), colour, scale)
+    return image
+
+
+def captions(sighting: Sighting, setup: MarkerSetup) -> list[tuple[str, tuple[int, int, int]]]:
+    """The lines written on the frame, each with its colour (BGR): the seen error, each point's
+    position, markers and noise, each marker's reprojection error, and the markers not found."""
+    role_of = roles(setup)
+    lines: list[tuple[str, tuple[int, int, int]]] = []
+    for name, point in (("target", sighting.target), ("tip", sighting.tip)):
         p_mm = ", ".join(f"{c:.1f}" for c in point.p_cam_m * 1e3)
         lines.append(
             (
                 f"{name} ({p_mm}) mm from markers {list(point.marker_ids)} in {point.frames} frames; "
                 f"sigma along the line of sight {point.sigma_along_axis_mm:.2f} mm, "
                 f"across {point.sigma_across_axis_mm:.3f} mm",
-                colour,
+                POINT_COLOURS[name],
             )
         )
     for marker_id, o in sorted(sighting.observations.items()):
@@ -73,7 +97,7 @@ def annotate(sighting: Sighting, setup: MarkerSetup, intrinsics: Intrinsics) -> 
             (
                 f"{role_of.get(marker_id, '?')} marker {marker_id}: "
                 f"reprojection {o.reprojection_rms_px:.3f} px, corner sigma {o.corner_sigma_px:.3f} px",
-                _GREEN if role_of.get(marker_id) == "target" else _CYAN,
+                marker_colour(role_of.get(marker_id)),
             )
         )
     missing = sorted(set(setup.sides_m) - set(sighting.observations))
@@ -83,9 +107,7 @@ def annotate(sighting: Sighting, setup: MarkerSetup, intrinsics: Intrinsics) -> 
     lines.insert(
         0, (f"seen error |target - tip| = {e_mm:.2f} mm from {sighting.frames_taken} frames", _WHITE)
     )
-    for i, (text, colour) in enumerate(lines):
-        _text(image, text, (10 * scale, (24 + 20 * i) * scale), colour, scale)
-    return image
+    return lines
 
 
 def _text(

@@ -72,6 +72,8 @@ ALLOWED: dict[str, set[str]] = {
         "services.cell",
         "services.vision",
         "services.outputs.recording",
+        "services.outputs.foxglove_messages",  # a session's recording (handeye drive --record)
+        "services.outputs.foxglove_schemas",
         "services.calibration.fit",
         "services.task.camera",
         "services.robot",

@@ -1,20 +1,16 @@
 """``handeye drive --camera rendered``: the simulated cell seen through markers, in its own
 process, driven over the real app (FastAPI's TestClient) from pixels: the pivot calibration, the
-episodes with covariances, the weighted calibration, the MCAP of annotated frames, and a marker
+episodes with covariances, the weighted calibration, the MCAP for Foxglove, and a marker
 out of view ending an episode with nothing sent. Small images (800 x 600); the benchmark
 (benchmarks/bench_pixels.py) renders full size with a trained model."""
 
 from __future__ import annotations
 
-import base64
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from jsonschema.validators import validator_for
-from mcap.reader import make_reader
 
 from handeye.cli import main
 from services.cell.cameras import MarkerCamera
@@ -29,11 +25,17 @@ from services.robot.arms import UR10
 from services.robot.kinematics import flange_pose
 from services.spec import JobSpec
 from services.task.env import home_joints_rad, target_box
+from services.vision.annotate import POINT_COLOURS
 from tests.conftest import register_untrained_model
+from tests.services.cell.recordings import (
+    assert_opens_in_foxglove,
+    decoded,
+    flange_and_sighting,
+    read_drive_recording,
+)
 
 RENDER = RenderSettings(width=800, height=600, fovy_deg=50.0, distortion=(-0.08, 0.02, 0.0, 0.0, 0.0))
 VISION = VisionOptions(frames=2, render=RENDER)
-SCHEMAS = Path(__file__).resolve().parents[2] / "data" / "foxglove_schemas"  # tests/data
 
 
 @pytest.fixture
@@ -59,18 +61,53 @@ def test_drive_from_pixels_pivots_drives_calibrates_and_records(client, model_id
     assert report["vision_sigma_mm"]["target_along"] > report["vision_sigma_mm"]["target_across"]
     assert report["calibration_weighted"] is True and isinstance(report["calibration_id"], str)
     assert report["rotation_error_deg"] < 0.5 and report["translation_error_mm"] < 10, report
-    # The recording: one annotated JPEG per sighting, each a valid foxglove.CompressedImage.
+    # The recording: every sighting for Foxglove's panels, 0 schema errors, the tf tree whole.
     assert report["recording"] == str(record) and report["recorded_sightings"] >= steps_moves
-    published = json.loads((SCHEMAS / "CompressedImage.json").read_text())
-    validator = validator_for(published)(published)
-    with record.open("rb") as f:
-        images = [
-            json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/camera/annotated"])
-        ]
-    assert len(images) == report["recorded_sightings"]
-    assert not list(validator.iter_errors(images[0]))
-    frame = cv2.imdecode(np.frombuffer(base64.b64decode(images[0]["data"]), np.uint8), cv2.IMREAD_COLOR)
-    assert images[0]["format"] == "jpeg" and frame is not None and frame.shape == (600, 800, 3)
+    recording = read_drive_recording(record)
+    assert_opens_in_foxglove(recording, images=True, truth=True)
+    images = recording.messages["/camera/image"]
+    assert len(images) == len(recording.messages["/handeye/sighting"]) == report["recorded_sightings"]
+    # The intrinsics, as Foxglove names the lens: the rendered camera's own.
+    calibration = recording.messages["/camera/calibration"][0][1]
+    K = RENDER.intrinsics.camera_matrix
+    assert calibration["K"] == K.ravel().tolist() and calibration["R"] == np.eye(3).ravel().tolist()
+    assert calibration["P"] == np.hstack([K, np.zeros((3, 1))]).ravel().tolist()
+    assert calibration["distortion_model"] == "plumb_bob" and calibration["D"] == list(RENDER.distortion)
+    assert (calibration["width"], calibration["height"]) == (800, 600)
+    # The raw frames: the camera's, their markers where the annotations outline them, nothing drawn.
+    offsets_px = [_raw_frame_under_its_annotations(recording, t, decoded(image)) for t, image in images[::3]]
+    offset_px = np.concatenate(offsets_px)
+    assert np.abs(offset_px).max() < 2.5, np.abs(offset_px).max()  # each outline is a marker found there
+    # Foxglove's pixels are OpenCV's + 0.5: OpenCV's detector finds the corners 0.5 px up and left of them
+    assert np.abs(offset_px.mean(axis=0)).max() < 0.15, offset_px.mean(axis=0)
+
+
+def _raw_frame_under_its_annotations(recording, t_ns: int, raw: np.ndarray) -> np.ndarray:
+    """Check that the raw frame carries none of the annotated copy's ink (the points' green and
+    yellow) and that its markers are those the annotations label; return each outlined corner's
+    offset (px, OpenCV's) from the nearest marker OpenCV's own detector finds in the raw frame,
+    the outline taken back to OpenCV's pixels."""
+    annotated = decoded(recording.at("/camera/annotated", t_ns)[0])
+    assert raw.shape == annotated.shape == (600, 800, 3)
+
+    def ink(image: np.ndarray) -> int:  # pixels within 60 grey levels of a point's colour on every channel
+        near = [cv2.inRange(image, np.clip(np.subtract(c, 59), 0, 255), np.clip(np.add(c, 59), 0, 255))
+                for c in POINT_COLOURS.values()]  # fmt: skip
+        return sum(cv2.countNonZero(n) for n in near)
+
+    assert ink(raw) == 0 < 100 < ink(annotated)
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    corners, ids, _ = detector.detectMarkers(cv2.cvtColor(raw, cv2.COLOR_BGR2GRAY))
+    found = {int(i): c.reshape(4, 2) for c, i in zip(corners, ids.ravel(), strict=True)}
+    (annotations,) = recording.at("/camera/annotations", t_ns)
+    labels = sorted(int(t["text"]) for t in annotations["texts"] if t["text"].isdigit())
+    assert labels == sorted(found) and len(annotations["points"]) == len(found) > 0
+    offsets = []
+    for outline in annotations["points"]:
+        outline_px = np.array([[p["x"], p["y"]] for p in outline["points"]]) - 0.5
+        nearest = min(found.values(), key=lambda c: float(np.abs(c - outline_px).max()))
+        offsets.append(nearest - outline_px)
+    return np.concatenate(offsets)
 
 
 def test_an_arm_with_its_own_kinematics_pivots_and_records_on_them(client, model_id, tmp_path):
@@ -85,15 +122,10 @@ def test_an_arm_with_its_own_kinematics_pivots_and_records_on_them(client, model
     )  # fmt: skip
     assert report["tip_offset_source"] == "pivot"
     assert max(report["tip_offset_error_mm"].values()) < 1.0, report["tip_offset_error_mm"]
-    with record.open("rb") as f:
-        messages = [
-            json.loads(m.data)
-            for _, _, m in make_reader(f).iter_messages(topics=["/tf", "/handeye/sighting"])
-        ]
-    flanges, sightings = messages[0::2], messages[1::2]
-    assert len(flanges) == len(sightings) == report["recorded_sightings"] > 0
+    pairs = flange_and_sighting(read_drive_recording(record))
+    assert len(pairs) == report["recorded_sightings"] > 0
     true_arm, misses_nominal_m = perturbed_arm(UR10, 301), []
-    for flange, sighting in zip(flanges, sightings, strict=True):
+    for flange, sighting in pairs:
         recorded_m = np.array([flange["translation"][k] for k in "xyz"])
         np.testing.assert_allclose(
             recorded_m, flange_pose(sighting["joints_rad"], true_arm)[:3, 3], atol=1e-9

@@ -6,16 +6,12 @@ tests/data/foxglove_schemas/ (its README says from where).
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 from collections import Counter
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
-from jsonschema.validators import validator_for
 from mcap.reader import make_reader
 
 from services.learning.episodes import episode_seeds, run_episodes
@@ -25,6 +21,14 @@ from services.outputs.recording import STEP_S, write_recording
 from services.robot.kinematics import TOOL_OFFSET_M, flange_pose
 from services.spec import JobSpec
 from services.task.camera import CameraPose
+from tests.foxglove import (
+    FOXGLOVE_SCHEMAS,
+    VENDORED_BLOBS,
+    assert_embedded_schemas_are_published,
+    git_blob_id,
+    invalid_messages,
+    strict_json,
+)
 
 
 def _recording(n: int = 3):
@@ -85,82 +89,22 @@ def test_frame_transforms_follow_the_kinematics():
     assert set(sphere) == {"pose", "size", "color"}
 
 
-FOXGLOVE_SCHEMAS = Path(__file__).resolve().parents[2] / "data" / "foxglove_schemas"  # tests/data
-# git blob ids of the vendored files, as upstream has them: an edit (or a formatter) shows here
-VENDORED_BLOBS = {
-    "CompressedImage.json": "9a2f620632fe781420f735cb6755ab60d024d7c3",
-    "FrameTransform.json": "2d9930a9406392c76d162bffa41a243f2b8c38d4",
-    "SceneUpdate.json": "4a3bd8092b2fde8f6b889eb6f6c5f6bab6275a41",
-}
-
-
-def _published(schema_name: str) -> dict[str, Any]:
-    """Foxglove's published JSON schema for ``foxglove.X``: tests/data/foxglove_schemas/X.json."""
-    return json.loads((FOXGLOVE_SCHEMAS / f"{schema_name.removeprefix('foxglove.')}.json").read_text())
-
-
-def _strict_json(data: bytes) -> Any:
-    """json.loads that refuses NaN and Infinity, which are not JSON (Python writes them by default)."""
-
-    def refuse(constant: str) -> Any:
-        raise ValueError(f"{constant} is not JSON")
-
-    return json.loads(data, parse_constant=refuse)
-
-
-def _errors(schema: dict[str, Any], instance: Any) -> list[str]:
-    cls = validator_for(schema)
-    cls.check_schema(schema)
-    return [f"{e.json_path}: {e.message}" for e in cls(schema).iter_errors(instance)]
-
-
-def _structure(node: Any) -> Any:
-    """A schema without its annotations (descriptions, comments): what a validator reads."""
-    if isinstance(node, dict):
-        return {k: _structure(v) for k, v in node.items() if k not in ("description", "$comment")}
-    if isinstance(node, list):
-        return [_structure(v) for v in node]
-    return node
-
-
-def _required(node: Any, path: str = "$") -> dict[str, list[str]]:
-    """Each object's ``required`` by its path in the schema."""
-    found: dict[str, list[str]] = {}
-    if isinstance(node, dict):
-        if "required" in node:
-            found[path] = sorted(node["required"])
-        for key, value in node.items():
-            if key != "required":
-                found.update(_required(value, f"{path}.{key}"))
-    elif isinstance(node, list):
-        for i, value in enumerate(node):
-            found.update(_required(value, f"{path}[{i}]"))
-    return found
-
-
 def test_vendored_schemas_are_upstreams_bytes():
     for name, blob in VENDORED_BLOBS.items():
-        data = (FOXGLOVE_SCHEMAS / name).read_bytes()
-        assert hashlib.sha1(b"blob %d\0" % len(data) + data).hexdigest() == blob, name
+        assert git_blob_id((FOXGLOVE_SCHEMAS / name).read_bytes()) == blob, name
 
 
 def test_every_message_is_valid_against_foxglove_published_schemas():
     _, data = _recording()
     reader = make_reader(io.BytesIO(data))
     assert reader.get_header().library == "handeye-rl"
-    invalid: Counter[str] = Counter()
+    invalid = invalid_messages(reader.iter_messages())
     counts: Counter[str] = Counter()
     log_times = []
-    for schema, channel, message in reader.iter_messages(log_time_order=False):  # as written
-        assert schema is not None and schema.encoding == "jsonschema" and channel.message_encoding == "json"
-        msg = _strict_json(message.data)
+    for schema, _, message in reader.iter_messages(log_time_order=False):  # as written
+        assert schema is not None
+        msg = strict_json(message.data)
         counts[schema.name] += 1
-        checks = [("embedded", json.loads(schema.data))]
-        if schema.name.startswith("foxglove."):
-            checks.append(("published", _published(schema.name)))
-        for which, against in checks:
-            for error in _errors(against, msg):
-                invalid[f"{schema.name} ({which}) {error}"] += 1
         # Foxglove's times: log_time in nanoseconds, the message's own {sec, nsec} stamps the same instant
         stamps = [msg["timestamp"]] if "timestamp" in msg else []
         stamps += [e["timestamp"] for e in msg.get("entities", [])]
@@ -184,10 +128,5 @@ def test_embedded_foxglove_schemas_are_the_published_ones():
     reader = make_reader(io.BytesIO(_recording(1)[1]))
     summary = reader.get_summary()
     assert summary is not None
-    foxglove = [s for s in summary.schemas.values() if s.name.startswith("foxglove.")]
-    assert {s.name for s in foxglove} == {"foxglove.FrameTransform", "foxglove.SceneUpdate"}
-    for schema in foxglove:
-        embedded, published = json.loads(schema.data), _published(schema.name)
-        assert embedded["title"] == published["title"] == schema.name
-        assert _required(embedded) == _required(published), schema.name
-        assert _structure(embedded) == _structure(published), schema.name
+    names = assert_embedded_schemas_are_published(summary.schemas.values())
+    assert names == {"foxglove.FrameTransform", "foxglove.SceneUpdate"}
