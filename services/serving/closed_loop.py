@@ -46,6 +46,12 @@ answered not done, with the reason in ``noise_warning``, when a sighting's covar
 sighting, from nearer or seeing more of the markers, may be precise enough). A tip that lingers
 just outside the tolerance for several steps gets the 1 % chance at each check.
 
+With a stored calibration (``calibration_id``) the tip is known twice: as the camera sees it and
+where the arm's joints put it, through the calibration (services/calibration/prior.py). The two,
+weighed by their covariances, are the tip the seen error and ``done`` are judged by; near the
+calibration's samples the joints know the tip's depth far better than the camera, so ``S`` is
+then mostly the target's. The geometry of the rule is services/serving/done_rule.py.
+
 Frames: ``_cam`` camera frame (OpenCV axes), ``_base`` the UR base frame; metres and radians.
 """
 
@@ -56,22 +62,14 @@ from dataclasses import dataclass, replace
 from typing import TypedDict
 
 import numpy as np
-from scipy.stats import norm
 
 from services.calibration.prior import CONSISTENCY_QUANTILE, CalibratedCamera
 from services.robot import kinematics
 from services.robot.arms import Arm
+from services.serving.done_rule import DONE_CONFIDENCE, DONE_Z, done_threshold_m, farthest_seen_distance_mm
 from services.serving.loaded_model import LoadedModel
 from services.task.env import clip_action, observation
 
-# One check of a tip truly at the tolerance says done with probability 1 - DONE_CONFIDENCE at most.
-DONE_CONFIDENCE = 0.99
-_DONE_Z = float(norm.ppf(DONE_CONFIDENCE))
-# Eigenvalues of S this close to the largest count as equal to it (the isotropic case is exact).
-_SAME_EIGENVALUE = 1e-9
-# Newton on the secular equation converges in at most 8 steps from its lower bound (measured on
-# random covariances over 8 orders of magnitude); it stops when a step changes nothing.
-_MAX_NEWTON_STEPS = 50
 # The answer warns when the noise sent is this many times the training noise, and this much more
 # (mm): a policy reacts to the whole seen error, and noise well beyond what it saw in training
 # makes its moves erratic even though done stays safe (it allows for the noise sent).
@@ -120,57 +118,6 @@ class Measurement:
     # A stored calibration of this camera (calibration_id): the tip is then also where the arm's
     # forward kinematics put it, through the calibration, and judged by both.
     calibration: CalibratedCamera | None = None
-
-
-def done_threshold_m(tolerance_m: float, camera_noise_mm: float) -> float:
-    """The seen distance at or below which the tip is within ``tolerance_m`` by the truth with
-    probability ``DONE_CONFIDENCE``, for ``camera_noise_mm`` on each axis of both points: the
-    same in every direction (module docstring; with covariances see farthest_seen_distance_mm)."""
-    return tolerance_m - _DONE_Z * math.sqrt(2.0) * camera_noise_mm / 1000.0
-
-
-def farthest_seen_distance_mm(e_mm: np.ndarray, S_mm2: np.ndarray, z: float = _DONE_Z) -> np.ndarray:
-    """``max |e + v|`` over the ellipsoid ``v^T S^-1 v <= z^2``, for each row of ``e_mm`` (N, 3), or
-    for one error (3,) as a 0-d array (module docstring: done when it is within the tolerance).
-
-    In the eigenbasis of ``z^2 S`` (eigenvalues ``l_k``, the error's components ``c_k``), the
-    farthest point is ``x_k = c_k mu / (mu - l_k)`` with ``mu = l_top + s`` and ``s > 0`` the root of
-    ``w2(s) = sum_k l_k c_k^2 / (s + l_top - l_k)^2 = 1`` (the trust-region secular equation). Newton
-    on ``1 / sqrt(w2) - 1``, concave and increasing in ``s``, climbs to the root monotonically from
-    the lower bound ``sqrt(c_top^2 l_top)``. When the error has no component along the noisiest axes
-    and ``w2(0) <= 1`` (the "hard case", e.g. e = 0) there is no root: the farthest point is then
-    ``x_k = c_k l_top / (l_top - l_k)`` off those axes plus ``sqrt(l_top (1 - w2(0)))`` along them."""
-    e = np.asarray(e_mm, float)
-    lam, Q = np.linalg.eigh(np.asarray(S_mm2, float) * z * z)
-    lam = np.clip(lam, 0.0, None)  # rounding of a PSD matrix: its variances are >= 0
-    top = lam[-1]
-    if top <= 0:
-        return np.linalg.norm(e, axis=-1)
-    c = np.atleast_2d(e) @ Q
-    at_top = lam >= top * (1.0 - _SAME_EIGENVALUE)
-    gap = np.where(at_top, 0.0, top - lam)
-    a2 = lam * c**2
-    w2_at_0 = np.sum(np.divide(a2, gap**2, out=np.zeros_like(a2), where=~at_top), axis=1)
-    c_top2 = np.sum(np.where(at_top, c**2, 0.0), axis=1)
-    hard = (c_top2 == 0) & (w2_at_0 <= 1.0)
-    s = np.where(hard, 0.0, np.sqrt(c_top2 * top))
-    for _ in range(_MAX_NEWTON_STEPS):
-        d = s[:, None] + gap
-        live = ~hard[:, None] & (a2 > 0)  # d > 0 wherever a2 > 0 off the hard case
-        w2 = np.sum(np.divide(a2, d**2, out=np.zeros_like(a2), where=live), axis=1)
-        dw2_ds = -2.0 * np.sum(np.divide(a2, d**3, out=np.zeros_like(a2), where=live), axis=1)
-        # phi = w2^-1/2 - 1, phi' = -dw2_ds / (2 w2^3/2): the step -phi / phi'.
-        step = np.divide(2.0 * w2 * (1.0 - np.sqrt(w2)), dw2_ds, out=np.zeros_like(s), where=w2 > 0)
-        s = s + step
-        if np.all(np.abs(step) <= 1e-15 * s):
-            break
-    mu = top + s
-    d = s[:, None] + gap
-    x = np.divide(c * mu[:, None], d, out=np.zeros_like(c), where=d > 0)
-    x_hard = np.divide(c * top, gap, out=np.zeros_like(c), where=~at_top)
-    x2 = np.where(hard, np.sum(x_hard**2, axis=1) + top * (1.0 - w2_at_0), np.sum(x**2, axis=1))
-    out = np.sqrt(x2)
-    return out if e.ndim > 1 else out[0]
 
 
 class Seen(TypedDict):
@@ -343,13 +290,13 @@ class _SeenNoise:
                     "camera_noise_mm",
                     f"with {self.noise_mm:g} mm of noise per axis the camera cannot tell that the tip is "
                     f"within the model's tolerance of {tolerance_m * 1000:g} mm ({DONE_CONFIDENCE:.0%} "
-                    f"confidence needs noise below {tolerance_m * 1000 / (_DONE_Z * math.sqrt(2)):.3g} mm); "
+                    f"confidence needs noise below {tolerance_m * 1000 / (DONE_Z * math.sqrt(2)):.3g} mm); "
                     "average several sightings per point to lower it, or use a model with a larger tolerance",
                 )
             return None
         lam, Q = np.linalg.eigh(self.S_mm2)
         sigma_mm = math.sqrt(max(float(lam[-1]), 0.0))
-        margin_mm = _DONE_Z * sigma_mm
+        margin_mm = DONE_Z * sigma_mm
         tolerance_mm = tolerance_m * 1000
         if tolerance_mm - margin_mm > 0:
             return None
@@ -362,12 +309,12 @@ class _SeenNoise:
             f"the seen error's noise is {sigma_mm:.3g} mm (1 sigma) along its noisiest direction, "
             f"{np.round(u, 3).tolist()} in the camera frame ({shares_mm2[0]:.3g} mm^2 of its variance "
             f"from the target, {shares_mm2[1]:.3g} mm^2 from the tip): done needs a "
-            f"{DONE_CONFIDENCE:.0%} margin of {_DONE_Z:.3f} x {sigma_mm:.3g} = {margin_mm:.3g} mm "
+            f"{DONE_CONFIDENCE:.0%} margin of {DONE_Z:.3f} x {sigma_mm:.3g} = {margin_mm:.3g} mm "
             f"along it, at least the model's tolerance of {tolerance_mm:g} mm"
         )
         remedy = (
             f"average more frames per sighting (a covariance falls with their number; below "
-            f"{tolerance_mm / _DONE_Z:.3g} mm along that direction is needed), or use a model with a "
+            f"{tolerance_mm / DONE_Z:.3g} mm along that direction is needed), or use a model with a "
             f"tolerance above {margin_mm:.3g} mm"
         )
         if field == "camera_noise_mm":
@@ -379,7 +326,7 @@ class _SeenNoise:
         seen error (module docstring). Without covariances: today's ``z sqrt(2) sigma`` exactly."""
         if not self.anisotropic:
             threshold_m = done_threshold_m(tolerance_m, self.noise_mm)
-            return threshold_m, math.sqrt(2.0) * self.noise_mm, _DONE_Z * math.sqrt(2.0) * self.noise_mm
+            return threshold_m, math.sqrt(2.0) * self.noise_mm, DONE_Z * math.sqrt(2.0) * self.noise_mm
         S_mm2 = self.S_mm2
         e_mm = np.asarray(e_cam_m, float) * 1000
         distance_mm = float(np.linalg.norm(e_mm))

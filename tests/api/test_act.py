@@ -18,7 +18,7 @@ from services.robot import kinematics
 from services.robot.arm_calibration import chain_from_deltas, random_deltas
 from services.robot.arms import UR10
 from services.serving import closed_loop
-from services.serving.closed_loop import DONE_CONFIDENCE, done_threshold_m
+from services.serving.done_rule import DONE_CONFIDENCE, done_threshold_m
 from services.task.env import HandEyeEnv
 from tests.conftest import register_untrained_model
 

@@ -16,9 +16,9 @@ from scipy.spatial.transform import Rotation
 from services.calibration.fit import pose_errors
 from services.cell.client import HandEyeClient, Sample, ServiceError
 from services.robot import kinematics, workspace
-from services.serving.closed_loop import (
-    _DONE_Z,
+from services.serving.done_rule import (
     DONE_CONFIDENCE,
+    DONE_Z,
     done_threshold_m,
     farthest_seen_distance_mm,
 )
@@ -58,7 +58,7 @@ def test_the_farthest_point_of_the_noise_ellipsoid_is_found_exactly():
         cases.append((rng.normal(size=3) * rng.uniform(0.0, 5.0), A @ A.T))
     for e_mm, S in cases:
         farthest_mm = float(farthest_seen_distance_mm(e_mm, S))
-        lam, Q = np.linalg.eigh(S * _DONE_Z**2)
+        lam, Q = np.linalg.eigh(S * DONE_Z**2)
         w = rng.normal(size=(100_000, 3))
         surface_mm = (
             e_mm + (w / np.linalg.norm(w, axis=1, keepdims=True)) @ (Q * np.sqrt(np.clip(lam, 0, None))).T
@@ -123,7 +123,7 @@ def test_the_noise_along_the_seen_error_alone_would_say_done_far_too_often():
     distance_mm = np.linalg.norm(seen_mm, axis=1)
     u = seen_mm / distance_mm[:, None]
     sigma_u_mm = np.sqrt(np.einsum("ni,ij,nj->n", u, S_MM2, u))
-    assert np.mean(distance_mm <= TOLERANCE_MM - _DONE_Z * sigma_u_mm) > 0.05
+    assert np.mean(distance_mm <= TOLERANCE_MM - DONE_Z * sigma_u_mm) > 0.05
     assert np.mean(farthest_seen_distance_mm(seen_mm, S_MM2) <= TOLERANCE_MM) <= 0.001
 
 
@@ -162,8 +162,8 @@ def test_the_same_distance_is_done_across_the_optical_axis_and_not_along_it(clie
     assert across["noise_along_error_mm"] == pytest.approx(math.sqrt(2) * ACROSS_MM)
     assert along["noise_along_error_mm"] == pytest.approx(math.sqrt(2) * ALONG_MM)
     # Along the noisiest axis the margin is z sigma_u; across it, more: the noise turns the error.
-    assert along["done_margin_mm"] == pytest.approx(_DONE_Z * along["noise_along_error_mm"])
-    assert across["done_margin_mm"] > 5 * _DONE_Z * across["noise_along_error_mm"]
+    assert along["done_margin_mm"] == pytest.approx(DONE_Z * along["noise_along_error_mm"])
+    assert across["done_margin_mm"] > 5 * DONE_Z * across["noise_along_error_mm"]
     for answer, e_mm in ((across, [4.0, 0, 0]), (along, [0, 0, 4.0])):
         margin_mm = farthest_seen_distance_mm(np.array(e_mm), S_MM2) - 4.0
         assert answer["done_margin_mm"] == pytest.approx(margin_mm, abs=1e-9)
@@ -179,7 +179,7 @@ def test_the_scalar_form_is_unchanged_and_an_isotropic_covariance_is_the_same_ru
     scalar = _act(client, model_id, e_cam_m, camera_noise_mm=0.5).json()
     assert scalar["done_threshold_m"] == done_threshold_m(0.005, 0.5)
     assert scalar["noise_along_error_mm"] == math.sqrt(2) * 0.5
-    assert scalar["done_margin_mm"] == _DONE_Z * math.sqrt(2) * 0.5 and scalar["camera_noise_mm"] == 0.5
+    assert scalar["done_margin_mm"] == DONE_Z * math.sqrt(2) * 0.5 and scalar["camera_noise_mm"] == 0.5
     default = _act(client, model_id, e_cam_m).json()  # the training noise, 0.2 mm
     assert default["done_threshold_m"] == done_threshold_m(0.005, 0.2) and default["camera_noise_mm"] == 0.2
     isotropic = (0.25 * np.eye(3)).tolist()

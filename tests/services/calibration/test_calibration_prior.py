@@ -42,7 +42,8 @@ def test_a_pose_sampled_again_and_again_does_not_fool_the_robust_fit():
     the consensus (tens of degrees off; on a rendered cell 22 mm residuals on every sample). The
     repeated sightings see the same pixels (0.01 mm apart), so their error is one, counted four
     times: the fit stays within a fraction of a degree, not exact."""
-    corners_cam_m = np.array([[-1, -1, -1], [1, 1, -1], [1, -1, 1], [-1, 1, 1], [-1, -1, 1]]) * 0.2 + [0, 0, 1.7]
+    corners = np.array([[-1, -1, -1], [1, 1, -1], [1, -1, 1], [-1, 1, 1], [-1, -1, 1]])
+    corners_cam_m = corners * 0.2 + [0.0, 0.0, 1.7]
     cov = np.broadcast_to(COV_CAM_M2, (8, 3, 3))
     for seed in range(20):
         rng, T_base_cam, _, _ = cell(seed, n=1)
