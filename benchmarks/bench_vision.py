@@ -149,7 +149,7 @@ def _corner_comparison(image, rig, sim, target, intrinsics, errors: dict[str, li
     T = kinematics.flange_pose(sim.joints_rad())
     truth = {}
     for m in rig.setup.target:
-        pts = [target + rig.R_base_plate @ (c - m.offset) for c in object_corners_m(m.side_m)]
+        pts = [target + rig.R_base_target @ (c - m.offset) for c in object_corners_m(m.side_m)]
         truth[m.id] = intrinsics.project([CAMERA.to_camera(p) for p in pts])
     for m, p_flange in zip(rig.setup.tool, rig.p_flange_tool_plates_m, strict=True):
         pts = [T[:3, :3] @ (p_flange + rig.R_flange_plate @ c) + T[:3, 3] for c in object_corners_m(m.side_m)]

@@ -7,9 +7,10 @@ measures), never where the tool plate sits on the flange; it finds the needle ti
 a pivot calibration (``handeye vision tip-offset``), as on a real cell.
 
 Layout (``TARGET_PLATES_M``, ``TOOL_PLATES_M``), chosen by rendering episodes and counting what was
-hidden. Every plate faces the model's nominal camera (a user turns the target and the tool's
-bracket towards the camera; the policy's tool orientation is fixed, so the tool's plates keep
-facing it). The target point has two markers, 15 cm either side and 12 cm below it, so the needle
+hidden. The tool's plates face the model's nominal camera (a user turns the tool's bracket towards
+the camera; the policy's tool orientation is fixed, so they keep facing it); the target's lean
+back 25 deg from facing it (``TARGET_TILT_DEG``: a facing plate's tilt is barely seen). The
+target point has two markers, 15 cm either side and 12 cm below it, so the needle
 comes down onto it without crossing them; the tool has two, 7 cm either side of the needle, 5 cm
 above the tip and 10 cm towards the camera, in front of the wrist. Two a point, spaced differently
 on the target and the tool, so that one plate can hide one marker of the other point but never
@@ -49,6 +50,13 @@ from services.vision.setup import MarkerSetup, MarkerSpec
 # along the plates' x, up (base z) and towards the camera.
 TARGET_PLATES_M: tuple[tuple[float, float], ...] = ((-0.15, -0.12), (0.15, -0.12))
 TOOL_PLATES_M: tuple[tuple[float, float, float], ...] = ((-0.07, 0.05, 0.1), (0.07, 0.05, 0.1))
+# The target's plates lean back this far from facing the nominal camera. A plate that faces the
+# camera has its tilt about the print's x fixed only at second order (its foreshortening goes as
+# cos), and the target point 12 cm below the markers turns that tilt into millimetres of depth: on
+# the rendered cell the target was seen 2.5-2.8 mm (1 sigma) deep, and 6.5 mm off, facing; leaning
+# back 25 deg, 0.9-1.6 mm. (Tilting the tool's plates too hid them at 5 of the plan's first 9
+# poses; the tool's rotation is shared by every sighting at its orientation instead.)
+TARGET_TILT_DEG = 25.0
 # Texture pixels per marker cell: crisp at every distance the camera sees a plate from.
 _PX_PER_CELL = 32
 
@@ -94,12 +102,14 @@ RENDERED_CAMERA = RenderSettings(fovy_deg=RENDERED_FOVY_DEG, distortion=RENDERED
 class MarkerRig:
     """Where the plates are: the marker setup a client is told (with the target point's offset on
     each target marker; the tool markers' tip offsets left at zero, for a pivot calibration to
-    find) and the tool plates' poses in the flange frame (hidden). ``R_base_plate`` is every
-    plate's orientation in the base frame: facing the nominal camera, marker y up."""
+    find) and the tool plates' poses in the flange frame (hidden). ``R_base_plate`` is the tool
+    plates' orientation in the base frame at the policy's tool orientation, facing the nominal
+    camera, marker y up; ``R_base_target`` the target plates', leaning back from facing it."""
 
     setup: MarkerSetup
     R_base_plate: np.ndarray
     p_flange_tool_plates_m: tuple[np.ndarray, ...]
+    R_base_target: np.ndarray
 
     @property
     def R_flange_plate(self) -> np.ndarray:
@@ -129,7 +139,12 @@ class MarkerRig:
         normal /= np.linalg.norm(normal)
         x = np.cross((0.0, 0.0, 1.0), normal)
         x /= np.linalg.norm(x)
-        R_base_plate = np.column_stack([x, np.cross(normal, x), normal])
+        y = np.cross(normal, x)
+        R_base_plate = np.column_stack([x, y, normal])
+        # The target's plates lean back about the print's x: the camera sees them obliquely.
+        tilt = math.radians(TARGET_TILT_DEG)
+        leaning = math.cos(tilt) * normal + math.sin(tilt) * y
+        R_base_target = np.column_stack([x, np.cross(leaning, x), leaning])
         target = tuple(MarkerSpec(i, side_m, (-cx, -cy, 0.0)) for i, (cx, cy) in enumerate(target_plates_m))
         tool = tuple(MarkerSpec(len(target) + i, side_m) for i in range(len(tool_plates_m)))
         plates_flange = tuple(
@@ -138,12 +153,12 @@ class MarkerRig:
             @ (side * x + height * np.array([0.0, 0.0, 1.0]) + forward * normal)
             for side, height, forward in tool_plates_m
         )
-        return cls(MarkerSetup(target, tool, dictionary), R_base_plate, plates_flange)
+        return cls(MarkerSetup(target, tool, dictionary), R_base_plate, plates_flange, R_base_target)
 
     def target_pose(self, target_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(position_m, quaternion_wxyz)`` of the target body for a target point at
         ``target_base_m``: the body sits at the point, its plates around it."""
-        return np.asarray(target_base_m, float), quaternion_from_R(self.R_base_plate)
+        return np.asarray(target_base_m, float), quaternion_from_R(self.R_base_target)
 
 
 def marker_texture(dictionary_name: str, marker_id: int) -> tuple[np.ndarray, float]:

@@ -57,7 +57,7 @@ class Scene:
         corners = {}
         for m in self.rig.setup.target:
             points = [
-                self.target_base_m + self.rig.R_base_plate @ (c - m.offset)
+                self.target_base_m + self.rig.R_base_target @ (c - m.offset)
                 for c in object_corners_m(m.side_m)
             ]
             corners[m.id] = self.intrinsics.project([CAMERA.to_camera(p) for p in points])
