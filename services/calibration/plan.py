@@ -19,11 +19,13 @@ first poses are spread instead: each the candidate farthest from every tip so fa
 box corner farthest from its centre. They stay in the box the camera sees: a model's trained box,
 which its camera placements were trained to see, or a box the client allows (and vouches for).
 
-A camera whose samples carry their own covariances (markers) is sampled once a pose: a second
+A camera whose samples carry their own covariances and that declares no noise of its own (a
+marker camera: no ``camera_noise_mm``) is sampled once a pose: a second
 sighting from the same pose sees the same pixels of the same print through the same lens, so its
 error is largely the first's (the floor its covariance holds does not average), and counting it
-as new would shrink the sigmas the plan aims at without making the fit any better. The point
-camera's noise is fresh at every sighting, so its plan may come back to a pose.
+as new would shrink the sigmas the plan aims at without making the fit any better. A camera that
+declares its noise (``camera_noise_mm``, the point camera's) has it fresh at every sighting, so its
+plan may come back to a pose.
 
 The candidates are a grid over the box (``GRID_PER_AXIS`` points an axis, its corners included),
 the needle vertical, each with its joint solution from the arm's home pose, so that every answer
@@ -224,9 +226,10 @@ def plan_from_samples(
 ) -> tuple[PlanStep, int]:
     """:func:`plan_next` for a client's samples (``POST /calibrations/plan``): the tips in the base
     frame from the joints, each sample's covariance as sent or ``camera_noise_mm`` per axis, the
-    next sample's ``camera_noise_mm`` or the samples' mean covariance; samples with covariances
-    sampled once a pose; the poses of ``unseen_joints_rad`` (the camera did not see the tool there)
-    left out. Returns the step and how many candidates it chose from. Raises PlanError."""
+    next sample's ``camera_noise_mm`` or the samples' mean covariance; samples with covariances and
+    no ``camera_noise_mm`` sampled once a pose; the poses of ``unseen_joints_rad`` (the camera did
+    not see the tool there) left out. Returns the step and how many candidates it chose from.
+    Raises PlanError."""
     pool = _pool(
         *(
             tuple(np.asarray(v, float).round(9).tolist())
@@ -246,9 +249,8 @@ def plan_from_samples(
         if len(cov_cam_m2)
         else None  # no sample yet: the spread phase weighs nothing
     )
-    step = plan_next(
-        tip_base_m, tip_cam_m, cov_cam_m2, pool, goal, next_cov, once_a_pose=tip_cov_cam_mm2 is not None
-    )
+    once_a_pose = tip_cov_cam_mm2 is not None and camera_noise_mm is None  # a marker camera's samples
+    step = plan_next(tip_base_m, tip_cam_m, cov_cam_m2, pool, goal, next_cov, once_a_pose=once_a_pose)
     return step, len(pool)
 
 
