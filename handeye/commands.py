@@ -281,6 +281,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
         vision = vision_options(args, args.tip_offset)
         if args.record is not None:
             out_file("--record", args.record)
+        if args.session is not None:
+            out_file("--session", args.session)
         kinematics = _read_kinematics(args.kinematics)
         report = drive(
             args.api,
@@ -303,6 +305,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
             calibration_id=args.calibration_id,
             kinematics=kinematics,
             sim_arm_error=args.sim_arm_error,
+            session=args.session,
+            resume=args.resume,
             goal=CalibrationGoal(
                 **{
                     name: value

@@ -131,4 +131,19 @@ def add_drive_command(command: Command) -> None:
         "calibration (each a and d by up to 2 mm, each joint zero by up to 0.05 deg), hidden from "
         "the service",
     )
+    dr.add_argument(
+        "--session",
+        type=Path,
+        metavar="FILE",
+        help="keep the session in this new JSON file as it goes (written after every finished move: "
+        "the samples, the plan's state, the episodes, targets and touches done, the calibration), "
+        "so that --resume can go on with it after an interruption",
+    )
+    dr.add_argument(
+        "--resume",
+        type=Path,
+        metavar="FILE",
+        help="go on with the session kept in this file (by --session) after an interruption, "
+        "without making its finished moves again; give the session's own arguments",
+    )
     dr.set_defaults(func=cmd_drive)

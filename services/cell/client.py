@@ -9,13 +9,21 @@
 Every failure is one :class:`ServiceError` whose message says which call failed and why, in the
 service's own words: a 422's fields, a 401's key rule, a 404's missing id, a 503's retry delay, or
 the URL that could not be reached. Vectors are checked before they are sent (NaN is not JSON).
+
+A 429 or 503 is asked again after its ``Retry-After``, and a connection error after a back-off,
+within a bound (:class:`~services.cell.retries.RetryPolicy`: 5 attempts, 120 s of waiting); each
+retry is one line to ``on_retry`` (default: a logging warning), e.g. ``POST /models/m/act: service
+busy (429): retrying in 2 s, attempt 2 of 5``. Which calls may be sent again on which errors:
+:mod:`services.cell.retries`.
 """
 
 from __future__ import annotations
 
 import copy
+import logging
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import quote
@@ -24,7 +32,11 @@ import httpx
 import numpy as np
 from numpy.typing import ArrayLike
 
+from services.cell.retries import NEVER_SENT, RETRIED_STATUSES, RetryPolicy, retry_after_s
+
 DEFAULT_TIMEOUT_S = 30.0
+log = logging.getLogger("handeye.client")
+DEFAULT_RETRY = RetryPolicy()
 
 
 class ServiceError(RuntimeError):
@@ -94,7 +106,10 @@ class HandEyeClient:
     for it on the calls that write). ``http`` replaces the connection (e.g. FastAPI's TestClient,
     which is an ``httpx.Client``); the client then uses that one's base URL. ``kinematics`` (the
     JSON form of the arm's own kinematics, services/robot/arm_calibration.read_kinematics_file)
-    goes with every act, calibration, plan and check: the tips then come from the arm's chain."""
+    goes with every act, calibration, plan and check: the tips then come from the arm's chain.
+    ``retry`` bounds the retries (module docstring); ``sleep`` and ``wall_clock_s`` (the time
+    an HTTP-date Retry-After is counted from) are the system's unless a test gives its own;
+    ``on_retry`` gets each retry's line."""
 
     def __init__(
         self,
@@ -103,6 +118,10 @@ class HandEyeClient:
         timeout_s: float = DEFAULT_TIMEOUT_S,
         http: httpx.Client | None = None,
         kinematics: dict[str, Any] | None = None,
+        retry: RetryPolicy = DEFAULT_RETRY,
+        sleep: Callable[[float], None] = time.sleep,
+        wall_clock_s: Callable[[], float] = time.time,
+        on_retry: Callable[[str], None] = log.warning,
     ):
         self._owns_http = http is None
         if http is None:
@@ -112,6 +131,11 @@ class HandEyeClient:
         self.timeout_s = timeout_s
         self._headers = {"X-API-Key": api_key} if api_key else {}
         self._arm = {} if kinematics is None else {"kinematics": kinematics}
+        self.retry = retry
+        self._sleep = sleep
+        self._wall_clock_s = wall_clock_s
+        self._on_retry = on_retry
+        self._answered = False  # has the service answered this client yet?
 
     def with_kinematics(self, kinematics: dict[str, Any] | None) -> HandEyeClient:
         """This client (the same connection, which the original still owns) sending ``kinematics``
@@ -119,6 +143,14 @@ class HandEyeClient:
         other = copy.copy(self)
         other._owns_http = False
         other._arm = {} if kinematics is None else {"kinematics": kinematics}
+        return other
+
+    def with_retry_notices(self, on_retry: Callable[[str], None]) -> HandEyeClient:
+        """This client (the same connection, which the original still owns) telling ``on_retry``
+        of every retry (a session's progress stream)."""
+        other = copy.copy(self)
+        other._owns_http = False
+        other._on_retry = on_retry
         return other
 
     def close(self) -> None:
@@ -178,7 +210,7 @@ class HandEyeClient:
             body["tip_cov_cam_mm2"] = _matrix3("tip_cov_cam_mm2", tip_cov_cam_mm2)
         if calibration_id is not None:
             body["calibration_id"] = calibration_id
-        return self._request("POST", f"/models/{_path(model_id)}/act", json=body | self._arm)
+        return self._request("POST", f"/models/{_path(model_id)}/act", json=body | self._arm, stateless=True)
 
     def calibrate(
         self,
@@ -221,7 +253,7 @@ class HandEyeClient:
             body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
         if unseen_joints_rad:
             body["unseen_joints_rad"] = [_vector("unseen_joints_rad", q, 6) for q in unseen_joints_rad]
-        return self._request("POST", "/calibrations/plan", json=body | self._arm)
+        return self._request("POST", "/calibrations/plan", json=body | self._arm, stateless=True)
 
     def check(
         self, calibration_id: str, samples: Sequence[Sample], camera_noise_mm: float | None = None
@@ -231,7 +263,8 @@ class HandEyeClient:
         body: dict[str, Any] = {"samples": [s.to_json() for s in samples]}
         if camera_noise_mm is not None:
             body["camera_noise_mm"] = _number("camera_noise_mm", camera_noise_mm)
-        return self._request("POST", f"/calibrations/{_path(calibration_id)}/check", json=body | self._arm)
+        path = f"/calibrations/{_path(calibration_id)}/check"
+        return self._request("POST", path, json=body | self._arm, stateless=True)
 
     def check_calibration_access(self) -> None:
         """Fail now, not after a whole session, if ``POST /calibrations`` would refuse this client.
@@ -269,29 +302,86 @@ class HandEyeClient:
 
     # -- plumbing ---------------------------------------------------------------------------------
 
-    def _request(self, method: str, path: str, **kwargs: Any) -> dict[str, Any]:
-        try:
-            response = self._http.request(method, path, headers=self._headers, **kwargs)
-        except httpx.TimeoutException as exc:
-            raise ServiceError(
+    def _request(self, method: str, path: str, stateless: bool = False, **kwargs: Any) -> dict[str, Any]:
+        """One call, retried within :attr:`retry` (module docstring); ``stateless``: a POST that
+        stores nothing, sent again after any transport error (a GET always is)."""
+        resend = stateless or method == "GET"
+        waited_s = 0.0
+        attempts, attempt = self.retry.attempts, 0
+        while True:
+            attempt += 1
+            try:
+                response = self._http.request(method, path, headers=self._headers, **kwargs)
+            except httpx.TransportError as exc:
+                if not self._answered:  # a wrong URL, or a service not started: waiting mends neither
+                    raise self._unreachable(method, path, exc) from exc
+                if not (resend or isinstance(exc, NEVER_SENT)):
+                    lost = self._unreachable(method, path, exc)
+                    raise ServiceError(
+                        f"{lost}; not sent again, since the service may have done it before the "
+                        "connection failed (GET /calibrations lists what it stored)"
+                    ) from exc
+                delay_s: float | None = self.retry.backoff_s * 2 ** (attempt - 1)
+                error = self._unreachable(method, path, exc)
+                cause: BaseException | None = exc
+                why = f"service unreachable ({type(exc).__name__})"
+            else:
+                self._answered = True
+                if response.status_code not in RETRIED_STATUSES:
+                    return _answer(response, method, path)
+                delay_s = retry_after_s(response.headers.get("Retry-After"), self._wall_clock_s())
+                error, cause = ServiceError.from_response(response), None
+                why = f"service busy ({response.status_code})"
+            if delay_s is None:  # the service did not say when: it is not for the client to guess
+                raise error
+            if attempt == attempts or waited_s + delay_s > self.retry.max_wait_s:
+                raise _given_up(error, attempt, waited_s, delay_s, self.retry) from cause
+            self._on_retry(
+                f"{method} {path}: {why}: retrying in {delay_s:g} s, attempt {attempt + 1} of {attempts}"
+            )
+            self._sleep(delay_s)
+            waited_s += delay_s
+
+    def _unreachable(self, method: str, path: str, exc: httpx.TransportError) -> ServiceError:
+        """The error of a call that got no answer: the service's silence, or no connection."""
+        if isinstance(exc, httpx.TimeoutException):
+            return ServiceError(
                 f"{method} {path}: the handeye service at {self.base_url} did not answer "
                 f"within {self.timeout_s:g} s ({type(exc).__name__})"
-            ) from exc
-        except httpx.TransportError as exc:  # connection refused, DNS, reset
-            raise ServiceError(
-                f"{method} {path}: cannot reach the handeye service at {self.base_url}: "
-                f"{exc or type(exc).__name__}"
-            ) from exc
-        if response.status_code >= 400:
-            raise ServiceError.from_response(response)
-        try:
-            return response.json()
-        except ValueError as exc:
-            raise ServiceError(
-                f"{method} {path}: HTTP {response.status_code} with a body that is not "
-                f"JSON: {response.text[:200]!r}",
-                response.status_code,
-            ) from exc
+            )
+        return ServiceError(  # connection refused, DNS, reset
+            f"{method} {path}: cannot reach the handeye service at {self.base_url}: "
+            f"{exc or type(exc).__name__}"
+        )
+
+
+def _answer(response: httpx.Response, method: str, path: str) -> dict[str, Any]:
+    if response.status_code >= 400:
+        raise ServiceError.from_response(response)
+    try:
+        return response.json()
+    except ValueError as exc:
+        raise ServiceError(
+            f"{method} {path}: HTTP {response.status_code} with a body that is not "
+            f"JSON: {response.text[:200]!r}",
+            response.status_code,
+        ) from exc
+
+
+def _given_up(
+    error: ServiceError, attempt: int, waited_s: float, delay_s: float, retry: RetryPolicy
+) -> ServiceError:
+    """``error`` as the call's last word, saying why it was not tried again (a client that
+    makes one attempt says nothing more than the service did)."""
+    if retry.attempts == 1:
+        return error
+    if attempt == retry.attempts:
+        why = f"gave up after {attempt} attempts and {waited_s:g} s of waiting"
+    else:
+        why = (
+            f"not retried: {delay_s:g} s more would pass this client's bound of {retry.max_wait_s:g} s waited"
+        )
+    return ServiceError(f"{error}; {why}", error.status, error.fields)
 
 
 def _path(segment: str) -> str:

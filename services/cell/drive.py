@@ -21,6 +21,12 @@ found first by a pivot calibration the arm makes at the box's centre (its moves 
 
 Random streams, all from ``seed``: ``[seed, 0]`` the camera placement, ``[seed, 1]`` the targets,
 ``[seed, 2]`` the touch targets, ``[seed, 3]`` the camera noise (in the cell's process).
+
+With ``session`` the session is kept in a file as it goes, and ``resume`` goes on with one after
+an interruption (:mod:`services.cell.session_file`): the finished work is not done again, and a
+simulated cell is put back into its saved state (the noise stream's and the arm's), so a resumed
+session takes the samples an uninterrupted one would have. A busy service (429, 503) is waited
+for as its Retry-After says, within the client's bound (:mod:`services.cell.retries`).
 """
 
 from __future__ import annotations
@@ -33,36 +39,29 @@ from typing import Any, Literal, TextIO
 
 import numpy as np
 
-from services.calibration.fit import pose_errors
 from services.cell.cameras import MarkerCamera
 from services.cell.cells import DriveCell, VisionOptions, check_kinds, open_real, open_simulated
-from services.cell.client import HandEyeClient, ServiceError
+from services.cell.client import HandEyeClient
 from services.cell.drive_recording import DriveRecorder
-from services.cell.drive_report import (
-    episode_row,
-    episode_summary,
-    no_calibration,
-    no_touches,
-    target_line,
-    within,
-)
+from services.cell.drive_report import episode_summary, no_calibration, no_touches
 from services.cell.dry_run import DryRunRobot
-from services.cell.episode import Episode, run_episode
+from services.cell.episode_targets import SAMPLE_MODES, SampleMode, calibrate_episodes, drive_targets
 from services.cell.model_geometry import ModelGeometry
 from services.cell.planned import CalibrationGoal, calibration_to_use
-from services.cell.protocol import Robot, SightingCamera
+from services.cell.progress import SessionProgress
+from services.cell.protocol import Robot
 from services.cell.reach import reach_session
 from services.cell.recorded_camera import recording
+from services.cell.session_file import SessionFile, SessionFileError, session_arguments
 from services.cell.tip_offset import session_tip_offsets
 from services.cell.touch import touch_test
-from services.robot import arms, kinematics
+from services.robot import arms
 from services.robot.arm_calibration import DELTA_KEYS, perturbed_arm
 from services.robot.arms import Arm
 from services.spec import ArmKinematics
 from services.task.camera import CameraPose
+from services.vision.setup import MarkerSetup
 
-SampleMode = Literal["all", "final"]
-SAMPLE_MODES: tuple[SampleMode, ...] = ("all", "final")
 DriveMode = Literal["episodes", "calibrate", "reach"]
 DRIVE_MODES: tuple[DriveMode, ...] = ("episodes", "calibrate", "reach")
 # What a simulated cell whose arm is the nominal one tells the service: its kinematics, exactly.
@@ -75,9 +74,9 @@ EXACT_SIMULATED_ARM: dict[str, Any] = {
 class CountingRobot:
     """A robot that counts its moves: on a real cell they, not the CPU, set how long a session takes."""
 
-    def __init__(self, robot: Robot):
+    def __init__(self, robot: Robot, moves: int = 0):
         self._robot = robot
-        self.moves = 0
+        self.moves = moves  # a resumed session's count goes on from the moves made before
 
     def joints_rad(self) -> np.ndarray:
         return self._robot.joints_rad()
@@ -124,6 +123,8 @@ def drive(
     calibration_id: str | None = None,
     kinematics: dict[str, Any] | None = None,
     sim_arm_error: int | None = None,
+    session: Path | None = None,
+    resume: Path | None = None,
 ) -> dict[str, Any]:
     """Drive a cell through ``targets`` episodes, calibrate from them, touch-test the
     calibration; returns the report (the JSON ``handeye drive`` prints last).
@@ -131,11 +132,12 @@ def drive(
     ``camera`` and ``robot`` pick the cell (:mod:`services.cell.cells`); ``vision`` says how a
     marker camera sees; ``record`` writes its sightings as MCAP. ``client`` replaces the HTTP
     client built from ``api_url``/``api_key`` (e.g. one over FastAPI's TestClient for an
-    in-process run). Progress bar and per-target lines go to ``out`` (stderr); ``ask`` prompts a
-    person on a real cell. Raises ValueError (bad arguments), ServiceError (the service refused or
-    could not be reached), CellError (the simulated cell failed), NotSeen (the pivot calibration's
-    first pose, or a touch target, not seen) or the real robot's and camera's errors. ``dry_run``:
-    the arm never moves; goals are printed, and the calibration and the touch test are skipped.
+    in-process run). Progress bar and per-target lines go to ``out`` (stderr), and so does each
+    retry of a busy or unreachable service; ``ask`` prompts a person on a real cell. Raises
+    ValueError (bad arguments), ServiceError (the service refused or could not be reached),
+    CellError (the simulated cell failed), NotSeen (the pivot calibration's first pose, or a
+    touch target, not seen) or the real robot's and camera's errors. ``dry_run``: the arm never
+    moves; goals are printed, and the calibration and the touch test are skipped.
 
     ``mode``: "episodes" (the above); "calibrate": no episodes, the poses ``POST
     /calibrations/plan`` chooses until ``goal`` (:mod:`services.cell.planned`), then the touch
@@ -148,6 +150,10 @@ def drive(
     the simulated arm is off its nominal DH by that seed's made-up factory calibration
     (services/robot/arm_calibration.perturbed_arm: 2 mm on each a and d, 0.05 deg on each joint
     zero), hidden from the service, which then allows for an uncalibrated arm.
+
+    ``session``: keep the session in that file as it goes; ``resume``: go on with the session kept
+    in that file, with the same arguments (:mod:`services.cell.session_file`). A failure then
+    leaves the file at its last good state, with the reason, and the exception a note saying so.
     """
     _check_args(targets, camera_offset_deg, camera_offset_m, noise_mm, touches, samples)
     if mode not in DRIVE_MODES:
@@ -156,15 +162,35 @@ def drive(
         raise ValueError(f"a dry run cannot {mode} (the arm stays home, so every sample is one pose)")
     if calibration_id is not None and mode != "reach":
         raise ValueError("calibration_id is for --mode reach (the calibration it reaches through)")
+    if session is not None and resume is not None:
+        raise ValueError("give --session FILE (a new session) or --resume FILE (go on with one), not both")
     check_kinds(camera, robot)
     vision = vision or VisionOptions()
+    goal = goal or CalibrationGoal()
     out = out or sys.stderr
     owned = client is None
     if kinematics is None and robot == "sim" and sim_arm_error is None:
         kinematics = EXACT_SIMULATED_ARM  # the simulated arm is the nominal one, and we know it
     client = (client or HandEyeClient(api_url, api_key)).with_kinematics(kinematics)
+    if progress:
+        client = client.with_retry_notices(lambda line: print(line, file=out))
     started = time.monotonic()
+    store: SessionFile | None = None
+    if session is not None or resume is not None:
+        arguments = session_arguments(
+            model_id, mode, camera, robot, seed, camera_offset_deg, camera_offset_m, noise_mm, touches,
+            dry_run, kinematics, sim_arm_error, targets, samples, goal, calibration_id, vision,
+        )  # fmt: skip
+        if resume is not None:
+            store = SessionFile.resume(resume, arguments, client.base_url)
+        elif session is not None:
+            store = SessionFile.start(session, arguments, client.base_url)
+    done = store.progress if store is not None else SessionProgress()
+    kept = {"resumed": resume is not None, "session_file": None if store is None else str(store.path)}
     try:
+        if done.report is not None:  # resumed after it was complete: nothing left to do
+            print(f"the session in {resume} is complete: its report, nothing moved", file=out)
+            return done.report | kept | {"moves_this_run": 0, "wall_s": round(time.monotonic() - started, 3)}
         geometry = ModelGeometry.from_record(client.model(model_id))
         arm = session_arm(geometry.robot, kinematics or geometry.kinematics)
         if not dry_run:  # a missing key would otherwise show only after the whole session
@@ -189,6 +215,8 @@ def drive(
             "max_steps": geometry.max_steps,
         }
         if robot == "sim":
+            if store is not None:
+                store.placement(rotation_deg, shift_m)
             report |= {
                 "camera_rotation_deg": rotation_deg.tolist(),
                 "camera_shift_m": shift_m.tolist(),
@@ -207,12 +235,27 @@ def drive(
             cell = open_real(camera, robot, vision, ask)
         try:
             report |= _session(client, model_id, cell, geometry, arm, targets, seed, noise_mm, touches,
-                               samples, dry_run, progress, out, vision, record, mode,
-                               goal or CalibrationGoal(), calibration_id)  # fmt: skip
+                               samples, dry_run, progress, out, vision, record, mode, goal,
+                               calibration_id, done, store)  # fmt: skip
         finally:
             cell.close()
-        report["wall_s"] = round(time.monotonic() - started, 3)
+            if store is not None:
+                store.snapshot = None  # the cell is gone: the file keeps its last state
+        report |= kept | {"wall_s": round(time.monotonic() - started, 3)}
+        done.report = report
+        done.saved()
         return report
+    except BaseException as exc:
+        if store is not None:
+            try:
+                store.interrupted(exc)
+            except SessionFileError as unwritten:  # the reason is lost, not the last good state
+                exc.add_note(str(unwritten))
+            exc.add_note(
+                f"the session so far ({store.moves} moves) is kept in {store.path}: go on with it "
+                f"with --resume {store.path}"
+            )
+        raise
     finally:
         if owned:
             client.close()
@@ -237,13 +280,23 @@ def _session(
     mode: DriveMode,
     goal: CalibrationGoal,
     calibration_id: str | None,
+    done: SessionProgress,
+    store: SessionFile | None,
 ) -> dict[str, Any]:
     """Tip offsets (a marker camera), the episodes and the calibration from them (or the planned
     calibration), and the touches on one cell whose arm the service computes as ``arm``; every
-    sighting after the tip offsets recorded in ``record``."""
+    sighting after the tip offsets recorded in ``record``. What ``done`` holds is not done again;
+    a simulated cell is first put back into the state ``store`` kept."""
     assert cell.robot is not None, "drive's cells all have a robot"
     cell.arm = arm
-    counting = CountingRobot(cell.robot)
+    counting = CountingRobot(cell.robot, 0 if store is None else store.moves)
+    if store is not None:
+        if store.cell_state is not None and cell.sim is not None:
+            cell.sim.restore(store.cell_state)
+        sim = cell.sim
+        store.snapshot = lambda: (counting.moves, None if sim is None else sim.state())
+        store.save()
+    before = counting.moves
     robot: Robot = DryRunRobot(counting, out) if dry_run else counting
     if dry_run:
         print(
@@ -253,24 +306,31 @@ def _session(
         )
     report: dict[str, Any] = {}
     if isinstance(cell.camera, MarkerCamera):
-        report |= session_tip_offsets(cell, robot, geometry, arm, vision, dry_run)
+        if done.tip_setup is None:
+            done.tip_report = session_tip_offsets(cell, robot, geometry, arm, vision, dry_run)
+            done.tip_setup = cell.camera.setup.to_dict()
+            done.saved()
+        else:  # found before the interruption: the pivot is not made again
+            cell.camera.setup = MarkerSetup.from_dict(done.tip_setup)
+        report |= done.tip_report or {}
     rows = None
     metadata = {"model_id": model_id, "mode": mode}
     with recording(record, cell, robot, arm, geometry.nominal_camera, noise_mm, metadata) as recorder:
         if mode == "episodes":
             found, rows = _episodes_session(
                 client, model_id, cell, robot, geometry, targets, seed, noise_mm, touches, samples, dry_run,
-                progress, out, recorder,
+                progress, out, recorder, done,
             )  # fmt: skip
         else:
             found = _calibrated_session(
                 client, model_id, cell, robot, geometry, targets, seed, noise_mm, touches, mode, goal,
-                calibration_id, out, progress, recorder,
+                calibration_id, out, progress, recorder, done,
             )  # fmt: skip
     report |= found
     if recorder is not None:
         report |= {"recording": str(recorder.path), "recorded_sightings": recorder.sightings}
     report["moves"] = counting.moves
+    report["moves_this_run"] = counting.moves - before
     if rows is not None:
         report["episodes"] = rows
     return report
@@ -291,25 +351,31 @@ def _episodes_session(
     progress: bool,
     out: TextIO,
     recorder: DriveRecorder | None,
+    done: SessionProgress,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The episodes, the calibration from their samples and the touches through it: the report's
     keys and the episodes' rows."""
     _phase(recorder, "episodes")
     drawn = geometry.draw_targets(targets, [seed, 1]) if cell.simulated else [None] * targets
-    episodes, rows = _drive_targets(
-        client, model_id, cell, robot, geometry, drawn, noise_mm, progress, out, recorder
-    )
+    episodes, rows = drive_targets(
+        client, model_id, cell, robot, geometry, drawn, noise_mm, progress, out, recorder, done.targets,
+        done.saved,
+    )  # fmt: skip
     report = episode_summary(episodes, rows)
     if dry_run:
         return report | no_calibration("dry run: nothing moved") | no_touches(touches), rows
-    report |= _calibrate(client, model_id, cell, episodes, samples)
+    if done.calibration is None:
+        done.calibration = calibrate_episodes(client, model_id, cell, episodes, samples)
+        done.saved()
+    report |= done.calibration
     if report["calibration_id"] is None:
         return report | no_touches(touches), rows
     _stored(recorder, client, report["calibration_id"])
     _phase(recorder, "touch")
     return report | touch_test(
-        client, model_id, cell, robot, geometry, report["calibration_id"], touches, seed
-    ), rows
+        client, model_id, cell, robot, geometry, report["calibration_id"], touches, seed, done.touches,
+        done.saved,
+    ), rows  # fmt: skip
 
 
 def _calibrated_session(
@@ -328,24 +394,29 @@ def _calibrated_session(
     out: TextIO,
     progress: bool,
     recorder: DriveRecorder | None,
+    done: SessionProgress,
 ) -> dict[str, Any]:
     """``--mode calibrate`` (the planned calibration, then the touches) or ``--mode reach`` (a
     calibration to use, then the targets through it)."""
     known = calibration_id if mode == "reach" else None
     if known is not None:
         _stored(recorder, client, known)  # what the session starts from, until a check says otherwise
-    _phase(recorder, "calibration")
-    report = calibration_to_use(client, model_id, cell, robot, geometry.box_centre_m, noise_mm, goal,
-                                known, out, progress)  # fmt: skip
+    if done.calibration is None:
+        _phase(recorder, "calibration")
+        done.calibration = calibration_to_use(client, model_id, cell, robot, geometry.box_centre_m, noise_mm,
+                                              goal, known, out, progress, done)  # fmt: skip
+        done.saved()
+    report = dict(done.calibration)
     if report["calibration_id"] != known:
         _stored(recorder, client, report["calibration_id"])
     if mode == "calibrate":
         _phase(recorder, "touch")
         return report | touch_test(client, model_id, cell, robot, geometry, report["calibration_id"], touches,
-                                    seed)  # fmt: skip
+                                    seed, done.touches, done.saved)  # fmt: skip
     _phase(recorder, "reach")
     return report | reach_session(client, model_id, report["calibration_id"], cell, robot, geometry, targets,
-                                  seed, noise_mm, out, progress, recorder) | no_touches(touches)  # fmt: skip
+                                  seed, noise_mm, out, progress, recorder, done.targets,
+                                  done.saved) | no_touches(touches)  # fmt: skip
 
 
 def _phase(recorder: DriveRecorder | None, phase: str) -> None:
@@ -392,86 +463,3 @@ def _check_args(
             raise ValueError(f"{name} must be a finite number >= 0, got {value}")
     if samples not in SAMPLE_MODES:
         raise ValueError(f"samples must be one of {', '.join(SAMPLE_MODES)}, got {samples!r}")
-
-
-def _drive_targets(
-    client: HandEyeClient,
-    model_id: str,
-    cell: DriveCell,
-    robot: Robot,
-    geometry: ModelGeometry,
-    targets_base_m: Any,
-    noise_mm: float,
-    progress: bool,
-    out: TextIO,
-    recorder: DriveRecorder | None,
-) -> tuple[list[Episode], list[dict[str, Any]]]:
-    from tqdm import tqdm
-
-    episodes: list[Episode] = []
-    rows: list[dict[str, Any]] = []
-    n = len(targets_base_m)
-    # A camera with covariances sends them; the point camera its noise, as camera_noise_mm.
-    camera_noise_mm = None if isinstance(cell.camera, SightingCamera) else noise_mm
-    bar = tqdm(total=n, unit="target", file=out, disable=not progress, dynamic_ncols=True)
-    try:
-        for i, target_base_m in enumerate(targets_base_m):
-            cell.place(f"target {i + 1} of {n}", target_base_m)
-            episode = run_episode(
-                client, model_id, robot, cell.camera, geometry.home_joints_rad, geometry.max_steps,
-                kinematics.TOOL_OFFSET_M, camera_noise_mm, recorder, i, tool_rotation=cell.tool_rotation_base,
-            )  # fmt: skip
-            row = episode_row(cell, geometry.tolerance_m, target_base_m, episode)
-            episodes.append(episode)
-            rows.append(row)
-            if progress:
-                bar.write(target_line(i, n, row), file=out)
-            reached = [r["reached"] for r in rows if r["reached"] is not None]
-            bar.set_postfix(reached=f"{sum(reached)}/{len(reached)}", refresh=False)
-            bar.update()
-    finally:
-        bar.close()
-    return episodes, rows
-
-
-def _calibrate(
-    client: HandEyeClient, model_id: str, cell: DriveCell, episodes: list[Episode], mode: SampleMode
-) -> dict[str, Any]:
-    """POST the samples, score the answer against the cell's true camera (a simulation). A 422
-    (e.g. a 1-D model, whose tips lie on a line) is reported in ``calibration_error``; other
-    failures are raised."""
-    chosen = (
-        [s for e in episodes for s in e.samples]
-        if mode == "all"
-        else [e.samples[-1] for e in episodes if e.samples]
-    )
-    try:
-        answer = client.calibrate(chosen, model_id=model_id, tool_offset_m=kinematics.TOOL_OFFSET_M)
-    except ServiceError as exc:
-        if exc.status != 422:
-            raise
-        return no_calibration(str(exc)) | {"samples_sent": len(chosen)}
-    rotation_sigma_deg = answer.get("rotation_sigma_deg")
-    translation_sigma_mm = answer.get("translation_sigma_mm")
-    true_camera = cell.true_camera()
-    rotation_error_deg = translation_error_mm = None
-    if true_camera is not None:
-        rotation_error_deg, translation_error_mm = pose_errors(
-            np.asarray(answer["T_base_cam"], float), true_camera.T_base_cam
-        )
-    return {
-        "calibration_id": answer["id"],
-        "calibration_error": None,
-        "samples_sent": len(chosen),
-        "n_samples": answer.get("n_samples"),
-        "n_inliers": answer.get("n_inliers"),
-        "residual_rms_mm": answer.get("residual_rms_mm"),
-        "calibration_weighted": all(s.tip_cov_cam_mm2 is not None for s in chosen),
-        "rotation_error_deg": rotation_error_deg,
-        "translation_error_mm": translation_error_mm,
-        "rotation_sigma_deg": rotation_sigma_deg,
-        "translation_sigma_mm": translation_sigma_mm,
-        # Whether the service's uncertainty covers the error it made (3 sigma), by the truth.
-        "rotation_within_3_sigma": within(rotation_error_deg, rotation_sigma_deg),
-        "translation_within_3_sigma": within(translation_error_mm, translation_sigma_mm),
-    }

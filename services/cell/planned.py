@@ -6,10 +6,15 @@ movej to its pose, one sighting of the tip, one more sample. The samples carry t
 (a marker camera's, or the point camera's noise per axis), so the stored calibration's model
 sigmas are the ones the plan aimed at. Nothing here knows the camera: the cell's truth, when it
 has one, only scores the result.
+
+The plan is stateless, so a calibration goes on from a :class:`~services.cell.progress.PlanState`
+(a session file's, after an interruption) as if it had never stopped: the same samples and unseen
+poses give the same next pose.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TextIO
 
@@ -19,6 +24,7 @@ from services.calibration.fit import pose_errors
 from services.cell.cells import DriveCell
 from services.cell.client import HandEyeClient, Sample
 from services.cell.drive_report import within
+from services.cell.progress import PlanState, SessionProgress
 from services.cell.protocol import NotSeen, Robot, SightingCamera
 from services.robot import kinematics
 
@@ -57,28 +63,36 @@ def calibrate_planned(
     out: TextIO,
     progress: bool = True,
     taken: list[Sample] | None = None,
+    state: PlanState | None = None,
+    saved: Callable[[], None] = lambda: None,
 ) -> dict[str, Any]:
     """Plan, move, sight until the goal is met; post the calibration; score it by the cell's truth
     when there is one. ``taken``: samples of this camera already in hand (a check's), which the
-    plan starts from. Returns the report's calibration keys (``calibration_moves`` the moves made
-    here)."""
-    samples: list[Sample] = list(taken or [])
-    unseen: list[np.ndarray] = []
-    moves = 0
+    plan starts from. ``state``: the calibration so far, which it goes on from and adds each move
+    to (``saved`` called after each). Returns the report's calibration keys
+    (``calibration_moves`` the planned moves, those of ``state`` included)."""
+    state = state if state is not None else PlanState()
+    if not state.samples and not state.moves:
+        state.samples.extend(taken or [])
+    samples, unseen = state.samples, state.unseen_joints_rad
     while True:
         noise = _sent_noise_mm(cell, noise_mm)
         plan = client.plan(model_id, samples, noise, goal.sigma_deg, goal.sigma_mm, unseen)
-        if plan["goal_met"] or moves >= goal.max_moves:
+        if plan["goal_met"] or state.moves >= goal.max_moves:
             break
         q_rad = np.asarray(plan["next"]["joints_rad"], float)
-        moves += 1
         try:
-            samples.append(_sample_at(cell, robot, q_rad, noise_mm, target_still=bool(samples)))
+            sample = _sample_at(cell, robot, q_rad, noise_mm, target_still=bool(samples))
         except NotSeen as exc:  # the target or the arm in the way: the plan leaves this pose out
             unseen.append(q_rad)
+            state.moves += 1
+            saved()
             if progress:
-                print(f"calibration move {moves}: not seen, left out ({exc})", file=out)
+                print(f"calibration move {state.moves}: not seen, left out ({exc})", file=out)
             continue
+        samples.append(sample)
+        state.moves += 1
+        saved()
         if progress:
             sigma = plan["translation_sigma_mm"]
             shown = (
@@ -86,11 +100,11 @@ def calibrate_planned(
                 if sigma is None
                 else f"sigma {plan['rotation_sigma_deg']:.4f} deg / {sigma:.3f} mm"
             )
-            print(f"calibration move {moves}: {plan['phase']}, {shown}", file=out)
+            print(f"calibration move {state.moves}: {plan['phase']}, {shown}", file=out)
     answer = client.calibrate(samples, model_id=model_id, tool_offset_m=kinematics.TOOL_OFFSET_M)
     report: dict[str, Any] = {
         "calibration_id": answer["id"],
-        "calibration_moves": moves,
+        "calibration_moves": state.moves,
         "goal_met": bool(plan["goal_met"]),
         "sigma_goal_deg": goal.sigma_deg,
         "sigma_goal_mm": goal.sigma_mm,
@@ -130,14 +144,22 @@ def calibration_to_use(
     calibration_id: str | None,
     out: TextIO,
     progress: bool,
+    done: SessionProgress | None = None,
 ) -> dict[str, Any]:
     """A calibration to go on with: ``calibration_id`` if a check finds the camera where it was,
     else a planned calibration (reported with the check that asked for it). ``target_base_m``:
-    where a simulated cell puts its target (the camera sees it with the tip)."""
+    where a simulated cell puts its target (the camera sees it with the tip). ``done``: the
+    session's progress, whose check and plan this goes on from and adds to."""
+    done = done if done is not None else SessionProgress()
     cell.place("the calibration's target", target_base_m if cell.simulated else None)
     checked: dict[str, Any] = {}
     if calibration_id is not None:
-        answer = check_stored(client, model_id, calibration_id, cell, robot, noise_mm)
+        if done.check is None:
+            answer = check_stored(client, model_id, calibration_id, cell, robot, noise_mm,
+                                  taken=done.check_samples, saved=done.saved)  # fmt: skip
+            done.check = {k: v for k, v in answer.items() if k != "samples"}
+            done.saved()
+        answer = done.check
         keys = ("moved", "statistic", "threshold", "p_value", "rotation_deg", "translation_mm", "check_moves")
         checked = {"check": {k: answer[k] for k in keys}}
         if progress:
@@ -147,23 +169,28 @@ def calibration_to_use(
             return checked | {"calibration_id": calibration_id, "calibration_moves": 0}
         # The check's samples are of the camera as it stands now: the new calibration starts there.
         return checked | calibrate_planned(
-            client, model_id, cell, robot, noise_mm, goal, out, progress, answer["samples"]
-        )
-    return checked | calibrate_planned(client, model_id, cell, robot, noise_mm, goal, out, progress)
+            client, model_id, cell, robot, noise_mm, goal, out, progress, done.check_samples, done.plan,
+            done.saved,
+        )  # fmt: skip
+    return checked | calibrate_planned(
+        client, model_id, cell, robot, noise_mm, goal, out, progress, None, done.plan, done.saved
+    )
 
 
 def check_stored(
     client: HandEyeClient, model_id: str, calibration_id: str, cell: DriveCell, robot: Robot, noise_mm: float,
-    samples: int = 3,
+    samples: int = 3, taken: list[Sample] | None = None, saved: Callable[[], None] = lambda: None,
 ) -> dict[str, Any]:  # fmt: skip
     """``POST /calibrations/{id}/check`` with ``samples`` new samples at the plan's first (spread)
-    poses: the answer, with ``check_moves`` and the ``samples`` themselves."""
-    taken: list[Sample] = []
-    for _ in range(samples):
+    poses: the answer, with ``check_moves`` and the ``samples`` themselves. ``taken``: the check's
+    samples so far, which it goes on from and adds each new one to (``saved`` called after each)."""
+    taken = taken if taken is not None else []
+    while len(taken) < samples:
         plan = client.plan(model_id, taken, _sent_noise_mm(cell, noise_mm), 1.0, 10.0)
         taken.append(_sample_at(cell, robot, plan["next"]["joints_rad"], noise_mm, target_still=bool(taken)))
+        saved()
     answer = client.check(calibration_id, taken, _sent_noise_mm(cell, noise_mm))
-    return answer | {"check_moves": samples, "samples": taken}
+    return answer | {"check_moves": samples, "samples": list(taken)}
 
 
 def _sent_noise_mm(cell: DriveCell, noise_mm: float) -> float | None:

@@ -13,7 +13,7 @@ out of the box or out of reach is driven by the closed loop from home, as in ``-
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, TextIO
 
 import numpy as np
@@ -40,14 +40,17 @@ def reach_session(
     out: TextIO,
     progress: bool,
     recorder: SightingRecorder | None = None,
+    done: list[tuple[Episode, dict[str, Any]]] | None = None,
+    saved: Callable[[], None] = lambda: None,
 ) -> dict[str, Any]:
     """``targets`` targets (drawn from ``seed`` on a simulated cell) reached through the
     calibration: the report's episode keys, ``reach_moves_per_target`` and the rows. ``recorder``
-    gets each episode's sightings with ``/act``'s answers (``handeye drive --record``)."""
+    gets each episode's sightings with ``/act``'s answers (``handeye drive --record``); ``done``
+    and ``saved`` as :func:`reach_targets`'."""
     drawn = list(geometry.draw_targets(targets, [seed, 1])) if cell.simulated else [None] * targets
     episodes, rows = reach_targets(
         client, model_id, calibration_id, cell, robot, geometry.home_joints_rad, geometry.max_steps,
-        geometry.tolerance_m, drawn, noise_mm, out, progress, recorder,
+        geometry.tolerance_m, drawn, noise_mm, out, progress, recorder, done, saved,
     )  # fmt: skip
     return episode_summary(episodes, rows) | {
         "reach_moves_per_target": float(np.mean([r["steps"] for r in rows])),
@@ -70,15 +73,20 @@ def reach_targets(
     out: TextIO,
     progress: bool = True,
     recorder: SightingRecorder | None = None,
+    done: list[tuple[Episode, dict[str, Any]]] | None = None,
+    saved: Callable[[], None] = lambda: None,
 ) -> tuple[list[Episode], list[dict[str, Any]]]:
     """The targets reached through ``calibration_id`` (module docstring). Each row's ``steps`` is
     every move the target cost, the transform's included; ``transform_moves`` says whether it
-    went through the calibration (1) or from home (0)."""
+    went through the calibration (1) or from home (0). ``done``: the first targets' episodes and
+    rows, already reached (a session's before an interruption), to which each new one is added
+    (``saved`` called after each)."""
     camera_noise_mm = None if isinstance(cell.camera, SightingCamera) else noise_mm
-    episodes: list[Episode] = []
-    rows: list[dict[str, Any]] = []
+    done = done if done is not None else []
     n = len(targets_base_m)
     for i, target_base_m in enumerate(targets_base_m):
+        if i < len(done):
+            continue
         cell.place(f"target {i + 1} of {n}", target_base_m)
         through = _through_calibration(client, model_id, calibration_id, cell, robot)
         episode = run_episode(
@@ -90,11 +98,11 @@ def reach_targets(
         )  # fmt: skip
         episode.moves += int(through)
         row = episode_row(cell, tolerance_m, target_base_m, episode) | {"transform_moves": int(through)}
-        episodes.append(episode)
-        rows.append(row)
+        done.append((episode, row))
+        saved()
         if progress:
             print(target_line(i, n, row), file=out)
-    return episodes, rows
+    return [e for e, _ in done], [r for _, r in done]
 
 
 def _through_calibration(

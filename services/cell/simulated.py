@@ -10,7 +10,11 @@ cell's would be: nothing but joint readings and camera sightings cross to it.
 
 Three sim-only calls stand for what the real world does by hand or cannot do at all:
 ``place_target`` (someone puts the target down), ``truth`` (the true target and tip, for scoring)
-and ``camera_pose`` (the true camera, for scoring a calibration only).
+and ``camera_pose`` (the true camera, for scoring a calibration only). Two more let a session
+interrupted on the simulated cell go on as if it had not been: ``state`` (the camera's random
+stream and MuJoCo's integration state: JSON, kept in ``handeye drive``'s session file) and
+``restore`` (a new cell put back into that state, so its moves and noise from then on are the
+interrupted cell's, to the bit).
 
 With ``render`` the cell also has a camera that takes pictures: the arm carries marker plates and
 the target sits among its own (:mod:`services.cell.scene`), ``grab_image`` renders what the
@@ -38,6 +42,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -79,8 +84,14 @@ _METHODS = frozenset(
         "grab_image",
         "marker_setup",
         "tip_offsets",
+        "state",
+        "restore",
     }
 )
+# What of MuJoCo's state the next steps depend on: all of it that is integrated (joints,
+# velocities, controls, the solver's warm start, mocap bodies), so a restored arm moves as the
+# one saved would have.
+_PHYSICS_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 class CellError(RuntimeError):
@@ -197,6 +208,23 @@ class _Cell:
         if self._rig is None:
             raise RuntimeError("this cell has no marker rig")
         return self._rig.tip_offsets_marker_m
+
+    def state(self) -> dict[str, Any]:
+        """The camera's random stream and the arm's integration state, as JSON."""
+        physics = np.empty(mujoco.mj_stateSize(self._sim.model, _PHYSICS_STATE))
+        mujoco.mj_getState(self._sim.model, self._sim.data, physics, _PHYSICS_STATE)
+        return {"noise": self._rng.bit_generator.state, "physics": physics.tolist()}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Back to a :meth:`state` of a cell built alike (the same seed, camera and arm)."""
+        physics = np.asarray(state["physics"], float)
+        size = mujoco.mj_stateSize(self._sim.model, _PHYSICS_STATE)
+        if physics.shape != (size,):
+            raise ValueError(f"a physics state of this cell has {size} numbers, got shape {physics.shape}")
+        self._rng.bit_generator.state = state["noise"]
+        mujoco.mj_setState(self._sim.model, self._sim.data, physics, _PHYSICS_STATE)
+        mujoco.mj_kinematics(self._sim.model, self._sim.data)  # the sites, as after a move
+        self._image = None
 
     def truth(self) -> tuple[np.ndarray, np.ndarray]:
         """``(target_base_m, tip_base_m)``: where they really are, for scoring only."""
@@ -324,6 +352,15 @@ class SimulatedCell:
     def camera_pose(self) -> CameraPose:
         """The true camera pose: for scoring a calibration only."""
         return self._call("camera_pose")
+
+    def state(self) -> dict[str, Any]:
+        """The cell's camera noise stream and arm state as JSON, for :meth:`restore`."""
+        return self._call("state")
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Put this cell (built with the same seed, camera and arm) back into ``state``: from here
+        it moves and sees as the cell that was saved would have."""
+        self._call("restore", state)
 
     # -- the rendered camera ----------------------------------------------------------------------
 

@@ -1,7 +1,8 @@
 """``handeye drive`` (services/cell/drive.py) over the real app (FastAPI's TestClient) with a
 simulated cell: the dry run steps every episode and never moves, the calibration from the samples
-and the touches through it, the key checked before anything is driven, and the command's exit
-codes."""
+and the touches through it, the key checked before anything is driven, the command's exit codes,
+and a rate-limited session that waits instead of ending. Sessions kept in a file and resumed:
+test_drive_session.py."""
 
 from __future__ import annotations
 
@@ -10,11 +11,13 @@ import io
 import pytest
 from fastapi.testclient import TestClient
 
+from api import rate_limits
 from api.main import create_app
 from handeye.cli import main
 from services.cell.client import HandEyeClient, ServiceError
 from services.cell.drive import drive
 from tests.conftest import free_port, register_untrained_model
+from tests.services.cell.fake_time import FakeTime
 
 
 def test_drive_dry_run_steps_every_episode_and_never_moves(client):
@@ -124,3 +127,23 @@ def test_drive_cli_exits_2_with_one_line_for_service_and_argument_errors(capsys)
     assert capsys.readouterr().err.strip() == "handeye drive: targets must be at least 1, got 0"
     assert main(["drive", "--api", url, "--model", "m", "--noise-mm", "-1"]) == 2
     assert "noise_mm must be a finite number >= 0" in capsys.readouterr().err
+
+
+def test_a_rate_limited_session_waits_as_told_and_goes_on(settings, monkeypatch):
+    """Issue 32: a 429 used to end the session. One /act every 2 s (the limiter on a test clock,
+    which the client's sleep moves on): every step after the first waits its Retry-After, says so
+    on the session's stream, and the session ends as it would unlimited."""
+    clock = FakeTime()
+    monkeypatch.setattr(rate_limits, "time", clock)
+    app = create_app(settings.model_copy(update={"predict_rate_per_s": 0.5}))
+    with TestClient(app) as c:
+        model_id = register_untrained_model(app.state.sessions, {"dimension": 2, "sim": "kinematic"})
+        out = io.StringIO()
+        api = HandEyeClient(http=c, sleep=clock.sleep, wall_clock_s=clock.time)
+        report = drive("", model_id, targets=1, touches=0, dry_run=True, out=out, client=api)
+    assert report["act_calls"] == report["max_steps"] == 16
+    assert clock.slept_s == [2.0] * 15
+    retries = [line for line in out.getvalue().splitlines() if "service busy" in line]
+    assert (
+        retries == [f"POST /models/{model_id}/act: service busy (429): retrying in 2 s, attempt 2 of 5"] * 15
+    )
