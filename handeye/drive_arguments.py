@@ -115,7 +115,11 @@ def add_drive_command(command: Command) -> None:
         "camera's session starts with a pivot calibration",
     )
     dr.add_argument(
-        "--record", type=Path, help="write every sighting (annotated frame, joints, points) as MCAP"
+        "--record",
+        type=Path,
+        help="write the session as MCAP for Foxglove: every sighting (the raw frame and its annotations, "
+        "the camera calibration, joints, points), /tf with the calibration as it converges, the plates "
+        "(docs/robot.md)",
     )
     dr.add_argument(
         "--kinematics",
