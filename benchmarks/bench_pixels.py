@@ -33,17 +33,12 @@ from stack import Stack, write_result
 
 from services.cell.cells import VisionOptions
 from services.cell.drive import drive
+from services.recipes import RECIPES
 
-# The cell's placements are drawn within +-15 deg / +-8 cm; the model trains on that range, at 5 mm
-# and with 0.5 mm of camera noise per axis (the vision's depth noise, measured, is of that order).
-# 900 s: at 5 mm the stop rule's 2 mm median never holds, so the budget ends it; 480 s (the robot
-# in the loop's) was 0.58M env steps on a loaded machine, and one placement of ten then reached 0.85
+# The model: the pixel-cell recipe (services/recipes.py says why its numbers). 480 s (the robot in
+# the loop's) was 0.58M env steps on a loaded machine, and one placement of ten then reached 0.85
 # even with a noiseless point camera: the policy, not the vision.
-PIXELS_JOB: dict = {
-    "camera": {"randomise": {"rotation_deg": 15.0, "position_m": 0.08}, "noise_mm": 0.5},
-    "tolerance_m": 0.005,
-    "budget": {"max_seconds": 900},
-}
+PIXELS_JOB: dict = RECIPES["pixel-cell"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,12 +29,26 @@ RECIPES: dict[str, dict[str, Any]] = {
         "camera": {"randomise": {"rotation_deg": 20.0, "position_m": 0.1}},
         "budget": {"max_seconds": 300.0, "stop_at_success": 0.995},
     },
+    # A cell that sees through markers (handeye drive --camera ...): the model behind the pixel
+    # benchmarks (benchmarks/bench_pixels.py, bench_pixels_planned.py). Placements within +-15 deg
+    # / +-8 cm, 0.5 mm of camera noise (a marker sighting's, across and along, is of that order) and
+    # a 5 mm tolerance, which a marker camera's depth noise can still certify. At 5 mm the stop
+    # rule's 2 mm median never holds, so the budget ends it: 900 s; on the planned path (reach
+    # through a calibration) the policy only drives a target the calibration cannot, and 120 s
+    # reached 200 of 200 at 1.03 moves a target (BENCHMARKS.md, "The whole cell from pixels").
+    "pixel-cell": {
+        "camera": {"randomise": {"rotation_deg": 15.0, "position_m": 0.08}, "noise_mm": 0.5},
+        "tolerance_m": 0.005,
+        "budget": {"max_seconds": 900.0},
+    },
 }
 
 DESCRIPTIONS: dict[str, str] = {
     "fixed-camera": "the camera at the spec's pose; the default job",
     "randomised-camera": "camera placements +-20 deg / +-10 cm around the spec's pose, 2 mm, for /act "
     "and handeye drive on a cell whose camera pose is unknown",
+    "pixel-cell": "a cell seen through markers (handeye drive --camera rendered, opencv:, realsense): "
+    "placements +-15 deg / +-8 cm, 0.5 mm of noise, 5 mm, 900 s; the pixel benchmarks' model",
 }
 
 

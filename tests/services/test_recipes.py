@@ -16,6 +16,10 @@ def test_every_recipe_is_a_valid_spec_and_the_randomised_one_randomises():
     assert (randomised.camera.randomise.rotation_deg, randomised.camera.randomise.position_m) == (20.0, 0.1)
     assert randomised.tolerance_m == 0.002
     assert recipe_spec("fixed-camera") == JobSpec()
+    pixel = recipe_spec("pixel-cell")  # what the pixel benchmarks train, for a marker camera's cell
+    assert pixel.camera.randomise is not None
+    assert (pixel.camera.randomise.rotation_deg, pixel.camera.randomise.position_m) == (15.0, 0.08)
+    assert (pixel.tolerance_m, pixel.camera.noise_mm, pixel.budget.max_seconds) == (0.005, 0.5, 900.0)
 
 
 def test_a_body_is_merged_over_the_recipe_key_by_key():
