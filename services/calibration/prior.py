@@ -27,6 +27,7 @@ from scipy.special import chdtri
 
 from services.calibration.fit import (
     ARM_SIGMA_MM,
+    WeightedPairs,
     normal_matrix,
     pair_jacobians,
     pair_weights,
@@ -60,12 +61,11 @@ class CalibratedCamera:
         """From the fit's inlier samples (seen, from the joints, their covariances; camera frame)
         and its kinematic sigmas (0 when the arm's own kinematics were used)."""
         T = np.asarray(T_base_cam, float)
-        R, t = T[:3, :3], T[:3, 3]
-        q = np.asarray(tip_cam_m, float) @ R.T
-        W = pair_weights(R, np.asarray(cov_cam_m2, float))
-        r = q + t - np.asarray(tip_base_m, float)
-        mahalanobis = np.sqrt(np.einsum("ni,nij,nj->n", r, W, r))
-        C = np.linalg.inv(normal_matrix(q, W)) * residual_scale2(mahalanobis)
+        R = T[:3, :3]
+        tip_cam_m, cov_cam_m2 = np.asarray(tip_cam_m, float), np.asarray(cov_cam_m2, float)
+        mahalanobis = WeightedPairs(tip_cam_m, np.asarray(tip_base_m, float), cov_cam_m2).mahalanobis(T)
+        H = normal_matrix(tip_cam_m @ R.T, pair_weights(R, cov_cam_m2))
+        C = np.linalg.inv(H) * residual_scale2(mahalanobis)
         rotation_rad2 = np.radians(kinematic_rotation_sigma_deg) ** 2 / 3.0
         translation_m2 = (kinematic_translation_sigma_mm * 1e-3) ** 2 / 3.0
         C = C + np.diag([rotation_rad2] * 3 + [translation_m2] * 3)
